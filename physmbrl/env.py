@@ -1,0 +1,155 @@
+"""gymnasium environments over a System and its SwingUpTask.
+
+``PhysmbrlEnv`` is a plain ``gymnasium.Env``; ``PhysmbrlVectorEnv`` steps many copies at once
+with the batched simulator (all copies share the fixed episode length, so they reset
+together).  Observations, rewards and actions follow DESIGN.md section 1.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from .errors import ShapeError, SimulationError
+from .sim import Simulator
+from .system import System
+from .tasks import SwingUpTask
+
+URDF_DIR = Path(__file__).resolve().parent.parent / "urdf"
+PAPER_SYSTEMS = ("reacher", "pendulum", "cartpole", "cart2pole", "acrobot", "cart3pole", "acro3bot")
+
+
+def resolve_urdf(name_or_path: str | Path) -> Path:
+    """A path to a URDF, or the name of one of the paper's systems (``"acrobot"``)."""
+    p = Path(name_or_path)
+    if p.suffix == "" and (URDF_DIR / f"{p.name}.urdf").is_file():
+        return URDF_DIR / f"{p.name}.urdf"
+    return p
+
+
+def load_system(system: System | str | Path, **kwargs) -> System:
+    return system if isinstance(system, System) else System(resolve_urdf(system), **kwargs)
+
+
+class PhysmbrlEnv(gym.Env):
+    """Swing-up of any URDF system.  ``info`` carries q, v, tau, the actuators' work and energy."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, system: System | str | Path, task: SwingUpTask | None = None,
+                 integrator: str = "rk4", dt: float | None = None):
+        self.system = load_system(system)
+        self.task = task or SwingUpTask(self.system)
+        self.sim = Simulator(self.system, dt=dt, integrator=integrator)
+        s = self.system
+        self.action_space = spaces.Box(-1.0, 1.0, (s.n_actuators,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (self.task.obs_dim,), dtype=np.float64)
+        self._B = s.actuation_matrix
+        self._q = self._v = None
+        self._t = 0
+
+    @property
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._q.copy(), self._v.copy()
+
+    def set_state(self, q, v) -> np.ndarray:
+        """Put the environment in state (q, v); returns the observation."""
+        self._q = self.system.wrap(self.system.check_q(q))
+        self._v = self.system.check_q(v, "v").copy()
+        return self.task.observation(self._q, self._v)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options and "q" in options:
+            obs = self.set_state(options["q"], options.get("v", np.zeros(self.system.n)))
+        else:
+            self._q, self._v = self.task.initial_state(self.np_random)
+            obs = self.task.observation(self._q, self._v)
+        self._t = 0
+        return obs, {}
+
+    def step(self, action):
+        if self._q is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=float)
+        if a.shape != (self.system.n_actuators,):
+            raise ShapeError(f"{self.system.name}: action must have shape ({self.system.n_actuators},) "
+                             f"for actuators {[self.system.joints[i].name for i in self.system.actuated_idx]}, "
+                             f"got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{self.system.name}: action contains NaN or inf: {a}")
+        tau = self._B @ np.clip(a, -1.0, 1.0)
+        res = self.sim.step(self._q, self._v, tau)
+        self._q, self._v = res.q, res.v
+        self._t += 1
+        obs = self.task.observation(res.q, res.v)
+        reward = self.task.reward(res.q, res.v)
+        truncated = self._t >= self.task.episode_length
+        return obs, reward, False, truncated, {"tau": tau, "work": res.work}
+
+
+class PhysmbrlVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` copies stepped together by the batched simulator.
+
+    All copies start and end their episodes together (fixed length, no terminal states),
+    so they reset in the same step: the observation returned with ``truncations`` true is
+    already the first of the next episode, and the last one is in ``infos["final_obs"]``.
+    """
+
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+
+    def __init__(self, system: System | str | Path, num_envs: int, task: SwingUpTask | None = None,
+                 integrator: str = "rk4", threads: int | None = None):
+        self.system = load_system(system)
+        self.task = task or SwingUpTask(self.system)
+        self.sim = Simulator(self.system, integrator=integrator, threads=threads)
+        self.num_envs = int(num_envs)
+        s = self.system
+        self.single_action_space = spaces.Box(-1.0, 1.0, (s.n_actuators,), dtype=np.float32)
+        self.single_observation_space = spaces.Box(-np.inf, np.inf, (self.task.obs_dim,), dtype=np.float64)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self._t = 0
+        self._q = self._v = None
+
+    def _reset_all(self):
+        qs, vs = zip(*(self.task.initial_state(self.np_random) for _ in range(self.num_envs)))
+        self._q, self._v = np.array(qs), np.array(vs)
+        self._t = 0
+        return self.task.observation(self._q, self._v)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
+        return self._reset_all(), {}
+
+    def step(self, actions):
+        a = np.asarray(actions, dtype=float)
+        shape = (self.num_envs, self.system.n_actuators)
+        if a.shape != shape:
+            raise ShapeError(f"{self.system.name}: actions must have shape {shape}, got {a.shape}")
+        tau = np.clip(a, -1.0, 1.0) @ self.system.actuation_matrix.T
+        res = self.sim.step_batch(self._q, self._v, tau)
+        self._q, self._v = res.q, res.v
+        self._t += 1
+        obs = self.task.observation(res.q, res.v)
+        rewards = self.task.reward(res.q, res.v)
+        done = self._t >= self.task.episode_length
+        truncs = np.full(self.num_envs, done)
+        infos = {"work": res.work}
+        if done:
+            infos["final_obs"] = obs
+            obs = self._reset_all()
+        return obs, rewards, np.zeros(self.num_envs, bool), truncs, infos
+
+
+def register_paper_envs() -> None:
+    """Register ``physmbrl/Acrobot-v0`` etc. with gymnasium (idempotent)."""
+    for name in PAPER_SYSTEMS:
+        env_id = f"physmbrl/{name.capitalize()}-v0"
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point="physmbrl.env:PhysmbrlEnv",
+                         kwargs={"system": name}, max_episode_steps=None)

@@ -1,0 +1,25 @@
+"""Exceptions that carry a one-line, user-facing message.
+
+The CLI prints ``str(err)`` of any :class:`PhysmbrlError` on stderr and exits non-zero,
+so every message must name the problem (file, joint, shape, step) on its own.
+"""
+
+
+class PhysmbrlError(Exception):
+    """Base class of the errors physmbrl reports to users."""
+
+
+class URDFError(PhysmbrlError):
+    """The URDF file is missing, unreadable or malformed."""
+
+
+class UnsupportedJointError(URDFError):
+    """The URDF contains a joint physmbrl cannot simulate (floating, spherical, planar...)."""
+
+
+class SimulationError(PhysmbrlError):
+    """The simulated state became non-finite or diverged."""
+
+
+class ShapeError(PhysmbrlError, ValueError):
+    """An array argument (action, state, q0) has the wrong shape."""

@@ -1,0 +1,145 @@
+"""The true simulator: classic RK4 (or Ralston RK2) on Pinocchio's ABA.
+
+The torque is held constant over a step (zero-order hold), so the work the actuators do
+over a step is exactly ``tau . (q_next - q)`` with the *unwrapped* positions: the energy
+balance ``E(t) - E(0) = W(t)`` then holds up to the integrator's error alone.
+
+Angles are wrapped to [-pi, pi) after each step.  A state that becomes non-finite raises
+:class:`~physmbrl.errors.SimulationError` rather than propagating NaNs silently.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import ShapeError, SimulationError
+from .system import System
+
+INTEGRATORS = ("rk4", "rk2")
+RALSTON_ALPHA = 2.0 / 3.0
+
+
+@dataclass
+class StepResult:
+    q: np.ndarray  # wrapped positions after the step
+    v: np.ndarray
+    work: np.ndarray | float  # work done by the actuators over the step
+
+
+def _default_threads() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+class Simulator:
+    """Integrates a :class:`System` with a fixed step.
+
+    ``step`` advances one state (arrays of shape (n,)); ``step_batch`` advances a batch
+    (arrays of shape (B, n)) with Pinocchio's ``abaInParallel`` over a ``ModelPool``.
+    """
+
+    def __init__(self, system: System, dt: float | None = None, integrator: str = "rk4",
+                 threads: int | None = None):
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+        self.system = system
+        self.dt = float(dt if dt is not None else system.dt)
+        self.integrator = integrator
+        self.threads = threads or _default_threads()
+        self._model, self._data = system.model, system.data
+        self._pool = None
+
+    # -- continuous dynamics ----------------------------------------------------------
+    def _acc(self, q, v, tau):
+        s = self.system
+        qp = s.to_pinocchio(q) if s.has_continuous else q
+        return pin.aba(self._model, self._data, qp, v, tau)
+
+    def _acc_batch(self, q, v, tau):
+        """ABA over a batch of states (B, n) -> (B, n)."""
+        if self._pool is None:
+            self._pool = pin.ModelPool(self._model, self.threads)
+        s = self.system
+        qp = s.to_pinocchio(q) if s.has_continuous else q
+        acc = pin.abaInParallel(self.threads, self._pool, np.asfortranarray(qp.T),
+                                np.asfortranarray(v.T), np.asfortranarray(tau.T))
+        return acc.T
+
+    # -- one step ---------------------------------------------------------------------
+    def _integrate(self, q, v, tau, acc):
+        h = self.dt
+        if self.integrator == "rk4":
+            a1 = acc(q, v, tau)
+            v2 = v + 0.5 * h * a1
+            a2 = acc(q + 0.5 * h * v, v2, tau)
+            v3 = v + 0.5 * h * a2
+            a3 = acc(q + 0.5 * h * v2, v3, tau)
+            v4 = v + h * a3
+            a4 = acc(q + h * v3, v4, tau)
+            q_next = q + (h / 6.0) * (v + 2.0 * (v2 + v3) + v4)
+            v_next = v + (h / 6.0) * (a1 + 2.0 * (a2 + a3) + a4)
+        else:  # Ralston RK2: k2 at alpha*h, weights (1 - 1/(2 alpha), 1/(2 alpha))
+            al = RALSTON_ALPHA
+            a1 = acc(q, v, tau)
+            v2 = v + al * h * a1
+            a2 = acc(q + al * h * v, v2, tau)
+            w2 = 1.0 / (2.0 * al)
+            w1 = 1.0 - w2
+            q_next = q + h * (w1 * v + w2 * v2)
+            v_next = v + h * (w1 * a1 + w2 * a2)
+        return q_next, v_next
+
+    def step(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> StepResult:
+        """Advance one state by one step with joint torques ``tau`` (n,)."""
+        q_next, v_next = self._integrate(q, v, tau, self._acc)
+        if not (np.isfinite(q_next).all() and np.isfinite(v_next).all()):
+            raise SimulationError(f"{self.system.name}: state became non-finite "
+                                  f"(q={q}, v={v}, tau={tau})")
+        work = float(tau @ (q_next - q))
+        r = self.system.revolute_idx
+        q_next[r] = np.mod(q_next[r] + np.pi, 2 * np.pi) - np.pi
+        return StepResult(q_next, v_next, work)
+
+    def step_batch(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, check: bool = True) -> StepResult:
+        """Advance a batch of states (B, n) by one step; returns arrays (B, n) and work (B,)."""
+        n = self.system.n
+        q = np.asarray(q, float)
+        v = np.asarray(v, float)
+        tau = np.asarray(tau, float)
+        if q.ndim != 2 or q.shape[1] != n or v.shape != q.shape or tau.shape != q.shape:
+            raise ShapeError(f"step_batch expects q, v, tau of shape (B, {n}); "
+                             f"got {q.shape}, {v.shape}, {tau.shape}")
+        q_next, v_next = self._integrate(q, v, tau, self._acc_batch)
+        if check and not (np.isfinite(q_next).all() and np.isfinite(v_next).all()):
+            bad = np.flatnonzero(~(np.isfinite(q_next).all(1) & np.isfinite(v_next).all(1)))
+            raise SimulationError(f"{self.system.name}: {len(bad)} state(s) of the batch became "
+                                  f"non-finite (first index {bad[0]})")
+        work = np.einsum("bi,bi->b", tau, q_next - q)
+        r = self.system.revolute_idx
+        q_next[:, r] = np.mod(q_next[:, r] + np.pi, 2 * np.pi) - np.pi
+        return StepResult(q_next, v_next, work)
+
+
+def rollout(sim: Simulator, q0, v0, torques) -> dict[str, np.ndarray]:
+    """Simulate from (q0, v0) under a sequence of torques (T, n); returns arrays over time.
+
+    Keys: q, v (T+1, n), tau (T, n), work (T,), energy (T+1,).
+    """
+    s = sim.system
+    q = s.check_q(q0, "q0").copy()
+    v = s.check_q(v0, "v0").copy()
+    torques = np.asarray(torques, float)
+    T = len(torques)
+    Q = np.empty((T + 1, s.n))
+    V = np.empty((T + 1, s.n))
+    W = np.empty(T)
+    Q[0], V[0] = q, v
+    for t in range(T):
+        res = sim.step(q, v, torques[t])
+        q, v = res.q, res.v
+        Q[t + 1], V[t + 1], W[t] = q, v, res.work
+    E = np.array([s.energy(a, b) for a, b in zip(Q, V)])
+    return {"q": Q, "v": V, "tau": torques, "work": W, "energy": E}
