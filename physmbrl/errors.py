@@ -23,3 +23,11 @@ class SimulationError(PhysmbrlError):
 
 class ShapeError(PhysmbrlError, ValueError):
     """An array argument (action, state, q0) has the wrong shape."""
+
+
+class CompilerNotFoundError(PhysmbrlError):
+    """Compiled code was required (e.g. the CasADi step) but no C compiler was found."""
+
+
+class CompilationError(PhysmbrlError):
+    """The C compiler failed on generated code; the message carries its diagnostics."""
