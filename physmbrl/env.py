@@ -30,6 +30,16 @@ def resolve_urdf(name_or_path: str | Path) -> Path:
     return p
 
 
+def example_robot_data_dir() -> Path:
+    """The ``robots`` folder of the installed example-robot-data (a data-only cmeel package)."""
+    import pinocchio
+    for parent in Path(pinocchio.__file__).resolve().parents:
+        cand = parent / "share" / "example-robot-data" / "robots"
+        if cand.is_dir():
+            return cand
+    raise FileNotFoundError("example-robot-data is not installed (pip install example-robot-data)")
+
+
 def load_system(system: System | str | Path, **kwargs) -> System:
     return system if isinstance(system, System) else System(resolve_urdf(system), **kwargs)
 

@@ -13,6 +13,7 @@ converts.  Floating, planar, spherical and other multi-DoF joints are refused.
 from __future__ import annotations
 
 import math
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,6 +98,9 @@ class System:
         self.data = self.model.createData()
         self.joints = self._read_joints()
         self.n = len(self.joints)
+        if np.any(self.model.damping != 0) or np.any(self.model.friction != 0):
+            warnings.warn(f"{self.path}: joint damping/friction in the URDF is ignored "
+                          "(physmbrl simulates frictionless rigid bodies, as the paper)", stacklevel=2)
         if self.n == 0:
             raise URDFError(f"{self.path}: the URDF has no movable joint")
         self._build_index_arrays()
