@@ -1,0 +1,367 @@
+"""The Lagrangian network (LNN) of the paper: a learned M(q) = L(q) L(q)^T and V(q).
+
+Why this module is shaped the way it is
+---------------------------------------
+The model-based agent calls this model ~1e4 times per episode for model learning and
+backpropagates through 16-step imagined rollouts ~1e3 times, always at batch 64.  At that
+size the cost is per-op overhead and, in the straightforward implementation, reverse-mode
+Jacobians of the networks built with ``create_graph``.  So the *fast path* here computes the
+derivatives of the two MLPs in closed form by forward-mode propagation through the layers:
+for the network input x(q) and every coordinate direction e_k at once,
+
+    dz_1 = (dx/dq) W_1^T,   dh_l = sigmoid(z_l) * dz_l,   dz_{l+1} = dh_l W_{l+1}^T,
+
+(softplus' = sigmoid), carried as a (B, n, width) tensor.  dL/dq_k and dV/dq are then plain
+differentiable torch ops, and autograd backpropagates through them cheaply.
+
+A *generic path* (:func:`acceleration_generic`) takes any torch callables q -> L(q) and
+q -> V(q) and differentiates them with ``torch.func.jvp``, applying the textbook formula
+literally.  It is the correctness anchor of the hand-derived fast path (the tests compare
+the two to 1e-10 in float64) and it lets a user plug in other networks or a known L, V.
+
+Model
+-----
+- Input transform x(q): prismatic coordinates raw, revolute ones as (cos q, sin q); read
+  from the System, never from its name.
+- L-net: MLP(x; hidden, softplus) -> n(n+1)/2 numbers: the n diagonal entries first, passed
+  through ``softplus(.) + diag_eps`` so the diagonal is strictly positive (then L is
+  invertible and M = L L^T symmetric positive definite for *any* weights), then the strictly
+  lower entries in row-major order, unconstrained.
+- V-net: MLP(x; hidden, softplus) -> 1.
+- q'' = M^{-1}(tau - C(q, q') q' - dV/dq) with
+  C q' = (d(M q')/dq) q' - 1/2 d(q'^T M q')/dq, tau = B clip(a, -1, 1) (B the System's
+  actuation matrix: zero torque on passive joints).  M^{-1} is applied with two triangular
+  solves on L (``torch.cholesky_solve``), never an explicit inverse.
+- One step: Ralston's RK2 (alpha = 2/3, weights 1/4, 3/4) over the System's dt, the same
+  scheme as ``Simulator(integrator='rk2')``.
+- ``forward(obs, action) -> next_obs`` in the observation layout of
+  :class:`physmbrl.tasks.SwingUpTask`: [prismatic x, (cos q_i, sin q_i) interleaved per
+  revolute joint, all velocities].
+
+With the fast path, the fast-path-specific names are ``_lnet_and_derivs`` and
+``_vnet_grad``; everything public works for both paths.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+RALSTON_ALPHA = 2.0 / 3.0
+DEFAULT_DIAG_EPS = 1e-3
+
+__all__ = ["LNN", "SoftplusMLP", "acceleration_generic", "mass_matrix_coriolis_generic"]
+
+
+class SoftplusMLP(nn.Module):
+    """Plain MLP with softplus hidden activations and a linear output layer.
+
+    Softplus (not ReLU) because the LNN needs smooth second derivatives of L(q): the
+    Coriolis term contains dL/dq, and training backpropagates through it.
+    """
+
+    def __init__(self, n_in: int, hidden: Sequence[int], n_out: int):
+        super().__init__()
+        sizes = [n_in, *hidden, n_out]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+
+    def forward(self, x: Tensor) -> Tensor:
+        for lin in self.layers[:-1]:
+            x = F.softplus(lin(x))
+        return self.layers[-1](x)
+
+
+def _directional_derivatives(fn: Callable[[Tensor], Tensor], q: Tensor) -> list[Tensor]:
+    """[d fn(q) / d q_k for k in range(n)] by forward mode, one jvp per coordinate.
+
+    ``fn`` maps a batch (B, n) row-wise to (B, ...); the tangent e_k is the same for every
+    row, so each jvp gives the per-sample partial derivative.
+    """
+    n = q.shape[-1]
+    out = []
+    for k in range(n):
+        e = torch.zeros_like(q)
+        e[..., k] = 1.0
+        out.append(torch.func.jvp(fn, (q,), (e,))[1])
+    return out
+
+
+def mass_matrix_coriolis_generic(L_fn: Callable[[Tensor], Tensor], q: Tensor, v: Tensor
+                                 ) -> tuple[Tensor, Tensor]:
+    """M(q) = L L^T and C(q, v) v = (d(M v)/dq) v - 1/2 d(v^T M v)/dq, literally.
+
+    Obviously-correct reference: forward-mode jvp of the two expressions in each coordinate.
+    """
+    def M_fn(qq):
+        L = L_fn(qq)
+        return L @ L.transpose(-1, -2)
+
+    def Mv_fn(qq):
+        return (M_fn(qq) @ v.unsqueeze(-1)).squeeze(-1)
+
+    def T2_fn(qq):  # v^T M v
+        return (v * Mv_fn(qq)).sum(-1)
+
+    M = M_fn(q)
+    dMv = torch.stack(_directional_derivatives(Mv_fn, q), dim=-1)  # (B, n, n): [.., i, k]
+    dT2 = torch.stack(_directional_derivatives(T2_fn, q), dim=-1)  # (B, n)
+    Cv = (dMv @ v.unsqueeze(-1)).squeeze(-1) - 0.5 * dT2
+    return M, Cv
+
+
+def acceleration_generic(L_fn: Callable[[Tensor], Tensor], V_fn: Callable[[Tensor], Tensor],
+                         q: Tensor, v: Tensor, tau: Tensor) -> Tensor:
+    """q'' = M^{-1}(tau - C v - dV/dq) for arbitrary torch callables q -> L(q), q -> V(q).
+
+    ``L_fn``: (B, n) -> (B, n, n) (any square matrix; M = L L^T), ``V_fn``: (B, n) -> (B,)
+    or (B, 1).  Derivatives by ``torch.func.jvp``; the solve by ``torch.linalg.solve``.
+    Slow but independent of the fast path's hand-derived formulas.
+    """
+    M, Cv = mass_matrix_coriolis_generic(L_fn, q, v)
+
+    def V_flat(qq):
+        return V_fn(qq).reshape(qq.shape[:-1])
+
+    dV = torch.stack(_directional_derivatives(V_flat, q), dim=-1)
+    return torch.linalg.solve(M, (tau - Cv - dV).unsqueeze(-1)).squeeze(-1)
+
+
+class LNN(nn.Module):
+    """Lagrangian dynamics model: observation and action in, next observation out.
+
+    Parameters
+    ----------
+    system : :class:`physmbrl.system.System` (joint kinds, actuation matrix, dt).
+    hidden : hidden widths of both the L-net and the V-net (paper: (64, 64)).
+    dtype : torch.float64 (paper, default) or torch.float32.
+    dt : integration step; default ``system.dt``.
+    diag_eps : added to softplus of L's diagonal, so diag(L) > diag_eps > 0.
+    l_net, v_net : optional torch callables replacing the standard MLPs: ``l_net(q)`` maps
+        (B, n) to a lower-triangular (B, n, n) with positive diagonal, ``v_net(q)`` maps
+        (B, n) to (B,) or (B, 1).  If either is given, the generic derivative path is used.
+        (nn.Modules are registered, so their parameters train.)
+    derivatives : "fast" (closed-form forward mode, default for the standard MLPs) or
+        "generic" (torch.func.jvp; forced when l_net or v_net is given).
+    """
+
+    def __init__(self, system, hidden: Sequence[int] = (64, 64), dtype: torch.dtype = torch.float64,
+                 dt: float | None = None, diag_eps: float = DEFAULT_DIAG_EPS,
+                 l_net: Callable[[Tensor], Tensor] | None = None,
+                 v_net: Callable[[Tensor], Tensor] | None = None,
+                 derivatives: str = "fast", **kw):
+        super().__init__()
+        if kw:
+            raise TypeError(f"LNN got unexpected options: {sorted(kw)}")
+        if derivatives not in ("fast", "generic"):
+            raise ValueError(f"derivatives must be 'fast' or 'generic', got {derivatives!r}")
+        self.system = system
+        n = int(system.n)
+        self.n = n
+        self.dt = float(dt if dt is not None else system.dt)
+        self.diag_eps = float(diag_eps)
+        self.hidden = tuple(int(h) for h in hidden)
+        pri = np.asarray(system.prismatic_idx, dtype=int)
+        rev = np.asarray(system.revolute_idx, dtype=int)
+        self.n_p, self.n_r = len(pri), len(rev)
+        self.n_in = self.n_p + 2 * self.n_r
+        self.obs_dim = self.n_in + n
+        self.n_actuators = int(system.n_actuators)
+        P = n * (n + 1) // 2
+        self.n_L = P
+
+        # --- networks ------------------------------------------------------------------
+        self.custom = l_net is not None or v_net is not None
+        self.derivatives = "generic" if self.custom else derivatives
+        self.l_net = l_net if l_net is not None else SoftplusMLP(self.n_in, self.hidden, P)
+        self.v_net = v_net if v_net is not None else SoftplusMLP(self.n_in, self.hidden, 1)
+        self._std_l = l_net is None
+        self._std_v = v_net is None
+
+        # --- constant index maps as buffers (follow .to(dtype/device)) -------------------
+        # Joint order <-> [prismatic..., revolute...] order.
+        order = np.concatenate([pri, rev])
+        self._identity_order = bool(np.array_equal(order, np.arange(n)))
+        self.register_buffer("_order", torch.as_tensor(order, dtype=torch.long), persistent=False)
+        self.register_buffer("_inv_order", torch.as_tensor(np.argsort(order), dtype=torch.long),
+                             persistent=False)
+        self.register_buffer("_pri", torch.as_tensor(pri, dtype=torch.long), persistent=False)
+        self.register_buffer("_rev", torch.as_tensor(rev, dtype=torch.long), persistent=False)
+        # Input Jacobian dx/dq (B, n, n_in) = J0 + [-sin q_r, cos q_r] @ E.
+        J0 = np.zeros((n, self.n_in))
+        J0[pri, np.arange(self.n_p)] = 1.0
+        E = np.zeros((2 * self.n_r, n, self.n_in))
+        for r, j in enumerate(rev):
+            E[r, j, self.n_p + r] = 1.0                 # d cos q_j / d q_j = -sin q_j
+            E[self.n_r + r, j, self.n_p + self.n_r + r] = 1.0  # d sin q_j / d q_j = cos q_j
+        self.register_buffer("_J0", torch.as_tensor(J0.reshape(-1), dtype=dtype), persistent=False)
+        self.register_buffer("_E", torch.as_tensor(E.reshape(2 * self.n_r, -1), dtype=dtype),
+                             persistent=False)
+        # Cholesky-vector -> flat matrix scatter: L.flatten() = l @ S.  Diagonal first.
+        rows = list(range(n))
+        cols = list(range(n))
+        ti = torch.tril_indices(n, n, offset=-1)
+        rows += ti[0].tolist()
+        cols += ti[1].tolist()
+        S = np.zeros((P, n * n))
+        S[np.arange(P), np.array(rows) * n + np.array(cols)] = 1.0
+        self.register_buffer("_S", torch.as_tensor(S, dtype=dtype), persistent=False)
+        self.register_buffer("_ST", torch.as_tensor(S.T.copy(), dtype=dtype), persistent=False)
+        mask = np.zeros(P, dtype=bool)
+        mask[:n] = True
+        self.register_buffer("_diag_mask", torch.as_tensor(mask), persistent=False)
+        # Actuation: tau = clip(a) @ B^T.
+        self.register_buffer("_BT", torch.as_tensor(np.asarray(system.actuation_matrix).T.copy(),
+                                                    dtype=dtype), persistent=False)
+        # Observation layout.
+        self.register_buffer("_obs_cos", torch.arange(self.n_r) * 2 + self.n_p, persistent=False)
+        self.to(dtype)
+
+    # ------------------------------------------------------------------------------------
+    @property
+    def dtype(self) -> torch.dtype:
+        return self._BT.dtype
+
+    # -- coordinates ----------------------------------------------------------------------
+    def _from_sorted(self, x: Tensor) -> Tensor:
+        """[prismatic..., revolute...] order -> joint order (last dim)."""
+        return x if self._identity_order else x.index_select(-1, self._inv_order)
+
+    def net_input(self, q: Tensor) -> Tensor:
+        """x(q) = [q_prismatic, cos q_revolute, sin q_revolute]  (B, n_p + 2 n_r)."""
+        qr = q[..., self._rev] if not self._identity_order else q[..., self.n_p:]
+        qp = q[..., self._pri] if not self._identity_order else q[..., :self.n_p]
+        return torch.cat([qp, torch.cos(qr), torch.sin(qr)], dim=-1)
+
+    def state_from_obs(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Observation (B, obs_dim) -> (q, v), revolute angles by atan2."""
+        n_p, n_r = self.n_p, self.n_r
+        c = obs[..., n_p:n_p + 2 * n_r:2]
+        s = obs[..., n_p + 1:n_p + 2 * n_r:2]
+        q = self._from_sorted(torch.cat([obs[..., :n_p], torch.atan2(s, c)], dim=-1))
+        return q, obs[..., self.n_in:]
+
+    def obs_from_state(self, q: Tensor, v: Tensor) -> Tensor:
+        """(q, v) -> observation [q_prismatic, (cos, sin) interleaved, v]."""
+        qr = q[..., self._rev] if not self._identity_order else q[..., self.n_p:]
+        qp = q[..., self._pri] if not self._identity_order else q[..., :self.n_p]
+        trig = torch.stack([torch.cos(qr), torch.sin(qr)], dim=-1).flatten(-2)
+        return torch.cat([qp, trig, v], dim=-1)
+
+    def torques(self, action: Tensor) -> Tensor:
+        """Action in [-1, 1]^m (clipped) -> joint torques tau = B clip(a)  (B, n)."""
+        return action.clamp(-1.0, 1.0) @ self._BT
+
+    # -- the two networks -----------------------------------------------------------------
+    def _l_vector_to_matrix(self, out: Tensor) -> Tensor:
+        lp = torch.where(self._diag_mask, F.softplus(out) + self.diag_eps, out)
+        return (lp @ self._S).unflatten(-1, (self.n, self.n))
+
+    def cholesky_factor(self, q: Tensor) -> Tensor:
+        """L(q): lower triangular with positive diagonal, (B, n, n)."""
+        if self._std_l:
+            return self._l_vector_to_matrix(self.l_net(self.net_input(q)))
+        return self.l_net(q)
+
+    def mass_matrix(self, q: Tensor) -> Tensor:
+        """M(q) = L L^T, symmetric positive definite (B, n, n)."""
+        L = self.cholesky_factor(q)
+        return L @ L.transpose(-1, -2)
+
+    def potential(self, q: Tensor) -> Tensor:
+        """V(q), (B,)."""
+        if self._std_v:
+            return self.v_net(self.net_input(q)).squeeze(-1)
+        return self.v_net(q).reshape(q.shape[:-1])
+
+    def potential_grad(self, q: Tensor) -> Tensor:
+        """dV/dq (B, n) (the generalised gravity force G(q))."""
+        if self.derivatives == "fast" and self._std_v:
+            return self._vnet_grad(q, self._input_jacobian(q))
+        return torch.stack(_directional_derivatives(self.potential, q), dim=-1)
+
+    # -- fast path: closed-form forward-mode derivatives of the MLPs ----------------------
+    def _input_jacobian(self, q: Tensor) -> Tensor:
+        """dx/dq as (B, n, n_in): row k is the directional derivative of x along e_k."""
+        qr = q[..., self._rev] if not self._identity_order else q[..., self.n_p:]
+        B = q.shape[0]
+        if self.n_r == 0:
+            return self._J0.view(1, self.n, self.n_in).expand(B, -1, -1)
+        trig = torch.cat([-torch.sin(qr), torch.cos(qr)], dim=-1)
+        return torch.addmm(self._J0, trig, self._E).view(B, self.n, self.n_in)
+
+    @staticmethod
+    def _mlp_with_derivs(mlp: SoftplusMLP, x: Tensor, dx: Tensor) -> tuple[Tensor, Tensor]:
+        """Output y (B, out) and dy (B, n, out) of the MLP, forward mode in n directions."""
+        h, dh = x, dx
+        layers = mlp.layers
+        for lin in layers[:-1]:
+            z = F.linear(h, lin.weight, lin.bias)
+            dz = dh @ lin.weight.T
+            h = F.softplus(z)
+            dh = torch.sigmoid(z).unsqueeze(-2) * dz
+        last = layers[-1]
+        return F.linear(h, last.weight, last.bias), dh @ last.weight.T
+
+    def _vnet_grad(self, q: Tensor, dx: Tensor) -> Tensor:
+        _, dV = self._mlp_with_derivs(self.v_net, self.net_input(q), dx)
+        return dV.squeeze(-1)
+
+    def _acceleration_fast(self, q: Tensor, v: Tensor, tau: Tensor) -> Tensor:
+        n = self.n
+        B = q.shape[0]
+        x = self.net_input(q)
+        dx = self._input_jacobian(q)
+        out, dout = self._mlp_with_derivs(self.l_net, x, dx)      # (B, P), (B, n, P)
+        _, dV = self._mlp_with_derivs(self.v_net, x, dx)          # (B, n, 1)
+        # Positive diagonal and its derivative (softplus' = sigmoid).
+        mask = self._diag_mask
+        lp = torch.where(mask, F.softplus(out) + self.diag_eps, out)
+        dlp = torch.where(mask, torch.sigmoid(out), 1.0).unsqueeze(1) * dout   # dl/dq_k
+        L = (lp @ self._S).view(B, n, n)
+        vr = v.unsqueeze(1)                                       # (B, 1, n)
+        ldot = torch.bmm(vr, dlp)                                 # (B, 1, P): sum_k v_k dl/dq_k
+        Ldot = (ldot @ self._S).view(B, n, n)
+        u = torch.bmm(vr, L)                                      # (B, 1, n) = (L^T v)^T
+        w = torch.bmm(vr, Ldot)                                   # (B, 1, n) = (Ldot^T v)^T
+        # Mdot v = Ldot L^T v + L Ldot^T v
+        Mdot_v = torch.bmm(Ldot, u.transpose(1, 2)) + torch.bmm(L, w.transpose(1, 2))
+        # 1/2 d(v^T M v)/dq_k = v^T (dL/dq_k) L^T v = sum_p dl_p/dq_k v_{i_p} u_{j_p}
+        vu = (v.unsqueeze(2) * u).view(B, n * n) @ self._ST      # (B, P)
+        half_dT = torch.bmm(dlp, vu.unsqueeze(2))                 # (B, n, 1)
+        rhs = tau.unsqueeze(2) - Mdot_v + half_dT - dV
+        return torch.cholesky_solve(rhs, L).squeeze(2)
+
+    # -- dynamics -------------------------------------------------------------------------
+    def acceleration(self, q: Tensor, v: Tensor, tau: Tensor) -> Tensor:
+        """q'' = M^{-1}(tau - C v - dV/dq) for joint torques tau, all (B, n)."""
+        if self.derivatives == "fast":
+            return self._acceleration_fast(q, v, tau)
+        return acceleration_generic(self.cholesky_factor, self.potential, q, v, tau)
+
+    def step(self, q: Tensor, v: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
+        """One Ralston RK2 step over dt with torque held constant; angles not wrapped."""
+        h = self.dt
+        al = RALSTON_ALPHA
+        a1 = self.acceleration(q, v, tau)
+        v2 = v + (al * h) * a1
+        a2 = self.acceleration(q + (al * h) * v, v2, tau)
+        w2 = 1.0 / (2.0 * al)
+        w1 = 1.0 - w2
+        q_next = q + h * (w1 * v + w2 * v2)
+        v_next = v + h * (w1 * a1 + w2 * a2)
+        return q_next, v_next
+
+    def forward(self, obs: Tensor, action: Tensor) -> Tensor:
+        """Next observation (B, obs_dim) from observation (B, obs_dim), action (B, m) in [-1, 1]."""
+        if obs.dtype != self.dtype:
+            obs = obs.to(self.dtype)
+        if action.dtype != self.dtype:
+            action = action.to(self.dtype)
+        q, v = self.state_from_obs(obs)
+        q1, v1 = self.step(q, v, self.torques(action))
+        return self.obs_from_state(q1, v1)
