@@ -18,6 +18,7 @@ from .errors import PhysmbrlError
 # Order is the order in `physmbrl --help`.
 COMMAND_MODULES = [
     "simulate",
+    "sac",
 ]
 
 

@@ -1,0 +1,262 @@
+"""Soft Actor-Critic baseline: stable-baselines3's SAC on a physmbrl environment.
+
+The algorithm is SB3's (``stable_baselines3.SAC``); this module only fixes the paper's
+experimental protocol around it, so that SAC runs line up with ``physmbrl train`` runs:
+
+- Defaults are the original SAC paper's hyperparameters (Haarnoja et al. 2018, "Soft
+  Actor-Critic Algorithms and Applications", Table 1), which the physmbrl paper says it used:
+  two hidden layers of 256 units for actor and both critics, Adam with lr 3e-4, batch 256,
+  replay 1e6, tau 0.005 (target update every step), gamma 0.99, one gradient step per
+  environment step, automatic entropy tuning with target entropy -dim(A).
+  ``learning_starts = 10_000`` environment steps of uniform random actions before the first
+  update (the SAC paper's initial exploration for the MuJoCo tasks; here it also equals the
+  model-based agent's K = 10 random episodes of 1000 steps). Every value is a field of
+  :class:`SACConfig` and an option of ``physmbrl sac``.
+- Evaluation: after every episode (1000 environment steps) the deterministic policy (the
+  tanh of the Gaussian's mean) is run for ``eval_episodes`` episodes on a separate
+  environment (seeded with ``seed + 10**6 + episode``) with SB3's ``evaluate_policy``; the
+  mean return is ``eval_return``.
+- Metrics go through :class:`physmbrl.runlog.RunDir` (metrics.csv + TensorBoard, step =
+  env_steps): ``episode, env_steps, eval_return, eval_return_std, episode_return, wall_time``
+  plus ``actor_loss, critic_loss, ent_coef`` (of the episode's last gradient step) and
+  ``steps_per_s``.
+
+Checkpoints (every ``checkpoint_every`` episodes and at the end), in the run directory::
+
+    sac_ckpt_<episode>/model.zip          SB3 ``SAC.save`` (policy, critics, optimisers, counters)
+    sac_ckpt_<episode>/replay_buffer.pkl  SB3 ``save_replay_buffer``
+    checkpoint.pt                         {"episode", "env_steps", "wall_time", "metrics_rows",
+                                           "dir"}: written last, atomically (RunDir.save_checkpoint)
+
+A new checkpoint is written into a fresh ``sac_ckpt_<episode>`` directory, fsynced, and only
+then made current by atomically replacing ``checkpoint.pt``; older directories are deleted
+afterwards. A kill at any moment therefore leaves one complete, consistent checkpoint.
+SB3's ``.zip`` and the replay-buffer file contain **pickled** Python objects (SB3's own format
+for SAC): load only run directories you trust. ``checkpoint.pt`` itself loads with
+``weights_only=True``.
+
+Resuming restores the networks, optimisers, entropy coefficient, step counters and the
+replay buffer; the environment restarts at an episode boundary (checkpoints are only taken
+there) and the random generators are re-seeded with ``seed + episode``, so a resumed run
+is a valid continuation but not bitwise identical to an uninterrupted one (SB3 does not save
+its RNG states).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..runlog import RunDir
+
+CKPT_PREFIX = "sac_ckpt_"
+
+
+@dataclass
+class SACConfig:
+    """SAC hyperparameters (original SAC paper defaults) and the run protocol."""
+
+    steps: int = 1_000_000              # total environment steps (the paper: 1.25 M to 10 M)
+    seed: int = 0
+    eval_episodes: int = 1              # deterministic evaluation episodes after each episode
+    checkpoint_every: int = 10          # episodes between checkpoints (model + replay buffer)
+    threads: int = 1                    # torch threads
+    # SAC (Haarnoja et al. 2018, Table 1)
+    learning_rate: float = 3e-4
+    buffer_size: int = 1_000_000
+    batch_size: int = 256
+    tau: float = 0.005
+    gamma: float = 0.99
+    train_freq: int = 1
+    gradient_steps: int = 1
+    learning_starts: int = 10_000
+    ent_coef: str = "auto"              # "auto" (learned, init 1.0), "auto_0.1", or a fixed float
+    target_entropy: str = "auto"        # "auto" = -dim(A), or a float
+    net_arch: list[int] = field(default_factory=lambda: [256, 256])
+    device: str = "cpu"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _fsync_tree(d: Path) -> None:
+    for f in d.iterdir():
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+    fd = os.open(d, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _float_or_str(v: str):
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return v
+
+
+class SACRun:
+    """One SAC run in a RunDir: ``SACRun(urdf, out, cfg).run()``; ``resume=True`` continues."""
+
+    def __init__(self, urdf: str, out: str | os.PathLike, cfg: SACConfig, resume: bool = False,
+                 progress: bool = True):
+        self.urdf = str(urdf)
+        self.cfg = cfg
+        self.rundir = RunDir(out)
+        self.resume = resume
+        self.progress = progress
+
+    # -- environments ---------------------------------------------------------------
+    def _make_envs(self):
+        from stable_baselines3.common.monitor import Monitor
+        from stable_baselines3.common.vec_env import DummyVecEnv
+
+        from ..env import PhysmbrlEnv, load_system
+
+        system = load_system(self.urdf)
+        train_env = DummyVecEnv([lambda: Monitor(PhysmbrlEnv(system))])
+        eval_env = Monitor(PhysmbrlEnv(system))
+        self.episode_length = train_env.envs[0].unwrapped.task.episode_length
+        self.system = system
+        return train_env, eval_env
+
+    def _new_model(self, env):
+        from stable_baselines3 import SAC
+
+        c = self.cfg
+        return SAC("MlpPolicy", env, learning_rate=c.learning_rate, buffer_size=c.buffer_size,
+                   learning_starts=c.learning_starts, batch_size=c.batch_size, tau=c.tau, gamma=c.gamma,
+                   train_freq=c.train_freq, gradient_steps=c.gradient_steps,
+                   ent_coef=_float_or_str(c.ent_coef), target_entropy=_float_or_str(c.target_entropy),
+                   policy_kwargs={"net_arch": list(c.net_arch)}, seed=c.seed, device=c.device, verbose=0)
+
+    # -- checkpoints ----------------------------------------------------------------
+    def _save(self, model, episode: int, env_steps: int, wall: float) -> None:
+        d = self.rundir.path / f"{CKPT_PREFIX}{episode}"
+        if d.exists():
+            shutil.rmtree(d)
+        d.mkdir()
+        model.save(d / "model.zip")
+        model.save_replay_buffer(d / "replay_buffer.pkl")
+        _fsync_tree(d)
+        self.rundir.save_checkpoint({"episode": episode, "env_steps": env_steps, "wall_time": wall,
+                                     "metrics_rows": len(self.rundir.read_metrics()), "dir": d.name})
+        self._clean(keep=d.name)
+
+    def _clean(self, keep: str | None) -> None:
+        for old in self.rundir.path.glob(CKPT_PREFIX + "*"):
+            if old.name != keep:
+                shutil.rmtree(old, ignore_errors=True)
+
+    def _load(self, env):
+        from stable_baselines3 import SAC
+
+        ck = self.rundir.load_checkpoint()
+        if ck is None:
+            return None, None
+        d = self.rundir.path / ck["dir"]
+        model = SAC.load(d / "model.zip", env=env, device=self.cfg.device)
+        model.load_replay_buffer(d / "replay_buffer.pkl")
+        self._clean(keep=d.name)
+        self.rundir.truncate_metrics(int(ck["metrics_rows"]))
+        return model, ck
+
+    # -- the loop -------------------------------------------------------------------
+    def run(self) -> dict:
+        import torch
+        from stable_baselines3.common.evaluation import evaluate_policy
+        from stable_baselines3.common.logger import Logger
+        from tqdm import tqdm
+
+        c = self.cfg
+        torch.set_num_threads(max(1, int(c.threads)))
+        if self.rundir.done:
+            rows = self.rundir.read_metrics()
+            return {"status": "done", "episodes": len(rows), "rows": rows}
+        env, eval_env = self._make_envs()
+        L = self.episode_length
+        if c.steps % L:
+            raise ValueError(f"--steps must be a multiple of the episode length {L}, got {c.steps}")
+        n_episodes = c.steps // L
+        model, ck = self._load(env) if self.resume else (None, None)
+        if model is None:
+            if self.resume:
+                # nothing to resume: start afresh, dropping rows of a run killed before its first checkpoint
+                self.rundir.truncate_metrics(0)
+                self._clean(keep=None)
+            model = self._new_model(env)
+            episode, wall0 = 0, 0.0
+            self.rundir.truncate_metrics(0)
+        else:
+            episode, wall0 = int(ck["episode"]), float(ck["wall_time"])
+            model._last_obs = None  # restart at an episode boundary on the new env
+            model.set_random_seed(c.seed + episode)
+        cfg = {"method": "sac", "urdf": self.urdf, "system": self.system.name, "dt": self.system.dt,
+               "episode_length": L, "episodes": n_episodes, "sac": c.to_dict(),
+               "algorithm": "stable_baselines3.SAC"}
+        import stable_baselines3
+        cfg["stable_baselines3_version"] = stable_baselines3.__version__
+        cfg["resumed_from_episode"] = episode
+        if episode == 0 or not (self.rundir.path / "config.json").exists():
+            self.rundir.write_config(cfg)
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        env.seed(c.seed + episode)
+
+        bar = tqdm(total=n_episodes, initial=episode, desc=f"sac {self.system.name} s{c.seed}",
+                   unit="ep", disable=not self.progress, dynamic_ncols=True)
+        t_start = time.perf_counter()
+        last = {}
+        try:
+            while episode < n_episodes:
+                t0 = time.perf_counter()
+                model.learn(total_timesteps=L, reset_num_timesteps=False, log_interval=10**9,
+                            progress_bar=False)
+                train_s = time.perf_counter() - t0
+                episode += 1
+                eval_env.reset(seed=c.seed + 10**6 + episode)
+                mean, std = evaluate_policy(model, eval_env, n_eval_episodes=c.eval_episodes,
+                                            deterministic=True, warn=False)
+                logs = model.logger.name_to_value
+                ep_ret = float(model.ep_info_buffer[-1]["r"]) if model.ep_info_buffer else float("nan")
+                last = {"episode": episode, "env_steps": int(model.num_timesteps), "eval_return": float(mean),
+                        "eval_return_std": float(std), "episode_return": ep_ret,
+                        "wall_time": wall0 + time.perf_counter() - t_start,
+                        "actor_loss": float(logs.get("train/actor_loss", float("nan"))),
+                        "critic_loss": float(logs.get("train/critic_loss", float("nan"))),
+                        "ent_coef": float(logs.get("train/ent_coef", float("nan"))),
+                        "steps_per_s": L / train_s}
+                self.rundir.log(last)
+                if episode % c.checkpoint_every == 0 or episode == n_episodes:
+                    self._save(model, episode, int(model.num_timesteps), last["wall_time"])
+                bar.set_postfix(eval=f"{mean:.1f}", train=f"{ep_ret:.1f}", sps=f"{L / train_s:.0f}")
+                bar.update(1)
+        finally:
+            bar.close()
+            self.rundir.close()
+        self.rundir.mark_done()
+        return {"status": "finished", "episodes": episode, "last": last}
+
+
+def random_policy_return(urdf: str, episodes: int = 1, seed: int = 0) -> float:
+    """Mean return of uniform random actions (the reference a learning run must beat)."""
+    from ..env import PhysmbrlEnv
+
+    env = PhysmbrlEnv(urdf)
+    env.action_space.seed(seed)
+    total = 0.0
+    for k in range(episodes):
+        env.reset(seed=seed + k)
+        done = False
+        while not done:
+            _, r, term, trunc, _ = env.step(env.action_space.sample())
+            total += r
+            done = term or trunc
+    return total / episodes

@@ -1,0 +1,124 @@
+"""``physmbrl sac``: the Soft Actor-Critic baseline (stable-baselines3) on a URDF system.
+
+Writes a run directory in the layout of :mod:`physmbrl.runlog` (config.json, metrics.csv,
+tb/, checkpoint.pt, DONE) plus SB3's model and replay buffer; see
+:mod:`physmbrl.agents.sac` for the protocol and the checkpoint format.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _int_list(s: str) -> list[int]:
+    try:
+        return [int(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers like 256,256, got {s!r}")
+
+
+def add_sac_options(p: argparse.ArgumentParser) -> None:
+    """The SAC hyperparameters as options (shared with ``physmbrl sweep``)."""
+    from ..agents.sac import SACConfig  # light: no torch/SB3 at import
+
+    d = SACConfig()
+    g = p.add_argument_group("SAC hyperparameters (defaults: the original SAC paper)")
+    g.add_argument("--lr", type=float, default=d.learning_rate, help="Adam learning rate of actor, critics and entropy coefficient")
+    g.add_argument("--buffer-size", type=int, default=d.buffer_size, help="replay buffer capacity (transitions)")
+    g.add_argument("--batch-size", type=int, default=d.batch_size, help="minibatch size")
+    g.add_argument("--tau", type=float, default=d.tau, help="target-network Polyak coefficient")
+    g.add_argument("--gamma", type=float, default=d.gamma, help="discount factor")
+    g.add_argument("--train-freq", type=int, default=d.train_freq, help="environment steps between updates")
+    g.add_argument("--gradient-steps", type=int, default=d.gradient_steps, help="gradient steps per update")
+    g.add_argument("--learning-starts", type=int, default=d.learning_starts,
+                   help="environment steps of uniform random actions before the first update")
+    g.add_argument("--ent-coef", default=d.ent_coef,
+                   help="entropy coefficient: 'auto' (learned), 'auto_0.1' (learned, initial 0.1) or a number")
+    g.add_argument("--target-entropy", default=d.target_entropy, help="'auto' = -dim(action) or a number")
+    g.add_argument("--net-arch", type=_int_list, default=d.net_arch, metavar="H1,H2",
+                   help="hidden layer sizes of actor and critics")
+
+
+def sac_config_from_args(args, steps: int, seed: int):
+    from ..agents.sac import SACConfig
+
+    return SACConfig(steps=steps, seed=seed, eval_episodes=args.eval_episodes,
+                     checkpoint_every=args.checkpoint_every, threads=args.threads,
+                     learning_rate=args.lr, buffer_size=args.buffer_size, batch_size=args.batch_size,
+                     tau=args.tau, gamma=args.gamma, train_freq=args.train_freq,
+                     gradient_steps=args.gradient_steps, learning_starts=args.learning_starts,
+                     ent_coef=str(args.ent_coef), target_entropy=str(args.target_entropy),
+                     net_arch=list(args.net_arch))
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "sac", help="train the SAC baseline (stable-baselines3) on a URDF system",
+        description="Train Soft Actor-Critic (stable-baselines3) on the swing-up task of a URDF system. "
+                    "After every episode (1000 steps) the deterministic policy is evaluated on a separate "
+                    "environment; metrics.csv and TensorBoard (OUT/tb) get eval_return against env_steps, "
+                    "as for `physmbrl train`. Checkpoints hold SB3's model .zip and replay buffer "
+                    "(pickle-based SB3 formats: load only runs you trust).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("urdf", nargs="?", default=None,
+                   help="URDF file, or the name of a paper system (e.g. pendulum); not needed with --resume")
+    p.add_argument("--steps", type=int, default=None,
+                   help="total environment steps, a multiple of the episode length (1000); default 1000000, "
+                        "with --resume: the run's own budget (a larger value extends it)")
+    p.add_argument("--seed", type=int, default=0, help="seed of SB3, the environment and the evaluations")
+    p.add_argument("--out", default=None, help="run directory (default: runs/sac_<system>_s<seed>)")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the run in DIR from its last checkpoint (its config.json gives URDF and options)")
+    p.add_argument("--eval-episodes", type=int, default=1, help="deterministic evaluation episodes after each episode")
+    p.add_argument("--checkpoint-every", type=int, default=10,
+                   help="episodes between checkpoints (model + the whole replay buffer: about "
+                        "(16 obs_dim + 4 act_dim + 12) bytes x --buffer-size, 64 MB for pendulum at 1e6)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_sac_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..agents.sac import SACConfig, SACRun
+    from ..env import resolve_urdf
+    from ..errors import PhysmbrlError
+    from ..runlog import RunDir
+
+    if args.resume:
+        rd = RunDir(args.resume)
+        if not (rd.path / "config.json").exists():
+            raise PhysmbrlError(f"--resume {args.resume}: no config.json there (not a run directory)")
+        cfg0 = rd.read_config()
+        if cfg0.get("method") != "sac":
+            raise PhysmbrlError(f"--resume {args.resume}: a {cfg0.get('method')!r} run, not a sac run")
+        cfg = SACConfig(**cfg0["sac"])
+        if args.steps is not None and args.steps != cfg.steps:  # an explicit --steps changes the budget
+            cfg.steps = args.steps
+            (rd.path / "DONE").unlink(missing_ok=True)
+        urdf, out = cfg0["urdf"], args.resume
+    else:
+        if args.urdf is None:
+            raise PhysmbrlError("give a URDF (or a system name such as pendulum), or --resume DIR")
+        urdf = str(resolve_urdf(args.urdf))
+        if not Path(urdf).is_file():
+            raise PhysmbrlError(f"no such URDF or paper system: {args.urdf}")
+        cfg = sac_config_from_args(args, args.steps or 1_000_000, args.seed)
+        out = args.out or f"runs/sac_{Path(urdf).stem}_s{args.seed}"
+        if RunDir(out).checkpoint_path.exists() or (Path(out) / "DONE").exists():
+            raise PhysmbrlError(f"{out} already holds a run: continue it with --resume {out} or choose another --out")
+    if cfg.steps < 1 or cfg.eval_episodes < 1 or cfg.checkpoint_every < 1:
+        raise PhysmbrlError("--steps, --eval-episodes and --checkpoint-every must be positive")
+    res = SACRun(urdf, out, cfg, resume=bool(args.resume), progress=not args.no_progress).run()
+    rows = RunDir(out).read_metrics()
+    if rows:
+        best = max(rows, key=lambda r: r["eval_return"])
+        print(f"run dir      {out}")
+        print(f"episodes     {len(rows)} ({rows[-1]['env_steps']} env steps, {rows[-1]['wall_time']:.0f} s)")
+        print(f"eval return  last {rows[-1]['eval_return']:.1f}, best {best['eval_return']:.1f} "
+              f"at {best['env_steps']} env steps")
+    if res["status"] == "done":
+        print(f"{out} was already complete (DONE); nothing to do")
+    return 0
