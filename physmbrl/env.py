@@ -91,12 +91,11 @@ class PhysmbrlEnv(gym.Env):
                              f"got {a.shape}")
         if not np.isfinite(a).all():
             raise ValueError(f"{self.system.name}: action contains NaN or inf: {a}")
-        tau = self._B @ np.clip(a, -1.0, 1.0)
+        tau = self._B @ np.minimum(np.maximum(a, -1.0), 1.0)
         res = self.sim.step(self._q, self._v, tau)
         self._q, self._v = res.q, res.v
         self._t += 1
-        obs = self.task.observation(res.q, res.v)
-        reward = self.task.reward(res.q, res.v)
+        obs, reward = self.task.observation_and_reward(res.q, res.v)
         truncated = self._t >= self.task.episode_length
         return obs, reward, False, truncated, {"tau": tau, "work": res.work}
 

@@ -31,7 +31,8 @@ class StepResult:
 
 
 def _default_threads() -> int:
-    return max(1, min(2, os.cpu_count() or 1))
+    """One thread: abaInParallel spin-waits, so on a busy 2-core machine more threads are slower."""
+    return 1
 
 
 class Simulator:
@@ -66,7 +67,7 @@ class Simulator:
         qp = s.to_pinocchio(q) if s.has_continuous else q
         acc = pin.abaInParallel(self.threads, self._pool, np.asfortranarray(qp.T),
                                 np.asfortranarray(v.T), np.asfortranarray(tau.T))
-        return acc.T
+        return np.reshape(acc, (s.n, q.shape[0])).T  # eigenpy returns a vector when n == 1
 
     # -- one step ---------------------------------------------------------------------
     def _integrate(self, q, v, tau, acc):

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 from .system import System
@@ -58,6 +60,14 @@ class SwingUpTask:
         self._has_links = len(self._rev) > 0
         self._has_cart = len(self._pri) > 0
         self._first_rev = self._rev[0] if self._has_links else None
+        # For the single-state fast path (plain Python floats; numpy's per-call overhead
+        # dominates at n <= 4): which joints sum into each link's absolute angle.
+        A = s.absolute_angle_matrix
+        self._chains = [tuple(int(k) for k in np.flatnonzero(row)) for row in A]
+        self._rev_list = [int(i) for i in self._rev]
+        self._pri_list = [int(i) for i in self._pri]
+        self._vel_coef = LOG_VALUE_AT_MARGIN / self.velocity_margin**2
+        self._cart_coef = LOG_VALUE_AT_MARGIN / self.cart_margin**2
 
     # -- initial state ----------------------------------------------------------------
     def initial_state(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -109,6 +119,31 @@ class SwingUpTask:
         """Reward of the state reached, for one state (n,) or a batch (..., n)."""
         r = self.upright(q) * self.small_velocity(v) * self.centered(q)
         return float(r) if np.ndim(r) == 0 else r
+
+    def observation_and_reward(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, float]:
+        """Fast path for one state (n,): the same numbers as observation() and reward()."""
+        ql, vl = q.tolist(), v.tolist()
+        obs = [ql[i] for i in self._pri_list]
+        for i in self._rev_list:
+            obs.append(math.cos(ql[i]))
+            obs.append(math.sin(ql[i]))
+        obs.extend(vl)
+        reward = 1.0
+        if self._chains:
+            up, slowest = 0.0, 1.0
+            for chain in self._chains:
+                theta = thetadot = 0.0
+                for k in chain:
+                    theta += ql[k]
+                    thetadot += vl[k]
+                up += 1.0 + math.cos(theta)
+                slowest = min(slowest, math.exp(self._vel_coef * thetadot * thetadot))
+            reward = (up * 0.5 / len(self._chains)) * ((1.0 + slowest) * 0.5)
+        for i in self._pri_list:
+            x = ql[i]
+            reward *= (1.0 + math.exp(self._cart_coef * x * x)) * 0.5 if abs(x) <= self.cart_limit \
+                else self.off_rail_value
+        return np.array(obs), reward
 
     def reward_terms(self, q, v) -> dict[str, np.ndarray]:
         return {"upright": self.upright(q), "small_velocity": self.small_velocity(v),

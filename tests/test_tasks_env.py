@@ -1,0 +1,206 @@
+"""Observations, rewards, initial states (DESIGN.md section 1) on hand-computed states; the
+gymnasium environments."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from conftest import load
+from physmbrl.env import PAPER_SYSTEMS, PhysmbrlEnv, PhysmbrlVectorEnv, register_paper_envs
+from physmbrl.errors import ShapeError
+from physmbrl.tasks import SwingUpTask, tolerance
+
+OBS_SIZES = {"reacher": 6, "pendulum": 3, "cartpole": 5, "cart2pole": 8, "acrobot": 6, "cart3pole": 11, "acro3bot": 9}
+
+
+def task(name):
+    return SwingUpTask(load(name))
+
+
+def test_tolerance_is_dm_control_gaussian():
+    assert tolerance(0.0, 20.0) == 1.0
+    assert tolerance(20.0, 20.0) == pytest.approx(0.1)
+    assert tolerance(-20.0, 20.0) == pytest.approx(0.1)
+    assert tolerance(10.0, 20.0) == pytest.approx(0.1 ** 0.25)  # exp(-(x*s)^2/2), s = sqrt(-2 ln 0.1)
+
+
+@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+def test_observation_sizes(name):
+    t = task(name)
+    assert t.obs_dim == OBS_SIZES[name]
+    assert t.observation(np.zeros(t.system.n), np.zeros(t.system.n)).shape == (OBS_SIZES[name],)
+
+
+def test_cartpole_observation_layout():
+    t = task("cartpole")
+    obs = t.observation(np.array([0.3, 0.5]), np.array([1.0, 2.0]))
+    np.testing.assert_allclose(obs, [0.3, np.cos(0.5), np.sin(0.5), 1.0, 2.0])
+    q, v = t.state_from_observation(obs)
+    np.testing.assert_allclose(q, [0.3, 0.5])
+    np.testing.assert_allclose(v, [1.0, 2.0])
+
+
+def test_cart3pole_observation_layout():
+    t = task("cart3pole")
+    q = np.array([-1.0, 0.1, 0.2, 0.3])
+    v = np.array([4.0, 5.0, 6.0, 7.0])
+    expect = [-1.0, np.cos(0.1), np.sin(0.1), np.cos(0.2), np.sin(0.2), np.cos(0.3), np.sin(0.3), 4, 5, 6, 7]
+    np.testing.assert_allclose(t.observation(q, v), expect)
+
+
+@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+def test_upright_at_rest_is_reward_one(name):
+    t = task(name)
+    n = t.system.n
+    assert t.reward(np.zeros(n), np.zeros(n)) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+def test_hanging_is_reward_zero(name):
+    t = task(name)
+    q = np.zeros(t.system.n)
+    q[t.system.revolute_idx[0]] = np.pi  # every link hangs: absolute angles all pi
+    assert t.upright(q) == pytest.approx(0.0, abs=1e-15)
+    assert t.reward(q, np.zeros(t.system.n)) == pytest.approx(0.0, abs=1e-15)
+
+
+def test_acrobot_terms_by_hand():
+    t = task("acrobot")
+    # q2 = pi/2: link 1 upright (1), link 2 horizontal (1/2) -> upright 0.75
+    assert t.upright(np.array([0.0, np.pi / 2])) == pytest.approx(0.75)
+    # relative rates (10, 10) are absolute rates (10, 20): the faster link gives tolerance 0.1
+    assert t.small_velocity(np.array([10.0, 10.0])) == pytest.approx((1 + 0.1) / 2)
+    # one link spinning at 20 rad/s the other way round: (-20, 20) -> absolute (-20, 0)
+    assert t.small_velocity(np.array([-20.0, 20.0])) == pytest.approx(0.55)
+    assert t.centered(np.zeros(2)) == 1.0  # no cart
+    q, v = np.array([0.0, np.pi / 2]), np.array([10.0, 10.0])
+    assert t.reward(q, v) == pytest.approx(0.75 * 0.55)
+
+
+def test_cart_terms_by_hand():
+    t = task("cartpole")
+    assert t.centered(np.array([0.0, 0.0])) == 1.0
+    assert t.centered(np.array([2.0, 0.0])) == pytest.approx(0.55)  # tolerance 0.1 at the margin
+    assert t.centered(np.array([-1.0, 0.0])) == pytest.approx((1 + 0.1 ** 0.25) / 2)
+    assert t.centered(np.array([2.5, 0.0])) == pytest.approx(0.1)  # off the rail
+    # the cart's velocity does not count in small_velocity, only the pole's
+    assert t.small_velocity(np.array([100.0, 0.0])) == 1.0
+    q, v = np.array([2.5, np.pi / 2]), np.array([0.0, 20.0])
+    assert t.reward(q, v) == pytest.approx(0.5 * 0.55 * 0.1)
+
+
+def test_reward_batched_equals_single(rng):
+    t = task("cart2pole")
+    Q, V = rng.normal(size=(50, 3)) * 2, rng.normal(size=(50, 3)) * 10
+    batch = t.reward(Q, V)
+    np.testing.assert_allclose(batch, [t.reward(q, v) for q, v in zip(Q, V)])
+
+
+@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+def test_initial_state_statistics(name):
+    t = task(name)
+    rng = np.random.default_rng(0)
+    Q, V = map(np.array, zip(*(t.initial_state(rng) for _ in range(2000))))
+    assert np.all(V == 0)
+    s = t.system
+    first = s.revolute_idx[0]
+    dev = np.mod(Q[:, first], 2 * np.pi) - np.pi  # deviation from pi
+    assert abs(dev.mean()) < 0.002 and dev.std() == pytest.approx(0.01, rel=0.1)
+    others = [i for i in range(s.n) if i != first]
+    if others:
+        assert np.abs(Q[:, others].mean(0)).max() < 0.002
+        np.testing.assert_allclose(Q[:, others].std(0), 0.01, rtol=0.1)
+    assert np.all(Q[:, s.revolute_idx] >= -np.pi) and np.all(Q[:, s.revolute_idx] < np.pi)
+
+
+# -- environments -------------------------------------------------------------------------
+@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+def test_check_env(name):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(PhysmbrlEnv(name), skip_render_check=True)
+
+
+def test_env_episode_and_reproducibility():
+    env = PhysmbrlEnv("acrobot")
+    obs1, _ = env.reset(seed=3)
+    obs2, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(obs1, obs2)
+    total, steps = 0.0, 0
+    while True:
+        obs, r, term, trunc, info = env.step(np.array([0.5]))
+        total += r
+        steps += 1
+        assert not term and 0.0 <= r <= 1.0
+        if trunc:
+            break
+    assert steps == 1000
+
+
+def test_env_step_matches_simulator_and_task():
+    env = PhysmbrlEnv("cartpole")
+    env.reset(seed=0)
+    q, v = env.state
+    obs, r, *_ , info = env.step(np.array([2.0]))  # clipped to 1 -> 10 N on the cart
+    np.testing.assert_allclose(info["tau"], [10.0, 0.0])
+    res = env.sim.step(q, v, np.array([10.0, 0.0]))
+    np.testing.assert_allclose(obs, env.task.observation(res.q, res.v))
+    assert r == pytest.approx(env.task.reward(res.q, res.v))
+
+
+def test_wrong_action_shape_is_a_clear_error():
+    env = PhysmbrlEnv("cart3pole")
+    env.reset(seed=0)
+    with pytest.raises(ShapeError, match=r"shape \(2,\).*cart_slider.*pole3_joint"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([np.nan, 0.0]))
+
+
+def test_vector_env_equals_single_envs():
+    venv = PhysmbrlVectorEnv("acro3bot", 4)
+    obs, _ = venv.reset(seed=1)
+    singles = []
+    for k in range(4):
+        e = PhysmbrlEnv("acro3bot")
+        e.reset()
+        e.set_state(*map(lambda x: x[k], venv.task.state_from_observation(obs)))
+        singles.append(e)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, (4, 2))
+        obs, rew, term, trunc, _ = venv.step(a)
+        for k, e in enumerate(singles):
+            o, r, *_ = e.step(a[k])
+            np.testing.assert_allclose(obs[k], o, atol=1e-12)
+            assert rew[k] == pytest.approx(r, abs=1e-12)
+
+
+def test_vector_env_resets_together():
+    venv = PhysmbrlVectorEnv("pendulum", 3, task=None)
+    venv.task.episode_length = 5
+    venv.reset(seed=0)
+    for t in range(5):
+        obs, _, _, trunc, info = venv.step(np.zeros((3, 1)))
+    assert trunc.all() and "final_obs" in info
+    np.testing.assert_allclose(obs[:, 0], -1.0, atol=1e-3)  # new episode: hanging again
+
+
+def test_registered_ids():
+    register_paper_envs()
+    env = gym.make("physmbrl/Acrobot-v0")
+    assert env.observation_space.shape == (6,)
+
+
+@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+def test_single_state_fast_path_equals_vectorised(name, rng):
+    t = task(name)
+    for _ in range(50):
+        q = rng.uniform(-4, 4, t.system.n)
+        v = rng.normal(size=t.system.n) * 15
+        obs, r = t.observation_and_reward(q, v)
+        np.testing.assert_allclose(obs, t.observation(q, v), atol=1e-15)
+        assert r == pytest.approx(t.reward(q, v), abs=1e-14)
