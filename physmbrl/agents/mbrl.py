@@ -1,0 +1,791 @@
+"""Model-based RL with imagined rollouts (the paper's Algorithm 1), in one file.
+
+Read top to bottom: hyperparameters (:class:`MBRLConfig`), the replay buffer, the actor and
+critic, the lambda-return, the two learning steps (model learning, behaviour learning), the
+environment interaction, then the training loop with checkpoints, and the loaders used by
+``eval`` and the analysis code (:func:`load_policy`, :func:`load_run`).
+
+Algorithm 1 (Ramesh & Ravindran 2023)::
+
+    K episodes of uniformly random actions fill the replay buffer
+    for each episode:
+        N1 times: sample transitions, fit dynamics and reward models (L1 losses)
+        N2 times: sample states, imagine T steps with the actor and the learned models,
+                  lambda-returns from a target critic, update actor and critic,
+                  every 100 updates copy the critic into the target critic
+        one environment episode with the stochastic policy -> replay buffer
+
+The math is that of the paper's published code; the implementation is organised for speed
+(see "Speed" below).  Differences, all documented and none changing an update:
+
+* Replay indices are drawn with replacement (``torch.randint``), many batches at once; the
+  paper's code draws each batch without replacement (``random.sample``).
+* A model batch whose gradients are not finite is skipped and counted, as the paper does for
+  behaviour batches (the paper's code does not check model batches).
+* A small held-out set: every ``heldout_every``-th environment transition goes to a separate
+  buffer instead of the replay and is never trained on; the dynamics and reward errors on it
+  are logged each episode (``heldout_every=0`` disables it and reproduces the paper's data).
+* The actor's ``log pi`` uses ``-eps^2/2 - log sigma - log(2 pi)/2`` for the Gaussian part,
+  identical in value and gradient to ``Normal(mu, sigma).log_prob(mu + sigma * eps)``.
+* Imagined rewards, critic values and target values are evaluated once on all T * B states
+  of the rollout, after the rollout (they do not influence it).
+
+Gradient routing in behaviour learning.  One backward pass of ``critic_loss + actor_loss``
+gives each network exactly the gradient of its own loss, because
+
+* the critic loss is evaluated on *detached* imagined states (the paper backpropagates it with
+  ``inputs=critic.parameters()``: same gradient for the critic, none for the actor);
+* the actor loss depends on the critic only through the *target* critic, whose parameters,
+  like the dynamics and reward models', do not require gradients during behaviour learning.
+
+Speed.  The usual costs at batch 64 are per-op overhead and Python in the loop, so: replay
+buffers are preallocated torch tensors and indices for many batches are drawn at once;
+rewards/values for the whole rollout are evaluated in one call; the lambda-return is a
+single (T x T) matrix product; one backward per batch; ``zero_grad(set_to_none=True)``;
+foreach AdamW and gradient clipping; losses are gathered in preallocated tensors.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..models import make_dynamics_model, make_reward_model, mlp, observation_dim
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+CHECKPOINT_FORMAT = 1
+
+
+# ----------------------------------------------------------------------------------------
+# Hyperparameters
+# ----------------------------------------------------------------------------------------
+@dataclass
+class MBRLConfig:
+    """Every hyperparameter of MBRL; defaults are the paper's (Tables 2 and 3)."""
+
+    urdf: str = ""
+    """URDF file of the system (or the name of one of the paper's systems)."""
+    model: str = "lnn"
+    """Dynamics model: ``lnn`` (Lagrangian network) or ``dnn`` (plain MLP)."""
+    episodes: int = 500
+    """Learning episodes after the random ones (paper's code: 500)."""
+    seed: int = 0
+    """Seed of network initialisation, replay sampling, actor noise and environment resets."""
+    random_episodes: int = 10
+    """K: episodes of uniformly random actions that initialise the replay buffer."""
+    replay_size: int = 100_000
+    """Capacity of the replay buffer (transitions); the oldest are overwritten."""
+    model_batches: int = 10_000
+    """N1: model-learning batches per episode."""
+    model_batch_size: int = 64
+    """Transitions per model-learning batch."""
+    behaviour_batches: int = 1_000
+    """N2: behaviour-learning batches per episode."""
+    behaviour_batch_size: int = 64
+    """Start states per behaviour-learning batch."""
+    horizon: int = 16
+    """T: length of the imagined trajectories."""
+    gamma: float = 0.99
+    """Discount factor."""
+    lam: float = 0.95
+    """lambda of the lambda-return."""
+    entropy_weight: float = 1e-4
+    """eta: weight of -log pi in the actor loss."""
+    grad_clip: float = 100.0
+    """Gradient clipping norm (per network)."""
+    lr: float = 3e-4
+    """AdamW learning rate of every network."""
+    weight_decay: float = 0.01
+    """AdamW weight decay (PyTorch's default, used by the paper's code)."""
+    target_update_every: int = 100
+    """Copy the critic into the target critic every this many (applied) behaviour updates."""
+    model_hidden: tuple[int, ...] = (64, 64)
+    """Hidden sizes of the dynamics model (DNN; for LNN, of its L- and V-nets)."""
+    reward_hidden: tuple[int, ...] = (64, 64)
+    """Hidden sizes of the reward model."""
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """Hidden sizes of the actor (output 2 * dim(a): mean and log std)."""
+    critic_hidden: tuple[int, ...] = (256, 256)
+    """Hidden sizes of the critic (output 1)."""
+    log_std_min: float = -20.0
+    """Lower clamp of the actor's log std (paper's code)."""
+    log_std_max: float = 2.0
+    """Upper clamp of the actor's log std (paper's code)."""
+    episode_length: int = 1000
+    """Environment steps per episode."""
+    eval_episodes: int = 1
+    """Deterministic-policy evaluation episodes after each learning episode (0: none)."""
+    heldout_every: int = 50
+    """Every this-many-th environment transition is held out (not trained on); 0: none."""
+    heldout_size: int = 1000
+    """Capacity of the held-out buffer (the newest held-out transitions are kept)."""
+    dtype: str = "float64"
+    """Floating-point type of networks and buffers: float64 (paper) or float32."""
+    threads: int = 1
+    """torch intra-op threads."""
+
+    def validate(self) -> None:
+        from ..models import DYNAMICS_MODELS
+        if self.model not in DYNAMICS_MODELS:
+            raise ValueError(f"--model must be one of {', '.join(DYNAMICS_MODELS)}, got {self.model!r}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"--dtype must be one of {', '.join(DTYPES)}, got {self.dtype!r}")
+        positive = ["replay_size", "model_batch_size", "behaviour_batch_size", "horizon", "episode_length",
+                    "target_update_every", "threads", "heldout_size"]
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        for name in ["episodes", "random_episodes", "model_batches", "behaviour_batches", "eval_episodes",
+                     "heldout_every"]:
+            if getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(self, name)}")
+        if self.random_episodes == 0:
+            raise ValueError("--random-episodes must be at least 1 (the replay buffer must not be empty)")
+        if not (0 <= self.gamma <= 1 and 0 <= self.lam <= 1):
+            raise ValueError(f"--gamma and --lam must lie in [0, 1], got {self.gamma}, {self.lam}")
+        if not (self.lr > 0 and self.grad_clip > 0):
+            raise ValueError(f"--lr and --grad-clip must be positive, got {self.lr}, {self.grad_clip}")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MBRLConfig":
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        kw = {}
+        for k, v in d.items():
+            if k in names:
+                kw[k] = tuple(v) if isinstance(v, (list, tuple)) else v
+        return cls(**kw)
+
+
+def config_fields():
+    """(name, default, docstring) of every hyperparameter, for the command line."""
+    import ast
+    import inspect
+    src = inspect.getsource(MBRLConfig)
+    tree = ast.parse(src)
+    docs = {}
+    body = tree.body[0].body
+    for a, b in zip(body[:-1], body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(getattr(b, "value", None), ast.Constant):
+            docs[a.target.id] = str(b.value.value)
+    return [(f.name, f.default, docs.get(f.name, "")) for f in dataclasses.fields(MBRLConfig)]
+
+
+# ----------------------------------------------------------------------------------------
+# Replay buffer
+# ----------------------------------------------------------------------------------------
+class ReplayBuffer:
+    """Preallocated ring buffer of transitions (obs, action, reward, next_obs) as torch tensors."""
+
+    KEYS = ("obs", "action", "reward", "next_obs")
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, dtype=torch.float64):
+        self.capacity = int(capacity)
+        self.obs = torch.zeros(self.capacity, obs_dim, dtype=dtype)
+        self.action = torch.zeros(self.capacity, action_dim, dtype=dtype)
+        self.reward = torch.zeros(self.capacity, dtype=dtype)
+        self.next_obs = torch.zeros(self.capacity, obs_dim, dtype=dtype)
+        self.ptr = 0  # next slot to write
+        self.size = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, obs, action, reward, next_obs) -> None:
+        """Add a batch of transitions (N, ...) (numpy or torch); overwrites the oldest when full."""
+        data = [torch.as_tensor(np.asarray(x), dtype=self.obs.dtype) for x in (obs, action, reward, next_obs)]
+        n = data[0].shape[0]
+        if n == 0:
+            return
+        if n > self.capacity:  # only the newest `capacity` survive
+            data = [x[-self.capacity:] for x in data]
+            n = self.capacity
+        idx = (self.ptr + torch.arange(n)) % self.capacity
+        for key, x in zip(self.KEYS, data):
+            getattr(self, key)[idx] = x.reshape(getattr(self, key)[idx].shape)
+        self.ptr = (self.ptr + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def sample_indices(self, n_batches: int, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+        """(n_batches, batch_size) uniform indices with replacement."""
+        return torch.randint(self.size, (n_batches, batch_size), generator=generator)
+
+    def in_order(self) -> dict[str, torch.Tensor]:
+        """The stored transitions, oldest first."""
+        if self.size < self.capacity:
+            sl = slice(0, self.size)
+            return {k: getattr(self, k)[sl] for k in self.KEYS}
+        order = (self.ptr + torch.arange(self.capacity)) % self.capacity
+        return {k: getattr(self, k)[order] for k in self.KEYS}
+
+    def state_dict(self) -> dict:
+        return {**{k: getattr(self, k)[: self.size].clone() for k in self.KEYS},
+                "ptr": self.ptr, "size": self.size, "capacity": self.capacity}
+
+    def load_state_dict(self, d: dict) -> None:
+        if int(d["capacity"]) != self.capacity:
+            raise ValueError(f"replay capacity in checkpoint {d['capacity']} != {self.capacity}")
+        self.size, self.ptr = int(d["size"]), int(d["ptr"])
+        for k in self.KEYS:
+            getattr(self, k)[: self.size] = d[k]
+
+
+# ----------------------------------------------------------------------------------------
+# Actor and critic
+# ----------------------------------------------------------------------------------------
+LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+
+
+class Actor(nn.Module):
+    """tanh-squashed Gaussian policy: MLP -> (mean, log std), a = tanh(mean + std * eps)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden=(256, 256), dtype=torch.float64,
+                 log_std_min: float = -20.0, log_std_max: float = 2.0):
+        super().__init__()
+        self.action_dim = int(action_dim)
+        self.net = mlp(obs_dim, hidden, 2 * action_dim, "relu", dtype)
+        self.log_std_min, self.log_std_max = float(log_std_min), float(log_std_max)
+
+    def sample(self, obs: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised action and its log-probability, given standard normal noise ``eps``."""
+        mu, log_std = self.net(obs).split(self.action_dim, dim=-1)
+        log_std = log_std.clamp(self.log_std_min, self.log_std_max)
+        x = mu + log_std.exp() * eps
+        a = torch.tanh(x)
+        # log N(x; mu, std) = -eps^2/2 - log std - log sqrt(2 pi); tanh correction as the paper's code
+        logp = (-0.5 * eps.square() - log_std - LOG_SQRT_2PI).sum(-1) \
+            - torch.log(torch.clamp(1.0 - a.square(), min=1e-6)).sum(-1)
+        return a, logp
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """tanh(mean): the evaluation policy."""
+        return torch.tanh(self.net(obs)[..., : self.action_dim])
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.deterministic(obs)
+
+
+class Critic(nn.Module):
+    """State-value network V(s): MLP (256, 256, 1)."""
+
+    def __init__(self, obs_dim: int, hidden=(256, 256), dtype=torch.float64):
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, 1, "relu", dtype)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+class DeterministicPolicy(nn.Module):
+    """obs (B, obs_dim) -> tanh(mean) (B, m); differentiable (for da/ds by autograd)."""
+
+    def __init__(self, actor: Actor):
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor.deterministic(obs)
+
+
+# ----------------------------------------------------------------------------------------
+# lambda-return
+# ----------------------------------------------------------------------------------------
+def lambda_returns_recursive(rewards: torch.Tensor, next_values: torch.Tensor, gamma: float,
+                             lam: float) -> torch.Tensor:
+    """The paper's recursion, for reference and tests.
+
+    ``rewards[t]`` is the reward of the step s_t -> s_{t+1} and ``next_values[t] = V'(s_{t+1})``,
+    t = 0..T-1 (shape (T, ...)).  Returns V_lambda(s_t), t = 0..T-1::
+
+        V_lambda(s_T) = V'(s_T)
+        V_lambda(s_t) = r_t + gamma ((1 - lam) V'(s_{t+1}) + lam V_lambda(s_{t+1}))
+    """
+    T = rewards.shape[0]
+    out = [None] * T
+    nxt = next_values[T - 1]  # V_lambda(s_T)
+    for t in reversed(range(T)):
+        nxt = rewards[t] + gamma * ((1 - lam) * next_values[t] + lam * nxt)
+        out[t] = nxt
+    return torch.stack(out)
+
+
+_LAMBDA_CACHE: dict = {}
+
+
+def lambda_returns(rewards: torch.Tensor, next_values: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
+    """Same as :func:`lambda_returns_recursive`, as one matrix product.
+
+    Unrolling the recursion, V_lambda(s_t) = sum_{k>=t} (gamma lam)^(k-t) c_k with
+    c_k = r_k + gamma (1 - lam) V'(s_{k+1}) for k < T-1 and c_{T-1} = r_{T-1} + gamma V'(s_T).
+    """
+    T = rewards.shape[0]
+    key = (T, float(gamma), float(lam), rewards.dtype, rewards.device)
+    if key not in _LAMBDA_CACHE:
+        k = torch.arange(T, dtype=torch.float64)
+        expo = k[None, :] - k[:, None]
+        W = torch.where(expo >= 0, (gamma * lam) ** expo.clamp(min=0), torch.zeros(()))
+        coef = torch.full((T,), gamma * (1 - lam), dtype=torch.float64)
+        coef[-1] = gamma
+        _LAMBDA_CACHE[key] = (W.to(rewards.dtype).to(rewards.device), coef.to(rewards.dtype).to(rewards.device))
+    W, coef = _LAMBDA_CACHE[key]
+    c = rewards + coef.reshape((T,) + (1,) * (rewards.dim() - 1)) * next_values
+    return (W @ c.reshape(T, -1)).reshape(rewards.shape)
+
+
+# ----------------------------------------------------------------------------------------
+# The agent
+# ----------------------------------------------------------------------------------------
+def _seed_for(seed: int, kind: int, episode: int) -> int:
+    """Independent, reproducible numpy/env seed per (run seed, purpose, episode)."""
+    return int(np.random.SeedSequence([int(seed), int(kind), int(episode)]).generate_state(1)[0])
+
+
+def _params_finite(norm: torch.Tensor) -> bool:
+    return bool(torch.isfinite(norm))
+
+
+class MBRLAgent:
+    """Networks, optimisers, replay and counters of one MBRL run, and its learning steps."""
+
+    def __init__(self, config: MBRLConfig, system=None):
+        from ..env import PhysmbrlEnv, load_system
+        from ..tasks import SwingUpTask
+
+        config.validate()
+        self.cfg = cfg = config
+        self.dtype = DTYPES[cfg.dtype]
+        self.system = system if system is not None else load_system(cfg.urdf)
+        self.task = SwingUpTask(self.system, episode_length=cfg.episode_length)
+        self.env = PhysmbrlEnv(self.system, task=self.task)
+        self.obs_dim = observation_dim(self.system)
+        self.action_dim = self.system.n_actuators
+        if self.action_dim == 0:
+            raise ValueError(f"{self.system.name}: the system has no actuated joint; nothing to learn")
+
+        torch.manual_seed(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        dt = self.dtype
+        self.dynamics = make_dynamics_model(cfg.model, self.system, hidden=cfg.model_hidden, dtype=dt)
+        self.reward_model = make_reward_model(self.system, hidden=cfg.reward_hidden, dtype=dt)
+        self.actor = Actor(self.obs_dim, self.action_dim, cfg.actor_hidden, dt, cfg.log_std_min, cfg.log_std_max)
+        self.critic = Critic(self.obs_dim, cfg.critic_hidden, dt)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.critic_target.requires_grad_(False)
+
+        self.model_params = [list(self.dynamics.parameters()), list(self.reward_model.parameters())]
+        self.behaviour_params = [list(self.actor.parameters()), list(self.critic.parameters())]
+        opt = dict(lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+        # One AdamW per learning step, one parameter group per network: the same update as
+        # one optimiser per network, with fewer calls.
+        self.model_opt = torch.optim.AdamW([{"params": p} for p in self.model_params], **opt)
+        self.behaviour_opt = torch.optim.AdamW([{"params": p} for p in self.behaviour_params], **opt)
+
+        self.replay = ReplayBuffer(cfg.replay_size, self.obs_dim, self.action_dim, dt)
+        self.heldout = ReplayBuffer(cfg.heldout_size, self.obs_dim, self.action_dim, dt)
+        self.episode = 0  # learning episodes completed
+        self.env_steps = 0
+        self.transitions_seen = 0  # counts every env transition (decides which are held out)
+        self.critic_updates = 0  # applied behaviour updates (drives the target copy)
+        self.skipped_model_total = 0
+        self.skipped_behaviour_total = 0
+        self.wall_time = 0.0  # seconds of training, summed over resumed sessions
+
+    # -- environment -------------------------------------------------------------------
+    def _store(self, obs, act, rew, nxt) -> None:
+        n = len(rew)
+        pos = self.transitions_seen + np.arange(n)
+        hold = (pos % self.cfg.heldout_every == self.cfg.heldout_every - 1) if self.cfg.heldout_every else np.zeros(n, bool)
+        self.heldout.add(obs[hold], act[hold], rew[hold], nxt[hold])
+        keep = ~hold
+        self.replay.add(obs[keep], act[keep], rew[keep], nxt[keep])
+        self.transitions_seen += n
+
+    def run_episode(self, mode: str, episode_seed: int) -> tuple[float, dict]:
+        """One environment episode.  mode: 'random' (uniform actions), 'explore' (stochastic
+        actor, stored in the replay) or 'eval' (deterministic actor, not stored)."""
+        env, L = self.env, self.cfg.episode_length
+        obs, _ = env.reset(seed=episode_seed)
+        m = self.action_dim
+        O = np.empty((L, self.obs_dim))
+        A = np.empty((L, m))
+        R = np.empty(L)
+        N = np.empty((L, self.obs_dim))
+        rng = np.random.default_rng(episode_seed)
+        if mode == "random":
+            actions = rng.uniform(-1.0, 1.0, (L, m))
+        elif mode == "explore":
+            noise = torch.randn(L, m, generator=self.gen, dtype=self.dtype)
+        with torch.no_grad():
+            for t in range(L):
+                if mode == "random":
+                    a = actions[t]
+                else:
+                    o = torch.as_tensor(obs, dtype=self.dtype).unsqueeze(0)
+                    if mode == "explore":
+                        a = self.actor.sample(o, noise[t:t + 1])[0][0].numpy()
+                    else:
+                        a = self.actor.deterministic(o)[0].numpy()
+                    if not np.isfinite(a).all():
+                        raise FloatingPointError(f"the actor produced a non-finite action at step {t}")
+                nobs, r, _, _, _ = env.step(a.astype(np.float64))
+                O[t], A[t], R[t], N[t] = obs, a, r, nobs
+                obs = nobs
+        if mode != "eval":
+            self._store(O, A, R, N)
+            self.env_steps += L
+        return float(R.sum()), {"obs": O, "action": A, "reward": R, "next_obs": N}
+
+    def collect_random(self) -> list[float]:
+        return [self.run_episode("random", _seed_for(self.cfg.seed, 0, k))[0]
+                for k in range(self.cfg.random_episodes)]
+
+    # -- model learning ----------------------------------------------------------------
+    def model_step(self, o, a, r, o1):
+        """One model batch: L1 dynamics loss + L1 reward loss, clip per network, AdamW."""
+        dyn_loss = (self.dynamics(o, a) - o1).abs().mean()
+        rew_loss = (self.reward_model(o1) - r).abs().mean()
+        self.model_opt.zero_grad(set_to_none=True)
+        (dyn_loss + rew_loss).backward()  # disjoint parameters: each gets its own loss's gradient
+        n_dyn = torch.nn.utils.clip_grad_norm_(self.model_params[0], self.cfg.grad_clip, foreach=True)
+        n_rew = torch.nn.utils.clip_grad_norm_(self.model_params[1], self.cfg.grad_clip, foreach=True)
+        ok = _params_finite(n_dyn + n_rew)
+        if ok:
+            self.model_opt.step()
+        return dyn_loss.detach(), rew_loss.detach(), ok
+
+    def learn_model(self, n_batches: int | None = None, chunk: int = 500) -> dict:
+        cfg = self.cfg
+        N = cfg.model_batches if n_batches is None else n_batches
+        self.dynamics.requires_grad_(True)
+        self.reward_model.requires_grad_(True)
+        losses = torch.zeros(max(N, 1), 2, dtype=self.dtype)
+        skipped = 0
+        rb = self.replay
+        for start in range(0, N, chunk):
+            k = min(chunk, N - start)
+            idx = rb.sample_indices(k, cfg.model_batch_size, self.gen)
+            O, A, R, O1 = rb.obs[idx], rb.action[idx], rb.reward[idx], rb.next_obs[idx]
+            for i in range(k):
+                dl, rl, ok = self.model_step(O[i], A[i], R[i], O1[i])
+                losses[start + i, 0] = dl
+                losses[start + i, 1] = rl
+                skipped += not ok
+        self.skipped_model_total += skipped
+        mean = losses[:N].mean(0) if N else torch.full((2,), float("nan"))
+        return {"dynamics_loss": float(mean[0]), "reward_loss": float(mean[1]), "skipped_model_batches": skipped}
+
+    # -- behaviour learning ------------------------------------------------------------
+    def imagine(self, s0: torch.Tensor, eps: torch.Tensor):
+        """Roll the actor and the learned dynamics for T = len(eps) steps from s0 (B, obs).
+
+        Returns states (T+1, B, obs) and log pi (T, B), both differentiable w.r.t. the actor.
+        """
+        states = [s0]
+        logps = []
+        s = s0
+        for t in range(eps.shape[0]):
+            a, logp = self.actor.sample(s, eps[t])
+            s = self.dynamics(s, a)
+            states.append(s)
+            logps.append(logp)
+        return torch.stack(states), torch.stack(logps)
+
+    def behaviour_losses(self, s0: torch.Tensor, eps: torch.Tensor):
+        """Critic and actor losses of one behaviour batch (the paper's equations)."""
+        cfg = self.cfg
+        S, logp = self.imagine(s0, eps)
+        T, B = logp.shape
+        flat_next = S[1:].reshape(T * B, -1)
+        rewards = self.reward_model(flat_next).reshape(T, B)  # r_t = r(s_{t+1})
+        next_values = self.critic_target(flat_next).reshape(T, B)  # V'(s_{t+1})
+        v_lambda = lambda_returns(rewards, next_values, cfg.gamma, cfg.lam)
+        values = self.critic(S[:-1].detach().reshape(T * B, -1)).reshape(T, B)
+        critic_loss = 0.5 * (values - v_lambda.detach()).square().sum(0).mean()
+        actor_loss = -(v_lambda - cfg.entropy_weight * logp).sum(0).mean()
+        return critic_loss, actor_loss
+
+    def behaviour_step(self, s0: torch.Tensor, eps: torch.Tensor):
+        critic_loss, actor_loss = self.behaviour_losses(s0, eps)
+        self.behaviour_opt.zero_grad(set_to_none=True)
+        (critic_loss + actor_loss).backward()
+        n_act = torch.nn.utils.clip_grad_norm_(self.behaviour_params[0], self.cfg.grad_clip, foreach=True)
+        n_cri = torch.nn.utils.clip_grad_norm_(self.behaviour_params[1], self.cfg.grad_clip, foreach=True)
+        ok = _params_finite(n_act + n_cri) and _params_finite(actor_loss + critic_loss)
+        if ok:
+            self.behaviour_opt.step()
+            self.critic_updates += 1
+            if self.critic_updates % self.cfg.target_update_every == 0:
+                with torch.no_grad():
+                    torch._foreach_copy_(list(self.critic_target.parameters()), list(self.critic.parameters()))
+        return critic_loss.detach(), actor_loss.detach(), ok
+
+    def learn_behaviour(self, n_batches: int | None = None, chunk: int = 100) -> dict:
+        cfg = self.cfg
+        N = cfg.behaviour_batches if n_batches is None else n_batches
+        # Only the actor and critic learn here; no gradient is even computed for the others.
+        self.dynamics.requires_grad_(False)
+        self.reward_model.requires_grad_(False)
+        losses = torch.zeros(max(N, 1), 2, dtype=self.dtype)
+        ok_mask = torch.zeros(max(N, 1), dtype=torch.bool)
+        skipped = 0
+        B, T, m = cfg.behaviour_batch_size, cfg.horizon, self.action_dim
+        try:
+            for start in range(0, N, chunk):
+                k = min(chunk, N - start)
+                idx = self.replay.sample_indices(k, B, self.gen)
+                S0 = self.replay.obs[idx]
+                EPS = torch.randn(k, T, B, m, generator=self.gen, dtype=self.dtype)
+                for i in range(k):
+                    try:
+                        cl, al, ok = self.behaviour_step(S0[i], EPS[i])
+                    except (RuntimeError, FloatingPointError):  # e.g. a singular LNN mass matrix
+                        cl = al = torch.tensor(float("nan"))
+                        ok = False
+                    losses[start + i, 0], losses[start + i, 1] = cl, al
+                    ok_mask[start + i] = ok
+                    skipped += not ok
+        finally:
+            self.dynamics.requires_grad_(True)
+            self.reward_model.requires_grad_(True)
+        self.skipped_behaviour_total += skipped
+        good = losses[:N][ok_mask[:N]]
+        mean = good.mean(0) if len(good) else torch.full((2,), float("nan"))
+        return {"critic_loss": float(mean[0]), "actor_loss": float(mean[1]), "skipped_behaviour_batches": skipped}
+
+    # -- evaluation of the models ------------------------------------------------------
+    def heldout_errors(self) -> dict:
+        """Mean L1 errors of the dynamics and reward models on the held-out transitions."""
+        if len(self.heldout) == 0:
+            return {"heldout_dynamics_error": float("nan"), "heldout_reward_error": float("nan")}
+        h, n = self.heldout, self.heldout.size
+        with torch.enable_grad():  # the LNN differentiates internally, even when evaluated
+            pred = self.dynamics(h.obs[:n], h.action[:n]).detach()
+        with torch.no_grad():
+            r = self.reward_model(h.next_obs[:n])
+        return {"heldout_dynamics_error": float((pred - h.next_obs[:n]).abs().mean()),
+                "heldout_reward_error": float((r - h.reward[:n]).abs().mean())}
+
+    # -- one learning episode ----------------------------------------------------------
+    def train_episode(self) -> dict:
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        m = self.learn_model()
+        t1 = time.perf_counter()
+        b = self.learn_behaviour()
+        t2 = time.perf_counter()
+        ep_return, _ = self.run_episode("explore", _seed_for(cfg.seed, 1, self.episode))
+        evals = [self.run_episode("eval", _seed_for(cfg.seed, 2, self.episode * 1000 + k))[0]
+                 for k in range(cfg.eval_episodes)]
+        t3 = time.perf_counter()
+        held = self.heldout_errors()
+        self.episode += 1
+        self.wall_time += time.perf_counter() - t0
+        return {"episode": self.episode, "env_steps": self.env_steps,
+                "eval_return": float(np.mean(evals)) if evals else float("nan"),
+                "episode_return": ep_return, **m, **b, **held,
+                "critic_updates": self.critic_updates,
+                "model_time": t1 - t0, "behaviour_time": t2 - t1, "env_time": t3 - t2,
+                "wall_time": self.wall_time}
+
+    # -- checkpoints -------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT, "kind": "mbrl", "config": self.cfg.to_dict(),
+            "urdf": str(self.system.path),
+            "dynamics": self.dynamics.state_dict(), "reward_model": self.reward_model.state_dict(),
+            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "model_opt": self.model_opt.state_dict(), "behaviour_opt": self.behaviour_opt.state_dict(),
+            "replay": self.replay.state_dict(), "heldout": self.heldout.state_dict(),
+            "rng": {"torch_generator": self.gen.get_state(), "torch_global": torch.get_rng_state(),
+                    "numpy_global": _numpy_global_state()},
+            "counters": {"episode": self.episode, "env_steps": self.env_steps,
+                         "transitions_seen": self.transitions_seen, "critic_updates": self.critic_updates,
+                         "skipped_model_total": self.skipped_model_total,
+                         "skipped_behaviour_total": self.skipped_behaviour_total,
+                         "wall_time": self.wall_time},
+        }
+
+    def load_state_dict(self, ck: dict, networks_only: bool = False) -> None:
+        self.dynamics.load_state_dict(ck["dynamics"])
+        self.reward_model.load_state_dict(ck["reward_model"])
+        self.actor.load_state_dict(ck["actor"])
+        self.critic.load_state_dict(ck["critic"])
+        self.critic_target.load_state_dict(ck["critic_target"])
+        self.replay.load_state_dict(ck["replay"])
+        self.heldout.load_state_dict(ck["heldout"])
+        if networks_only:
+            return
+        self.model_opt.load_state_dict(ck["model_opt"])
+        self.behaviour_opt.load_state_dict(ck["behaviour_opt"])
+        self.gen.set_state(ck["rng"]["torch_generator"])
+        torch.set_rng_state(ck["rng"]["torch_global"])
+        _set_numpy_global_state(ck["rng"]["numpy_global"])
+        c = ck["counters"]
+        self.episode, self.env_steps = int(c["episode"]), int(c["env_steps"])
+        self.transitions_seen, self.critic_updates = int(c["transitions_seen"]), int(c["critic_updates"])
+        self.skipped_model_total = int(c["skipped_model_total"])
+        self.skipped_behaviour_total = int(c["skipped_behaviour_total"])
+        self.wall_time = float(c["wall_time"])
+
+
+def _numpy_global_state() -> dict:
+    """numpy's legacy global RNG state as plain lists (physmbrl does not use it; saved anyway)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"keys": torch.as_tensor(keys.astype(np.int64)), "pos": int(pos), "has_gauss": int(has_gauss),
+            "cached": float(cached)}
+
+
+def _set_numpy_global_state(d: dict) -> None:
+    np.random.set_state(("MT19937", d["keys"].numpy().astype(np.uint32), d["pos"], d["has_gauss"], d["cached"]))
+
+
+# ----------------------------------------------------------------------------------------
+# Training loop
+# ----------------------------------------------------------------------------------------
+def train(config: MBRLConfig, out: str | Path, resume: bool = False, progress: bool = True,
+          stop_after: int | None = None) -> "MBRLAgent":
+    """Run (or continue, with ``resume``) a training run in the run directory ``out``.
+
+    ``stop_after`` ends this call after that many learning episodes (for tests: a 'kill').
+    """
+    from tqdm import tqdm
+
+    from ..runlog import RunDir
+
+    torch.set_num_threads(int(config.threads))
+    run = RunDir(out)
+    if resume:
+        ck = run.load_checkpoint()
+        if ck is None:
+            raise FileNotFoundError(f"--resume {out}: no checkpoint {run.checkpoint_path} to resume from")
+        saved = MBRLConfig.from_dict(ck["config"])
+        saved.episodes, saved.threads = config.episodes, config.threads
+        config = saved
+        agent = MBRLAgent(config)
+        agent.load_state_dict(ck)
+        run.truncate_metrics(agent.episode)
+    else:
+        if run.checkpoint_path.exists() or (run.path / "metrics.csv").exists():
+            raise FileExistsError(f"{out} already holds a run; continue it with --resume {out} "
+                                  f"or choose another --out")
+        agent = MBRLAgent(config)
+        run.write_config({"algorithm": "mbrl", **config.to_dict()})
+        t0 = time.perf_counter()
+        returns = agent.collect_random()
+        agent.wall_time += time.perf_counter() - t0
+        run.save_checkpoint(agent.state_dict())
+        if progress:
+            tqdm.write(f"{config.random_episodes} random episodes: mean return {np.mean(returns):.1f}")
+
+    import sys
+    tty = sys.stderr.isatty()
+    bar = tqdm(total=config.episodes, initial=agent.episode, desc=f"mbrl-{config.model} {agent.system.name}",
+               unit="ep", disable=not progress, dynamic_ncols=True)
+    done_now = 0
+    try:
+        while agent.episode < config.episodes:
+            row = agent.train_episode()
+            run.log(row)
+            run.save_checkpoint(agent.state_dict())
+            bar.update(1)
+            bar.set_postfix(ret=f"{row['episode_return']:.1f}", eval=f"{row['eval_return']:.1f}",
+                            dyn=f"{row['dynamics_loss']:.2e}", rew=f"{row['reward_loss']:.2e}",
+                            actor=f"{row['actor_loss']:.2f}", critic=f"{row['critic_loss']:.2f}",
+                            skip=row["skipped_behaviour_batches"] + row["skipped_model_batches"])
+            if not tty and progress:
+                tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+            done_now += 1
+            if stop_after is not None and done_now >= stop_after:
+                break
+        else:
+            run.mark_done()
+    finally:
+        bar.close()
+        run.close()
+    return agent
+
+
+# ----------------------------------------------------------------------------------------
+# Loaders for eval and analysis
+# ----------------------------------------------------------------------------------------
+def _load_checkpoint_file(path: str | Path) -> dict:
+    p = Path(path)
+    if p.is_dir():
+        p = p / "checkpoint.pt"
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    try:
+        ck = torch.load(p, weights_only=True, map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - corrupt or foreign file
+        raise ValueError(f"{p} is not a readable physmbrl checkpoint: {err}") from None
+    if not isinstance(ck, dict) or ck.get("kind") != "mbrl":
+        raise ValueError(f"{p} is not an MBRL checkpoint (written by `physmbrl train`)")
+    return ck
+
+
+@dataclass
+class LoadedRun:
+    """A trained run, for evaluation and analysis (see :func:`load_run`)."""
+
+    config: MBRLConfig
+    system: object
+    task: object
+    dynamics: nn.Module
+    reward_model: nn.Module
+    actor: Actor
+    critic: Critic
+    policy: DeterministicPolicy
+    replay: dict = field(default_factory=dict)
+    heldout: dict = field(default_factory=dict)
+    counters: dict = field(default_factory=dict)
+    agent: "MBRLAgent | None" = None
+
+
+def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
+    """Rebuild a run's networks and data from its checkpoint.
+
+    ``.dynamics(obs, action)`` and ``.reward_model(next_obs)`` are the learned models,
+    ``.actor`` the stochastic actor, ``.policy`` the deterministic policy, ``.replay`` the
+    replay buffer as numpy arrays (oldest first; keys obs, action, reward, next_obs).
+    """
+    ck = _load_checkpoint_file(run_dir_or_checkpoint)
+    cfg = MBRLConfig.from_dict(ck["config"])
+    if system is None:
+        from ..env import load_system
+        urdf = Path(ck.get("urdf", cfg.urdf))
+        system = load_system(urdf if urdf.is_file() else cfg.urdf)
+    agent = MBRLAgent(cfg, system=system)
+    agent.load_state_dict(ck, networks_only=True)
+    for mod in (agent.dynamics, agent.reward_model, agent.actor, agent.critic):
+        mod.eval()
+    to_np = lambda rb: {k: v.numpy() for k, v in rb.in_order().items()}  # noqa: E731
+    return LoadedRun(cfg, agent.system, agent.task, agent.dynamics, agent.reward_model, agent.actor,
+                     agent.critic, DeterministicPolicy(agent.actor), to_np(agent.replay), to_np(agent.heldout),
+                     dict(ck["counters"]), agent)
+
+
+def load_policy(checkpoint_path: str | Path):
+    """(system, policy): policy maps obs (B, obs_dim) -> deterministic action (B, m), differentiably."""
+    run = load_run(checkpoint_path)
+    return run.system, run.policy
+
+
+def evaluate(run: LoadedRun, episodes: int = 10, seed: int = 12345) -> list[float]:
+    """Returns of the deterministic policy over ``episodes`` episodes (env seeds from ``seed``)."""
+    agent = run.agent
+    return [agent.run_episode("eval", _seed_for(seed, 3, k))[0] for k in range(episodes)]

@@ -1,0 +1,40 @@
+"""Learned models: dynamics (DNN, LNN) and reward, all torch ``nn.Module``s built from a System.
+
+Every dynamics model has the same interface::
+
+    model = make_dynamics_model("lnn", system)      # or "dnn"
+    next_obs = model(obs, action)                    # (B, obs_dim), (B, m) in [-1, 1] -> (B, obs_dim)
+
+The action is clipped to [-1, 1] and multiplied by the System's actuation scales inside the
+model.  ``lnn`` is imported lazily (it is the heavier module).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from .dnn import DNN, observation_dim
+from .mlp import mlp
+from .reward import RewardModel
+
+DYNAMICS_MODELS = ("dnn", "lnn")
+
+__all__ = ["DNN", "RewardModel", "make_dynamics_model", "make_reward_model", "mlp", "observation_dim",
+           "DYNAMICS_MODELS"]
+
+
+def make_dynamics_model(kind: str, system, hidden: Sequence[int] = (64, 64),
+                        dtype: torch.dtype = torch.float64) -> torch.nn.Module:
+    """A dynamics model of the given kind (``"dnn"`` or ``"lnn"``) for ``system``."""
+    if kind == "dnn":
+        return DNN(system, hidden=tuple(hidden), dtype=dtype)
+    if kind == "lnn":
+        from .lnn import LNN
+        return LNN(system, hidden=tuple(hidden), dtype=dtype)
+    raise ValueError(f"unknown dynamics model {kind!r}; choose one of {', '.join(DYNAMICS_MODELS)}")
+
+
+def make_reward_model(system, hidden: Sequence[int] = (64, 64), dtype: torch.dtype = torch.float64):
+    return RewardModel(system, hidden=tuple(hidden), dtype=dtype)

@@ -1,0 +1,46 @@
+"""The DNN dynamics model of the paper: an MLP from (observation, scaled action) to the next observation.
+
+As in the paper's code, the network predicts the next observation *directly* (no residual
+``obs + f(obs, a)``), with ReLU activations and hidden sizes 64, 64.  The action in
+[-1, 1]^m is clipped and multiplied by the System's actuation scales inside ``forward``,
+so the network sees the physical torques/forces of the actuated joints, as in the paper
+(``dnn(O, A * a_scale)``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from .mlp import mlp
+
+
+def observation_dim(system) -> int:
+    """[prismatic q, (cos, sin) per revolute q, all velocities] (DESIGN.md section 1)."""
+    return len(system.prismatic_idx) + 2 * len(system.revolute_idx) + system.n
+
+
+class DNN(nn.Module):
+    """``forward(obs (B, obs_dim), action (B, m)) -> next_obs (B, obs_dim)``.
+
+    Parameters
+    ----------
+    system : the :class:`~physmbrl.system.System` (gives obs_dim, m and the action scales).
+    hidden : hidden layer sizes (paper: 64, 64).
+    dtype : parameter dtype (paper: float64).
+    activation : hidden activation (paper's code: ReLU).
+    """
+
+    def __init__(self, system, hidden: Sequence[int] = (64, 64), dtype: torch.dtype = torch.float64,
+                 activation: str = "relu"):
+        super().__init__()
+        self.obs_dim = observation_dim(system)
+        self.action_dim = int(system.n_actuators)
+        self.net = mlp(self.obs_dim + self.action_dim, hidden, self.obs_dim, activation, dtype)
+        self.register_buffer("action_scale", torch.as_tensor(system.scales, dtype=dtype).reshape(-1))
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        u = torch.clamp(action, -1.0, 1.0) * self.action_scale
+        return self.net(torch.cat((obs, u), dim=-1))
