@@ -189,3 +189,18 @@ def test_shape_errors(compiled_acrobot):
         steps["rk2"].jacobians(np.zeros((3, 4)), np.zeros((2, 1)))
     with pytest.raises(ValueError, match="integrator"):
         compile_step(s, "euler")
+
+
+def test_compiled_passive_system_without_actions(cache):
+    """erd's double pendulum has no actuator (effort 0): actions have shape (B, 0)."""
+    s = load("erd_double_pendulum")
+    assert s.n_actuators == 0
+    cs = compile_step(s, "rk2", compile=True, cache=cache)
+    S, A = random_states(s, 100, np.random.default_rng(7))
+    assert A.shape == (100, 0)
+    ref = Simulator(s, integrator="rk2").step_batch(S[:, :2], S[:, 2:], np.zeros((100, 2)))
+    out = cs.step(S, A)
+    assert np.abs(s.wrap(out[:, :2]) - ref.q).max() <= 1e-12
+    assert np.abs(out[:, 2:] - ref.v).max() <= 1e-12
+    sn, js, ja = cs.jacobians(S, A)
+    assert ja.shape == (100, 4, 0)
