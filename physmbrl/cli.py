@@ -18,7 +18,11 @@ from .errors import PhysmbrlError
 # Order is the order in `physmbrl --help`.
 COMMAND_MODULES = [
     "simulate",
+    "train",
+    "eval",
     "sac",
+    "sweep",
+    "replay",
 ]
 
 

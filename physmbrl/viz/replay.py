@@ -1,0 +1,482 @@
+"""Meshcat replay of a true trajectory and of imagined (learned-model) rollouts beside it.
+
+A :class:`ReplayScene` puts the robot of a :class:`~physmbrl.system.System` into a meshcat
+scene through Pinocchio's ``MeshcatVisualizer`` (URDF geometry and colours), adds
+translucent *ghost* copies for imagined rollouts, and plays everything as one meshcat
+animation.  The scene goes either
+
+- to a live meshcat server (:func:`physmbrl.viz.server.start_server`, loopback only), or
+- into one self-contained HTML file (:meth:`ReplayScene.html`): meshcat's JavaScript bundle
+  is inlined and the scene is replayed from embedded commands, so the file opens in a
+  browser without any server or network.
+
+Camera: looking along the normal of the plane of motion (for the paper's systems, whose
+revolute joints turn about +y, along +y with x to the right and z up), framed on the
+space the trajectory sweeps, with a narrow field of view so that the side view is nearly
+orthographic.  The grid (edge-on in this view) and axes are hidden; the background is light.
+
+Ghosts: ghost ``j`` of ``N`` is re-anchored on the true state every ``horizon`` steps, with
+its anchors shifted by ``j * horizon / N`` steps, and between anchors it shows the learned
+model's prediction under the *same* actions as the true rollout.  So at every instant there
+are ``N`` imaginations of different ages on screen, and a ghost's drift away from the solid
+robot is the model's open-loop error over at most ``horizon`` steps.
+"""
+
+from __future__ import annotations
+
+import base64
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+# Ghost colours: translucent violets (a hue absent from the URDFs' orange/blue/green/grey).
+GHOST_RGBA = ((0.55, 0.25, 0.95, 0.35), (0.80, 0.30, 0.85, 0.35), (0.40, 0.35, 0.75, 0.35),
+              (0.65, 0.45, 1.00, 0.35))
+PAGE_BACKGROUND = "#f4f5f7"
+FOV_DEG = 30.0
+MAX_FPS = 50.0
+MIN_EXTENT = 0.5  # m, half-size of the framed region at least
+REPETITIONS = 1000  # the animation loops (meshcat needs a finite count)
+
+
+# ---------------------------------------------------------------------------------------
+# A meshcat "window" that records commands instead of sending them to a server.
+# ---------------------------------------------------------------------------------------
+class RecordingWindow:
+    """Stands in for ``meshcat.visualizer.ViewerWindow``: keeps the scene tree in memory.
+
+    It mirrors what meshcat's server keeps (``meshcat.servers.zmqserver``), so
+    :meth:`static_html` gives the same scene as ``Visualizer.static_html()`` without a
+    server, and with commands applied synchronously in order.
+    """
+
+    web_url = None
+
+    def __init__(self):
+        from meshcat.servers.tree import SceneTree
+        self.tree = SceneTree()
+
+    def send(self, command) -> None:
+        import umsgpack
+        from meshcat.servers.tree import SceneTree, find_node
+
+        data = command.lower()
+        packed = umsgpack.packb(data)
+        path = [p for p in data["path"].split("/") if p]
+        kind = data["type"]
+        node = find_node(self.tree, path)
+        if kind == "set_object":
+            node.object = packed
+            node.properties = []
+        elif kind == "set_transform":
+            node.transform = packed
+        elif kind == "set_property":
+            node.properties.append(packed)
+        elif kind == "set_animation":
+            node.animation = packed
+        elif kind == "delete":
+            if path:
+                parent = find_node(self.tree, path[:-1])
+                parent.pop(path[-1], None)
+            else:
+                self.tree = SceneTree()
+
+    def commands(self) -> list[bytes]:
+        from meshcat.servers.tree import walk
+        out: list[bytes] = []
+        anims: list[bytes] = []
+        for node in walk(self.tree):
+            if node.object is not None:
+                out.append(node.object)
+            out.extend(node.properties)
+            if node.transform is not None:
+                out.append(node.transform)
+            if node.animation is not None:
+                anims.append(node.animation)
+        return out + anims  # animations last, once every object they move exists
+
+    def static_html(self, title: str = "physmbrl replay", caption: str = "") -> str:
+        import importlib.resources as ir
+        js = (ir.files("meshcat") / "viewer" / "dist" / "main.min.js").read_text(encoding="utf-8")
+        cmds = ",\n".join(f'"{base64.b64encode(c).decode("ascii")}"' for c in self.commands())
+        js_safe = js.replace("</script", "<\\/script")
+        cap = (f'<div id="physmbrl-caption">{_escape(caption)}</div>' if caption else "")
+        return f"""<!DOCTYPE html>
+<html>
+<head><meta charset="utf-8"><title>{_escape(title)}</title>
+<style>
+  body {{ margin: 0; background: {PAGE_BACKGROUND}; }}
+  #meshcat-pane {{ width: 100vw; height: 100vh; overflow: hidden; }}
+  #physmbrl-caption {{ position: absolute; left: 8px; top: 6px; font: 13px sans-serif;
+                      color: #222; background: rgba(255,255,255,0.7); padding: 2px 6px; }}
+</style></head>
+<body>
+<div id="meshcat-pane"></div>
+{cap}
+<script>
+{js_safe}
+</script>
+<script>
+var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
+var physmbrl_commands = [
+{cmds}
+];
+for (var i = 0; i < physmbrl_commands.length; i++) {{
+  var s = atob(physmbrl_commands[i]);
+  var b = new Uint8Array(s.length);
+  for (var k = 0; k < s.length; k++) b[k] = s.charCodeAt(k);
+  viewer.handle_command_bytearray(b);
+}}
+document.title = document.title + " (loaded)";
+</script>
+</body>
+</html>
+"""
+
+
+def _escape(s: str) -> str:
+    return s.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+
+
+# ---------------------------------------------------------------------------------------
+# Rollouts
+# ---------------------------------------------------------------------------------------
+@dataclass
+class GhostRollout:
+    """One imagined rollout: positions ``q`` (H+1, n) from true step ``start`` on."""
+
+    start: int
+    q: np.ndarray
+    v: np.ndarray | None = None
+    ghost: int = 0  # which ghost robot shows it
+
+
+def ghost_starts(T: int, n_ghosts: int, horizon: int) -> list[tuple[int, int, int]]:
+    """(ghost, start, length) of every imagined segment (see the module docstring)."""
+    if n_ghosts < 0 or horizon < 1:
+        raise ValueError(f"need ghosts >= 0 and horizon >= 1, got {n_ghosts} and {horizon}")
+    out = []
+    for j in range(n_ghosts):
+        off = (j * horizon) // max(n_ghosts, 1)
+        anchors = sorted({0, *range(off, T, horizon)})
+        for a, b in zip(anchors, anchors[1:] + [T]):
+            if b > a:
+                out.append((j, a, b - a))
+    return out
+
+
+def imagine_segments(step_fn, task, q, v, actions, segments) -> list[GhostRollout]:
+    """Roll a learned model over segments (ghost, start, length) of a true trajectory.
+
+    ``step_fn(obs (B, d), action (B, m)) -> next_obs (B, d)`` works on NumPy arrays;
+    observations follow :meth:`SwingUpTask.observation`.  All segments are stepped as one
+    batch; a segment shorter than the longest simply stops early.
+    """
+    if not segments:
+        return []
+    starts = np.array([s for _, s, _ in segments])
+    lengths = np.array([L for _, _, L in segments])
+    H = int(lengths.max())
+    T = len(actions)
+    obs = task.observation(q[starts], v[starts])
+    Q = np.empty((len(segments), H + 1, q.shape[1]))
+    V = np.empty_like(Q)
+    Q[:, 0], V[:, 0] = q[starts], v[starts]
+    for h in range(H):
+        idx = np.minimum(starts + h, T - 1)
+        obs = np.asarray(step_fn(obs, actions[idx]), dtype=float)
+        Q[:, h + 1], V[:, h + 1] = task.state_from_observation(obs)
+    return [GhostRollout(int(s), Q[i, :L + 1], V[i, :L + 1], int(j))
+            for i, (j, s, L) in enumerate(segments)]
+
+
+def torch_step_fn(dynamics):
+    """Wrap a torch dynamics model ``forward(obs, action) -> next_obs`` as a NumPy step."""
+    import torch
+
+    p = next(iter(dynamics.parameters()), None)
+    dtype = p.dtype if p is not None else torch.float64
+
+    def step(obs, action):
+        with torch.no_grad():
+            o = torch.as_tensor(obs, dtype=dtype)
+            a = torch.as_tensor(np.asarray(action, float), dtype=dtype)
+            return dynamics(o, a).detach().cpu().numpy().astype(float)
+
+    return step
+
+
+def simulator_step_fn(system, task, dt: float | None = None, integrator: str = "rk4"):
+    """The true simulator as a step on observations (for tests and as a reference)."""
+    from ..sim import Simulator
+    sim = Simulator(system, dt=dt, integrator=integrator, threads=1)
+
+    def step(obs, action):
+        qq, vv = task.state_from_observation(np.asarray(obs, float))
+        tau = system.torques(np.asarray(action, float)) if system.n_actuators else np.zeros_like(qq)
+        r = sim.step_batch(qq, vv, tau, check=False)
+        return task.observation(r.q, r.v)
+
+    return step
+
+
+def rollout_errors(system, q_true, v_true, ghosts: list[GhostRollout]) -> dict[str, np.ndarray]:
+    """State and energy error against the truth as a function of the imagination step.
+
+    Returns ``steps`` (0..H), ``state_error`` (mean over segments of the norm of the
+    wrapped position error and velocity error), ``energy_error`` (mean |E_imagined - E_true|
+    with both energies from the true system), and the ``count`` of segments per step.
+    """
+    H = max(len(g.q) for g in ghosts) - 1
+    se = np.zeros(H + 1)
+    ee = np.zeros(H + 1)
+    cnt = np.zeros(H + 1)
+    for g in ghosts:
+        L = len(g.q)
+        qt, vt = q_true[g.start:g.start + L], v_true[g.start:g.start + L]
+        dq = system.wrap(g.q - qt)
+        dv = (g.v - vt) if g.v is not None else np.zeros_like(dq)
+        se[:L] += np.sqrt((dq ** 2).sum(1) + (dv ** 2).sum(1))
+        if g.v is not None:
+            ee[:L] += np.abs(system.energy(g.q, g.v) - system.energy(qt, vt))
+        cnt[:L] += 1
+    cnt = np.maximum(cnt, 1)
+    return {"steps": np.arange(H + 1), "state_error": se / cnt, "energy_error": ee / cnt,
+            "count": cnt}
+
+
+# ---------------------------------------------------------------------------------------
+# The scene
+# ---------------------------------------------------------------------------------------
+@dataclass
+class _Robot:
+    viz: object
+    data: object
+    gdata: object
+    names: list = field(default_factory=list)  # (geometry id, viewer node name) of moving parts
+
+
+class ReplayScene:
+    """A meshcat scene for one system: camera, background, robots, animation.
+
+    Parameters
+    ----------
+    system : the :class:`~physmbrl.system.System`.
+    visualizer : a ``meshcat.Visualizer`` (e.g. ``MeshcatServer.visualizer()``); by default
+        an in-memory one whose scene :meth:`html` writes out.
+    """
+
+    def __init__(self, system, visualizer=None):
+        import meshcat
+
+        self.system = system
+        self.recorder = None
+        if visualizer is None:
+            self.recorder = RecordingWindow()
+            visualizer = meshcat.Visualizer(window=self.recorder)
+        self.vis = visualizer
+        self.visual_model = pin.buildGeomFromUrdf(system.model, str(system.path), pin.GeometryType.VISUAL)
+        self.robots: dict[str, _Robot] = {}
+        self.caption = ""
+        # meshcat 0.3's gradient background renders black-to-brown in current browsers
+        # (an RGB data texture read as RGBA); without it the page's light colour shows.
+        self.vis["/Background"].set_property("visible", False)
+        self.vis["/Grid"].set_property("visible", False)
+        self.vis["/Axes"].set_property("visible", False)
+        self.frame(None)
+
+    # -- camera ---------------------------------------------------------------------
+    def view_axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(towards camera, image right, image up) in world coordinates.
+
+        The camera looks along the common axis of the revolute joints (the normal of the
+        plane of motion), from the side where the image's right is +x, or +y for motion
+        in the horizontal plane.
+        """
+        s = self.system
+        data = s.model.createData()
+        pin.forwardKinematics(s.model, data, s.to_pinocchio(np.zeros(s.n)))
+        axes = []
+        for j in s.revolute_idx:
+            jid = int(j) + 1
+            kind = s.model.joints[jid].shortname()
+            local = {"X": 0, "Y": 1, "Z": 2}.get(kind[-1]) if kind[-2:-1] in ("R", "B") else None
+            R = data.oMi[jid].rotation
+            if local is not None:
+                axes.append(R[:, local])
+        n = np.array([0.0, 1.0, 0.0])
+        if axes:
+            a = np.array(axes)
+            a = a * np.sign(a @ a[0])[:, None]
+            n = a.mean(0)
+            n /= np.linalg.norm(n)
+        if abs(n[2]) > 0.9:  # motion in the horizontal plane: look down
+            d = np.array([0.0, -1e-3, 1.0])
+            up_world = np.array([0.0, 1.0, 0.0])
+        else:
+            d = n if n @ np.array([0.3, -1.0, 0.0]) > 0 else -n
+            up_world = np.array([0.0, 0.0, 1.0])
+        d /= np.linalg.norm(d)
+        right = np.cross(-d, up_world)
+        right /= np.linalg.norm(right)
+        up = np.cross(right, -d)
+        return d, right, up
+
+    def frame(self, points: np.ndarray | None) -> None:
+        """Point the camera at the box around ``points`` (k, 3) (None: a 2 m square at the origin)."""
+        d, right, up = self.view_axes()
+        if points is None or len(points) == 0:
+            points = np.array([[-1.0, 0, -1.0], [1.0, 0, 1.0]])
+        px, py = points @ right, points @ up
+        cx, cy = (px.max() + px.min()) / 2, (py.max() + py.min()) / 2
+        hw = max((px.max() - px.min()) / 2, MIN_EXTENT) + 0.15
+        hh = max((py.max() - py.min()) / 2, MIN_EXTENT) + 0.15
+        depth = float(np.ptp(points @ d)) / 2 if len(points) > 1 else 0.0
+        half = max(hh, hw / 1.2)  # fits a window at least 1.2 times wider than tall
+        dist = half / math.tan(math.radians(FOV_DEG / 2)) + depth
+        target = cx * right + cy * up + float(np.mean(points @ d)) * d
+        # meshcat's orbit controls always turn about the world origin, so the scene (all
+        # robots live under /meshcat) is shifted to put the target there.
+        T = np.eye(4)
+        T[:3, 3] = -target
+        self.vis.set_transform(T)
+        self.vis["/Cameras/default"].set_transform(np.eye(4))
+        cam = self.vis["/Cameras/default/rotated/<object>"]
+        # The camera's parent is rotated +90 deg about x: local (a, b, c) is world (a, -c, b).
+        off = dist * d
+        cam.set_property("position", [float(off[0]), float(off[2]), float(-off[1])])
+        cam.set_property("fov", FOV_DEG)
+        cam.set_property("near", max(0.01, dist / 1000))
+        cam.set_property("far", dist * 10 + 10)
+
+    # -- robots -----------------------------------------------------------------------
+    def add_robot(self, name: str, rgba=None, static: bool = True) -> None:
+        """Load the system's visual geometry under ``/meshcat/<name>``.
+
+        ``rgba`` overrides the URDF colours (alpha < 1 is translucent); ``static=False``
+        leaves out geometry fixed to the world (e.g. a cart's rail), which ghosts share.
+        """
+        from pinocchio.visualize import MeshcatVisualizer
+
+        gm = self.visual_model
+        if not static:
+            gm = pin.GeometryModel()
+            for go in self.visual_model.geometryObjects:
+                if go.parentJoint != 0:
+                    gm.addGeometryObject(go)
+        viz = MeshcatVisualizer(self.system.model, None, gm)
+        viz.initViewer(viewer=self.vis)
+        viz.loadViewerModel(rootNodeName=name, visual_color=None if rgba is None else list(rgba))
+        names = [(i, viz.getViewerNodeName(go, pin.GeometryType.VISUAL))
+                 for i, go in enumerate(gm.geometryObjects)]
+        self.robots[name] = _Robot(viz, viz.data, viz.visual_data, names)
+
+    def _placements(self, name: str, q: np.ndarray) -> list[tuple[str, np.ndarray]]:
+        r = self.robots[name]
+        viz = r.viz
+        pin.forwardKinematics(self.system.model, r.data, self.system.to_pinocchio(np.asarray(q, float)))
+        pin.updateGeometryPlacements(self.system.model, r.data, viz.visual_model, r.gdata)
+        out = []
+        for gid, node in r.names:
+            T = r.gdata.oMg[gid].homogeneous.copy()
+            T[:3, :3] = T[:3, :3] @ np.diag(viz.visual_model.geometryObjects[gid].meshScale)
+            out.append((node, T))
+        return out
+
+    def show(self, name: str, q) -> None:
+        """Place robot ``name`` at configuration ``q`` (minimal coordinates)."""
+        for node, T in self._placements(name, q):
+            self.vis[node].set_transform(T)
+
+    def set_visible(self, name: str, visible: bool) -> None:
+        self.vis[name].set_property("visible", bool(visible))
+
+    def swept_points(self, qs: np.ndarray, name: str | None = None) -> np.ndarray:
+        """Corner points of every geometry of robot ``name`` over configurations ``qs``."""
+        name = name or next(iter(self.robots))
+        r = self.robots[name]
+        import coal
+        pts = []
+        step = max(1, len(qs) // 200)
+        for q in qs[::step]:
+            for (gid, _), (_, T) in zip(r.names, self._placements(name, q)):
+                g = r.viz.visual_model.geometryObjects[gid].geometry
+                if isinstance(g, coal.Box):
+                    h = g.halfSide
+                    c = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
+                    pts.append(c @ T[:3, :3].T + T[:3, 3])
+                elif isinstance(g, coal.Sphere):
+                    pts.append(T[:3, 3] + g.radius * np.vstack([np.eye(3), -np.eye(3)]))
+                else:
+                    pts.append(T[:3, 3][None])
+        return np.vstack(pts)
+
+    # -- animation --------------------------------------------------------------------
+    def animate(self, q: np.ndarray, dt: float, ghosts: list[GhostRollout] = (), n_ghosts: int | None = None,
+                true_name: str = "robot", max_fps: float = MAX_FPS, frame_camera: bool = True) -> dict:
+        """Add the true robot (``q`` (T+1, n)) and ghosts, and play them as one animation.
+
+        Returns a summary: frames, fps, duration [s], ghosts.
+        """
+        from meshcat.animation import Animation
+
+        q = np.asarray(q, float)
+        n_ghosts = (max((g.ghost for g in ghosts), default=-1) + 1) if n_ghosts is None else n_ghosts
+        if true_name not in self.robots:
+            self.add_robot(true_name)
+        for j in range(n_ghosts):
+            if f"ghost{j}" not in self.robots:
+                self.add_robot(f"ghost{j}", GHOST_RGBA[j % len(GHOST_RGBA)], static=False)
+        stride = max(1, int(math.ceil(1.0 / (dt * max_fps) - 1e-9)))
+        fps = 1.0 / (dt * stride)
+        ks = np.arange(0, len(q), stride)
+        # Ghost state at every true step k: the segment of that ghost covering k.
+        ghost_q = np.repeat(q[None], n_ghosts, 0) if n_ghosts else np.zeros((0,) + q.shape)
+        for g in ghosts:
+            L = min(len(g.q), len(q) - g.start)
+            ghost_q[g.ghost, g.start:g.start + L] = g.q[:L]
+        anim = Animation(default_framerate=fps)
+        for f, k in enumerate(ks):
+            with anim.at_frame(self.vis, f) as frame:
+                for node, T in self._placements(true_name, q[k]):
+                    frame[node].set_transform(T)
+                for j in range(n_ghosts):
+                    for node, T in self._placements(f"ghost{j}", ghost_q[j, k]):
+                        frame[node].set_transform(T)
+        # The still scene (before the animation starts, or without JavaScript animation).
+        self.show(true_name, q[0])
+        for j in range(n_ghosts):
+            self.show(f"ghost{j}", ghost_q[j, 0])
+        if frame_camera:
+            pts = [self.swept_points(q, true_name)]
+            if n_ghosts:
+                pts.append(self.swept_points(ghost_q.reshape(-1, q.shape[1]), "ghost0"))
+            self.frame(np.vstack(pts))
+        self.vis.set_animation(anim, play=True, repetitions=REPETITIONS)
+        return {"frames": len(ks), "fps": fps, "duration": len(ks) / fps, "ghosts": n_ghosts}
+
+    def html(self) -> str:
+        """The scene as one self-contained HTML page (only for the in-memory visualizer)."""
+        if self.recorder is None:
+            return self.vis.static_html()
+        return self.recorder.static_html(title=f"physmbrl replay: {self.system.name}", caption=self.caption)
+
+    def save_html(self, path) -> None:
+        from pathlib import Path
+        Path(path).write_text(self.html(), encoding="utf-8")
+
+    def ipython_html(self, height: int = 400):
+        """An ``IPython.display.HTML`` that embeds the scene (an iframe with ``srcdoc``)."""
+        from IPython.display import HTML
+        doc = self.html().replace("&", "&amp;").replace('"', "&quot;")
+        return HTML(f'<iframe srcdoc="{doc}" style="width:100%;height:{height}px;border:none"></iframe>')
+
+
+def replay_scene(system, q, dt, ghosts=(), n_ghosts=None, visualizer=None, caption: str = "") -> tuple[ReplayScene, dict]:
+    """Build a scene with the true trajectory and ghosts, animated; returns (scene, summary)."""
+    scene = ReplayScene(system, visualizer)
+    scene.caption = caption
+    info = scene.animate(q, dt, list(ghosts), n_ghosts)
+    return scene, info

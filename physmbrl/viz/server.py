@@ -1,0 +1,124 @@
+"""A meshcat server that listens on loopback only.
+
+meshcat's own ``meshcat.servers.zmqserver`` binds its ZeroMQ socket to 127.0.0.1 but starts
+its HTTP/websocket file server with ``tornado.web.Application.listen(port)``, which listens
+on *every* interface (0.0.0.0 and ::).  Anyone on the network could then watch (and, through
+the websocket, feed) the viewer.  This module runs the same bridge with the file server
+bound to 127.0.0.1.
+
+Run as ``python -m physmbrl.viz.server``; it prints ``zmq_url=...`` and ``web_url=...``
+like meshcat's server, which :func:`start_server` reads.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from urllib.parse import urlparse
+
+HOST = "127.0.0.1"
+
+
+@dataclass
+class MeshcatServer:
+    """A running loopback meshcat server (a child process)."""
+
+    proc: subprocess.Popen
+    zmq_url: str
+    web_url: str
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    @property
+    def web_port(self) -> int:
+        return int(urlparse(self.web_url).port)
+
+    def visualizer(self):
+        """A ``meshcat.Visualizer`` connected to this server."""
+        import meshcat
+        return meshcat.Visualizer(zmq_url=self.zmq_url)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def start_server(timeout: float = 30.0) -> MeshcatServer:
+    """Start a loopback-only meshcat server as a child process and return its URLs."""
+    import selectors
+    import time
+
+    env = dict(os.environ)
+    proc = subprocess.Popen([sys.executable, "-u", "-m", "physmbrl.viz.server"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env,
+                            start_new_session=True)
+    urls: dict[str, str] = {}
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout
+    while len(urls) < 2:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the meshcat server exited early (code {proc.returncode})")
+        if time.monotonic() > deadline or not sel.select(max(0.0, deadline - time.monotonic())):
+            proc.kill()
+            proc.wait()
+            raise RuntimeError(f"the meshcat server did not report its URLs within {timeout:.0f} s")
+        line = proc.stdout.readline().decode("utf-8", "replace").strip()
+        for key in ("zmq_url", "web_url"):
+            if line.startswith(key + "="):
+                urls[key] = line.split("=", 1)[1]
+    sel.close()
+    server = MeshcatServer(proc, urls["zmq_url"], urls["web_url"])
+    atexit.register(server.close)
+    return server
+
+
+def _bridge_class():
+    from meshcat.servers.zmqserver import ZMQWebSocketBridge
+
+    class LoopbackBridge(ZMQWebSocketBridge):
+        """meshcat's bridge with the HTTP/websocket server bound to 127.0.0.1."""
+
+        def make_app(self):
+            app = super().make_app()
+            listen = app.listen
+
+            def listen_loopback(port, *args, **kwargs):
+                kwargs.pop("address", None)
+                return listen(port, *args, address=HOST, **kwargs)
+
+            app.listen = listen_loopback
+            return app
+
+    return LoopbackBridge
+
+
+def main() -> None:
+    bridge = _bridge_class()(host=HOST)
+    print(f"zmq_url={bridge.zmq_url}")
+    print(f"web_url={bridge.web_url}")
+    sys.stdout.flush()
+    try:
+        bridge.run()
+    except KeyboardInterrupt:
+        pass
+
+
+if __name__ == "__main__":
+    main()
