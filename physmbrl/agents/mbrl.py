@@ -58,7 +58,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..models import make_dynamics_model, make_reward_model, mlp, observation_dim
+from ..models import DNN, make_dynamics_model, make_reward_model, mlp, observation_dim
+from ..models.mlp import is_relu_mlp, relu_mlp_l1_backward
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 CHECKPOINT_FORMAT = 1
@@ -169,20 +170,6 @@ class MBRLConfig:
             if k in names:
                 kw[k] = tuple(v) if isinstance(v, (list, tuple)) else v
         return cls(**kw)
-
-
-def config_fields():
-    """(name, default, docstring) of every hyperparameter, for the command line."""
-    import ast
-    import inspect
-    src = inspect.getsource(MBRLConfig)
-    tree = ast.parse(src)
-    docs = {}
-    body = tree.body[0].body
-    for a, b in zip(body[:-1], body[1:]):
-        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(getattr(b, "value", None), ast.Constant):
-            docs[a.target.id] = str(b.value.value)
-    return [(f.name, f.default, docs.get(f.name, "")) for f in dataclasses.fields(MBRLConfig)]
 
 
 # ----------------------------------------------------------------------------------------
@@ -347,6 +334,46 @@ def lambda_returns(rewards: torch.Tensor, next_values: torch.Tensor, gamma: floa
 
 
 # ----------------------------------------------------------------------------------------
+# Flat parameters: one buffer per network, so that clipping and AdamW are a few ops
+# ----------------------------------------------------------------------------------------
+class FlatParams:
+    """Re-points a network's parameters into one contiguous buffer, and their gradients into another.
+
+    The module keeps working as before (its parameters are views of ``param``); the optimiser
+    sees one tensor per network, so clipping the network's gradient norm and the AdamW update
+    cost a handful of ops instead of a few per parameter tensor.  The update is the same as
+    AdamW / ``clip_grad_norm_`` over the separate tensors.  Gradients must be zeroed with
+    :meth:`zero_grad` (never ``set_to_none``, which would detach the views).
+    """
+
+    def __init__(self, module: nn.Module):
+        params = list(module.parameters())
+        n = sum(p.numel() for p in params)
+        dtype = params[0].dtype
+        self.param = nn.Parameter(torch.zeros(n, dtype=dtype))
+        self.param.grad = torch.zeros(n, dtype=dtype)
+        o = 0
+        with torch.no_grad():
+            for p in params:
+                k = p.numel()
+                self.param[o:o + k].copy_(p.reshape(-1))
+                p.data = self.param.data[o:o + k].view_as(p)
+                p.grad = self.param.grad[o:o + k].view_as(p)
+                o += k
+        self.module = module
+
+    def zero_grad(self) -> None:
+        self.param.grad.zero_()
+
+    def clip_grad_norm_(self, max_norm: float) -> torch.Tensor:
+        """As ``torch.nn.utils.clip_grad_norm_``: scale by min(1, max_norm / (norm + 1e-6))."""
+        g = self.param.grad
+        norm = torch.linalg.vector_norm(g)
+        g.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+        return norm
+
+
+# ----------------------------------------------------------------------------------------
 # The agent
 # ----------------------------------------------------------------------------------------
 def _seed_for(seed: int, kind: int, episode: int) -> int:
@@ -386,13 +413,18 @@ class MBRLAgent:
         self.critic_target = copy.deepcopy(self.critic)
         self.critic_target.requires_grad_(False)
 
-        self.model_params = [list(self.dynamics.parameters()), list(self.reward_model.parameters())]
-        self.behaviour_params = [list(self.actor.parameters()), list(self.critic.parameters())]
+        self.flat = {name: FlatParams(getattr(self, name))
+                     for name in ("dynamics", "reward_model", "actor", "critic")}
         opt = dict(lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
-        # One AdamW per learning step, one parameter group per network: the same update as
-        # one optimiser per network, with fewer calls.
-        self.model_opt = torch.optim.AdamW([{"params": p} for p in self.model_params], **opt)
-        self.behaviour_opt = torch.optim.AdamW([{"params": p} for p in self.behaviour_params], **opt)
+        # One AdamW per learning step with one parameter (group) per network: the same update
+        # as one AdamW per network over its separate tensors.
+        self.model_opt = torch.optim.AdamW(
+            [{"params": [self.flat[k].param]} for k in ("dynamics", "reward_model")], **opt)
+        self.behaviour_opt = torch.optim.AdamW(
+            [{"params": [self.flat[k].param]} for k in ("actor", "critic")], **opt)
+        # Closed-form gradients for the ReLU MLPs of model learning (see relu_mlp_l1_backward).
+        self.fast_dynamics = isinstance(self.dynamics, DNN) and is_relu_mlp(self.dynamics.net)
+        self.fast_reward = is_relu_mlp(self.reward_model.net)
 
         self.replay = ReplayBuffer(cfg.replay_size, self.obs_dim, self.action_dim, dt)
         self.heldout = ReplayBuffer(cfg.heldout_size, self.obs_dim, self.action_dim, dt)
@@ -456,16 +488,27 @@ class MBRLAgent:
     # -- model learning ----------------------------------------------------------------
     def model_step(self, o, a, r, o1):
         """One model batch: L1 dynamics loss + L1 reward loss, clip per network, AdamW."""
-        dyn_loss = (self.dynamics(o, a) - o1).abs().mean()
-        rew_loss = (self.reward_model(o1) - r).abs().mean()
-        self.model_opt.zero_grad(set_to_none=True)
-        (dyn_loss + rew_loss).backward()  # disjoint parameters: each gets its own loss's gradient
-        n_dyn = torch.nn.utils.clip_grad_norm_(self.model_params[0], self.cfg.grad_clip, foreach=True)
-        n_rew = torch.nn.utils.clip_grad_norm_(self.model_params[1], self.cfg.grad_clip, foreach=True)
+        fd, fr = self.flat["dynamics"], self.flat["reward_model"]
+        if self.fast_dynamics:
+            dyn_loss = relu_mlp_l1_backward(self.dynamics.net, self.dynamics.features(o, a), o1)
+        else:
+            fd.zero_grad()
+            dyn_loss = (self.dynamics(o, a) - o1).abs().mean()
+            dyn_loss.backward()
+            dyn_loss = dyn_loss.detach()
+        if self.fast_reward:
+            rew_loss = relu_mlp_l1_backward(self.reward_model.net, o1, r.unsqueeze(-1))
+        else:
+            fr.zero_grad()
+            rew_loss = (self.reward_model(o1) - r).abs().mean()
+            rew_loss.backward()
+            rew_loss = rew_loss.detach()
+        n_dyn = fd.clip_grad_norm_(self.cfg.grad_clip)
+        n_rew = fr.clip_grad_norm_(self.cfg.grad_clip)
         ok = _params_finite(n_dyn + n_rew)
         if ok:
             self.model_opt.step()
-        return dyn_loss.detach(), rew_loss.detach(), ok
+        return dyn_loss, rew_loss, ok
 
     def learn_model(self, n_batches: int | None = None, chunk: int = 500) -> dict:
         cfg = self.cfg
@@ -519,12 +562,14 @@ class MBRLAgent:
         return critic_loss, actor_loss
 
     def behaviour_step(self, s0: torch.Tensor, eps: torch.Tensor):
+        fa, fc = self.flat["actor"], self.flat["critic"]
         critic_loss, actor_loss = self.behaviour_losses(s0, eps)
-        self.behaviour_opt.zero_grad(set_to_none=True)
+        fa.zero_grad()
+        fc.zero_grad()
         (critic_loss + actor_loss).backward()
-        n_act = torch.nn.utils.clip_grad_norm_(self.behaviour_params[0], self.cfg.grad_clip, foreach=True)
-        n_cri = torch.nn.utils.clip_grad_norm_(self.behaviour_params[1], self.cfg.grad_clip, foreach=True)
-        ok = _params_finite(n_act + n_cri) and _params_finite(actor_loss + critic_loss)
+        n_act = fa.clip_grad_norm_(self.cfg.grad_clip)
+        n_cri = fc.clip_grad_norm_(self.cfg.grad_clip)
+        ok = _params_finite(n_act + n_cri + actor_loss.detach() + critic_loss.detach())
         if ok:
             self.behaviour_opt.step()
             self.critic_updates += 1
@@ -657,29 +702,34 @@ def _set_numpy_global_state(d: dict) -> None:
 # ----------------------------------------------------------------------------------------
 # Training loop
 # ----------------------------------------------------------------------------------------
-def train(config: MBRLConfig, out: str | Path, resume: bool = False, progress: bool = True,
-          stop_after: int | None = None) -> "MBRLAgent":
+def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
+          stop_after: int | None = None, episodes: int | None = None, threads: int | None = None) -> "MBRLAgent":
     """Run (or continue, with ``resume``) a training run in the run directory ``out``.
 
-    ``stop_after`` ends this call after that many learning episodes (for tests: a 'kill').
+    With ``resume`` the configuration stored in the checkpoint is used (``config`` is ignored),
+    except ``episodes`` and ``threads`` when given.  ``stop_after`` ends this call after that
+    many learning episodes (tests use it as a 'kill').
     """
     from tqdm import tqdm
 
     from ..runlog import RunDir
 
-    torch.set_num_threads(int(config.threads))
     run = RunDir(out)
     if resume:
         ck = run.load_checkpoint()
         if ck is None:
             raise FileNotFoundError(f"--resume {out}: no checkpoint {run.checkpoint_path} to resume from")
-        saved = MBRLConfig.from_dict(ck["config"])
-        saved.episodes, saved.threads = config.episodes, config.threads
-        config = saved
+        config = MBRLConfig.from_dict(ck["config"])
+        if episodes is not None:
+            config.episodes = int(episodes)
+        if threads is not None:
+            config.threads = int(threads)
+        torch.set_num_threads(int(config.threads))
         agent = MBRLAgent(config)
         agent.load_state_dict(ck)
         run.truncate_metrics(agent.episode)
     else:
+        torch.set_num_threads(int(config.threads))
         if run.checkpoint_path.exists() or (run.path / "metrics.csv").exists():
             raise FileExistsError(f"{out} already holds a run; continue it with --resume {out} "
                                   f"or choose another --out")

@@ -41,6 +41,9 @@ class DNN(nn.Module):
         self.net = mlp(self.obs_dim + self.action_dim, hidden, self.obs_dim, activation, dtype)
         self.register_buffer("action_scale", torch.as_tensor(system.scales, dtype=dtype).reshape(-1))
 
+    def features(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The network's input: [obs, clip(action, -1, 1) * scales]."""
+        return torch.cat((obs, torch.clamp(action, -1.0, 1.0) * self.action_scale), dim=-1)
+
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        u = torch.clamp(action, -1.0, 1.0) * self.action_scale
-        return self.net(torch.cat((obs, u), dim=-1))
+        return self.net(self.features(obs, action))

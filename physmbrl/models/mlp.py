@@ -24,3 +24,40 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str = "rel
         layers += [nn.Linear(a, b, dtype=dtype), ACTIVATIONS[activation]()]
     layers.append(nn.Linear(sizes[-1], int(out_dim), dtype=dtype))
     return nn.Sequential(*layers)
+
+
+def is_relu_mlp(net: nn.Module) -> bool:
+    """True for the ``Linear, ReLU, ..., Linear`` stacks built by :func:`mlp` with ReLU."""
+    if not isinstance(net, nn.Sequential) or len(net) % 2 == 0:
+        return False
+    return all(isinstance(m, nn.Linear) if i % 2 == 0 else isinstance(m, nn.ReLU) for i, m in enumerate(net))
+
+
+@torch.no_grad()
+def relu_mlp_l1_backward(net: nn.Sequential, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean L1 loss ``|net(x) - target|.mean()`` and its parameter gradients in closed form.
+
+    The gradients are *written* (not accumulated) into each parameter's ``.grad``, which must
+    exist with the parameter's shape.  The math is exactly that of autograd (``d|e|/de =
+    sign(e)``, 0 at 0; ReLU passes the gradient where its output is positive), only without
+    the graph: at the paper's batch of 64 the per-op overhead of autograd is most of the
+    cost of a model-learning batch.
+    """
+    layers = [m for m in net if isinstance(m, nn.Linear)]
+    hs = [x]
+    h = x
+    for i, lin in enumerate(layers):
+        h = torch.addmm(lin.bias, h, lin.weight.t())
+        if i < len(layers) - 1:
+            h = torch.relu(h)
+            hs.append(h)
+    err = h - target
+    loss = err.abs().mean()
+    g = torch.sign(err).div_(err.numel())
+    for i in range(len(layers) - 1, -1, -1):
+        lin, inp = layers[i], hs[i]
+        torch.mm(g.t(), inp, out=lin.weight.grad)
+        torch.sum(g, 0, out=lin.bias.grad)
+        if i > 0:
+            g = torch.mm(g, lin.weight).mul_(inp > 0)
+    return loss
