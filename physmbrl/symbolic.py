@@ -55,7 +55,7 @@ from .system import SUPPORTED_JOINTS, System
 DEFAULT_CFLAGS = "-O2 -fPIC -shared"
 PARALLELIZATIONS = ("serial", "thread")
 # Bump when the generated code changes for the same model, so cached libraries are rebuilt.
-CODEGEN_REVISION = 1
+CODEGEN_REVISION = 2
 
 
 class CompilerWarning(UserWarning):
@@ -253,12 +253,13 @@ def step_functions(system: System, integrator: str = "rk2", dt: float | None = N
     s = ca.SX.sym("s", 2 * system.n)
     a = ca.SX.sym("a", system.n_actuators)
     sn = step_expression(system, s, a, integrator, dt)
-    step = ca.Function(name, [s, a], [sn], ["s", "a"], ["s_next"])
+    opts = {"cse": True}  # common-subexpression elimination: ~10% fewer operations
+    step = ca.Function(name, [s, a], [sn], ["s", "a"], ["s_next"], opts)
     # densify: structural zeros (e.g. d/dx of a cart system) would otherwise be left out
     # of the outputs, and the buffered batch evaluation expects dense column-major blocks.
     jac = ca.Function(name + "_jac", [s, a], [sn, ca.densify(ca.jacobian(sn, s)),
                                               ca.densify(ca.jacobian(sn, a))],
-                      ["s", "a"], ["s_next", "ds_next_ds", "ds_next_da"])
+                      ["s", "a"], ["s_next", "ds_next_ds", "ds_next_da"], opts)
     return step, jac
 
 
