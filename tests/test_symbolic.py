@@ -204,3 +204,14 @@ def test_compiled_passive_system_without_actions(cache):
     assert np.abs(out[:, 2:] - ref.v).max() <= 1e-12
     sn, js, ja = cs.jacobians(S, A)
     assert ja.shape == (100, 4, 0)
+
+
+def test_compiler_failure_is_reported(tmp_path, monkeypatch):
+    fake = tmp_path / "badcc"
+    fake.write_text("#!/bin/sh\necho 'fatal: this compiler is broken' >&2\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("CC", str(fake))
+    from physmbrl.errors import CompilationError
+    with pytest.raises(CompilationError, match="this compiler is broken"):
+        compile_step(load("pendulum"), "rk2", cache=tmp_path / "c")
+    assert not list((tmp_path / "c").glob("*.so"))  # nothing half-written is cached
