@@ -6,7 +6,7 @@ on *every* interface (0.0.0.0 and ::).  Anyone on the network could then watch (
 the websocket, feed) the viewer.  This module runs the same bridge with the file server
 bound to 127.0.0.1.
 
-Run as ``python -m physmbrl.viz.server``; it prints ``zmq_url=...`` and ``web_url=...``
+Run as ``python -c "from physmbrl.viz.server import main; main()"``; it prints ``zmq_url=...`` and ``web_url=...``
 like meshcat's server, which :func:`start_server` reads.
 """
 
@@ -65,8 +65,9 @@ def start_server(timeout: float = 30.0) -> MeshcatServer:
     import time
 
     env = dict(os.environ)
-    proc = subprocess.Popen([sys.executable, "-u", "-m", "physmbrl.viz.server"],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env,
+    # Unbuffered stdout, so that select() sees every line that has not been read yet.
+    proc = subprocess.Popen([sys.executable, "-u", "-c", "from physmbrl.viz.server import main; main()"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, bufsize=0,
                             start_new_session=True)
     urls: dict[str, str] = {}
     sel = selectors.DefaultSelector()

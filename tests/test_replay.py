@@ -1,0 +1,220 @@
+"""physmbrl replay: the HTML replay rendered in a real browser, the loopback-only server, the CLI."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import shutil
+import socket
+import subprocess
+import tempfile
+import urllib.request
+from pathlib import Path
+from urllib.parse import urlparse
+
+import numpy as np
+import pytest
+
+from physmbrl.cli import main
+from physmbrl.commands.simulate import simulate
+from physmbrl.env import load_system
+from physmbrl.tasks import SwingUpTask
+from physmbrl.viz import (ReplayScene, ghost_starts, imagine_segments, replay_scene, rollout_errors,
+                          simulator_step_fn, start_server)
+
+CHROMIUM = "/usr/bin/chromium"
+W, H = 640, 480
+
+
+def screenshot(html: Path, png: Path) -> np.ndarray:
+    """Render ``html`` in headless Chromium (software WebGL) and return the RGB pixels."""
+    from PIL import Image
+
+    with tempfile.TemporaryDirectory() as profile:
+        cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+               "--disable-background-networking", "--disable-component-update", "--disable-sync",
+               f"--user-data-dir={profile}", f"--window-size={W},{H}", "--virtual-time-budget=1500",
+               "--hide-scrollbars", f"--screenshot={png}", html.resolve().as_uri()]
+        r = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=120)
+    assert png.is_file(), f"chromium wrote no screenshot (rc {r.returncode}): {r.stdout[-2000:]!r}"
+    return np.asarray(Image.open(png).convert("RGB")).astype(int)
+
+
+def scene_commands(html: Path) -> list[bytes]:
+    """The msgpack meshcat commands embedded in a replay HTML file."""
+    import base64
+    body = html.read_text().split("var physmbrl_commands = [", 1)[1].split("];", 1)[0]
+    return [base64.b64decode(x.strip().strip('"')) for x in body.split(",") if x.strip()]
+
+
+def orange_pixels(img):  # the URDFs' first-link colour (0.85, 0.33, 0.10), shaded
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return (r > 140) & (r - g > 60) & (g - b > 20)
+
+
+def violet_pixels(img):  # the ghosts' translucent violet over the light background
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return (b - g > 50) & (r - g > 30)
+
+
+@pytest.fixture(scope="module")
+def acrobot_scene(tmp_path_factory):
+    """An acrobot trajectory with two ghosts from a deliberately wrong model (RK2, dt x 1.5)."""
+    d = tmp_path_factory.mktemp("replay")
+    s = load_system("acrobot")
+    task = SwingUpTask(s)
+    tr = simulate(s, 150, "sine", 0, q0=[2.0, 0.5])
+    segs = ghost_starts(150, 2, 60)
+    wrong = simulator_step_fn(s, task, dt=1.5 * s.dt, integrator="rk2")
+    ghosts = imagine_segments(wrong, task, tr["q"], tr["v"], tr["action"], segs)
+    scene, info = replay_scene(s, tr["q"], tr["dt"], ghosts, 2)
+    html = d / "acrobot.html"
+    scene.save_html(html)
+    solo = d / "solo.html"  # the same trajectory without ghosts
+    replay_scene(s, tr["q"], tr["dt"])[0].save_html(solo)
+    empty = d / "empty.html"
+    ReplayScene(s).save_html(empty)  # same viewer, camera and page, no robot
+    return {"dir": d, "html": html, "solo": solo, "empty": empty, "info": info, "ghosts": ghosts, "traj": tr, "system": s}
+
+
+def test_ghost_segments_cover_the_trajectory_staggered():
+    segs = ghost_starts(100, 2, 16)
+    for j in range(2):
+        mine = sorted((s, L) for g, s, L in segs if g == j)
+        assert mine[0][0] == 0 and sum(L for _, L in mine) == 100
+        assert all(a + L == b for (a, L), (b, _) in zip(mine, mine[1:]))  # contiguous
+        assert max(L for _, L in mine) <= 16
+    assert sorted({s for g, s, _ in segs if g == 1} - {0})[0] == 8  # shifted by horizon / N
+
+
+def test_exact_model_ghosts_coincide_with_truth(acrobot_scene):
+    """With the true RK4 step as the 'model', imagined states equal the true ones."""
+    s, tr = acrobot_scene["system"], acrobot_scene["traj"]
+    task = SwingUpTask(s)
+    exact = simulator_step_fn(s, task)
+    ghosts = imagine_segments(exact, task, tr["q"], tr["v"], tr["action"], ghost_starts(150, 3, 20))
+    err = rollout_errors(s, tr["q"], tr["v"], ghosts)
+    assert err["state_error"].max() < 1e-9 and err["energy_error"].max() < 1e-9
+    wrong = rollout_errors(s, tr["q"], tr["v"], acrobot_scene["ghosts"])
+    assert wrong["state_error"][0] == 0 and wrong["state_error"][-1] > 1e-2  # and a wrong model drifts
+
+
+def test_html_is_self_contained(acrobot_scene):
+    text = acrobot_scene["html"].read_text()
+    assert "MeshCat.Viewer" in text and "handle_command_bytearray" in text
+    assert "<script src" not in text.lower() and "<link" not in text.lower()
+    assert 'fetch("http' not in text and "ws://" not in text.split("var physmbrl_commands")[1]
+    assert acrobot_scene["info"]["frames"] == 76 and acrobot_scene["info"]["fps"] == pytest.approx(50)
+
+
+@pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                    reason=f"{CHROMIUM} is absent (scripts/setup.sh installs Debian's chromium when run as root "
+                           "with apt-get available)")
+def test_html_replay_renders_robot_and_ghosts_in_chromium(acrobot_scene):
+    d = acrobot_scene["dir"]
+    empty = screenshot(acrobot_scene["empty"], d / "empty.png")
+    solo = screenshot(acrobot_scene["solo"], d / "solo.png")
+    img = screenshot(acrobot_scene["html"], d / "acrobot.png")
+    assert img.shape == solo.shape == empty.shape == (H, W, 3)
+    # The empty scene is the bare page: none of the robot's or the ghosts' colours.
+    assert orange_pixels(empty).sum() == 0 and violet_pixels(empty).sum() == 0
+    for shot in (solo, img):
+        changed = (np.abs(shot - empty).max(axis=2) > 40).mean()
+        assert changed > 0.003, f"only {changed:.2%} of the pixels differ from the empty scene"
+    assert orange_pixels(solo).sum() > 100, "the robot (URDF orange first link) is not in the screenshot"
+    assert violet_pixels(solo).sum() == 0
+    assert violet_pixels(img).sum() > 100, "no translucent violet ghost in the screenshot"
+
+
+def _non_loopback_ipv4() -> str | None:
+    try:
+        import psutil
+    except ImportError:
+        return None
+    for addrs in psutil.net_if_addrs().values():
+        for a in addrs:
+            if a.family == socket.AF_INET and not ipaddress.ip_address(a.address).is_loopback:
+                return a.address
+    return None
+
+
+def test_live_server_listens_on_loopback_only(acrobot_scene):
+    psutil = pytest.importorskip("psutil")
+    with start_server() as server:
+        for url in (server.web_url, server.zmq_url):
+            assert urlparse(url).hostname == "127.0.0.1", url
+        listening = [c for c in psutil.Process(server.pid).net_connections(kind="inet")
+                     if c.status == psutil.CONN_LISTEN]
+        ports = {c.laddr.port for c in listening}
+        assert server.web_port in ports and urlparse(server.zmq_url).port in ports
+        assert all(ipaddress.ip_address(c.laddr.ip).is_loopback for c in listening), listening
+        # It serves the viewer on loopback and takes a scene.
+        page = urllib.request.urlopen(server.web_url, timeout=10).read().decode()
+        assert "main.min.js" in page
+        vis = server.visualizer()
+        replay_scene(acrobot_scene["system"], acrobot_scene["traj"]["q"][:20], 0.01, visualizer=vis)
+        assert "handle_command_bytearray" in vis.static_html()
+        addr = _non_loopback_ipv4()
+        if addr is not None:
+            # Control: this address is reachable here when something listens on all interfaces ...
+            with socket.socket() as probe:
+                probe.bind(("0.0.0.0", 0))
+                probe.listen(1)
+                socket.create_connection((addr, probe.getsockname()[1]), timeout=3).close()
+            # ... but the meshcat server is not listening there.
+            with pytest.raises(ConnectionRefusedError):
+                socket.create_connection((addr, server.web_port), timeout=3)
+    assert server.proc.poll() is not None  # the server is gone after the with-block
+
+
+def test_cli_html_and_errors(tmp_path, capsys):
+    traj = tmp_path / "pend.npz"
+    assert main(["simulate", "pendulum", "--steps", "50", "--out", str(traj)]) == 0
+    out = tmp_path / "pend.html"
+    assert main(["replay", str(traj), "--html", str(out)]) == 0
+    assert out.stat().st_size > 500_000 and "MeshCat.Viewer" in out.read_text()
+    capsys.readouterr()
+    assert main(["replay", str(traj), "--ghosts", "2", "--html", str(out)]) == 2
+    assert "--ghosts needs a learned model" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path / "missing.npz")]) == 2
+    assert "no such trajectory file" in capsys.readouterr().err
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, x=np.zeros(3))
+    assert main(["replay", str(bad), "--html", str(out)]) == 2
+    assert "missing" in capsys.readouterr().err
+
+
+def test_cli_help_explains_every_option(capsys):
+    with pytest.raises(SystemExit):
+        main(["replay", "--help"])
+    text = capsys.readouterr().out
+    for opt in ("--html", "--ghosts", "--horizon", "--run", "--episode", "--seed", "--steps", "--urdf",
+                "--plot", "--open", "--serve-seconds"):
+        assert opt in text
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    mbrl = pytest.importorskip("physmbrl.agents.mbrl")
+    import torch
+    torch.set_num_threads(1)
+    d = tmp_path_factory.mktemp("run") / "pendulum"
+    cfg = mbrl.MBRLConfig(urdf="pendulum", episodes=1, random_episodes=1, model_batches=50,
+                          behaviour_batches=2, episode_length=120, eval_episodes=0)
+    mbrl.train(cfg, d, progress=False)
+    return d
+
+
+def test_cli_replays_a_run_with_ghosts_and_plot(tiny_run, tmp_path, capsys):
+    out, png = tmp_path / "run.html", tmp_path / "err.png"
+    assert main(["replay", str(tiny_run), "--html", str(out), "--horizon", "10", "--plot", str(png),
+                 "--steps", "60"]) == 0
+    text = capsys.readouterr().out
+    assert "3 ghost(s), horizon 10" in text and "deterministic policy" in text
+    cmds = scene_commands(out)
+    for j in range(3):
+        assert any(f"/meshcat/ghost{j}/visuals/".encode() in c for c in cmds)
+    assert not any(b"/meshcat/ghost3/" in c for c in cmds)
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["replay", str(tiny_run), "--html", str(out), "--episode", "0", "--ghosts", "1"]) == 0
+    assert "stretch 0 of" in capsys.readouterr().out
