@@ -7,6 +7,15 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${PHYSMBRL_VENV:-.venv}
 TORCH_REQ=${PHYSMBRL_TORCH:-torch==2.13.0}
+# Headless Chromium for the browser check of `physmbrl replay --html` (tests/test_replay.py).
+# Checked on every run, before the stamp below: it is cheap, and set-up never fails on it
+# (without it the test is skipped with the reason).  PHYSMBRL_NO_CHROMIUM=1 skips this step.
+if [ -z "${PHYSMBRL_NO_CHROMIUM:-}" ] && [ ! -x /usr/bin/chromium ] && [ "$(id -u)" = 0 ] \
+   && command -v apt-get >/dev/null 2>&1; then
+  echo "physmbrl set-up: installing Debian's chromium (for the headless browser test)" >&2
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >&2 \
+    || echo "physmbrl set-up: could not install chromium; the browser test will be skipped" >&2
+fi
 stamp="$VENV/.physmbrl-setup"
 want=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then exit 0; fi
