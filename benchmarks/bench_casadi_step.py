@@ -4,7 +4,10 @@ For each system: states/s of ``compile_step(system, "rk2").step(S, A)`` at batch
 (one mapped call), and in the same run the baseline: a Python loop of
 ``Simulator(system, integrator="rk2").step`` (two ``pin.aba`` calls per state).  Also
 printed for reference: the compiled step with its AD Jacobians, and Pinocchio's own
-batched step (``Simulator.step_batch``, ``abaInParallel`` on one thread).
+batched step (``Simulator.step_batch``, ``abaInParallel`` on one thread).  The
+measurements alternate over several rounds (a shared machine's load then slows all alike);
+the ratio is of the best wall-clock rates; beside it the median of the per-round ratios and
+the ratio of rates per CPU-second of the process (less sensitive to other processes).
 
 Target (issue 3): compiled >= 50x the loop.  Compilation happens once (cached on disk,
 ``$PHYSMBRL_CACHE``), before timing.
@@ -22,27 +25,36 @@ import numpy as np
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def rate(fn, seconds: float, per_call: int) -> float:
-    """States per second of ``fn`` (called repeatedly for about ``seconds``); best of 3 chunks."""
-    fn()
-    best = 0.0
-    for _ in range(3):
-        n, t0 = 0, time.perf_counter()
-        while True:
-            fn()
-            n += 1
-            dt = time.perf_counter() - t0
-            if dt >= seconds / 3:
-                break
-        best = max(best, n * per_call / dt)
-    return best
+def rate(fn, seconds: float, per_call: int) -> tuple[float, float]:
+    """States per second of ``fn`` called repeatedly for about ``seconds``: per wall-clock
+    second and per CPU second of this process (all contenders here run on one thread)."""
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
+    while True:
+        fn()
+        n += 1
+        dt = time.perf_counter() - t0
+        if dt >= seconds:
+            return n * per_call / dt, n * per_call / max(time.process_time() - c0, 1e-9)
+
+
+def interleaved(fns: dict, seconds: float, rounds: int) -> dict:
+    """Rates of each function over ``rounds`` rounds that alternate between them, so that a
+    busy shared machine slows every contender alike: {name: [(wall, cpu) per round]}."""
+    for fn, _ in fns.values():
+        fn()  # warm up (first mapped call builds the map)
+    per_round = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, (fn, per_call) in fns.items():
+            per_round[k].append(rate(fn, seconds / rounds, per_call))
+    return per_round
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=10_000)
     ap.add_argument("--loop", type=int, default=200, help="states per call of the Python-loop baseline")
-    ap.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
+    ap.add_argument("--seconds", type=float, default=1.0, help="time per measurement (split over rounds)")
+    ap.add_argument("--rounds", type=int, default=5, help="alternating rounds per system")
     ap.add_argument("--systems", nargs="*", default=None)
     args = ap.parse_args()
 
@@ -51,10 +63,11 @@ def main():
     from physmbrl.symbolic import compile_step
 
     rng = np.random.default_rng(0)
-    print(f"batch {args.batch}; states/s (best of 3 over {args.seconds:g} s); compiled step "
-          f"includes numpy in/out")
+    print(f"batch {args.batch}; states/s, best of {args.rounds} alternating rounds; compiled step "
+          f"includes numpy in/out;\nratio = best/best (wall clock), med = median of per-round ratios, "
+          f"cpu = ratio of rates per CPU-second")
     print(f"{'system':<10} {'compile s':>9} {'loop pin.aba':>13} {'compiled':>11} {'ratio':>7} "
-          f"{'+jacobians':>11} {'pin batched':>12}")
+          f"{'med':>10} {'cpu':>9} {'+jacobians':>11} {'pin batched':>12}")
     ratios = []
     for name in args.systems or PAPER_SYSTEMS:
         with warnings.catch_warnings():
@@ -75,14 +88,18 @@ def main():
             for k in range(L):
                 sim.step(Q[k], V[k], TAU[k])
 
-        r_loop = rate(loop, args.seconds, L)
-        r_comp = rate(lambda: cs.step(S, A), args.seconds, args.batch)
-        r_jac = rate(lambda: cs.jacobians(S, A), args.seconds, args.batch)
-        r_pin = rate(lambda: sim.step_batch(Q, V, TAU, check=False), args.seconds, args.batch)
-        ratio = r_comp / r_loop
+        rates = interleaved({"loop": (loop, L), "comp": (lambda: cs.step(S, A), args.batch),
+                             "jac": (lambda: cs.jacobians(S, A), args.batch),
+                             "pin": (lambda: sim.step_batch(Q, V, TAU, check=False), args.batch)},
+                            args.seconds, args.rounds)
+        best = {k: max(w for w, _ in v) for k, v in rates.items()}
+        best_cpu = {k: max(c for _, c in v) for k, v in rates.items()}
+        ratio = best["comp"] / best["loop"]
+        round_ratios = np.array([w for w, _ in rates["comp"]]) / np.array([w for w, _ in rates["loop"]])
         ratios.append(ratio)
-        print(f"{name:<10} {t_compile:>9.2f} {r_loop:>13.3g} {r_comp:>11.3g} {ratio:>6.0f}x "
-              f"{r_jac:>11.3g} {r_pin:>12.3g}")
+        print(f"{name:<10} {t_compile:>9.2f} {best['loop']:>13.3g} {best['comp']:>11.3g} {ratio:>6.0f}x "
+              f"{np.median(round_ratios):>9.0f}x {best_cpu['comp'] / best_cpu['loop']:>8.0f}x "
+              f"{best['jac']:>11.3g} {best['pin']:>12.3g}")
     print(f"min ratio {min(ratios):.0f}x (target >= 50x): {'PASS' if min(ratios) >= 50 else 'FAIL'}")
 
 

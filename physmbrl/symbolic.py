@@ -55,7 +55,7 @@ from .system import SUPPORTED_JOINTS, System
 DEFAULT_CFLAGS = "-O2 -fPIC -shared"
 PARALLELIZATIONS = ("serial", "thread")
 # Bump when the generated code changes for the same model, so cached libraries are rebuilt.
-CODEGEN_REVISION = 2
+CODEGEN_REVISION = 3
 
 
 class CompilerWarning(UserWarning):
@@ -312,15 +312,24 @@ class CompiledStep:
     """The true step of a System over batches: ``step(S, A)`` and ``jacobians(S, A)``.
 
     Build with :func:`compile_step`.  Inputs are numpy arrays (or anything
-    ``np.asarray`` accepts) of one state (2n,) / action (m,) or batches (B, 2n) / (B, m);
-    each batch is one call of the ``Function.map``-ped function.  The actions are used as
-    given (not clipped).  Attributes: ``step_function``, ``jac_function`` (the CasADi
-    Functions, external when compiled), ``compiled`` (bool), ``library`` (path or None).
+    ``np.asarray`` accepts) of one state (2n,) / action (m,) or batches (B, 2n) / (B, m).
+    The actions are used as given (not clipped).  Attributes: ``step_function``,
+    ``jac_function`` (the per-sample CasADi Functions, external when compiled; map them or
+    call them inside other CasADi graphs), ``compiled`` (bool), ``library`` (path or None).
+
+    A batch is evaluated by ``Function.map``: when compiled, the library also holds the
+    step mapped over ``CHUNK`` samples *in C* (CasADi's own code generation of the map), so
+    the per-call dispatch cost of an external function is paid once per chunk rather than
+    once per sample; the batch is one mapped call over its whole chunks plus one over the
+    remainder.  Evaluation goes through CasADi's buffer API, straight from and into numpy
+    memory.  An instance is not thread-safe (the buffers are shared).
     """
+
+    CHUNK = 64
 
     def __init__(self, system: System, step_fn: ca.Function, jac_fn: ca.Function, *, integrator: str,
                  dt: float, compiled: bool, library: Path | None, parallelization: str = "serial",
-                 threads: int = 1):
+                 threads: int = 1, chunk_fns: tuple[ca.Function, ca.Function] | None = None):
         if parallelization not in PARALLELIZATIONS:
             raise ValueError(f"parallelization must be one of {PARALLELIZATIONS}, got {parallelization!r}")
         self.system = system
@@ -332,31 +341,34 @@ class CompiledStep:
         self.library = library
         self.parallelization = parallelization
         self.threads = max(1, int(threads))
-        self._maps: dict[tuple[str, int], tuple] = {}
+        self._fns = {("step", 1): step_fn, ("jac", 1): jac_fn}
+        if chunk_fns is not None:
+            self._fns[("step", self.CHUNK)], self._fns[("jac", self.CHUNK)] = chunk_fns
+        self._maps: dict[tuple[str, int, int], tuple] = {}
 
     def __repr__(self):
         how = f"compiled {self.library}" if self.compiled else "CasADi VM"
         return f"CompiledStep({self.system.name}, {self.integrator}, dt={self.dt}, {how})"
 
-    def _mapped(self, which: str, nb: int):
-        """(buffer, eval) of the step (or Jacobian) function mapped over ``nb`` samples.
+    def _mapped(self, which: str, width: int, count: int):
+        """(function, buffer, eval) of the ``width``-sample function mapped ``count`` times.
 
         CasADi's low-overhead buffer API evaluates straight from and into numpy memory: a
         (B, d) C-ordered array *is* the column-major (d, B) matrix the mapped function
         takes, so nothing is copied (converting to ``casadi.DM`` and back would cost more
         than the evaluation itself).
         """
-        key = (which, nb)
+        key = (which, width, count)
         if key not in self._maps:
-            if len(self._maps) > 16:
+            if len(self._maps) > 32:
                 self._maps.clear()
-            f = self.step_function if which == "step" else self.jac_function
-            if nb == 1:
+            f = self._fns[(which, width)]
+            if count == 1:
                 fm = f
             elif self.parallelization == "thread" and self.threads > 1:
-                fm = f.map(nb, "thread", self.threads)
+                fm = f.map(count, "thread", self.threads)
             else:
-                fm = f.map(nb, "serial")
+                fm = f.map(count, "serial")
             self._maps[key] = (fm, *fm.buffer())
         return self._maps[key]
 
@@ -373,13 +385,19 @@ class CompiledStep:
         return np.ascontiguousarray(S), np.ascontiguousarray(A), single
 
     def _eval(self, which: str, S: np.ndarray, A: np.ndarray, outs: list[np.ndarray]) -> None:
-        _, buf, ev = self._mapped(which, len(S))
-        buf.set_arg(0, memoryview(S))
-        if A.size:
-            buf.set_arg(1, memoryview(A))
-        for i, o in enumerate(outs):
-            buf.set_res(i, memoryview(o))
-        ev()
+        nb = len(S)
+        width = self.CHUNK if (which, self.CHUNK) in self._fns and nb >= self.CHUNK else 1
+        whole = nb // width * width
+        for lo, hi, w in ((0, whole, width), (whole, nb, 1)):
+            if hi == lo:
+                continue
+            _, buf, ev = self._mapped(which, w, (hi - lo) // w)
+            buf.set_arg(0, memoryview(S[lo:hi]))
+            if A.size:
+                buf.set_arg(1, memoryview(A[lo:hi]))
+            for i, o in enumerate(outs):
+                buf.set_res(i, memoryview(o[lo:hi]))
+            ev()
 
     def step(self, s, a) -> np.ndarray:
         """The unwrapped next state(s), (2n,) or (B, 2n)."""
@@ -449,7 +467,11 @@ def compile_step(system: System, integrator: str = "rk2", dt: float | None = Non
                                 "Install gcc or set CC to compile it.", CompilerWarning, stacklevel=2)
             step, jac = step_functions(system, integrator, h, name)
             return CompiledStep(system, step, jac, compiled=False, library=None, **kw)
-        _compile(list(step_functions(system, integrator, h, name)), lib, compiler, cflags)
+        step, jac = step_functions(system, integrator, h, name)
+        C = CompiledStep.CHUNK
+        chunks = [f.map(f"{f.name()}_x{C}", "serial", C, [], []) for f in (step, jac)]
+        _compile([step, jac, *chunks], lib, compiler, cflags)
     step = ca.external(name, str(lib))
     jac = ca.external(name + "_jac", str(lib))
-    return CompiledStep(system, step, jac, compiled=True, library=lib, **kw)
+    chunks = tuple(ca.external(f"{nm}_x{CompiledStep.CHUNK}", str(lib)) for nm in (name, name + "_jac"))
+    return CompiledStep(system, step, jac, compiled=True, library=lib, chunk_fns=chunks, **kw)

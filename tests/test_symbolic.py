@@ -215,3 +215,18 @@ def test_compiler_failure_is_reported(tmp_path, monkeypatch):
     with pytest.raises(CompilationError, match="this compiler is broken"):
         compile_step(load("pendulum"), "rk2", cache=tmp_path / "c")
     assert not list((tmp_path / "c").glob("*.so"))  # nothing half-written is cached
+
+
+@pytest.mark.parametrize("nb", [1, 63, 64, 128, 130])
+def test_chunked_batches_equal_per_sample(compiled_acrobot, nb):
+    """Whole chunks of CompiledStep.CHUNK samples (mapped in C) and the remainder agree with
+    per-sample calls of the CasADi virtual machine."""
+    s, steps = compiled_acrobot
+    S, A = random_states(s, nb, np.random.default_rng(8))
+    vm = compile_step(s, "rk2", compile=False).step_function
+    ref = np.array([np.asarray(vm(S[k], A[k])).ravel() for k in range(nb)])
+    np.testing.assert_allclose(steps["rk2"].step(S, A), ref, rtol=1e-13, atol=1e-13)
+    sn, js, ja = steps["rk2"].jacobians(S, A)
+    vj = compile_step(s, "rk2", compile=False).jac_function
+    for k in (0, nb // 2, nb - 1):
+        np.testing.assert_allclose(js[k], np.asarray(vj(S[k], A[k])[1]), rtol=1e-13, atol=1e-13)
