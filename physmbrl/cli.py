@@ -23,6 +23,9 @@ COMMAND_MODULES = [
     "sac",
     "sweep",
     "replay",
+    "lyapunov",
+    "analyze",
+    "report",
 ]
 
 

@@ -1,0 +1,264 @@
+"""The paper's Table 1 from a sweep directory (``physmbrl report SWEEP_DIR``).
+
+Layout read (written by ``physmbrl sweep``; other layouts are tolerated): any directory
+below SWEEP_DIR holding a ``metrics.csv`` or ``checkpoint.pt`` is a run.  Its system comes
+from config.json (``system``, else the URDF's stem, else the grand-parent directory's
+name), its method from config.json (``mbrl-lnn``, ``mbrl-dnn``, ``sac``; else the parent
+directory's name), its seed from config.json or a ``seed<k>`` directory name.
+
+One row per (system, method), over its seeds:
+
+- **steps**: environment steps of the runs (the mean of each seed's last ``env_steps``).
+- **dynamics error / reward error**: mean absolute error per component of the learned
+  dynamics model (next observation) and of the reward model on the run's held-out
+  transitions, as logged in the last row of metrics.csv (``heldout_dynamics_error``,
+  ``heldout_reward_error``); mean over seeds.  MBRL only.
+- **average return**: each seed's ``eval_return`` curve is smoothed by a trailing moving
+  average over ``RETURN_WINDOW`` (10) evaluations; the curves are averaged over seeds at
+  equal index (truncated to the shortest); the average return is the *best* value of that
+  mean curve (the paper's "best average-return after convergence").
+- **solved (Y/N)**: ``Y`` when the final policies reach the goal in at least half of the
+  finite-time-MLE episodes pooled over seeds; the goal is
+  :class:`physmbrl.analysis.lyapunov.GoalRule`'s (the upright reward term stays >= 0.95 for
+  0.5 s).  It is a property of the run's own behaviour, not of a return threshold.
+- **finite-time MLE**: :func:`physmbrl.analysis.lyapunov.finite_time_mle` of each seed's
+  final deterministic policy over ``episodes`` episodes, averaged over episodes and seeds.
+  ``system MLE`` averages the methods' values, as the paper reports one per system.
+- **trajectory error**: :func:`physmbrl.analysis.imagination.analyze_run` (10,000 starts,
+  horizon 16), mean over seeds.  MBRL only.
+
+Computed values are cached per run in ``RUN_DIR/analysis/report_cache.json``, keyed by the
+checkpoint's modification time and the parameters, so re-running the report is cheap.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+RETURN_WINDOW = 10
+SOLVED_FRACTION = 0.5
+METHOD_ORDER = ["mbrl-dnn", "mbrl-lnn", "sac"]
+COLUMNS = ["system", "method", "seeds", "steps", "dynamics_error", "reward_error", "average_return", "solved",
+           "goal_reached", "finite_time_mle", "finite_time_mle_std", "system_mle", "trajectory_error"]
+def rules(episodes: int = 5, n_starts: int = 10_000) -> str:
+    """The definitions printed under the table."""
+    return RULES.format(episodes=episodes, n_starts=f"{n_starts:,}")
+
+
+RULES = (
+    "Average return: best value of the seed-mean eval-return curve after a trailing moving average over "
+    f"{RETURN_WINDOW} evaluations. Solved: Y when the final policies reach the goal (the upright reward term "
+    "stays >= 0.95 for 0.5 s) in at least half of the finite-time-MLE episodes pooled over seeds. Dynamics and "
+    "reward errors: mean absolute error on held-out transitions (last logged value). Finite-time MLE [1/s]: "
+    "from the episode start to the goal (or the episode end), mean over {episodes} episodes per seed and over "
+    "seeds; system MLE: mean over methods. Trajectory error: sum over 16 imagined steps of the L1 state error, "
+    "{n_starts} replay starts.")
+
+
+@dataclass
+class RunInfo:
+    path: Path
+    system: str
+    method: str
+    seed: int | None
+
+
+def _read_json(p: Path) -> dict:
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def find_runs(sweep_dir) -> list[RunInfo]:
+    from .policies import run_method
+    root = Path(sweep_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"sweep directory not found: {root}")
+    dirs = sorted({p.parent for pat in ("metrics.csv", "checkpoint.pt") for p in root.rglob(pat)
+                   if "analysis" not in p.parts})
+    runs = []
+    for d in dirs:
+        cfg = _read_json(d / "config.json")
+        system = cfg.get("system") or (Path(str(cfg["urdf"])).stem if cfg.get("urdf") else None)
+        if not system:
+            system = d.parent.parent.name if d.parent != root else d.name
+        method = run_method(d)
+        if method == "unknown":
+            method = d.parent.name if d.parent != root else "unknown"
+        seed = cfg.get("seed", (cfg.get("sac") or {}).get("seed") if isinstance(cfg.get("sac"), dict) else None)
+        if seed is None:
+            m = re.search(r"seed(\d+)", d.name)
+            seed = int(m.group(1)) if m else None
+        runs.append(RunInfo(d, str(system), str(method), None if seed is None else int(seed)))
+    return runs
+
+
+def _metrics(d: Path) -> list[dict]:
+    from ..runlog import RunDir
+    try:
+        return RunDir(d, tensorboard=False).read_metrics()
+    except (OSError, csv.Error):
+        return []
+
+
+def _num(x) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+    return v
+
+
+def smoothed(values, window: int = RETURN_WINDOW) -> np.ndarray:
+    """Trailing moving average (the first points average what exists so far)."""
+    v = np.asarray(values, float)
+    if len(v) == 0:
+        return v
+    c = np.concatenate([[0.0], np.cumsum(v)])
+    idx = np.arange(1, len(v) + 1)
+    lo = np.maximum(0, idx - window)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def average_return(curves: list) -> float:
+    curves = [np.asarray(c, float) for c in curves if len(c)]
+    curves = [c[np.isfinite(c)] for c in curves]
+    curves = [c for c in curves if len(c)]
+    if not curves:
+        return float("nan")
+    n = min(len(c) for c in curves)
+    mean = np.mean([smoothed(c)[:n] for c in curves], axis=0)
+    return float(mean.max())
+
+
+def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute: bool = True,
+               seed: int = 0) -> dict:
+    """Metrics-file values plus (computed or cached) MLE, goal and trajectory error of one run."""
+    rows = _metrics(info.path)
+    last = rows[-1] if rows else {}
+    out = {"steps": _num(last.get("env_steps")), "eval_curve": [_num(r.get("eval_return")) for r in rows],
+           "dynamics_error": _num(last.get("heldout_dynamics_error")),
+           "reward_error": _num(last.get("heldout_reward_error")),
+           "mle": [], "reached": [], "trajectory_error": float("nan"), "error": ""}
+    ck = info.path / "checkpoint.pt"
+    if not compute or not ck.is_file():
+        return out
+    cache_file = info.path / "analysis" / "report_cache.json"
+    key = {"mtime": ck.stat().st_mtime, "episodes": episodes, "n_starts": n_starts, "seed": seed}
+    cache = _read_json(cache_file) if cache_file.is_file() else {}
+    if cache.get("key") == key:
+        out.update({k: cache[k] for k in ("mle", "reached", "trajectory_error", "error") if k in cache})
+        return out
+    try:
+        from .lyapunov import finite_time_mle
+        from .policies import load_policy
+        system, policy, _ = load_policy(info.path)
+        res = finite_time_mle(system, policy, episodes=episodes, seed=seed)
+        out["mle"], out["reached"] = [float(x) for x in res.mle], [bool(x) for x in res.reached]
+        if info.method.startswith("mbrl"):
+            from .imagination import analyze_run
+            out["trajectory_error"] = analyze_run(info.path, n_starts=n_starts, seed=seed).trajectory_error
+    except Exception as err:  # noqa: BLE001 - one bad run must not stop the table
+        out["error"] = f"{type(err).__name__}: {err}"
+    try:
+        cache_file.parent.mkdir(exist_ok=True)
+        cache_file.write_text(json.dumps({"key": key, **{k: out[k] for k in ("mle", "reached", "trajectory_error",
+                                                                              "error")}}, indent=1))
+    except OSError:
+        pass
+    return out
+
+
+def _system_order(name: str) -> tuple:
+    from ..env import PAPER_SYSTEMS
+    return (PAPER_SYSTEMS.index(name) if name in PAPER_SYSTEMS else len(PAPER_SYSTEMS), name)
+
+
+def _method_order(m: str) -> tuple:
+    return (METHOD_ORDER.index(m) if m in METHOD_ORDER else len(METHOD_ORDER), m)
+
+
+def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool = True, progress: bool = False):
+    """(rows, errors): one dict per (system, method) with the COLUMNS; errors lists runs that failed."""
+    from tqdm import tqdm
+    runs = find_runs(sweep_dir)
+    if not runs:
+        raise FileNotFoundError(f"no run directories (with metrics.csv or checkpoint.pt) under {sweep_dir}")
+    values = {}
+    for info in tqdm(runs, desc="report", unit="run", disable=not progress, leave=False):
+        values[info.path] = (info, run_values(info, episodes, n_starts, compute))
+    groups: dict[tuple, list] = {}
+    for info, v in values.values():
+        groups.setdefault((info.system, info.method), []).append(v)
+    rows, errors = [], []
+    for info, v in values.values():
+        if v["error"]:
+            errors.append(f"{info.path}: {v['error']}")
+    for (system, method), vs in sorted(groups.items(), key=lambda kv: (_system_order(kv[0][0]), _method_order(kv[0][1]))):
+        mle = [x for v in vs for x in v["mle"]]
+        reached = [x for v in vs for x in v["reached"]]
+        nanmean = lambda xs: float(np.nanmean(xs)) if np.isfinite(xs).any() else float("nan")  # noqa: E731
+        rows.append({
+            "system": system, "method": method, "seeds": len(vs),
+            "steps": nanmean([v["steps"] for v in vs]),
+            "dynamics_error": nanmean([v["dynamics_error"] for v in vs]) if method != "sac" else float("nan"),
+            "reward_error": nanmean([v["reward_error"] for v in vs]) if method != "sac" else float("nan"),
+            "average_return": average_return([v["eval_curve"] for v in vs]),
+            "solved": ("Y" if np.mean(reached) >= SOLVED_FRACTION else "N") if reached else "--",
+            "goal_reached": f"{int(np.sum(reached))}/{len(reached)}" if reached else "--",
+            "finite_time_mle": float(np.mean(mle)) if mle else float("nan"),
+            "finite_time_mle_std": float(np.std(mle)) if mle else float("nan"),
+            "trajectory_error": nanmean([v["trajectory_error"] for v in vs]),
+        })
+    by_system: dict[str, list] = {}
+    for r in rows:
+        if math.isfinite(r["finite_time_mle"]):
+            by_system.setdefault(r["system"], []).append(r["finite_time_mle"])
+    for r in rows:
+        s = by_system.get(r["system"])
+        r["system_mle"] = float(np.mean(s)) if s else float("nan")
+    return rows, errors
+
+
+def _fmt_steps(x: float) -> str:
+    if not math.isfinite(x):
+        return "--"
+    return f"{x / 1e6:.3g} M" if x >= 1e5 else f"{x:.0f}"
+
+
+def _f(x: float, spec: str) -> str:
+    return "--" if x is None or not math.isfinite(x) else format(x, spec)
+
+
+def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> str:
+    head = ("| system | method | seeds | steps | dynamics error | reward error | average return | solved (Y/N) "
+            "| finite-time MLE | system MLE | trajectory error |")
+    lines = [head, "|" + "---|" * 11]
+    for r in rows:
+        lines.append(
+            f"| {r['system']} | {r['method']} | {r['seeds']} | {_fmt_steps(r['steps'])} | "
+            f"{_f(r['dynamics_error'], '.4e')} | {_f(r['reward_error'], '.4e')} | {_f(r['average_return'], '.1f')} | "
+            f"{r['solved']} ({r['goal_reached']}) | {_f(r['finite_time_mle'], '+.4f')} | "
+            f"{_f(r['system_mle'], '+.4f')} | {_f(r['trajectory_error'], '.4f')} |")
+    return "\n".join(lines) + "\n\n" + rules(episodes, n_starts) + "\n"
+
+
+def write(rows: list[dict], out_dir, episodes: int = 5, n_starts: int = 10_000) -> tuple[Path, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    md, cs = out / "table1.md", out / "table1.csv"
+    md.write_text(to_markdown(rows, episodes, n_starts))
+    with open(cs, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items() if k in COLUMNS})
+    return md, cs

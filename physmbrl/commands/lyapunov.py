@@ -1,0 +1,143 @@
+"""``physmbrl lyapunov``: finite-time maximal Lyapunov exponent of a system under a policy.
+
+Method (details in :mod:`physmbrl.analysis.lyapunov`): each episode starts in the task's
+initial state and is simulated as the environment does (RK4, actions clipped, zero-order
+hold); a tangent vector is carried along by the exact derivative of that closed-loop step,
+dPhi/ds + dPhi/da . da/ds (Pinocchio's analytic derivatives, torch autodiff through the
+deterministic actor), renormalised every step.  The finite-time MLE of the episode is the
+mean log growth per second from the start until the goal is reached: the first step from
+which the task's upright term stays >= 0.95 for 0.5 s, or the whole episode if never.
+Without ``--checkpoint`` the system is passive (zero action).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "lyapunov", help="finite-time maximal Lyapunov exponent under a trained policy (or passive)",
+        description="Finite-time maximal Lyapunov exponent (MLE) of a URDF system under the deterministic "
+                    "policy of a checkpoint (physmbrl train or physmbrl sac), or passive (zero action) without "
+                    "one. Each episode starts in the task's initial state; the exponent is averaged from the "
+                    "start until the goal is reached (the upright reward term stays >= --upright for "
+                    "--hold-time seconds), or over the whole episode if it never is. Prints the MLE of each "
+                    "episode and mean +- std, and plots the running estimates. --spectrum K gives the K "
+                    "leading exponents (Benettin QR).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("urdf", help="URDF file, or the name of a paper system (e.g. pendulum)")
+    p.add_argument("--checkpoint", default=None, metavar="CKPT",
+                   help="checkpoint.pt or run directory of a trained policy; omit for the passive system")
+    p.add_argument("--episodes", type=int, default=10, help="episodes (different initial-state noise)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial states and initial tangent vectors")
+    p.add_argument("--episode-length", type=int, default=None,
+                   help="steps per episode (default: the task's, 1000)")
+    p.add_argument("--integrator", choices=("rk4", "rk2"), default="rk4",
+                   help="the simulator's integration scheme (the tangent map is its exact derivative)")
+    p.add_argument("--upright", type=float, default=0.95, help="goal: threshold on the upright reward term")
+    p.add_argument("--hold-time", type=float, default=0.5, help="goal: seconds the threshold must hold")
+    p.add_argument("--spectrum", type=int, default=1, metavar="K",
+                   help="number of leading exponents (1 = MLE only; 2n = the full spectrum)")
+    p.add_argument("--q0", type=float, nargs="+", default=None, metavar="Q",
+                   help="start every episode here (joint positions) instead of the task's initial state")
+    p.add_argument("--v0", type=float, nargs="+", default=None, metavar="V",
+                   help="initial joint velocities with --q0 (default zero)")
+    p.add_argument("--plot", default=None, metavar="OUT.png", help="plot the running estimate of each episode")
+    p.add_argument("--csv", default=None, metavar="OUT.csv", help="write the per-episode results")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def plot_running(res, title: str, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    T = res.running.shape[1]
+    t = np.arange(1, T + 1) * res.dt
+    for e in range(len(res.mle)):
+        (line,) = ax.plot(t, res.running[e], lw=1)
+        k = res.goal_step[e] - 1
+        ax.plot(t[k], res.running[e, k], "o" if res.reached[e] else "x", color=line.get_color())
+    ax.axhline(res.mean, color="k", ls="--", lw=1, label=f"mean {res.mean:+.4f} 1/s")
+    ax.axhline(0.0, color="grey", lw=0.5)
+    lo = np.nanpercentile(res.running[:, min(T - 1, int(0.5 / res.dt)):], 1)
+    hi = np.nanpercentile(res.running[:, min(T - 1, int(0.5 / res.dt)):], 99)
+    if np.isfinite(lo) and np.isfinite(hi) and hi > lo:
+        pad = 0.2 * (hi - lo)
+        ax.set_ylim(lo - pad, hi + pad)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("running MLE estimate [1/s]")
+    ax.set_title(f"{title}\n(o: goal reached, x: episode end without reaching it)", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args) -> int:
+    import csv
+
+    import numpy as np
+    import torch
+
+    from ..analysis.lyapunov import GoalRule, finite_time_mle
+    from ..env import load_system
+    from ..errors import ShapeError
+
+    torch.set_num_threads(1)
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    if not 0 < args.upright <= 1.0 or args.hold_time < 0:
+        raise ValueError("--upright must lie in (0, 1] and --hold-time be non-negative")
+    system = load_system(args.urdf)
+    policy, label = None, "passive (zero action)"
+    if args.checkpoint:
+        from ..analysis.policies import load_policy
+        psys, policy, method = load_policy(args.checkpoint)
+        if (psys.n, psys.n_actuators) != (system.n, system.n_actuators):
+            raise ShapeError(f"the checkpoint's system {psys.name} ({psys.n} joints, {psys.n_actuators} actuators) "
+                             f"does not match {system.name} ({system.n}, {system.n_actuators})")
+        label = f"{method} policy from {args.checkpoint}"
+    if system.n_actuators == 0 and policy is not None:
+        raise ValueError(f"{system.name} has no actuator")
+    init = None
+    if args.q0 is not None:
+        q0 = system.check_q(args.q0, "--q0")
+        v0 = system.check_q(args.v0 if args.v0 is not None else np.zeros(system.n), "--v0")
+        init = (np.tile(system.wrap(q0), (args.episodes, 1)), np.tile(v0, (args.episodes, 1)))
+    goal = GoalRule(args.upright, args.hold_time)
+    res = finite_time_mle(system, policy, episodes=args.episodes, seed=args.seed, k=args.spectrum,
+                          integrator=args.integrator, goal=goal, episode_length=args.episode_length,
+                          initial_states=init, progress=not args.no_progress)
+    print(system.describe())
+    print(f"policy       {label}")
+    print(f"goal         {goal.describe()} (K = {goal.hold_steps(system.dt)} steps)")
+    print(f"{'episode':>7} {'MLE [1/s]':>10} {'reached':>8} {'t* [s]':>7} {'return':>8}"
+          + (f"  leading {args.spectrum} exponents" if args.spectrum > 1 else ""))
+    for e in range(len(res.mle)):
+        extra = "  " + " ".join(f"{x:+.4f}" for x in res.exponents[e]) if args.spectrum > 1 else ""
+        print(f"{e:>7} {res.mle[e]:>+10.4f} {'yes' if res.reached[e] else 'no':>8} "
+              f"{res.goal_step[e] * res.dt:>7.2f} {res.returns[e]:>8.1f}{extra}")
+    print(f"finite-time MLE {res.mean:+.4f} ± {res.std:.4f} 1/s (mean ± std over {len(res.mle)} episodes; "
+          f"goal reached in {int(res.reached.sum())})")
+    if args.csv:
+        with open(args.csv, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["episode", "mle", "reached", "goal_step", "goal_time_s", "return"]
+                       + [f"exponent_{i}" for i in range(args.spectrum)])
+            for e in range(len(res.mle)):
+                w.writerow([e, f"{res.mle[e]:.6g}", int(res.reached[e]), int(res.goal_step[e]),
+                            f"{res.goal_step[e] * res.dt:.4g}", f"{res.returns[e]:.6g}"]
+                           + [f"{x:.6g}" for x in res.exponents[e]])
+        print(f"csv          {args.csv}")
+    if args.plot:
+        plot_running(res, f"{system.name}: finite-time MLE, {label}", args.plot)
+        print(f"plot         {args.plot}")
+    sys.stdout.flush()
+    return 0

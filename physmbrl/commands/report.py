@@ -1,0 +1,44 @@
+"""``physmbrl report``: the paper's Table 1 from a sweep directory (Markdown + CSV)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "report", help="assemble the paper's Table 1 (Markdown + CSV) from a sweep directory",
+        description="Assemble Table 1 of the paper from SWEEP_DIR/<system>/<method>/seed<k>/ run directories "
+                    "(physmbrl sweep; other layouts are tolerated): system, method, steps, dynamics error, "
+                    "reward error, average return, solved (Y/N), finite-time MLE and trajectory error, one row "
+                    "per (system, method) over its seeds. The MLE, the goal (solved) and the trajectory error "
+                    "are computed from each run's checkpoint and cached in RUN_DIR/analysis/. The rules are "
+                    "printed under the table; see physmbrl/analysis/report.py.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("sweep_dir", metavar="SWEEP_DIR", help="sweep directory")
+    p.add_argument("--out", default=None, metavar="DIR", help="where table1.md and table1.csv go (default SWEEP_DIR)")
+    p.add_argument("--episodes", type=int, default=5, help="finite-time-MLE (and goal) episodes per run")
+    p.add_argument("--starts", type=int, default=10_000, help="imagination start states per MBRL run")
+    p.add_argument("--no-compute", action="store_true",
+                   help="only read metrics.csv (no MLE, solved or trajectory error; fast)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import sys
+
+    import torch
+
+    from ..analysis import report as rp
+
+    torch.set_num_threads(1)
+    if args.episodes < 1 or args.starts < 1:
+        raise ValueError("--episodes and --starts must be at least 1")
+    rows, errors = rp.build_table(args.sweep_dir, episodes=args.episodes, n_starts=args.starts,
+                                  compute=not args.no_compute, progress=True)
+    md, cs = rp.write(rows, args.out or args.sweep_dir, args.episodes, args.starts)
+    print(rp.to_markdown(rows, args.episodes, args.starts))
+    print(f"markdown {md}\ncsv      {cs}")
+    for e in errors:
+        print(f"warning: {e}", file=sys.stderr)
+    return 0
