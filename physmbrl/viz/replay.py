@@ -226,11 +226,14 @@ def rollout_errors(system, q_true, v_true, ghosts: list[GhostRollout]) -> dict[s
     """State and energy error against the truth as a function of the imagination step.
 
     Returns ``steps`` (0..H), ``state_error`` (mean over segments of the norm of the
-    wrapped position error and velocity error), ``energy_error`` (mean |E_imagined - E_true|
+    wrapped position error and velocity error), ``position_error`` and ``velocity_error``
+    (the two parts alone), ``energy_error`` (mean |E_imagined - E_true|
     with both energies from the true system), and the ``count`` of segments per step.
     """
     H = max(len(g.q) for g in ghosts) - 1
     se = np.zeros(H + 1)
+    pe = np.zeros(H + 1)
+    ve = np.zeros(H + 1)
     ee = np.zeros(H + 1)
     cnt = np.zeros(H + 1)
     for g in ghosts:
@@ -239,12 +242,14 @@ def rollout_errors(system, q_true, v_true, ghosts: list[GhostRollout]) -> dict[s
         dq = system.wrap(g.q - qt)
         dv = (g.v - vt) if g.v is not None else np.zeros_like(dq)
         se[:L] += np.sqrt((dq ** 2).sum(1) + (dv ** 2).sum(1))
+        pe[:L] += np.sqrt((dq ** 2).sum(1))
+        ve[:L] += np.sqrt((dv ** 2).sum(1))
         if g.v is not None:
             ee[:L] += np.abs(system.energy(g.q, g.v) - system.energy(qt, vt))
         cnt[:L] += 1
     cnt = np.maximum(cnt, 1)
-    return {"steps": np.arange(H + 1), "state_error": se / cnt, "energy_error": ee / cnt,
-            "count": cnt}
+    return {"steps": np.arange(H + 1), "state_error": se / cnt, "position_error": pe / cnt,
+            "velocity_error": ve / cnt, "energy_error": ee / cnt, "count": cnt}
 
 
 # ---------------------------------------------------------------------------------------
@@ -469,9 +474,13 @@ class ReplayScene:
 
     def ipython_html(self, height: int = 400):
         """An ``IPython.display.HTML`` that embeds the scene (an iframe with ``srcdoc``)."""
+        import warnings
+
         from IPython.display import HTML
         doc = self.html().replace("&", "&amp;").replace('"', "&quot;")
-        return HTML(f'<iframe srcdoc="{doc}" style="width:100%;height:{height}px;border:none"></iframe>')
+        with warnings.catch_warnings():  # IPython suggests IFrame, which cannot embed a srcdoc
+            warnings.simplefilter("ignore", UserWarning)
+            return HTML(f'<iframe srcdoc="{doc}" style="width:100%;height:{height}px;border:none"></iframe>')
 
 
 def replay_scene(system, q, dt, ghosts=(), n_ghosts=None, visualizer=None, caption: str = "") -> tuple[ReplayScene, dict]:
