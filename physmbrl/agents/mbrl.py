@@ -20,8 +20,8 @@ The math is that of the paper's published code; the implementation is organised 
 
 * Replay indices are drawn with replacement (``torch.randint``), many batches at once; the
   paper's code draws each batch without replacement (``random.sample``).
-* A model batch whose gradients are not finite is skipped and counted, as the paper does for
-  behaviour batches (the paper's code does not check model batches).
+* A batch whose loss or gradient norm is not finite is skipped and counted, for model batches
+  too (the paper's code checks the gradients of behaviour batches only).
 * A small held-out set: every ``heldout_every``-th environment transition goes to a separate
   buffer instead of the replay and is never trained on; the dynamics and reward errors on it
   are logged each episode (``heldout_every=0`` disables it and reproduces the paper's data).
@@ -346,8 +346,12 @@ class FlatParams:
     :meth:`zero_grad` (never ``set_to_none``, which would detach the views).
     """
 
-    def __init__(self, module: nn.Module):
-        params = list(module.parameters())
+    def __init__(self, module: nn.Module, exclude: set[str] = frozenset()):
+        # Parameters that never receive a gradient (``exclude``, e.g. the LNN's V-net output
+        # bias: only dV/dq matters) stay outside: AdamW skips a parameter whose grad is None,
+        # so they must not get a zero gradient (and weight decay) here.
+        params = [p for name, p in module.named_parameters() if name not in exclude]
+        self.excluded = sorted(exclude)
         n = sum(p.numel() for p in params)
         dtype = params[0].dtype
         self.param = nn.Parameter(torch.zeros(n, dtype=dtype))
@@ -379,6 +383,14 @@ class FlatParams:
 def _seed_for(seed: int, kind: int, episode: int) -> int:
     """Independent, reproducible numpy/env seed per (run seed, purpose, episode)."""
     return int(np.random.SeedSequence([int(seed), int(kind), int(episode)]).generate_state(1)[0])
+
+
+def _unused_parameters(module: nn.Module, inputs) -> set[str]:
+    """Names of the parameters that receive no gradient from ``module(*inputs)`` (on a copy)."""
+    probe = copy.deepcopy(module)
+    with torch.enable_grad():
+        probe(*inputs).square().sum().backward()
+    return {name for name, p in probe.named_parameters() if p.grad is None}
 
 
 def _params_finite(norm: torch.Tensor) -> bool:
@@ -413,7 +425,9 @@ class MBRLAgent:
         self.critic_target = copy.deepcopy(self.critic)
         self.critic_target.requires_grad_(False)
 
-        self.flat = {name: FlatParams(getattr(self, name))
+        unused = {"dynamics": _unused_parameters(self.dynamics, self._probe_batch()),
+                  "reward_model": set(), "actor": set(), "critic": set()}
+        self.flat = {name: FlatParams(getattr(self, name), unused[name])
                      for name in ("dynamics", "reward_model", "actor", "critic")}
         opt = dict(lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
         # One AdamW per learning step with one parameter (group) per network: the same update
@@ -435,6 +449,15 @@ class MBRLAgent:
         self.skipped_model_total = 0
         self.skipped_behaviour_total = 0
         self.wall_time = 0.0  # seconds of training, summed over resumed sessions
+
+    def _probe_batch(self):
+        """A few valid (obs, action) pairs, to find the dynamics parameters that get no gradient."""
+        rng = np.random.default_rng(0)
+        q = rng.uniform(-3, 3, (8, self.system.n))
+        v = rng.uniform(-3, 3, (8, self.system.n))
+        obs = torch.as_tensor(self.task.observation(q, v), dtype=self.dtype)
+        act = torch.as_tensor(rng.uniform(-1, 1, (8, self.action_dim)), dtype=self.dtype)
+        return obs, act
 
     # -- environment -------------------------------------------------------------------
     def _store(self, obs, act, rew, nxt) -> None:
@@ -505,7 +528,7 @@ class MBRLAgent:
             rew_loss = rew_loss.detach()
         n_dyn = fd.clip_grad_norm_(self.cfg.grad_clip)
         n_rew = fr.clip_grad_norm_(self.cfg.grad_clip)
-        ok = _params_finite(n_dyn + n_rew)
+        ok = _params_finite(n_dyn + n_rew + dyn_loss + rew_loss)  # skip a non-finite batch
         if ok:
             self.model_opt.step()
         return dyn_loss, rew_loss, ok

@@ -1,0 +1,250 @@
+"""The MBRL agent: lambda-returns, gradient routing, identity with the paper-style reference,
+replay wrap-around, skipped non-finite batches, resume-after-kill, CLI errors."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from physmbrl.agents.mbrl import (MBRLAgent, MBRLConfig, ReplayBuffer, lambda_returns,
+                                  lambda_returns_recursive, load_policy, load_run, train)
+from physmbrl.agents.mbrl_reference import ReferenceMBRL
+from physmbrl.runlog import RunDir
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parent.parent
+TINY = dict(random_episodes=1, model_batches=20, behaviour_batches=3, episode_length=30, horizon=4,
+            heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(32, 32), critic_hidden=(32, 32),
+            model_hidden=(16, 16), reward_hidden=(16, 16), target_update_every=2)
+TIME_COLUMNS = {"wall_time", "model_time", "behaviour_time", "env_time"}
+
+
+def tiny(model="dnn", urdf="pendulum", **kw):
+    return MBRLConfig(urdf=urdf, model=model, **{**TINY, **kw})
+
+
+# -- lambda-returns ----------------------------------------------------------------------
+def test_lambda_return_hand_computed():
+    # T = 3, gamma = lam = 0.5; r_t = reward of s_t -> s_{t+1}; V'(s_1..s_3) = 10, 20, 30
+    #   V_l(s_3) = 30
+    #   V_l(s_2) = 3 + 0.5 (0.5 * 30 + 0.5 * 30)   = 18
+    #   V_l(s_1) = 2 + 0.5 (0.5 * 20 + 0.5 * 18)   = 11.5
+    #   V_l(s_0) = 1 + 0.5 (0.5 * 10 + 0.5 * 11.5) = 6.375
+    r = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    v = torch.tensor([10.0, 20.0, 30.0], dtype=torch.float64)
+    expected = torch.tensor([6.375, 11.5, 18.0], dtype=torch.float64)
+    assert torch.equal(lambda_returns_recursive(r, v, 0.5, 0.5), expected)
+    torch.testing.assert_close(lambda_returns(r, v, 0.5, 0.5), expected, rtol=0, atol=1e-14)
+    # lam = 0: one-step TD targets; lam = 1: discounted return bootstrapped at s_T
+    torch.testing.assert_close(lambda_returns(r, v, 0.5, 0.0), r + 0.5 * v)
+    torch.testing.assert_close(lambda_returns(r, v, 0.5, 1.0)[0], torch.tensor(1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 30, dtype=torch.float64))
+
+
+def test_lambda_return_matrix_equals_recursion_batched():
+    g = torch.Generator().manual_seed(0)
+    r, v = torch.randn(16, 64, generator=g, dtype=torch.float64), torch.randn(16, 64, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(lambda_returns(r, v, 0.99, 0.95), lambda_returns_recursive(r, v, 0.99, 0.95),
+                               rtol=0, atol=1e-12)
+
+
+# -- gradients ---------------------------------------------------------------------------
+class _Detached(torch.nn.Module):
+    def __init__(self, m):
+        super().__init__()
+        self.m = m
+
+    def forward(self, o, a):
+        return self.m(o, a).detach()
+
+
+@pytest.mark.parametrize("model", ["dnn", "lnn"])
+def test_actor_gradient_flows_through_imagined_trajectory(model):
+    ag = MBRLAgent(tiny(model, entropy_weight=0.0))
+    ag.collect_random()
+    ag.dynamics.requires_grad_(False)
+    ag.reward_model.requires_grad_(False)
+    s0 = ag.replay.obs[:8]
+    eps = torch.randn(4, 8, 1, dtype=torch.float64)
+
+    def actor_grad():
+        for p in ag.actor.parameters():
+            p.grad.zero_()
+        critic_loss, actor_loss = ag.behaviour_losses(s0, eps)
+        actor_loss.backward()
+        return torch.cat([p.grad.reshape(-1) for p in ag.actor.parameters()]).norm()
+
+    assert actor_grad() > 1e-8
+    ag.dynamics = _Detached(ag.dynamics)  # no path from the actions to rewards and values
+    assert actor_grad() == 0.0
+
+
+def test_gradient_routing():
+    """The critic loss reaches only the critic, the actor loss only the actor."""
+    ag = MBRLAgent(tiny())
+    ag.collect_random()
+    ag.dynamics.requires_grad_(False)
+    ag.reward_model.requires_grad_(False)
+    s0, eps = ag.replay.obs[:8], torch.randn(4, 8, 1, dtype=torch.float64)
+    critic_loss, actor_loss = ag.behaviour_losses(s0, eps)
+    actor_p, critic_p = list(ag.actor.parameters()), list(ag.critic.parameters())
+    g = torch.autograd.grad(critic_loss, actor_p + critic_p, allow_unused=True, retain_graph=True)
+    assert all(x is None for x in g[:len(actor_p)]) and all(x is not None for x in g[len(actor_p):])
+    g = torch.autograd.grad(actor_loss, actor_p + critic_p, allow_unused=True)
+    assert all(x is not None for x in g[:len(actor_p)]) and all(x is None for x in g[len(actor_p):])
+    assert not any(p.requires_grad for p in ag.critic_target.parameters())
+
+
+@pytest.mark.parametrize("model", ["dnn", "lnn"])
+def test_updates_equal_paper_style_reference(model):
+    """Model and behaviour updates (incl. target copies) equal the straightforward implementation."""
+    ag = MBRLAgent(tiny(model, urdf="acrobot", horizon=16, actor_hidden=(256, 256), critic_hidden=(256, 256),
+                        model_hidden=(64, 64), reward_hidden=(64, 64)))
+    ag.collect_random()
+    ref = ReferenceMBRL(ag)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        idx = torch.randint(len(ag.replay), (64,), generator=g)
+        batch = [ag.replay.obs[idx], ag.replay.action[idx], ag.replay.reward[idx], ag.replay.next_obs[idx]]
+        x, y = ag.model_step(*batch), ref.model_step(*batch)
+        assert float(x[0]) == pytest.approx(y[0], abs=1e-13) and float(x[1]) == pytest.approx(y[1], abs=1e-13)
+    ag.dynamics.requires_grad_(False)
+    ag.reward_model.requires_grad_(False)
+    for _ in range(5):  # target_update_every = 2: two target copies
+        idx = torch.randint(len(ag.replay), (64,), generator=g)
+        eps = torch.randn(16, 64, 1, generator=g, dtype=torch.float64)
+        x, y = ag.behaviour_step(ag.replay.obs[idx], eps), ref.behaviour_step(ag.replay.obs[idx], eps)
+        assert x[2] and y[2]
+        assert float(x[0]) == pytest.approx(y[0], rel=1e-11) and float(x[1]) == pytest.approx(y[1], rel=1e-11)
+    for mine, theirs in [(ag.dynamics, ref.dynamics), (ag.reward_model, ref.reward_model), (ag.actor, ref.actor),
+                         (ag.critic, ref.critic), (ag.critic_target, ref.critic_target)]:
+        for p, q in zip(mine.parameters(), theirs.parameters()):
+            torch.testing.assert_close(p.detach(), q.detach(), rtol=0, atol=1e-12)
+
+
+# -- replay and skipped batches ------------------------------------------------------------
+def test_replay_wraps_around():
+    rb = ReplayBuffer(5, obs_dim=2, action_dim=1)
+    for start, n in [(0, 3), (3, 4)]:
+        k = np.arange(start, start + n, dtype=float)
+        rb.add(np.stack([k, -k], 1), k[:, None], k, np.stack([k + 1, -k], 1))
+    assert len(rb) == 5 and rb.ptr == 2
+    assert rb.reward.tolist() == [5, 6, 2, 3, 4]  # slots 0, 1 overwritten by transitions 5, 6
+    d = rb.in_order()
+    assert d["reward"].tolist() == [2, 3, 4, 5, 6] and d["obs"][:, 1].tolist() == [-2, -3, -4, -5, -6]
+    rb.add(np.zeros((12, 2)), np.zeros((12, 1)), np.arange(12.0), np.zeros((12, 2)))  # more than capacity
+    assert rb.in_order()["reward"].tolist() == [7, 8, 9, 10, 11] and len(rb) == 5
+    idx = rb.sample_indices(100, 64, torch.Generator().manual_seed(0))
+    assert idx.shape == (100, 64) and int(idx.min()) >= 0 and int(idx.max()) < 5
+
+
+def test_non_finite_batches_are_skipped_and_counted():
+    ag = MBRLAgent(tiny())
+    ag.collect_random()
+    before = {k: v.param.detach().clone() for k, v in ag.flat.items()}
+    obs = ag.replay.obs.clone()
+    ag.replay.obs[:] = float("nan")  # every model batch: non-finite dynamics gradient
+    m = ag.learn_model(7)
+    assert m["skipped_model_batches"] == 7 and ag.skipped_model_total == 7
+    ag.replay.obs[:] = obs
+    ag.replay.reward[:] = float("nan")  # finite gradients (sign(nan) = 0) but a non-finite loss
+    assert ag.learn_model(3)["skipped_model_batches"] == 3 and ag.skipped_model_total == 10
+    assert torch.equal(ag.flat["dynamics"].param, before["dynamics"])
+    assert torch.equal(ag.flat["reward_model"].param, before["reward_model"])
+    ag.replay.obs[:] = float("nan")  # every imagined rollout is NaN
+    b = ag.learn_behaviour(5)
+    assert b["skipped_behaviour_batches"] == 5 and ag.skipped_behaviour_total == 5 and ag.critic_updates == 0
+    assert torch.equal(ag.flat["actor"].param, before["actor"]) and torch.equal(ag.flat["critic"].param, before["critic"])
+    assert np.isnan(b["actor_loss"])
+
+
+# -- checkpoints, resume ---------------------------------------------------------------
+def _rows(path):
+    return [{k: v for k, v in row.items() if k not in TIME_COLUMNS} for row in RunDir(path).read_metrics()]
+
+
+def test_resume_is_identical_to_uninterrupted_run(tmp_path):
+    cfg = tiny(episodes=3)
+    train(cfg, tmp_path / "straight", progress=False)
+    train(cfg, tmp_path / "killed", progress=False, stop_after=2)
+    assert len(RunDir(tmp_path / "killed").read_metrics()) == 2
+    train(None, tmp_path / "killed", resume=True, progress=False)
+    a, b = _rows(tmp_path / "straight"), _rows(tmp_path / "killed")
+    assert len(a) == 3 and a == b
+    assert RunDir(tmp_path / "killed").done
+    ck = torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=True)
+    assert ck["counters"]["episode"] == 3 and ck["replay"]["size"] == len(load_run(tmp_path / "killed").replay["reward"])
+
+
+def test_resume_after_sigkill_via_cli(tmp_path):
+    """Kill the real CLI process mid-run, resume it, and compare with an uninterrupted run."""
+    opts = ["--model", "dnn", "--episodes", "4", "--no-progress", "--random-episodes", "1", "--model-batches", "30",
+            "--behaviour-batches", "4", "--episode-length", "40", "--horizon", "4", "--actor-hidden", "32", "32",
+            "--critic-hidden", "32", "32", "--heldout-every", "5"]
+    cli = [sys.executable, "-m", "physmbrl.cli", "train", "pendulum"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run(cli + opts + ["--out", str(tmp_path / "straight")], check=True, env=env, cwd=ROOT,
+                   capture_output=True)
+    proc = subprocess.Popen(cli + opts + ["--out", str(tmp_path / "killed")], env=env, cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = tmp_path / "killed" / "metrics.csv"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 3:  # header + 2 episodes
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_done = len(RunDir(tmp_path / "killed").read_metrics())
+    assert 2 <= n_done <= 4
+    r = subprocess.run(cli[:-1] + ["--resume", str(tmp_path / "killed"), "--no-progress"], env=env, cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert _rows(tmp_path / "straight") == _rows(tmp_path / "killed")
+    assert len(_rows(tmp_path / "straight")) == 4
+
+
+def test_load_policy_is_differentiable_and_eval_runs(tmp_path):
+    train(tiny(episodes=1), tmp_path / "run", progress=False)
+    system, policy = load_policy(tmp_path / "run" / "checkpoint.pt")
+    obs = torch.tensor([[1.0, 0.0, 0.5], [-1.0, 0.1, 0.0]], dtype=torch.float64, requires_grad=True)
+    a = policy(obs)
+    assert a.shape == (2, 1) and system.name == "pendulum"
+    (da,) = torch.autograd.grad(a.sum(), obs)
+    assert da.shape == (2, 3) and float(da.abs().sum()) > 0
+    run = load_run(tmp_path / "run")
+    assert set(run.replay) == {"obs", "action", "reward", "next_obs"} and run.replay["obs"].shape[1] == 3
+    out = run.dynamics(torch.as_tensor(run.replay["obs"][:4]), torch.as_tensor(run.replay["action"][:4]))
+    assert out.shape == (4, 3) and run.reward_model(out).shape == (4,)
+
+
+# -- command line ----------------------------------------------------------------------
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "physmbrl.cli", *args], capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "pendulum", "--model", "foo"], "--model must be one of dnn, lnn"),
+    (["train", "no/such.urdf"], "not found"),
+    (["train", "--resume", "no/such/run"], "no such run directory"),
+    (["eval", "no/such/checkpoint.pt"], "checkpoint not found"),
+])
+def test_cli_errors_are_one_line(args, message):
+    r = _cli(*args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], r.stderr
+
+
+def test_cli_refuses_to_overwrite_a_run(tmp_path):
+    train(tiny(episodes=1), tmp_path / "run", progress=False)
+    r = _cli("train", "pendulum", "--model", "dnn", "--out", str(tmp_path / "run"))
+    assert r.returncode == 2 and "--resume" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = _cli("eval", str(tmp_path / "run"), "--episodes", "2")
+    assert r.returncode == 0 and "average return" in r.stdout
