@@ -2,7 +2,9 @@
 central finite differences of the simulator (pin.aba) and CasADi's algorithmic
 differentiation of its own ABA expression."""
 
+import tempfile
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,9 +15,10 @@ from physmbrl.errors import ShapeError
 from physmbrl.sim import Simulator
 from physmbrl.symbolic import compile_step
 from physmbrl.system import System
+from urdf_tree import write_tree_urdf
 
-ERD = ["erd_double_pendulum", "erd_double_pendulum_continuous"]
-ALL = list(PAPER_SYSTEMS) + ERD
+EXTRA = ["erd_double_pendulum", "erd_double_pendulum_continuous", "random_tree"]
+ALL = list(PAPER_SYSTEMS) + EXTRA
 EPS = 1e-6  # central-difference step: truncation ~EPS^2, rounding ~1e-16/EPS
 
 
@@ -24,6 +27,8 @@ def load(name: str) -> System:
         warnings.simplefilter("ignore")
         if name in PAPER_SYSTEMS:
             return System(URDF_DIR / f"{name}.urdf")
+        if name == "random_tree":  # every joint kind, rotated origins, a branch (urdf_tree.py)
+            return System(write_tree_urdf(Path(tempfile.mkdtemp()) / "tree.urdf"))
         stem = name.removeprefix("erd_")
         return System(example_robot_data_dir() / "double_pendulum_description" / "urdf" / f"{stem}.urdf")
 

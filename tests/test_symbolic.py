@@ -5,7 +5,9 @@ References: ``pin.aba`` (Pinocchio's C++ articulated-body algorithm) for the dyn
 compiled library is compared with CasADi's own virtual machine evaluating the same graph.
 """
 
+import tempfile
 import warnings
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -18,8 +20,9 @@ from physmbrl.sim import Simulator
 from physmbrl.symbolic import (CompilerWarning, aba, compile_step, dynamics_function,
                                model_fingerprint, step_functions)
 from physmbrl.system import System
+from urdf_tree import write_tree_urdf
 
-ERD = ["erd_double_pendulum", "erd_double_pendulum_continuous"]
+EXTRA = ["erd_double_pendulum", "erd_double_pendulum_continuous", "random_tree"]
 
 
 def load(name: str) -> System:
@@ -27,6 +30,8 @@ def load(name: str) -> System:
         warnings.simplefilter("ignore")  # erd's URDF has damping, which physmbrl ignores
         if name in PAPER_SYSTEMS:
             return System(URDF_DIR / f"{name}.urdf")
+        if name == "random_tree":  # every joint kind, rotated origins, a branch (urdf_tree.py)
+            return System(write_tree_urdf(Path(tempfile.mkdtemp()) / "tree.urdf"))
         stem = name.removeprefix("erd_")
         return System(example_robot_data_dir() / "double_pendulum_description" / "urdf" / f"{stem}.urdf")
 
@@ -51,7 +56,7 @@ def compiled_acrobot(cache):
     return s, {i: compile_step(s, i, compile=True, cache=cache) for i in ("rk2", "rk4")}
 
 
-@pytest.mark.parametrize("name", list(PAPER_SYSTEMS) + ERD)
+@pytest.mark.parametrize("name", list(PAPER_SYSTEMS) + EXTRA)
 def test_casadi_dynamics_equal_pin_aba_at_1000_states(name):
     s = load(name)
     rng = np.random.default_rng(0)
@@ -67,7 +72,7 @@ def test_casadi_dynamics_equal_pin_aba_at_1000_states(name):
 
 
 @pytest.mark.parametrize("integrator", ["rk2", "rk4"])
-@pytest.mark.parametrize("name", list(PAPER_SYSTEMS) + ERD)
+@pytest.mark.parametrize("name", list(PAPER_SYSTEMS) + EXTRA)
 def test_step_expression_equals_simulator(name, integrator):
     """The CasADi RK step is the simulator's step (unwrapped) on pin.aba."""
     s = load(name)
