@@ -31,8 +31,10 @@ a joint is exactly the angle increment, so ``ddq_dq`` is already the derivative 
 to the angle.
 
 Everything accepts one state (s (2n,), a (m,)) or a batch (s (B, 2n), a (B, m)); batches
-loop over Pinocchio calls in C++-bound Python (about 10 us per state and stage) and do the
-chain rule vectorised.  These are the inputs of the forced variational equation of the
+loop over Pinocchio calls from Python (about 10 us per state and stage) and do the chain
+rule vectorised.  For very large batches of *step* Jacobians,
+``physmbrl.symbolic.compile_step(system, integrator).jacobians(s, a)`` (CasADi AD, compiled;
+equal to these to 1e-9 in the tests) is several times faster.  These are the inputs of the forced variational equation of the
 Lyapunov analysis (``physmbrl.analysis``).
 """
 

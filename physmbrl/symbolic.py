@@ -9,7 +9,8 @@ One source of truth.  The expression is built from the very Pinocchio model the 
 uses: its kinematic tree (``model.parents``), joint placements (``model.jointPlacements``),
 joint motion subspaces (read from Pinocchio's joint data, so the axis and the
 revolute/prismatic kind come from Pinocchio), spatial inertias (``model.inertias``) and
-gravity (``model.gravity``).  The PyPI ``pin`` wheel has no ``pinocchio.casadi``, so
+gravity (``model.gravity``).  The PyPI ``pin`` wheel has no ``pinocchio.casadi`` (and where
+a conda build has it, one implementation tested against ``pin.aba`` is simpler than two), so
 :func:`aba` is a generic articulated-body algorithm (Featherstone; the same three passes
 and spatial-algebra conventions as Pinocchio's ``aba``: motion vectors linear-first,
 ``liMi = jointPlacement * jointTransform(q)``) written in CasADi ``SX`` for chains and trees
@@ -156,8 +157,8 @@ def model_fingerprint(system: System) -> str:
 def aba(system: System, q, v, tau):
     """Forward dynamics qdd = M(q)^-1 (tau - C(q, v) v - G(q)) as a CasADi expression.
 
-    ``q``, ``v``, ``tau`` are (n, 1) CasADi symbols or expressions (SX or MX-free numeric);
-    q is in minimal coordinates (a continuous joint's angle, not its (cos, sin)).
+    ``q``, ``v``, ``tau`` are (n, 1) CasADi ``SX`` symbols or expressions; q is in minimal
+    coordinates (a continuous joint's angle, not its (cos, sin)).
     The articulated-body algorithm: O(n), only scalar divisions (no matrix inverse).
     """
     rows = _joint_table(system)
