@@ -35,8 +35,8 @@ loop over Pinocchio calls from Python (about 10 us per state and stage) and do t
 rule vectorised.  For very large batches of *step* Jacobians,
 ``physmbrl.symbolic.compile_step(system, integrator).jacobians(s, a)`` (CasADi AD, compiled;
 equal to these to 1e-9 in the tests) is faster: 8x (cart3pole) to 40x (acrobot) for RK4
-at batch 1000 on the development machine.  These are the inputs of the forced variational equation of the
-Lyapunov analysis (``physmbrl.analysis``).
+at batch 1000 on the development machine.  These are the inputs of the forced variational
+equation of the Lyapunov analysis (``physmbrl.analysis``).
 """
 
 from __future__ import annotations
