@@ -114,7 +114,8 @@ normalised by the RMS of the true quantity (per entry of M, so that entries that
 are not divided by zero; the components of ∂V/∂q by the RMS of the whole true G(q), since
 gravity does no work on a cart and ∂V/∂x is identically zero). Because M and V can trade a common scale where the data do not fix it
 (see the last section), we also report the errors after the best common scale c* fitted to
-M and ∂V/∂q together."""),
+M and ∂V/∂q together (least squares in physical units, so the larger of the two dominates
+it: a scaled error can be worse than the raw one)."""),
         new_code_cell("""\
 def grid_for(system, k):
     axes = []
@@ -192,8 +193,9 @@ for name in SYSTEMS:
         new_markdown_cell("""\
 ## Cartpole and acrobot: heatmaps over the configuration space
 
-Rows: each entry of M, then V and ∂V/∂q. Columns: Pinocchio, the LNN, and the error
-(learned − true) on the same colour scale as the truth."""),
+Rows: each entry of M, then V and ∂V/∂q. Columns: Pinocchio and the LNN on one common
+colour scale (the colour bar beside the LNN), and the error (learned − true) on its own
+symmetric scale."""),
         new_code_cell("""\
 def plot_2dof(name):
     e, (s, _, how) = results[name], models[name]
@@ -204,14 +206,17 @@ def plot_2dof(name):
     fig, ax = plt.subplots(len(rows), 3, figsize=(10, 2.4 * len(rows)), squeeze=False, layout="constrained")
     ext = [x1[0], x1[-1], x0[0], x0[-1]]
     for r, (lab, t, l) in enumerate(rows):
-        lim = max(np.abs(t).max(), 1e-9)
+        lo, hi = min(t.min(), l.min()), max(t.max(), l.max())
+        hi = max(hi, lo + 1e-9)
+        elim = max(np.abs(l - t).max(), 1e-9)
         for c, (img, ttl) in enumerate([(t, "Pinocchio"), (l, "LNN"), (l - t, "LNN - true")]):
-            im = ax[r, c].imshow(img.reshape(k, k), origin="lower", extent=ext, aspect="auto",
-                                 cmap="RdBu_r", vmin=-lim, vmax=lim)
+            kw = dict(cmap="viridis", vmin=lo, vmax=hi) if c < 2 else dict(cmap="RdBu_r", vmin=-elim, vmax=elim)
+            im = ax[r, c].imshow(img.reshape(k, k), origin="lower", extent=ext, aspect="auto", **kw)
             ax[r, c].set_title(f"{lab}: {ttl}", fontsize=9)
             ax[r, c].set_xlabel(s.joints[1].name, fontsize=8)
             ax[r, c].set_ylabel(s.joints[0].name, fontsize=8)
-        fig.colorbar(im, ax=ax[r].tolist(), shrink=0.9)
+            if c > 0:
+                fig.colorbar(im, ax=ax[r, c], shrink=0.9)
     fig.suptitle(f"{name} ({how})")
     plt.show()
 
