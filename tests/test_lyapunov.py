@@ -211,3 +211,43 @@ def test_finite_time_mle_cut_at_goal_and_passive():
     assert not p.reached.any() and (p.goal_step == 500).all()
     assert np.all(np.abs(p.mle) < 0.5)
     assert p.returns.shape == (3,) and np.all(p.returns >= 0)
+
+
+@pytest.mark.parametrize("name,with_policy", [("acrobot", False), ("cartpole", True)])
+def test_finite_time_mle_matches_two_trajectory_separation(name, with_policy):
+    """Independent reference: two Simulator trajectories 1e-7 apart, under the same closed loop."""
+    sysm = load_system(name)
+    task = SwingUpTask(sysm)
+    sim = Simulator(sysm)
+    n = sysm.n
+    pol = None
+    if with_policy:
+        torch.manual_seed(1)
+        pol = torch.nn.Sequential(torch.nn.Linear(task.obs_dim, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1),
+                                  torch.nn.Tanh()).double()
+    q0 = np.zeros(n)
+    q0[sysm.revolute_idx[0]] = np.pi / 2
+    rng = np.random.default_rng(0)
+    u0 = rng.standard_normal(2 * n)
+    u0 /= np.linalg.norm(u0)
+    N = 200
+
+    def roll(s):
+        for _ in range(N):
+            a = np.zeros(sysm.n_actuators)
+            if pol is not None:
+                with torch.no_grad():
+                    a = pol(torch.tensor(task.observation(s[:n], s[n:])[None])).numpy()[0]
+            r = sim.step(s[:n], s[n:], sysm.actuation_matrix @ np.clip(a, -1, 1))
+            s = np.concatenate([r.q, r.v])
+        return s
+
+    s0 = np.concatenate([q0, np.zeros(n)])
+    eps = 1e-7
+    d = roll(s0 + eps * u0) - roll(s0)
+    d[sysm.revolute_idx] = np.mod(d[sysm.revolute_idx] + np.pi, 2 * np.pi) - np.pi
+    ref = np.log(np.linalg.norm(d) / eps) / (N * sysm.dt)
+    r = L.finite_time_mle(sysm, pol, episodes=1, goal=L.GoalRule(upright=1.01), episode_length=N,
+                          initial_states=(q0[None], np.zeros((1, n))), tangent0=u0[None, :, None])
+    assert abs(r.mle[0] - ref) < 1e-4, (r.mle, ref)
+    assert abs(ref) > 0.05  # a non-trivial growth rate
