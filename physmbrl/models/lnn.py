@@ -131,6 +131,33 @@ def acceleration_generic(L_fn: Callable[[Tensor], Tensor], V_fn: Callable[[Tenso
     return torch.linalg.solve(M, (tau - Cv - dV).unsqueeze(-1)).squeeze(-1)
 
 
+class _CholeskySolve(torch.autograd.Function):
+    """x = (L L^T)^{-1} r for lower-triangular L, with a cheap hand-written backward.
+
+    torch.cholesky_solve's own backward costs ~10x its forward for batches of tiny
+    matrices; this one needs one more solve and three small batched products:
+    grad_r = M^{-1} g,  grad_M = -grad_r x^T,  grad_L = tril((grad_M + grad_M^T) L).
+    First-order only (the LNN's training needs no double backward through the solve).
+    """
+
+    @staticmethod
+    def forward(ctx, L: Tensor, r: Tensor) -> Tensor:
+        x = torch.cholesky_solve(r, L)
+        ctx.save_for_backward(L, x)
+        return x
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        L, x = ctx.saved_tensors
+        gr = torch.cholesky_solve(g, L)
+        gL = None
+        if ctx.needs_input_grad[0]:
+            S = torch.bmm(gr, x.transpose(1, 2))
+            gL = torch.bmm(S + S.transpose(1, 2), L).neg_().tril_()
+        return gL, gr
+
+
 class LNN(nn.Module):
     """Lagrangian dynamics model: observation and action in, next observation out.
 
@@ -311,30 +338,78 @@ class LNN(nn.Module):
         _, dV = self._mlp_with_derivs(self.v_net, self.net_input(q), dx)
         return dV.squeeze(-1)
 
+    def _split(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(prismatic part, revolute part) of a joint-ordered (B, n) tensor."""
+        if self._identity_order:
+            return x[..., :self.n_p], x[..., self.n_p:]
+        return x[..., self._pri], x[..., self._rev]
+
     def _acceleration_fast(self, q: Tensor, v: Tensor, tau: Tensor) -> Tensor:
+        """q'' by closed-form derivatives: one forward-mode pass along v, one reverse pass.
+
+        Only two directional quantities of L are needed, so the n-direction Jacobian is
+        never formed:
+
+        - Ldot = sum_k (dL/dq_k) v_k: forward mode (JVP) through the L-net along dx/dt.
+        - [1/2 d(v^T M v)/dq_k]_k = [v^T (dL/dq_k) L^T v]_k: the gradient of the scalar
+          <c, l(q)> with the cotangent c_p = v_{i_p} (L^T v)_{j_p} held fixed, i.e. one
+          hand-written reverse pass (VJP) through the L-net.
+        - dV/dq: one reverse pass through the V-net's hidden layers (V itself is not
+          needed), merged with the L-net's at the input x.
+
+        With softplus' = sigmoid every pass is a chain of matrix products and elementwise
+        products with sigmoid(z_l), which autograd differentiates once more for training.
+        """
         n = self.n
         B = q.shape[0]
-        x = self.net_input(q)
-        dx = self._input_jacobian(q)
-        out, dout = self._mlp_with_derivs(self.l_net, x, dx)      # (B, P), (B, n, P)
-        _, dV = self._mlp_with_derivs(self.v_net, x, dx)          # (B, n, 1)
-        # Positive diagonal and its derivative (softplus' = sigmoid).
+        qp, qr = self._split(q)
+        vp, vr = self._split(v)
+        c, s = torch.cos(qr), torch.sin(qr)
+        x = torch.cat([qp, c, s], dim=-1)
+        dx = torch.cat([vp, -s * vr, c * vr], dim=-1)             # dx/dt along v
+        # L-net: forward and JVP along v.
+        lin_L = self.l_net.layers
+        h, dh, sig_L = x, dx, []
+        for lin in lin_L[:-1]:
+            z = F.linear(h, lin.weight, lin.bias)
+            sg = torch.sigmoid(z)
+            dh = sg * F.linear(dh, lin.weight)
+            h = F.softplus(z)
+            sig_L.append(sg)
+        W_out = lin_L[-1].weight
+        out = F.linear(h, W_out, lin_L[-1].bias)                   # (B, P)
         mask = self._diag_mask
         lp = torch.where(mask, F.softplus(out) + self.diag_eps, out)
-        dlp = torch.where(mask, torch.sigmoid(out), 1.0).unsqueeze(1) * dout   # dl/dq_k
+        gd = torch.where(mask, torch.sigmoid(out), 1.0)          # d lp / d out
+        ldot = gd * F.linear(dh, W_out)
         L = (lp @ self._S).view(B, n, n)
-        vr = v.unsqueeze(1)                                       # (B, 1, n)
-        ldot = torch.bmm(vr, dlp)                                 # (B, 1, P): sum_k v_k dl/dq_k
         Ldot = (ldot @ self._S).view(B, n, n)
-        u = torch.bmm(vr, L)                                      # (B, 1, n) = (L^T v)^T
-        w = torch.bmm(vr, Ldot)                                   # (B, 1, n) = (Ldot^T v)^T
-        # Mdot v = Ldot L^T v + L Ldot^T v
-        Mdot_v = torch.bmm(Ldot, u.transpose(1, 2)) + torch.bmm(L, w.transpose(1, 2))
-        # 1/2 d(v^T M v)/dq_k = v^T (dL/dq_k) L^T v = sum_p dl_p/dq_k v_{i_p} u_{j_p}
-        vu = (v.unsqueeze(2) * u).view(B, n * n) @ self._ST      # (B, P)
-        half_dT = torch.bmm(dlp, vu.unsqueeze(2))                 # (B, n, 1)
-        rhs = tau.unsqueeze(2) - Mdot_v + half_dT - dV
-        return torch.cholesky_solve(rhs, L).squeeze(2)
+        vc = v.unsqueeze(2)                                       # (B, n, 1)
+        u = torch.bmm(L.transpose(1, 2), vc)                      # L^T v
+        w = torch.bmm(Ldot.transpose(1, 2), vc)                   # Ldot^T v
+        Mdot_v = torch.bmm(Ldot, u) + torch.bmm(L, w)             # (Ldot L^T + L Ldot^T) v
+        # Reverse pass through the L-net with cotangent gd * (v u^T)_p.
+        cot = gd * ((vc * u.transpose(1, 2)).view(B, n * n) @ self._ST)
+        g = cot @ W_out
+        for lin, sg in zip(reversed(lin_L[:-1]), reversed(sig_L)):
+            g = (g * sg) @ lin.weight
+        # Reverse pass through the V-net with cotangent 1.
+        lin_V = self.v_net.layers
+        h, sig_V = x, []
+        for i, lin in enumerate(lin_V[:-1]):
+            z = F.linear(h, lin.weight, lin.bias)
+            sig_V.append(torch.sigmoid(z))
+            if i < len(lin_V) - 2:
+                h = F.softplus(z)
+        gV = lin_V[-1].weight
+        for lin, sg in zip(reversed(lin_V[:-1]), reversed(sig_V)):
+            gV = (gV * sg) @ lin.weight
+        gx = g - gV                                              # d(1/2 v^T M v - V)/dx
+        gq = self._from_sorted(torch.cat(
+            [gx[:, :self.n_p],
+             c * gx[:, self.n_p + self.n_r:] - s * gx[:, self.n_p:self.n_p + self.n_r]], dim=-1))
+        rhs = (tau + gq).unsqueeze(2) - Mdot_v
+        return _CholeskySolve.apply(L, rhs).squeeze(2)
 
     # -- dynamics -------------------------------------------------------------------------
     def acceleration(self, q: Tensor, v: Tensor, tau: Tensor) -> Tensor:

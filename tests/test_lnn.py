@@ -1,0 +1,240 @@
+"""The Lagrangian network against physics that does not come from this code.
+
+- The fast path's hand-derived derivatives against ``torch.func.jvp`` of the same networks
+  (generic path), on random weights, for every paper system and a URDF whose prismatic
+  joint is not first.
+- With the true L(q) (Cholesky factor of textbook closed-form mass matrices, first checked
+  against Pinocchio's CRBA) and the true V(q), the LNN reproduces the true Ralston RK2 step
+  of ``Simulator(integrator='rk2')`` (Pinocchio's ABA).
+- M(q) is symmetric positive definite for any weights.
+- Fitted to pendulum transitions of the true simulator, the LNN recovers M = m l^2 = 1 and
+  dV/dq = System.gravity_vector.
+"""
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import load
+from physmbrl.models.lnn import LNN, acceleration_generic
+from physmbrl.sim import Simulator
+from physmbrl.tasks import SwingUpTask
+
+torch.set_num_threads(1)
+DT = torch.float64
+G = 9.8
+m, l, r = 0.1, 1.0, 0.5  # uniform rod of DESIGN.md
+I = m * l**2 / 12.0
+MC = 1.0
+
+
+# -- closed-form rigid-body models in torch (textbook Lagrangian mechanics) ---------------
+def cartpole_M_V(q):
+    th = q[..., 1]
+    c = torch.cos(th)
+    M = torch.stack([torch.stack([torch.full_like(c, MC + m), m * r * c], -1),
+                     torch.stack([m * r * c, torch.full_like(c, I + m * r**2)], -1)], -2)
+    V = m * G * r * c  # pole centre at height r cos(theta), the cart at height 0
+    return M, V
+
+
+def acrobot_M_V(q):
+    q1, q2 = q[..., 0], q[..., 1]
+    c2 = torch.cos(q2)
+    M11 = 2 * I + m * r**2 + m * (l**2 + r**2 + 2 * l * r * c2)
+    M12 = I + m * (r**2 + l * r * c2)
+    M22 = torch.full_like(c2, I + m * r**2)
+    M = torch.stack([torch.stack([M11, M12], -1), torch.stack([M12, M22], -1)], -2)
+    V = m * G * r * torch.cos(q1) + m * G * (l * torch.cos(q1) + r * torch.cos(q1 + q2))
+    return M, V
+
+
+CLOSED_FORM = {"cartpole": cartpole_M_V, "acrobot": acrobot_M_V}
+
+
+def random_states(rng, s, B, qscale=np.pi, vscale=3.0):
+    q = rng.uniform(-qscale, qscale, (B, s.n))
+    v = rng.uniform(-vscale, vscale, (B, s.n))
+    return q, v
+
+
+@pytest.mark.parametrize("name", ["cartpole", "acrobot"])
+def test_closed_form_matches_pinocchio(name, rng):
+    s = load(name)
+    q, _ = random_states(rng, s, 100)
+    M, V = CLOSED_FORM[name](torch.as_tensor(q))
+    for i in range(len(q)):
+        np.testing.assert_allclose(M[i].numpy(), s.mass_matrix(q[i]), atol=1e-12, rtol=0)
+        assert abs(V[i].item() - s.potential_energy(q[i])) <= 1e-12
+
+
+@pytest.mark.parametrize("name", ["cartpole", "acrobot"])
+def test_true_L_and_V_reproduce_true_rk2_step(name, rng):
+    s = load(name)
+    task = SwingUpTask(s)
+    sim = Simulator(s, integrator="rk2")
+    cf = CLOSED_FORM[name]
+    model = LNN(s, l_net=lambda q: torch.linalg.cholesky(cf(q)[0]), v_net=lambda q: cf(q)[1])
+    assert model.derivatives == "generic"
+    B = 50
+    q, v = random_states(rng, s, B, vscale=5.0)
+    a = rng.uniform(-1.5, 1.5, (B, s.n_actuators))  # beyond [-1, 1]: clipping is tested too
+    obs = task.observation(q, v)
+    pred = model(torch.as_tensor(obs), torch.as_tensor(a)).detach().numpy()
+    for i in range(B):
+        res = sim.step(q[i], v[i], s.torques(a[i]))
+        np.testing.assert_allclose(pred[i], task.observation(res.q, res.v), atol=1e-9, rtol=0)
+    # and the accelerations themselves against Pinocchio's ABA
+    tau = s.torques(a)
+    acc = model.acceleration(torch.as_tensor(q), torch.as_tensor(v), torch.as_tensor(tau)).detach().numpy()
+    for i in range(B):
+        np.testing.assert_allclose(acc[i], s.acceleration(q[i], v[i], tau[i]), atol=1e-9, rtol=0)
+
+
+def _odd_order_urdf(tmp_path):
+    """A revolute joint, then a prismatic joint along the link, then a revolute one."""
+    def link(name, mass, z):
+        return (f'<link name="{name}"><inertial><origin xyz="0 0 {z}"/><mass value="{mass}"/>'
+                f'<inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial></link>')
+    txt = f"""<?xml version="1.0"?><robot name="odd"><link name="world"/>
+    {link('a', 0.3, 0.5)}{link('b', 0.2, 0.2)}{link('c', 0.1, 0.5)}
+    <joint name="j1" type="revolute"><parent link="world"/><child link="a"/><axis xyz="0 1 0"/>
+      <limit lower="-3.2" upper="3.2" effort="1.0" velocity="100"/></joint>
+    <joint name="j2" type="prismatic"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/>
+      <origin xyz="0 0 1"/><limit lower="-1" upper="1" effort="0" velocity="100"/></joint>
+    <joint name="j3" type="revolute"><parent link="b"/><child link="c"/><axis xyz="0 1 0"/>
+      <limit lower="-3.2" upper="3.2" effort="2.0" velocity="100"/></joint></robot>"""
+    p = tmp_path / "odd.urdf"
+    p.write_text(txt)
+    return str(p)
+
+
+@pytest.mark.parametrize("name", ["pendulum", "reacher", "cartpole", "acrobot", "cart3pole", "acro3bot", "odd"])
+def test_fast_path_matches_generic_jvp(name, rng, tmp_path):
+    s = load(_odd_order_urdf(tmp_path) if name == "odd" else name)
+    torch.manual_seed(0)
+    model = LNN(s)
+    assert model.derivatives == "fast"
+    B = 16
+    q, v = (torch.as_tensor(x) for x in random_states(rng, s, B, vscale=4.0))
+    tau = torch.as_tensor(rng.normal(size=(B, s.n)))
+    fast = model.acceleration(q, v, tau)
+    ref = acceleration_generic(model.cholesky_factor, model.potential, q, v, tau)
+    assert torch.allclose(fast, ref, atol=1e-10, rtol=0), (fast - ref).abs().max()
+    gV = model.potential_grad(q)
+    gV_ref = torch.func.vmap(torch.func.grad(lambda qq: model.potential(qq[None])[0]))(q)
+    assert torch.allclose(gV, gV_ref, atol=1e-12, rtol=0)
+    # gradients of a loss with respect to the weights (what training uses) agree too
+    task = SwingUpTask(s)
+    obs = torch.as_tensor(task.observation(q.numpy(), v.numpy()))
+    act = torch.as_tensor(rng.uniform(-1, 1, (B, s.n_actuators)))
+    target = torch.randn(B, model.obs_dim, dtype=DT)
+    grads = {}
+    for mode in ("fast", "generic"):
+        model.derivatives = mode
+        model.zero_grad()
+        (model(obs, act) - target).abs().mean().backward()
+        grads[mode] = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.parameters()]
+    for gf, gg in zip(grads["fast"], grads["generic"]):
+        assert torch.allclose(gf, gg, atol=1e-10, rtol=0)
+
+
+def test_observation_layout_and_torques(rng):
+    s = load("cart3pole")
+    task = SwingUpTask(s)
+    model = LNN(s)
+    q, v = random_states(rng, s, 8)
+    obs = torch.as_tensor(task.observation(q, v))
+    qq, vv = model.state_from_obs(obs)
+    np.testing.assert_allclose(qq.numpy(), q, atol=1e-14)
+    np.testing.assert_allclose(model.obs_from_state(qq, vv).numpy(), obs.numpy(), atol=1e-15)
+    a = rng.uniform(-2, 2, (8, s.n_actuators))
+    np.testing.assert_allclose(model.torques(torch.as_tensor(a)).numpy(), s.torques(a), atol=0)
+
+
+def test_float32_option_and_interface(rng):
+    s = load("acrobot")
+    model = LNN(s, hidden=(32, 16), dtype=torch.float32)
+    obs = torch.as_tensor(SwingUpTask(s).observation(*random_states(rng, s, 5)), dtype=torch.float32)
+    out = model(obs, torch.zeros(5, s.n_actuators))
+    assert out.dtype == torch.float32 and out.shape == (5, 6)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    with torch.no_grad():  # the fast path needs no autograd inside
+        assert torch.allclose(model(obs, torch.zeros(5, 1)), out)
+
+
+@pytest.mark.parametrize("scale", [1.0, 10.0, 100.0])
+@pytest.mark.parametrize("name", ["acrobot", "cart3pole"])
+def test_mass_matrix_spd_for_any_weights(name, scale, rng):
+    s = load(name)
+    torch.manual_seed(int(scale))
+    model = LNN(s)
+    with torch.no_grad():  # PyTorch's default initialisation, magnified
+        for p in model.parameters():
+            p.mul_(scale)
+    q = torch.as_tensor(rng.uniform(-np.pi, np.pi, (256, s.n)) * 3)
+    with torch.no_grad():
+        L = model.cholesky_factor(q)
+        M = model.mass_matrix(q)
+    assert torch.equal(L, torch.tril(L))
+    assert (torch.diagonal(L, dim1=1, dim2=2) >= model.diag_eps).all()
+    assert torch.equal(M, M.transpose(1, 2))
+    # positive definite: x^T M x = |L^T x|^2 > 0 for random x, and a Cholesky factorisation
+    # exists; eigenvalues are checked at the default initialisation only (magnified weights
+    # give condition numbers ~1e16, beyond what eigvalsh resolves in float64).
+    x = torch.randn(256, s.n, 1, dtype=DT)
+    assert ((x.transpose(1, 2) @ M @ x) > 0).all()
+    if scale == 1.0:
+        assert (torch.linalg.eigvalsh(M) > 0).all()
+        assert (torch.linalg.cholesky_ex(M).info == 0).all()
+
+
+def test_fit_pendulum_recovers_mass_and_gravity():
+    """Fitted on random-action transitions, the LNN recovers M = 1 and dV/dq.
+
+    With tau = 0 only M^{-1} dV/dq would be identifiable (M, V up to a common scale); the
+    random actions (scale 2) pin the scale of M.  Data: the true RK4 simulator (the LNN
+    integrates with RK2; the difference at dt = 0.02 is far below the tolerances).
+    Tolerances: |M - 1| <= 0.02 and |dV/dq - G(q)| <= 0.02 * max|G| = 0.196 over q in [-pi, pi]
+    (measured when written: 6e-4 and 0.02).
+    """
+    t0 = time.process_time()
+    s = load("pendulum")
+    task = SwingUpTask(s)
+    sim = Simulator(s)
+    gen = np.random.default_rng(0)
+    N = 4000
+    q = gen.uniform(-np.pi, np.pi, (N, 1))
+    v = gen.uniform(-6, 6, (N, 1))
+    a = gen.uniform(-1, 1, (N, 1))
+    res = sim.step_batch(q, v, s.torques(a))
+    obs = torch.as_tensor(task.observation(q, v))
+    nxt = torch.as_tensor(task.observation(res.q, res.v))
+    act = torch.as_tensor(a)
+    torch.manual_seed(0)
+    model = LNN(s)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 600)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(600):
+        idx = torch.randint(0, N, (128,), generator=g)
+        # L1 on the next observation, divided by dt^2 (Adam is scale invariant: this only
+        # makes the printed loss an acceleration error).
+        loss = (model(obs[idx], act[idx]) - nxt[idx]).abs().mean() / s.dt**2
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    grid = np.linspace(-np.pi, np.pi, 101)[:, None]
+    qg = torch.as_tensor(grid)
+    with torch.no_grad():
+        M = model.mass_matrix(qg)[:, 0, 0].numpy()
+        dV = model.potential_grad(qg)[:, 0].numpy()
+    G_true = np.array([s.gravity_vector(x) for x in grid])[:, 0]
+    # sign convention: V = m g l cos q (upright at 0) so dV/dq = -m g l sin q
+    np.testing.assert_allclose(G_true, -1.0 * G * 1.0 * np.sin(grid[:, 0]), atol=1e-12)
+    assert np.abs(M - 1.0).max() <= 0.02, np.abs(M - 1.0).max()
+    assert np.abs(dV - G_true).max() <= 0.02 * np.abs(G_true).max(), np.abs(dV - G_true).max()
+    assert time.process_time() - t0 < 60
