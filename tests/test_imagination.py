@@ -185,3 +185,39 @@ def test_lyapunov_cli(tiny_sweep, tmp_path, capsys):
     assert "mbrl-lnn policy" in capsys.readouterr().out
     assert main(["lyapunov", "acrobot", "--checkpoint", str(ck), "--no-progress"]) == 2  # wrong system
     assert main(["lyapunov", "pendulum", "--q0", "1", "2", "--no-progress"]) == 2  # wrong shape
+
+
+def test_load_policy_sac_run_is_sb3_deterministic_and_differentiable(tmp_path):
+    """A SAC run directory (layout of physmbrl sac) loads as SB3's deterministic actor; da/ds by
+    autodiff matches finite differences."""
+    import json
+
+    from stable_baselines3 import SAC
+
+    from physmbrl.analysis.lyapunov import observation_torch, policy_jacobian
+    from physmbrl.analysis.policies import load_policy
+    from physmbrl.env import PhysmbrlEnv
+
+    env = PhysmbrlEnv("cartpole")
+    model = SAC("MlpPolicy", env, policy_kwargs={"net_arch": [16, 16]}, seed=0, device="cpu")
+    (tmp_path / "sac_ckpt_3").mkdir()
+    model.save(tmp_path / "sac_ckpt_3" / "model.zip")
+    torch.save({"episode": 3, "env_steps": 3000, "dir": "sac_ckpt_3"}, tmp_path / "checkpoint.pt")
+    (tmp_path / "config.json").write_text(json.dumps({"algorithm": "stable_baselines3.SAC", "urdf": "cartpole",
+                                                      "dt": 0.01}))
+    system, policy, method = load_policy(tmp_path)
+    assert method == "sac" and system.name == env.system.name
+    task = SwingUpTask(system)
+    rng = np.random.default_rng(0)
+    S = rng.standard_normal((4, 2 * system.n))
+    obs = task.observation(S[:, :system.n], S[:, system.n:])
+    expect, _ = model.predict(obs.astype(np.float32), deterministic=True)
+    A, dA = policy_jacobian(policy, S, lambda St: observation_torch(system, St))
+    np.testing.assert_allclose(A, expect, atol=1e-6)
+    eps = 1e-3  # float32 network: central differences at a coarse step
+    for j in range(2 * system.n):
+        e = np.zeros(2 * system.n)
+        e[j] = eps
+        fd = (policy_jacobian(policy, S + e, lambda St: observation_torch(system, St), need_jacobian=False)[0]
+              - policy_jacobian(policy, S - e, lambda St: observation_torch(system, St), need_jacobian=False)[0]) / (2 * eps)
+        np.testing.assert_allclose(dA[:, :, j], fd, atol=2e-3)
