@@ -28,13 +28,17 @@ W, H = 640, 480
 
 def screenshot(html: Path, png: Path) -> np.ndarray:
     """Render ``html`` in headless Chromium (software WebGL) and return the RGB pixels."""
+    return screenshot_url(html.resolve().as_uri(), png)
+
+
+def screenshot_url(url: str, png: Path) -> np.ndarray:
     from PIL import Image
 
     with tempfile.TemporaryDirectory() as profile:
         cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                "--disable-background-networking", "--disable-component-update", "--disable-sync",
                f"--user-data-dir={profile}", f"--window-size={W},{H}", "--virtual-time-budget=1500",
-               "--hide-scrollbars", f"--screenshot={png}", html.resolve().as_uri()]
+               "--hide-scrollbars", f"--screenshot={png}", url]
         r = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=120)
     assert png.is_file(), f"chromium wrote no screenshot (rc {r.returncode}): {r.stdout[-2000:]!r}"
     return np.asarray(Image.open(png).convert("RGB")).astype(int)
@@ -154,6 +158,9 @@ def test_live_server_listens_on_loopback_only(acrobot_scene):
         vis = server.visualizer()
         replay_scene(acrobot_scene["system"], acrobot_scene["traj"]["q"][:20], 0.01, visualizer=vis)
         assert "handle_command_bytearray" in vis.static_html()
+        if os.path.exists(CHROMIUM):  # the live page (websocket on loopback) shows the robot too
+            live = screenshot_url(server.web_url, acrobot_scene["dir"] / "live.png")
+            assert orange_pixels(live).sum() > 100
         addr = _non_loopback_ipv4()
         if addr is not None:
             # Control: this address is reachable here when something listens on all interfaces ...
@@ -182,6 +189,21 @@ def test_cli_html_and_errors(tmp_path, capsys):
     np.savez(bad, x=np.zeros(3))
     assert main(["replay", str(bad), "--html", str(out)]) == 2
     assert "missing" in capsys.readouterr().err
+
+
+def test_cli_live_server_mode(tmp_path, capsys):
+    psutil = pytest.importorskip("psutil")
+    traj = tmp_path / "pend.npz"
+    assert main(["simulate", "pendulum", "--steps", "20", "--out", str(traj)]) == 0
+    def alive_children():
+        return {p.pid for p in psutil.Process().children(recursive=True)
+                if p.is_running() and p.status() != psutil.STATUS_ZOMBIE}
+
+    before = alive_children()
+    assert main(["replay", str(traj), "--serve-seconds", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "meshcat      http://127.0.0.1:" in out and "listening on 127.0.0.1 only" in out
+    assert alive_children() <= before  # the server process it started is gone
 
 
 def test_cli_help_explains_every_option(capsys):
