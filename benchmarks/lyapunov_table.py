@@ -10,6 +10,8 @@
        is never reached, so the whole episode counts) and
    (b) the standard MLE released at rest from horizontal (first revolute joint at pi/2, the
        others 0, carts at 0) over --passive-time seconds.
+3. A hand-designed pendulum swing-up (energy pumping, then PD near the top; NOT trained), to
+   show the finite-time MLE and the goal rule on an episode that does reach the goal.
 Prints Markdown tables (the ones in benchmarks/RESULTS.md).
 """
 
@@ -65,6 +67,21 @@ def trained(runs_dir: Path, episodes: int) -> list[dict]:
     return rows
 
 
+class EnergySwingUp(torch.nn.Module):
+    """Pendulum (obs = [cos q, sin q, v], M = 1, V = g cos q): pump energy towards g, PD near the top."""
+
+    def __init__(self, g=9.8, k=1.0, kp=20.0, kd=4.0, switch=0.9):
+        super().__init__()
+        self.g, self.k, self.kp, self.kd, self.switch = g, k, kp, kd, switch
+
+    def forward(self, obs):
+        c, s, v = obs[:, 0], obs[:, 1], obs[:, 2]
+        energy = 0.5 * v ** 2 + self.g * c
+        pump = torch.clamp(self.k * (self.g - energy) * v, -1, 1)  # dE/dt = 2 a v
+        pd = torch.clamp(-(self.kp * s + self.kd * v) / 2.0, -1, 1)
+        return torch.where(c > self.switch, pd, pump)[:, None]
+
+
 def passive(episodes: int, t_passive: float) -> list[dict]:
     rows = []
     for name in PAPER_SYSTEMS:
@@ -101,6 +118,14 @@ def main() -> int:
                   f"{PAPER_MLE.get(r['system'], float('nan')):+.4f} |")
     else:
         print(f"No run with a checkpoint under {args.runs}.")
+    sysm = load_system("pendulum")
+    ref = finite_time_mle(sysm, EnergySwingUp(sysm.gravity).double(), episodes=args.episodes, seed=0)
+    print("\n### Hand-designed pendulum swing-up (energy pumping + PD; not trained, not comparable)\n")
+    print("| system | policy | finite-time MLE [1/s] | goal reached | mean t* [s] | mean return | paper (trained) |")
+    print("|---|---|---|---|---|---|---|")
+    print(f"| pendulum | energy pumping k=1, PD (20, 4) when cos q > 0.9 | {ref.mean:+.4f} ± {ref.std:.4f} | "
+          f"{int(ref.reached.sum())}/{len(ref.reached)} | {np.mean(ref.goal_step) * ref.dt:.2f} | "
+          f"{np.mean(ref.returns):.1f} | {PAPER_MLE['pendulum']:+.4f} |")
     if not args.no_passive:
         ps = passive(args.episodes, args.passive_time)
         print("\n### Passive reference (zero action; NOT comparable with the paper's closed-loop values)\n")
