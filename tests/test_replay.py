@@ -240,3 +240,34 @@ def test_cli_replays_a_run_with_ghosts_and_plot(tiny_run, tmp_path, capsys):
     assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["replay", str(tiny_run), "--html", str(out), "--episode", "0", "--ghosts", "1"]) == 0
     assert "stretch 0 of" in capsys.readouterr().out
+
+
+def test_diverging_ghost_does_not_break_the_scene():
+    """A model that blows up (NaN) leaves its ghost at its last finite state; the camera stays on the truth."""
+    s = load_system("pendulum")
+    task = SwingUpTask(s)
+    tr = simulate(s, 30, "sine", 0)
+
+    def exploding(obs, action):
+        out = obs * 3.0
+        out[np.abs(out) > 50] = np.nan
+        return out
+
+    ghosts = imagine_segments(exploding, task, tr["q"], tr["v"], tr["action"], ghost_starts(30, 1, 30))
+    assert not np.isfinite(ghosts[0].q).all()
+    scene, info = replay_scene(s, tr["q"], tr["dt"], ghosts, 1)
+    assert info["ghosts"] == 1
+    import umsgpack
+
+    def floats(x):
+        if isinstance(x, float):
+            yield x
+        elif isinstance(x, dict):
+            for v in x.values():
+                yield from floats(v)
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                yield from floats(v)
+
+    values = [f for c in scene.recorder.commands() for f in floats(umsgpack.unpackb(c))]
+    assert len(values) > 1000 and np.isfinite(values).all()

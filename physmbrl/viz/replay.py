@@ -441,7 +441,11 @@ class ReplayScene:
         ghost_q = np.repeat(q[None], n_ghosts, 0) if n_ghosts else np.zeros((0,) + q.shape)
         for g in ghosts:
             L = min(len(g.q), len(q) - g.start)
-            ghost_q[g.ghost, g.start:g.start + L] = g.q[:L]
+            gq = np.array(g.q[:L], dtype=float)
+            for h in range(1, L):  # a diverged imagination stays at its last finite state
+                if not np.isfinite(gq[h]).all():
+                    gq[h] = gq[h - 1]
+            ghost_q[g.ghost, g.start:g.start + L] = gq
         anim = Animation(default_framerate=fps)
         for f, k in enumerate(ks):
             with anim.at_frame(self.vis, f) as frame:
@@ -454,11 +458,8 @@ class ReplayScene:
         self.show(true_name, q[0])
         for j in range(n_ghosts):
             self.show(f"ghost{j}", ghost_q[j, 0])
-        if frame_camera:
-            pts = [self.swept_points(q, true_name)]
-            if n_ghosts:
-                pts.append(self.swept_points(ghost_q.reshape(-1, q.shape[1]), "ghost0"))
-            self.frame(np.vstack(pts))
+        if frame_camera:  # on the true motion only: a drifting ghost may leave the picture
+            self.frame(self.swept_points(q, true_name))
         self.vis.set_animation(anim, play=True, repetitions=REPETITIONS)
         return {"frames": len(ks), "fps": fps, "duration": len(ks) / fps, "ghosts": n_ghosts}
 
