@@ -251,3 +251,31 @@ def test_finite_time_mle_matches_two_trajectory_separation(name, with_policy):
                           initial_states=(q0[None], np.zeros((1, n))), tangent0=u0[None, :, None])
     assert abs(r.mle[0] - ref) < 1e-4, (r.mle, ref)
     assert abs(ref) > 0.05  # a non-trivial growth rate
+
+
+@pytest.mark.slow
+def test_erd_double_pendulum_chaotic_and_continuous_joints_agree(erd_double_pendulum,
+                                                                 erd_double_pendulum_continuous):
+    """example-robot-data's double pendulum, passive, from q = (1, 0): positive MLE, +- pairs, and the
+    continuous-joint variant (Pinocchio's (cos, sin) configuration) gives the same spectrum."""
+    import warnings
+
+    from physmbrl.system import System
+    out = []
+    for urdf in (erd_double_pendulum, erd_double_pendulum_continuous):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sysm = System(urdf, dt=0.002)
+        out.append(L.system_lyapunov(sysm, np.array([1.0, 0.0, 0.0, 0.0]), 20.0, k=4).exponents)
+    lam = out[0]
+    assert lam[0] > 1.0
+    assert abs(lam[0] + lam[3]) < 0.02 * lam[0] and abs(lam[1] + lam[2]) < 0.02 * lam[0]
+    np.testing.assert_allclose(out[1], out[0], atol=1e-8)
+
+
+@pytest.mark.slow
+def test_lorenz_mle_long():
+    f, jac = L.lorenz()
+    s0 = np.array([1.0, 1.0, 1.0]) + np.random.default_rng(1).standard_normal((16, 3))
+    r = L.ode_lyapunov(f, jac, s0, 0.01, 1000.0, t_transient=20.0, renorm_every=10)
+    assert abs(r.mle - 0.9056) < 0.005, r.mle
