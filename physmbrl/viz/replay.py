@@ -37,7 +37,7 @@ GHOST_RGBA = ((0.55, 0.25, 0.95, 0.35), (0.80, 0.30, 0.85, 0.35), (0.40, 0.35, 0
 PAGE_BACKGROUND = "#f4f5f7"
 FOV_DEG = 30.0
 MAX_FPS = 50.0
-MIN_EXTENT = 0.5  # m, half-size of the framed region at least
+MIN_EXTENT = 0.15  # m, half-size of the framed region at least
 REPETITIONS = 1000  # the animation loops (meshcat needs a finite count)
 
 
@@ -255,6 +255,17 @@ def rollout_errors(system, q_true, v_true, ghosts: list[GhostRollout]) -> dict[s
 # ---------------------------------------------------------------------------------------
 # The scene
 # ---------------------------------------------------------------------------------------
+def load_visual_model(system):
+    """The URDF's visual geometry; ``package://`` meshes are looked up in the URDF's ancestors."""
+    from ..errors import URDFError
+    path = system.path.resolve()
+    dirs = [str(d) for d in path.parents]
+    try:
+        return pin.buildGeomFromUrdf(system.model, str(path), pin.GeometryType.VISUAL, package_dirs=dirs)
+    except Exception as err:  # noqa: BLE001 - Pinocchio raises ValueError/RuntimeError with C++ text
+        raise URDFError(f"cannot load the visual geometry of {system.path} for the viewer: {err}") from None
+
+
 @dataclass
 class _Robot:
     viz: object
@@ -282,7 +293,7 @@ class ReplayScene:
             self.recorder = RecordingWindow()
             visualizer = meshcat.Visualizer(window=self.recorder)
         self.vis = visualizer
-        self.visual_model = pin.buildGeomFromUrdf(system.model, str(system.path), pin.GeometryType.VISUAL)
+        self.visual_model = load_visual_model(system)
         self.robots: dict[str, _Robot] = {}
         self.caption = ""
         # meshcat 0.3's gradient background renders black-to-brown in current browsers
@@ -402,20 +413,23 @@ class ReplayScene:
         """Corner points of every geometry of robot ``name`` over configurations ``qs``."""
         name = name or next(iter(self.robots))
         r = self.robots[name]
-        import coal
+        corners = {}
+        for gid, _ in r.names:  # each geometry's local bounding box (boxes, spheres, meshes)
+            go = r.viz.visual_model.geometryObjects[gid]
+            try:
+                go.geometry.computeLocalAABB()
+                lo, hi = go.geometry.aabb_local.min_ * go.meshScale, go.geometry.aabb_local.max_ * go.meshScale
+                corners[gid] = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                         for z in (lo[2], hi[2])])
+            except Exception:  # noqa: BLE001 - a geometry without a bounding box: its origin
+                corners[gid] = np.zeros((1, 3))
         pts = []
         step = max(1, len(qs) // 200)
         for q in qs[::step]:
             for (gid, _), (_, T) in zip(r.names, self._placements(name, q)):
-                g = r.viz.visual_model.geometryObjects[gid].geometry
-                if isinstance(g, coal.Box):
-                    h = g.halfSide
-                    c = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
-                    pts.append(c @ T[:3, :3].T + T[:3, 3])
-                elif isinstance(g, coal.Sphere):
-                    pts.append(T[:3, 3] + g.radius * np.vstack([np.eye(3), -np.eye(3)]))
-                else:
-                    pts.append(T[:3, 3][None])
+                R = T[:3, :3] / np.where(r.viz.visual_model.geometryObjects[gid].meshScale == 0, 1,
+                                         r.viz.visual_model.geometryObjects[gid].meshScale)
+                pts.append(corners[gid] @ R.T + T[:3, 3])
         return np.vstack(pts)
 
     # -- animation --------------------------------------------------------------------
