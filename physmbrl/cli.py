@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "eval",
     "sac",
     "sweep",
+    "curves",
     "replay",
     "lyapunov",
     "analyze",

@@ -45,15 +45,17 @@ its RNG states).
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..runlog import RunDir
+from ..runlog import RunDir, atomic_write_text
 
 CKPT_PREFIX = "sac_ckpt_"
 
@@ -199,14 +201,19 @@ class SACRun:
             episode, wall0 = int(ck["episode"]), float(ck["wall_time"])
             model._last_obs = None  # restart at an episode boundary on the new env
             model.set_random_seed(c.seed + episode)
-        cfg = {"method": "sac", "urdf": self.urdf, "system": self.system.name, "dt": self.system.dt,
+        cfg = {"method": "sac", "urdf": self.urdf, "system": Path(self.urdf).stem, "seed": c.seed, "dt": self.system.dt,
                "episode_length": L, "episodes": n_episodes, "sac": c.to_dict(),
                "algorithm": "stable_baselines3.SAC"}
         import stable_baselines3
         cfg["stable_baselines3_version"] = stable_baselines3.__version__
-        cfg["resumed_from_episode"] = episode
         if episode == 0 or not (self.rundir.path / "config.json").exists():
             self.rundir.write_config(cfg)
+        else:  # keep the original configuration, record the resume (and a changed budget)
+            old = self.rundir.read_config()
+            old["sac"]["steps"], old["episodes"] = c.steps, n_episodes
+            old.setdefault("resumes", []).append({"episode": episode, "argv": sys.argv,
+                                                  "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
+            atomic_write_text(self.rundir.path / "config.json", json.dumps(old, indent=2, sort_keys=True))
         model.set_logger(Logger(folder=None, output_formats=[]))
         env.seed(c.seed + episode)
 

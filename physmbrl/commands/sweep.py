@@ -1,0 +1,87 @@
+"""``physmbrl sweep``: a grid of (system, method, seed) runs as Ray tasks; see :mod:`physmbrl.sweep`."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "sweep", help="run a grid of systems x methods x seeds on Ray (idempotent, resumable)",
+        description="Run every (system, method, seed) as one Ray task, on a local Ray instance (default) or "
+                    "a cluster (--address). Layout OUT/<system>/<method>/seed<k>/, one run directory each "
+                    "(config.json, metrics.csv, tb/, checkpoints, sweep.log). Running the same sweep again "
+                    "skips finished runs (DONE), resumes killed ones from their checkpoints and retries failed "
+                    "ones; a failing run never stops the others. Ends with a summary table (also OUT/summary.csv); "
+                    "exit code 1 if any run failed.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--systems", required=True,
+                   help="comma-separated paper systems or URDF paths, e.g. acrobot,cart3pole")
+    p.add_argument("--methods", default="mbrl-lnn,mbrl-dnn,sac",
+                   help="comma-separated methods: mbrl-lnn and mbrl-dnn (physmbrl train --model lnn|dnn), "
+                        "sac (physmbrl sac)")
+    p.add_argument("--seeds", default="0-4", help="seeds: a range 0-4, a list 0,2,5, or both 0-2,7")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="episodes per MBRL run (default: the paper's budget, 125 to 2000 by system and model)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="environment steps per SAC run, a multiple of 1000 (default: the paper's, 1.25 M or 10 M)")
+    p.add_argument("--out", required=True, help="sweep directory")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--address", default=None,
+                       help="Ray cluster to join, e.g. ray://head:10001 or auto; OUT must be on a file system "
+                            "every node sees, with physmbrl installed on every node")
+    where.add_argument("--local", action="store_true",
+                       help="start a local Ray instance (the default; ignores RAY_ADDRESS)")
+    p.add_argument("--cpus-per-run", type=float, default=1,
+                   help="CPUs Ray reserves per run; torch threads are set to match (rounded, at least 1)")
+    p.add_argument("--num-cpus", type=int, default=None,
+                   help="CPUs of the local Ray instance (default: all of this machine's)")
+    p.add_argument("--train-args", default="", metavar="'ARGS'",
+                   help="extra options for every `physmbrl train` run, one quoted string")
+    p.add_argument("--sac-args", default="", metavar="'ARGS'",
+                   help="extra options for every `physmbrl sac` run, e.g. '--eval-episodes 5'")
+    p.add_argument("--dry-run", action="store_true", help="print the plan (and what would be skipped/resumed) and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import os
+    import shlex
+    from pathlib import Path
+
+    from .. import sweep as sw
+    from ..errors import PhysmbrlError
+
+    if args.cpus_per_run <= 0:
+        raise PhysmbrlError("--cpus-per-run must be positive")
+    if args.episodes is not None and args.episodes < 1:
+        raise PhysmbrlError("--episodes must be at least 1")
+    systems = sw.parse_list(args.systems, "systems")
+    methods = sw.parse_list(args.methods, "methods")
+    seeds = sw.parse_seeds(args.seeds)
+    extra = {"mbrl-lnn": shlex.split(args.train_args), "mbrl-dnn": shlex.split(args.train_args),
+             "sac": shlex.split(args.sac_args)}
+    threads = max(1, int(round(args.cpus_per_run)))
+    specs = sw.plan(args.out, systems, methods, seeds, episodes=args.episodes, steps=args.steps,
+                    threads=threads, extra=extra)
+    if args.dry_run:
+        for s in specs:
+            state = ("done, skip" if (Path(s.path) / "DONE").exists() else
+                     "resume" if (Path(s.path) / "checkpoint.pt").exists() else "start")
+            print(f"{s.key:40s} {s.episodes:6d} episodes  {state:10s} {s.path}")
+        return 0
+    address = None if args.local else (args.address or os.environ.get("RAY_ADDRESS") or None)
+    print(f"sweep: {len(specs)} runs ({len(systems)} systems x {len(methods)} methods x {len(seeds)} seeds) "
+          f"on {'Ray at ' + address if address else 'a local Ray instance'}, {args.cpus_per_run:g} CPU per run",
+          flush=True)
+    rows = sw.run_sweep(specs, args.out, address=address, cpus_per_run=args.cpus_per_run,
+                        num_cpus=args.num_cpus, progress=not args.no_progress,
+                        config={"systems": systems, "methods": methods, "seeds": seeds,
+                                "cpus_per_run": args.cpus_per_run, "address": address})
+    print(sw.format_table(rows))
+    print(f"summary: {Path(args.out) / 'summary.csv'}")
+    failed = [r for r in rows if r["status"] == "failed"]
+    if failed:
+        print(f"{len(failed)} run(s) failed; their logs: " + ", ".join(f"{r['path']}/sweep.log" for r in failed))
+    return 1 if failed else 0

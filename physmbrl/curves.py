@@ -1,0 +1,221 @@
+"""Training curves: the paper's Figure (evaluation return against environment steps).
+
+Runs are found in sweep directories (``OUT/<system>/<method>/seed<k>/metrics.csv``) or given
+as run directories (``metrics.csv`` + ``config.json``); system, method and seed come from the
+run's ``config.json`` (method ``sac``, or ``mbrl-<model>`` for ``physmbrl train``), falling
+back to the sweep layout's directory names.
+
+Aggregation, per (system, method):
+
+- the curves of the seeds are aligned on ``env_steps``; at each step the **mean** over the
+  seeds that reached it is drawn as a solid line and the **min–max** range over those seeds
+  as a shaded band (runs still going simply contribute fewer points);
+- the **best average return after convergence** (the paper's dashed lines) is
+  ``max_t MA_w(mean)(t)``: the maximum over the seed-mean curve of its trailing moving average
+  over the last ``w`` evaluations (``w = 10`` by default, i.e. 10 episodes = 10 000 steps;
+  for a curve shorter than ``w`` the average over all its points). A single lucky
+  evaluation therefore cannot set it; a policy must hold the return for ``w`` evaluations.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .runlog import CONFIG, METRICS, RunDir
+
+METHOD_ORDER = ["mbrl-lnn", "mbrl-dnn", "sac"]
+METHOD_LABEL = {"mbrl-lnn": "MBRL-LNN", "mbrl-dnn": "MBRL-DNN", "sac": "SAC"}
+METHOD_COLOR = {"mbrl-lnn": "tab:blue", "mbrl-dnn": "tab:orange", "sac": "tab:green"}
+SYSTEM_ORDER = ["reacher", "pendulum", "cartpole", "cart2pole", "acrobot", "cart3pole", "acro3bot"]
+
+# Table 1 of the paper: average return of each method.
+PAPER_RETURNS = {
+    "reacher": {"mbrl-dnn": 942.7, "mbrl-lnn": 943.4, "sac": 943.2},
+    "pendulum": {"mbrl-dnn": 787.3, "mbrl-lnn": 786.7, "sac": 786.8},
+    "cartpole": {"mbrl-dnn": 899.4, "mbrl-lnn": 900.0, "sac": 897.4},
+    "cart2pole": {"mbrl-dnn": 786.4, "mbrl-lnn": 828.3, "sac": 801.7},
+    "acrobot": {"mbrl-dnn": 764.5, "mbrl-lnn": 911.8, "sac": 817.8},
+    "cart3pole": {"mbrl-dnn": 757.0, "mbrl-lnn": 916.6, "sac": 759.4},
+    "acro3bot": {"mbrl-dnn": 739.7, "mbrl-lnn": 929.4, "sac": 853.5},
+}
+
+
+@dataclass
+class Run:
+    system: str
+    method: str
+    seed: int | str
+    path: Path
+    steps: np.ndarray
+    returns: np.ndarray
+
+
+@dataclass
+class Curve:
+    system: str
+    method: str
+    seeds: list = field(default_factory=list)
+    steps: np.ndarray = None
+    mean: np.ndarray = None
+    lo: np.ndarray = None
+    hi: np.ndarray = None
+    n: np.ndarray = None          # seeds contributing at each step
+    best_avg: float = math.nan    # best average return after convergence
+    best_avg_step: int = 0
+
+
+def _identify(d: Path) -> tuple[str, str, int | str]:
+    cfg = {}
+    if (d / CONFIG).exists():
+        try:
+            cfg = json.loads((d / CONFIG).read_text())
+        except json.JSONDecodeError:
+            cfg = {}
+    method = cfg.get("method")
+    if method not in METHOD_LABEL:
+        model = cfg.get("model")
+        if isinstance(model, dict):  # a nested model configuration
+            model = model.get("kind") or model.get("name") or model.get("model")
+        if model in ("lnn", "dnn"):
+            method = f"mbrl-{model}"
+        elif d.parent.name in METHOD_LABEL or d.name.startswith("seed"):
+            method = d.parent.name
+        else:
+            method = method or "unknown"
+    system = cfg.get("system") or (Path(cfg["urdf"]).stem if cfg.get("urdf") else None)
+    if system is None:
+        system = d.parent.parent.name if d.name.startswith("seed") else "unknown"
+    seed = cfg.get("seed")
+    if seed is None and isinstance(cfg.get("sac"), dict):
+        seed = cfg["sac"].get("seed")
+    if seed is None:
+        seed = int(d.name[4:]) if d.name.startswith("seed") and d.name[4:].isdigit() else d.name
+    return str(system), str(method), seed
+
+
+def find_runs(paths: list[str | Path]) -> list[Run]:
+    """Every run under the given sweep or run directories (a run: a directory with metrics.csv)."""
+    dirs: list[Path] = []
+    for p in map(Path, paths):
+        if not p.exists():
+            raise FileNotFoundError(f"no such directory: {p}")
+        if (p / METRICS).exists():
+            dirs.append(p)
+        else:
+            found = sorted(m.parent for m in p.rglob(METRICS))
+            if not found:
+                raise FileNotFoundError(f"{p}: no metrics.csv in it or below it (not a run or sweep directory)")
+            dirs.extend(found)
+    runs = []
+    for d in dict.fromkeys(dirs):
+        rows = RunDir(d, tensorboard=False).read_metrics()
+        rows = [r for r in rows if isinstance(r.get("eval_return"), (int, float)) and
+                isinstance(r.get("env_steps"), (int, float)) and math.isfinite(r["eval_return"])]
+        if not rows:
+            continue
+        system, method, seed = _identify(d)
+        runs.append(Run(system, method, seed, d, np.array([r["env_steps"] for r in rows], dtype=float),
+                        np.array([r["eval_return"] for r in rows], dtype=float)))
+    return runs
+
+
+def trailing_average(x: np.ndarray, w: int) -> np.ndarray:
+    """y[t] = mean(x[max(0, t-w+1) : t+1])."""
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    idx = np.arange(1, len(x) + 1)
+    start = np.maximum(idx - w, 0)
+    return (c[idx] - c[start]) / (idx - start)
+
+
+def aggregate(runs: list[Run], window: int = 10) -> list[Curve]:
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for r in runs:
+        groups.setdefault((r.system, r.method), []).append(r)
+    curves = []
+    for (system, method), rs in groups.items():
+        steps = np.unique(np.concatenate([r.steps for r in rs]))
+        table = np.full((len(rs), len(steps)), np.nan)
+        for i, r in enumerate(rs):
+            _, keep = np.unique(r.steps, return_index=True)  # one value per step
+            table[i, np.searchsorted(steps, r.steps[keep])] = r.returns[keep]
+        n = np.sum(np.isfinite(table), axis=0)
+        mean = np.nanmean(table, axis=0)
+        c = Curve(system, method, sorted((r.seed for r in rs), key=str), steps, mean,
+                  np.nanmin(table, axis=0), np.nanmax(table, axis=0), n)
+        ma = trailing_average(mean, max(1, int(window)))
+        k = int(np.argmax(ma))
+        c.best_avg, c.best_avg_step = float(ma[k]), int(steps[k])
+        curves.append(c)
+    return sorted(curves, key=lambda c: (_order(SYSTEM_ORDER, c.system), _order(METHOD_ORDER, c.method)))
+
+
+def _order(order: list[str], x: str):
+    return (order.index(x), x) if x in order else (len(order), x)
+
+
+def first_step_reaching(c: Curve, threshold: float, window: int = 1) -> int | None:
+    """First env_steps at which the (trailing-averaged) seed-mean curve is >= threshold, or None."""
+    ma = trailing_average(c.mean, max(1, window))
+    hit = np.nonzero(ma >= threshold)[0]
+    return int(c.steps[hit[0]]) if len(hit) else None
+
+
+def summary_rows(curves: list[Curve], window: int = 10) -> list[dict]:
+    rows = []
+    for c in curves:
+        paper = PAPER_RETURNS.get(c.system, {}).get(c.method)
+        rows.append({"system": c.system, "method": c.method, "seeds": len(c.seeds),
+                     "env_steps": int(c.steps[-1]), "last_mean": float(c.mean[-1]),
+                     "max_eval": float(np.nanmax(c.hi)), "best_avg": c.best_avg, "best_avg_step": c.best_avg_step,
+                     "paper_return": paper,
+                     "steps_to_paper": first_step_reaching(c, paper) if paper is not None else None})
+    return rows
+
+
+def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = False,
+         title: str | None = None) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    systems = list(dict.fromkeys(c.system for c in curves))
+    ncol = min(len(systems), 4)
+    nrow = math.ceil(len(systems) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.4 * nrow), squeeze=False)
+    for ax in axes.flat[len(systems):]:
+        ax.set_visible(False)
+    for ax, system in zip(axes.flat, systems):
+        for c in (c for c in curves if c.system == system):
+            color = METHOD_COLOR.get(c.method)
+            label = f"{METHOD_LABEL.get(c.method, c.method)} ({len(c.seeds)} seed{'s' * (len(c.seeds) != 1)})"
+            line, = ax.plot(c.steps, c.mean, color=color, lw=1.4, label=label)
+            color = line.get_color()
+            if len(c.seeds) > 1:
+                ax.fill_between(c.steps, c.lo, c.hi, color=color, alpha=0.2, lw=0)
+            ax.axhline(c.best_avg, color=color, ls="--", lw=1)
+            ax.annotate(f"{c.best_avg:.0f}", (c.steps[-1], c.best_avg),
+                        color=color, fontsize=7, ha="right", va="bottom")
+            if paper and (pv := PAPER_RETURNS.get(system, {}).get(c.method)) is not None:
+                ax.axhline(pv, color=color, ls=":", lw=1, alpha=0.7)
+        ax.set_title(system)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("evaluation return")
+        ax.set_ylim(-20, 1020)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    note = (f"solid: mean over seeds; band: min-max over seeds; dashed: best average return after "
+            f"convergence (max of the {window}-evaluation trailing mean)"
+            + ("; dotted: the paper's Table 1" if paper else ""))
+    fig.suptitle(title or "Training curves", fontsize=11)
+    fig.text(0.5, 0.005, note, ha="center", fontsize=7)
+    fig.tight_layout(rect=(0, 0.03, 1, 0.97))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out

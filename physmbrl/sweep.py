@@ -1,0 +1,350 @@
+"""Experiment grids on Ray: every (system, method, seed) as one Ray task.
+
+Layout: ``OUT/<system>/<method>/seed<k>/``, each a :class:`physmbrl.runlog.RunDir` written by
+the method's own command (``physmbrl train`` for ``mbrl-lnn``/``mbrl-dnn``, ``physmbrl sac``
+for ``sac``), run as a subprocess inside the Ray task, its stdout/stderr appended to
+``sweep.log`` in the run directory. The sweep itself records ``OUT/sweep.json`` (its
+configuration) and ``OUT/summary.csv`` (one row per run, rewritten at the end).
+
+Idempotence, decided per run by the driver from the run directory:
+
+- ``DONE`` present: skipped (nothing is started);
+- ``checkpoint.pt`` present: resumed with the command's ``--resume DIR``;
+- otherwise: started afresh.
+
+A run whose command exits non-zero (or whose Ray worker dies) is reported as failed with the
+last line of its log; the other runs go on. Running the sweep again retries it.
+
+Killing the sweep (SIGINT/SIGTERM, or SIGKILL of the driver) stops its local Ray and with it
+the run subprocesses (they are started with a parent-death signal on Linux); their
+checkpoints let the next invocation continue.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from .errors import PhysmbrlError
+
+# The paper's budgets (Table 1), in environment steps; episodes are 1000 steps.
+PAPER_STEPS = {
+    "mbrl-dnn": {"reacher": 250_000, "pendulum": 250_000, "cartpole": 250_000},
+    "mbrl-lnn": {"reacher": 125_000, "pendulum": 125_000, "cartpole": 125_000},
+    "sac": {"reacher": 1_250_000, "pendulum": 1_250_000, "cartpole": 1_250_000},
+}
+PAPER_STEPS_HARD = {"mbrl-dnn": 2_000_000, "mbrl-lnn": 500_000, "sac": 10_000_000}  # the other four systems
+EPISODE_STEPS = 1000
+MBRL_RANDOM_EPISODES = 10  # `physmbrl train`'s default K: its --episodes counts the learning episodes after them
+
+
+def paper_steps(method: str, system: str) -> int:
+    return PAPER_STEPS.get(method, {}).get(system, PAPER_STEPS_HARD.get(method, 1_000_000))
+
+
+@dataclass
+class RunSpec:
+    system: str
+    method: str
+    seed: int
+    path: str                 # absolute run directory
+    episodes: int             # budget: SAC: all episodes; MBRL: learning episodes after the random ones
+    threads: int = 1
+    extra: list[str] = field(default_factory=list)   # extra options passed to the command
+
+    @property
+    def key(self) -> str:
+        return f"{self.system}/{self.method}/seed{self.seed}"
+
+
+# -- methods: how to run one spec as a command line ---------------------------------------
+# A builder returns the arguments after the Python executable: ["-m", "physmbrl.cli", ...].
+# ``resume`` is true when the run directory holds a checkpoint.
+
+def _mbrl_argv(model: str):
+    def build(spec: RunSpec, resume: bool) -> list[str]:
+        if resume:  # the run's stored hyperparameters are used; --episodes, --threads may change
+            argv = ["-m", "physmbrl.cli", "train", "--resume", spec.path]
+        else:
+            argv = ["-m", "physmbrl.cli", "train", spec.system, "--model", model, "--seed", str(spec.seed),
+                    "--out", spec.path]
+        argv += ["--episodes", str(spec.episodes), "--threads", str(spec.threads), "--no-progress"]
+        return argv + ([] if resume else list(spec.extra))
+    return build
+
+
+def _sac_argv(spec: RunSpec, resume: bool) -> list[str]:
+    steps = str(spec.episodes * EPISODE_STEPS)
+    if resume:
+        argv = ["-m", "physmbrl.cli", "sac", "--resume", spec.path, "--steps", steps]
+    else:
+        argv = ["-m", "physmbrl.cli", "sac", spec.system, "--steps", steps, "--seed", str(spec.seed),
+                "--out", spec.path]
+    return argv + ["--threads", str(spec.threads), "--no-progress"] + list(spec.extra)
+
+
+METHODS: dict[str, Callable[[RunSpec, bool], list[str]]] = {
+    "mbrl-lnn": _mbrl_argv("lnn"),
+    "mbrl-dnn": _mbrl_argv("dnn"),
+    "sac": _sac_argv,
+}
+
+
+def register_method(name: str, build: Callable[[RunSpec, bool], list[str]]) -> None:
+    """Add a method to the sweep (e.g. a variant with other options); the builder runs in the driver."""
+    METHODS[name] = build
+
+
+# -- parsing --------------------------------------------------------------------------
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-4"`` → [0, 1, 2, 3, 4]; ``"0,3,7"``; ``"0-2,5"``."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                if b < a:
+                    raise ValueError
+                seeds.extend(range(a, b + 1))
+            else:
+                seeds.append(int(part))
+    except (ValueError, TypeError):
+        raise PhysmbrlError(f"--seeds: expected e.g. 0-4 or 0,2,5, got {text!r}") from None
+    if not seeds:
+        raise PhysmbrlError("--seeds: no seeds given")
+    return sorted(set(seeds))
+
+
+def parse_list(text: str, what: str) -> list[str]:
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items:
+        raise PhysmbrlError(f"--{what}: empty list")
+    return list(dict.fromkeys(items))
+
+
+def plan(out: str | os.PathLike, systems: list[str], methods: list[str], seeds: list[int],
+         episodes: int | None = None, steps: int | None = None, threads: int = 1,
+         extra: dict[str, list[str]] | None = None) -> list[RunSpec]:
+    """The grid, in order system → method → seed. ``episodes`` sets the MBRL budget (learning
+    episodes after the 10 random ones, as ``physmbrl train --episodes``), ``steps`` the SAC
+    budget; both default to the paper's Table 1 (e.g. pendulum: MBRL-LNN 0.125 M env steps =
+    10 random + 115 learning episodes, SAC 1.25 M). Other methods get ``episodes``."""
+    from .env import resolve_urdf
+
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise PhysmbrlError(f"--methods: unknown {unknown}; choose from {sorted(METHODS)}")
+    for s in systems:
+        if not Path(resolve_urdf(s)).is_file():
+            raise PhysmbrlError(f"--systems: no such URDF or paper system: {s}")
+    if steps is not None and steps % EPISODE_STEPS:
+        raise PhysmbrlError(f"--steps must be a multiple of {EPISODE_STEPS}, got {steps}")
+    out = Path(out).resolve()
+    specs = []
+    for system in systems:
+        name = Path(system).stem
+        for method in methods:
+            if method == "sac":
+                n = (steps if steps is not None else paper_steps(method, name)) // EPISODE_STEPS
+            else:  # physmbrl train's --episodes: learning episodes after the K random ones
+                n = (episodes if episodes is not None else
+                     paper_steps(method, name) // EPISODE_STEPS - MBRL_RANDOM_EPISODES)
+            for seed in seeds:
+                specs.append(RunSpec(name if system == name else str(resolve_urdf(system)), method, seed,
+                                     str(out / name / method / f"seed{seed}"), int(n), threads,
+                                     list((extra or {}).get(method, []))))
+    return specs
+
+
+# -- the Ray task -----------------------------------------------------------------------
+
+def _set_pdeathsig():  # runs in the child between fork and exec
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+
+
+def execute(argv: list[str], path: str, threads: int) -> dict:
+    """Run one command line (after the Python executable) with its output appended to
+    ``path/sweep.log``; returns {"rc", "error", "seconds"}. This is the body of the Ray task."""
+    import subprocess
+
+    Path(path).mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "PHYSMBRL_THREADS"):
+        env[var] = str(threads)
+    log = Path(path) / "sweep.log"
+    cmd = [sys.executable, *argv]
+    t0 = time.time()
+    with open(log, "a") as fh:
+        fh.write(f"\n=== {time.strftime('%Y-%m-%dT%H:%M:%S')} host {os.uname().nodename} pid {os.getpid()}: "
+                 f"{' '.join(cmd)}\n")
+        fh.flush()
+        proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                              preexec_fn=_set_pdeathsig if sys.platform.startswith("linux") else None)
+        fh.write(f"=== exit code {proc.returncode} after {time.time() - t0:.1f} s\n")
+    error = ""
+    if proc.returncode != 0:
+        error = _last_error_line(log) or f"exit code {proc.returncode}"
+    return {"rc": proc.returncode, "error": error, "seconds": time.time() - t0}
+
+
+def _last_error_line(log: Path) -> str:
+    lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines()
+             if ln.strip() and not ln.startswith("===")]
+    for ln in reversed(lines):  # prefer the exception line of a traceback or a "physmbrl X: error:" line
+        if "error" in ln.lower() or "Error" in ln or "Exception" in ln:
+            return ln[-300:]
+    return lines[-1][-300:] if lines else ""
+
+
+# -- results ----------------------------------------------------------------------------
+
+def run_result(spec: RunSpec) -> dict:
+    """Summary of a run directory: episodes, env steps, last and best eval return, wall time."""
+    from .runlog import RunDir
+
+    rd = RunDir(spec.path, tensorboard=False)
+    rows = rd.read_metrics()
+    evals = [r["eval_return"] for r in rows if isinstance(r.get("eval_return"), (int, float))]
+    return {"episodes": len(rows), "env_steps": rows[-1].get("env_steps", "") if rows else 0,
+            "last_eval": evals[-1] if evals else float("nan"),
+            "best_eval": max(evals) if evals else float("nan"),
+            "wall_time": rows[-1].get("wall_time", float("nan")) if rows else float("nan"),
+            "done": rd.done}
+
+
+SUMMARY_FIELDS = ["system", "method", "seed", "status", "episodes", "budget_episodes", "env_steps",
+                  "last_eval", "best_eval", "wall_time", "error", "path"]
+
+
+def format_table(rows: list[dict]) -> str:
+    cols = ["system", "method", "seed", "status", "episodes", "env_steps", "last_eval", "best_eval",
+            "wall_time", "error"]
+
+    def fmt(v):
+        if isinstance(v, float):
+            return "nan" if v != v else f"{v:.1f}"
+        return str(v)
+    table = [[fmt(r.get(c, "")) for c in cols] for r in rows]
+    widths = [max(len(c), *(len(t[i]) for t in table)) if table else len(c) for i, c in enumerate(cols)]
+    widths[-1] = len(cols[-1])
+    line = "  ".join(c.ljust(w) for c, w in zip(cols, widths))
+    out = [line, "  ".join("-" * w for w in widths)]
+    out += ["  ".join(t[i].ljust(widths[i]) if i < len(cols) - 1 else t[i] for i in range(len(cols)))
+            for t in table]
+    return "\n".join(out)
+
+
+def write_summary(out: Path, rows: list[dict]) -> Path:
+    f = out / "summary.csv"
+    tmp = out / "summary.csv.tmp"
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=SUMMARY_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, f)
+    return f
+
+
+# -- the driver -------------------------------------------------------------------------
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None = None,
+              cpus_per_run: float = 1, num_cpus: int | None = None, progress: bool = True,
+              config: dict | None = None, ray_init_kwargs: dict | None = None) -> list[dict]:
+    """Run the specs as Ray tasks; returns one summary row per spec (also written to summary.csv)."""
+    import json
+
+    import ray
+    from tqdm import tqdm
+
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    from .runlog import atomic_write_text
+    from . import __version__
+    atomic_write_text(out / "sweep.json", json.dumps({"physmbrl_version": __version__, "argv": sys.argv,
+                                                      "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                                                      "runs": [asdict(s) for s in specs], **(config or {})},
+                                                     indent=2, default=str))
+    rows: dict[str, dict] = {}
+    todo: list[tuple[RunSpec, bool]] = []
+    for s in specs:
+        res = run_result(s)
+        base = {"system": s.system, "method": s.method, "seed": s.seed, "budget_episodes": s.episodes,
+                "path": s.path, "error": ""}
+        if res["done"]:
+            rows[s.key] = {**base, **res, "status": "skipped (done)"}
+        else:
+            resume = (Path(s.path) / "checkpoint.pt").exists()
+            todo.append((s, resume))
+            rows[s.key] = {**base, **res, "status": "pending"}
+
+    try:
+        old = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM: stop Ray cleanly, like Ctrl-C
+    except ValueError:  # not the main thread
+        old = None
+    started_ray = False
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="sweep", unit="run",
+               disable=not progress, dynamic_ncols=True)
+    try:
+        if todo and ray.is_initialized():  # a caller's Ray session (e.g. a notebook or a test)
+            started_ray = False
+        elif todo:
+            kw = {"include_dashboard": False, "log_to_driver": False, **(ray_init_kwargs or {})}
+            if address:
+                ray.init(address=address, **kw)
+            else:
+                kw.setdefault("object_store_memory", 200 * 2**20)  # tasks pass only small dicts
+                ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), **kw)
+            started_ray = True
+        if todo:
+            task = ray.remote(execute)
+            pending = {}
+            for s, resume in todo:
+                argv = METHODS[s.method](s, resume)
+                ref = task.options(num_cpus=cpus_per_run, max_retries=0, name=s.key).remote(argv, s.path, s.threads)
+                pending[ref] = s
+                rows[s.key]["status"] = "resuming" if resume else "started"
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    s = pending.pop(ref)
+                    try:
+                        r = ray.get(ref)
+                    except Exception as err:  # a dead worker, an OOM kill, ...
+                        r = {"rc": -1, "error": f"{type(err).__name__}: {str(err).splitlines()[0][:300]}"}
+                    res = run_result(s)
+                    if r["rc"] == 0 and res["done"]:
+                        status = "finished"
+                    elif r["rc"] == 0:
+                        status, r["error"] = "failed", "command exited 0 but the run has no DONE marker"
+                    else:
+                        status = "failed"
+                    rows[s.key].update(res, status=status, error=r.get("error", ""))
+                    bar.write(f"{s.key}: {status}" + (f" ({r['error']})" if status == "failed" else
+                                                     f", best eval {res['best_eval']:.1f}"))
+                    bar.update(1)
+    finally:
+        bar.close()
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+        if started_ray:
+            ray.shutdown()
+        write_summary(out, [rows[s.key] for s in specs])
+    return [rows[s.key] for s in specs]

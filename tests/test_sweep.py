@@ -1,0 +1,171 @@
+"""physmbrl sweep: grid planning, Ray execution, failures, and kill-then-rerun idempotence.
+
+The fake method (tests/sweep_fake.py) is a TEST DOUBLE standing in for `physmbrl train`; the
+other method is the real `physmbrl sac` with a tiny budget.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from physmbrl import sweep as sw
+from physmbrl.errors import PhysmbrlError
+from physmbrl.runlog import RunDir
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+import sweep_fake  # noqa: E402
+
+sweep_fake.register_fakes()
+
+SYSTEMS, METHODS, SEEDS = ["pendulum", "acrobot"], ["fake", "sac"], [0, 1]
+FAKE_EPISODES, SAC_STEPS = 6, 1000
+# SAC with the default learning_starts (10000) only explores within 1000 steps: the sweep test
+# exercises the sweep (start, checkpoint, resume, skip), tests/test_sac.py the learning.
+SAC_ARGS = "--checkpoint-every 1"
+
+
+def test_parse_seeds():
+    assert sw.parse_seeds("0-4") == [0, 1, 2, 3, 4]
+    assert sw.parse_seeds("0,3,7") == [0, 3, 7]
+    assert sw.parse_seeds("0-2,5") == [0, 1, 2, 5]
+    for bad in ("", "a", "3-1", "1-x"):
+        with pytest.raises(PhysmbrlError):
+            sw.parse_seeds(bad)
+
+
+def test_plan_layout_and_budgets(tmp_path):
+    specs = sw.plan(tmp_path, ["pendulum", "acrobot"], ["mbrl-lnn", "mbrl-dnn", "sac"], [0, 1])
+    assert len(specs) == 12
+    s = specs[0]
+    assert (s.system, s.method, s.seed) == ("pendulum", "mbrl-lnn", 0)
+    assert Path(s.path) == tmp_path.resolve() / "pendulum" / "mbrl-lnn" / "seed0"
+    budgets = {(s.system, s.method): s.episodes for s in specs}
+    # the paper's Table 1 budgets in 1000-step episodes (MBRL: learning episodes after 10 random ones)
+    assert budgets == {("pendulum", "mbrl-lnn"): 115, ("pendulum", "mbrl-dnn"): 240, ("pendulum", "sac"): 1250,
+                       ("acrobot", "mbrl-lnn"): 490, ("acrobot", "mbrl-dnn"): 1990, ("acrobot", "sac"): 10000}
+    specs = sw.plan(tmp_path, ["pendulum"], ["mbrl-lnn", "sac"], [3], episodes=7, steps=5000)
+    assert [(s.method, s.episodes) for s in specs] == [("mbrl-lnn", 7), ("sac", 5)]
+    argv = sw.METHODS["mbrl-lnn"](specs[0], False)
+    assert argv[:4] == ["-m", "physmbrl.cli", "train", "pendulum"]
+    assert ["--model", "lnn"] == argv[4:6] and "--out" in argv
+    assert sw.METHODS["mbrl-lnn"](specs[0], True)[3:5] == ["--resume", specs[0].path]
+    assert sw.METHODS["sac"](specs[1], True)[3:5] == ["--resume", specs[1].path]
+    with pytest.raises(PhysmbrlError, match="unknown"):
+        sw.plan(tmp_path, ["pendulum"], ["ppo"], [0])
+    with pytest.raises(PhysmbrlError, match="no such URDF"):
+        sw.plan(tmp_path, ["nosuchsystem"], ["sac"], [0])
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    import ray
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+    yield ray
+    ray.shutdown()
+
+
+def test_failed_run_is_reported_and_does_not_stop_others(ray_session, tmp_path):
+    specs = sw.plan(tmp_path, ["pendulum"], ["fake-fail", "fake"], [0], episodes=2)
+    rows = sw.run_sweep(specs, tmp_path, progress=False)
+    by = {r["method"]: r for r in rows}
+    assert by["fake-fail"]["status"] == "failed"
+    assert "fake failure requested" in by["fake-fail"]["error"]
+    assert "fake failure requested" in (Path(specs[0].path) / "sweep.log").read_text()
+    assert by["fake"]["status"] == "finished" and by["fake"]["episodes"] == 2
+    assert (tmp_path / "summary.csv").read_text().count("\n") == 3
+    # again: the finished run is skipped, the failed one retried (and fails again)
+    rows = sw.run_sweep(specs, tmp_path, progress=False)
+    by = {r["method"]: r for r in rows}
+    assert by["fake"]["status"] == "skipped (done)"
+    assert by["fake-fail"]["status"] == "failed"
+    assert (Path(specs[1].path) / "sweep.log").read_text().count("=== exit code") == 1
+
+
+def _state(out: Path):
+    runs = {}
+    for s in SYSTEMS:
+        for m in METHODS:
+            for k in SEEDS:
+                d = out / s / m / f"seed{k}"
+                runs[(s, m, k)] = d
+    return runs
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit() and int(p.name) != os.getpid():
+            try:
+                if text in (p / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    pids.append(int(p.name))
+            except OSError:
+                pass
+    return pids
+
+
+def test_sweep_killed_midway_then_rerun_completes_without_repeating(tmp_path):
+    out = tmp_path / "sweep"
+    cmd = [sys.executable, str(HERE / "sweep_fake.py"), "sweep", "--systems", ",".join(SYSTEMS),
+           "--methods", ",".join(METHODS), "--seeds", "0-1", "--episodes", str(FAKE_EPISODES),
+           "--steps", str(SAC_STEPS), "--out", str(out), "--num-cpus", "2", "--sac-args", SAC_ARGS,
+           "--no-progress"]
+    runs = _state(out)
+    log1 = open(tmp_path / "first.log", "w")
+    proc = subprocess.Popen(cmd, stdout=log1, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.time() + 400
+    try:
+        while time.time() < deadline:
+            done = [k for k, d in runs.items() if (d / "DONE").exists()]
+            midway = [k for k, d in runs.items() if (d / "checkpoint.pt").exists() and not (d / "DONE").exists()]
+            if len(done) >= 2 and midway:
+                break
+            assert proc.poll() is None, (tmp_path / "first.log").read_text()
+            time.sleep(0.1)
+        else:
+            pytest.fail("sweep did not get half-way in time:\n" + (tmp_path / "first.log").read_text())
+        os.kill(proc.pid, signal.SIGKILL)  # the driver dies without any clean-up
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+    done_before = {k: (runs[k] / "DONE").read_text() for k in runs if (runs[k] / "DONE").exists()}
+    rows_before = {k: RunDir(runs[k]).read_metrics() for k in done_before}
+    assert 2 <= len(done_before) < len(runs)
+
+    # the runs die with the driver (Ray's fate sharing, the runs' parent-death signal)
+    t = time.time()
+    while _processes_mentioning(str(out)) and time.time() - t < 60:
+        time.sleep(0.5)
+    left = _processes_mentioning(str(out))
+    for pid in left:  # processes this test started, by id
+        os.kill(pid, signal.SIGKILL)
+    assert not left, "run processes outlived the killed sweep"
+
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    for key, d in runs.items():
+        rd = RunDir(d)
+        assert rd.done, key
+        rows = rd.read_metrics()
+        n = FAKE_EPISODES if key[1] == "fake" else SAC_STEPS // 1000
+        assert [r["episode"] for r in rows] == list(range(1, n + 1)), (key, [r["episode"] for r in rows])
+        assert [r["env_steps"] for r in rows] == [1000 * e for e in range(1, n + 1)]
+        cfg = rd.read_config()
+        assert cfg["physmbrl_version"] and cfg["seed" if key[1] == "fake" else "sac"] is not None
+        starts = (d / "sweep.log").read_text().count("\n=== 20")
+        if key in done_before:
+            assert (d / "DONE").read_text() == done_before[key], f"{key} was run again"
+            assert rows == rows_before[key]
+            assert starts == 1, f"{key} started {starts} times"
+    assert "skipped (done)" in res.stdout
+    # runs that were killed with a checkpoint were resumed, not restarted
+    resumed = [k for k, d in runs.items() if "--resume" in (d / "sweep.log").read_text()]
+    assert resumed, res.stdout
+    summary = (out / "summary.csv").read_text().splitlines()
+    assert len(summary) == 1 + len(runs) and "failed" not in "".join(summary)
