@@ -270,3 +270,22 @@ def test_diverging_ghost_does_not_break_the_scene():
 
     values = [f for c in scene.recorder.commands() for f in floats(umsgpack.unpackb(c))]
     assert len(values) > 1000 and np.isfinite(values).all()
+
+
+def test_replay_of_a_urdf_with_package_meshes():
+    """example-robot-data's double pendulum: STL meshes behind package:// URIs are embedded."""
+    import warnings
+
+    from physmbrl.env import example_robot_data_dir
+    try:
+        urdf = example_robot_data_dir() / "double_pendulum_description" / "urdf" / "double_pendulum.urdf"
+    except FileNotFoundError as err:
+        pytest.skip(str(err))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # its joint damping is ignored
+        s = load_system(urdf)
+    q = np.stack([np.linspace(0, 1, 11), np.zeros(11)], axis=1)
+    scene, info = replay_scene(s, q, 0.02)
+    cmds = scene.recorder.commands()
+    assert info["frames"] == 11
+    assert sum(b"_meshfile" in c for c in cmds) >= 3  # base and two links, as mesh data
