@@ -198,8 +198,8 @@ def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = F
             if len(c.seeds) > 1:
                 ax.fill_between(c.steps, c.lo, c.hi, color=color, alpha=0.2, lw=0)
             ax.axhline(c.best_avg, color=color, ls="--", lw=1)
-            ax.annotate(f"{c.best_avg:.0f}", (c.steps[-1], c.best_avg),
-                        color=color, fontsize=7, ha="right", va="bottom")
+            ax.annotate(f"{c.best_avg:.0f}", (c.steps[0], c.best_avg),
+                        color=color, fontsize=7, ha="left", va="bottom")
             if paper and (pv := PAPER_RETURNS.get(system, {}).get(c.method)) is not None:
                 ax.axhline(pv, color=color, ls=":", lw=1, alpha=0.7)
         ax.set_title(system)
@@ -212,8 +212,10 @@ def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = F
             f"convergence (max of the {window}-evaluation trailing mean)"
             + ("; dotted: the paper's Table 1" if paper else ""))
     fig.suptitle(title or "Training curves", fontsize=11)
-    fig.text(0.5, 0.005, note, ha="center", fontsize=7)
-    fig.tight_layout(rect=(0, 0.03, 1, 0.97))
+    import textwrap
+    note = "\n".join(textwrap.wrap(note, 40 + 45 * ncol))
+    fig.text(0.5, 0.005, note, ha="center", va="bottom", fontsize=7)
+    fig.tight_layout(rect=(0, 0.02 + 0.03 * note.count("\n") + 0.03 / nrow, 1, 0.97))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130)

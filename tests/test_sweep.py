@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from physmbrl import sweep as sw
@@ -169,3 +170,43 @@ def test_sweep_killed_midway_then_rerun_completes_without_repeating(tmp_path):
     assert resumed, res.stdout
     summary = (out / "summary.csv").read_text().splitlines()
     assert len(summary) == 1 + len(runs) and "failed" not in "".join(summary)
+
+
+def _fake_run(d: Path, cfg: dict, returns):
+    rd = RunDir(d, tensorboard=False)
+    rd.write_config(cfg)
+    for i, r in enumerate(returns, 1):
+        rd.log({"episode": i, "env_steps": 1000 * i, "eval_return": r, "episode_return": r, "wall_time": i})
+
+
+def test_curves_aggregate_and_plot(tmp_path):
+    from physmbrl import curves as cv
+    from physmbrl.cli import main
+
+    sweep = tmp_path / "sweep"
+    _fake_run(sweep / "pendulum" / "sac" / "seed0", {"method": "sac", "urdf": "urdf/pendulum.urdf", "seed": 0},
+              [0, 10, 20, 30, 40])
+    _fake_run(sweep / "pendulum" / "sac" / "seed1", {"method": "sac", "urdf": "urdf/pendulum.urdf", "seed": 1},
+              [0, 30, 60])  # still running: 3 evaluations
+    # a `physmbrl train` run directory elsewhere: method from its "model", system from its URDF
+    _fake_run(tmp_path / "lnn_run", {"algorithm": "mbrl", "model": "lnn", "urdf": "urdf/pendulum.urdf", "seed": 0},
+              [100, 500, 100, 100])
+    runs = cv.find_runs([sweep, tmp_path / "lnn_run"])
+    assert sorted((r.system, r.method, r.seed) for r in runs) == [
+        ("pendulum", "mbrl-lnn", 0), ("pendulum", "sac", 0), ("pendulum", "sac", 1)]
+    curves = {c.method: c for c in cv.aggregate(runs, window=2)}
+    sac = curves["sac"]
+    np.testing.assert_allclose(sac.steps, [1000, 2000, 3000, 4000, 5000])
+    np.testing.assert_allclose(sac.mean, [0, 20, 40, 30, 40])
+    np.testing.assert_allclose(sac.lo, [0, 10, 20, 30, 40])
+    np.testing.assert_allclose(sac.hi, [0, 30, 60, 30, 40])
+    assert list(sac.n) == [2, 2, 2, 1, 1]
+    # best average after convergence: max of the 2-evaluation trailing mean of the seed mean
+    assert sac.best_avg == pytest.approx(35.0) and sac.best_avg_step == 4000
+    lnn = curves["mbrl-lnn"]
+    assert lnn.best_avg == pytest.approx(300.0)  # (100+500)/2, not the single 500
+    assert cv.first_step_reaching(lnn, 400) == 2000 and cv.first_step_reaching(sac, 400) is None
+    png = tmp_path / "c.png"
+    assert main(["curves", str(sweep), str(tmp_path / "lnn_run"), "--out", str(png), "--window", "2", "--paper"]) == 0
+    assert png.stat().st_size > 10_000
+    assert main(["curves", str(tmp_path / "nothing")]) == 2
