@@ -174,13 +174,18 @@ class LNN(nn.Module):
         (nn.Modules are registered, so their parameters train.)
     derivatives : "fast" (closed-form forward mode, default for the standard MLPs) or
         "generic" (torch.func.jvp; forced when l_net or v_net is given).
+    compile : run ``forward`` of the fast path through ``torch.compile`` (inductor fuses the
+        many small elementwise ops; about 2x faster per batch of 64 on one CPU thread).  The
+        first call of each new configuration (batch size, grad mode, frozen or trainable
+        weights) compiles for one to a few minutes, so this pays off only for long runs;
+        off by default.  The eager fast path is the fallback and the reference.
     """
 
     def __init__(self, system, hidden: Sequence[int] = (64, 64), dtype: torch.dtype = torch.float64,
                  dt: float | None = None, diag_eps: float = DEFAULT_DIAG_EPS,
                  l_net: Callable[[Tensor], Tensor] | None = None,
                  v_net: Callable[[Tensor], Tensor] | None = None,
-                 derivatives: str = "fast", **kw):
+                 derivatives: str = "fast", compile: bool = False, **kw):
         super().__init__()
         if kw:
             raise TypeError(f"LNN got unexpected options: {sorted(kw)}")
@@ -245,8 +250,15 @@ class LNN(nn.Module):
         self.register_buffer("_BT", torch.as_tensor(np.asarray(system.actuation_matrix).T.copy(),
                                                     dtype=dtype), persistent=False)
         # Observation layout.
-        self.register_buffer("_obs_cos", torch.arange(self.n_r) * 2 + self.n_p, persistent=False)
+        self.compile = bool(compile)
+        self._compiled_forward = None
         self.to(dtype)
+
+    def __getstate__(self):  # a compiled function does not pickle / deepcopy; rebuilt lazily
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
+        state = dict(state)
+        state["_compiled_forward"] = None
+        return state
 
     # ------------------------------------------------------------------------------------
     @property
@@ -266,16 +278,13 @@ class LNN(nn.Module):
 
     def state_from_obs(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """Observation (B, obs_dim) -> (q, v), revolute angles by atan2."""
-        n_p, n_r = self.n_p, self.n_r
-        c = obs[..., n_p:n_p + 2 * n_r:2]
-        s = obs[..., n_p + 1:n_p + 2 * n_r:2]
-        q = self._from_sorted(torch.cat([obs[..., :n_p], torch.atan2(s, c)], dim=-1))
-        return q, obs[..., self.n_in:]
+        xp, trig, v = obs.split([self.n_p, 2 * self.n_r, self.n], dim=-1)
+        c, s = trig.unflatten(-1, (self.n_r, 2)).unbind(-1)
+        return self._from_sorted(torch.cat([xp, torch.atan2(s, c)], dim=-1)), v
 
     def obs_from_state(self, q: Tensor, v: Tensor) -> Tensor:
         """(q, v) -> observation [q_prismatic, (cos, sin) interleaved, v]."""
-        qr = q[..., self._rev] if not self._identity_order else q[..., self.n_p:]
-        qp = q[..., self._pri] if not self._identity_order else q[..., :self.n_p]
+        qp, qr = self._split(q)
         trig = torch.stack([torch.cos(qr), torch.sin(qr)], dim=-1).flatten(-2)
         return torch.cat([qp, trig, v], dim=-1)
 
@@ -340,8 +349,8 @@ class LNN(nn.Module):
 
     def _split(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(prismatic part, revolute part) of a joint-ordered (B, n) tensor."""
-        if self._identity_order:
-            return x[..., :self.n_p], x[..., self.n_p:]
+        if self._identity_order:  # split: one cheap backward node, no zero-filled slices
+            return x.split([self.n_p, self.n_r], dim=-1)
         return x[..., self._pri], x[..., self._rev]
 
     def _acceleration_fast(self, q: Tensor, v: Tensor, tau: Tensor) -> Tensor:
@@ -359,6 +368,9 @@ class LNN(nn.Module):
 
         With softplus' = sigmoid every pass is a chain of matrix products and elementwise
         products with sigmoid(z_l), which autograd differentiates once more for training.
+        (Stacking the two nets' passes into batched products was measured slower at this
+        size; ``split``/``unbind`` are used instead of indexing because their backward is
+        one cat/stack, where each slice's backward zero-fills a full-size tensor.)
         """
         n = self.n
         B = q.shape[0]
@@ -382,18 +394,16 @@ class LNN(nn.Module):
         lp = torch.where(mask, F.softplus(out) + self.diag_eps, out)
         gd = torch.where(mask, torch.sigmoid(out), 1.0)          # d lp / d out
         ldot = gd * F.linear(dh, W_out)
-        L = (lp @ self._S).view(B, n, n)
-        Ldot = (ldot @ self._S).view(B, n, n)
+        L, Ldot = (torch.cat([lp, ldot]) @ self._S).view(2, B, n, n).unbind(0)
         vc = v.unsqueeze(2)                                       # (B, n, 1)
         u = torch.bmm(L.transpose(1, 2), vc)                      # L^T v
         w = torch.bmm(Ldot.transpose(1, 2), vc)                   # Ldot^T v
         Mdot_v = torch.bmm(Ldot, u) + torch.bmm(L, w)             # (Ldot L^T + L Ldot^T) v
         # Reverse pass through the L-net with cotangent gd * (v u^T)_p.
-        cot = gd * ((vc * u.transpose(1, 2)).view(B, n * n) @ self._ST)
-        g = cot @ W_out
+        g = (gd * ((vc * u.transpose(1, 2)).view(B, n * n) @ self._ST)) @ W_out
         for lin, sg in zip(reversed(lin_L[:-1]), reversed(sig_L)):
             g = (g * sg) @ lin.weight
-        # Reverse pass through the V-net with cotangent 1.
+        # Reverse pass through the V-net's hidden layers with cotangent 1.
         lin_V = self.v_net.layers
         h, sig_V = x, []
         for i, lin in enumerate(lin_V[:-1]):
@@ -404,10 +414,8 @@ class LNN(nn.Module):
         gV = lin_V[-1].weight
         for lin, sg in zip(reversed(lin_V[:-1]), reversed(sig_V)):
             gV = (gV * sg) @ lin.weight
-        gx = g - gV                                              # d(1/2 v^T M v - V)/dx
-        gq = self._from_sorted(torch.cat(
-            [gx[:, :self.n_p],
-             c * gx[:, self.n_p + self.n_r:] - s * gx[:, self.n_p:self.n_p + self.n_r]], dim=-1))
+        gp, gc, gs = (g - gV).split([self.n_p, self.n_r, self.n_r], dim=-1)  # d(vMv/2 - V)/dx
+        gq = self._from_sorted(torch.cat([gp, c * gs - s * gc], dim=-1))
         rhs = (tau + gq).unsqueeze(2) - Mdot_v
         return _CholeskySolve.apply(L, rhs).squeeze(2)
 
@@ -437,6 +445,14 @@ class LNN(nn.Module):
             obs = obs.to(self.dtype)
         if action.dtype != self.dtype:
             action = action.to(self.dtype)
+        if self.compile and self.derivatives == "fast":
+            if self._compiled_forward is None:
+                # A plain attribute (not a submodule): state_dict and parameters unchanged.
+                self.__dict__["_compiled_forward"] = torch.compile(self._forward_impl, dynamic=False)
+            return self._compiled_forward(obs, action)
+        return self._forward_impl(obs, action)
+
+    def _forward_impl(self, obs: Tensor, action: Tensor) -> Tensor:
         q, v = self.state_from_obs(obs)
         q1, v1 = self.step(q, v, self.torques(action))
         return self.obs_from_state(q1, v1)
