@@ -64,7 +64,7 @@ pipeline (the fit is rough); **full** takes a few minutes per system and gives t
 numbers worth reading. Every number printed below is from the budget that ran."""),
         new_code_cell("""\
 # Parameters: the only cell to edit.
-BUDGET = "small"   # "small" (about a minute on a CPU) or "full" (several minutes per system)
+BUDGET = "small"   # "small" (under a minute on a CPU) or "full" (about 10 minutes for the three systems)
 RUNS = {}          # optional trained runs, e.g. {"acrobot": "runs/acrobot-lnn"} (LNN runs of `physmbrl train`)
 SEED = 0
 SYSTEMS = ["pendulum", "cartpole", "acrobot"]"""),
@@ -268,6 +268,11 @@ down is therefore the acceleration q̈ = M⁻¹(Bτ − C q̇ − G), not M and 
   coupling*, and only as well as the data excite it: expect those entries (cartpole: M11 and
   ∂V/∂θ; acrobot: M00 and ∂V/∂q0) to be learned last and worst. (Multipliers that vary with
   q are not ruled out by this argument: it is a consistency check, not a proof.)
+  One full-budget run (seed 0, 50 000 transitions, 6000 steps) showed exactly this pattern:
+  pendulum and acrobot entries within about 4 %, the cart's M00 within 1 %, but the pole's
+  M01, M11, V and ∂V/∂θ 40–60 % off, M01 and M11 both about 1.5 times too large, close
+  to the scaled-passive-row direction that the weak coupling of a 0.1 kg pole to a 1 kg cart
+  only faintly penalises.
 - **Unvisited configurations.** Identifiability is local: outside the states the data
   cover (here, cart positions beyond ±2 m), M and V are extrapolations of the networks."""),
     ]
