@@ -270,7 +270,7 @@ down is therefore the acceleration q̈ = M⁻¹(Bτ − C q̇ − G), not M and 
   q are not ruled out by this argument: it is a consistency check, not a proof.)
   One full-budget run (seed 0, 50 000 transitions, 6000 steps) showed exactly this pattern:
   pendulum and acrobot entries within about 4 %, the cart's M00 within 1 %, but the pole's
-  M01, M11, V and ∂V/∂θ 40–60 % off, M01 and M11 both about 1.5 times too large, close
+  M01, M11, V and ∂V/∂θ 43–61 % off, M01 and M11 both about 1.5 times too large, close
   to the scaled-passive-row direction that the weak coupling of a 0.1 kg pole to a 1 kg cart
   only faintly penalises.
 - **Unvisited configurations.** Identifiability is local: outside the states the data
