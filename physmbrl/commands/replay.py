@@ -29,6 +29,15 @@ DEFAULT_HORIZON = 16  # the paper's imagination horizon T
 DEFAULT_RUN_GHOSTS = 3
 
 
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a default only where there is one to show."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "replay", help="animate a trajectory or a trained run in meshcat (live, or one HTML file)",
@@ -36,7 +45,7 @@ def register(sub) -> None:
                     "the true robot in its URDF colours and, for a run, translucent violet ghosts "
                     "imagining the same motion with the learned dynamics model. Without --html a "
                     "meshcat server is started on 127.0.0.1 (only) and its URL printed.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=_Formatter)
     p.add_argument("source", metavar="TRAJ.npz|RUN_DIR",
                    help="a trajectory file from `physmbrl simulate`, or a run directory (or its checkpoint.pt)")
     p.add_argument("--html", default=None, metavar="OUT.html",
