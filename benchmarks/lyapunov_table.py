@@ -36,13 +36,26 @@ PAPER_MLE = {"reacher": -0.0051, "pendulum": -0.0811, "cartpole": -0.1617, "cart
              "acrobot": 0.4265, "cart3pole": 0.8099, "acro3bot": 0.6230}
 
 
-def last_metrics(run: Path) -> dict:
+def checkpoint_metrics(run: Path) -> dict:
+    """The metrics.csv row of the checkpointed policy (matched by env_steps), else the last row."""
+    ck = torch.load(run / "checkpoint.pt", weights_only=True, map_location="cpu")
+    steps = (ck.get("counters") or {}).get("env_steps", ck.get("env_steps"))
     f = run / "metrics.csv"
-    if not f.is_file():
-        return {}
-    with open(f, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    return rows[-1] if rows else {}
+    rows = []
+    if f.is_file():
+        with open(f, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    match = [r for r in rows if steps is not None and r.get("env_steps") == str(steps)]
+    row = match[-1] if match else (rows[-1] if rows and steps is None else {})
+    return {"env_steps": steps if steps is not None else row.get("env_steps", "?"),
+            "eval_return": row.get("eval_return", "?")}
+
+
+def _fmt1(x) -> str:
+    try:
+        return f"{float(x):.1f}"
+    except (TypeError, ValueError):
+        return str(x)
 
 
 def trained(runs_dir: Path, episodes: int) -> list[dict]:
@@ -51,15 +64,15 @@ def trained(runs_dir: Path, episodes: int) -> list[dict]:
     for ck in sorted(runs_dir.glob("*/checkpoint.pt")):
         run = ck.parent
         try:
+            m = checkpoint_metrics(run)  # before loading: training may write a newer checkpoint
             system, policy, method = load_policy(run)
         except Exception as err:  # noqa: BLE001
             print(f"skip {run}: {err}", file=sys.stderr)
             continue
         t0 = time.perf_counter()
         res = finite_time_mle(system, policy, episodes=episodes, seed=0)
-        m = last_metrics(run)
         rows.append({"system": system.name, "method": method, "run": run.name, "env_steps": m.get("env_steps", "?"),
-                     "eval_return": m.get("eval_return", "?"), "mle": res.mean, "std": res.std,
+                     "eval_return": _fmt1(m.get("eval_return", "?")), "mle": res.mean, "std": res.std,
                      "reached": f"{int(res.reached.sum())}/{len(res.reached)}",
                      "t_goal": float(np.mean(res.goal_step) * res.dt), "ret": float(np.mean(res.returns)),
                      "wall": time.perf_counter() - t0})
@@ -109,7 +122,7 @@ def main() -> int:
     tr = trained(Path(args.runs), args.episodes)
     print("### Trained policies\n")
     if tr:
-        print("| system | method | run | env steps | last eval return | finite-time MLE [1/s] (mean ± std) "
+        print("| system | method | run | env steps | eval return (training log) | finite-time MLE [1/s] (mean ± std) "
               "| goal reached | mean t* [s] | mean return | paper |")
         print("|---|---|---|---|---|---|---|---|---|---|")
         for r in tr:
