@@ -248,3 +248,12 @@ def test_cli_refuses_to_overwrite_a_run(tmp_path):
     assert r.returncode == 2 and "--resume" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     r = _cli("eval", str(tmp_path / "run"), "--episodes", "2")
     assert r.returncode == 0 and "average return" in r.stdout
+
+
+@pytest.mark.parametrize("model", ["dnn", "lnn"])
+def test_float32_option(tmp_path, model):
+    ag = train(tiny(model, dtype="float32", episodes=1), tmp_path / "run", progress=False)
+    run = load_run(tmp_path / "run")
+    assert run.actor.net[0].weight.dtype == torch.float32 and run.replay["obs"].dtype == np.float32
+    row = RunDir(tmp_path / "run").read_metrics()[0]
+    assert np.isfinite(row["eval_return"]) and ag.skipped_behaviour_total == 0
