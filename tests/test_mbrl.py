@@ -257,3 +257,16 @@ def test_float32_option(tmp_path, model):
     assert run.actor.net[0].weight.dtype == torch.float32 and run.replay["obs"].dtype == np.float32
     row = RunDir(tmp_path / "run").read_metrics()[0]
     assert np.isfinite(row["eval_return"]) and ag.skipped_behaviour_total == 0
+
+
+def test_heldout_transitions_are_not_trained_on():
+    ag = MBRLAgent(tiny(heldout_every=5, random_episodes=2))  # 2 x 30 transitions
+    ag.collect_random()
+    assert len(ag.heldout) == 12 and len(ag.replay) == 48
+    held = {tuple(x) for x in ag.heldout.obs[:12].tolist()}
+    assert not held & {tuple(x) for x in ag.replay.obs[:48].tolist()}
+    errs = ag.heldout_errors()
+    assert np.isfinite(errs["heldout_dynamics_error"]) and np.isfinite(errs["heldout_reward_error"])
+    ag0 = MBRLAgent(tiny(heldout_every=0))
+    ag0.collect_random()
+    assert len(ag0.heldout) == 0 and len(ag0.replay) == 30
