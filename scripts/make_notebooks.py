@@ -408,6 +408,8 @@ plt.show()"""),
 def main() -> None:
     OUT.mkdir(exist_ok=True)
     for name, nb in (("mass_matrix", mass_matrix_notebook()), ("imagination", imagination_notebook())):
+        for i, cell in enumerate(nb.cells):  # stable ids: regenerating changes nothing
+            cell.id = f"{name.replace('_', '-')}-{i:02d}"
         nbformat.validate(nb)
         path = OUT / f"{name}.ipynb"
         nbformat.write(nb, str(path))
