@@ -38,18 +38,19 @@ def best_time(fn, n: int, repeats: int) -> float:
     return best
 
 
-def bench(system: str, model: str, n_model: int, n_beh: int, repeats: int, reference: bool) -> dict:
+def bench(system: str, model: str, n_model: int, n_beh: int, repeats: int, reference: bool,
+          dtype: str = "float64") -> dict:
     from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
     from physmbrl.agents.mbrl_reference import ReferenceMBRL
 
-    ag = MBRLAgent(MBRLConfig(urdf=system, model=model, random_episodes=1))
+    ag = MBRLAgent(MBRLConfig(urdf=system, model=model, random_episodes=1, dtype=dtype))
     ag.collect_random()
     ref = ReferenceMBRL(ag) if reference else None
     g = torch.Generator().manual_seed(0)
     idx = torch.randint(len(ag.replay), (64,), generator=g)
     batch = (ag.replay.obs[idx], ag.replay.action[idx], ag.replay.reward[idx], ag.replay.next_obs[idx])
     s0 = ag.replay.obs[idx]
-    eps = torch.randn(16, 64, ag.action_dim, generator=g, dtype=torch.float64)
+    eps = torch.randn(16, 64, ag.action_dim, generator=g, dtype=ag.dtype)
     out = {}
     for _ in range(2):  # interleave ours / reference twice, keep the best of each
         ag.dynamics.requires_grad_(True)
@@ -82,9 +83,11 @@ def main() -> None:
     p.add_argument("--behaviour-batches", type=int, default=3, help="behaviour batches per repeat")
     p.add_argument("--no-reference", action="store_true", help="skip the paper-style reference")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--dtype", default="float64", choices=("float64", "float32"),
+                   help="float32 is an option of `physmbrl train`, not the paper's setting")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), float64, batch 64, T = 16")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {args.dtype}, batch 64, T = 16")
     hdr = ("system", "model", "model batch ms", "behaviour batch ms", "env 1000 steps s", "episode s",
            "paper baseline (ms, ms, s)", "episode speed-up vs paper", "same-run reference (ms, ms, s)",
            "speed-up vs reference (model, behaviour, episode)")
@@ -92,7 +95,8 @@ def main() -> None:
     print("|" + "---|" * len(hdr))
     for system in args.systems:
         for model in args.models:
-            r = bench(system, model, args.model_batches, args.behaviour_batches, args.repeats, not args.no_reference)
+            r = bench(system, model, args.model_batches, args.behaviour_batches, args.repeats, not args.no_reference,
+                      args.dtype)
             base = PAPER.get((system, model))
             cells = [system, model, f"{1e3 * r['model']:.2f}", f"{1e3 * r['beh']:.1f}", f"{r['env']:.2f}",
                      f"{r['episode']:.0f}"]

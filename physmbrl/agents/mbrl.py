@@ -38,11 +38,15 @@ gives each network exactly the gradient of its own loss, because
 * the actor loss depends on the critic only through the *target* critic, whose parameters,
   like the dynamics and reward models', do not require gradients during behaviour learning.
 
-Speed.  The usual costs at batch 64 are per-op overhead and Python in the loop, so: replay
-buffers are preallocated torch tensors and indices for many batches are drawn at once;
-rewards/values for the whole rollout are evaluated in one call; the lambda-return is a
-single (T x T) matrix product; one backward per batch; ``zero_grad(set_to_none=True)``;
-foreach AdamW and gradient clipping; losses are gathered in preallocated tensors.
+Speed.  At batch 64 the costs are per-op overhead and Python in the loop (model learning)
+and float64 matrix products (behaviour learning: the 256-wide actor and critic), so: replay
+buffers are preallocated torch tensors and indices for many batches are drawn at once; each
+network's parameters live in one flat buffer (:class:`FlatParams`), so clipping and the
+(fused) AdamW step are a few ops; the ReLU MLPs of model learning get closed-form L1
+gradients; rewards and values of a whole rollout are evaluated in one call; the
+lambda-return is one (T x T) matrix product; one backward pass per behaviour batch; losses
+are gathered in preallocated tensors.  The finiteness check is one ``bool`` per batch (free
+on a CPU, where there is no device to synchronise with).
 """
 
 from __future__ import annotations
@@ -429,7 +433,7 @@ class MBRLAgent:
                   "reward_model": set(), "actor": set(), "critic": set()}
         self.flat = {name: FlatParams(getattr(self, name), unused[name])
                      for name in ("dynamics", "reward_model", "actor", "critic")}
-        opt = dict(lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+        opt = dict(lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)  # fused: ~3x cheaper step than foreach
         # One AdamW per learning step with one parameter (group) per network: the same update
         # as one AdamW per network over its separate tensors.
         self.model_opt = torch.optim.AdamW(
