@@ -126,19 +126,25 @@ def test_fast_path_matches_generic_jvp(name, rng, tmp_path):
     gV = model.potential_grad(q)
     gV_ref = torch.func.vmap(torch.func.grad(lambda qq: model.potential(qq[None])[0]))(q)
     assert torch.allclose(gV, gV_ref, atol=1e-12, rtol=0)
-    # gradients of a loss with respect to the weights (what training uses) agree too
+    # gradients of a loss with respect to the weights (model learning) and to the inputs
+    # (backpropagation through imagined rollouts) agree too, for the hand-written backward
+    # ("fast") and for autograd through the closed-form forward ("autograd")
     task = SwingUpTask(s)
-    obs = torch.as_tensor(task.observation(q.numpy(), v.numpy()))
-    act = torch.as_tensor(rng.uniform(-1, 1, (B, s.n_actuators)))
+    obs0 = torch.as_tensor(task.observation(q.numpy(), v.numpy()))
+    act0 = torch.as_tensor(rng.uniform(-1, 1, (B, s.n_actuators)))
     target = torch.randn(B, model.obs_dim, dtype=DT)
     grads = {}
-    for mode in ("fast", "generic"):
+    for mode in ("fast", "autograd", "generic"):
         model.derivatives = mode
         model.zero_grad()
+        obs, act = obs0.clone().requires_grad_(), act0.clone().requires_grad_()
         (model(obs, act) - target).abs().mean().backward()
         grads[mode] = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.parameters()]
-    for gf, gg in zip(grads["fast"], grads["generic"]):
-        assert torch.allclose(gf, gg, atol=1e-10, rtol=0)
+        grads[mode] += [obs.grad, act.grad]
+    for mode in ("fast", "autograd"):
+        for gf, gg in zip(grads[mode], grads["generic"]):
+            assert torch.allclose(gf, gg, atol=1e-10, rtol=0), (mode, (gf - gg).abs().max())
+    assert grads["fast"][-2].abs().max() > 0 and grads["fast"][-1].abs().max() > 0
 
 
 def test_observation_layout_and_torques(rng):
@@ -238,3 +244,21 @@ def test_fit_pendulum_recovers_mass_and_gravity():
     assert np.abs(M - 1.0).max() <= 0.02, np.abs(M - 1.0).max()
     assert np.abs(dV - G_true).max() <= 0.02 * np.abs(G_true).max(), np.abs(dV - G_true).max()
     assert time.process_time() - t0 < 60
+
+
+@pytest.mark.slow
+def test_compiled_forward_matches_eager(rng):
+    """torch.compile (minutes to compile) gives the eager values and gradients."""
+    s = load("acrobot")
+    torch.manual_seed(0)
+    eager, comp = LNN(s), LNN(s, compile=True)
+    comp.load_state_dict(eager.state_dict())
+    obs = torch.as_tensor(SwingUpTask(s).observation(*random_states(rng, s, 64)))
+    act = torch.as_tensor(rng.uniform(-1, 1, (64, 1)))
+    ys = [mdl(obs, act) for mdl in (eager, comp)]
+    assert torch.allclose(ys[0], ys[1], atol=1e-12, rtol=0)
+    for y, mdl in zip(ys, (eager, comp)):
+        y.abs().sum().backward()
+    for pe, pc in zip(eager.parameters(), comp.parameters()):
+        if pe.grad is not None:
+            assert torch.allclose(pe.grad, pc.grad, atol=1e-10, rtol=0)
