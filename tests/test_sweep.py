@@ -136,7 +136,7 @@ def test_sweep_killed_midway_then_rerun_completes_without_repeating(tmp_path):
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
     done_before = {k: (runs[k] / "DONE").read_text() for k in runs if (runs[k] / "DONE").exists()}
-    rows_before = {k: RunDir(runs[k]).read_metrics() for k in done_before}
+    csv_before = {k: (runs[k] / "metrics.csv").read_text() for k in done_before}
     assert 2 <= len(done_before) < len(runs)
 
     # the runs die with the driver (Ray's fate sharing, the runs' parent-death signal)
@@ -162,7 +162,7 @@ def test_sweep_killed_midway_then_rerun_completes_without_repeating(tmp_path):
         starts = (d / "sweep.log").read_text().count("\n=== 20")
         if key in done_before:
             assert (d / "DONE").read_text() == done_before[key], f"{key} was run again"
-            assert rows == rows_before[key]
+            assert (d / "metrics.csv").read_text() == csv_before[key]
             assert starts == 1, f"{key} started {starts} times"
     assert "skipped (done)" in res.stdout
     # runs that were killed with a checkpoint were resumed, not restarted
