@@ -73,6 +73,7 @@ def trained(runs_dir: Path, episodes: int) -> list[dict]:
         res = finite_time_mle(system, policy, episodes=episodes, seed=0)
         rows.append({"system": system.name, "method": method, "run": run.name, "env_steps": m.get("env_steps", "?"),
                      "eval_return": _fmt1(m.get("eval_return", "?")), "mle": res.mean, "std": res.std,
+                     "whole": float(np.mean(res.whole_episode)), "whole_std": float(np.std(res.whole_episode)),
                      "reached": f"{int(res.reached.sum())}/{len(res.reached)}",
                      "t_goal": float(np.mean(res.goal_step) * res.dt), "ret": float(np.mean(res.returns)),
                      "wall": time.perf_counter() - t0})
@@ -123,22 +124,24 @@ def main() -> int:
     print("### Trained policies\n")
     if tr:
         print("| system | method | run | env steps | eval return (training log) | finite-time MLE [1/s] (mean ± std) "
-              "| goal reached | mean t* [s] | mean return | paper |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+              "| goal reached | mean t* [s] | mean return | MLE over whole episodes | paper |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for r in tr:
             print(f"| {r['system']} | {r['method']} | {r['run']} | {r['env_steps']} | {r['eval_return']} | "
                   f"{r['mle']:+.4f} ± {r['std']:.4f} | {r['reached']} | {r['t_goal']:.2f} | {r['ret']:.1f} | "
-                  f"{PAPER_MLE.get(r['system'], float('nan')):+.4f} |")
+                  f"{r['whole']:+.4f} ± {r['whole_std']:.4f} | {PAPER_MLE.get(r['system'], float('nan')):+.4f} |")
     else:
         print(f"No run with a checkpoint under {args.runs}.")
     sysm = load_system("pendulum")
     ref = finite_time_mle(sysm, EnergySwingUp(sysm.gravity).double(), episodes=args.episodes, seed=0)
     print("\n### Hand-designed pendulum swing-up (energy pumping + PD; not trained, not comparable)\n")
-    print("| system | policy | finite-time MLE [1/s] | goal reached | mean t* [s] | mean return | paper (trained) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| system | policy | finite-time MLE [1/s] | goal reached | mean t* [s] | mean return "
+          "| MLE over whole episodes | paper (trained) |")
+    print("|---|---|---|---|---|---|---|---|")
     print(f"| pendulum | energy pumping k=1, PD (20, 4) when cos q > 0.9 | {ref.mean:+.4f} ± {ref.std:.4f} | "
           f"{int(ref.reached.sum())}/{len(ref.reached)} | {np.mean(ref.goal_step) * ref.dt:.2f} | "
-          f"{np.mean(ref.returns):.1f} | {PAPER_MLE['pendulum']:+.4f} |")
+          f"{np.mean(ref.returns):.1f} | {np.mean(ref.whole_episode):+.4f} ± {np.std(ref.whole_episode):.4f} | "
+          f"{PAPER_MLE['pendulum']:+.4f} |")
     if not args.no_passive:
         ps = passive(args.episodes, args.passive_time)
         print("\n### Passive reference (zero action; NOT comparable with the paper's closed-loop values)\n")

@@ -279,3 +279,15 @@ def test_lorenz_mle_long():
     s0 = np.array([1.0, 1.0, 1.0]) + np.random.default_rng(1).standard_normal((16, 3))
     r = L.ode_lyapunov(f, jac, s0, 0.01, 1000.0, t_transient=20.0, renorm_every=10)
     assert abs(r.mle - 0.9056) < 0.005, r.mle
+
+
+def test_whole_episode_mle_equals_never_reached_goal():
+    sysm = load_system("pendulum")
+    pol = _pendulum_feedback()
+    init = (np.full((2, 1), 0.3), np.zeros((2, 1)))
+    a = L.finite_time_mle(sysm, pol, episodes=2, seed=3, episode_length=300, initial_states=init)
+    b = L.finite_time_mle(sysm, pol, episodes=2, seed=3, episode_length=300, initial_states=init,
+                          goal=L.GoalRule(upright=1.01))
+    assert a.reached.all() and (a.goal_step < 300).all() and not b.reached.any()
+    np.testing.assert_allclose(a.whole_episode, b.mle, rtol=1e-12)
+    np.testing.assert_allclose(b.whole_episode, b.mle, rtol=1e-12)

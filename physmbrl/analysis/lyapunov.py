@@ -128,6 +128,7 @@ class FiniteTimeMLE:
     running : (E, T) running MLE estimate after each step (NaN after t*).
     returns : (E,) episode returns (sum of task rewards over the whole episode).
     dt : the control step; ``goal`` : the rule used.
+    whole_episode : (E,) the MLE over the whole episode, ignoring the goal (for comparison).
     """
 
     mle: Array
@@ -138,6 +139,7 @@ class FiniteTimeMLE:
     returns: Array
     dt: float
     goal: GoalRule = field(default_factory=GoalRule)
+    whole_episode: Array | None = None
 
     @property
     def mean(self) -> float:
@@ -546,7 +548,8 @@ def finite_time_mle(system, policy=None, *, task=None, episodes: int = 10, seed:
         tstar[e], reached[e] = goal.goal_step(upr[e], dt)
         expo[e] = np.sort(csum[e, tstar[e] - 1] / (tstar[e] * dt))[::-1]
         running[e, tstar[e]:] = np.nan
-    return FiniteTimeMLE(expo[:, 0].copy(), expo, reached, tstar, running, rewards.sum(axis=1), dt, goal)
+    whole = csum[:, T - 1, :].max(axis=1) / (T * dt)
+    return FiniteTimeMLE(expo[:, 0].copy(), expo, reached, tstar, running, rewards.sum(axis=1), dt, goal, whole)
 
 
 # ---------------------------------------------------------------------------------------

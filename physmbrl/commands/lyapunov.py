@@ -118,22 +118,24 @@ def run(args) -> int:
     print(system.describe())
     print(f"policy       {label}")
     print(f"goal         {goal.describe()} (K = {goal.hold_steps(system.dt)} steps)")
-    print(f"{'episode':>7} {'MLE [1/s]':>10} {'reached':>8} {'t* [s]':>7} {'return':>8}"
+    print(f"{'episode':>7} {'MLE [1/s]':>10} {'reached':>8} {'t* [s]':>7} {'return':>8} {'whole ep.':>10}"
           + (f"  leading {args.spectrum} exponents" if args.spectrum > 1 else ""))
     for e in range(len(res.mle)):
         extra = "  " + " ".join(f"{x:+.4f}" for x in res.exponents[e]) if args.spectrum > 1 else ""
         print(f"{e:>7} {res.mle[e]:>+10.4f} {'yes' if res.reached[e] else 'no':>8} "
-              f"{res.goal_step[e] * res.dt:>7.2f} {res.returns[e]:>8.1f}{extra}")
+              f"{res.goal_step[e] * res.dt:>7.2f} {res.returns[e]:>8.1f} {res.whole_episode[e]:>+10.4f}{extra}")
     print(f"finite-time MLE {res.mean:+.4f} ± {res.std:.4f} 1/s (mean ± std over {len(res.mle)} episodes; "
-          f"goal reached in {int(res.reached.sum())})")
+          f"goal reached in {int(res.reached.sum())}); over whole episodes {np.mean(res.whole_episode):+.4f} ± "
+          f"{np.std(res.whole_episode):.4f}")
     if args.csv:
         with open(args.csv, "w", newline="") as fh:
             w = csv.writer(fh)
-            w.writerow(["episode", "mle", "reached", "goal_step", "goal_time_s", "return"]
+            w.writerow(["episode", "mle", "reached", "goal_step", "goal_time_s", "return", "mle_whole_episode"]
                        + [f"exponent_{i}" for i in range(args.spectrum)])
             for e in range(len(res.mle)):
                 w.writerow([e, f"{res.mle[e]:.6g}", int(res.reached[e]), int(res.goal_step[e]),
-                            f"{res.goal_step[e] * res.dt:.4g}", f"{res.returns[e]:.6g}"]
+                            f"{res.goal_step[e] * res.dt:.4g}", f"{res.returns[e]:.6g}",
+                            f"{res.whole_episode[e]:.6g}"]
                            + [f"{x:.6g}" for x in res.exponents[e]])
         print(f"csv          {args.csv}")
     if args.plot:
