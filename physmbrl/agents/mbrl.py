@@ -846,7 +846,8 @@ def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
         from ..env import load_system
         urdf = Path(ck.get("urdf", cfg.urdf))
         system = load_system(urdf if urdf.is_file() else cfg.urdf)
-    agent = MBRLAgent(cfg, system=system)
+    with torch.random.fork_rng(devices=[]):  # building the agent seeds torch; keep the caller's RNG
+        agent = MBRLAgent(cfg, system=system)
     agent.load_state_dict(ck, networks_only=True)
     for mod in (agent.dynamics, agent.reward_model, agent.actor, agent.critic):
         mod.eval()
