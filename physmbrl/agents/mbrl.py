@@ -453,6 +453,7 @@ class MBRLAgent:
         self.skipped_model_total = 0
         self.skipped_behaviour_total = 0
         self.wall_time = 0.0  # seconds of training, summed over resumed sessions
+        self.on_batches = None  # optional callback(n): n more batches done (progress bars)
 
     def _probe_batch(self):
         """A few valid (obs, action) pairs, to find the dynamics parameters that get no gradient."""
@@ -554,6 +555,8 @@ class MBRLAgent:
                 losses[start + i, 0] = dl
                 losses[start + i, 1] = rl
                 skipped += not ok
+            if self.on_batches:
+                self.on_batches(k)
         self.skipped_model_total += skipped
         mean = losses[:N].mean(0) if N else torch.full((2,), float("nan"))
         return {"dynamics_loss": float(mean[0]), "reward_loss": float(mean[1]), "skipped_model_batches": skipped}
@@ -630,6 +633,8 @@ class MBRLAgent:
                     losses[start + i, 0], losses[start + i, 1] = cl, al
                     ok_mask[start + i] = ok
                     skipped += not ok
+                if self.on_batches:
+                    self.on_batches(k)
         finally:
             self.dynamics.requires_grad_(True)
             self.reward_model.requires_grad_(True)
@@ -773,9 +778,14 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
     tty = sys.stderr.isatty()
     bar = tqdm(total=config.episodes, initial=agent.episode, desc=f"mbrl-{config.model} {agent.system.name}",
                unit="ep", disable=not progress, dynamic_ncols=True)
+    # Inner bar over the N1 + N2 batches of the current episode (interactive terminals only).
+    inner = tqdm(total=config.model_batches + config.behaviour_batches, desc="  batches", unit="batch",
+                 leave=False, disable=not (progress and tty), dynamic_ncols=True)
+    agent.on_batches = inner.update
     done_now = 0
     try:
         while agent.episode < config.episodes:
+            inner.reset()
             row = agent.train_episode()
             run.log(row)
             run.save_checkpoint(agent.state_dict())
@@ -792,6 +802,8 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
         else:
             run.mark_done()
     finally:
+        agent.on_batches = None
+        inner.close()
         bar.close()
         run.close()
     return agent
