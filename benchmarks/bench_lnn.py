@@ -1,7 +1,7 @@
 """Time the LNN dynamics model at the paper's hyperparameters (batch 64, float64, 1 thread).
 
-Two workloads, each for the fast path (closed-form forward-mode derivatives), a
-paper-style path (reverse-mode ``jacrev`` Jacobians, as the paper's published code) and the
+Two workloads, each for the fast path (closed-form forward-mode derivatives, hand-written
+backward), the same closed form backpropagated by autograd, a paper-style path (reverse-mode ``jacrev`` Jacobians, as the paper's published code) and the
 generic path (``torch.func.jvp`` on the same networks), measured in the same run:
 
 - model batch: forward + L1 loss + backward + AdamW step (what the agent does 1e4 times
@@ -58,7 +58,7 @@ class PaperStyleLNN(LNN):
         Minv = torch.cholesky_inverse(L)
         return (Minv @ (tau - Cv - dV).unsqueeze(2)).squeeze(2)
 
-    def step(self, q, v, tau):
+    def step(self, q, v, tau, _acc=None):
         h, al = self.dt, 2.0 / 3.0
         a1 = self.acceleration(q, v, tau)
         v2 = v + al * h * a1
@@ -115,7 +115,7 @@ def main(argv=None) -> None:
     ap.add_argument("--systems", nargs="+", default=["acrobot", "cart3pole"])
     ap.add_argument("--reps", type=int, default=200, help="repetitions of a model batch (fast path)")
     ap.add_argument("--generic-reps", type=int, default=10)
-    ap.add_argument("--compile", action="store_true", help="also time torch.compile(fast model)")
+    ap.add_argument("--compile", action="store_true", help="also time LNN(compile=True)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, batch {B}, horizon {T}, float64")
@@ -124,16 +124,16 @@ def main(argv=None) -> None:
     for name in args.systems:
         system = System(resolve_urdf(name))
         paths = [("fast", dict(derivatives="fast"), args.reps),
+                 ("autograd", dict(derivatives="autograd"), args.reps),
                  ("paper", dict(derivatives="generic"), args.generic_reps),
                  ("generic", dict(derivatives="generic"), args.generic_reps)]
         if args.compile:
-            paths.append(("compiled", dict(derivatives="fast"), args.reps))
+            paths.append(("compiled", dict(derivatives="fast", compile=True), args.reps))
         for label, kw, reps in paths:
             torch.manual_seed(0)
             model = (PaperStyleLNN if label == "paper" else LNN)(system, **kw)
             if label == "compiled":
                 t0 = time.perf_counter()
-                model = torch.compile(model, dynamic=False)
                 mb, ro = workloads(model, system)
                 mb(), ro()
                 print(f"  (torch.compile warm-up {time.perf_counter() - t0:.0f} s)")

@@ -45,6 +45,7 @@ With the fast path, the fast-path-specific names are ``_lnet_and_derivs`` and
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import Callable, Sequence
 
 import numpy as np
@@ -130,6 +131,24 @@ def acceleration_generic(L_fn: Callable[[Tensor], Tensor], V_fn: Callable[[Tenso
 
     dV = torch.stack(_directional_derivatives(V_flat, q), dim=-1)
     return torch.linalg.solve(M, (tau - Cv - dV).unsqueeze(-1)).squeeze(-1)
+
+
+def _cholesky_solve_unrolled(L: Tensor, r: Tensor) -> Tensor:
+    """(L L^T)^{-1} r by forward and back substitution unrolled over n (for torch.compile)."""
+    n = L.shape[-1]
+    y: list[Tensor] = []
+    for i in range(n):
+        acc = r[:, i]
+        for j in range(i):
+            acc = acc - L[:, i, j] * y[j]
+        y.append(acc / L[:, i, i])
+    x: list[Tensor | None] = [None] * n
+    for i in reversed(range(n)):
+        acc = y[i]
+        for j in range(i + 1, n):
+            acc = acc - L[:, j, i] * x[j]
+        x[i] = acc / L[:, i, i]
+    return torch.stack(x, dim=1)
 
 
 class _CholeskySolve(torch.autograd.Function):
@@ -465,6 +484,11 @@ class LNN(nn.Module):
         S[np.arange(P), np.array(rows) * n + np.array(cols)] = 1.0
         self.register_buffer("_S", torch.as_tensor(S, dtype=dtype), persistent=False)
         self.register_buffer("_ST", torch.as_tensor(S.T.copy(), dtype=dtype), persistent=False)
+        flat = np.array(rows) * n + np.array(cols)          # flat (i, j) of each entry p
+        gather = np.full(n * n, P)                             # P: the zero pad
+        gather[flat] = np.arange(P)
+        self.register_buffer("_tril_flat", torch.as_tensor(flat, dtype=torch.long), persistent=False)
+        self.register_buffer("_tril_gather", torch.as_tensor(gather, dtype=torch.long), persistent=False)
         mask = np.zeros(P, dtype=bool)
         mask[:n] = True
         self.register_buffer("_diag_mask", torch.as_tensor(mask), persistent=False)
@@ -579,7 +603,7 @@ class LNN(nn.Module):
         """The closed-form q'' below as one autograd node with a hand-written backward."""
         return _FastAcceleration.apply(self, q, v, tau, *self.l_net.parameters(), *self.v_net.parameters())
 
-    def _acceleration_autograd(self, q: Tensor, v: Tensor, tau: Tensor) -> Tensor:
+    def _acceleration_autograd(self, q: Tensor, v: Tensor, tau: Tensor, elementwise: bool = False) -> Tensor:
         """q'' by closed-form derivatives: one forward-mode pass along v, one reverse pass.
 
         Only two directional quantities of L are needed, so the n-direction Jacobian is
@@ -620,13 +644,25 @@ class LNN(nn.Module):
         lp = torch.where(mask, F.softplus(out) + self.diag_eps, out)
         gd = torch.where(mask, torch.sigmoid(out), 1.0)          # d lp / d out
         ldot = gd * F.linear(dh, W_out)
-        L, Ldot = (torch.cat([lp, ldot]) @ self._S).view(2, B, n, n).unbind(0)
-        vc = v.unsqueeze(2)                                       # (B, n, 1)
-        u = torch.bmm(L.transpose(1, 2), vc)                      # L^T v
-        w = torch.bmm(Ldot.transpose(1, 2), vc)                   # Ldot^T v
-        Mdot_v = torch.bmm(Ldot, u) + torch.bmm(L, w)             # (Ldot L^T + L Ldot^T) v
+        if elementwise:
+            # For torch.compile: the n x n algebra as broadcasts, gathers and an unrolled
+            # substitution, which inductor fuses (no tiny bmm / LAPACK calls).
+            zero = lp.new_zeros(B, 1)
+            L = torch.cat([lp, zero], 1)[:, self._tril_gather].view(B, n, n)
+            Ldot = torch.cat([ldot, zero], 1)[:, self._tril_gather].view(B, n, n)
+            u = (L * v.unsqueeze(2)).sum(1)                       # L^T v
+            w = (Ldot * v.unsqueeze(2)).sum(1)                    # Ldot^T v
+            Mdot_v = (Ldot * u.unsqueeze(1)).sum(2) + (L * w.unsqueeze(1)).sum(2)
+            vu = (v.unsqueeze(2) * u.unsqueeze(1)).reshape(B, n * n)[:, self._tril_flat]
+        else:
+            L, Ldot = (torch.cat([lp, ldot]) @ self._S).view(2, B, n, n).unbind(0)
+            vc = v.unsqueeze(2)                                   # (B, n, 1)
+            u = torch.bmm(L.transpose(1, 2), vc)                  # L^T v
+            w = torch.bmm(Ldot.transpose(1, 2), vc)               # Ldot^T v
+            Mdot_v = torch.bmm(Ldot, u) + torch.bmm(L, w)         # (Ldot L^T + L Ldot^T) v
+            vu = (vc * u.transpose(1, 2)).view(B, n * n) @ self._ST
         # Reverse pass through the L-net with cotangent gd * (v u^T)_p.
-        g = (gd * ((vc * u.transpose(1, 2)).view(B, n * n) @ self._ST)) @ W_out
+        g = (gd * vu) @ W_out
         for lin, sg in zip(reversed(lin_L[:-1]), reversed(sig_L)):
             g = (g * sg) @ lin.weight
         # Reverse pass through the V-net's hidden layers with cotangent 1.
@@ -642,6 +678,8 @@ class LNN(nn.Module):
             gV = (gV * sg) @ lin.weight
         gp, gc, gs = (g - gV).split([self.n_p, self.n_r, self.n_r], dim=-1)  # d(vMv/2 - V)/dx
         gq = self._from_sorted(torch.cat([gp, c * gs - s * gc], dim=-1))
+        if elementwise:
+            return _cholesky_solve_unrolled(L, tau + gq - Mdot_v)
         rhs = (tau + gq).unsqueeze(2) - Mdot_v
         return _CholeskySolve.apply(L, rhs).squeeze(2)
 
@@ -689,4 +727,4 @@ class LNN(nn.Module):
     def _forward_compilable(self, obs: Tensor, action: Tensor) -> Tensor:
         # Inductor derives (and fuses) the backward itself, so the compiled graph is the
         # closed-form forward of the "autograd" path, not the hand-written Function.
-        return self._forward_impl(obs, action, self._acceleration_autograd)
+        return self._forward_impl(obs, action, partial(self._acceleration_autograd, elementwise=True))
