@@ -3,16 +3,19 @@
 Why this module is shaped the way it is
 ---------------------------------------
 The model-based agent calls this model ~1e4 times per episode for model learning and
-backpropagates through 16-step imagined rollouts ~1e3 times, always at batch 64.  At that
-size the cost is per-op overhead and, in the straightforward implementation, reverse-mode
-Jacobians of the networks built with ``create_graph``.  So the *fast path* here computes the
-derivatives of the two MLPs in closed form by forward-mode propagation through the layers:
-for the network input x(q) and every coordinate direction e_k at once,
+backpropagates through 16-step imagined rollouts ~1e3 times, always at batch 64.  The
+straightforward implementation builds reverse-mode Jacobians of the networks with
+``create_graph``.  The *fast path* here instead differentiates the two MLPs in closed form
+(softplus' = sigmoid), forming no Jacobian at all: the dynamics need only
 
-    dz_1 = (dx/dq) W_1^T,   dh_l = sigmoid(z_l) * dz_l,   dz_{l+1} = dh_l W_{l+1}^T,
+    Ldot = sum_k dL/dq_k qdot_k            one forward-mode pass of the L-net along qdot,
+    [qdot^T dL/dq_k L^T qdot]_k           one reverse pass of the L-net (fixed cotangent),
+    dV/dq                                 one reverse pass of the V-net's hidden layers,
 
-(softplus' = sigmoid), carried as a (B, n, width) tensor.  dL/dq_k and dV/dq are then plain
-differentiable torch ops, and autograd backpropagates through them cheaply.
+each a chain of matrix products and products with sigmoid(z_l).  The whole acceleration is
+one autograd node (``_FastAcceleration``) whose backward is the hand-derived adjoint of that
+computation; ``derivatives="autograd"`` runs the same closed-form forward under autograd
+instead (the reference for the hand-written backward).
 
 A *generic path* (:func:`acceleration_generic`) takes any torch callables q -> L(q) and
 q -> V(q) and differentiates them with ``torch.func.jvp``, applying the textbook formula
@@ -38,13 +41,11 @@ Model
   :class:`physmbrl.tasks.SwingUpTask`: [prismatic x, (cos q_i, sin q_i) interleaved per
   revolute joint, all velocities].
 
-With the fast path, the fast-path-specific names are ``_lnet_and_derivs`` and
-``_vnet_grad``; everything public works for both paths.
+Everything public works on every path.
 """
 
 from __future__ import annotations
 
-import math
 from functools import partial
 from typing import Callable, Sequence
 
