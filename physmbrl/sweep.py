@@ -261,6 +261,29 @@ def write_summary(out: Path, rows: list[dict]) -> Path:
 
 # -- the driver -------------------------------------------------------------------------
 
+def start_ray(address: str | None = None, num_cpus: int | None = None, attempts: int = 3, **kwargs) -> None:
+    """``ray.init`` on a cluster (``address``) or a new local instance, retried: on a loaded
+    machine a local Ray can miss its fixed 30 s start-up deadline."""
+    import ray
+
+    kw = {"include_dashboard": False, "log_to_driver": False, **kwargs}
+    if not address:
+        kw.setdefault("object_store_memory", 200 * 2**20)  # tasks pass only small dicts
+        kw.update(address="local", num_cpus=num_cpus or os.cpu_count())
+    else:
+        kw["address"] = address
+    for attempt in range(1, attempts + 1):
+        try:
+            ray.init(**kw)
+            return
+        except (ConnectionError, RuntimeError, Exception) as err:  # Ray raises a bare Exception on time-outs
+            ray.shutdown()
+            if attempt == attempts or address:
+                where = f"the Ray cluster at {address}" if address else "a local Ray instance"
+                raise PhysmbrlError(f"could not start or join {where}: {err}") from err
+            time.sleep(2 * attempt)
+
+
 def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
@@ -295,10 +318,7 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None 
             todo.append((s, resume))
             rows[s.key] = {**base, **res, "status": "pending"}
 
-    try:
-        old = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM: stop Ray cleanly, like Ctrl-C
-    except ValueError:  # not the main thread
-        old = None
+    old = None
     started_ray = False
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="sweep", unit="run",
                disable=not progress, dynamic_ncols=True)
@@ -306,13 +326,12 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None 
         if todo and ray.is_initialized():  # a caller's Ray session (e.g. a notebook or a test)
             started_ray = False
         elif todo:
-            kw = {"include_dashboard": False, "log_to_driver": False, **(ray_init_kwargs or {})}
-            if address:
-                ray.init(address=address, **kw)
-            else:
-                kw.setdefault("object_store_memory", 200 * 2**20)  # tasks pass only small dicts
-                ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), **kw)
+            start_ray(address, num_cpus, **(ray_init_kwargs or {}))
             started_ray = True
+        try:  # SIGTERM: stop like Ctrl-C (installed after ray.init, which has its own handler)
+            old = signal.signal(signal.SIGTERM, _raise_interrupt)
+        except ValueError:  # not the main thread
+            old = None
         if todo:
             task = ray.remote(execute)
             pending = {}
@@ -346,5 +365,8 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None 
             signal.signal(signal.SIGTERM, old)
         if started_ray:
             ray.shutdown()
+        for s in specs:  # runs stopped by an interrupt: record how far they got
+            if rows[s.key]["status"] in ("started", "resuming", "pending"):
+                rows[s.key].update(run_result(s), status="interrupted")
         write_summary(out, [rows[s.key] for s in specs])
     return [rows[s.key] for s in specs]

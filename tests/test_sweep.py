@@ -66,7 +66,7 @@ def test_plan_layout_and_budgets(tmp_path):
 @pytest.fixture(scope="module")
 def ray_session():
     import ray
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+    sw.start_ray(num_cpus=2, object_store_memory=100 * 2**20)
     yield ray
     ray.shutdown()
 
