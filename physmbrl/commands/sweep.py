@@ -22,7 +22,8 @@ def register(sub) -> None:
                         "sac (physmbrl sac)")
     p.add_argument("--seeds", default="0-4", help="seeds: a range 0-4, a list 0,2,5, or both 0-2,7")
     p.add_argument("--episodes", type=int, default=None,
-                   help="episodes per MBRL run (default: the paper's budget, 125 to 2000 by system and model)")
+                   help="learning episodes per MBRL run after its 10 random ones (physmbrl train --episodes); "
+                        "default: the paper's budget minus 10, 115 to 1990 by system and model")
     p.add_argument("--steps", type=int, default=None,
                    help="environment steps per SAC run, a multiple of 1000 (default: the paper's, 1.25 M or 10 M)")
     p.add_argument("--out", required=True, help="sweep directory")
