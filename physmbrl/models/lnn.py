@@ -179,222 +179,237 @@ class _CholeskySolve(torch.autograd.Function):
         return gL, gr
 
 
+def _fast_forward(n: int, n_p: int, n_r: int, K: int, eps: float, S, ST, mask, pri, rev,
+                  q, v, tau, *params):
+    """Forward of :class:`_FastAcceleration`: (q'', *the tensors its backward needs)."""
+    nl = 2 * (K + 1)
+    lW, lb = params[0:nl:2], params[1:nl:2]
+    vW, vb = params[nl::2], params[nl + 1::2]
+    B = q.shape[0]
+    qr, vr = q[:, rev], v[:, rev]
+    c, s = torch.cos(qr), torch.sin(qr)
+    x = torch.cat([q[:, pri], c, s], dim=1)
+    dx = torch.cat([v[:, pri], -s * vr, c * vr], dim=1)
+    # L-net forward and JVP along v
+    hs, dhs, sig, es = [x], [dx], [], []
+    h, dh = x, dx
+    for l in range(K):
+        z = torch.addmm(lb[l], h, lW[l].t())
+        sg = torch.sigmoid(z)
+        e = dh @ lW[l].t()
+        dh = sg * e
+        h = F.softplus(z)
+        sig.append(sg); es.append(e); hs.append(h); dhs.append(dh)
+    out = torch.addmm(lb[K], h, lW[K].t())
+    dout = dh @ lW[K].t()
+    so = torch.sigmoid(out)
+    lp = torch.where(mask, F.softplus(out) + eps, out)
+    gd = torch.where(mask, so, 1.0)
+    ldot = gd * dout
+    L = (lp @ S).view(B, n, n)
+    Ld = (ldot @ S).view(B, n, n)
+    vc = v.unsqueeze(2)
+    u = torch.bmm(L.transpose(1, 2), vc)
+    w = torch.bmm(Ld.transpose(1, 2), vc)
+    Mdv = torch.bmm(Ld, u) + torch.bmm(L, w)
+    gath = (vc * u.transpose(1, 2)).view(B, n * n) @ ST
+    cot = gd * gath
+    # L-net reverse pass: g_K = cot W_o, a_l = g_l * sigma_l, g_{l-1} = a_l W_l
+    g = cot @ lW[K]
+    gl, al = [None] * K, [None] * K
+    for l in reversed(range(K)):
+        gl[l] = g
+        al[l] = g * sig[l]
+        g = al[l] @ lW[l]
+    gxL = g
+    # V-net hidden layers and reverse pass
+    hV, hVs, sigV = x, [x], []
+    for l in range(K):
+        z = torch.addmm(vb[l], hV, vW[l].t())
+        sigV.append(torch.sigmoid(z))
+        if l < K - 1:
+            hV = F.softplus(z)
+            hVs.append(hV)
+    g = vW[K].expand(B, -1)
+    gVl, aVl = [None] * K, [None] * K
+    for l in reversed(range(K)):
+        gVl[l] = g
+        aVl[l] = g * sigV[l]
+        g = aVl[l] @ vW[l]
+    gp, gc, gs = (gxL - g).split([n_p, n_r, n_r], dim=1)
+    gq = torch.empty_like(q)
+    gq[:, pri] = gp
+    gq[:, rev] = c * gs - s * gc
+    rhs = (tau + gq).unsqueeze(2) - Mdv
+    qdd = torch.cholesky_solve(rhs, L)
+    return (qdd.squeeze(2), v, c, s, gc, gs, out, dout, so, gd, gath, cot, L, Ld, u, w, qdd,
+            *hs, *dhs, *sig, *es, *gl, *al, *hVs, *sigV, *gVl, *aVl)
+
+
+def _fast_backward(n: int, n_p: int, n_r: int, K: int, wgrad: bool, S, ST, mask, pri, rev,
+                   gbar, v, c, s, gc, gs, out, dout, so, gd, gath, cot, L, Ld, u, w, qdd, *sv):
+    """Backward of :class:`_FastAcceleration`: gradients of (q, v, tau, *params)."""
+    npar = 4 * (K + 1)
+    params, sv = sv[:npar], sv[npar:]
+    nl = 2 * (K + 1)
+    lW, vW = params[0:nl:2], params[nl::2]
+    hs, sv = sv[:K + 1], sv[K + 1:]
+    dhs, sv = sv[:K + 1], sv[K + 1:]
+    sig, sv = sv[:K], sv[K:]
+    es, sv = sv[:K], sv[K:]
+    gl, sv = sv[:K], sv[K:]
+    al, sv = sv[:K], sv[K:]
+    hVs, sv = sv[:K], sv[K:]
+    sigV, sv = sv[:K], sv[K:]
+    gVl, aVl = sv[:K], sv[K:2 * K]
+    B = v.shape[0]
+    gW = [None] * (2 * (K + 1))   # L-net (W, b) grads, then V-net below
+    gVW = [None] * (2 * (K + 1))
+    # qdd = M^{-1} rhs, rhs = tau + gq - Mdv
+    rb = torch.cholesky_solve(gbar.unsqueeze(2), L)           # rhs bar (B, n, 1)
+    Lbar = -torch.bmm(rb, qdd.transpose(1, 2))
+    Lbar = torch.bmm(Lbar + Lbar.transpose(1, 2), L)
+    r = rb.squeeze(2)
+    # gq[pri] = gp, gq[rev] = c*gs - s*gc
+    gqr = r[:, rev]
+    gx = torch.cat([r[:, pri], -s * gqr, c * gqr], dim=1)      # d/d(gxL - gV)
+    cbar = gs * gqr
+    sbar = -gc * gqr
+    # V-net reverse chain: g_{l-1} = a_l W_l, a_l = g_l * sigmaV_l, g_K = wV_o
+    g = -gx
+    sigVbar = [None] * K
+    for l in range(K):
+        if wgrad:
+            gVW[2 * l] = aVl[l].t() @ g
+        abar = g @ vW[l].t()
+        sigVbar[l] = abar * gVl[l]
+        g = abar * sigV[l]
+    if wgrad:
+        gVW[2 * K] = g.sum(0, keepdim=True)
+    # V-net forward chain: z_l = h_{l-1} W_l^T + b_l, sigmaV_l = sig(z_l), h_l = sp(z_l)
+    hbar = None
+    for l in reversed(range(K)):
+        sg = sigV[l]
+        zbar = sigVbar[l] * sg * (1 - sg)
+        if hbar is not None:
+            zbar = zbar + hbar * sg
+        if wgrad:
+            gVW[2 * l] = gVW[2 * l] + zbar.t() @ hVs[l]
+            gVW[2 * l + 1] = zbar.sum(0)
+        hbar = zbar @ vW[l]
+    xbar = hbar
+    # L-net reverse chain: g_K = cot W_o, a_l = g_l * sigma_l, g_{l-1} = a_l W_l
+    g = gx
+    sigbar = [None] * K
+    for l in range(K):
+        if wgrad:
+            gW[2 * l] = al[l].t() @ g
+        abar = g @ lW[l].t()
+        sigbar[l] = abar * gl[l]
+        g = abar * sig[l]
+    if wgrad:
+        gW[2 * K] = cot.t() @ g
+    cotbar = g @ lW[K].t()
+    # cot = gd * gath, gath = gather(v u^T)
+    gdbar = cotbar * gath
+    Nbar = ((cotbar * gd) @ S).view(B, n, n)
+    vc = v.unsqueeze(2)
+    vbar = torch.bmm(Nbar, u)
+    ubar = torch.bmm(Nbar.transpose(1, 2), vc)
+    # Mdv = Ld u + L w  (rhs -= Mdv)
+    Mb = -rb
+    Ldbar = torch.bmm(Mb, u.transpose(1, 2))
+    ubar = ubar + torch.bmm(Ld.transpose(1, 2), Mb)
+    Lbar = Lbar + torch.bmm(Mb, w.transpose(1, 2))
+    wbar = torch.bmm(L.transpose(1, 2), Mb)
+    # u = L^T v, w = Ld^T v
+    Lbar = Lbar + torch.bmm(vc, ubar.transpose(1, 2))
+    vbar = vbar + torch.bmm(L, ubar)
+    Ldbar = Ldbar + torch.bmm(vc, wbar.transpose(1, 2))
+    vbar = vbar + torch.bmm(Ld, wbar)
+    # L = mat(lp), Ld = mat(ldot)
+    lpbar = Lbar.view(B, n * n) @ ST
+    ldbar = Ldbar.view(B, n * n) @ ST
+    # ldot = gd * dout; lp = where(mask, sp(out) + eps, out); gd = where(mask, sig(out), 1)
+    gdbar = gdbar + ldbar * dout
+    doutbar = ldbar * gd
+    outbar = torch.where(mask, (lpbar + gdbar * (1 - so)) * so, lpbar)
+    # out = h_K W_o^T + b_o, dout = dh_K W_o^T
+    if wgrad:
+        gW[2 * K] = gW[2 * K] + outbar.t() @ hs[K] + doutbar.t() @ dhs[K]
+        gW[2 * K + 1] = outbar.sum(0)
+    hbar = outbar @ lW[K]
+    dhbar = doutbar @ lW[K]
+    # hidden layers: z = h W^T + b, sg = sig(z), e = dh W^T, dh' = sg * e, h' = sp(z)
+    for l in reversed(range(K)):
+        sg = sig[l]
+        sb = sigbar[l] + dhbar * es[l]
+        ebar = dhbar * sg
+        zbar = hbar * sg + sb * sg * (1 - sg)
+        if wgrad:
+            gW[2 * l] = gW[2 * l] + zbar.t() @ hs[l] + ebar.t() @ dhs[l]
+            gW[2 * l + 1] = zbar.sum(0)
+        hbar = zbar @ lW[l]
+        dhbar = ebar @ lW[l]
+    xbar = xbar + hbar
+    # x = [q_p, c, s], dx = [v_p, -s v_r, c v_r], c = cos q_r, s = sin q_r
+    xp, xc, xs = xbar.split([n_p, n_r, n_r], dim=1)
+    dp, dc, ds = dhbar.split([n_p, n_r, n_r], dim=1)
+    vr = v[:, rev]
+    cbar = cbar + xc + ds * vr
+    sbar = sbar + xs - dc * vr
+    qbar = torch.empty_like(v)
+    qbar[:, pri] = xp
+    qbar[:, rev] = c * sbar - s * cbar
+    vbar = vbar.squeeze(2)
+    vbar[:, pri] += dp
+    vbar[:, rev] += c * ds - s * dc
+    grads = []
+    for i in range(K + 1):
+        grads += [gW[2 * i], gW[2 * i + 1]]
+    for i in range(K + 1):
+        grads += [gVW[2 * i], gVW[2 * i + 1]]
+    grads[-1] = None  # V-net output bias: dV/dq does not depend on it
+    if not wgrad:
+        grads = [None] * len(grads)
+    return (qbar, vbar, r, *grads)
+
+
 class _FastAcceleration(torch.autograd.Function):
     """q'' of the standard LNN with a hand-written backward (the whole acceleration = 1 node).
 
-    The forward is the closed-form computation described in ``LNN._acceleration_fast``; the
-    backward is its adjoint, derived by hand line by line (comments name the forward line
-    each block reverses).  With ~110 small ops per acceleration, autograd's per-node cost
-    dominated at batch 64; inside a Function both passes run as plain tensor ops.  The
-    tests compare values and gradients (weights, q, v, tau) with ``torch.func.jvp`` + autograd
-    of the generic path.  First order only (training needs no double backward).
+    The forward (:func:`_fast_forward`) is the closed-form computation of the module
+    docstring; the backward (:func:`_fast_backward`) is its adjoint, derived by hand line by
+    line (comments name the forward line each block reverses).  (Compiling these two plain
+    tensor functions with ``torch.compile`` gained only ~10-15 %; ``LNN(compile=True)``
+    compiles the whole closed-form forward with AOTAutograd instead.)  The tests compare
+    values and gradients
+    (weights, q, v, tau) with autograd and with ``torch.func.jvp`` of the generic path.
+    First order only (training needs no double backward).
     """
 
     @staticmethod
     def forward(ctx, model, q, v, tau, *params):
         K = len(model.hidden)
-        nl = 2 * (K + 1)
-        lW, lb = params[0:nl:2], params[1:nl:2]
-        vW, vb = params[nl::2], params[nl + 1::2]
-        n, B, pri, rev = model.n, q.shape[0], model._pri, model._rev
-        S, ST, mask = model._S, model._ST, model._diag_mask
-        qr, vr = q[:, rev], v[:, rev]
-        c, s = torch.cos(qr), torch.sin(qr)
-        x = torch.cat([q[:, pri], c, s], dim=1)
-        dx = torch.cat([v[:, pri], -s * vr, c * vr], dim=1)
-        # L-net forward and JVP along v
-        hs, dhs, sig, es = [x], [dx], [], []
-        h, dh = x, dx
-        for l in range(K):
-            z = torch.addmm(lb[l], h, lW[l].t())
-            sg = torch.sigmoid(z)
-            e = dh @ lW[l].t()
-            dh = sg * e
-            h = F.softplus(z)
-            sig.append(sg); es.append(e); hs.append(h); dhs.append(dh)
-        out = torch.addmm(lb[K], h, lW[K].t())
-        dout = dh @ lW[K].t()
-        so = torch.sigmoid(out)
-        lp = torch.where(mask, F.softplus(out) + model.diag_eps, out)
-        gd = torch.where(mask, so, 1.0)
-        ldot = gd * dout
-        L = (lp @ S).view(B, n, n)
-        Ld = (ldot @ S).view(B, n, n)
-        vc = v.unsqueeze(2)
-        u = torch.bmm(L.transpose(1, 2), vc)
-        w = torch.bmm(Ld.transpose(1, 2), vc)
-        Mdv = torch.bmm(Ld, u) + torch.bmm(L, w)
-        gath = (vc * u.transpose(1, 2)).view(B, n * n) @ ST
-        cot = gd * gath
-        # L-net reverse pass: g_K = cot W_o, a_l = g_l * sigma_l, g_{l-1} = a_l W_l
-        g = cot @ lW[K]
-        gl, al = [None] * K, [None] * K
-        for l in reversed(range(K)):
-            gl[l] = g
-            al[l] = g * sig[l]
-            g = al[l] @ lW[l]
-        gxL = g
-        # V-net hidden layers and reverse pass
-        hV, hVs, sigV = x, [x], []
-        for l in range(K):
-            z = torch.addmm(vb[l], hV, vW[l].t())
-            sigV.append(torch.sigmoid(z))
-            if l < K - 1:
-                hV = F.softplus(z)
-                hVs.append(hV)
-        g = vW[K].expand(B, -1)
-        gVl, aVl = [None] * K, [None] * K
-        for l in reversed(range(K)):
-            gVl[l] = g
-            aVl[l] = g * sigV[l]
-            g = aVl[l] @ vW[l]
-        gp, gc, gs = (gxL - g).split([model.n_p, model.n_r, model.n_r], dim=1)
-        gq = torch.empty_like(q)
-        gq[:, pri] = gp
-        gq[:, rev] = c * gs - s * gc
-        rhs = (tau + gq).unsqueeze(2) - Mdv
-        qdd = torch.cholesky_solve(rhs, L)
-        ctx.model = model
-        ctx.K = K
-        ctx.save_for_backward(v, c, s, gc, gs, out, dout, so, gd, gath, cot, L, Ld, u, w, qdd,
-                              *params, *hs, *dhs, *sig, *es, *gl, *al, *hVs, *sigV, *gVl, *aVl)
-        return qdd.squeeze(2)
+        outs = _fast_forward(model.n, model.n_p, model.n_r, K, model.diag_eps, model._S,
+                             model._ST, model._diag_mask, model._pri, model._rev,
+                             q, v, tau, *params)
+        ctx.model, ctx.K = model, K
+        ctx.save_for_backward(*outs[1:17], *params, *outs[17:])
+        return outs[0]
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gbar):
         model, K = ctx.model, ctx.K
-        sv = ctx.saved_tensors
-        (v, c, s, gc, gs, out, dout, so, gd, gath, cot, L, Ld, u, w, qdd), sv = sv[:16], sv[16:]
-        npar = 4 * (K + 1)
-        params, sv = sv[:npar], sv[npar:]
-        nl = 2 * (K + 1)
-        lW, vW = params[0:nl:2], params[nl::2]
-        hs, sv = sv[:K + 1], sv[K + 1:]
-        dhs, sv = sv[:K + 1], sv[K + 1:]
-        sig, sv = sv[:K], sv[K:]
-        es, sv = sv[:K], sv[K:]
-        gl, sv = sv[:K], sv[K:]
-        al, sv = sv[:K], sv[K:]
-        hVs, sv = sv[:K], sv[K:]
-        sigV, sv = sv[:K], sv[K:]
-        gVl, aVl = sv[:K], sv[K:2 * K]
         need = ctx.needs_input_grad
         wgrad = any(need[4:])
-        n, B, pri, rev = model.n, v.shape[0], model._pri, model._rev
-        S, ST, mask = model._S, model._ST, model._diag_mask
-        gW = [None] * (2 * (K + 1))   # L-net (W, b) grads, then V-net below
-        gVW = [None] * (2 * (K + 1))
-        # qdd = M^{-1} rhs, rhs = tau + gq - Mdv
-        rb = torch.cholesky_solve(gbar.unsqueeze(2), L)           # rhs bar (B, n, 1)
-        Lbar = -torch.bmm(rb, qdd.transpose(1, 2))
-        Lbar = torch.bmm(Lbar + Lbar.transpose(1, 2), L)
-        r = rb.squeeze(2)
-        # gq[pri] = gp, gq[rev] = c*gs - s*gc
-        gqr = r[:, rev]
-        gx = torch.cat([r[:, pri], -s * gqr, c * gqr], dim=1)      # d/d(gxL - gV)
-        cbar = gs * gqr
-        sbar = -gc * gqr
-        # V-net reverse chain: g_{l-1} = a_l W_l, a_l = g_l * sigmaV_l, g_K = wV_o
-        g = -gx
-        sigVbar = [None] * K
-        for l in range(K):
-            if wgrad:
-                gVW[2 * l] = aVl[l].t() @ g
-            abar = g @ vW[l].t()
-            sigVbar[l] = abar * gVl[l]
-            g = abar * sigV[l]
-        if wgrad:
-            gVW[2 * K] = g.sum(0, keepdim=True)
-        # V-net forward chain: z_l = h_{l-1} W_l^T + b_l, sigmaV_l = sig(z_l), h_l = sp(z_l)
-        hbar = None
-        for l in reversed(range(K)):
-            sg = sigV[l]
-            zbar = sigVbar[l] * sg * (1 - sg)
-            if hbar is not None:
-                zbar = zbar + hbar * sg
-            if wgrad:
-                gVW[2 * l] = gVW[2 * l] + zbar.t() @ hVs[l]
-                gVW[2 * l + 1] = zbar.sum(0)
-            hbar = zbar @ vW[l]
-        xbar = hbar
-        # L-net reverse chain: g_K = cot W_o, a_l = g_l * sigma_l, g_{l-1} = a_l W_l
-        g = gx
-        sigbar = [None] * K
-        for l in range(K):
-            if wgrad:
-                gW[2 * l] = al[l].t() @ g
-            abar = g @ lW[l].t()
-            sigbar[l] = abar * gl[l]
-            g = abar * sig[l]
-        if wgrad:
-            gW[2 * K] = cot.t() @ g
-        cotbar = g @ lW[K].t()
-        # cot = gd * gath, gath = gather(v u^T)
-        gdbar = cotbar * gath
-        Nbar = ((cotbar * gd) @ S).view(B, n, n)
-        vc = v.unsqueeze(2)
-        vbar = torch.bmm(Nbar, u)
-        ubar = torch.bmm(Nbar.transpose(1, 2), vc)
-        # Mdv = Ld u + L w  (rhs -= Mdv)
-        Mb = -rb
-        Ldbar = torch.bmm(Mb, u.transpose(1, 2))
-        ubar = ubar + torch.bmm(Ld.transpose(1, 2), Mb)
-        Lbar = Lbar + torch.bmm(Mb, w.transpose(1, 2))
-        wbar = torch.bmm(L.transpose(1, 2), Mb)
-        # u = L^T v, w = Ld^T v
-        Lbar = Lbar + torch.bmm(vc, ubar.transpose(1, 2))
-        vbar = vbar + torch.bmm(L, ubar)
-        Ldbar = Ldbar + torch.bmm(vc, wbar.transpose(1, 2))
-        vbar = vbar + torch.bmm(Ld, wbar)
-        # L = mat(lp), Ld = mat(ldot)
-        lpbar = Lbar.view(B, n * n) @ ST
-        ldbar = Ldbar.view(B, n * n) @ ST
-        # ldot = gd * dout; lp = where(mask, sp(out) + eps, out); gd = where(mask, sig(out), 1)
-        gdbar = gdbar + ldbar * dout
-        doutbar = ldbar * gd
-        outbar = torch.where(mask, (lpbar + gdbar * (1 - so)) * so, lpbar)
-        # out = h_K W_o^T + b_o, dout = dh_K W_o^T
-        if wgrad:
-            gW[2 * K] = gW[2 * K] + outbar.t() @ hs[K] + doutbar.t() @ dhs[K]
-            gW[2 * K + 1] = outbar.sum(0)
-        hbar = outbar @ lW[K]
-        dhbar = doutbar @ lW[K]
-        # hidden layers: z = h W^T + b, sg = sig(z), e = dh W^T, dh' = sg * e, h' = sp(z)
-        for l in reversed(range(K)):
-            sg = sig[l]
-            sb = sigbar[l] + dhbar * es[l]
-            ebar = dhbar * sg
-            zbar = hbar * sg + sb * sg * (1 - sg)
-            if wgrad:
-                gW[2 * l] = gW[2 * l] + zbar.t() @ hs[l] + ebar.t() @ dhs[l]
-                gW[2 * l + 1] = zbar.sum(0)
-            hbar = zbar @ lW[l]
-            dhbar = ebar @ lW[l]
-        xbar = xbar + hbar
-        # x = [q_p, c, s], dx = [v_p, -s v_r, c v_r], c = cos q_r, s = sin q_r
-        n_p, n_r = model.n_p, model.n_r
-        xp, xc, xs = xbar.split([n_p, n_r, n_r], dim=1)
-        dp, dc, ds = dhbar.split([n_p, n_r, n_r], dim=1)
-        vr = v[:, rev]
-        cbar = cbar + xc + ds * vr
-        sbar = sbar + xs - dc * vr
-        qbar = torch.empty_like(v)
-        qbar[:, pri] = xp
-        qbar[:, rev] = c * sbar - s * cbar
-        vbar = vbar.squeeze(2)
-        vbar[:, pri] += dp
-        vbar[:, rev] += c * ds - s * dc
-        grads = []
-        for i in range(K + 1):
-            grads += [gW[2 * i], gW[2 * i + 1]]
-        for i in range(K + 1):
-            grads += [gVW[2 * i], gVW[2 * i + 1]]
-        grads[-1] = None  # V-net output bias: dV/dq does not depend on it
-        if not wgrad:
-            grads = [None] * len(grads)
+        grads = _fast_backward(model.n, model.n_p, model.n_r, K, wgrad, model._S, model._ST,
+                               model._diag_mask, model._pri, model._rev, gbar.contiguous(),
+                               *ctx.saved_tensors)
+        qbar, vbar, r = grads[:3]
         return (None, qbar if need[1] else None, vbar if need[2] else None,
-                r if need[3] else None, *grads)
+                r if need[3] else None, *grads[3:])
 
 
 class LNN(nn.Module):
