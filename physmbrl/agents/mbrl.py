@@ -136,6 +136,9 @@ class MBRLConfig:
     """Floating-point type of networks and buffers: float64 (paper) or float32."""
     threads: int = 1
     """torch intra-op threads."""
+    compile_model: bool = False
+    """Run the LNN's forward through torch.compile (same math; ~2x faster per batch after a
+    one-off compile of one to a few minutes, cached by inductor on disk). Ignored for the DNN."""
 
     def validate(self) -> None:
         from ..models import DYNAMICS_MODELS
@@ -422,7 +425,8 @@ class MBRLAgent:
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         dt = self.dtype
-        self.dynamics = make_dynamics_model(cfg.model, self.system, hidden=cfg.model_hidden, dtype=dt)
+        self.dynamics = make_dynamics_model(cfg.model, self.system, hidden=cfg.model_hidden, dtype=dt,
+                                            compile=cfg.compile_model)
         self.reward_model = make_reward_model(self.system, hidden=cfg.reward_hidden, dtype=dt)
         self.actor = Actor(self.obs_dim, self.action_dim, cfg.actor_hidden, dt, cfg.log_std_min, cfg.log_std_max)
         self.critic = Critic(self.obs_dim, cfg.critic_hidden, dt)

@@ -59,7 +59,9 @@ def register(sub) -> None:
         if name in _SKIP:
             continue
         flag = "--" + name.replace("_", "-")
-        if isinstance(default, tuple):
+        if isinstance(default, bool):
+            g.add_argument(flag, action="store_true", help=doc)
+        elif isinstance(default, tuple):
             g.add_argument(flag, type=int, nargs="+", default=list(default), metavar="N", help=doc)
         else:
             g.add_argument(flag, type=type(default), default=default, help=doc)

@@ -26,13 +26,15 @@ __all__ = ["DNN", "RewardModel", "make_dynamics_model", "make_reward_model", "ml
 
 
 def make_dynamics_model(kind: str, system, hidden: Sequence[int] = (64, 64),
-                        dtype: torch.dtype = torch.float64) -> torch.nn.Module:
-    """A dynamics model of the given kind (``"dnn"`` or ``"lnn"``) for ``system``."""
+                        dtype: torch.dtype = torch.float64, compile: bool = False) -> torch.nn.Module:
+    """A dynamics model of the given kind (``"dnn"`` or ``"lnn"``) for ``system``.
+
+    ``compile`` runs the LNN's forward through torch.compile (the DNN ignores it)."""
     if kind == "dnn":
         return DNN(system, hidden=tuple(hidden), dtype=dtype)
     if kind == "lnn":
         from .lnn import LNN
-        return LNN(system, hidden=tuple(hidden), dtype=dtype)
+        return LNN(system, hidden=tuple(hidden), dtype=dtype, compile=compile)
     raise ValueError(f"unknown dynamics model {kind!r}; choose one of {', '.join(DYNAMICS_MODELS)}")
 
 
