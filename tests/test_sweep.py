@@ -210,3 +210,19 @@ def test_curves_aggregate_and_plot(tmp_path):
     assert main(["curves", str(sweep), str(tmp_path / "lnn_run"), "--out", str(png), "--window", "2", "--paper"]) == 0
     assert png.stat().st_size > 10_000
     assert main(["curves", str(tmp_path / "nothing")]) == 2
+
+
+@pytest.mark.slow
+def test_sweep_runs_the_real_train_command(tmp_path):
+    """mbrl-lnn / mbrl-dnn through `physmbrl train` (tiny budget), then rerun: all skipped."""
+    cmd = [sys.executable, "-m", "physmbrl.cli", "sweep", "--systems", "pendulum", "--methods", "mbrl-lnn,mbrl-dnn",
+           "--seeds", "0", "--episodes", "1", "--out", str(tmp_path), "--num-cpus", "2", "--no-progress",
+           "--train-args", "--random-episodes 1 --model-batches 5 --behaviour-batches 2"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout + res.stderr
+    for m in ("mbrl-lnn", "mbrl-dnn"):
+        rd = RunDir(tmp_path / "pendulum" / m / "seed0")
+        assert rd.done and rd.read_config()["model"] == m.split("-")[1]
+        assert rd.read_metrics()[-1]["env_steps"] == 2000
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0 and res.stdout.count("skipped (done)") == 2, res.stdout
