@@ -31,11 +31,19 @@ if ((${#present[@]})); then
       --out "$DEST/curves_sac_pendulum_acrobot.png"
   $PY - "${present[@]}" <<'EOF'
 import sys
+from pathlib import Path
+from physmbrl.curves import PAPER_RETURNS, _identify
 from physmbrl.runlog import RunDir
 for d in sys.argv[1:]:
     rows = RunDir(d, tensorboard=False).read_metrics()
+    system, method, seed = _identify(Path(d))
+    target = PAPER_RETURNS.get(system, {}).get(method)
     best = max(rows, key=lambda r: r["eval_return"])
-    print(f"{d}: last {rows[-1]['env_steps']} env steps, eval {rows[-1]['eval_return']:.1f}, "
-          f"max eval {best['eval_return']:.1f} at {best['env_steps']}, wall {rows[-1]['wall_time']:.0f} s")
+    hit = next((r for r in rows if target is not None and r["eval_return"] >= target), None)
+    reach = (f"first eval >= paper's {target}: {hit['env_steps']} env steps, {hit['wall_time']:.0f} s wall"
+             if hit else f"paper's {target} not reached")
+    print(f"{d}: {rows[-1]['env_steps']} env steps, {rows[-1]['wall_time']:.0f} s wall; last eval "
+          f"{rows[-1]['eval_return']:.1f}; max eval {best['eval_return']:.1f} at {best['env_steps']} "
+          f"({best['wall_time']:.0f} s); {reach}")
 EOF
 fi
