@@ -429,9 +429,7 @@ def observation_torch(system, S):
 def _system_step(system, integrator: str, dt: float, policy=None, action=None):
     """Closed-loop (or passive / constant-action) simulator step with its exact tangent map."""
     from ..derivatives import step_jacobians
-    from ..env import load_system  # noqa: F401  (keeps import graph explicit)
     m = system.n_actuators
-    n = system.n
     rev = system.revolute_idx
     obs = (lambda St: observation_torch(system, St))
 
