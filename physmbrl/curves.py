@@ -107,7 +107,8 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
         if (p / METRICS).exists():
             dirs.append(p)
         else:
-            found = sorted(m.parent for m in p.rglob(METRICS))
+            found = sorted(m.parent for m in p.rglob(METRICS)
+                           if ".incomplete-" not in str(m.relative_to(p)))  # remains set aside by sweep
             if not found:
                 raise FileNotFoundError(f"{p}: no metrics.csv in it or below it (not a run or sweep directory)")
             dirs.extend(found)

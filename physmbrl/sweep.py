@@ -10,7 +10,8 @@ Idempotence, decided per run by the driver from the run directory:
 
 - ``DONE`` present: skipped (nothing is started);
 - ``checkpoint.pt`` present: resumed with the command's ``--resume DIR``;
-- otherwise: started afresh.
+- otherwise: started afresh (the remains of a run killed before its first checkpoint, if
+  any, are moved aside to ``seed<k>.incomplete-<time>/``).
 
 A run whose command exits non-zero (or whose Ray worker dies) is reported as failed with the
 last line of its log; the other runs go on. Running the sweep again retries it.
@@ -315,6 +316,11 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None 
             rows[s.key] = {**base, **res, "status": "skipped (done)"}
         else:
             resume = (Path(s.path) / "checkpoint.pt").exists()
+            if not resume and any((Path(s.path) / f).exists() for f in ("metrics.csv", "config.json")):
+                # killed before its first checkpoint: nothing to resume; keep the remains aside
+                stale = Path(f"{s.path}.incomplete-{time.strftime('%Y%m%dT%H%M%S')}")
+                os.replace(s.path, stale)
+                res = run_result(s)
             todo.append((s, resume))
             rows[s.key] = {**base, **res, "status": "pending"}
 

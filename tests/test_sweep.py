@@ -226,3 +226,13 @@ def test_sweep_runs_the_real_train_command(tmp_path):
         assert rd.read_metrics()[-1]["env_steps"] == 2000
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0 and res.stdout.count("skipped (done)") == 2, res.stdout
+
+
+def test_run_killed_before_first_checkpoint_is_restarted(ray_session, tmp_path):
+    specs = sw.plan(tmp_path, ["pendulum"], ["fake"], [0], episodes=2)
+    d = Path(specs[0].path)
+    _fake_run(d, {"method": "fake"}, [1.0])  # a metrics row but no checkpoint
+    rows = sw.run_sweep(specs, tmp_path, progress=False)
+    assert rows[0]["status"] == "finished" and rows[0]["episodes"] == 2
+    stale = list(tmp_path.glob("pendulum/fake/seed0.incomplete-*"))
+    assert len(stale) == 1 and (stale[0] / "metrics.csv").exists()
