@@ -1,8 +1,10 @@
 """Simulator speed: single env.step (dynamics + reward + observation) and the batched step.
 
-Prints steps/s of PhysmbrlEnv.step for each paper system, states/s of the batched RK4 step
-(Simulator.step_batch at batch 1024, what PhysmbrlVectorEnv uses) and the ratio of the two,
-and, as a baseline measured in the same run, gymnasium's Acrobot-v1 env.step.
+Prints steps/s of PhysmbrlEnv.step for each paper system; states/s at batch 1024 of
+PhysmbrlVectorEnv.step (dynamics + reward + observation) on its two backends: the compiled
+CasADi RK4 step (default when a C compiler is available) and Pinocchio's abaInParallel
+(Simulator.step_batch); the ratio of each to the single-step rate; and, as a baseline
+measured in the same run, gymnasium's Acrobot-v1 env.step.
 
 Targets (issue 2): acrobot env.step >= 15,000 steps/s; batched >= 10x the single rate.
 
@@ -37,15 +39,14 @@ def main():
     args = ap.parse_args()
     import gymnasium as gym
 
-    from physmbrl.env import PAPER_SYSTEMS, PhysmbrlEnv
-    from physmbrl.sim import Simulator
+    from physmbrl.env import PAPER_SYSTEMS, PhysmbrlEnv, PhysmbrlVectorEnv
 
     g = gym.make("Acrobot-v1").unwrapped
     g.reset(seed=0)
     base = rate(lambda: g.step(1), args.seconds)
     print(f"baseline gymnasium Acrobot-v1 env.step: {base:,.0f} steps/s\n")
-    print(f"{'system':<10} {'env.step [steps/s]':>19} {'vs Acrobot-v1':>14} {'batched [states/s]':>19} {'batch/single':>13}")
-    rng = np.random.default_rng(0)
+    print(f"{'system':<10} {'env.step [steps/s]':>19} {'vs Acrobot-v1':>14} "
+          f"{'vector casadi [states/s]':>25} {'/single':>8} {'vector pinocchio [states/s]':>28} {'/single':>8}")
     for name in PAPER_SYSTEMS:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -60,14 +61,14 @@ def main():
                 env.reset()
 
         single = rate(one, args.seconds)
-        s = env.system
-        sim = Simulator(s, threads=args.threads)
-        Q = rng.uniform(-3, 3, (args.batch, s.n))
-        V = rng.normal(size=(args.batch, s.n))
-        T = np.zeros((args.batch, s.n))
-        batched = rate(lambda: sim.step_batch(Q, V, T), args.seconds, args.batch)
-        print(f"{name:<10} {single:>19,.0f} {single / base:>13.2f}x {batched:>19,.0f} {batched / single:>12.1f}x")
-
+        rates = []
+        for backend in ("casadi", "pinocchio"):
+            venv = PhysmbrlVectorEnv(name, args.batch, backend=backend, threads=args.threads)
+            venv.reset(seed=0)
+            A = np.zeros((args.batch, env.system.n_actuators))
+            rates.append(rate(lambda: venv.step(A), args.seconds, args.batch))
+        print(f"{name:<10} {single:>19,.0f} {single / base:>13.2f}x "
+              f"{rates[0]:>25,.0f} {rates[0] / single:>7.1f}x {rates[1]:>28,.0f} {rates[1] / single:>7.1f}x")
 
 if __name__ == "__main__":
     main()

@@ -14,11 +14,12 @@ import numpy as np
 from gymnasium import spaces
 
 from .errors import ShapeError, SimulationError
-from .sim import Simulator
+from .sim import Simulator, StepResult
 from .system import System
 from .tasks import SwingUpTask
 
 URDF_DIR = Path(__file__).resolve().parent.parent / "urdf"
+BACKENDS = ("auto", "casadi", "pinocchio")
 PAPER_SYSTEMS = ("reacher", "pendulum", "cartpole", "cart2pole", "acrobot", "cart3pole", "acro3bot")
 
 
@@ -111,7 +112,7 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
     metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
 
     def __init__(self, system: System | str | Path, num_envs: int, task: SwingUpTask | None = None,
-                 integrator: str = "rk4", threads: int | None = None):
+                 integrator: str = "rk4", threads: int | None = None, backend: str = "auto"):
         self.system = load_system(system)
         self.task = task or SwingUpTask(self.system)
         self.sim = Simulator(self.system, integrator=integrator, threads=threads)
@@ -121,8 +122,39 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
         self.single_observation_space = spaces.Box(-np.inf, np.inf, (self.task.obs_dim,), dtype=np.float64)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.backend = self._choose_backend(backend, integrator)
         self._t = 0
         self._q = self._v = None
+
+    def _choose_backend(self, backend: str, integrator: str) -> str:
+        """``casadi``: the compiled CasADi step (ten times faster at batch 1024, compiled once
+        and cached on disk); ``pinocchio``: ``abaInParallel``; ``auto``: casadi when a C
+        compiler (or a cached library) is available, else pinocchio."""
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self._compiled = None
+        if backend == "pinocchio":
+            return backend
+        from .errors import CompilerNotFoundError
+        from .symbolic import compile_step
+        try:
+            self._compiled = compile_step(self.system, integrator, compile=True)
+        except CompilerNotFoundError:
+            if backend == "casadi":
+                raise
+            return "pinocchio"
+        return "casadi"
+
+    def _step_states(self, a_clipped: np.ndarray, tau: np.ndarray):
+        if self._compiled is None:
+            return self.sim.step_batch(self._q, self._v, tau)
+        n = self.system.n
+        s_next = self._compiled.step(np.concatenate([self._q, self._v], axis=1), a_clipped)
+        q_next, v_next = s_next[:, :n], s_next[:, n:]
+        if not np.isfinite(s_next).all():
+            raise SimulationError(f"{self.system.name}: a state of the batch became non-finite")
+        work = np.einsum("bi,bi->b", tau, q_next - self._q)
+        return StepResult(self.system.wrap(q_next), v_next.copy(), work)
 
     def _reset_all(self):
         qs, vs = zip(*(self.task.initial_state(self.np_random) for _ in range(self.num_envs)))
@@ -140,8 +172,8 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
         shape = (self.num_envs, self.system.n_actuators)
         if a.shape != shape:
             raise ShapeError(f"{self.system.name}: actions must have shape {shape}, got {a.shape}")
-        tau = np.clip(a, -1.0, 1.0) @ self.system.actuation_matrix.T
-        res = self.sim.step_batch(self._q, self._v, tau)
+        a = np.clip(a, -1.0, 1.0)
+        res = self._step_states(a, a @ self.system.actuation_matrix.T)
         self._q, self._v = res.q, res.v
         self._t += 1
         obs = self.task.observation(res.q, res.v)

@@ -160,8 +160,10 @@ def test_wrong_action_shape_is_a_clear_error():
         env.step(np.array([np.nan, 0.0]))
 
 
-def test_vector_env_equals_single_envs():
-    venv = PhysmbrlVectorEnv("acro3bot", 4)
+@pytest.mark.parametrize("backend", ["casadi", "pinocchio"])
+def test_vector_env_equals_single_envs(backend):
+    venv = PhysmbrlVectorEnv("acro3bot", 4, backend=backend)
+    assert venv.backend == backend
     obs, _ = venv.reset(seed=1)
     singles = []
     for k in range(4):
