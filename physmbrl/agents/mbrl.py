@@ -409,9 +409,11 @@ class MBRLAgent:
 
     def __init__(self, config: MBRLConfig, system=None):
         from ..env import PhysmbrlEnv, load_system
+        from ..perf import tune_malloc
         from ..tasks import SwingUpTask
 
         config.validate()
+        tune_malloc()  # ~25 % off a behaviour batch on glibc (see physmbrl.perf)
         self.cfg = cfg = config
         self.dtype = DTYPES[cfg.dtype]
         self.system = system if system is not None else load_system(cfg.urdf)
