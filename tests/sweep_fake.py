@@ -12,6 +12,7 @@ method ``fake`` registered (it runs the fake trainer above); ``fake-fail`` alway
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,7 +29,9 @@ def fake_train(argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out")
     p.add_argument("--resume")
-    p.add_argument("--sleep", type=float, default=0.4)
+    # seconds per fake episode; the kill-and-resume test slows the runs down so that a run
+    # caught half-way cannot finish before the killed sweep's processes are gone
+    p.add_argument("--sleep", type=float, default=float(os.environ.get("PHYSMBRL_FAKE_SLEEP", 0.4)))
     p.add_argument("--fail", action="store_true")
     a = p.parse_args(argv)
     if a.fail:

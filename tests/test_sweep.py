@@ -117,8 +117,9 @@ def test_sweep_killed_midway_then_rerun_completes_without_repeating(tmp_path):
            "--steps", str(SAC_STEPS), "--out", str(out), "--num-cpus", "2", "--sac-args", SAC_ARGS,
            "--no-progress"]
     runs = _state(out)
+    env = {**os.environ, "PHYSMBRL_FAKE_SLEEP": "2.0"}  # 12 s per fake run: killed ones can't finish first
     log1 = open(tmp_path / "first.log", "w")
-    proc = subprocess.Popen(cmd, stdout=log1, stderr=subprocess.STDOUT, start_new_session=True)
+    proc = subprocess.Popen(cmd, stdout=log1, stderr=subprocess.STDOUT, start_new_session=True, env=env)
     deadline = time.time() + 400
     try:
         while time.time() < deadline:
@@ -148,7 +149,7 @@ def test_sweep_killed_midway_then_rerun_completes_without_repeating(tmp_path):
         os.kill(pid, signal.SIGKILL)
     assert not left, "run processes outlived the killed sweep"
 
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert res.returncode == 0, res.stdout + res.stderr
     for key, d in runs.items():
         rd = RunDir(d)
