@@ -10,7 +10,6 @@ Angles are wrapped to [-pi, pi) after each step.  A state that becomes non-finit
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np

@@ -2,35 +2,22 @@
 central finite differences of the simulator (pin.aba) and CasADi's algorithmic
 differentiation of its own ABA expression."""
 
-import tempfile
-import warnings
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from physmbrl.derivatives import butcher_tableau, dynamics_jacobians, step_jacobians
-from physmbrl.env import PAPER_SYSTEMS, URDF_DIR, example_robot_data_dir
+from physmbrl.env import PAPER_SYSTEMS
 from physmbrl.errors import ShapeError
 from physmbrl.sim import Simulator
 from physmbrl.symbolic import compile_step
-from physmbrl.system import System
-from urdf_tree import write_tree_urdf
+from urdf_tree import EXTRA_SYSTEMS, load_test_system
 
-EXTRA = ["erd_double_pendulum", "erd_double_pendulum_continuous", "random_tree"]
+EXTRA = EXTRA_SYSTEMS
 ALL = list(PAPER_SYSTEMS) + EXTRA
 EPS = 1e-6  # central-difference step: truncation ~EPS^2, rounding ~1e-16/EPS
 
 
-def load(name: str) -> System:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        if name in PAPER_SYSTEMS:
-            return System(URDF_DIR / f"{name}.urdf")
-        if name == "random_tree":  # every joint kind, rotated origins, a branch (urdf_tree.py)
-            return System(write_tree_urdf(Path(tempfile.mkdtemp()) / "tree.urdf"))
-        stem = name.removeprefix("erd_")
-        return System(example_robot_data_dir() / "double_pendulum_description" / "urdf" / f"{stem}.urdf")
+load = load_test_system
 
 
 def random_states(system, nb, rng, vscale=2.0):

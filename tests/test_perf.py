@@ -1,6 +1,5 @@
 """physmbrl.perf.tune_malloc: large blocks come from the heap (no mmap page faults)."""
 
-import ctypes
 import subprocess
 import sys
 

@@ -5,35 +5,24 @@ References: ``pin.aba`` (Pinocchio's C++ articulated-body algorithm) for the dyn
 compiled library is compared with CasADi's own virtual machine evaluating the same graph.
 """
 
-import tempfile
 import warnings
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pinocchio as pin
 import pytest
 
-from physmbrl.env import PAPER_SYSTEMS, URDF_DIR, example_robot_data_dir
+from physmbrl.env import PAPER_SYSTEMS
 from physmbrl.errors import CompilerNotFoundError, ShapeError, UnsupportedJointError
 from physmbrl.sim import Simulator
 from physmbrl.symbolic import (CompilerWarning, aba, compile_step, dynamics_function,
                                model_fingerprint, step_functions)
-from physmbrl.system import System
-from urdf_tree import write_tree_urdf
+from urdf_tree import EXTRA_SYSTEMS, load_test_system
 
-EXTRA = ["erd_double_pendulum", "erd_double_pendulum_continuous", "random_tree"]
+EXTRA = EXTRA_SYSTEMS
 
 
-def load(name: str) -> System:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # erd's URDF has damping, which physmbrl ignores
-        if name in PAPER_SYSTEMS:
-            return System(URDF_DIR / f"{name}.urdf")
-        if name == "random_tree":  # every joint kind, rotated origins, a branch (urdf_tree.py)
-            return System(write_tree_urdf(Path(tempfile.mkdtemp()) / "tree.urdf"))
-        stem = name.removeprefix("erd_")
-        return System(example_robot_data_dir() / "double_pendulum_description" / "urdf" / f"{stem}.urdf")
+load = load_test_system
 
 
 def random_states(system, nb, rng, vscale=3.0):

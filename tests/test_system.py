@@ -5,7 +5,6 @@ DESIGN.md's constants), small-oscillation periods from the linearised equations,
 conservation and the work-energy balance.
 """
 
-import warnings
 
 import numpy as np
 import pytest

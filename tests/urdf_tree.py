@@ -56,3 +56,26 @@ def tree_urdf(seed: int = 0) -> str:
 def write_tree_urdf(path, seed: int = 0):
     path.write_text(tree_urdf(seed))
     return path
+
+
+EXTRA_SYSTEMS = ["erd_double_pendulum", "erd_double_pendulum_continuous", "random_tree"]
+
+
+def load_test_system(name: str):
+    """A paper system by name, example-robot-data's double pendulum ('erd_<urdf stem>'), or
+    'random_tree' (every supported joint kind, rotated origins, a branch)."""
+    import tempfile
+    import warnings
+    from pathlib import Path
+
+    from physmbrl.env import PAPER_SYSTEMS, URDF_DIR, example_robot_data_dir
+    from physmbrl.system import System
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # erd's URDF has damping, which physmbrl ignores
+        if name in PAPER_SYSTEMS:
+            return System(URDF_DIR / f"{name}.urdf")
+        if name == "random_tree":
+            return System(write_tree_urdf(Path(tempfile.mkdtemp()) / "tree.urdf"))
+        stem = name.removeprefix("erd_")
+        return System(example_robot_data_dir() / "double_pendulum_description" / "urdf" / f"{stem}.urdf")

@@ -53,7 +53,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 
 from ..runlog import RunDir, atomic_write_text
 
