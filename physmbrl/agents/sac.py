@@ -53,7 +53,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 from ..runlog import RunDir, atomic_write_text
 
 CKPT_PREFIX = "sac_ckpt_"
