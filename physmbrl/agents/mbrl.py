@@ -650,13 +650,26 @@ class MBRLAgent:
         return {"critic_loss": float(mean[0]), "actor_loss": float(mean[1]), "skipped_behaviour_batches": skipped}
 
     # -- evaluation of the models ------------------------------------------------------
+    def _predict(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Next observations of many transitions.  A torch.compile'd model is fed fixed-size
+        chunks (the last one padded) so that the growing held-out set does not trigger a
+        recompilation, minutes each, after every episode."""
+        if not getattr(self.dynamics, "compile", False):
+            return self.dynamics(obs, action).detach()
+        B, n = self.cfg.model_batch_size, len(obs)
+        pad = (-n) % B
+        if pad:
+            obs = torch.cat([obs, obs[:1].expand(pad, -1)])
+            action = torch.cat([action, action[:1].expand(pad, -1)])
+        return torch.cat([self.dynamics(o, a).detach() for o, a in zip(obs.split(B), action.split(B))])[:n]
+
     def heldout_errors(self) -> dict:
         """Mean L1 errors of the dynamics and reward models on the held-out transitions."""
         if len(self.heldout) == 0:
             return {"heldout_dynamics_error": float("nan"), "heldout_reward_error": float("nan")}
         h, n = self.heldout, self.heldout.size
         with torch.enable_grad():  # the LNN differentiates internally, even when evaluated
-            pred = self.dynamics(h.obs[:n], h.action[:n]).detach()
+            pred = self._predict(h.obs[:n], h.action[:n])
         with torch.no_grad():
             r = self.reward_model(h.next_obs[:n])
         return {"heldout_dynamics_error": float((pred - h.next_obs[:n]).abs().mean()),
