@@ -13,8 +13,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .errors import ShapeError, SimulationError
-from .sim import Simulator, StepResult
+from .errors import ShapeError
+from .sim import Simulator
 from .system import System
 from .tasks import SwingUpTask
 
@@ -150,11 +150,7 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
             return self.sim.step_batch(self._q, self._v, tau)
         n = self.system.n
         s_next = self._compiled.step(np.concatenate([self._q, self._v], axis=1), a_clipped)
-        q_next, v_next = s_next[:, :n], s_next[:, n:]
-        if not np.isfinite(s_next).all():
-            raise SimulationError(f"{self.system.name}: a state of the batch became non-finite")
-        work = np.einsum("bi,bi->b", tau, q_next - self._q)
-        return StepResult(self.system.wrap(q_next), v_next.copy(), work)
+        return self.sim.finish_batch(self._q, tau, s_next[:, :n].copy(), s_next[:, n:].copy())
 
     def _reset_all(self):
         qs, vs = zip(*(self.task.initial_state(self.np_random) for _ in range(self.num_envs)))

@@ -113,6 +113,11 @@ class Simulator:
             raise ShapeError(f"step_batch expects q, v, tau of shape (B, {n}); "
                              f"got {q.shape}, {v.shape}, {tau.shape}")
         q_next, v_next = self._integrate(q, v, tau, self._acc_batch)
+        return self.finish_batch(q, tau, q_next, v_next, check)
+
+    def finish_batch(self, q, tau, q_next, v_next, check: bool = True) -> StepResult:
+        """What follows any batched integration (this one or a compiled step): the
+        non-finite check, the actuators' work over the step, and angle wrapping (in place)."""
         if check and not (np.isfinite(q_next).all() and np.isfinite(v_next).all()):
             bad = np.flatnonzero(~(np.isfinite(q_next).all(1) & np.isfinite(v_next).all(1)))
             raise SimulationError(f"{self.system.name}: {len(bad)} state(s) of the batch became "

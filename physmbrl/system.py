@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .errors import UnsupportedJointError, URDFError
+from .errors import ShapeError, UnsupportedJointError, URDFError
 
 DEFAULT_DT = 0.01
 DEFAULT_GRAVITY = 9.81
@@ -193,7 +193,6 @@ class System:
     def check_q(self, q, what: str = "q") -> np.ndarray:
         q = np.asarray(q, dtype=float)
         if q.shape[-1:] != (self.n,):
-            from .errors import ShapeError
             raise ShapeError(f"{what} must have {self.n} entries ({', '.join(self.joint_names)}), "
                              f"got shape {q.shape}")
         return q

@@ -206,3 +206,13 @@ def test_single_state_fast_path_equals_vectorised(name, rng):
         obs, r = t.observation_and_reward(q, v)
         np.testing.assert_allclose(obs, t.observation(q, v), atol=1e-15)
         assert r == pytest.approx(t.reward(q, v), abs=1e-14)
+
+
+@pytest.mark.parametrize("backend", ["casadi", "pinocchio"])
+def test_vector_env_non_finite_state_is_a_clear_error(backend):
+    from physmbrl.errors import SimulationError
+    venv = PhysmbrlVectorEnv("acrobot", 3, backend=backend)
+    venv.reset(seed=0)
+    venv._v[1, 0] = np.nan
+    with pytest.raises(SimulationError, match=r"1 state\(s\) of the batch became non-finite \(first index 1\)"):
+        venv.step(np.zeros((3, 1)))

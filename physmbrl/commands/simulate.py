@@ -102,7 +102,7 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
             "urdf": str(system.path), "system": system.name, "dt": sim.dt, "format": 1}
 
 
-def energy_scale(system, traj) -> float:
+def energy_scale(traj) -> float:
     """A physical energy scale for relative drift: the spread of kinetic + potential energy."""
     E = traj["energy"]
     return float(max(np.ptp(E), abs(E[0]), 1e-12))
@@ -140,7 +140,7 @@ def run(args) -> int:
     wall = time.perf_counter() - t0
     W = np.cumsum(traj["work"])
     balance = traj["energy"][1:] - traj["energy"][0] - W
-    scale = energy_scale(system, traj)
+    scale = energy_scale(traj)
     print(system.describe())
     print(f"steps        {args.steps} (dt {traj['dt']} s, {traj['t'][-1]:.2f} s simulated, {args.integrator})")
     print(f"wall time    {wall:.3f} s ({args.steps / wall:,.0f} steps/s incl. energy and reward)")
