@@ -56,6 +56,7 @@ from torch import Tensor, nn
 
 RALSTON_ALPHA = 2.0 / 3.0
 DERIVATIVES = ("fast", "autograd", "generic")
+KERNELS = ("auto", "native", "torch")
 DEFAULT_DIAG_EPS = 1e-3
 
 __all__ = ["LNN", "SoftplusMLP", "acceleration_generic", "mass_matrix_coriolis_generic"]
@@ -391,6 +392,14 @@ class _FastAcceleration(torch.autograd.Function):
     @staticmethod
     def forward(ctx, model, q, v, tau, *params):
         K = len(model.hidden)
+        native = model._native_handle()
+        ctx.native, ctx.model, ctx.K = native, model, K
+        if native is not None:  # the same computation in C++ (lnn_native.cpp)
+            ext, cfg = native
+            outs = ext.forward(cfg, q, v, tau, list(params))
+            ctx.n_params = len(params)
+            ctx.save_for_backward(*params, *outs[1:])
+            return outs[0]
         outs = _fast_forward(model.n, model.n_p, model.n_r, K, model.diag_eps, model._S,
                              model._ST, model._diag_mask, model._pri, model._rev,
                              q, v, tau, *params)
@@ -404,6 +413,13 @@ class _FastAcceleration(torch.autograd.Function):
         model, K = ctx.model, ctx.K
         need = ctx.needs_input_grad
         wgrad = any(need[4:])
+        if ctx.native is not None:
+            ext, cfg = ctx.native
+            saved = ctx.saved_tensors
+            grads = ext.backward(cfg, gbar, list(saved[ctx.n_params:]), list(saved[:ctx.n_params]), wgrad)
+            qbar, vbar, r = grads[:3]
+            return (None, qbar if need[1] else None, vbar if need[2] else None,
+                    r if need[3] else None, *grads[3:])
         grads = _fast_backward(model.n, model.n_p, model.n_r, K, wgrad, model._S, model._ST,
                                model._diag_mask, model._pri, model._rev, gbar.contiguous(),
                                *ctx.saved_tensors)
@@ -431,6 +447,11 @@ class LNN(nn.Module):
         "autograd" (the same closed-form forward, backpropagated by autograd op by op: the
         reference for the hand-written backward) or "generic" (torch.func.jvp on the
         networks; forced when l_net or v_net is given).
+    kernel : how the fast path runs: "auto" (default: the native C++ kernel of
+        ``lnn_native.cpp`` if it builds, else pure torch), "native" (raise
+        :class:`physmbrl.errors.CompilationError` if it cannot be built) or "torch" (the
+        pure-torch ``_fast_forward`` / ``_fast_backward``, the reference of the native one).
+        Same math either way; the native kernel is ~2-3x faster per batch of 64.
     compile : run ``forward`` of the fast path through ``torch.compile`` (inductor fuses the
         many small elementwise ops; about 2x faster per batch of 64 on one CPU thread).  The
         first call of each new configuration (batch size, grad mode, frozen or trainable
@@ -442,12 +463,15 @@ class LNN(nn.Module):
                  dt: float | None = None, diag_eps: float = DEFAULT_DIAG_EPS,
                  l_net: Callable[[Tensor], Tensor] | None = None,
                  v_net: Callable[[Tensor], Tensor] | None = None,
-                 derivatives: str = "fast", compile: bool = False, **kw):
+                 derivatives: str = "fast", compile: bool = False, kernel: str = "auto", **kw):
         super().__init__()
         if kw:
             raise TypeError(f"LNN got unexpected options: {sorted(kw)}")
         if derivatives not in DERIVATIVES:
             raise ValueError(f"derivatives must be one of {DERIVATIVES}, got {derivatives!r}")
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+        self.kernel = kernel
         self.system = system
         n = int(system.n)
         self.n = n
@@ -520,7 +544,28 @@ class LNN(nn.Module):
         state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
         state = dict(state)
         state["_compiled_forward"] = None
+        state.pop("_native", None)  # a pybind object; rebuilt lazily
         return state
+
+    def _native_handle(self):
+        """(extension module, its Config for this model) or None for the pure-torch kernel."""
+        if self.kernel == "torch" or not self._std_l or not self._std_v:
+            return None
+        h = self.__dict__.get("_native")
+        if h is None:
+            from .native import load_lnn_extension
+
+            ext = load_lnn_extension(required=self.kernel == "native")
+            if ext is None:
+                self.__dict__["_native"] = False
+                return None
+            n = self.n
+            rows = list(range(n)) + torch.tril_indices(n, n, offset=-1)[0].tolist()
+            cols = list(range(n)) + torch.tril_indices(n, n, offset=-1)[1].tolist()
+            cfg = ext.Config(n, self._pri.tolist(), self._rev.tolist(), len(self.hidden),
+                             self.diag_eps, rows, cols)
+            h = self.__dict__["_native"] = (ext, cfg)
+        return h or None
 
     # ------------------------------------------------------------------------------------
     @property
