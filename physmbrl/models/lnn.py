@@ -428,6 +428,30 @@ class _FastAcceleration(torch.autograd.Function):
                 r if need[3] else None, *grads[3:])
 
 
+class _NativeStep(torch.autograd.Function):
+    """The whole observation-space RK2 step (``LNN._forward_impl`` on the fast path) as one
+    node of the native kernel: atan2, torques, two accelerations, the Ralston combination
+    and the trig observation, forward and adjoint in C++ (``lnn_native.cpp``)."""
+
+    @staticmethod
+    def forward(ctx, model, obs, action, *params):
+        ext, cfg = model._native_handle()
+        outs = ext.step_forward(cfg, obs, action, model._BT, model.dt, list(params))
+        ctx.ext, ctx.cfg, ctx.model, ctx.n_params = ext, cfg, model, len(params)
+        ctx.save_for_backward(*params, *outs[1:])
+        return outs[0]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gout):
+        need = ctx.needs_input_grad
+        saved = ctx.saved_tensors
+        k = ctx.n_params
+        grads = ctx.ext.step_backward(ctx.cfg, gout, list(saved[k:]), ctx.model._BT, ctx.model.dt,
+                                      list(saved[:k]), any(need[3:]))
+        return (None, grads[0] if need[1] else None, grads[1] if need[2] else None, *grads[2:])
+
+
 class LNN(nn.Module):
     """Lagrangian dynamics model: observation and action in, next observation out.
 
@@ -778,6 +802,8 @@ class LNN(nn.Module):
                 # A plain attribute (not a submodule): state_dict and parameters unchanged.
                 self.__dict__["_compiled_forward"] = torch.compile(self._forward_compilable, dynamic=False)
             return self._compiled_forward(obs, action)
+        if self.derivatives == "fast" and self._native_handle() is not None:
+            return _NativeStep.apply(self, obs, action, *self.l_net.parameters(), *self.v_net.parameters())
         return self._forward_impl(obs, action)
 
     def _forward_impl(self, obs: Tensor, action: Tensor, _acc=None) -> Tensor:

@@ -448,6 +448,122 @@ std::vector<Tensor> backward(const Config& c, const Tensor& gbar, const std::vec
   return backward_impl<float>(c, gbar, saved, prm, wgrad);
 }
 
+
+// ---------------------------------------------------------------------------------------
+// One Ralston RK2 step in observation space (LNN.forward): obs, action -> next obs.
+// obs = [q_prismatic, (cos q_r, sin q_r) interleaved, v]; tau = clip(a, -1, 1) B^T.
+// ---------------------------------------------------------------------------------------
+constexpr double RALSTON_ALPHA = 2.0 / 3.0;
+
+std::vector<Tensor> step_forward(const Config& c, const Tensor& obs_, const Tensor& action_, const Tensor& BT,
+                                 double dt, const std::vector<Tensor>& prm) {
+  at::NoGradGuard ng;
+  Tensor obs = obs_.contiguous(), action = action_.contiguous();
+  const int64_t B = obs.size(0), n = c.n, np_ = c.n_p, nr = c.n_r, od = np_ + 2 * nr + n;
+  TORCH_CHECK(obs.dim() == 2 && obs.size(1) == od, "obs must be (B, ", od, ")");
+  // q, v from the observation; tau from the clipped action
+  Tensor q = at::empty({B, n}, obs.options()), v = obs.narrow(1, np_ + 2 * nr, n).contiguous();
+  Tensor tau = at::matmul(action.clamp(-1.0, 1.0), BT);
+  AT_DISPATCH_FLOATING_TYPES(obs.scalar_type(), "lnn_step_q", [&] {
+    const scalar_t* o = obs.data_ptr<scalar_t>();
+    scalar_t* qp = q.data_ptr<scalar_t>();
+    for (int64_t b = 0; b < B; ++b) {
+      for (int64_t i = 0; i < np_; ++i) qp[b * n + c.pri[i]] = o[b * od + i];
+      for (int64_t r = 0; r < nr; ++r)
+        qp[b * n + c.rev[r]] = std::atan2(o[b * od + np_ + 2 * r + 1], o[b * od + np_ + 2 * r]);
+    }
+  });
+  check_inputs(c, q, prm);
+  const double al = RALSTON_ALPHA, w2 = 1.0 / (2.0 * al), w1 = 1.0 - w2;
+  std::vector<Tensor> f1 = forward(c, q, v, tau, prm);
+  Tensor a1 = f1[0];
+  Tensor q2 = q + (al * dt) * v, v2 = v + (al * dt) * a1;
+  std::vector<Tensor> f2 = forward(c, q2, v2, tau, prm);
+  Tensor a2 = f2[0];
+  Tensor qn = q + dt * (w1 * v + w2 * v2);
+  Tensor vn = v + dt * (w1 * a1 + w2 * a2);
+  Tensor out = at::empty({B, od}, obs.options());
+  AT_DISPATCH_FLOATING_TYPES(obs.scalar_type(), "lnn_step_obs", [&] {
+    const scalar_t *qp = qn.data_ptr<scalar_t>(), *vp = vn.data_ptr<scalar_t>();
+    scalar_t* o = out.data_ptr<scalar_t>();
+    for (int64_t b = 0; b < B; ++b) {
+      for (int64_t i = 0; i < np_; ++i) o[b * od + i] = qp[b * n + c.pri[i]];
+      for (int64_t r = 0; r < nr; ++r) {
+        const scalar_t a = qp[b * n + c.rev[r]];
+        o[b * od + np_ + 2 * r] = std::cos(a);
+        o[b * od + np_ + 2 * r + 1] = std::sin(a);
+      }
+      for (int64_t i = 0; i < n; ++i) o[b * od + np_ + 2 * nr + i] = vp[b * n + i];
+    }
+  });
+  // [out, obs, action, qn, n1, *saved1, *saved2]
+  std::vector<Tensor> res{out, obs, action, qn, at::empty({(int64_t)f1.size() - 1}, at::kLong)};
+  res.insert(res.end(), f1.begin() + 1, f1.end());
+  res.insert(res.end(), f2.begin() + 1, f2.end());
+  return res;
+}
+
+// Gradients of (obs, action, *params) from the next observation's gradient.
+std::vector<Tensor> step_backward(const Config& c, const Tensor& gout_, const std::vector<Tensor>& sv,
+                                  const Tensor& BT, double dt, const std::vector<Tensor>& prm, bool wgrad) {
+  at::NoGradGuard ng;
+  Tensor gout = gout_.contiguous();
+  const Tensor &obs = sv[0], &action = sv[1], &qn = sv[2];
+  const int64_t ns = sv[3].size(0);
+  std::vector<Tensor> s1(sv.begin() + 4, sv.begin() + 4 + ns), s2(sv.begin() + 4 + ns, sv.end());
+  const int64_t B = obs.size(0), n = c.n, np_ = c.n_p, nr = c.n_r, od = np_ + 2 * nr + n;
+  const double al = RALSTON_ALPHA, w2 = 1.0 / (2.0 * al), w1 = 1.0 - w2;
+  Tensor qnbar = at::empty({B, n}, obs.options());
+  AT_DISPATCH_FLOATING_TYPES(obs.scalar_type(), "lnn_step_qnbar", [&] {
+    const scalar_t *g = gout.data_ptr<scalar_t>(), *qp = qn.data_ptr<scalar_t>();
+    scalar_t* qb = qnbar.data_ptr<scalar_t>();
+    for (int64_t b = 0; b < B; ++b) {
+      for (int64_t i = 0; i < np_; ++i) qb[b * n + c.pri[i]] = g[b * od + i];
+      for (int64_t r = 0; r < nr; ++r) {
+        const int64_t j = c.rev[r];
+        const scalar_t a = qp[b * n + j];
+        qb[b * n + j] = -std::sin(a) * g[b * od + np_ + 2 * r] + std::cos(a) * g[b * od + np_ + 2 * r + 1];
+      }
+    }
+  });
+  Tensor vnbar = gout.narrow(1, np_ + 2 * nr, n);
+  // q' = q + h (w1 v + w2 v2), v' = v + h (w1 a1 + w2 a2); q2 = q + al h v, v2 = v + al h a1
+  Tensor a2bar = (dt * w2) * vnbar;
+  std::vector<Tensor> g2 = backward(c, a2bar, s2, prm, wgrad);
+  Tensor qbar = qnbar + g2[0];
+  Tensor v2bar = (dt * w2) * qnbar + g2[1];
+  Tensor vbar = vnbar + (dt * w1) * qnbar + (al * dt) * g2[0] + v2bar;
+  Tensor a1bar = (dt * w1) * vnbar + (al * dt) * v2bar;
+  std::vector<Tensor> g1 = backward(c, a1bar, s1, prm, wgrad);
+  qbar = qbar + g1[0];
+  vbar = vbar + g1[1];
+  Tensor taubar = g1[2] + g2[2];
+  Tensor abar = at::matmul(taubar, BT.t()) * at::logical_and(action >= -1.0, action <= 1.0);
+  Tensor obsbar = at::empty({B, od}, obs.options());
+  AT_DISPATCH_FLOATING_TYPES(obs.scalar_type(), "lnn_step_obsbar", [&] {
+    const scalar_t *o = obs.data_ptr<scalar_t>(), *qb = qbar.data_ptr<scalar_t>();
+    const Tensor vc = vbar.contiguous();
+    const scalar_t* vb_ = vc.data_ptr<scalar_t>();
+    scalar_t* ob = obsbar.data_ptr<scalar_t>();
+    for (int64_t b = 0; b < B; ++b) {
+      for (int64_t i = 0; i < np_; ++i) ob[b * od + i] = qb[b * n + c.pri[i]];
+      for (int64_t r = 0; r < nr; ++r) {  // q_r = atan2(s, c)
+        const scalar_t co = o[b * od + np_ + 2 * r], si = o[b * od + np_ + 2 * r + 1];
+        const scalar_t rr = co * co + si * si, g = qb[b * n + c.rev[r]];
+        ob[b * od + np_ + 2 * r] = -si / rr * g;
+        ob[b * od + np_ + 2 * r + 1] = co / rr * g;
+      }
+      for (int64_t i = 0; i < n; ++i) ob[b * od + np_ + 2 * nr + i] = vb_[b * n + i];
+    }
+  });
+  std::vector<Tensor> res{obsbar, abar};
+  for (size_t i = 3; i < g1.size(); ++i) {
+    if (g1[i].defined() && g2[i].defined()) res.push_back(g1[i] + g2[i]);
+    else res.push_back(Tensor());
+  }
+  return res;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -459,4 +575,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
            pybind11::arg("eps"), pybind11::arg("prow"), pybind11::arg("pcol"));
   m.def("forward", &forward, "q'' and the tensors the backward needs");
   m.def("backward", &backward, "gradients of (q, v, tau, *params)");
+  m.def("step_forward", &step_forward, "next observation (Ralston RK2) and the tensors its backward needs");
+  m.def("step_backward", &step_backward, "gradients of (obs, action, *params)");
 }
