@@ -18,7 +18,11 @@ import pytest
 import torch
 
 from conftest import load
+import copy
+import shutil
+
 from physmbrl.models.lnn import LNN, acceleration_generic
+from physmbrl.models.native import build_error, load_lnn_extension, native_disabled
 from physmbrl.sim import Simulator
 from physmbrl.tasks import SwingUpTask
 
@@ -111,12 +115,30 @@ def _odd_order_urdf(tmp_path):
     return str(p)
 
 
+def _require_kernel(kernel):
+    if kernel == "native" and load_lnn_extension() is None:
+        pytest.skip(f"no native kernel here: {build_error()}")
+
+
+def test_native_kernel_builds_where_a_compiler_exists():
+    """CI has a C++ compiler, so there the native kernel must build (not silently fall back)."""
+    if shutil.which("c++") is None and shutil.which("g++") is None:
+        pytest.skip("no C++ compiler on PATH")
+    if native_disabled():
+        pytest.skip("PHYSMBRL_NATIVE=0")
+    assert load_lnn_extension() is not None, build_error()
+    assert LNN(load("acrobot"))._native_handle() is not None
+
+
+@pytest.mark.parametrize("kernel", ["native", "torch"])
 @pytest.mark.parametrize("name", ["pendulum", "reacher", "cartpole", "acrobot", "cart3pole", "acro3bot", "odd"])
-def test_fast_path_matches_generic_jvp(name, rng, tmp_path):
+def test_fast_path_matches_generic_jvp(name, kernel, rng, tmp_path):
+    _require_kernel(kernel)
     s = load(_odd_order_urdf(tmp_path) if name == "odd" else name)
     torch.manual_seed(0)
-    model = LNN(s)
+    model = LNN(s, kernel=kernel)
     assert model.derivatives == "fast"
+    assert (model._native_handle() is not None) == (kernel == "native")
     B = 16
     q, v = (torch.as_tensor(x) for x in random_states(rng, s, B, vscale=4.0))
     tau = torch.as_tensor(rng.normal(size=(B, s.n)))
@@ -145,6 +167,40 @@ def test_fast_path_matches_generic_jvp(name, rng, tmp_path):
         for gf, gg in zip(grads[mode], grads["generic"]):
             assert torch.allclose(gf, gg, atol=1e-10, rtol=0), (mode, (gf - gg).abs().max())
     assert grads["fast"][-2].abs().max() > 0 and grads["fast"][-1].abs().max() > 0
+
+
+@pytest.mark.parametrize("dtype,hidden,tol", [(torch.float64, (16, 24, 8), 1e-11), (torch.float32, (64, 64), 2e-4)])
+def test_native_kernel_matches_torch_kernel(dtype, hidden, tol, rng):
+    """Deeper nets (K = 3 hidden layers, unequal widths) and float32 through both kernels:
+    next observation and every gradient (weights, observation, action) agree; a deep copy
+    (the agent copies models) rebuilds its native handle."""
+    _require_kernel("native")
+    s = load("cart3pole")
+    torch.manual_seed(3)
+    nat = LNN(s, hidden=hidden, dtype=dtype, kernel="native")
+    ref = LNN(s, hidden=hidden, dtype=dtype, kernel="torch")
+    ref.load_state_dict(nat.state_dict())
+    nat(torch.zeros(1, nat.obs_dim, dtype=dtype), torch.zeros(1, nat.n_actuators, dtype=dtype))
+    cp = copy.deepcopy(nat)
+    q, v = random_states(rng, s, 32)
+    obs0 = torch.as_tensor(SwingUpTask(s).observation(q, v), dtype=dtype)
+    act0 = torch.as_tensor(rng.uniform(-1.5, 1.5, (32, s.n_actuators)), dtype=dtype)  # some clipped
+    w = torch.as_tensor(rng.normal(size=(32, nat.obs_dim)), dtype=dtype)
+    out = {}
+    for key, model in (("native", nat), ("torch", ref), ("copy", cp)):
+        obs, act = obs0.clone().requires_grad_(), act0.clone().requires_grad_()
+        y = model(obs, act)
+        (y * w).sum().backward()
+        out[key] = [y.detach(), obs.grad, act.grad] + [p.grad for p in model.parameters()]
+    assert cp._native_handle() is not None
+    for key in ("native", "copy"):
+        for a, b in zip(out[key], out["torch"]):
+            assert (a is None) == (b is None)
+            if a is not None:
+                scale = max(1.0, float(b.abs().max()))
+                assert float((a - b).abs().max()) <= tol * scale, (key, float((a - b).abs().max()))
+    assert float(out["native"][2].abs().max()) > 0
+    assert bool((out["native"][2][act0.abs() > 1] == 0).all())  # clip: no gradient outside [-1, 1]
 
 
 def test_observation_layout_and_torques(rng):
