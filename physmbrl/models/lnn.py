@@ -396,10 +396,9 @@ class _FastAcceleration(torch.autograd.Function):
         ctx.native, ctx.model, ctx.K = native, model, K
         if native is not None:  # the same computation in C++ (lnn_native.cpp)
             ext, cfg = native
-            outs = ext.forward(cfg, q, v, tau, list(params))
-            ctx.n_params = len(params)
-            ctx.save_for_backward(*params, *outs[1:])
-            return outs[0]
+            qdd, ctx.intermediates = ext.forward(cfg, q, v, tau, list(params))
+            ctx.save_for_backward(*params)  # version-checked: no in-place update before backward
+            return qdd
         outs = _fast_forward(model.n, model.n_p, model.n_r, K, model.diag_eps, model._S,
                              model._ST, model._diag_mask, model._pri, model._rev,
                              q, v, tau, *params)
@@ -415,8 +414,8 @@ class _FastAcceleration(torch.autograd.Function):
         wgrad = any(need[4:])
         if ctx.native is not None:
             ext, cfg = ctx.native
-            saved = ctx.saved_tensors
-            grads = ext.backward(cfg, gbar, list(saved[ctx.n_params:]), list(saved[:ctx.n_params]), wgrad)
+            grads = ext.backward(cfg, gbar, ctx.intermediates, list(ctx.saved_tensors), wgrad)
+            del ctx.intermediates
             qbar, vbar, r = grads[:3]
             return (None, qbar if need[1] else None, vbar if need[2] else None,
                     r if need[3] else None, *grads[3:])
@@ -436,19 +435,18 @@ class _NativeStep(torch.autograd.Function):
     @staticmethod
     def forward(ctx, model, obs, action, *params):
         ext, cfg = model._native_handle()
-        outs = ext.step_forward(cfg, obs, action, model._BT, model.dt, list(params))
-        ctx.ext, ctx.cfg, ctx.model, ctx.n_params = ext, cfg, model, len(params)
-        ctx.save_for_backward(*params, *outs[1:])
-        return outs[0]
+        out, ctx.intermediates = ext.step_forward(cfg, obs, action, model._BT, model.dt, list(params))
+        ctx.ext, ctx.cfg, ctx.model = ext, cfg, model
+        ctx.save_for_backward(*params)  # version-checked: no in-place update before backward
+        return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gout):
         need = ctx.needs_input_grad
-        saved = ctx.saved_tensors
-        k = ctx.n_params
-        grads = ctx.ext.step_backward(ctx.cfg, gout, list(saved[k:]), ctx.model._BT, ctx.model.dt,
-                                      list(saved[:k]), any(need[3:]))
+        grads = ctx.ext.step_backward(ctx.cfg, gout, ctx.intermediates, ctx.model._BT, ctx.model.dt,
+                                      list(ctx.saved_tensors), any(need[3:]))
+        del ctx.intermediates  # free the intermediates now, as autograd would
         return (None, grads[0] if need[1] else None, grads[1] if need[2] else None, *grads[2:])
 
 

@@ -42,6 +42,12 @@ struct Config {
   }
 };
 
+// Intermediate tensors of one forward, kept on the C++ side until its backward: handing
+// ~90 tensors to Python (save_for_backward) and back cost more than the arithmetic.
+struct SavedTensors {
+  std::vector<Tensor> t;
+};
+
 template <typename T>
 inline T sigm(T z) { return T(1) / (T(1) + std::exp(-z)); }
 template <typename T>
@@ -564,6 +570,30 @@ std::vector<Tensor> step_backward(const Config& c, const Tensor& gout_, const st
   return res;
 }
 
+std::tuple<Tensor, SavedTensors> forward_py(const Config& c, const Tensor& q, const Tensor& v, const Tensor& tau,
+                                            const std::vector<Tensor>& prm) {
+  std::vector<Tensor> r = forward(c, q, v, tau, prm);
+  Tensor out = r[0];
+  return {out, SavedTensors{std::vector<Tensor>(r.begin() + 1, r.end())}};
+}
+
+std::vector<Tensor> backward_py(const Config& c, const Tensor& gbar, const SavedTensors& sv,
+                                const std::vector<Tensor>& prm, bool wgrad) {
+  return backward(c, gbar, sv.t, prm, wgrad);
+}
+
+std::tuple<Tensor, SavedTensors> step_forward_py(const Config& c, const Tensor& obs, const Tensor& action,
+                                                 const Tensor& BT, double dt, const std::vector<Tensor>& prm) {
+  std::vector<Tensor> r = step_forward(c, obs, action, BT, dt, prm);
+  Tensor out = r[0];
+  return {out, SavedTensors{std::vector<Tensor>(r.begin() + 1, r.end())}};
+}
+
+std::vector<Tensor> step_backward_py(const Config& c, const Tensor& gout, const SavedTensors& sv, const Tensor& BT,
+                                     double dt, const std::vector<Tensor>& prm, bool wgrad) {
+  return step_backward(c, gout, sv.t, BT, dt, prm, wgrad);
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -573,8 +603,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
                           std::vector<int64_t>, std::vector<int64_t>>(),
            pybind11::arg("n"), pybind11::arg("pri"), pybind11::arg("rev"), pybind11::arg("K"),
            pybind11::arg("eps"), pybind11::arg("prow"), pybind11::arg("pcol"));
-  m.def("forward", &forward, "q'' and the tensors the backward needs");
-  m.def("backward", &backward, "gradients of (q, v, tau, *params)");
-  m.def("step_forward", &step_forward, "next observation (Ralston RK2) and the tensors its backward needs");
-  m.def("step_backward", &step_backward, "gradients of (obs, action, *params)");
+  pybind11::class_<SavedTensors>(m, "SavedTensors");
+  m.def("forward", &forward_py, "q'' and the intermediates its backward needs");
+  m.def("backward", &backward_py, "gradients of (q, v, tau, *params)");
+  m.def("step_forward", &step_forward_py, "next observation (Ralston RK2) and the intermediates its backward needs");
+  m.def("step_backward", &step_backward_py, "gradients of (obs, action, *params)");
 }
