@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from physmbrl.agents.mbrl import (MBRLAgent, MBRLConfig, ReplayBuffer, lambda_returns,
-                                  lambda_returns_recursive, load_policy, load_run, train)
+from physmbrl.agents.mbrl import (MBRLAgent, MBRLConfig, ReplayBuffer, lambda_returns, lambda_returns_recursive,
+                                  lean_adamw_applies, lean_adamw_step, load_policy, load_run, train)
 from physmbrl.agents.mbrl_reference import ReferenceMBRL
 from physmbrl.runlog import RunDir
 
@@ -128,6 +128,33 @@ def test_updates_equal_paper_style_reference(model):
 
 
 # -- replay and skipped batches ------------------------------------------------------------
+def test_lean_adamw_step_is_exactly_optimizer_step():
+    """The agent's lean AdamW call applies the same fused update as ``opt.step()``: bitwise
+    equal parameters and state after several steps (weight decay, bias correction)."""
+    torch.manual_seed(0)
+    make = lambda: [torch.nn.Parameter(torch.randn(50, dtype=torch.float64)) for _ in range(2)]
+    pa, pb = make(), None
+    pb = [torch.nn.Parameter(p.detach().clone()) for p in pa]
+    kw = dict(lr=3e-4, weight_decay=0.01, fused=True)
+    oa = torch.optim.AdamW([{"params": [p]} for p in pa], **kw)
+    ob = torch.optim.AdamW([{"params": [p]} for p in pb], **kw)
+    assert lean_adamw_applies(ob)
+    assert not lean_adamw_applies(torch.optim.AdamW(make(), lr=1e-3))  # not fused
+    for k in range(5):
+        g = [torch.randn(50, dtype=torch.float64) for _ in range(2)]
+        for p, gg in zip(pa, g):
+            p.grad = gg.clone()
+        for p, gg in zip(pb, g):
+            p.grad = gg.clone()
+        oa.step()
+        lean_adamw_step(ob)
+    for p, q in zip(pa, pb):
+        assert torch.equal(p, q)
+        assert torch.equal(oa.state[p]["exp_avg_sq"], ob.state[q]["exp_avg_sq"])
+        assert float(oa.state[p]["step"]) == float(ob.state[q]["step"]) == 5.0
+    assert not torch.equal(pa[0], make()[0])
+
+
 def test_replay_wraps_around():
     rb = ReplayBuffer(5, obs_dim=2, action_dim=1)
     for start, n in [(0, 3), (3, 4)]:

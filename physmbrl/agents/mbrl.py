@@ -384,6 +384,34 @@ class FlatParams:
         return norm
 
 
+def lean_adamw_applies(opt: torch.optim.Optimizer) -> bool:
+    """True if :func:`lean_adamw_step` may replace ``opt.step()``: a fused AdamW, one
+    parameter per group, every group with the same hyperparameters, no amsgrad/maximize."""
+    if not isinstance(opt, torch.optim.AdamW):
+        return False
+    keys = ("lr", "betas", "eps", "weight_decay", "amsgrad", "maximize", "fused")
+    g0 = opt.param_groups[0]
+    return (bool(g0.get("fused")) and not g0["amsgrad"] and not g0["maximize"]
+            and all(len(g["params"]) == 1 and all(g[k] == g0[k] for k in keys) for g in opt.param_groups))
+
+
+def lean_adamw_step(opt: torch.optim.AdamW) -> None:
+    """Exactly ``opt.step()`` (the same fused kernel on the same state tensors) without the
+    ~150 us of Python bookkeeping per call, which is ~7 % of an LNN model batch.  Falls back
+    to ``opt.step()`` until the optimiser's state exists (its first step creates it)."""
+    ps = [g["params"][0] for g in opt.param_groups]
+    state = [opt.state.get(p) for p in ps]
+    if not all(state):
+        opt.step()
+        return
+    g0 = opt.param_groups[0]
+    steps = [s["step"] for s in state]
+    torch._foreach_add_(steps, 1)
+    torch._fused_adamw_(ps, [p.grad for p in ps], [s["exp_avg"] for s in state], [s["exp_avg_sq"] for s in state],
+                        [], steps, amsgrad=False, lr=g0["lr"], beta1=g0["betas"][0], beta2=g0["betas"][1],
+                        weight_decay=g0["weight_decay"], eps=g0["eps"], maximize=False)
+
+
 # ----------------------------------------------------------------------------------------
 # The agent
 # ----------------------------------------------------------------------------------------
@@ -446,6 +474,7 @@ class MBRLAgent:
             [{"params": [self.flat[k].param]} for k in ("dynamics", "reward_model")], **opt)
         self.behaviour_opt = torch.optim.AdamW(
             [{"params": [self.flat[k].param]} for k in ("actor", "critic")], **opt)
+        self._lean_opt = lean_adamw_applies(self.model_opt) and lean_adamw_applies(self.behaviour_opt)
         # Closed-form gradients for the ReLU MLPs of model learning (see relu_mlp_l1_backward).
         self.fast_dynamics = isinstance(self.dynamics, DNN) and is_relu_mlp(self.dynamics.net)
         self.fast_reward = is_relu_mlp(self.reward_model.net)
@@ -541,7 +570,7 @@ class MBRLAgent:
         n_rew = fr.clip_grad_norm_(self.cfg.grad_clip)
         ok = _params_finite(n_dyn + n_rew + dyn_loss + rew_loss)  # skip a non-finite batch
         if ok:
-            self.model_opt.step()
+            lean_adamw_step(self.model_opt) if self._lean_opt else self.model_opt.step()
         return dyn_loss, rew_loss, ok
 
     def learn_model(self, n_batches: int | None = None, chunk: int = 500) -> dict:
@@ -607,7 +636,7 @@ class MBRLAgent:
         n_cri = fc.clip_grad_norm_(self.cfg.grad_clip)
         ok = _params_finite(n_act + n_cri + actor_loss.detach() + critic_loss.detach())
         if ok:
-            self.behaviour_opt.step()
+            lean_adamw_step(self.behaviour_opt) if self._lean_opt else self.behaviour_opt.step()
             self.critic_updates += 1
             if self.critic_updates % self.cfg.target_update_every == 0:
                 with torch.no_grad():
