@@ -1,7 +1,8 @@
 """Time the LNN dynamics model at the paper's hyperparameters (batch 64, float64, 1 thread).
 
-Two workloads, each for the fast path (closed-form forward-mode derivatives, hand-written
-backward), the same closed form backpropagated by autograd, a paper-style path (reverse-mode ``jacrev`` Jacobians, as the paper's published code) and the
+Two workloads, each for the native kernel (the fast path in C++, ``lnn_native.cpp``, the
+default), the fast path in pure torch (closed-form forward-mode derivatives, hand-written
+backward; ``kernel="torch"``), the same closed form backpropagated by autograd, a paper-style path (reverse-mode ``jacrev`` Jacobians, as the paper's published code) and the
 generic path (``torch.func.jvp`` on the same networks), measured in the same run:
 
 - model batch: forward + L1 loss + backward + AdamW step (what the agent does 1e4 times
@@ -123,7 +124,8 @@ def main(argv=None) -> None:
           f"{'rollout16 ms (wall/cpu)':>24} {'LNN part of episode s':>22}")
     for name in args.systems:
         system = System(resolve_urdf(name))
-        paths = [("fast", dict(derivatives="fast"), args.reps),
+        paths = [("native", dict(derivatives="fast", kernel="native"), args.reps),
+                 ("fast", dict(derivatives="fast", kernel="torch"), args.reps),
                  ("autograd", dict(derivatives="autograd"), args.reps),
                  ("paper", dict(derivatives="generic"), args.generic_reps),
                  ("generic", dict(derivatives="generic"), args.generic_reps)]
