@@ -128,6 +128,44 @@ def test_updates_equal_paper_style_reference(model):
 
 
 # -- replay and skipped batches ------------------------------------------------------------
+@pytest.mark.parametrize("system", ["acrobot", "cart3pole"])
+def test_native_imagination_matches_step_by_step(system):
+    """An imagined LNN rollout as one native node against the step-by-step autograd loop:
+    states, log pi and the actor's gradients, with some log stds clamped at both bounds."""
+    from physmbrl.models.native import load_lnn_extension
+
+    if load_lnn_extension() is None:
+        pytest.skip("no native kernel here")
+    ag = MBRLAgent(MBRLConfig(urdf=system, model="lnn", random_episodes=1, seed=3))
+    ag.collect_random()
+    m = ag.action_dim
+    with torch.no_grad():  # spread log std over rows: some below -20, some above 2, most inside
+        ag.actor.net[-1].weight[m:] *= 40.0
+        ag.actor.net[-1].bias[m:] -= 8.0
+    g = torch.Generator().manual_seed(0)
+    s0 = ag.replay.obs[torch.randint(len(ag.replay), (64,), generator=g)]
+    raw = ag.actor.net(s0)[:, m:]
+    inside = ((raw > -20) & (raw < 2)).double().mean()
+    assert bool((raw < -20).any()) and bool((raw > 2).any()) and 0.3 < float(inside) < 0.95
+    eps = torch.randn(16, 64, ag.action_dim, generator=g, dtype=ag.dtype)
+    ag.dynamics.requires_grad_(False)
+    assert ag._native_imagination(s0) is not None
+    out = {}
+    for native in (True, False):
+        ag.native_imagination = native
+        ag.flat["actor"].zero_grad()
+        S, logp = ag.imagine(s0, eps)
+        w = torch.randn(S.shape, dtype=S.dtype, generator=torch.Generator().manual_seed(2))
+        wl = torch.randn(logp.shape, dtype=S.dtype, generator=torch.Generator().manual_seed(3))
+        ((S[1:] * w[1:]).sum() + (logp * wl).sum()).backward()
+        out[native] = [S.detach(), logp.detach(), ag.flat["actor"].param.grad.clone()]
+    for a, b in zip(out[True], out[False]):
+        assert float((a - b).abs().max()) <= 1e-10 * max(1.0, float(b.abs().max()))
+    assert float(out[True][2].abs().max()) > 0
+    ag.dynamics.requires_grad_(True)  # model learning: the step-by-step path (LNN gradients)
+    assert ag._native_imagination(s0) is None
+
+
 def test_lean_adamw_step_is_exactly_optimizer_step():
     """The agent's lean AdamW call applies the same fused update as ``opt.step()``: bitwise
     equal parameters and state after several steps (weight decay, bias correction)."""

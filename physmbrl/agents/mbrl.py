@@ -63,6 +63,7 @@ import torch
 from torch import nn
 
 from ..models import DNN, make_dynamics_model, make_reward_model, mlp, observation_dim
+from ..models.lnn import LNN
 from ..models.mlp import is_relu_mlp, relu_mlp_l1_backward
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
@@ -284,6 +285,34 @@ class Critic(nn.Module):
         return self.net(obs).squeeze(-1)
 
 
+class _NativeImagination(torch.autograd.Function):
+    """:meth:`MBRLAgent.imagine` with an LNN as one node of the native kernel.
+
+    The T actor samples and LNN steps of an imagined rollout, and their adjoint for the
+    actor's weights, run in C++ (``lnn_native.cpp``: ``imagine_forward`` / ``imagine_backward``),
+    the same expressions as :meth:`Actor.sample` and the LNN's fast path; behaviour learning
+    keeps the LNN frozen, so no gradient flows to it (nor to s0, a replay state).
+    """
+
+    @staticmethod
+    def forward(ctx, ext, cfg, lnn, actor, s0, eps, *actor_params):
+        lnn_params = [*lnn.l_net.parameters(), *lnn.v_net.parameters()]
+        S, logp, ctx.saved = ext.imagine_forward(cfg, s0, eps, lnn._BT, lnn.dt, list(actor_params), lnn_params,
+                                                 actor.log_std_min, actor.log_std_max)
+        ctx.ext, ctx.cfg, ctx.lnn, ctx.actor, ctx.lnn_params = ext, cfg, lnn, actor, lnn_params
+        ctx.save_for_backward(eps, *actor_params)
+        return S, logp
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gS, glogp):
+        eps, *actor_params = ctx.saved_tensors
+        grads = ctx.ext.imagine_backward(ctx.cfg, gS, glogp, ctx.saved, eps, ctx.lnn._BT, ctx.lnn.dt,
+                                         actor_params, ctx.lnn_params, ctx.actor.log_std_min, ctx.actor.log_std_max)
+        del ctx.saved
+        return (None, None, None, None, None, None, *grads)
+
+
 class DeterministicPolicy(nn.Module):
     """obs (B, obs_dim) -> tanh(mean) (B, m); differentiable (for da/ds by autograd)."""
 
@@ -489,6 +518,7 @@ class MBRLAgent:
         self.skipped_behaviour_total = 0
         self.wall_time = 0.0  # seconds of training, summed over resumed sessions
         self.on_batches = None  # optional callback(n): n more batches done (progress bars)
+        self.native_imagination = True  # LNN rollouts as one native node where possible (same math)
 
     def _probe_batch(self):
         """A few valid (obs, action) pairs, to find the dynamics parameters that get no gradient."""
@@ -601,7 +631,25 @@ class MBRLAgent:
         """Roll the actor and the learned dynamics for T = len(eps) steps from s0 (B, obs).
 
         Returns states (T+1, B, obs) and log pi (T, B), both differentiable w.r.t. the actor.
+        With a frozen LNN on its native kernel the whole rollout is one node
+        (:class:`_NativeImagination`); :meth:`imagine_reference` is the step-by-step loop.
         """
+        native = self._native_imagination(s0)
+        if native is not None:
+            ext, cfg = native
+            return _NativeImagination.apply(ext, cfg, self.dynamics, self.actor, s0, eps, *self.actor.net.parameters())
+        return self.imagine_reference(s0, eps)
+
+    def _native_imagination(self, s0):
+        dyn = self.dynamics
+        if (not isinstance(dyn, LNN) or dyn.derivatives != "fast" or dyn.compile or s0.requires_grad
+                or not self.native_imagination or not is_relu_mlp(self.actor.net)
+                or any(p.requires_grad for p in dyn.parameters())):
+            return None
+        return dyn._native_handle()
+
+    def imagine_reference(self, s0: torch.Tensor, eps: torch.Tensor):
+        """:meth:`imagine` step by step under autograd (any dynamics model)."""
         states = [s0]
         logps = []
         s = s0

@@ -570,6 +570,91 @@ std::vector<Tensor> step_backward(const Config& c, const Tensor& gout_, const st
   return res;
 }
 
+// ---------------------------------------------------------------------------------------
+// A whole imagined rollout of behaviour learning: the tanh-Gaussian actor (a ReLU MLP) and
+// the LNN step, T times, forward and adjoint (actor weights only; the LNN is frozen there).
+// Same expressions as physmbrl.agents.mbrl.Actor.sample and MBRLAgent.imagine.
+// ---------------------------------------------------------------------------------------
+constexpr double LOG_SQRT_2PI = 0.91893853320467274178;  // 0.5 * log(2 pi)
+
+struct ImagineSaved {
+  std::vector<Tensor> S;                      // s_0 .. s_T
+  std::vector<std::vector<Tensor>> act;       // per step: h_1..h_{K-1}, raw, std, a, one_m, c
+  std::vector<SavedTensors> dyn;              // per step: the LNN step's intermediates
+};
+
+std::tuple<Tensor, Tensor, ImagineSaved> imagine_forward(const Config& c, const Tensor& s0, const Tensor& eps,
+                                                         const Tensor& BT, double dt, const std::vector<Tensor>& aprm,
+                                                         const std::vector<Tensor>& lprm, double lo, double hi) {
+  at::NoGradGuard ng;
+  const int64_t T = eps.size(0), m = eps.size(2), KA = (int64_t)aprm.size() / 2;
+  ImagineSaved sv;
+  sv.S.push_back(s0.contiguous());
+  std::vector<Tensor> logps;
+  for (int64_t t = 0; t < T; ++t) {
+    const Tensor& s = sv.S.back();
+    const Tensor e = eps[t];
+    std::vector<Tensor> st;
+    Tensor h = s;
+    for (int64_t l = 0; l < KA - 1; ++l) {
+      h = at::addmm(aprm[2 * l + 1], h, aprm[2 * l].t()).relu_();
+      st.push_back(h);
+    }
+    Tensor out = at::addmm(aprm[2 * KA - 1], h, aprm[2 * KA - 2].t());
+    Tensor mu = out.narrow(1, 0, m), raw = out.narrow(1, m, m);
+    Tensor log_std = raw.clamp(lo, hi);
+    Tensor stdv = log_std.exp();
+    Tensor a = at::tanh(at::addcmul(mu, stdv, e));
+    Tensor one_m = 1.0 - a.square();
+    Tensor cl = one_m.clamp_min(1e-6);
+    Tensor logp = (-0.5 * e.square() - log_std - LOG_SQRT_2PI).sum(-1) - at::log(cl).sum(-1);
+    st.insert(st.end(), {raw, stdv, a, one_m, cl});
+    std::vector<Tensor> r = step_forward(c, s, a, BT, dt, lprm);
+    sv.S.push_back(r[0]);
+    sv.dyn.push_back(SavedTensors{std::vector<Tensor>(r.begin() + 1, r.end())});
+    sv.act.push_back(std::move(st));
+    logps.push_back(logp);
+  }
+  Tensor S = at::stack(sv.S), L = at::stack(logps);
+  return {S, L, std::move(sv)};
+}
+
+// Gradients of the actor's parameters from those of S (T+1, B, obs) and log pi (T, B).
+std::vector<Tensor> imagine_backward(const Config& c, const Tensor& gS_, const Tensor& glogp_, const ImagineSaved& sv,
+                                     const Tensor& eps, const Tensor& BT, double dt, const std::vector<Tensor>& aprm,
+                                     const std::vector<Tensor>& lprm, double lo, double hi) {
+  at::NoGradGuard ng;
+  const int64_t T = eps.size(0), KA = (int64_t)aprm.size() / 2;
+  const bool have_gS = gS_.defined(), have_gl = glogp_.defined();
+  std::vector<Tensor> grads(aprm.size());
+  for (size_t i = 0; i < aprm.size(); ++i) grads[i] = at::zeros_like(aprm[i]);
+  Tensor g = have_gS ? gS_[T].clone() : at::zeros_like(sv.S[T]);
+  for (int64_t t = T - 1; t >= 0; --t) {
+    // s_{t+1} = LNN(s_t, a_t)
+    std::vector<Tensor> gl = step_backward(c, g, sv.dyn[t].t, BT, dt, lprm, false);
+    Tensor gs = gl[0], ga = gl[1];
+    // a_t, logp_t = actor(s_t, eps_t)
+    const std::vector<Tensor>& st = sv.act[t];
+    const Tensor &raw = st[KA - 1], &stdv = st[KA], &a = st[KA + 1], &one_m = st[KA + 2], &cl = st[KA + 3];
+    Tensor gla = have_gl ? glogp_[t].unsqueeze(-1) : at::zeros_like(a.narrow(1, 0, 1));
+    Tensor ga_tot = ga + gla * (2.0 * a / cl) * (one_m >= 1e-6);
+    Tensor gx = ga_tot * one_m;
+    Tensor g_raw = (gx * eps[t] * stdv - gla) * at::logical_and(raw >= lo, raw <= hi);
+    Tensor go = at::cat({gx, g_raw}, 1);
+    for (int64_t l = KA - 1; l >= 0; --l) {
+      const Tensor& inp = l > 0 ? st[l - 1] : sv.S[t];
+      grads[2 * l].addmm_(go.t(), inp);
+      grads[2 * l + 1].add_(go.sum(0));
+      if (l > 0) go = at::mm(go, aprm[2 * l]).mul_(st[l - 1] > 0);
+      else if (t > 0) go = at::mm(go, aprm[0]);  // s_0 comes from the replay: no gradient
+    }
+    if (t == 0) break;
+    g = gs + go;
+    if (have_gS) g = g + gS_[t];
+  }
+  return grads;
+}
+
 std::tuple<Tensor, SavedTensors> forward_py(const Config& c, const Tensor& q, const Tensor& v, const Tensor& tau,
                                             const std::vector<Tensor>& prm) {
   std::vector<Tensor> r = forward(c, q, v, tau, prm);
@@ -608,4 +693,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward_py, "gradients of (q, v, tau, *params)");
   m.def("step_forward", &step_forward_py, "next observation (Ralston RK2) and the intermediates its backward needs");
   m.def("step_backward", &step_backward_py, "gradients of (obs, action, *params)");
+  pybind11::class_<ImagineSaved>(m, "ImagineSaved");
+  m.def("imagine_forward", &imagine_forward, "states (T+1, B, obs), log pi (T, B) of an imagined rollout");
+  m.def("imagine_backward", &imagine_backward, "gradients of the actor's parameters");
 }
