@@ -166,6 +166,32 @@ def test_native_imagination_matches_step_by_step(system):
     assert ag._native_imagination(s0) is None
 
 
+def test_direct_native_lnn_model_batch_equals_autograd():
+    """Model batches calling the LNN kernel directly (no autograd graph) give the same losses
+    and parameters as ``(dynamics(o, a) - o1).abs().mean().backward()`` batches."""
+    from physmbrl.models.native import load_lnn_extension
+
+    if load_lnn_extension() is None:
+        pytest.skip("no native kernel here")
+    agents = []
+    for direct in (True, False):
+        ag = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", random_episodes=1, seed=5))
+        ag.collect_random()
+        ag.native_imagination = direct
+        agents.append(ag)
+    assert agents[0]._native_model_step() is not None and agents[1]._native_model_step() is None
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        idx = torch.randint(len(agents[0].replay), (64,), generator=g)
+        res = [ag.model_step(ag.replay.obs[idx], ag.replay.action[idx], ag.replay.reward[idx],
+                             ag.replay.next_obs[idx]) for ag in agents]
+        assert float(res[0][0]) == pytest.approx(float(res[1][0]), rel=1e-13, abs=0)
+    p0, p1 = agents[0].flat["dynamics"].param.detach(), agents[1].flat["dynamics"].param.detach()
+    assert float((p0 - p1).abs().max()) <= 1e-13
+    fresh = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", seed=5)).flat["dynamics"].param.detach()
+    assert float((p0 - fresh).abs().max()) > 1e-6
+
+
 def test_lean_adamw_step_is_exactly_optimizer_step():
     """The agent's lean AdamW call applies the same fused update as ``opt.step()``: bitwise
     equal parameters and state after several steps (weight decay, bias correction)."""

@@ -518,7 +518,10 @@ class MBRLAgent:
         self.skipped_behaviour_total = 0
         self.wall_time = 0.0  # seconds of training, summed over resumed sessions
         self.on_batches = None  # optional callback(n): n more batches done (progress bars)
-        self.native_imagination = True  # LNN rollouts as one native node where possible (same math)
+        # The LNN's native kernel called directly for model batches and imagined rollouts
+        # where possible (same math; False: through autograd step by step, for tests).
+        self.native_imagination = True
+        self._lnn_params = None
 
     def _probe_batch(self):
         """A few valid (obs, action) pairs, to find the dynamics parameters that get no gradient."""
@@ -582,8 +585,11 @@ class MBRLAgent:
     def model_step(self, o, a, r, o1):
         """One model batch: L1 dynamics loss + L1 reward loss, clip per network, AdamW."""
         fd, fr = self.flat["dynamics"], self.flat["reward_model"]
+        native = self._native_model_step()
         if self.fast_dynamics:
             dyn_loss = relu_mlp_l1_backward(self.dynamics.net, self.dynamics.features(o, a), o1)
+        elif native is not None:
+            dyn_loss = self._lnn_l1_backward(native, o, a, o1)
         else:
             fd.zero_grad()
             dyn_loss = (self.dynamics(o, a) - o1).abs().mean()
@@ -602,6 +608,33 @@ class MBRLAgent:
         if ok:
             lean_adamw_step(self.model_opt) if self._lean_opt else self.model_opt.step()
         return dyn_loss, rew_loss, ok
+
+    def _native_model_step(self):
+        """The LNN's native handle if model learning may call the kernel directly."""
+        dyn = self.dynamics
+        if not self.native_imagination or not isinstance(dyn, LNN) or dyn.derivatives != "fast" or dyn.compile:
+            return None
+        return dyn._native_handle()
+
+    @torch.no_grad()
+    def _lnn_l1_backward(self, native, o, a, o1) -> torch.Tensor:
+        """Mean L1 loss of the LNN's next observation and its weight gradients, written into
+        their ``.grad``: the RK2 step forward and adjoint called directly (no autograd graph),
+        with autograd's conventions (d|e|/de = sign(e), 0 at 0).  Same as
+        ``(dynamics(o, a) - o1).abs().mean().backward()`` after zeroing the gradients."""
+        ext, cfg = native
+        lnn = self.dynamics
+        if self._lnn_params is None:
+            self._lnn_params = [*lnn.l_net.parameters(), *lnn.v_net.parameters()]
+        prm = self._lnn_params
+        y, saved = ext.step_forward(cfg, o, a, lnn._BT, lnn.dt, prm)
+        err = y - o1
+        loss = err.abs().mean()
+        g = torch.sign(err).div_(err.numel())
+        grads = ext.step_backward(cfg, g, saved, lnn._BT, lnn.dt, prm, True)[2:]
+        dst = [p.grad for p, gr in zip(prm, grads) if gr is not None]
+        torch._foreach_copy_(dst, [gr for gr in grads if gr is not None])
+        return loss
 
     def learn_model(self, n_batches: int | None = None, chunk: int = 500) -> dict:
         cfg = self.cfg
