@@ -152,7 +152,7 @@ def test_native_imagination_matches_step_by_step(system):
     assert ag._native_imagination(s0) is not None
     out = {}
     for native in (True, False):
-        ag.native_imagination = native
+        ag.direct_native = native
         ag.flat["actor"].zero_grad()
         S, logp = ag.imagine(s0, eps)
         w = torch.randn(S.shape, dtype=S.dtype, generator=torch.Generator().manual_seed(2))
@@ -177,7 +177,7 @@ def test_direct_native_lnn_model_batch_equals_autograd():
     for direct in (True, False):
         ag = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", random_episodes=1, seed=5))
         ag.collect_random()
-        ag.native_imagination = direct
+        ag.direct_native = direct
         agents.append(ag)
     assert agents[0]._native_model_step() is not None and agents[1]._native_model_step() is None
     g = torch.Generator().manual_seed(0)

@@ -520,7 +520,7 @@ class MBRLAgent:
         self.on_batches = None  # optional callback(n): n more batches done (progress bars)
         # The LNN's native kernel called directly for model batches and imagined rollouts
         # where possible (same math; False: through autograd step by step, for tests).
-        self.native_imagination = True
+        self.direct_native = True
         self._lnn_params = None
 
     def _probe_batch(self):
@@ -612,7 +612,7 @@ class MBRLAgent:
     def _native_model_step(self):
         """The LNN's native handle if model learning may call the kernel directly."""
         dyn = self.dynamics
-        if not self.native_imagination or not isinstance(dyn, LNN) or dyn.derivatives != "fast" or dyn.compile:
+        if not self.direct_native or not isinstance(dyn, LNN) or dyn.derivatives != "fast" or dyn.compile:
             return None
         return dyn._native_handle()
 
@@ -676,7 +676,7 @@ class MBRLAgent:
     def _native_imagination(self, s0):
         dyn = self.dynamics
         if (not isinstance(dyn, LNN) or dyn.derivatives != "fast" or dyn.compile or s0.requires_grad
-                or not self.native_imagination or not is_relu_mlp(self.actor.net)
+                or not self.direct_native or not is_relu_mlp(self.actor.net)
                 or any(p.requires_grad for p in dyn.parameters())):
             return None
         return dyn._native_handle()
