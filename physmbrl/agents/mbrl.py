@@ -138,8 +138,9 @@ class MBRLConfig:
     threads: int = 1
     """torch intra-op threads."""
     compile_model: bool = False
-    """Run the LNN's forward through torch.compile (same math; ~2x faster per batch after a
-    one-off compile of one to a few minutes, cached by inductor on disk). Ignored for the DNN."""
+    """Run the LNN's forward through torch.compile instead of the native kernel (same math; a
+    one-off compile of minutes; measured slower than the default native kernel: kept as an
+    alternative, e.g. to compare). Ignored for the DNN."""
 
     def validate(self) -> None:
         from ..models import DYNAMICS_MODELS

@@ -475,7 +475,8 @@ class LNN(nn.Module):
         pure-torch ``_fast_forward`` / ``_fast_backward``, the reference of the native one).
         Same math either way; the native kernel is ~2-3x faster per batch of 64.
     compile : run ``forward`` of the fast path through ``torch.compile`` (inductor fuses the
-        many small elementwise ops; about 2x faster per batch of 64 on one CPU thread).  The
+        many small elementwise ops; about 2x faster per batch of 64 than the pure-torch
+        kernel on one CPU thread, but slower than the native kernel, which it bypasses).  The
         first call of each new configuration (batch size, grad mode, frozen or trainable
         weights) compiles for one to a few minutes, so this pays off only for long runs;
         off by default.  The eager fast path is the fallback and the reference.
@@ -797,6 +798,13 @@ class LNN(nn.Module):
             action = action.to(self.dtype)
         if self.compile and self.derivatives != "generic":
             if self._compiled_forward is None:
+                # Every LNN instance and input configuration (batch size, grad mode, frozen
+                # weights) is one more guarded variant of the same code object; dynamo's
+                # default limit of 8 per code object was reached with two systems in one
+                # process (then it silently runs eager).  Raise it for this code.
+                import torch._dynamo
+
+                torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
                 # A plain attribute (not a submodule): state_dict and parameters unchanged.
                 self.__dict__["_compiled_forward"] = torch.compile(self._forward_compilable, dynamic=False)
             return self._compiled_forward(obs, action)
