@@ -203,6 +203,25 @@ def test_native_kernel_matches_torch_kernel(dtype, hidden, tol, rng):
     assert bool((out["native"][2][act0.abs() > 1] == 0).all())  # clip: no gradient outside [-1, 1]
 
 
+@pytest.mark.parametrize("kernel", ["native", "torch"])
+def test_leading_dimensions_and_bad_action_shape(kernel, rng):
+    """(T, B, obs) inputs are one batch of T*B rows on both kernels; a wrong action width is a
+    clear error."""
+    _require_kernel(kernel)
+    s = load("acrobot")
+    torch.manual_seed(1)
+    model = LNN(s, kernel=kernel)
+    q, v = random_states(rng, s, 15)
+    obs = torch.as_tensor(SwingUpTask(s).observation(q, v)).reshape(3, 5, -1)
+    act = torch.as_tensor(rng.uniform(-1, 1, (3, 5, 1)))
+    out = model(obs, act)
+    assert out.shape == (3, 5, model.obs_dim)
+    flat = model(obs.reshape(15, -1), act.reshape(15, -1))
+    assert torch.allclose(out.reshape(15, -1), flat, atol=1e-15, rtol=0)
+    with pytest.raises(RuntimeError, match="action|mat1|shape"):
+        model(obs[0], torch.zeros(5, 3, dtype=DT))
+
+
 def test_observation_layout_and_torques(rng):
     s = load("cart3pole")
     task = SwingUpTask(s)

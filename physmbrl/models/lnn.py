@@ -572,8 +572,8 @@ class LNN(nn.Module):
 
     def _native_handle(self):
         """(extension module, its Config for this model) or None for the pure-torch kernel."""
-        if self.kernel == "torch" or not self._std_l or not self._std_v:
-            return None
+        if self.kernel == "torch" or not self._std_l or not self._std_v or self.n > 16 or not self._BT.is_cpu:
+            return None  # the kernel is CPU-only and sized for n <= 16 joints
         h = self.__dict__.get("_native")
         if h is None:
             from .native import load_lnn_extension
@@ -685,6 +685,10 @@ class LNN(nn.Module):
 
     def _acceleration_fast(self, q: Tensor, v: Tensor, tau: Tensor) -> Tensor:
         """The closed-form q'' below as one autograd node with a hand-written backward."""
+        if q.dim() != 2:  # any leading dimensions: flattened into one batch
+            n = self.n
+            out = self._acceleration_fast(q.reshape(-1, n), v.reshape(-1, n), tau.reshape(-1, n))
+            return out.reshape(q.shape)
         return _FastAcceleration.apply(self, q, v, tau, *self.l_net.parameters(), *self.v_net.parameters())
 
     def _acceleration_autograd(self, q: Tensor, v: Tensor, tau: Tensor, elementwise: bool = False) -> Tensor:
@@ -796,6 +800,9 @@ class LNN(nn.Module):
             obs = obs.to(self.dtype)
         if action.dtype != self.dtype:
             action = action.to(self.dtype)
+        if obs.dim() != 2 and self.derivatives == "fast":  # any leading dimensions: one batch
+            out = self.forward(obs.reshape(-1, obs.shape[-1]), action.reshape(-1, action.shape[-1]))
+            return out.reshape(*obs.shape[:-1], out.shape[-1])
         if self.compile and self.derivatives != "generic":
             if self._compiled_forward is None:
                 # Every LNN instance and input configuration (batch size, grad mode, frozen
@@ -808,7 +815,7 @@ class LNN(nn.Module):
                 # A plain attribute (not a submodule): state_dict and parameters unchanged.
                 self.__dict__["_compiled_forward"] = torch.compile(self._forward_compilable, dynamic=False)
             return self._compiled_forward(obs, action)
-        if self.derivatives == "fast" and self._native_handle() is not None:
+        if self.derivatives == "fast" and obs.is_cpu and self._native_handle() is not None:
             return _NativeStep.apply(self, obs, action, *self.l_net.parameters(), *self.v_net.parameters())
         return self._forward_impl(obs, action)
 

@@ -433,6 +433,7 @@ std::vector<Tensor> backward_impl(const Config& c, const Tensor& gbar_, const st
 }
 
 void check_inputs(const Config& c, const Tensor& q, const std::vector<Tensor>& prm) {
+  TORCH_CHECK(q.device().is_cpu(), "the native LNN kernel runs on CPU tensors only");
   TORCH_CHECK(q.dim() == 2 && q.size(1) == c.n, "q must be (B, n)");
   TORCH_CHECK(q.scalar_type() == at::kDouble || q.scalar_type() == at::kFloat, "float32 or float64 only");
   TORCH_CHECK((int64_t)prm.size() == 4 * (c.K + 1), "expected the L-net and V-net parameters");
@@ -466,7 +467,11 @@ std::vector<Tensor> step_forward(const Config& c, const Tensor& obs_, const Tens
   at::NoGradGuard ng;
   Tensor obs = obs_.contiguous(), action = action_.contiguous();
   const int64_t B = obs.size(0), n = c.n, np_ = c.n_p, nr = c.n_r, od = np_ + 2 * nr + n;
+  TORCH_CHECK(obs.device().is_cpu() && action.device().is_cpu(), "the native LNN kernel runs on CPU tensors only");
   TORCH_CHECK(obs.dim() == 2 && obs.size(1) == od, "obs must be (B, ", od, ")");
+  TORCH_CHECK(action.dim() == 2 && action.size(0) == B && action.size(1) == BT.size(0),
+              "action must be (B, ", BT.size(0), ")");
+  TORCH_CHECK(action.scalar_type() == obs.scalar_type(), "obs and action must have the same dtype");
   // q, v from the observation; tau from the clipped action
   Tensor q = at::empty({B, n}, obs.options()), v = obs.narrow(1, np_ + 2 * nr, n).contiguous();
   Tensor tau = at::matmul(action.clamp(-1.0, 1.0), BT);
