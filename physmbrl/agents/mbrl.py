@@ -46,7 +46,11 @@ network's parameters live in one flat buffer (:class:`FlatParams`), so clipping 
 gradients; rewards and values of a whole rollout are evaluated in one call; the
 lambda-return is one (T x T) matrix product; one backward pass per behaviour batch; losses
 are gathered in preallocated tensors.  The finiteness check is one ``bool`` per batch (free
-on a CPU, where there is no device to synchronise with).
+on a CPU, where there is no device to synchronise with).  With an LNN on its native kernel,
+a whole imagined rollout (actor and LNN, with the actor's adjoint) and the LNN's L1 gradient
+in model learning are direct kernel calls (:class:`_NativeImagination`,
+:meth:`MBRLAgent._lnn_l1_backward`); ``MBRLAgent.direct_native = False`` gives the
+step-by-step autograd versions they are tested against.
 """
 
 from __future__ import annotations
