@@ -19,20 +19,10 @@ DNN behaviour batch (``MBRLAgent.behaviour_step``) for comparison.
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 
-
-def best_of(fn, repeats: int, n: int) -> float:
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.process_time()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.process_time() - t) / n)
-    return best
+from bench_mbrl import best_time  # same directory: best-of-repeats CPU time per call
 
 
 def main() -> None:
@@ -60,7 +50,7 @@ def main() -> None:
         X @ W                             # target critic: input gradient
 
     flops = 2 * H * H * (3 * B * T + 5 * B * T)
-    t_gemm = best_of(products, args.repeats, 5)
+    t_gemm = best_time(products, 5, args.repeats)
 
     from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
 
@@ -71,7 +61,7 @@ def main() -> None:
     eps = torch.randn(T, B, ag.action_dim, generator=g, dtype=ag.dtype)
     ag.dynamics.requires_grad_(False)
     ag.reward_model.requires_grad_(False)
-    t_beh = best_of(lambda: ag.behaviour_step(s0, eps), args.repeats, 3)
+    t_beh = best_time(lambda: ag.behaviour_step(s0, eps), 3, args.repeats)
     print(f"torch {torch.__version__}, 1 thread, float64")
     print(f"256-wide products of one behaviour batch: {flops / 1e9:.2f} GFLOP in {1e3 * t_gemm:.1f} ms "
           f"({flops / t_gemm / 1e9:.1f} GFLOP/s)")

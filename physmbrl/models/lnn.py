@@ -543,6 +543,7 @@ class LNN(nn.Module):
         ti = torch.tril_indices(n, n, offset=-1)
         rows += ti[0].tolist()
         cols += ti[1].tolist()
+        self._tril_rows, self._tril_cols = rows, cols  # entry p of the Cholesky vector is L[row, col]
         S = np.zeros((P, n * n))
         S[np.arange(P), np.array(rows) * n + np.array(cols)] = 1.0
         self.register_buffer("_S", torch.as_tensor(S, dtype=dtype), persistent=False)
@@ -582,11 +583,8 @@ class LNN(nn.Module):
             if ext is None:
                 self.__dict__["_native"] = False
                 return None
-            n = self.n
-            rows = list(range(n)) + torch.tril_indices(n, n, offset=-1)[0].tolist()
-            cols = list(range(n)) + torch.tril_indices(n, n, offset=-1)[1].tolist()
-            cfg = ext.Config(n, self._pri.tolist(), self._rev.tolist(), len(self.hidden),
-                             self.diag_eps, rows, cols)
+            cfg = ext.Config(self.n, self._pri.tolist(), self._rev.tolist(), len(self.hidden),
+                             self.diag_eps, self._tril_rows, self._tril_cols)
             h = self.__dict__["_native"] = (ext, cfg)
         return h or None
 
