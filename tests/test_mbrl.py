@@ -179,7 +179,7 @@ def test_direct_native_lnn_model_batch_equals_autograd():
         ag.collect_random()
         ag.direct_native = direct
         agents.append(ag)
-    assert agents[0]._native_model_step() is not None and agents[1]._native_model_step() is None
+    assert agents[0]._native_lnn() is not None and agents[1]._native_lnn() is None
     g = torch.Generator().manual_seed(0)
     for _ in range(5):
         idx = torch.randint(len(agents[0].replay), (64,), generator=g)

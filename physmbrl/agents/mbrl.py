@@ -301,7 +301,7 @@ class _NativeImagination(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, ext, cfg, lnn, actor, s0, eps, *actor_params):
-        lnn_params = [*lnn.l_net.parameters(), *lnn.v_net.parameters()]
+        lnn_params = lnn.kernel_params()
         S, logp, ctx.saved = ext.imagine_forward(cfg, s0, eps, lnn._BT, lnn.dt, list(actor_params), lnn_params,
                                                  actor.log_std_min, actor.log_std_max)
         ctx.ext, ctx.cfg, ctx.lnn, ctx.actor, ctx.lnn_params = ext, cfg, lnn, actor, lnn_params
@@ -526,7 +526,6 @@ class MBRLAgent:
         # The LNN's native kernel called directly for model batches and imagined rollouts
         # where possible (same math; False: through autograd step by step, for tests).
         self.direct_native = True
-        self._lnn_params = None
 
     def _probe_batch(self):
         """A few valid (obs, action) pairs, to find the dynamics parameters that get no gradient."""
@@ -590,10 +589,9 @@ class MBRLAgent:
     def model_step(self, o, a, r, o1):
         """One model batch: L1 dynamics loss + L1 reward loss, clip per network, AdamW."""
         fd, fr = self.flat["dynamics"], self.flat["reward_model"]
-        native = self._native_model_step()
         if self.fast_dynamics:
             dyn_loss = relu_mlp_l1_backward(self.dynamics.net, self.dynamics.features(o, a), o1)
-        elif native is not None:
+        elif (native := self._native_lnn()) is not None:
             dyn_loss = self._lnn_l1_backward(native, o, a, o1)
         else:
             fd.zero_grad()
@@ -614,8 +612,8 @@ class MBRLAgent:
             lean_adamw_step(self.model_opt) if self._lean_opt else self.model_opt.step()
         return dyn_loss, rew_loss, ok
 
-    def _native_model_step(self):
-        """The LNN's native handle if model learning may call the kernel directly."""
+    def _native_lnn(self):
+        """The LNN's native handle if the agent may call the kernel directly, else None."""
         dyn = self.dynamics
         if not self.direct_native or not isinstance(dyn, LNN) or dyn.derivatives != "fast" or dyn.compile:
             return None
@@ -629,9 +627,7 @@ class MBRLAgent:
         ``(dynamics(o, a) - o1).abs().mean().backward()`` after zeroing the gradients."""
         ext, cfg = native
         lnn = self.dynamics
-        if self._lnn_params is None:
-            self._lnn_params = [*lnn.l_net.parameters(), *lnn.v_net.parameters()]
-        prm = self._lnn_params
+        prm = lnn.kernel_params()
         y, saved = ext.step_forward(cfg, o, a, lnn._BT, lnn.dt, prm)
         err = y - o1
         loss = err.abs().mean()
@@ -679,12 +675,12 @@ class MBRLAgent:
         return self.imagine_reference(s0, eps)
 
     def _native_imagination(self, s0):
-        dyn = self.dynamics
-        if (not isinstance(dyn, LNN) or dyn.derivatives != "fast" or dyn.compile or s0.requires_grad
-                or not self.direct_native or not is_relu_mlp(self.actor.net)
-                or any(p.requires_grad for p in dyn.parameters())):
+        """The native handle if the rollout may be one kernel call: a frozen LNN (behaviour
+        learning), a ReLU-MLP actor and a replay start state."""
+        if (s0.requires_grad or not is_relu_mlp(self.actor.net)
+                or any(p.requires_grad for p in self.dynamics.parameters())):
             return None
-        return dyn._native_handle()
+        return self._native_lnn()
 
     def imagine_reference(self, s0: torch.Tensor, eps: torch.Tensor):
         """:meth:`imagine` step by step under autograd (any dynamics model)."""

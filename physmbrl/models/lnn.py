@@ -433,8 +433,8 @@ class _NativeStep(torch.autograd.Function):
     and the trig observation, forward and adjoint in C++ (``lnn_native.cpp``)."""
 
     @staticmethod
-    def forward(ctx, model, obs, action, *params):
-        ext, cfg = model._native_handle()
+    def forward(ctx, model, native, obs, action, *params):
+        ext, cfg = native
         out, ctx.intermediates = ext.step_forward(cfg, obs, action, model._BT, model.dt, list(params))
         ctx.ext, ctx.cfg, ctx.model = ext, cfg, model
         ctx.save_for_backward(*params)  # version-checked: no in-place update before backward
@@ -445,9 +445,9 @@ class _NativeStep(torch.autograd.Function):
     def backward(ctx, gout):
         need = ctx.needs_input_grad
         grads = ctx.ext.step_backward(ctx.cfg, gout, ctx.intermediates, ctx.model._BT, ctx.model.dt,
-                                      list(ctx.saved_tensors), any(need[3:]))
+                                      list(ctx.saved_tensors), any(need[4:]))
         del ctx.intermediates  # free the intermediates now, as autograd would
-        return (None, grads[0] if need[1] else None, grads[1] if need[2] else None, *grads[2:])
+        return (None, None, grads[0] if need[2] else None, grads[1] if need[3] else None, *grads[2:])
 
 
 class LNN(nn.Module):
@@ -571,6 +571,10 @@ class LNN(nn.Module):
         state.pop("_native", None)  # a pybind object; rebuilt lazily
         return state
 
+    def kernel_params(self) -> list[Tensor]:
+        """The L-net's then the V-net's parameters: the order the fast-path kernels take them in."""
+        return [*self.l_net.parameters(), *self.v_net.parameters()]
+
     def _native_handle(self):
         """(extension module, its Config for this model) or None for the pure-torch kernel."""
         if self.kernel == "torch" or not self._std_l or not self._std_v or self.n > 16 or not self._BT.is_cpu:
@@ -687,7 +691,7 @@ class LNN(nn.Module):
             n = self.n
             out = self._acceleration_fast(q.reshape(-1, n), v.reshape(-1, n), tau.reshape(-1, n))
             return out.reshape(q.shape)
-        return _FastAcceleration.apply(self, q, v, tau, *self.l_net.parameters(), *self.v_net.parameters())
+        return _FastAcceleration.apply(self, q, v, tau, *self.kernel_params())
 
     def _acceleration_autograd(self, q: Tensor, v: Tensor, tau: Tensor, elementwise: bool = False) -> Tensor:
         """q'' by closed-form derivatives: one forward-mode pass along v, one reverse pass.
@@ -813,8 +817,9 @@ class LNN(nn.Module):
                 # A plain attribute (not a submodule): state_dict and parameters unchanged.
                 self.__dict__["_compiled_forward"] = torch.compile(self._forward_compilable, dynamic=False)
             return self._compiled_forward(obs, action)
-        if self.derivatives == "fast" and obs.is_cpu and self._native_handle() is not None:
-            return _NativeStep.apply(self, obs, action, *self.l_net.parameters(), *self.v_net.parameters())
+        native = self._native_handle() if self.derivatives == "fast" and obs.is_cpu else None
+        if native is not None:
+            return _NativeStep.apply(self, native, obs, action, *self.kernel_params())
         return self._forward_impl(obs, action)
 
     def _forward_impl(self, obs: Tensor, action: Tensor, _acc=None) -> Tensor:

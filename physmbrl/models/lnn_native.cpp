@@ -484,9 +484,8 @@ std::vector<Tensor> step_forward(const Config& c, const Tensor& obs_, const Tens
         qp[b * n + c.rev[r]] = std::atan2(o[b * od + np_ + 2 * r + 1], o[b * od + np_ + 2 * r]);
     }
   });
-  check_inputs(c, q, prm);
   const double al = RALSTON_ALPHA, w2 = 1.0 / (2.0 * al), w1 = 1.0 - w2;
-  std::vector<Tensor> f1 = forward(c, q, v, tau, prm);
+  std::vector<Tensor> f1 = forward(c, q, v, tau, prm);  // checks the parameters
   Tensor a1 = f1[0];
   Tensor q2 = q + (al * dt) * v, v2 = v + (al * dt) * a1;
   std::vector<Tensor> f2 = forward(c, q2, v2, tau, prm);
