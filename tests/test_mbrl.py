@@ -272,11 +272,13 @@ def test_resume_is_identical_to_uninterrupted_run(tmp_path):
     assert ck["counters"]["episode"] == 3 and ck["replay"]["size"] == len(load_run(tmp_path / "killed").replay["reward"])
 
 
-def test_resume_after_sigkill_via_cli(tmp_path):
-    """Kill the real CLI process mid-run, resume it, and compare with an uninterrupted run."""
-    opts = ["--model", "dnn", "--episodes", "4", "--no-progress", "--random-episodes", "1", "--model-batches", "30",
+@pytest.mark.parametrize("model", ["dnn", "lnn"])
+def test_resume_after_sigkill_via_cli(tmp_path, model):
+    """Kill the real CLI process for certain in the middle of a run (alive, two of six episodes
+    written, not done), resume it, and compare every metric with an uninterrupted run."""
+    opts = ["--model", model, "--episodes", "6", "--no-progress", "--random-episodes", "1", "--model-batches", "30",
             "--behaviour-batches", "4", "--episode-length", "40", "--horizon", "4", "--actor-hidden", "32", "32",
-            "--critic-hidden", "32", "32", "--heldout-every", "5"]
+            "--critic-hidden", "32", "32", "--model-hidden", "16", "16", "--heldout-every", "5"]
     cli = [sys.executable, "-m", "physmbrl.cli", "train", "pendulum"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run(cli + opts + ["--out", str(tmp_path / "straight")], check=True, env=env, cwd=ROOT,
@@ -288,16 +290,17 @@ def test_resume_after_sigkill_via_cli(tmp_path):
     while time.time() < deadline and proc.poll() is None:
         if metrics.exists() and len(metrics.read_text().splitlines()) >= 3:  # header + 2 episodes
             break
-        time.sleep(0.02)
+        time.sleep(0.005)
+    assert proc.poll() is None, "the run ended before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    n_done = len(RunDir(tmp_path / "killed").read_metrics())
-    assert 2 <= n_done <= 4
+    killed = RunDir(tmp_path / "killed")
+    assert 2 <= len(killed.read_metrics()) < 6 and not killed.done
     r = subprocess.run(cli[:-1] + ["--resume", str(tmp_path / "killed"), "--no-progress"], env=env, cwd=ROOT,
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert _rows(tmp_path / "straight") == _rows(tmp_path / "killed")
-    assert len(_rows(tmp_path / "straight")) == 4
+    assert len(_rows(tmp_path / "straight")) == 6 and RunDir(tmp_path / "killed").done
 
 
 def test_load_policy_is_differentiable_and_eval_runs(tmp_path):

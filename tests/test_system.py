@@ -42,14 +42,121 @@ def cartpole_closed_form(q):
     return M, Gv
 
 
-@pytest.mark.parametrize("name, closed_form", [("acrobot", acrobot_closed_form), ("cartpole", cartpole_closed_form)])
+def rod_chain_closed_form(q, cart, g, v=None):
+    """M(q), G(q), V(q) and C(q, v) v of a planar chain, derived by hand (no Pinocchio).
+
+    An optional cart (prismatic along +x, mass MC, no rotational inertia) carries a chain of
+    uniform rods (mass m, length l, centre at r = l/2 from the joint, I = m l^2 / 12 about
+    it).  Rod k has the absolute angle theta_k = sum of the revolute q up to k (0 upright)
+    and its centre at c_k = x e_x + sum_{j<k} l u_j + r u_k with u_j = (sin theta_j,
+    cos theta_j) in (horizontal, up).  Differentiating by hand, du_j/dtheta_j = (cos, -sin)
+    and theta_j depends (with slope 1) on every revolute q_i with i <= j, so
+
+        dc_k/dq_i = sum_{i<=j<k} l du_j + r du_k   (i <= k),   dc_k/dx = e_x,
+        dtheta_k/dq_i = 1 (i <= k),
+
+    M = MC e_x e_x^T + sum_k [m Jc_k^T Jc_k + I Jw_k^T Jw_k], V = m g sum_k height(c_k),
+    G = dV/dq = m g sum_k (vertical row of Jc_k), and, as du_j/dt = -omega_j u_j,
+    C v = sum_k m Jc_k^T a_k with a_k = -(sum_{j<k} l omega_j^2 u_j + r omega_k^2 u_k)
+    (the rotation is planar, so the rods' I omega x omega term vanishes).
+    """
+    q = np.asarray(q, float)
+    n = len(q)
+    rev = np.arange(1 if cart else 0, n)  # generalised index of each rod's joint
+    theta = np.cumsum(q[rev])
+    u = np.stack([np.sin(theta), np.cos(theta)], axis=1)
+    du = np.stack([np.cos(theta), -np.sin(theta)], axis=1)
+    omega = np.cumsum(np.asarray(v, float)[rev]) if v is not None else np.zeros(len(rev))
+    M, Gv, V, Cv = np.zeros((n, n)), np.zeros(n), 0.0, np.zeros(n)
+    if cart:
+        M[0, 0] += MC  # the cart moves at height 0: no potential energy
+    for k in range(len(rev)):
+        Jc, Jw = np.zeros((2, n)), np.zeros(n)
+        if cart:
+            Jc[0, 0] = 1.0
+        for i in range(k + 1):
+            Jc[:, rev[i]] = l * du[i:k].sum(axis=0) + r * du[k]
+            Jw[rev[i]] = 1.0
+        M += m * Jc.T @ Jc + I * np.outer(Jw, Jw)
+        V += m * g * (l * u[:k, 1].sum() + r * u[k, 1])
+        Gv += m * g * Jc[1]
+        a = -(l * (omega[:k, None] ** 2 * u[:k]).sum(axis=0) + r * omega[k] ** 2 * u[k])
+        Cv += m * Jc.T @ a
+    return M, Gv, V, Cv
+
+
+def reacher_closed_form(q):
+    return rod_chain_closed_form(q, cart=False, g=0.0)[:2]  # horizontal plane: G = 0
+
+
+def cart2pole_closed_form(q):
+    return rod_chain_closed_form(q, cart=True, g=G)[:2]
+
+
+def cart3pole_closed_form(q):
+    return rod_chain_closed_form(q, cart=True, g=G)[:2]
+
+
+def acro3bot_closed_form(q):
+    return rod_chain_closed_form(q, cart=False, g=G)[:2]
+
+
+CHAINS = {  # name: (has a cart, g) for rod_chain_closed_form
+    "reacher": (False, 0.0), "cartpole": (True, G), "cart2pole": (True, G),
+    "cart3pole": (True, G), "acrobot": (False, G), "acro3bot": (False, G),
+}
+
+
+def test_rod_chain_reference_is_self_consistent(rng):
+    """The generic hand derivation reproduces the textbook 2-DoF forms above, its G is the
+    gradient of its V and its C v matches the Christoffel symbols of its M (finite
+    differences), so the reference of the tests below is checked without Pinocchio."""
+    for _ in range(20):
+        q2 = rng.uniform(-np.pi, np.pi, 2)
+        for cart, textbook in ((False, acrobot_closed_form), (True, cartpole_closed_form)):
+            M, Gv, _, _ = rod_chain_closed_form(q2, cart, G)
+            M0, G0 = textbook(q2)
+            np.testing.assert_allclose(M, M0, atol=1e-14, rtol=0)
+            np.testing.assert_allclose(Gv, G0, atol=1e-14, rtol=0)
+        for cart, n in ((True, 3), (True, 4), (False, 3)):
+            q, v, h = rng.uniform(-np.pi, np.pi, n), rng.normal(size=n), 1e-6
+            _, Gv, _, Cv = rod_chain_closed_form(q, cart, G, v)
+            plus = [rod_chain_closed_form(q + e, cart, G) for e in np.eye(n) * h]
+            minus = [rod_chain_closed_form(q - e, cart, G) for e in np.eye(n) * h]
+            dV = [(a[2] - b[2]) / (2 * h) for a, b in zip(plus, minus)]
+            np.testing.assert_allclose(Gv, dV, atol=1e-8, rtol=0)
+            dM = np.array([(a[0] - b[0]) / (2 * h) for a, b in zip(plus, minus)])  # dM[k] = dM/dq_k
+            # C v = Mdot v - 1/2 d(v^T M v)/dq
+            Cv_fd = np.einsum("kij,k,j->i", dM, v, v) - 0.5 * np.einsum("kij,i,j->k", dM, v, v)
+            np.testing.assert_allclose(Cv, Cv_fd, atol=1e-8, rtol=0)
+
+
+@pytest.mark.parametrize("name, closed_form", [
+    ("acrobot", acrobot_closed_form), ("cartpole", cartpole_closed_form),
+    ("reacher", reacher_closed_form), ("cart2pole", cart2pole_closed_form),
+    ("cart3pole", cart3pole_closed_form), ("acro3bot", acro3bot_closed_form)])
 def test_mass_matrix_and_gravity_closed_form(name, closed_form, rng):
     s = load(name)
+    n_cart = int(CHAINS[name][0])
     for _ in range(200):
-        q = rng.uniform(-np.pi, np.pi, 2) * np.array([1.0 if name == "acrobot" else 3.0, 1.0])
+        q = rng.uniform(-np.pi, np.pi, s.n) * np.array([3.0] * n_cart + [1.0] * (s.n - n_cart))
         M, Gv = closed_form(q)
         np.testing.assert_allclose(s.mass_matrix(q), M, atol=1e-12, rtol=0)
         np.testing.assert_allclose(s.gravity_vector(q), Gv, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("name", list(CHAINS))
+def test_energies_and_nonlinear_effects_closed_form(name, rng):
+    """T = 1/2 v^T M v, V (datum: every centre at the origin's height) and C(q, v) v + G(q)
+    against the hand derivation, at random states of every rod chain."""
+    s = load(name)
+    cart, g = CHAINS[name]
+    for _ in range(50):
+        q, v = rng.uniform(-np.pi, np.pi, s.n) * 2, rng.normal(size=s.n) * 3
+        M, Gv, V, Cv = rod_chain_closed_form(q, cart, g, v)
+        assert s.kinetic_energy(q, v) == pytest.approx(0.5 * v @ M @ v, abs=1e-12)
+        assert s.potential_energy(q) == pytest.approx(V, abs=1e-12)
+        np.testing.assert_allclose(s.nonlinear_effects(q, v), Cv + Gv, atol=1e-12, rtol=0)
 
 
 def test_acrobot_energies_closed_form(rng):
