@@ -6,12 +6,15 @@ episode (eval_return = episode number + seed), a checkpoint after every episode,
 the checkpoint (rows after it are dropped), DONE at the end. It learns nothing.
 
 ``python tests/sweep_fake.py sweep ARGS...`` runs ``physmbrl sweep ARGS...`` with the extra
-method ``fake`` registered (it runs the fake trainer above); ``fake-fail`` always fails.
+method ``fake`` registered (it runs the fake trainer above); ``fake-fail`` always fails;
+``fake-threads`` also writes ``env.json`` (thread variables and torch's thread count its process
+sees, and the ``--threads`` it got) into its run directory.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -33,6 +36,9 @@ def fake_train(argv: list[str]) -> int:
     # caught half-way cannot finish before the killed sweep's processes are gone
     p.add_argument("--sleep", type=float, default=float(os.environ.get("PHYSMBRL_FAKE_SLEEP", 0.4)))
     p.add_argument("--fail", action="store_true")
+    p.add_argument("--threads", type=int, default=None, help="recorded only (as `physmbrl train --threads`)")
+    p.add_argument("--record-env", action="store_true",
+                   help="write env.json into the run directory: thread variables, torch's threads, --threads")
     a = p.parse_args(argv)
     if a.fail:
         print("physmbrl train: error: fake failure requested", file=sys.stderr)
@@ -45,6 +51,12 @@ def fake_train(argv: list[str]) -> int:
         rd.truncate_metrics(start)
     else:
         rd.write_config({"method": "fake", "system": a.system, "seed": a.seed, "episodes": a.episodes})
+    if a.record_env:
+        import torch  # its intra-op thread count as this process starts it, from the environment
+        names = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "PHYSMBRL_THREADS")
+        (rd.path / "env.json").write_text(json.dumps({"env": {n: os.environ.get(n) for n in names},
+                                                      "torch_threads": torch.get_num_threads(),
+                                                      "threads_arg": a.threads}))
     t0 = time.time()
     for ep in range(start + 1, a.episodes + 1):
         time.sleep(a.sleep)
@@ -65,6 +77,9 @@ def register_fakes() -> None:
 
     sweep.register_method("fake", fake_argv)
     sweep.register_method("fake-fail", lambda spec, resume: fake_argv(spec, resume) + ["--fail"])
+    # records what its process sees; gets --threads from the spec like the real methods' builders
+    sweep.register_method("fake-threads", lambda spec, resume: fake_argv(spec, resume)
+                          + ["--record-env", "--threads", str(spec.threads)])
 
 
 if __name__ == "__main__":

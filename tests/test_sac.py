@@ -98,3 +98,133 @@ def test_sac_killed_then_resumed_keeps_replay_buffer(tmp_path):
     assert model.num_timesteps == 3000
     assert model.replay_buffer.size() == 3000  # the transitions from before the kill were restored
     assert len(list(out.glob("sac_ckpt_*"))) == 1
+
+
+# -- README claims: resume restores the optimisation state; evaluation is deterministic and separate --
+
+def _tiny_cfg(**kw):
+    base = dict(seed=0, learning_starts=500, net_arch=[16, 16], batch_size=32, buffer_size=5000, eval_episodes=1)
+    return SACConfig(**{**base, **kw})
+
+
+def _training_state(model) -> dict:
+    """Deep copies of everything a resume must restore, taken from the live model."""
+    import copy
+
+    def sd(x):
+        return copy.deepcopy(x.state_dict())
+    return {"actor": sd(model.actor), "critic": sd(model.critic), "critic_target": sd(model.critic_target),
+            "actor.optimizer": sd(model.actor.optimizer), "critic.optimizer": sd(model.critic.optimizer),
+            "log_ent_coef": model.log_ent_coef.detach().clone(), "ent_coef_optimizer": sd(model.ent_coef_optimizer),
+            "num_timesteps": model.num_timesteps, "_n_updates": model._n_updates}
+
+
+def _assert_same(a, b, where=""):
+    import torch
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.shape == b.shape and torch.equal(a, b), f"{where} differs"
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), f"{where}: keys {sorted(a)} != {sorted(b)}"
+        for k in a:
+            _assert_same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b), f"{where}: {a} != {b}"
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, f"{where}: {a} != {b}"
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_sac_resume_restores_networks_optimisers_and_entropy_coefficient(tmp_path, monkeypatch):
+    """README: `--resume` restores networks, optimisers, entropy coefficient and counters. The
+    reference is the live model's state when the checkpoint was written (not the saved zip)."""
+    import torch
+    from stable_baselines3 import SAC
+
+    cfg = _tiny_cfg(steps=3000, checkpoint_every=1)
+    saved = {}
+    real_save = SACRun._save
+
+    def save_then_die(self, model, episode, env_steps, wall):
+        saved[episode] = _training_state(model)
+        real_save(self, model, episode, env_steps, wall)
+        raise _Stop  # "killed" right after the first checkpoint
+    monkeypatch.setattr(SACRun, "_save", save_then_die)
+    with pytest.raises(_Stop):
+        SACRun("pendulum", tmp_path, cfg, progress=False).run()
+    monkeypatch.setattr(SACRun, "_save", real_save)
+    ref = saved[1]
+    # the state is not trivial: 500 updates happened, so a fresh model differs from it
+    assert ref["num_timesteps"] == 1000 and ref["_n_updates"] == 500
+    assert ref["actor.optimizer"]["state"] and all(int(s["step"]) == 500 for s in ref["actor.optimizer"]["state"].values())
+    assert all(int(s["step"]) == 500 for s in ref["ent_coef_optimizer"]["state"].values())
+    assert abs(float(ref["log_ent_coef"])) > 1e-3  # "auto" starts at log(1.0) = 0
+    assert not torch.equal(ref["critic"]["qf0.0.weight"], ref["critic_target"]["qf0.0.weight"])
+
+    resumed = {}
+
+    def first_learn(model, *args, **kwargs):  # the model the resumed loop is about to train
+        resumed["state"] = _training_state(model)
+        resumed["model"] = model
+        raise _Stop
+    monkeypatch.setattr(SAC, "learn", first_learn)
+    with pytest.raises(_Stop):
+        SACRun("pendulum", tmp_path, cfg, resume=True, progress=False).run()
+    got = resumed["state"]
+    for k in ref:
+        _assert_same(ref[k], got[k], k)
+    m = resumed["model"]  # the optimisers act on the restored tensors themselves
+    assert m.ent_coef_optimizer.param_groups[0]["params"][0] is m.log_ent_coef
+    assert [id(p) for p in m.actor.optimizer.param_groups[0]["params"]] == [id(p) for p in m.actor.parameters()]
+    assert [id(p) for p in m.critic.optimizer.param_groups[0]["params"]] == [id(p) for p in m.critic.parameters()]
+
+
+def test_sac_evaluates_deterministic_policy_on_separate_env(tmp_path, monkeypatch):
+    """README: after each episode the deterministic policy is evaluated for --eval-episodes
+    episodes on a separate environment. Spies on SAC.predict and PhysmbrlEnv.step/reset, tagging
+    each call as inside model.learn (training) or outside it (evaluation)."""
+    from stable_baselines3 import SAC
+
+    phase = {"learning": False}
+    predicts, steps, resets = [], [], []
+    real_learn, real_predict = SAC.learn, SAC.predict
+    real_step, real_reset = PhysmbrlEnv.step, PhysmbrlEnv.reset
+
+    def learn(self, *a, **kw):
+        phase["learning"] = True
+        try:
+            return real_learn(self, *a, **kw)
+        finally:
+            phase["learning"] = False
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        predicts.append((phase["learning"], deterministic))
+        return real_predict(self, observation, state, episode_start, deterministic)
+
+    def step(self, action):
+        steps.append((phase["learning"], id(self)))
+        return real_step(self, action)
+
+    def reset(self, **kw):
+        resets.append((phase["learning"], id(self)))
+        return real_reset(self, **kw)
+    monkeypatch.setattr(SAC, "learn", learn)
+    monkeypatch.setattr(SAC, "predict", predict)
+    monkeypatch.setattr(PhysmbrlEnv, "step", step)
+    monkeypatch.setattr(PhysmbrlEnv, "reset", reset)
+    SACRun("pendulum", tmp_path, _tiny_cfg(steps=2000, eval_episodes=2), progress=False).run()
+
+    train_envs = {e for learning, e in steps if learning}
+    eval_envs = {e for learning, e in steps if not learning}
+    assert len([1 for learning, _ in steps if learning]) == 2000
+    assert len([1 for learning, _ in steps if not learning]) == 2 * 2 * 1000  # 2 evaluations x 2 episodes
+    assert train_envs and eval_envs and not (train_envs & eval_envs), "evaluation stepped the training env"
+    assert not ({e for learning, e in resets if not learning} & train_envs), "evaluation reset the training env"
+    eval_predicts = [det for learning, det in predicts if not learning]
+    assert len(eval_predicts) == 4000 and all(det is True for det in eval_predicts)
+    assert any(not det for learning, det in predicts if learning)  # training explores stochastically
+    assert len(RunDir(tmp_path).read_metrics()) == 2

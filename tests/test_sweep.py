@@ -88,6 +88,32 @@ def test_failed_run_is_reported_and_does_not_stop_others(ray_session, tmp_path):
     assert (Path(specs[1].path) / "sweep.log").read_text().count("=== exit code") == 1
 
 
+def test_cli_cpus_per_run_sets_thread_counts_and_exit_code_reports_failures(ray_session, tmp_path):
+    """README: `--cpus-per-run N` sets the runs' torch/OMP threads to N, and `physmbrl sweep`
+    exits with 1 when a run failed, 0 when all succeeded. Through the CLI's main() in this
+    process, on the module's Ray session; the fake-threads run records what its process sees."""
+    import json
+
+    from physmbrl.cli import main
+
+    def seen(out):
+        return json.loads((out / "pendulum" / "fake-threads" / "seed0" / "env.json").read_text())
+    common = ["sweep", "--systems", "pendulum", "--seeds", "0", "--episodes", "1", "--no-progress"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(common + ["--methods", "fake-threads,fake-fail", "--cpus-per-run", "2", "--out", str(a)]) == 1
+    assert RunDir(a / "pendulum" / "fake-threads" / "seed0").done  # the failure did not stop it
+    names = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "PHYSMBRL_THREADS")
+    assert seen(a) == {"env": dict.fromkeys(names, "2"), "torch_threads": 2, "threads_arg": 2}
+    assert main(common + ["--methods", "fake-threads", "--cpus-per-run", "1", "--out", str(b)]) == 0
+    assert seen(b) == {"env": dict.fromkeys(names, "1"), "torch_threads": 1, "threads_arg": 1}
+    # the real methods' commands get the same count as --threads (their torch.set_num_threads)
+    for spec in sw.plan(tmp_path / "c", ["pendulum"], ["mbrl-lnn", "mbrl-dnn", "sac"], [0], episodes=1, steps=1000,
+                        threads=2):
+        for resume in (False, True):
+            argv = sw.METHODS[spec.method](spec, resume)
+            assert argv[argv.index("--threads") + 1] == "2", (spec.method, resume, argv)
+
+
 def _state(out: Path):
     runs = {}
     for s in SYSTEMS:

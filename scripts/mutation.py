@@ -1,0 +1,134 @@
+"""Mutation testing of the core modules with mutmut: which plausible bugs does no test catch?
+
+    .venv/bin/python scripts/mutation.py                 # every group, one after another
+    .venv/bin/python scripts/mutation.py lnn agent       # some groups
+    .venv/bin/python scripts/mutation.py --list          # the groups, their modules and tests
+
+Each group mutates some core modules and runs the fast tests that guard them.  It runs in a
+scratch copy of the working tree (``$PHYSMBRL_MUTATION_DIR``, default
+``/tmp/physmbrl-mutation/<group>``) whose ``[tool.mutmut]`` is this group's, so the checkout
+is never touched and an interrupted group resumes where it stopped (mutmut keeps its results
+in the copy).  A report per group goes to ``benchmarks/results/mutation/<group>.md``: the
+counts and, for each surviving mutant, its diff.  What was done about the survivors is
+recorded in ``benchmarks/RESULTS.md``.
+
+Not part of CI: a group takes minutes (sim) to hours (agent) on one core.  Needs
+``pip install -e .[dev]`` (mutmut).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# group -> (modules to mutate, tests that guard them)
+GROUPS: dict[str, tuple[list[str], list[str]]] = {
+    "sim": (["physmbrl/sim.py"],
+            ["tests/test_system.py", "tests/test_tasks_env.py", "tests/test_derivatives.py",
+             "tests/test_cli_simulate.py"]),
+    "derivatives": (["physmbrl/derivatives.py"], ["tests/test_derivatives.py", "tests/test_lyapunov.py"]),
+    "lyapunov": (["physmbrl/analysis/lyapunov.py"], ["tests/test_lyapunov.py"]),
+    "lnn": (["physmbrl/models/lnn.py"], ["tests/test_lnn.py"]),
+    "agent": (["physmbrl/agents/mbrl.py"], ["tests/test_mbrl.py", "tests/test_mbrl_learning.py"]),
+}
+
+
+def scratch_copy(group: str) -> Path:
+    """The working tree's files (tracked and untracked, not ignored) in a scratch directory."""
+    dest = Path(os.environ.get("PHYSMBRL_MUTATION_DIR", "/tmp/physmbrl-mutation")) / group
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.split()
+    for f in files:
+        src, dst = ROOT / f, dest / f
+        if not src.is_file():
+            continue
+        if dst.exists() and dst.read_bytes() == src.read_bytes():
+            continue  # unchanged: keep the mtime, so mutmut's resume stays valid
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst)
+    return dest
+
+
+def configure(copy: Path, modules: list[str], tests: list[str]) -> None:
+    """Replace the copy's [tool.mutmut] table with this group's."""
+    py = copy / "pyproject.toml"
+    text = re.sub(r"\n\[tool\.mutmut\]\n(?:[^\[].*\n|\n)*", "\n", py.read_text())
+    lst = lambda xs: "[" + ", ".join(f'"{x}"' for x in xs) + "]"  # noqa: E731
+    text += ("\n[tool.mutmut]\n"
+             'source_paths = ["physmbrl/"]\n'
+             f"only_mutate = {lst(modules)}\n"
+             'also_copy = ["urdf/", "scripts/", "notebooks/"]\n'
+             'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-m", "not slow"]\n'
+             f"pytest_add_cli_args_test_selection = {lst(tests)}\n")
+    py.write_text(text)
+
+
+def mutmut(copy: Path, *args: str, capture: bool = True) -> str:
+    exe = Path(sys.executable).with_name("mutmut")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(copy)}
+    r = subprocess.run([str(exe), *args], cwd=copy, env=env, text=True,
+                       capture_output=capture)
+    return r.stdout if capture else ""
+
+
+def report(group: str, copy: Path, modules: list[str], tests: list[str]) -> Path:
+    lines = mutmut(copy, "results", "--all", "true").splitlines()
+    status = {}
+    for line in lines:
+        m = re.match(r"\s*(\S+): (.+)$", line)
+        if m:
+            status[m.group(1)] = m.group(2).strip()
+    counts: dict[str, int] = {}
+    for s in status.values():
+        counts[s] = counts.get(s, 0) + 1
+    survivors = [k for k, s in status.items() if s in ("survived", "no tests")]
+    out = ROOT / "benchmarks" / "results" / "mutation" / f"{group}.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    body = [f"# Mutation testing: {group}", "",
+            f"Modules: {', '.join(modules)}  ", f"Tests: {' '.join(tests)}  ",
+            f"Command: `.venv/bin/python scripts/mutation.py {group}`", "",
+            "| status | mutants |", "|---|---|", *[f"| {k} | {v} |" for k, v in sorted(counts.items())], "",
+            f"## Surviving mutants ({len(survivors)})", ""]
+    for name in survivors:
+        diff = mutmut(copy, "show", name).strip()
+        body += [f"### {name} ({status[name]})", "", "```diff", diff, "```", ""]
+    out.write_text("\n".join(body))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("groups", nargs="*", help=f"groups to run (default all: {', '.join(GROUPS)})")
+    ap.add_argument("--list", action="store_true", help="list the groups and exit")
+    ap.add_argument("--max-children", type=int, default=1, help="parallel mutant runs (default 1: one core)")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the reports from the last results")
+    args = ap.parse_args(argv)
+    if args.list:
+        for g, (mods, tests) in GROUPS.items():
+            print(f"{g}: {' '.join(mods)}  <-  {' '.join(tests)}")
+        return 0
+    unknown = [g for g in args.groups if g not in GROUPS]
+    if unknown:
+        ap.error(f"unknown group(s) {', '.join(unknown)}; choose from {', '.join(GROUPS)}")
+    if shutil.which("mutmut", path=str(Path(sys.executable).parent)) is None:
+        ap.error("mutmut is not installed in this environment: pip install -e '.[dev]'")
+    for g in args.groups or list(GROUPS):
+        mods, tests = GROUPS[g]
+        copy = scratch_copy(g)
+        configure(copy, mods, tests)
+        if not args.report_only:
+            print(f"== {g}: mutating {' '.join(mods)} in {copy}", flush=True)
+            mutmut(copy, "run", "--max-children", str(args.max_children), capture=False)
+        print(f"== {g}: report {report(g, copy, mods, tests)}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
