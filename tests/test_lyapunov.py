@@ -97,17 +97,45 @@ def test_damped_pendulum_at_rest_decay_rate():
 
 
 def test_passive_acrobot_from_horizontal_is_chaotic_and_spectrum_pairs():
+    """README: the passive acrobot released from horizontal has MLE ~ 1.2 /s, spectrum in +- pairs.
+
+    Measured (acrobot, dt = 0.01, t = 40 s, k = 4): the README's call gives
+    (1.193, 0.011, -0.024, -1.201).  The trajectory is chaotic, so roundoff (another BLAS or
+    Pinocchio build, FMA) grows to O(1) by ~20 s; 47 trajectories started 1e-10 from s0 stand in
+    for that: their finite-time MLE spans [0.945, 1.428] (std 0.115), |lam0 + lam3| and
+    |lam1 + lam2| reach 7.7% and 6.0% of lam0, and t |lam_mid| <= 7.9 (also <= 7.6 at t = 80 s:
+    the O(1/t) of a finite-time zero exponent, below).  The single-trajectory bands are set from
+    that spread.  The tighter check is the mean over 16 starts 1e-2 from s0 (independent within
+    ~4 s; single values over 96 such starts: mean 1.177, std 0.142; six ensembles of 16 gave
+    1.136 - 1.211): 1.18 +- 0.15 (~4 std of the mean).  Every gross bug leaves it: a time factor
+    per step instead of per second (x0.01), h/2 or 2h (x2, x0.5), a sign error, or summing the
+    log growth without renormalising (log|u_t| summed: O(t) too large).
+    """
     sysm = load_system("acrobot")
     s0 = np.array([np.pi / 2, 0.0, 0.0, 0.0])  # both links horizontal, at rest
-    r = L.system_lyapunov(sysm, s0, 40.0, k=4)
-    lam = r.exponents
-    assert lam[0] > 0.5, lam
-    # conservative: exponents in +- pairs, the middle two ~ 0 (flow direction, energy)
-    assert abs(lam[0] + lam[3]) < 0.02 * lam[0], lam
-    assert abs(lam[1] + lam[2]) < 0.02 * lam[0], lam
-    assert abs(lam[1]) < 0.05 and abs(lam[2]) < 0.05
-    mle = L.system_lyapunov(sysm, s0, 40.0, k=1, seed=1).mle  # one vector: same MLE
-    assert abs(mle - lam[0]) < 0.05 * lam[0]
+    t = 40.0
+    lam = L.system_lyapunov(sysm, s0, t, k=4).exponents  # the README's exact call
+    assert 0.75 < lam[0] < 1.7, lam
+    # Hamiltonian: exponents in +- pairs; the middle two vanish as t -> inf (flow direction and
+    # its symplectic conjugate, the energy gradient).  Along the flow the tangent is f(s_t) (up to
+    # the RK4 error), whose norm stays within fixed bounds on the compact energy level away from
+    # equilibria (E = 0 here, the equilibria have E = +-0.98, +-1.96), so its log growth is O(1) and a
+    # finite-time zero exponent is O(1/t): bound C / t with C = 12 (measured t |lam_mid| <= 7.9).
+    assert abs(lam[0] + lam[3]) < 0.15 * lam[0], lam
+    assert abs(lam[1] + lam[2]) < 0.15 * lam[0], lam
+    assert np.all(np.abs(lam[1:3]) < 12.0 / t), lam
+    # one tangent vector on the same trajectory: the same MLE up to the O(1/t) alignment transient
+    # of the other starting vector (measured 2.5 - 3.2% over 24 of the trajectories above)
+    mle = L.system_lyapunov(sysm, s0, t, k=1, seed=1).mle
+    assert abs(mle - lam[0]) < 0.05 * lam[0], (mle, lam)
+    # the mean over 16 independent chaotic trajectories near s0 (here 1.148)
+    S = s0 + 1e-2 * np.random.default_rng(0).standard_normal((16, 4))
+    ens = L.system_lyapunov(sysm, S, t, k=4).exponents
+    assert abs(ens[0] - 1.18) < 0.15, ens
+    # six ensembles: |lam0 + lam3| <= 0.037, |lam1 + lam2| <= 0.022, |lam_mid| <= 0.099 (the mean of
+    # the upper middle exponent is biased up by the same O(1/t), the lower one down)
+    assert abs(ens[0] + ens[3]) < 0.06 and abs(ens[1] + ens[2]) < 0.05, ens
+    assert np.all(np.abs(ens[1:3]) < 6.0 / t), ens
 
 
 def test_system_tangent_is_derivative_of_simulator_closed_loop():
@@ -136,6 +164,162 @@ def test_system_tangent_is_derivative_of_simulator_closed_loop():
     # and without the policy term it would differ
     step0 = L._system_step(sysm, "rk4", sysm.dt, None, action=None)
     assert np.abs(step0(s[None], np.eye(4)[None])[1][0] - fd).max() > 1e-3
+
+
+def _saturating_cartpole(N=300):
+    """Cartpole under a = 3 sin(theta) + theta_dot (a torch Linear on obs [x, cos, sin, xdot, thetadot],
+    no squashing): from theta = pi - 0.3 the raw action leaves [-1, 1] on about 60% of the steps, so
+    the simulator's clip (and the tangent's da/ds = 0 there) is active for a large part of the run.
+    Returns the system, task, simulator, policy, the closed-loop step (Simulator, clipped), s0, and the
+    trajectory's states (N, 4) and raw actions (N,)."""
+    sysm = load_system("cartpole")
+    task = SwingUpTask(sysm)
+    sim = Simulator(sysm)
+    n = sysm.n
+    pol = torch.nn.Linear(task.obs_dim, 1, bias=False).double()
+    with torch.no_grad():
+        pol.weight.copy_(torch.tensor([[0.0, 0.0, 3.0, 0.0, 1.0]]))
+
+    def raw(s):
+        with torch.no_grad():
+            return pol(torch.tensor(task.observation(s[:n], s[n:])[None])).numpy()[0]
+
+    def closed(s, clip=True):
+        a = raw(s)
+        r = sim.step(s[:n], s[n:], sysm.actuation_matrix @ (np.clip(a, -1, 1) if clip else a))
+        return np.concatenate([r.q, r.v])
+
+    s0 = np.array([0.0, np.pi - 0.3, 0.0, 0.0])
+    states, acts = [], []
+    s = s0
+    for _ in range(N):
+        states.append(s)
+        acts.append(raw(s)[0])
+        s = closed(s)
+    return sysm, task, pol, closed, s0, np.array(states), np.array(acts)
+
+
+def _wrap_diff(sysm, d):
+    d = np.array(d, dtype=float)
+    r = sysm.revolute_idx
+    d[..., r] = np.mod(d[..., r] + np.pi, 2 * np.pi) - np.pi
+    return d
+
+
+def test_system_tangent_with_saturating_policy_matches_simulator_fd():
+    """_system_step (behind system_lyapunov(policy=...) and finite_time_mle) with a policy whose raw
+    output exceeds the clip bound: its tangent map at every state of the trajectory equals central
+    differences of the clipped Simulator closed loop; where clipped, the policy term must vanish."""
+    sysm, task, pol, closed, s0, states, acts = _saturating_cartpole()
+    sat = np.abs(acts) > 1.0
+    assert 0.3 < sat.mean() < 0.8, sat.mean()  # both regimes, the clipped one a large part
+    # central differences of width 1e-6 never straddle the kink (|da/ds| eps << the margin)
+    assert np.abs(np.abs(acts) - 1.0).min() > 1e-3
+    _, J = L._system_step(sysm, "rk4", sysm.dt, pol)(states, np.broadcast_to(np.eye(4), (len(states), 4, 4)))
+    eps = 1e-6
+
+    def fd(s, clip=True):
+        return np.stack([_wrap_diff(sysm, closed(s + eps * e, clip) - closed(s - eps * e, clip)) / (2 * eps)
+                         for e in np.eye(4)], axis=1)
+
+    FD = np.array([fd(s) for s in states])
+    np.testing.assert_allclose(J, FD, rtol=1e-5, atol=1e-6)
+    # meaningful: on the clipped steps the unclipped closed loop's derivative differs (the policy term)
+    idx = np.flatnonzero(sat)[::10]
+    unclipped = np.array([fd(states[i], clip=False) for i in idx])
+    assert np.abs(unclipped - FD[idx]).max(axis=(1, 2)).min() > 1e-3
+
+
+def test_finite_time_mle_with_saturating_policy_matches_two_trajectory_separation():
+    """Independent references for the clipped closed loop over 300 steps (3 s), ~60% of them clipped:
+    finite_time_mle against two Simulator trajectories 1e-7 apart, and system_lyapunov(policy, k=4):
+    the sum of its exponents is log|det M|/t with M = ds_N/ds_0 by central differences of the N-step
+    Simulator map (independent of the starting tangent vectors)."""
+    N = 300
+    sysm, task, pol, closed, s0, states, acts = _saturating_cartpole(N)
+    assert 0.3 < np.mean(np.abs(acts) > 1.0) < 0.8
+    n, t = sysm.n, N * sysm.dt
+
+    def roll(s):
+        for _ in range(N):
+            s = closed(s)
+        return s
+
+    u0 = np.random.default_rng(0).standard_normal(4)
+    u0 /= np.linalg.norm(u0)
+    eps = 1e-7
+    ref = np.log(np.linalg.norm(_wrap_diff(sysm, roll(s0 + eps * u0) - roll(s0))) / eps) / t
+    r = L.finite_time_mle(sysm, pol, episodes=1, goal=L.GoalRule(upright=1.01), episode_length=N,
+                          initial_states=(s0[None, :n], s0[None, n:]), tangent0=u0[None, :, None])
+    # measured: 0.41317 both (difference 1e-7); treating the clipped steps as unclipped gives 2.50
+    assert abs(r.mle[0] - ref) < 1e-4, (r.mle, ref)
+    assert ref > 0.2
+    # M's singular values span 25 .. 1.2e-7 (exponents +0.51 .. -4.09): a wider difference (1e-5, still
+    # far from the kink) keeps roundoff out of the smallest; measured sums -5.323976 and -5.323989
+    de = 1e-5
+    M = np.stack([_wrap_diff(sysm, roll(s0 + de * e) - roll(s0 - de * e)) / (2 * de) for e in np.eye(4)],
+                 axis=1)
+    ref_sum = np.log(abs(np.linalg.det(M))) / t
+    lam = L.system_lyapunov(sysm, s0, t, k=4, policy=pol).exponents
+    assert abs(lam.sum() - ref_sum) < 1e-4, (lam, ref_sum)
+
+
+def _saturated_oscillator(damping=0.5, gain=1.0):
+    """x'' = -x - c x' + a, a = clip(k x', -0.5, 0.5): positive velocity feedback (A + BK unstable near
+    the origin) limited by the clip, so the trajectory grows into a limit cycle that is clipped on
+    ~40% of the steps.  Returns A, B, K and the torch policy a = K s."""
+    A = np.array([[0.0, 1.0], [-1.0, -damping]])
+    B = np.array([[0.0], [1.0]])
+    K = np.array([[0.0, gain]])
+    pol = torch.nn.Linear(2, 1, bias=False).double()
+    with torch.no_grad():
+        pol.weight.copy_(torch.tensor(K))
+    return A, B, K, pol
+
+
+def test_zoh_tangent_step_with_clip_matches_exact_sampled_map():
+    """zoh_tangent_step(..., clip=c) (the map_lyapunov route) against the exactly sampled clipped loop
+    s' = E11 s + E12 clip(K s, -c, c) (E = expm([[A, B], [0, 0]] h), independent of the RK4 code):
+    the one-step tangent at every state equals its central differences, and the sum of the k = 2
+    exponents over 400 steps equals log|det(ds_N/ds_0)|/t by central differences of the N-step map."""
+    A, B, K, pol = _saturated_oscillator()
+    h, c, N = 0.05, 0.5, 400
+    f = lambda S, a: S @ A.T + a @ B.T
+    dfs = lambda S, a: np.broadcast_to(A, (len(S), 2, 2))
+    dfa = lambda S, a: np.broadcast_to(B, (len(S), 2, 1))
+    Mx = np.zeros((3, 3))
+    Mx[:2, :2], Mx[:2, 2:] = A, B
+    E = sl.expm(Mx * h)
+    phi = lambda s: E[:2, :2] @ s + E[:2, 2:] @ np.clip(K @ s, -c, c)
+    s0 = np.array([0.1, 0.0])
+    states = [s0]
+    for _ in range(N - 1):
+        states.append(phi(states[-1]))
+    states = np.array(states)
+    raw = states @ K[0]
+    sat = np.abs(raw) > c
+    assert 0.3 < sat.mean() < 0.6, sat.mean()
+    assert np.abs(np.abs(raw) - c).min() > 1e-4  # no central difference straddles the kink
+    step = L.zoh_tangent_step(f, dfs, dfa, pol, h, clip=c)
+    _, J = step(states, np.broadcast_to(np.eye(2), (N, 2, 2)))
+    eps = 1e-6
+    FD = np.array([np.stack([(phi(s + eps * e) - phi(s - eps * e)) / (2 * eps) for e in np.eye(2)], axis=1)
+                   for s in states])
+    # RK4 vs the exact exponential: O((h |A|)^5 / 120) ~ 1e-8
+    np.testing.assert_allclose(J, FD, rtol=1e-6, atol=1e-7)
+
+    def roll(s):
+        for _ in range(N):
+            s = phi(s)
+        return s
+
+    eps = 1e-7
+    M = np.stack([(roll(s0 + eps * e) - roll(s0 - eps * e)) / (2 * eps) for e in np.eye(2)], axis=1)
+    ref_sum = np.log(abs(np.linalg.det(M))) / (N * h)
+    r = L.map_lyapunov(step, s0, h, N, k=2)
+    # measured 0.0825677 vs 0.0825676; without the clip in the tangent it would be ~tr(A + BK) = 0.5
+    assert abs(r.exponents.sum() - ref_sum) < 1e-5, (r.exponents, ref_sum)
+    assert abs(ref_sum - np.trace(A + B @ K)) > 0.2
 
 
 def test_observation_torch_matches_task():
@@ -206,10 +390,18 @@ def test_finite_time_mle_cut_at_goal_and_passive():
                           initial_states=(np.full((3, 1), 0.01), np.zeros((3, 1))))
     assert r.reached.all() and (r.goal_step == 1).all()
     assert np.isnan(r.running[:, 1:]).all() and np.allclose(r.running[:, 0], r.mle)
-    # passive, hanging down: never reached, whole episode, MLE ~ 0 (centre), finite
-    p = L.finite_time_mle(sysm, None, episodes=3, seed=0, episode_length=500)
-    assert not p.reached.any() and (p.goal_step == 500).all()
-    assert np.all(np.abs(p.mle) < 0.5)
+    # passive, hanging down: never reached, whole episode, MLE ~ 0 (a centre: undamped, no actuation).
+    # Bound: linearised, (omega dq, dv) rotates at omega = sqrt(g / l) (l = 1 m) with constant norm,
+    # so |u_t| / |u_0| lies in [1/omega, omega] and |MLE| <= ln(omega) / T for ANY initial tangent;
+    # the RK4 map's |eigenvalues| are 1 - O((omega h)^6) and the amplitude-dependent frequency
+    # (amplitude ~0.01) adds a shear of ~t omega A^2 / 8 ~ 1e-3: both negligible, 5% margin.  At
+    # T = 20 s this is 0.057 /s (measured |MLE| <= 0.016 over 15 episodes); an Euler-like tangent
+    # would give ln(1 + (omega h)^2) / (2h) ~ 0.098 /s, a damped one -c/2.
+    T = 1000
+    p = L.finite_time_mle(sysm, None, episodes=3, seed=0, episode_length=T)
+    assert not p.reached.any() and (p.goal_step == T).all()
+    omega = np.sqrt(sysm.gravity)
+    assert np.all(np.abs(p.mle) <= 1.05 * np.log(omega) / (T * sysm.dt)), p.mle
     assert p.returns.shape == (3,) and np.all(p.returns >= 0)
 
 
