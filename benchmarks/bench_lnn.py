@@ -2,8 +2,9 @@
 
 Two workloads, each for the native kernel (the fast path in C++, ``lnn_native.cpp``, the
 default), the fast path in pure torch (closed-form forward-mode derivatives, hand-written
-backward; ``kernel="torch"``), the same closed form backpropagated by autograd, a paper-style path (reverse-mode ``jacrev`` Jacobians, as the paper's published code) and the
-generic path (``torch.func.jvp`` on the same networks), measured in the same run:
+backward; ``kernel="torch"``), a paper-style path (reverse-mode ``jacrev`` Jacobians, as the
+paper's published code) and the generic path (``torch.func.jvp`` on the same networks),
+measured in the same run:
 
 - model batch: forward + L1 loss + backward + AdamW step (what the agent does 1e4 times
   per episode);
@@ -17,7 +18,7 @@ Printed against the paper's published code (one thread): acrobot 25 ms per model
 wall-clock time and of this thread's CPU time (the CPU time is the steadier number on a
 shared machine).
 
-    .venv/bin/python benchmarks/bench_lnn.py [--systems acrobot cart3pole] [--reps 200] [--compile]
+    .venv/bin/python benchmarks/bench_lnn.py [--systems acrobot cart3pole] [--reps 200]
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ class PaperStyleLNN(LNN):
         Minv = torch.cholesky_inverse(L)
         return (Minv @ (tau - Cv - dV).unsqueeze(2)).squeeze(2)
 
-    def step(self, q, v, tau, _acc=None):
+    def step(self, q, v, tau):
         h, al = self.dt, 2.0 / 3.0
         a1 = self.acceleration(q, v, tau)
         v2 = v + al * h * a1
@@ -116,7 +117,6 @@ def main(argv=None) -> None:
     ap.add_argument("--systems", nargs="+", default=["acrobot", "cart3pole"])
     ap.add_argument("--reps", type=int, default=200, help="repetitions of a model batch (fast path)")
     ap.add_argument("--generic-reps", type=int, default=10)
-    ap.add_argument("--compile", action="store_true", help="also time LNN(compile=True)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, batch {B}, horizon {T}, float64")
@@ -126,21 +126,12 @@ def main(argv=None) -> None:
         system = System(resolve_urdf(name))
         paths = [("native", dict(derivatives="fast", kernel="native"), args.reps),
                  ("fast", dict(derivatives="fast", kernel="torch"), args.reps),
-                 ("autograd", dict(derivatives="autograd"), args.reps),
                  ("paper", dict(derivatives="generic"), args.generic_reps),
                  ("generic", dict(derivatives="generic"), args.generic_reps)]
-        if args.compile:
-            paths.append(("compiled", dict(derivatives="fast", compile=True), args.reps))
         for label, kw, reps in paths:
             torch.manual_seed(0)
             model = (PaperStyleLNN if label == "paper" else LNN)(system, **kw)
-            if label == "compiled":
-                t0 = time.perf_counter()
-                mb, ro = workloads(model, system)
-                mb(), ro()
-                print(f"  (torch.compile warm-up {time.perf_counter() - t0:.0f} s)")
-            else:
-                mb, ro = workloads(model, system)
+            mb, ro = workloads(model, system)
             mw, mc = timeit(mb, reps)
             rw, rc = timeit(ro, max(3, reps // 16), warmup=1)
             episode = (1e4 * mc + 1e3 * rc) / 1e3

@@ -4,7 +4,7 @@ At the paper's hyperparameters (batch 64, T = 16, networks 64/256 wide), float64
 thread, for acrobot and cart3pole with both dynamics models.  Times are CPU times
 (``time.process_time``) of this single-threaded process.  Each batch is timed for the
 fast agent (physmbrl.agents.mbrl) and for a straightforward paper-style implementation of
-the same math (physmbrl.agents.mbrl_reference) *in the same run, interleaved*, so that
+the same math (physmbrl.agents.mbrl.reference) *in the same run, interleaved*, so that
 the ratio is meaningful on a shared, noisy machine; the best of several repeats is kept.
 
 One episode = N1 = 1e4 model batches + N2 = 1e3 behaviour batches + 1000 environment steps
@@ -39,12 +39,11 @@ def best_time(fn, n: int, repeats: int) -> float:
 
 
 def bench(system: str, model: str, n_model: int, n_beh: int, repeats: int, reference: bool,
-          dtype: str = "float64", compile_model: bool = False) -> dict:
+          dtype: str = "float64") -> dict:
     from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
-    from physmbrl.agents.mbrl_reference import ReferenceMBRL
+    from physmbrl.agents.mbrl.reference import ReferenceMBRL
 
-    ag = MBRLAgent(MBRLConfig(urdf=system, model=model, random_episodes=1, dtype=dtype,
-                              compile_model=compile_model))
+    ag = MBRLAgent(MBRLConfig(urdf=system, model=model, random_episodes=1, dtype=dtype))
     ag.collect_random()
     ref = ReferenceMBRL(ag) if reference else None
     g = torch.Generator().manual_seed(0)
@@ -86,9 +85,6 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--dtype", default="float64", choices=("float64", "float32"),
                    help="float32 is an option of `physmbrl train`, not the paper's setting")
-    p.add_argument("--compile-model", action="store_true",
-                   help="LNN forward through torch.compile (physmbrl train --compile-model); the first "
-                        "batches compile (minutes, cached on disk) and are not timed")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {args.dtype}, batch 64, T = 16")
@@ -100,10 +96,9 @@ def main() -> None:
     for system in args.systems:
         for model in args.models:
             r = bench(system, model, args.model_batches, args.behaviour_batches, args.repeats, not args.no_reference,
-                      args.dtype, args.compile_model and model == "lnn")
+                      args.dtype)
             base = PAPER.get((system, model))
-            label = model + (" (compiled)" if args.compile_model and model == "lnn" else "")
-            cells = [system, label, f"{1e3 * r['model']:.2f}", f"{1e3 * r['beh']:.1f}", f"{r['env']:.2f}",
+            cells = [system, model, f"{1e3 * r['model']:.2f}", f"{1e3 * r['beh']:.1f}", f"{r['env']:.2f}",
                      f"{r['episode']:.0f}"]
             cells += [f"{base[0]}, {base[1]}, {base[2]}" if base else "-",
                       f"{base[2] / r['episode']:.1f}x" if base else "-"]

@@ -4,7 +4,7 @@
 
 1. Every run directory under --runs with a checkpoint.pt (MBRL from `physmbrl train`, SAC from
    `physmbrl sac`) is loaded and its deterministic policy's finite-time MLE measured over
-   --episodes episodes (physmbrl.analysis.lyapunov.finite_time_mle; goal rule in its docstring).
+   --episodes episodes (physmbrl.analysis.finite_time.finite_time_mle; goal rule in its docstring).
 2. As a reference, labelled "passive": for every system, with zero action,
    (a) the finite-time MLE from the task's initial state (hanging down, 1000 steps; the goal
        is never reached, so the whole episode counts) and
@@ -29,7 +29,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from physmbrl.analysis.lyapunov import finite_time_mle, system_lyapunov  # noqa: E402
+from physmbrl.analysis.finite_time import finite_time_mle, system_lyapunov  # noqa: E402
 from physmbrl.env import PAPER_SYSTEMS, load_system  # noqa: E402
 
 PAPER_MLE = {"reacher": -0.0051, "pendulum": -0.0811, "cartpole": -0.1617, "cart2pole": 0.3241,

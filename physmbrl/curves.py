@@ -2,8 +2,9 @@
 
 Runs are found in sweep directories (``OUT/<system>/<method>/seed<k>/metrics.csv``) or given
 as run directories (``metrics.csv`` + ``config.json``); system, method and seed come from the
-run's ``config.json`` (method ``sac``, or ``mbrl-<model>`` for ``physmbrl train``), falling
-back to the sweep layout's directory names.
+run's record (:func:`physmbrl.runrecord.read_run_record`), falling back to the sweep layout's
+directory names for what it lacks.  The paper's returns (``--paper``) are
+:data:`physmbrl.paper.RETURNS`.
 
 Aggregation, per (system, method):
 
@@ -19,30 +20,22 @@ Aggregation, per (system, method):
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .runlog import CONFIG, METRICS, RunDir
+from . import paper
+from .runlog import METRICS, RunDir
+from .runrecord import UNKNOWN, read_run_record
 
-METHOD_ORDER = ["mbrl-lnn", "mbrl-dnn", "sac"]
+METHOD_ORDER = ["mbrl-lnn", "mbrl-dnn", "sac"]  # legend order
 METHOD_LABEL = {"mbrl-lnn": "MBRL-LNN", "mbrl-dnn": "MBRL-DNN", "sac": "SAC"}
 METHOD_COLOR = {"mbrl-lnn": "tab:blue", "mbrl-dnn": "tab:orange", "sac": "tab:green"}
-SYSTEM_ORDER = ["reacher", "pendulum", "cartpole", "cart2pole", "acrobot", "cart3pole", "acro3bot"]
-
-# Table 1 of the paper: average return of each method.
-PAPER_RETURNS = {
-    "reacher": {"mbrl-dnn": 942.7, "mbrl-lnn": 943.4, "sac": 943.2},
-    "pendulum": {"mbrl-dnn": 787.3, "mbrl-lnn": 786.7, "sac": 786.8},
-    "cartpole": {"mbrl-dnn": 899.4, "mbrl-lnn": 900.0, "sac": 897.4},
-    "cart2pole": {"mbrl-dnn": 786.4, "mbrl-lnn": 828.3, "sac": 801.7},
-    "acrobot": {"mbrl-dnn": 764.5, "mbrl-lnn": 911.8, "sac": 817.8},
-    "cart3pole": {"mbrl-dnn": 757.0, "mbrl-lnn": 916.6, "sac": 759.4},
-    "acro3bot": {"mbrl-dnn": 739.7, "mbrl-lnn": 929.4, "sac": 853.5},
-}
+# The paper's facts live in physmbrl.paper; these names stay for existing imports.
+SYSTEM_ORDER = list(paper.SYSTEMS)
+PAPER_RETURNS = paper.RETURNS
 
 
 @dataclass
@@ -70,29 +63,13 @@ class Curve:
 
 
 def _identify(d: Path) -> tuple[str, str, int | str]:
-    cfg = {}
-    if (d / CONFIG).exists():
-        try:
-            cfg = json.loads((d / CONFIG).read_text())
-        except json.JSONDecodeError:
-            cfg = {}
-    method = cfg.get("method")
-    if method not in METHOD_LABEL:
-        model = cfg.get("model")
-        if isinstance(model, dict):  # a nested model configuration
-            model = model.get("kind") or model.get("name") or model.get("model")
-        if model in ("lnn", "dnn"):
-            method = f"mbrl-{model}"
-        elif d.parent.name in METHOD_LABEL or d.name.startswith("seed"):
-            method = d.parent.name
-        else:
-            method = method or "unknown"
-    system = cfg.get("system") or (Path(cfg["urdf"]).stem if cfg.get("urdf") else None)
-    if system is None:
-        system = d.parent.parent.name if d.name.startswith("seed") else "unknown"
-    seed = cfg.get("seed")
-    if seed is None and isinstance(cfg.get("sac"), dict):
-        seed = cfg["sac"].get("seed")
+    """(system, method, seed) from the run record; what it lacks, from the sweep layout."""
+    rec = read_run_record(d, missing_ok=True)
+    method = rec.method
+    if method == UNKNOWN and (d.parent.name in METHOD_LABEL or d.name.startswith("seed")):
+        method = d.parent.name
+    system = rec.system or (d.parent.parent.name if d.name.startswith("seed") else UNKNOWN)
+    seed = rec.seed
     if seed is None:
         seed = int(d.name[4:]) if d.name.startswith("seed") and d.name[4:].isdigit() else d.name
     return str(system), str(method), seed

@@ -15,7 +15,8 @@ The action scaling and the zero torque on passive joints are in ``B``.  The acti
 environment clips to [-1, 1] before applying; inside the box the two coincide).
 
 The discrete steps (classic RK4 and Ralston RK2, exactly as :class:`physmbrl.sim.Simulator`
-integrates them) are differentiated by the chain rule through their stages: with stage
+integrates them; Butcher tableaux in :mod:`physmbrl.integrators`) are differentiated by the
+chain rule through their stages (:func:`physmbrl.integrators.rk_step_jacobians`): with stage
 states ``s_i = s + h sum_j A_ij k_j`` and slopes ``k_i = f(s_i, a)``,
 
     dk_i/ds = J_i (I + h sum_j A_ij dk_j/ds),   dk_i/da = J_i h sum_j A_ij dk_j/da + F_i,
@@ -45,28 +46,8 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import ShapeError
-from .sim import INTEGRATORS, RALSTON_ALPHA
+from .integrators import butcher_tableau, rk_step_jacobians  # butcher_tableau re-exported
 from .system import System
-
-# Butcher tableaux (A, b) of the explicit schemes the simulator uses.
-_TABLEAUX = {
-    "rk4": (np.array([[0.0, 0.0, 0.0, 0.0],
-                      [0.5, 0.0, 0.0, 0.0],
-                      [0.0, 0.5, 0.0, 0.0],
-                      [0.0, 0.0, 1.0, 0.0]]),
-            np.array([1.0, 2.0, 2.0, 1.0]) / 6.0),
-    "rk2": (np.array([[0.0, 0.0],
-                      [RALSTON_ALPHA, 0.0]]),
-            np.array([1.0 - 1.0 / (2.0 * RALSTON_ALPHA), 1.0 / (2.0 * RALSTON_ALPHA)])),
-}
-
-
-def butcher_tableau(integrator: str) -> tuple[np.ndarray, np.ndarray]:
-    """(A, b) of ``"rk4"`` (classic) or ``"rk2"`` (Ralston, alpha = 2/3)."""
-    if integrator not in _TABLEAUX:
-        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-    A, b = _TABLEAUX[integrator]
-    return A.copy(), b.copy()
 
 
 def _as_batch(system: System, s, a) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -150,26 +131,8 @@ def step_jacobians(system: System, s, a, integrator: str = "rk4", dt: float | No
     h = float(dt if dt is not None else system.dt)
     S, Aa, single = _as_batch(system, s, a)
     TAU = Aa @ system.actuation_matrix.T
-    nb, d = S.shape
-    m = Aa.shape[1]
-    eye = np.eye(d)
-    ks, dks, dka = [], [], []
-    for i in range(len(b)):
-        si = S.copy()
-        dsi_ds = np.broadcast_to(eye, (nb, d, d)).copy()
-        dsi_da = np.zeros((nb, d, m))
-        for j in range(i):
-            if A[i, j] != 0.0:
-                si += h * A[i, j] * ks[j]
-                dsi_ds += h * A[i, j] * dks[j]
-                dsi_da += h * A[i, j] * dka[j]
-        fi, Ji, Fi = _dynamics_jacobians_batch(system, si, TAU)
-        ks.append(fi)
-        dks.append(Ji @ dsi_ds)
-        dka.append(Ji @ dsi_da + Fi)
-    s_next = S + h * sum(bi * ki for bi, ki in zip(b, ks))
-    ds_ds = eye + h * sum(bi * dk for bi, dk in zip(b, dks))
-    ds_da = h * sum(bi * dk for bi, dk in zip(b, dka))
+    s_next, ds_ds, ds_da = rk_step_jacobians(lambda si: _dynamics_jacobians_batch(system, si, TAU),
+                                             S, Aa.shape[1], h, A, b)
     if single:
         return s_next[0], ds_ds[0], ds_da[0]
     return s_next, ds_ds, ds_da

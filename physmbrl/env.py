@@ -2,7 +2,8 @@
 
 ``PhysmbrlEnv`` is a plain ``gymnasium.Env``; ``PhysmbrlVectorEnv`` steps many copies at once
 with the batched simulator (all copies share the fixed episode length, so they reset
-together).  Observations, rewards and actions follow DESIGN.md section 1.
+together).  Observations, rewards and actions are those of :mod:`physmbrl.tasks` (see
+README.md, Systems).
 """
 
 from __future__ import annotations
@@ -15,34 +16,12 @@ from gymnasium import spaces
 
 from .errors import ShapeError
 from .sim import Simulator
-from .system import System
+# Loading lives in .system; re-exported so that physmbrl.env.load_system etc. keep working.
+from .system import (PAPER_SYSTEMS, URDF_DIR, System, example_robot_data_dir,  # noqa: F401
+                     load_system, resolve_urdf)
 from .tasks import SwingUpTask
 
-URDF_DIR = Path(__file__).resolve().parent.parent / "urdf"
 BACKENDS = ("auto", "casadi", "pinocchio")
-PAPER_SYSTEMS = ("reacher", "pendulum", "cartpole", "cart2pole", "acrobot", "cart3pole", "acro3bot")
-
-
-def resolve_urdf(name_or_path: str | Path) -> Path:
-    """A path to a URDF, or the name of one of the paper's systems (``"acrobot"``)."""
-    p = Path(name_or_path)
-    if p.suffix == "" and (URDF_DIR / f"{p.name}.urdf").is_file():
-        return URDF_DIR / f"{p.name}.urdf"
-    return p
-
-
-def example_robot_data_dir() -> Path:
-    """The ``robots`` folder of the installed example-robot-data (a data-only cmeel package)."""
-    import pinocchio
-    for parent in Path(pinocchio.__file__).resolve().parents:
-        cand = parent / "share" / "example-robot-data" / "robots"
-        if cand.is_dir():
-            return cand
-    raise FileNotFoundError("example-robot-data is not installed (pip install example-robot-data)")
-
-
-def load_system(system: System | str | Path, **kwargs) -> System:
-    return system if isinstance(system, System) else System(resolve_urdf(system), **kwargs)
 
 
 class PhysmbrlEnv(gym.Env):

@@ -4,7 +4,8 @@ Every training command (``train``, ``sac``) writes the same layout, so ``sweep``
 ``analyze`` and ``report`` can read any run::
 
     RUN_DIR/
-      config.json        full configuration + physmbrl version + command line
+      config.json        the run record (physmbrl.runrecord): method, system, URDF, seed,
+                         dtype, physmbrl version, hyperparameters, command line
       metrics.csv        one row per episode; columns fixed by the first row
       tb/                TensorBoard event files (same scalars as metrics.csv)
       checkpoint.pt      latest checkpoint, replaced atomically (never half-written)
@@ -43,12 +44,23 @@ class RunDir:
 
     # -- configuration ------------------------------------------------------------
     def write_config(self, config: dict) -> None:
+        """Write a raw dict (plus version, command line, time) as config.json.  Agents use
+        :meth:`write_record`; this stays for hand-made run directories (tests, tools)."""
         full = {"physmbrl_version": __version__, "argv": sys.argv, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                 **config}
         atomic_write_text(self.path / CONFIG, json.dumps(full, indent=2, sort_keys=True, default=str))
 
     def read_config(self) -> dict:
+        """config.json as raw JSON; to learn what the run is, use physmbrl.runrecord.read_run_record."""
         return json.loads((self.path / CONFIG).read_text())
+
+    def write_record(self, record):
+        """Write config.json from a :class:`physmbrl.runrecord.RunRecord`: the one way every
+        agent describes its run.  Missing argv, creation time and version are filled in;
+        returns the record as written."""
+        record = record.stamped()
+        atomic_write_text(self.path / CONFIG, json.dumps(record.to_json(), indent=2, sort_keys=True, default=str))
+        return record
 
     # -- metrics --------------------------------------------------------------------
     def log(self, metrics: dict) -> None:

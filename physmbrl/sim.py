@@ -1,4 +1,4 @@
-"""The true simulator: classic RK4 (or Ralston RK2) on Pinocchio's ABA.
+"""The true simulator: classic RK4 (or Ralston RK2, :mod:`physmbrl.integrators`) on Pinocchio's ABA.
 
 The torque is held constant over a step (zero-order hold), so the work the actuators do
 over a step is exactly ``tau . (q_next - q)`` with the *unwrapped* positions: the energy
@@ -16,10 +16,8 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import ShapeError, SimulationError
+from .integrators import INTEGRATORS, RALSTON_ALPHA, STEPS, check_integrator  # noqa: F401 (re-exported)
 from .system import System
-
-INTEGRATORS = ("rk4", "rk2")
-RALSTON_ALPHA = 2.0 / 3.0
 
 
 @dataclass
@@ -43,8 +41,7 @@ class Simulator:
 
     def __init__(self, system: System, dt: float | None = None, integrator: str = "rk4",
                  threads: int | None = None):
-        if integrator not in INTEGRATORS:
-            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+        check_integrator(integrator)
         self.system = system
         self.dt = float(dt if dt is not None else system.dt)
         self.integrator = integrator
@@ -70,27 +67,7 @@ class Simulator:
 
     # -- one step ---------------------------------------------------------------------
     def _integrate(self, q, v, tau, acc):
-        h = self.dt
-        if self.integrator == "rk4":
-            a1 = acc(q, v, tau)
-            v2 = v + 0.5 * h * a1
-            a2 = acc(q + 0.5 * h * v, v2, tau)
-            v3 = v + 0.5 * h * a2
-            a3 = acc(q + 0.5 * h * v2, v3, tau)
-            v4 = v + h * a3
-            a4 = acc(q + h * v3, v4, tau)
-            q_next = q + (h / 6.0) * (v + 2.0 * (v2 + v3) + v4)
-            v_next = v + (h / 6.0) * (a1 + 2.0 * (a2 + a3) + a4)
-        else:  # Ralston RK2: k2 at alpha*h, weights (1 - 1/(2 alpha), 1/(2 alpha))
-            al = RALSTON_ALPHA
-            a1 = acc(q, v, tau)
-            v2 = v + al * h * a1
-            a2 = acc(q + al * h * v, v2, tau)
-            w2 = 1.0 / (2.0 * al)
-            w1 = 1.0 - w2
-            q_next = q + h * (w1 * v + w2 * v2)
-            v_next = v + h * (w1 * a1 + w2 * a2)
-        return q_next, v_next
+        return STEPS[self.integrator](acc, q, v, tau, self.dt)
 
     def step(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> StepResult:
         """Advance one state by one step with joint torques ``tau`` (n,)."""
@@ -99,8 +76,7 @@ class Simulator:
             raise SimulationError(f"{self.system.name}: state became non-finite "
                                   f"(q={q}, v={v}, tau={tau})")
         work = float(tau @ (q_next - q))
-        r = self.system.revolute_idx
-        q_next[r] = np.mod(q_next[r] + np.pi, 2 * np.pi) - np.pi
+        self.system.wrap_in_place(q_next)
         return StepResult(q_next, v_next, work)
 
     def step_batch(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, check: bool = True) -> StepResult:
@@ -123,8 +99,7 @@ class Simulator:
             raise SimulationError(f"{self.system.name}: {len(bad)} state(s) of the batch became "
                                   f"non-finite (first index {bad[0]})")
         work = np.einsum("bi,bi->b", tau, q_next - q)
-        r = self.system.revolute_idx
-        q_next[:, r] = np.mod(q_next[:, r] + np.pi, 2 * np.pi) - np.pi
+        self.system.wrap_in_place(q_next)
         return StepResult(q_next, v_next, work)
 
 

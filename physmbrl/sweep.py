@@ -32,21 +32,20 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from . import paper
 from .errors import PhysmbrlError
 
-# The paper's budgets (Table 1), in environment steps; episodes are 1000 steps.
-PAPER_STEPS = {
-    "mbrl-dnn": {"reacher": 250_000, "pendulum": 250_000, "cartpole": 250_000},
-    "mbrl-lnn": {"reacher": 125_000, "pendulum": 125_000, "cartpole": 125_000},
-    "sac": {"reacher": 1_250_000, "pendulum": 1_250_000, "cartpole": 1_250_000},
-}
-PAPER_STEPS_HARD = {"mbrl-dnn": 2_000_000, "mbrl-lnn": 500_000, "sac": 10_000_000}  # the other four systems
+# The paper's budgets are physmbrl.paper's; these two names stay for existing imports.
+PAPER_STEPS = {m: {s: n for s in paper.SIMPLE_SYSTEMS} for m, n in paper.STEPS_SIMPLE.items()}
+PAPER_STEPS_HARD = dict(paper.STEPS_HARD)
 EPISODE_STEPS = 1000
 MBRL_RANDOM_EPISODES = 10  # `physmbrl train`'s default K: its --episodes counts the learning episodes after them
+DEFAULT_STEPS = 1_000_000  # a method the paper does not have (e.g. one added with register_method)
 
 
 def paper_steps(method: str, system: str) -> int:
-    return PAPER_STEPS.get(method, {}).get(system, PAPER_STEPS_HARD.get(method, 1_000_000))
+    """The default budget of a run: the paper's Table 1 (:func:`physmbrl.paper.steps`)."""
+    return paper.steps(method, system, default=DEFAULT_STEPS)
 
 
 @dataclass
@@ -140,7 +139,7 @@ def plan(out: str | os.PathLike, systems: list[str], methods: list[str], seeds: 
     episodes after the 10 random ones, as ``physmbrl train --episodes``), ``steps`` the SAC
     budget; both default to the paper's Table 1 (e.g. pendulum: MBRL-LNN 0.125 M env steps =
     10 random + 115 learning episodes, SAC 1.25 M). Other methods get ``episodes``."""
-    from .env import resolve_urdf
+    from .system import resolve_urdf
 
     unknown = [m for m in methods if m not in METHODS]
     if unknown:

@@ -19,11 +19,11 @@ minimal angle coordinate.
 
 Steps.  :func:`step_expression` integrates f(s, a) = (v, qdd) with ``tau = B a`` (the
 system's actuation matrix; actions are not clipped inside the CasADi functions) by classic
-RK4 or Ralston RK2 (alpha = 2/3), exactly as :class:`physmbrl.sim.Simulator` does; the
-result is unwrapped.  :func:`compile_step` wraps the step and its Jacobians (by CasADi's
-AD) as ``casadi.Function``s, generates C, compiles it with the system C compiler into a
-shared library cached on disk, loads it with ``casadi.external`` and maps it over batches
-(:class:`CompiledStep`).
+RK4 or Ralston RK2 (alpha = 2/3) of :mod:`physmbrl.integrators`, exactly as
+:class:`physmbrl.sim.Simulator` does; the result is unwrapped.  :func:`compile_step` wraps
+the step and its Jacobians (by CasADi's AD) as ``casadi.Function``s, generates C, compiles
+it with the system C compiler into a shared library cached on disk, loads it with
+``casadi.external`` and maps it over batches (:class:`CompiledStep`).
 
 Cache.  ``$PHYSMBRL_CACHE`` (default ``~/.cache/physmbrl/casadi``) holds one library per key;
 the key hashes every number of the model that enters the dynamics, the actuation matrix,
@@ -31,6 +31,12 @@ dt, the integrator, the compiler flags and the physmbrl and CasADi versions, so 
 model never loads a stale library.  Without a C compiler the step falls back to CasADi's
 virtual machine with a :class:`CompilerWarning` (or raises
 :class:`~physmbrl.errors.CompilerNotFoundError` when ``compile=True``).
+
+One module, although over 400 lines: the expression, its code generation, the cache and the
+batched evaluation are one pipeline behind one entry point (:func:`compile_step`), and they
+are coupled through the cache: the key hashes the same joint table :func:`aba` is built
+from, and ``CODEGEN_REVISION`` must be bumped whenever the generated expression changes,
+which is hard to forget with the expression in the same file.
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ import pinocchio as pin
 
 from . import __version__
 from .errors import CompilationError, CompilerNotFoundError, ShapeError, UnsupportedJointError
-from .sim import INTEGRATORS, RALSTON_ALPHA
+from .integrators import STEPS, check_integrator
 from .system import SUPPORTED_JOINTS, System
 
 DEFAULT_CFLAGS = "-O2 -fPIC -shared"
@@ -226,22 +232,22 @@ def dynamics_function(system: System) -> ca.Function:
 
 
 def step_expression(system: System, s, a, integrator: str = "rk2", dt: float | None = None):
-    """One RK4 or Ralston-RK2 step of f from s under a constant action a (unwrapped result)."""
+    """One RK4 or Ralston-RK2 step of f from s under a constant action a (unwrapped result).
+
+    The simulator's own step (:mod:`physmbrl.integrators`) on ``q = s[:n]``, ``v = s[n:]``
+    and the accelerations of :func:`dynamics_function`: the same operations, element by
+    element, as the first-order form ``s + h sum_i b_i f(s_i, a)``.
+    """
+    step = STEPS[check_integrator(integrator)]
     h = float(dt if dt is not None else system.dt)
+    n = system.n
     f = dynamics_function(system)  # one SX graph per stage call, inlined below
-    if integrator == "rk4":
-        k1 = f(s, a)
-        k2 = f(s + 0.5 * h * k1, a)
-        k3 = f(s + 0.5 * h * k2, a)
-        k4 = f(s + h * k3, a)
-        return s + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-    if integrator == "rk2":
-        al = RALSTON_ALPHA
-        w2 = 1.0 / (2.0 * al)
-        k1 = f(s, a)
-        k2 = f(s + al * h * k1, a)
-        return s + h * ((1.0 - w2) * k1 + w2 * k2)
-    raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+
+    def acc(q, v, a):
+        return f(ca.vertcat(q, v), a)[n:]
+
+    q_next, v_next = step(acc, s[:n], s[n:], a, h)
+    return ca.vertcat(q_next, v_next)
 
 
 def step_functions(system: System, integrator: str = "rk2", dt: float | None = None,
@@ -444,8 +450,7 @@ def compile_step(system: System, integrator: str = "rk2", dt: float | None = Non
     parallelization, threads : how ``Function.map`` spreads a batch: ``"serial"`` or
         ``"thread"`` with ``threads`` workers.
     """
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+    check_integrator(integrator)
     if compile not in ("auto", True, False):
         raise ValueError(f"compile must be 'auto', True or False, got {compile!r}")
     h = float(dt if dt is not None else system.dt)

@@ -8,6 +8,12 @@ Coordinates.  physmbrl uses *minimal* coordinates: one position ``q[i]`` and one
 is Pinocchio's configuration itself.  Continuous (unbounded revolute) joints, which
 Pinocchio stores as ``(cos q, sin q)``, are supported: :meth:`System.to_pinocchio`
 converts.  Floating, planar, spherical and other multi-DoF joints are refused.
+
+Angles.  Revolute coordinates are kept in [-pi, pi) by :func:`wrap_angle`, the one angle
+wrap of the package (the simulator after each step, the analysis on its trajectories).
+
+Loading.  :func:`load_system` takes a System, a path to a URDF, or the name of one of the
+paper's systems in ``urdf/`` (:data:`PAPER_SYSTEMS`, see README.md, Systems).
 """
 
 from __future__ import annotations
@@ -22,9 +28,11 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import ShapeError, UnsupportedJointError, URDFError
+from .paper import SYSTEMS as PAPER_SYSTEMS  # re-exported; the paper's facts live in physmbrl.paper
 
 DEFAULT_DT = 0.01
 DEFAULT_GRAVITY = 9.81
+URDF_DIR = Path(__file__).resolve().parent.parent / "urdf"
 
 # Pinocchio joint models of one degree of freedom that physmbrl simulates.
 _REVOLUTE = {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned"}
@@ -32,6 +40,15 @@ _CONTINUOUS = {"JointModelRUBX", "JointModelRUBY", "JointModelRUBZ",
                "JointModelRevoluteUnboundedUnaligned"}
 _PRISMATIC = {"JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"}
 SUPPORTED_JOINTS = "revolute, continuous and prismatic joints on a fixed base"
+
+
+def wrap_angle(theta):
+    """Angle(s) mapped to [-pi, pi) by adding a multiple of 2 pi: ``(theta + pi) mod 2 pi - pi``.
+
+    On numpy arrays and floats; on a torch tensor ``%`` is ``torch.remainder``, the same
+    (floored) definition.
+    """
+    return (theta + np.pi) % (2 * np.pi) - np.pi
 
 
 @dataclass(frozen=True)
@@ -198,11 +215,19 @@ class System:
         return q
 
     def wrap(self, q: np.ndarray) -> np.ndarray:
-        """Wrap revolute coordinates to [-pi, pi); prismatic ones are left alone."""
-        out = np.array(q, dtype=float, copy=True)
+        """A copy of q (..., n) with the revolute coordinates wrapped to [-pi, pi); prismatic
+        ones are left alone."""
+        return self.wrap_in_place(np.array(q, dtype=float, copy=True))
+
+    def wrap_in_place(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`wrap` overwriting the float array q (..., n) (no copy: the simulator's
+        per-step path); returns q."""
         r = self.revolute_idx
-        out[..., r] = np.mod(out[..., r] + np.pi, 2 * np.pi) - np.pi
-        return out
+        if q.ndim == 1:  # q[r]: numpy's fast path; q[..., r] costs a microsecond more
+            q[r] = wrap_angle(q[r])
+        else:
+            q[..., r] = wrap_angle(q[..., r])
+        return q
 
     def torques(self, action: np.ndarray) -> np.ndarray:
         """Clipped action(s) (..., n_actuators) -> joint torques (..., n)."""
@@ -262,3 +287,26 @@ class System:
         com = last.act(self.model.inertias[self.n].lever)
         tip = com if np.allclose(self.model.inertias[self.n].inertia, 0) else 2 * com - last.translation
         return np.array([*pts, tip])
+
+
+# -- loading ---------------------------------------------------------------------------
+def resolve_urdf(name_or_path: str | Path) -> Path:
+    """A path to a URDF, or the name of one of the paper's systems (``"acrobot"``)."""
+    p = Path(name_or_path)
+    if p.suffix == "" and (URDF_DIR / f"{p.name}.urdf").is_file():
+        return URDF_DIR / f"{p.name}.urdf"
+    return p
+
+
+def example_robot_data_dir() -> Path:
+    """The ``robots`` folder of the installed example-robot-data (a data-only cmeel package)."""
+    for parent in Path(pin.__file__).resolve().parents:
+        cand = parent / "share" / "example-robot-data" / "robots"
+        if cand.is_dir():
+            return cand
+    raise FileNotFoundError("example-robot-data is not installed (pip install example-robot-data)")
+
+
+def load_system(system: System | str | Path, **kwargs) -> System:
+    """``system`` itself if it is a System, else ``System(resolve_urdf(system), **kwargs)``."""
+    return system if isinstance(system, System) else System(resolve_urdf(system), **kwargs)

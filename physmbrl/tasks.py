@@ -1,4 +1,4 @@
-"""The paper's swing-up task, derived from a System's structure (DESIGN.md section 1).
+"""The paper's swing-up task, derived from a System's structure (README.md, Systems).
 
 Every rule is general: the "poles" are the revolute links, the "cart" coordinates are the
 prismatic joints.  Nothing here looks at a system's name, so any URDF gets the same task:
@@ -25,6 +25,7 @@ import math
 
 import numpy as np
 
+from .observation import ObservationCodec
 from .system import System
 
 LOG_VALUE_AT_MARGIN = np.log(0.1)
@@ -53,7 +54,8 @@ class SwingUpTask:
 
     def __post_init__(self):
         s = self.system
-        self.obs_dim = len(s.prismatic_idx) + 2 * len(s.revolute_idx) + s.n
+        self.codec = ObservationCodec(s)
+        self.obs_dim = self.codec.obs_dim
         self._A = s.absolute_angle_matrix.T  # (n, n_rev)
         self._rev = s.revolute_idx
         self._pri = s.prismatic_idx
@@ -64,8 +66,7 @@ class SwingUpTask:
         # dominates at n <= 4): which joints sum into each link's absolute angle.
         A = s.absolute_angle_matrix
         self._chains = [tuple(int(k) for k in np.flatnonzero(row)) for row in A]
-        self._rev_list = [int(i) for i in self._rev]
-        self._pri_list = [int(i) for i in self._pri]
+        self._pri_list = self.codec.prismatic
         self._vel_coef = LOG_VALUE_AT_MARGIN / self.velocity_margin**2
         self._cart_coef = LOG_VALUE_AT_MARGIN / self.cart_margin**2
 
@@ -78,22 +79,14 @@ class SwingUpTask:
             q[self._first_rev] += np.pi
         return self.system.wrap(q), np.zeros(n)
 
-    # -- observation ----------------------------------------------------------------
+    # -- observation (physmbrl.observation) ----------------------------------------------
     def observation(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """[prismatic positions, (cos q_i, sin q_i) per revolute joint, all velocities]."""
-        qr = q[..., self._rev]
-        trig = np.stack([np.cos(qr), np.sin(qr)], axis=-1).reshape(q.shape[:-1] + (2 * len(self._rev),))
-        return np.concatenate([q[..., self._pri], trig, v], axis=-1)
+        return self.codec.encode(q, v)
 
     def state_from_observation(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Inverse of :meth:`observation` (angles by atan2, so wrapped to [-pi, pi])."""
-        s = self.system
-        n_p, n_r = len(self._pri), len(self._rev)
-        q = np.empty(obs.shape[:-1] + (s.n,))
-        q[..., self._pri] = obs[..., :n_p]
-        trig = obs[..., n_p:n_p + 2 * n_r].reshape(obs.shape[:-1] + (n_r, 2))
-        q[..., self._rev] = np.arctan2(trig[..., 1], trig[..., 0])
-        return q, obs[..., n_p + 2 * n_r:]
+        return self.codec.decode(obs)
 
     # -- reward terms -----------------------------------------------------------------
     def upright(self, q):
@@ -123,11 +116,7 @@ class SwingUpTask:
     def observation_and_reward(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, float]:
         """Fast path for one state (n,): the same numbers as observation() and reward()."""
         ql, vl = q.tolist(), v.tolist()
-        obs = [ql[i] for i in self._pri_list]
-        for i in self._rev_list:
-            obs.append(math.cos(ql[i]))
-            obs.append(math.sin(ql[i]))
-        obs.extend(vl)
+        obs = self.codec.encode_floats(ql, vl)
         reward = 1.0
         if self._chains:
             up, slowest = 0.0, 1.0

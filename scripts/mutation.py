@@ -34,25 +34,29 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             ["tests/test_system.py", "tests/test_tasks_env.py", "tests/test_derivatives.py",
              "tests/test_cli_simulate.py"]),
     "derivatives": (["physmbrl/derivatives.py"], ["tests/test_derivatives.py", "tests/test_lyapunov.py"]),
-    "lyapunov": (["physmbrl/analysis/lyapunov.py"], ["tests/test_lyapunov.py"]),
-    "lnn": (["physmbrl/models/lnn.py"], ["tests/test_lnn.py"]),
-    "agent": (["physmbrl/agents/mbrl.py"], ["tests/test_mbrl.py", "tests/test_mbrl_learning.py"]),
+    "lyapunov": (["physmbrl/analysis/lyapunov.py", "physmbrl/analysis/finite_time.py"], ["tests/test_lyapunov.py"]),
+    "lnn": (["physmbrl/models/lnn/*"], ["tests/test_lnn.py"]),
+    "agent": (["physmbrl/agents/mbrl/*"], ["tests/test_mbrl.py", "tests/test_mbrl_learning.py"]),
 }
 
 
-def scratch_copy(group: str) -> Path:
-    """The working tree's files (tracked and untracked, not ignored) in a scratch directory."""
+def scratch_copy(group: str, commit: str | None = None) -> Path:
+    """The working tree's files (tracked and untracked, not ignored), or those of ``commit``,
+    in a scratch directory.  Unchanged files keep their mtime, so mutmut's resume stays valid."""
     dest = Path(os.environ.get("PHYSMBRL_MUTATION_DIR", "/tmp/physmbrl-mutation")) / group
-    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split()
+    git = lambda *a: subprocess.run(["git", *a], cwd=ROOT, capture_output=True, check=True).stdout  # noqa: E731
+    if commit:
+        files = git("ls-tree", "-r", "--name-only", commit).decode().split()
+        read = lambda f: git("show", f"{commit}:{f}")  # noqa: E731
+    else:
+        files = git("ls-files", "--cached", "--others", "--exclude-standard").decode().split()
+        read = lambda f: (ROOT / f).read_bytes() if (ROOT / f).is_file() else None  # noqa: E731
     for f in files:
-        src, dst = ROOT / f, dest / f
-        if not src.is_file():
+        data, dst = read(f), dest / f
+        if data is None or (dst.exists() and dst.read_bytes() == data):
             continue
-        if dst.exists() and dst.read_bytes() == src.read_bytes():
-            continue  # unchanged: keep the mtime, so mutmut's resume stays valid
         dst.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(src, dst)
+        dst.write_bytes(data)
     return dest
 
 
@@ -78,7 +82,7 @@ def mutmut(copy: Path, *args: str, capture: bool = True) -> str:
     return r.stdout if capture else ""
 
 
-def report(group: str, copy: Path, modules: list[str], tests: list[str]) -> Path:
+def report(group: str, copy: Path, modules: list[str], tests: list[str], source: str) -> Path:
     lines = mutmut(copy, "results", "--all", "true").splitlines()
     status = {}
     for line in lines:
@@ -93,7 +97,7 @@ def report(group: str, copy: Path, modules: list[str], tests: list[str]) -> Path
     out.parent.mkdir(parents=True, exist_ok=True)
     body = [f"# Mutation testing: {group}", "",
             f"Modules: {', '.join(modules)}  ", f"Tests: {' '.join(tests)}  ",
-            f"Command: `.venv/bin/python scripts/mutation.py {group}`", "",
+            f"Command: `.venv/bin/python scripts/mutation.py {group}`  ", f"Code: {source}", "",
             "| status | mutants |", "|---|---|", *[f"| {k} | {v} |" for k, v in sorted(counts.items())], "",
             f"## Surviving mutants ({len(survivors)})", ""]
     for name in survivors:
@@ -109,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--list", action="store_true", help="list the groups and exit")
     ap.add_argument("--max-children", type=int, default=1, help="parallel mutant runs (default 1: one core)")
     ap.add_argument("--report-only", action="store_true", help="rewrite the reports from the last results")
+    ap.add_argument("--commit", default=None, help="mutate this commit's files instead of the working tree")
     args = ap.parse_args(argv)
     if args.list:
         for g, (mods, tests) in GROUPS.items():
@@ -121,12 +126,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("mutmut is not installed in this environment: pip install -e '.[dev]'")
     for g in args.groups or list(GROUPS):
         mods, tests = GROUPS[g]
-        copy = scratch_copy(g)
+        copy = scratch_copy(g, args.commit)
         configure(copy, mods, tests)
         if not args.report_only:
             print(f"== {g}: mutating {' '.join(mods)} in {copy}", flush=True)
             mutmut(copy, "run", "--max-children", str(args.max_children), capture=False)
-        print(f"== {g}: report {report(g, copy, mods, tests)}", flush=True)
+        source = f"commit {args.commit}" if args.commit else "working tree"
+        print(f"== {g}: report {report(g, copy, mods, tests, source)}", flush=True)
     return 0
 
 

@@ -22,14 +22,14 @@ import copy
 import shutil
 
 from physmbrl.models.lnn import LNN, acceleration_generic
-from physmbrl.models.native import build_error, load_lnn_extension, native_disabled
+from physmbrl.models.lnn.native import build_error, load_lnn_extension, native_disabled
 from physmbrl.sim import Simulator
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)
 DT = torch.float64
 G = 9.8
-m, l, r = 0.1, 1.0, 0.5  # uniform rod of DESIGN.md
+m, l, r = 0.1, 1.0, 0.5  # uniform rod (README.md, Systems)
 I = m * l**2 / 12.0
 MC = 1.0
 
@@ -130,6 +130,94 @@ def test_native_kernel_builds_where_a_compiler_exists():
     assert LNN(load("acrobot"))._native_handle() is not None
 
 
+NO_COMPILER_SCRIPT = r"""
+import json, sys, warnings
+import numpy as np, torch
+from physmbrl.env import load_system
+from physmbrl.errors import CompilationError
+from physmbrl.models.lnn import LNN
+from physmbrl.tasks import SwingUpTask
+
+torch.set_num_threads(1)
+s = load_system("acrobot")
+rng = np.random.default_rng(0)
+q, v = rng.uniform(-3, 3, (8, 2)), rng.uniform(-3, 3, (8, 2))
+obs = torch.as_tensor(SwingUpTask(s).observation(q, v))
+act = torch.as_tensor(rng.uniform(-1.5, 1.5, (8, 1)))
+out = {}
+
+
+def native_first():  # kernel="native" before anything else tried to build
+    try:
+        LNN(s, kernel="native")(obs, act)
+        out["native"] = None
+    except CompilationError as e:
+        out["native"] = str(e)
+
+
+if sys.argv[1] == "native-first":
+    native_first()
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")  # count every warn() call, not warnings' per-place dedup
+    torch.manual_seed(0)
+    a = LNN(s)                       # kernel="auto"
+    b = LNN(s, kernel="torch")
+    b.load_state_dict(a.state_dict())
+    ys = [a(obs, act), a(obs, act), b(obs, act)]
+    c = LNN(s)                       # a second auto model in the same process
+    c.load_state_dict(a.state_dict())
+    ys.append(c(obs, act))
+    ys[0].sum().backward()
+    ys[2].sum().backward()
+out["handles"] = [m._native_handle() is None for m in (a, b, c)]
+out["equal"] = [bool(torch.equal(y, ys[2])) for y in ys]
+out["grads_equal"] = all((pa.grad is None and pb.grad is None) or bool(torch.equal(pa.grad, pb.grad))
+                         for pa, pb in zip(a.parameters(), b.parameters()))
+out["n_grads"] = sum(pa.grad is not None for pa in a.parameters())
+out["warnings"] = [f"{w.category.__name__}: {w.message}" for w in caught]
+if sys.argv[1] == "auto-first":
+    native_first()
+print("RESULT " + json.dumps(out))
+"""
+
+
+@pytest.mark.parametrize("order", ["auto-first", "native-first"])
+def test_native_kernel_without_compiler_warns_once_and_falls_back(tmp_path, order):
+    """No C++ compiler (none on PATH, CXX/CC pointing nowhere) and an empty kernel cache:
+    kernel="auto" models warn exactly once per process and give the pure-torch kernel's
+    numbers and gradients (bit for bit); kernel="native" raises CompilationError ("native
+    LNN kernel unavailable (...)"), whether it is the first to try the build or comes after
+    the failed one.  (Today the message's cause is ninja's last line, "build stopped:
+    subcommand failed.", not the compiler's "not found".)"""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    empty_bin = tmp_path / "bin"
+    empty_bin.mkdir()
+    env = dict(os.environ)
+    env.pop("PHYSMBRL_NATIVE", None)
+    env.update(PATH=str(empty_bin), CXX=str(tmp_path / "no-such-c++"), CC=str(tmp_path / "no-such-cc"),
+               PHYSMBRL_CACHE=str(tmp_path / "cache"), OMP_NUM_THREADS="1", PYTHONWARNINGS="")
+    r = subprocess.run([sys.executable, "-c", NO_COMPILER_SCRIPT, order], env=env, cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(next(ln for ln in r.stdout.splitlines() if ln.startswith("RESULT "))[7:])
+    assert not any((tmp_path / "cache").rglob("*.so")), "nothing was built"
+    ours = [w for w in res["warnings"] if "native LNN kernel" in w or "pure-torch" in w]
+    if order == "auto-first":
+        assert len(ours) == 1, res["warnings"]
+        assert ours[0].startswith("RuntimeWarning: physmbrl: native LNN kernel unavailable (")
+        assert "pure-torch" in ours[0] and "PHYSMBRL_NATIVE=0" in ours[0]
+    else:  # the failed build was reported by the exception (today: no warning after it)
+        assert len(ours) <= 1, res["warnings"]
+    assert res["handles"] == [True, True, True]
+    assert res["equal"] == [True, True, True, True] and res["grads_equal"] and res["n_grads"] > 0
+    assert res["native"] is not None, "kernel='native' must raise without a compiler"
+    assert res["native"].startswith("native LNN kernel unavailable (")
+
+
 @pytest.mark.parametrize("kernel", ["native", "torch"])
 @pytest.mark.parametrize("name", ["pendulum", "reacher", "cartpole", "acrobot", "cart3pole", "acro3bot", "odd"])
 def test_fast_path_matches_generic_jvp(name, kernel, rng, tmp_path):
@@ -150,22 +238,20 @@ def test_fast_path_matches_generic_jvp(name, kernel, rng, tmp_path):
     assert torch.allclose(gV, gV_ref, atol=1e-12, rtol=0)
     # gradients of a loss with respect to the weights (model learning) and to the inputs
     # (backpropagation through imagined rollouts) agree too, for the hand-written backward
-    # ("fast") and for autograd through the closed-form forward ("autograd")
     task = SwingUpTask(s)
     obs0 = torch.as_tensor(task.observation(q.numpy(), v.numpy()))
     act0 = torch.as_tensor(rng.uniform(-1, 1, (B, s.n_actuators)))
     target = torch.randn(B, model.obs_dim, dtype=DT)
     grads = {}
-    for mode in ("fast", "autograd", "generic"):
+    for mode in ("fast", "generic"):
         model.derivatives = mode
         model.zero_grad()
         obs, act = obs0.clone().requires_grad_(), act0.clone().requires_grad_()
         (model(obs, act) - target).abs().mean().backward()
         grads[mode] = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.parameters()]
         grads[mode] += [obs.grad, act.grad]
-    for mode in ("fast", "autograd"):
-        for gf, gg in zip(grads[mode], grads["generic"]):
-            assert torch.allclose(gf, gg, atol=1e-10, rtol=0), (mode, (gf - gg).abs().max())
+    for gf, gg in zip(grads["fast"], grads["generic"]):
+        assert torch.allclose(gf, gg, atol=1e-10, rtol=0), (gf - gg).abs().max()
     assert grads["fast"][-2].abs().max() > 0 and grads["fast"][-1].abs().max() > 0
 
 
@@ -319,21 +405,3 @@ def test_fit_pendulum_recovers_mass_and_gravity():
     assert np.abs(M - 1.0).max() <= 0.02, np.abs(M - 1.0).max()
     assert np.abs(dV - G_true).max() <= 0.02 * np.abs(G_true).max(), np.abs(dV - G_true).max()
     assert time.process_time() - t0 < 60
-
-
-@pytest.mark.slow
-def test_compiled_forward_matches_eager(rng):
-    """torch.compile (minutes to compile) gives the eager values and gradients."""
-    s = load("acrobot")
-    torch.manual_seed(0)
-    eager, comp = LNN(s), LNN(s, compile=True)
-    comp.load_state_dict(eager.state_dict())
-    obs = torch.as_tensor(SwingUpTask(s).observation(*random_states(rng, s, 64)))
-    act = torch.as_tensor(rng.uniform(-1, 1, (64, 1)))
-    ys = [mdl(obs, act) for mdl in (eager, comp)]
-    assert torch.allclose(ys[0], ys[1], atol=1e-12, rtol=0)
-    for y, mdl in zip(ys, (eager, comp)):
-        y.abs().sum().backward()
-    for pe, pc in zip(eager.parameters(), comp.parameters()):
-        if pe.grad is not None:
-            assert torch.allclose(pe.grad, pc.grad, atol=1e-10, rtol=0)

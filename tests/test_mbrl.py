@@ -14,7 +14,8 @@ import torch
 
 from physmbrl.agents.mbrl import (MBRLAgent, MBRLConfig, ReplayBuffer, lambda_returns, lambda_returns_recursive,
                                   lean_adamw_applies, lean_adamw_step, load_policy, load_run, train)
-from physmbrl.agents.mbrl_reference import ReferenceMBRL
+from physmbrl.agents.mbrl.reference import ReferenceMBRL
+from physmbrl.models.base import DynamicsModel
 from physmbrl.runlog import RunDir
 
 torch.set_num_threads(1)
@@ -54,7 +55,7 @@ def test_lambda_return_matrix_equals_recursion_batched():
 
 
 # -- gradients ---------------------------------------------------------------------------
-class _Detached(torch.nn.Module):
+class _Detached(DynamicsModel):
     def __init__(self, m):
         super().__init__()
         self.m = m
@@ -132,7 +133,7 @@ def test_updates_equal_paper_style_reference(model):
 def test_native_imagination_matches_step_by_step(system):
     """An imagined LNN rollout as one native node against the step-by-step autograd loop:
     states, log pi and the actor's gradients, with some log stds clamped at both bounds."""
-    from physmbrl.models.native import load_lnn_extension
+    from physmbrl.models.lnn.native import load_lnn_extension
 
     if load_lnn_extension() is None:
         pytest.skip("no native kernel here")
@@ -149,10 +150,10 @@ def test_native_imagination_matches_step_by_step(system):
     assert bool((raw < -20).any()) and bool((raw > 2).any()) and 0.3 < float(inside) < 0.95
     eps = torch.randn(16, 64, ag.action_dim, generator=g, dtype=ag.dtype)
     ag.dynamics.requires_grad_(False)
-    assert ag._native_imagination(s0) is not None
+    assert ag.dynamics.native_imagination_kernel(ag.actor, s0) is not None
     out = {}
     for native in (True, False):
-        ag.direct_native = native
+        ag.dynamics.direct_native = native
         ag.flat["actor"].zero_grad()
         S, logp = ag.imagine(s0, eps)
         w = torch.randn(S.shape, dtype=S.dtype, generator=torch.Generator().manual_seed(2))
@@ -163,13 +164,13 @@ def test_native_imagination_matches_step_by_step(system):
         assert float((a - b).abs().max()) <= 1e-10 * max(1.0, float(b.abs().max()))
     assert float(out[True][2].abs().max()) > 0
     ag.dynamics.requires_grad_(True)  # model learning: the step-by-step path (LNN gradients)
-    assert ag._native_imagination(s0) is None
+    assert ag.dynamics.native_imagination_kernel(ag.actor, s0) is None
 
 
 def test_direct_native_lnn_model_batch_equals_autograd():
     """Model batches calling the LNN kernel directly (no autograd graph) give the same losses
     and parameters as ``(dynamics(o, a) - o1).abs().mean().backward()`` batches."""
-    from physmbrl.models.native import load_lnn_extension
+    from physmbrl.models.lnn.native import load_lnn_extension
 
     if load_lnn_extension() is None:
         pytest.skip("no native kernel here")
@@ -177,9 +178,9 @@ def test_direct_native_lnn_model_batch_equals_autograd():
     for direct in (True, False):
         ag = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", random_episodes=1, seed=5))
         ag.collect_random()
-        ag.direct_native = direct
+        ag.dynamics.direct_native = direct
         agents.append(ag)
-    assert agents[0]._native_lnn() is not None and agents[1]._native_lnn() is None
+    assert agents[0].dynamics.direct_native_kernel() is not None and agents[1].dynamics.direct_native_kernel() is None
     g = torch.Generator().manual_seed(0)
     for _ in range(5):
         idx = torch.randint(len(agents[0].replay), (64,), generator=g)

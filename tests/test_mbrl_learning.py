@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig, _seed_for
+from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig, seed_for
 from physmbrl.env import PhysmbrlEnv
 from physmbrl.sim import Simulator
 
@@ -41,7 +41,7 @@ def test_replay_holds_the_environments_transitions(system):
     (o, a, r(s'), o') of the true dynamics, and the episodes chain o'_t = o_{t+1}."""
     ag = _agent(system)
     ag.collect_random()
-    ag.run_episode("explore", _seed_for(0, 1, 0))  # stochastic actor
+    ag.run_episode("explore", seed_for(0, 1, 0))  # stochastic actor
     replay, held = _buffers(ag)
     L, n_ep = ag.cfg.episode_length, ag.cfg.random_episodes + 1
     assert len(replay["obs"]) + len(held["obs"]) == L * n_ep and len(held["obs"]) == (L * n_ep) // 7
@@ -60,7 +60,7 @@ def test_replay_holds_the_environments_transitions(system):
     starts = pos % L == 0
     np.testing.assert_array_equal(seq["next_obs"][:-1][~starts[1:]], seq["obs"][1:][~starts[1:]])
     env = PhysmbrlEnv(ag.system)
-    seeds = [_seed_for(0, 0, k) for k in range(ag.cfg.random_episodes)] + [_seed_for(0, 1, 0)]
+    seeds = [seed_for(0, 0, k) for k in range(ag.cfg.random_episodes)] + [seed_for(0, 1, 0)]
     for e, seed in enumerate(seeds):
         o0, _ = env.reset(seed=seed)
         np.testing.assert_array_equal(seq["obs"][e * L], o0)

@@ -1,7 +1,7 @@
 """System and simulator against physics that does not come from this code.
 
 Closed-form mass matrices and gravity vectors (textbook Lagrangian mechanics of rods with
-DESIGN.md's constants), small-oscillation periods from the linearised equations, energy
+the constants of README.md, Systems), small-oscillation periods from the linearised equations, energy
 conservation and the work-energy balance.
 """
 
@@ -17,7 +17,7 @@ from physmbrl.sim import Simulator, rollout
 from physmbrl.system import System
 
 G = 9.8
-m, l, r = 0.1, 1.0, 0.5  # uniform rod of DESIGN.md
+m, l, r = 0.1, 1.0, 0.5  # uniform rod (README.md, Systems)
 I = m * l**2 / 12.0
 MC = 1.0  # cart
 

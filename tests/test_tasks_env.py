@@ -1,4 +1,4 @@
-"""Observations, rewards, initial states (DESIGN.md section 1) on hand-computed states; the
+"""Observations, rewards, initial states (README.md, Systems) on hand-computed states; the
 gymnasium environments."""
 
 import warnings

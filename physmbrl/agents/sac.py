@@ -21,6 +21,10 @@ experimental protocol around it, so that SAC runs line up with ``physmbrl train`
   plus ``actor_loss, critic_loss, ent_coef`` (of the episode's last gradient step) and
   ``steps_per_s``.
 
+``config.json`` is the run record (:mod:`physmbrl.runrecord`): method ``sac``, dtype
+float32, the :class:`SACConfig` as hyperparameters, and ``dt``, ``episode_length``,
+``episodes``, ``stable_baselines3_version`` and (after a resume) ``resumes``.
+
 Checkpoints (every ``checkpoint_every`` episodes and at the end), in the run directory::
 
     sac_ckpt_<episode>/model.zip          SB3 ``SAC.save`` (policy, critics, optimisers, counters)
@@ -45,7 +49,6 @@ its RNG states).
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import sys
@@ -53,7 +56,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..runlog import RunDir, atomic_write_text
+from ..runlog import CONFIG, RunDir
+from ..runrecord import SB3_DTYPE, RunRecord, read_run_record
 
 CKPT_PREFIX = "sac_ckpt_"
 
@@ -199,19 +203,18 @@ class SACRun:
             episode, wall0 = int(ck["episode"]), float(ck["wall_time"])
             model._last_obs = None  # restart at an episode boundary on the new env
             model.set_random_seed(c.seed + episode)
-        cfg = {"method": "sac", "urdf": self.urdf, "system": Path(self.urdf).stem, "seed": c.seed, "dt": self.system.dt,
-               "episode_length": L, "episodes": n_episodes, "sac": c.to_dict(),
-               "algorithm": "stable_baselines3.SAC"}
-        import stable_baselines3
-        cfg["stable_baselines3_version"] = stable_baselines3.__version__
-        if episode == 0 or not (self.rundir.path / "config.json").exists():
-            self.rundir.write_config(cfg)
-        else:  # keep the original configuration, record the resume (and a changed budget)
-            old = self.rundir.read_config()
-            old["sac"]["steps"], old["episodes"] = c.steps, n_episodes
-            old.setdefault("resumes", []).append({"episode": episode, "argv": sys.argv,
-                                                  "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
-            atomic_write_text(self.rundir.path / "config.json", json.dumps(old, indent=2, sort_keys=True))
+        if episode == 0 or not (self.rundir.path / CONFIG).exists():
+            import stable_baselines3
+            self.rundir.write_record(RunRecord(
+                "sac", urdf=self.urdf, seed=c.seed, dtype=SB3_DTYPE, hyperparameters=c.to_dict(),
+                extra={"dt": self.system.dt, "episode_length": L, "episodes": n_episodes,
+                       "stable_baselines3_version": stable_baselines3.__version__}))
+        else:  # keep the original record, note the resume (and a changed budget)
+            old = read_run_record(self.rundir.path)
+            old.hyperparameters["steps"], old.extra["episodes"] = c.steps, n_episodes
+            old.extra.setdefault("resumes", []).append({"episode": episode, "argv": sys.argv,
+                                                        "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
+            self.rundir.write_record(old)
         model.set_logger(Logger(folder=None, output_formats=[]))
         env.seed(c.seed + episode)
 

@@ -91,8 +91,10 @@ class ImaginationResult:
                 "env_steps": "" if self.env_steps is None else self.env_steps}
 
 
-class GradModel:
-    """Calls ``model(obs, action)`` with gradients enabled and returns a detached result."""
+class Predictor:
+    """A dynamics model as a plain function of (obs, action): its ``predict`` (the
+    :class:`~physmbrl.models.base.DynamicsModel` interface), or ``model(...)`` without a graph
+    for any other torch callable."""
 
     def __init__(self, model):
         self.model = model
@@ -101,9 +103,11 @@ class GradModel:
         return self.model.parameters() if hasattr(self.model, "parameters") else iter(())
 
     def __call__(self, obs, action):
+        if hasattr(self.model, "predict"):
+            return self.model.predict(obs, action)
         import torch
-        with torch.enable_grad():
-            return self.model(obs, action).detach()
+        with torch.no_grad():
+            return self.model(obs, action)
 
 
 def imagined_vs_true(system, dynamics, policy, start_obs, horizon: int = HORIZON, *, task=None, true_step=None,
@@ -120,7 +124,7 @@ def imagined_vs_true(system, dynamics, policy, start_obs, horizon: int = HORIZON
 
     start_obs = np.asarray(start_obs, dtype=float)
     true_step = true_step or compile_step(system, "rk2")
-    model = GradModel(dynamics)
+    model = Predictor(dynamics)
     parts = []
     for i in range(0, len(start_obs), batch):
         c = compare_trajectories(system, model, start_obs[i:i + batch], policy=policy, horizon=horizon,
@@ -142,8 +146,7 @@ def heldout_errors(dynamics, reward_model, transitions: dict) -> tuple[float, fl
     t = {k: torch.as_tensor(np.asarray(v), dtype=dtype) for k, v in transitions.items()}
     if len(t["obs"]) == 0:
         return float("nan"), float("nan")
-    with torch.enable_grad():
-        pred = dynamics(t["obs"], t["action"]).detach()
+    pred = Predictor(dynamics)(t["obs"], t["action"])
     with torch.no_grad():
         r = reward_model(t["next_obs"]).reshape(-1)
     return (float((pred - t["next_obs"]).abs().mean()), float((r - t["reward"].reshape(-1)).abs().mean()))

@@ -1,4 +1,10 @@
-"""Lyapunov exponents: standard (unforced) and finite-time under a policy (forced).
+"""Standard Lyapunov exponents by the variational method, for ODEs and discrete maps.
+
+This module holds the method on plain callables (numpy arrays, optionally a torch policy);
+everything about physmbrl Systems, tasks and episodes - the finite-time MLE under a policy,
+the goal rule, the System's exact tangent map - is in :mod:`physmbrl.analysis.finite_time`,
+which builds on this one.  The split keeps the method importable and testable against
+closed forms (Lorenz, linear systems, the damped pendulum) without Pinocchio or a task.
 
 The Lyapunov exponent of a separation vector u is ``lambda = (1/t) log(|u_t| / |u_0|)``.
 Everything here follows the variational method (Skokos 2010, "The Lyapunov
@@ -16,35 +22,23 @@ Integrating the joint system (s, U) with classic RK4 gives *exactly* the tangent
 the RK4 step, ``U_next = (d RK4_step / ds) U``: the discrete and continuous views agree.
 
 **Forced systems.**  For ``ds/dt = f(s, a)``, ``a = pi(s)``, the variational equation is
-``du/dt = (df/ds + df/da . da/ds) u`` (the paper's eq. for the finite-time MLE).  physmbrl's
-simulator holds the action constant over a control step (zero-order hold), so the closed
-loop is the map ``s_{k+1} = Phi(s_k, pi(s_k))`` and its tangent map is
+``du/dt = (df/ds + df/da . da/ds) u`` (the paper's eq. for the finite-time MLE;
+:func:`closed_loop_ode`).  With the action held constant over a step of length h (zero-order
+hold, as physmbrl's simulator does) the closed loop is the map ``s_{k+1} = Phi(s_k, pi(s_k))``
+and its tangent map is ``dPhi/ds + dPhi/da . da/ds`` (:func:`zoh_tangent_step`).  In both,
+``da/ds`` comes from torch autodiff through the policy (:func:`policy_jacobian`), which is
+why that function lives here and not with the Systems.
 
-    dPhi/ds + dPhi/da . da/ds,
-
-with ``dPhi/ds``, ``dPhi/da`` the exact Jacobians of the simulator's RK4 (or RK2) step
-(:func:`physmbrl.derivatives.step_jacobians`, from Pinocchio's analytic ABA derivatives) and
-``da/ds = da/dobs . dobs/ds`` by torch autodiff through the deterministic actor and the
-observation map ``s -> [x, cos q, sin q, v]``.  The simulator clips actions to [-1, 1]; the
-clip is part of the map, so ``da/ds = 0`` for a clipped component.
-
-**Finite-time MLE and "reaching the goal"** (:class:`GoalRule`).  An episode starts in the
-task's initial state and runs under the policy for the task's episode length (1000 steps).
-The goal is *reached at step t** when the task's ``upright`` reward term (the mean over
-links of (1 + cos theta_i)/2) is at least ``upright`` (0.95) at every state
-s_t*, s_t*+1, ..., s_t*+K-1, with ``K = ceil(hold_time / dt)`` (hold_time = 0.5 s): the links
-get near upright and *stay* there, rather than swinging through.  t* >= 1 is the first such
-step.  The finite-time MLE of the episode is the running estimate at time t* dt, i.e. the
-log-growth of the tangent over steps 0..t*-1 divided by t* dt.  If the goal is never
-reached (the K-step window must fit in the episode), the whole episode is used and the
-episode is flagged ``reached = False``.  A passive system (no policy) hanging down never
-reaches it: its finite-time MLE is over the whole episode.
+Old import path: the System-level names moved to :mod:`physmbrl.analysis.finite_time`
+(``GoalRule``, ``FiniteTimeMLE``, ``finite_time_mle``, ``system_lyapunov``,
+``observation_torch``, ``_system_step``) are still reachable as attributes of this module,
+loaded on first access by the module ``__getattr__`` at the bottom (lazily, so that importing
+this module never imports that one: no import cycle).  Kept for one release.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -78,86 +72,6 @@ class LyapunovResult:
     def mle(self) -> float:
         """The maximal exponent (mean over the batch)."""
         return float(self.exponents[0])
-
-
-@dataclass
-class GoalRule:
-    """When an episode has "reached the goal" (see the module docstring).
-
-    upright : threshold on the task's upright term, in (0, 1].
-    hold_time : the term must stay at or above the threshold for K = ceil(hold_time/dt) states.
-    """
-
-    upright: float = 0.95
-    hold_time: float = 0.5
-
-    def hold_steps(self, dt: float) -> int:
-        return max(1, int(math.ceil(self.hold_time / dt - 1e-9)))
-
-    def goal_step(self, upright_terms: Array, dt: float) -> tuple[int, bool]:
-        """(t*, reached) for one episode; ``upright_terms[t]`` is the term at state s_t, t = 0..T.
-
-        t* is the first t >= 1 with ``upright_terms[t:t+K] >= upright`` (all K of them); if none,
-        (T, False).
-        """
-        u = np.asarray(upright_terms) >= self.upright
-        T = len(u) - 1
-        K = self.hold_steps(dt)
-        if T - K + 1 >= 1:
-            # windows[t] = number of ok states in u[t:t+K]
-            c = np.concatenate([[0], np.cumsum(u)])
-            win = c[K:] - c[:-K]  # win[t] for t = 0..T-K+1
-            ok = np.flatnonzero(win[1:] == K)
-            if len(ok):
-                return int(ok[0] + 1), True
-        return T, False
-
-    def describe(self) -> str:
-        return (f"goal reached at the first step t >= 1 from which the upright term stays >= "
-                f"{self.upright:g} for {self.hold_time:g} s; else the whole episode")
-
-
-@dataclass
-class FiniteTimeMLE:
-    """Finite-time Lyapunov exponents of E episodes of a system under a policy.
-
-    mle : (E,) finite-time MLE of each episode (up to its goal step).
-    exponents : (E, k) the k leading finite-time exponents (k = 1 unless asked).
-    reached : (E,) whether each episode reached the goal.
-    goal_step : (E,) t* (the number of steps the estimate covers).
-    running : (E, T) running MLE estimate after each step (NaN after t*).
-    returns : (E,) episode returns (sum of task rewards over the whole episode).
-    dt : the control step; ``goal`` : the rule used.
-    whole_episode : (E,) the MLE over the whole episode, ignoring the goal (for comparison).
-    """
-
-    mle: Array
-    exponents: Array
-    reached: Array
-    goal_step: Array
-    running: Array
-    returns: Array
-    dt: float
-    goal: GoalRule = field(default_factory=GoalRule)
-    whole_episode: Array | None = None
-
-    @property
-    def mean(self) -> float:
-        return float(np.mean(self.mle))
-
-    @property
-    def std(self) -> float:
-        return float(np.std(self.mle))
-
-    @property
-    def solved_fraction(self) -> float:
-        return float(np.mean(self.reached))
-
-    def summary(self) -> str:
-        return (f"finite-time MLE {self.mean:+.4f} +- {self.std:.4f} 1/s over {len(self.mle)} episodes; "
-                f"goal reached in {int(self.reached.sum())}/{len(self.reached)} "
-                f"(mean t* = {np.mean(self.goal_step) * self.dt:.2f} s); "
-                f"mean return {np.mean(self.returns):.1f}")
 
 
 # ---------------------------------------------------------------------------------------
@@ -329,7 +243,7 @@ def zoh_tangent_step(f, df_ds, df_da, policy, h: float, obs=None, integrator: st
     constant; the tangent map is dPhi/ds + dPhi/da . da/ds with dPhi/ds, dPhi/da by the chain
     rule through the stages.  ``clip`` clips actions to [-clip, clip] (da/ds = 0 where clipped).
     """
-    from ..derivatives import butcher_tableau
+    from ..integrators import butcher_tableau
     Ab, b = butcher_tableau(integrator)
 
     def step(S, U):
@@ -344,24 +258,14 @@ def zoh_tangent_step(f, df_ds, df_da, policy, h: float, obs=None, integrator: st
 
 
 def rk_step_jacobians(f, df_ds, df_da, S, A, h, Ab, b):
-    """An explicit Runge-Kutta step (tableau Ab, b) of ds/dt = f(s, a), a constant, and its Jacobians."""
-    B, d = S.shape
-    m = A.shape[1]
-    eye = np.broadcast_to(np.eye(d), (B, d, d))
-    ks, dks, dka = [], [], []
-    for i in range(len(b)):
-        si, dsi, dai = S.copy(), eye.copy(), np.zeros((B, d, m))
-        for j in range(i):
-            if Ab[i, j] != 0.0:
-                si = si + h * Ab[i, j] * ks[j]
-                dsi = dsi + h * Ab[i, j] * dks[j]
-                dai = dai + h * Ab[i, j] * dka[j]
+    """An explicit Runge-Kutta step (tableau Ab, b) of ds/dt = f(s, a), a constant, and its Jacobians
+    (:func:`physmbrl.integrators.rk_step_jacobians` with f, df_ds, df_da at the action A)."""
+    from ..integrators import rk_step_jacobians as chain
+
+    def stage(si):
         J, F = df_ds(si, A), df_da(si, A)
-        ks.append(f(si, A))
-        dks.append(J @ dsi)
-        dka.append(J @ dai + F)
-    Sn = S + h * sum(bi * ki for bi, ki in zip(b, ks))
-    return Sn, eye + h * sum(bi * x for bi, x in zip(b, dks)), h * sum(bi * x for bi, x in zip(b, dka))
+        return f(si, A), J, F
+    return chain(stage, S, A.shape[1], h, Ab, b)
 
 
 # ---------------------------------------------------------------------------------------
@@ -410,144 +314,6 @@ def _policy_dtype(policy):
     return torch.float64
 
 
-def observation_torch(system, S):
-    """The task observation [x, (cos q_i, sin q_i) per revolute joint, v] of states S (B, 2n), in torch.
-
-    The same map as :meth:`physmbrl.tasks.SwingUpTask.observation`, differentiable.
-    """
-    import torch
-    n = system.n
-    q, v = S[:, :n], S[:, n:]
-    qr = q[:, system.revolute_idx]
-    trig = torch.stack([torch.cos(qr), torch.sin(qr)], dim=-1).reshape(S.shape[0], -1)
-    return torch.cat([q[:, system.prismatic_idx], trig, v], dim=-1)
-
-
-# ---------------------------------------------------------------------------------------
-# physmbrl Systems (Pinocchio's exact Jacobians, the simulator's integrator)
-# ---------------------------------------------------------------------------------------
-def _system_step(system, integrator: str, dt: float, policy=None, action=None):
-    """Closed-loop (or passive / constant-action) simulator step with its exact tangent map."""
-    from ..derivatives import step_jacobians
-    m = system.n_actuators
-    rev = system.revolute_idx
-    obs = (lambda St: observation_torch(system, St))
-
-    def step(S, U):
-        B = S.shape[0]
-        if policy is not None:
-            A, dA = policy_jacobian(policy, S, obs)
-            if A.shape[1] != m:
-                raise ShapeError(f"{system.name}: the policy returns {A.shape[1]} actions, the system has "
-                                 f"{m} actuators")
-            inside = np.abs(A) <= 1.0
-            A = np.clip(A, -1.0, 1.0)
-            dA = dA * inside[:, :, None]
-        else:
-            A = np.zeros((B, m)) if action is None else np.broadcast_to(np.clip(action, -1, 1), (B, m)).astype(float)
-            dA = None
-        Sn, Ps, Pa = step_jacobians(system, S, A, integrator=integrator, dt=dt)
-        J = Ps if dA is None else Ps + Pa @ dA
-        if not np.all(np.isfinite(Sn)):
-            from ..errors import SimulationError
-            raise SimulationError(f"{system.name}: the state became non-finite")
-        Sn = Sn.copy()
-        Sn[:, rev] = np.mod(Sn[:, rev] + np.pi, 2 * np.pi) - np.pi  # as the simulator does
-        return Sn, J @ U
-    return step
-
-
-def system_lyapunov(system, s0, t_max: float, *, k: int = 1, integrator: str = "rk4", dt: float | None = None,
-                    policy=None, action=None, t_transient: float = 0.0, renorm_every: int = 1,
-                    tol: float | None = None, window: float | None = None, seed: int = 0,
-                    progress: bool = False) -> LyapunovResult:
-    """Standard Lyapunov exponents of a physmbrl System: the simulator's step and its exact tangent map.
-
-    s0 is ``concat(q, v)`` (2n,) or a batch (B, 2n).  Passive by default; ``action`` holds a
-    constant action; ``policy`` (torch, obs -> action) closes the loop as in
-    :func:`finite_time_mle`.  The tangent map is the derivative of the RK4 (or RK2) step of
-    :class:`physmbrl.sim.Simulator`, from :func:`physmbrl.derivatives.step_jacobians`.
-    """
-    from ..env import load_system
-    system = load_system(system)
-    h = float(dt if dt is not None else system.dt)
-    S, _ = _check_batch(s0)
-    if S.shape[1] != 2 * system.n:
-        raise ShapeError(f"{system.name}: s0 must have 2n = {2 * system.n} entries (q then v), got {S.shape[1]}")
-    return map_lyapunov(_system_step(system, integrator, h, policy, action), S, h, int(round(t_max / h)), k=k,
-                        transient_steps=int(round(t_transient / h)), renorm_every=renorm_every, tol=tol,
-                        window_steps=None if window is None else max(1, int(round(window / h))), seed=seed,
-                        progress=progress, desc=f"{system.name} Lyapunov")
-
-
-def finite_time_mle(system, policy=None, *, task=None, episodes: int = 10, seed: int = 0, k: int = 1,
-                    integrator: str = "rk4", goal: GoalRule | None = None, episode_length: int | None = None,
-                    initial_states: tuple[Array, Array] | None = None, tangent0: Array | None = None,
-                    progress: bool = False) -> FiniteTimeMLE:
-    """Finite-time MLE of a System under a deterministic torch policy (obs -> action), per episode.
-
-    All ``episodes`` run together as a batch, from the task's initial states (drawn with
-    ``numpy.random.default_rng(seed)``, one ``task.initial_state`` per episode) or from
-    ``initial_states = (Q, V)``.  Each step is the simulator's: clip, zero-order hold, RK4
-    (or RK2), wrap; the tangent map is that step's exact derivative including the policy
-    term (module docstring).  The tangent is renormalised every step and the log growths
-    kept, so each episode's estimate is cut at its own goal step (:class:`GoalRule`).
-    ``policy=None`` gives the passive (zero-action) finite-time MLE.  ``tangent0`` (E, 2n, k)
-    sets the initial tangent vectors (default: random orthonormal, from the same rng).
-    """
-    from ..env import load_system
-    from ..tasks import SwingUpTask
-    system = load_system(system)
-    task = task or SwingUpTask(system)
-    goal = goal or GoalRule()
-    T = int(episode_length or task.episode_length)
-    dt = system.dt
-    n = system.n
-    d = 2 * n
-    if not 1 <= k <= d:
-        raise ValueError(f"k must be between 1 and 2n = {d}, got {k}")
-    if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
-    rng = np.random.default_rng(seed)
-    if initial_states is None:
-        qs, vs = zip(*(task.initial_state(rng) for _ in range(episodes)))
-        Q0, V0 = np.array(qs), np.array(vs)
-    else:
-        Q0, V0 = (np.atleast_2d(np.asarray(x, float)) for x in initial_states)
-        episodes = len(Q0)
-    S = np.concatenate([Q0, V0], axis=1)
-    U = _orthonormal_start(rng, episodes, d, k)
-    if tangent0 is not None:
-        U = np.array(tangent0, dtype=float).reshape(episodes, d, k)
-        U, _ = _renormalise(U)
-    step = _system_step(system, integrator, dt, policy)
-    logg = np.empty((episodes, T, k))
-    upr = np.empty((episodes, T + 1))
-    rewards = np.empty((episodes, T))
-    upr[:, 0] = task.upright(S[:, :n])
-    bar = _progress(T, f"{system.name} finite-time MLE") if progress else None
-    for t in range(T):
-        S, U = step(S, U)
-        U, logg[:, t] = _renormalise(U)
-        q, v = S[:, :n], S[:, n:]
-        upr[:, t + 1] = task.upright(q)
-        rewards[:, t] = task.reward(q, v)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    csum = np.cumsum(logg, axis=1)  # (E, T, k)
-    steps_t = np.arange(1, T + 1) * dt
-    running = csum[:, :, 0] / steps_t
-    tstar = np.empty(episodes, int)
-    reached = np.empty(episodes, bool)
-    expo = np.empty((episodes, k))
-    for e in range(episodes):
-        tstar[e], reached[e] = goal.goal_step(upr[e], dt)
-        expo[e] = np.sort(csum[e, tstar[e] - 1] / (tstar[e] * dt))[::-1]
-        running[e, tstar[e]:] = np.nan
-    whole = csum[:, T - 1, :].max(axis=1) / (T * dt)
-    return FiniteTimeMLE(expo[:, 0].copy(), expo, reached, tstar, running, rewards.sum(axis=1), dt, goal, whole)
 
 
 # ---------------------------------------------------------------------------------------
@@ -587,3 +353,22 @@ def damped_pendulum(g_over_l: float = 9.8, damping: float = 0.5):
         J[:, 1, 1] = -damping
         return J
     return f, jac
+
+
+# ---------------------------------------------------------------------------------------
+# the old import path of the names that moved to physmbrl.analysis.finite_time
+# ---------------------------------------------------------------------------------------
+_MOVED = ("GoalRule", "FiniteTimeMLE", "finite_time_mle", "system_lyapunov", "observation_torch",
+          "_system_step")
+
+
+def __getattr__(name: str):
+    # imported here, not at the top: finite_time imports this module at its top
+    if name in _MOVED:
+        from . import finite_time
+        return getattr(finite_time, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_MOVED))

@@ -1,10 +1,11 @@
 """The paper's Table 1 from a sweep directory (``physmbrl report SWEEP_DIR``).
 
 Layout read (written by ``physmbrl sweep``; other layouts are tolerated): any directory
-below SWEEP_DIR holding a ``metrics.csv`` or ``checkpoint.pt`` is a run.  Its system comes
-from config.json (``system``, else the URDF's stem, else the grand-parent directory's
-name), its method from config.json (``mbrl-lnn``, ``mbrl-dnn``, ``sac``; else the parent
-directory's name), its seed from config.json or a ``seed<k>`` directory name.
+below SWEEP_DIR holding a ``metrics.csv`` or ``checkpoint.pt`` is a run.  Its system, method
+(``mbrl-lnn``, ``mbrl-dnn``, ``sac``) and seed come from its run record
+(:func:`physmbrl.runrecord.read_run_record`); what the record lacks comes from the layout:
+the grand-parent directory's name (system), the parent's (method), ``seed<k>`` (seed).
+Rows are in the paper's order (:mod:`physmbrl.paper`).
 
 One row per (system, method), over its seeds:
 
@@ -19,9 +20,9 @@ One row per (system, method), over its seeds:
   mean curve (the paper's "best average-return after convergence").
 - **solved (Y/N)**: ``Y`` when the final policies reach the goal in at least half of the
   finite-time-MLE episodes pooled over seeds; the goal is
-  :class:`physmbrl.analysis.lyapunov.GoalRule`'s (the upright reward term stays >= 0.95 for
+  :class:`physmbrl.analysis.finite_time.GoalRule`'s (the upright reward term stays >= 0.95 for
   0.5 s).  It is a property of the run's own behaviour, not of a return threshold.
-- **finite-time MLE**: :func:`physmbrl.analysis.lyapunov.finite_time_mle` of each seed's
+- **finite-time MLE**: :func:`physmbrl.analysis.finite_time.finite_time_mle` of each seed's
   final deterministic policy over ``episodes`` episodes, averaged over episodes and seeds.
   ``system MLE`` averages the methods' values, as the paper reports one per system.
 - **trajectory error**: :func:`physmbrl.analysis.imagination.analyze_run` (10,000 starts,
@@ -42,9 +43,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..paper import METHODS, SYSTEMS
+
 RETURN_WINDOW = 10
 SOLVED_FRACTION = 0.5
-METHOD_ORDER = ["mbrl-dnn", "mbrl-lnn", "sac"]
+METHOD_ORDER = list(METHODS)  # Table 1's order
 COLUMNS = ["system", "method", "seeds", "steps", "dynamics_error", "reward_error", "average_return", "solved",
            "goal_reached", "finite_time_mle", "finite_time_mle_std", "system_mle", "trajectory_error"]
 def rules(episodes: int = 5, n_starts: int = 10_000) -> str:
@@ -78,7 +81,7 @@ def _read_json(p: Path) -> dict:
 
 
 def find_runs(sweep_dir) -> list[RunInfo]:
-    from .policies import run_method
+    from ..runrecord import UNKNOWN, read_run_record
     root = Path(sweep_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"sweep directory not found: {root}")
@@ -86,14 +89,10 @@ def find_runs(sweep_dir) -> list[RunInfo]:
                    if "analysis" not in p.parts})
     runs = []
     for d in dirs:
-        cfg = _read_json(d / "config.json")
-        system = cfg.get("system") or (Path(str(cfg["urdf"])).stem if cfg.get("urdf") else None)
-        if not system:
-            system = d.parent.parent.name if d.parent != root else d.name
-        method = run_method(d)
-        if method == "unknown":
-            method = d.parent.name if d.parent != root else "unknown"
-        seed = cfg.get("seed", (cfg.get("sac") or {}).get("seed") if isinstance(cfg.get("sac"), dict) else None)
+        rec = read_run_record(d, missing_ok=True)  # what the record lacks comes from the sweep layout
+        system = rec.system or (d.parent.parent.name if d.parent != root else d.name)
+        method = rec.method if rec.method != UNKNOWN else (d.parent.name if d.parent != root else UNKNOWN)
+        seed = rec.seed
         if seed is None:
             m = re.search(r"seed(\d+)", d.name)
             seed = int(m.group(1)) if m else None
@@ -158,14 +157,16 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
         out.update({k: cache[k] for k in ("mle", "reached", "trajectory_error", "error") if k in cache})
         return out
     try:
-        from .lyapunov import finite_time_mle
+        from .finite_time import finite_time_mle
         from .policies import load_policy
-        system, policy, _ = load_policy(info.path)
-        res = finite_time_mle(system, policy, episodes=episodes, seed=seed)
+        lp = load_policy(info.path)
+        res = finite_time_mle(lp.system, lp.policy, episodes=episodes, seed=seed)
         out["mle"], out["reached"] = [float(x) for x in res.mle], [bool(x) for x in res.reached]
         if info.method.startswith("mbrl"):
             from .imagination import analyze_run
-            out["trajectory_error"] = analyze_run(info.path, n_starts=n_starts, seed=seed).trajectory_error
+            loaded = lp.loaded if lp.method.startswith("mbrl") else None  # the checkpoint is read once
+            out["trajectory_error"] = analyze_run(info.path, n_starts=n_starts, seed=seed,
+                                                  loaded=loaded).trajectory_error
     except Exception as err:  # noqa: BLE001 - one bad run must not stop the table
         out["error"] = f"{type(err).__name__}: {err}"
     try:
@@ -178,8 +179,7 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
 
 
 def _system_order(name: str) -> tuple:
-    from ..env import PAPER_SYSTEMS
-    return (PAPER_SYSTEMS.index(name) if name in PAPER_SYSTEMS else len(PAPER_SYSTEMS), name)
+    return (SYSTEMS.index(name) if name in SYSTEMS else len(SYSTEMS), name)
 
 
 def _method_order(m: str) -> tuple:

@@ -124,9 +124,7 @@ def energy_balance_error(system: System, q: np.ndarray, v: np.ndarray, tau: np.n
     """
     T1, nb, n = q.shape
     if dq is None:
-        dq = np.diff(q, axis=0)
-        r = system.revolute_idx
-        dq[..., r] = np.mod(dq[..., r] + np.pi, 2 * np.pi) - np.pi
+        dq = system.wrap_in_place(np.diff(q, axis=0))
     E = system.energy(q.reshape(-1, n), v.reshape(-1, n)).reshape(T1, nb)
     W = np.einsum("tbi,tbi->tb", tau, dq)
     err = np.abs(np.diff(E, axis=0) - W)

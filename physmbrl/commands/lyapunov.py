@@ -1,6 +1,6 @@
 """``physmbrl lyapunov``: finite-time maximal Lyapunov exponent of a system under a policy.
 
-Method (details in :mod:`physmbrl.analysis.lyapunov`): each episode starts in the task's
+Method (details in :mod:`physmbrl.analysis.finite_time`): each episode starts in the task's
 initial state and is simulated as the environment does (RK4, actions clipped, zero-order
 hold); a tangent vector is carried along by the exact derivative of that closed-loop step,
 dPhi/ds + dPhi/da . da/ds (Pinocchio's analytic derivatives, torch autodiff through the
@@ -86,8 +86,8 @@ def run(args) -> int:
     import numpy as np
     import torch
 
-    from ..analysis.lyapunov import GoalRule, finite_time_mle
-    from ..env import load_system
+    from ..analysis.finite_time import GoalRule, finite_time_mle
+    from ..system import load_system
     from ..errors import ShapeError
 
     torch.set_num_threads(1)
@@ -99,11 +99,12 @@ def run(args) -> int:
     policy, label = None, "passive (zero action)"
     if args.checkpoint:
         from ..analysis.policies import load_policy
-        psys, policy, method = load_policy(args.checkpoint)
+        loaded = load_policy(args.checkpoint)
+        psys, policy = loaded.system, loaded.policy
         if (psys.n, psys.n_actuators) != (system.n, system.n_actuators):
             raise ShapeError(f"the checkpoint's system {psys.name} ({psys.n} joints, {psys.n_actuators} actuators) "
                              f"does not match {system.name} ({system.n}, {system.n_actuators})")
-        label = f"{method} policy from {args.checkpoint}"
+        label = f"{loaded.method} policy from {args.checkpoint}"
     if system.n_actuators == 0 and policy is not None:
         raise ValueError(f"{system.name} has no actuator")
     init = None

@@ -13,7 +13,7 @@ Sources:
 
 Ghost ``j`` of ``N`` restarts from the true state every ``--horizon`` steps (staggered by
 ``j * horizon / N`` steps), so the distance between a ghost and the solid robot is the
-model's open-loop error after at most ``horizon`` steps (see :mod:`physmbrl.viz.replay`).
+model's open-loop error after at most ``horizon`` steps (see :mod:`physmbrl.viz.ghosts`).
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def register(sub) -> None:
 # -- sources -------------------------------------------------------------------------------
 def load_trajectory(path: str | Path, urdf: str | None = None) -> dict:
     """A ``physmbrl simulate`` trajectory as a dict with ``system`` (a System) added."""
-    from ..env import load_system
+    from ..system import load_system
     from ..errors import PhysmbrlError
 
     path = Path(path)

@@ -83,22 +83,25 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..agents.sac import SACConfig, SACRun
-    from ..env import resolve_urdf
+    from ..system import resolve_urdf
     from ..errors import PhysmbrlError
     from ..runlog import RunDir
+    from ..runrecord import read_run_record
 
     if args.resume:
         rd = RunDir(args.resume)
         if not (rd.path / "config.json").exists():
             raise PhysmbrlError(f"--resume {args.resume}: no config.json there (not a run directory)")
-        cfg0 = rd.read_config()
-        if cfg0.get("method") != "sac":
-            raise PhysmbrlError(f"--resume {args.resume}: a {cfg0.get('method')!r} run, not a sac run")
-        cfg = SACConfig(**cfg0["sac"])
+        record = read_run_record(rd.path)
+        if record.method != "sac":
+            raise PhysmbrlError(f"--resume {args.resume}: a {record.method!r} run, not a sac run")
+        if not record.urdf:
+            raise PhysmbrlError(f"--resume {args.resume}: its config.json does not name the URDF")
+        cfg = SACConfig(**record.hyperparameters)
         if args.steps is not None and args.steps != cfg.steps:  # an explicit --steps changes the budget
             cfg.steps = args.steps
             (rd.path / "DONE").unlink(missing_ok=True)
-        urdf, out = cfg0["urdf"], args.resume
+        urdf, out = record.urdf, args.resume
     else:
         if args.urdf is None:
             raise PhysmbrlError("give a URDF (or a system name such as pendulum), or --resume DIR")

@@ -132,7 +132,7 @@ def plot_trajectory(traj: dict, path: str) -> None:
 
 
 def run(args) -> int:
-    from ..env import load_system
+    from ..system import load_system
 
     system = load_system(args.urdf, dt=args.dt)
     t0 = time.perf_counter()

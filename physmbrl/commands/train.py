@@ -14,22 +14,6 @@ import argparse
 _SKIP = {"urdf", "model", "episodes", "seed", "dtype", "threads"}
 
 
-def config_fields() -> list[tuple[str, object, str]]:
-    """(name, default, docstring) of every field of MBRLConfig, read from the source of
-    physmbrl/agents/mbrl.py with ``ast`` so that ``--help`` does not import torch."""
-    import ast
-    from pathlib import Path
-
-    src = (Path(__file__).resolve().parent.parent / "agents" / "mbrl.py").read_text()
-    cls = next(n for n in ast.parse(src).body if isinstance(n, ast.ClassDef) and n.name == "MBRLConfig")
-    out = []
-    for a, b in zip(cls.body, cls.body[1:] + [None]):
-        if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name):
-            doc = b.value.value if isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant) else ""
-            out.append((a.target.id, ast.literal_eval(a.value), " ".join(str(doc).split())))
-    return out
-
-
 def register(sub) -> None:
     p = sub.add_parser(
         "train", help="train MBRL (DNN or LNN dynamics model) on a URDF system",
@@ -55,7 +39,9 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = p.add_argument_group("hyperparameters (defaults: the paper's)")
-    for name, default, doc in config_fields():
+    from ..agents.mbrl.config import MBRLConfig  # torch-free: --help stays fast
+
+    for name, default, doc in MBRLConfig.options():
         if name in _SKIP:
             continue
         flag = "--" + name.replace("_", "-")
@@ -75,7 +61,7 @@ def run(args) -> int:
     import torch
 
     from ..agents.mbrl import MBRLConfig, train
-    from ..env import load_system, resolve_urdf
+    from ..system import load_system, resolve_urdf
     from ..errors import URDFError
 
     torch.set_num_threads(max(1, args.threads))

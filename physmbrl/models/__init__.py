@@ -1,12 +1,15 @@
 """Learned models: dynamics (DNN, LNN) and reward, all torch ``nn.Module``s built from a System.
 
-Every dynamics model has the same interface::
+Every dynamics model is a :class:`DynamicsModel`::
 
     model = make_dynamics_model("lnn", system)      # or "dnn"
     next_obs = model(obs, action)                    # (B, obs_dim), (B, m) in [-1, 1] -> (B, obs_dim)
+    model.predict(obs, action)                       # the same, detached, no graph
+    loss = model.l1_loss_backward(obs, action, next_obs)   # model learning: loss, grads in .grad
+    states, logp = model.imagine(actor, s0, eps)     # behaviour learning: an imagined rollout
 
 The action is clipped to [-1, 1] and multiplied by the System's actuation scales inside the
-model.  ``lnn`` is imported lazily (it is the heavier module).
+model.  ``lnn`` is imported lazily (it is the heavier package).
 """
 
 from __future__ import annotations
@@ -15,21 +18,22 @@ from collections.abc import Sequence
 
 import torch
 
+from .base import DynamicsModel
 from .dnn import DNN, observation_dim
 from .mlp import mlp
 from .reward import RewardModel
 
 DYNAMICS_MODELS = ("dnn", "lnn")
 
-__all__ = ["DNN", "RewardModel", "make_dynamics_model", "make_reward_model", "mlp", "observation_dim",
-           "DYNAMICS_MODELS"]
+__all__ = ["DNN", "DynamicsModel", "RewardModel", "make_dynamics_model", "make_reward_model", "mlp",
+           "observation_dim", "DYNAMICS_MODELS"]
 
 
 def make_dynamics_model(kind: str, system, hidden: Sequence[int] = (64, 64),
-                        dtype: torch.dtype = torch.float64, compile: bool = False) -> torch.nn.Module:
+                        dtype: torch.dtype = torch.float64, compile: bool = False) -> DynamicsModel:
     """A dynamics model of the given kind (``"dnn"`` or ``"lnn"``) for ``system``.
 
-    ``compile`` runs the LNN's forward through torch.compile (the DNN ignores it)."""
+    ``compile`` is deprecated and ignored (``LNN(compile=True)`` warns; the DNN ignores it)."""
     if kind == "dnn":
         return DNN(system, hidden=tuple(hidden), dtype=dtype)
     if kind == "lnn":

@@ -12,17 +12,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from torch import nn
 
-from .mlp import mlp
-
-
-def observation_dim(system) -> int:
-    """[prismatic q, (cos, sin) per revolute q, all velocities] (DESIGN.md section 1)."""
-    return len(system.prismatic_idx) + 2 * len(system.revolute_idx) + system.n
+from ..observation import observation_dim  # noqa: F401 (re-exported: models.observation_dim)
+from .base import DynamicsModel
+from .mlp import is_relu_mlp, mlp, relu_mlp_l1_backward
 
 
-class DNN(nn.Module):
+class DNN(DynamicsModel):
     """``forward(obs (B, obs_dim), action (B, m)) -> next_obs (B, obs_dim)``.
 
     Parameters
@@ -40,6 +36,8 @@ class DNN(nn.Module):
         self.action_dim = int(system.n_actuators)
         self.net = mlp(self.obs_dim + self.action_dim, hidden, self.obs_dim, activation, dtype)
         self.register_buffer("action_scale", torch.as_tensor(system.scales, dtype=dtype).reshape(-1))
+        # Decided once: model learning calls l1_loss_backward ~1e4 times per episode.
+        self.closed_form_l1 = is_relu_mlp(self.net)
 
     def features(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The network's input: [obs, clip(action, -1, 1) * scales]."""
@@ -47,3 +45,10 @@ class DNN(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(self.features(obs, action))
+
+    def l1_loss_backward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """As :meth:`DynamicsModel.l1_loss_backward`; a ReLU MLP's gradient in closed form
+        (:func:`~physmbrl.models.mlp.relu_mlp_l1_backward`: the same math, no graph)."""
+        if self.closed_form_l1:
+            return relu_mlp_l1_backward(self.net, self.features(obs, action), next_obs)
+        return super().l1_loss_backward(obs, action, next_obs)

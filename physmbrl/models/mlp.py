@@ -37,8 +37,8 @@ def is_relu_mlp(net: nn.Module) -> bool:
 def relu_mlp_l1_backward(net: nn.Sequential, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean L1 loss ``|net(x) - target|.mean()`` and its parameter gradients in closed form.
 
-    The gradients are *written* (not accumulated) into each parameter's ``.grad``, which must
-    exist with the parameter's shape.  The math is exactly that of autograd (``d|e|/de =
+    The gradients are *written* (not accumulated) into each parameter's ``.grad`` in place
+    (created where it is None).  The math is exactly that of autograd (``d|e|/de =
     sign(e)``, 0 at 0; ReLU passes the gradient where its output is positive), only without
     the graph: at the paper's batch of 64 the per-op overhead of autograd is most of the
     cost of a model-learning batch.
@@ -56,6 +56,10 @@ def relu_mlp_l1_backward(net: nn.Sequential, x: torch.Tensor, target: torch.Tens
     g = torch.sign(err).div_(err.numel())
     for i in range(len(layers) - 1, -1, -1):
         lin, inp = layers[i], hs[i]
+        if lin.weight.grad is None:  # out=None would silently drop the result
+            lin.weight.grad = torch.empty_like(lin.weight)
+        if lin.bias.grad is None:
+            lin.bias.grad = torch.empty_like(lin.bias)
         torch.mm(g.t(), inp, out=lin.weight.grad)
         torch.sum(g, 0, out=lin.bias.grad)
         if i > 0:

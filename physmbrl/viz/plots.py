@@ -6,7 +6,7 @@ import numpy as np
 
 
 def plot_rollout_errors(errors: dict, path: str | None = None, title: str = "", dt: float | None = None):
-    """State and energy error against imagination step (from :func:`~physmbrl.viz.replay.rollout_errors`).
+    """State and energy error against imagination step (from :func:`~physmbrl.viz.ghosts.rollout_errors`).
 
     Saves a PNG when ``path`` is given; returns the figure.
     """

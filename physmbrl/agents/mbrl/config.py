@@ -1,0 +1,99 @@
+"""Every hyperparameter of MBRL in one dataclass, importable without torch.
+
+Defaults are the paper's (Tables 2 and 3; the values no table gives are those of the
+paper's published code).  Each field carries its ``--help`` text, so that ``physmbrl train
+--help`` is built from this class without importing torch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+DTYPE_NAMES = ("float64", "float32")
+CHECKPOINT_FORMAT = 1
+
+
+def option(default, help: str):
+    """A config field with its command-line help text."""
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class MBRLConfig:
+    """Every hyperparameter of MBRL; defaults are the paper's (Tables 2 and 3)."""
+
+    urdf: str = option("", "URDF file of the system (or the name of one of the paper's systems).")
+    model: str = option("lnn", "Dynamics model: lnn (Lagrangian network) or dnn (plain MLP).")
+    episodes: int = option(500, "Learning episodes after the random ones (paper's code: 500).")
+    seed: int = option(0, "Seed of network initialisation, replay sampling, actor noise and environment resets.")
+    random_episodes: int = option(10, "K: episodes of uniformly random actions that initialise the replay buffer.")
+    replay_size: int = option(100_000, "Capacity of the replay buffer (transitions); the oldest are overwritten.")
+    model_batches: int = option(10_000, "N1: model-learning batches per episode.")
+    model_batch_size: int = option(64, "Transitions per model-learning batch.")
+    behaviour_batches: int = option(1_000, "N2: behaviour-learning batches per episode.")
+    behaviour_batch_size: int = option(64, "Start states per behaviour-learning batch.")
+    horizon: int = option(16, "T: length of the imagined trajectories.")
+    gamma: float = option(0.99, "Discount factor.")
+    lam: float = option(0.95, "lambda of the lambda-return.")
+    entropy_weight: float = option(1e-4, "eta: weight of -log pi in the actor loss.")
+    grad_clip: float = option(100.0, "Gradient clipping norm (per network).")
+    lr: float = option(3e-4, "AdamW learning rate of every network.")
+    weight_decay: float = option(0.01, "AdamW weight decay (PyTorch's default, used by the paper's code).")
+    target_update_every: int = option(100, "Copy the critic into the target critic every this many (applied) "
+                                           "behaviour updates.")
+    model_hidden: tuple[int, ...] = option((64, 64), "Hidden sizes of the dynamics model (DNN; for LNN, of its "
+                                                     "L- and V-nets).")
+    reward_hidden: tuple[int, ...] = option((64, 64), "Hidden sizes of the reward model.")
+    actor_hidden: tuple[int, ...] = option((256, 256), "Hidden sizes of the actor (output 2 * dim(a): mean and "
+                                                       "log std).")
+    critic_hidden: tuple[int, ...] = option((256, 256), "Hidden sizes of the critic (output 1).")
+    log_std_min: float = option(-20.0, "Lower clamp of the actor's log std (paper's code).")
+    log_std_max: float = option(2.0, "Upper clamp of the actor's log std (paper's code).")
+    episode_length: int = option(1000, "Environment steps per episode.")
+    eval_episodes: int = option(1, "Deterministic-policy evaluation episodes after each learning episode (0: none).")
+    heldout_every: int = option(50, "Every this-many-th environment transition is held out (not trained on); "
+                                    "0: none.")
+    heldout_size: int = option(1000, "Capacity of the held-out buffer (the newest held-out transitions are kept).")
+    dtype: str = option("float64", "Floating-point type of networks and buffers: float64 (paper) or float32.")
+    threads: int = option(1, "torch intra-op threads.")
+
+
+    def validate(self) -> None:
+        from ...models import DYNAMICS_MODELS
+        if self.model not in DYNAMICS_MODELS:
+            raise ValueError(f"--model must be one of {', '.join(DYNAMICS_MODELS)}, got {self.model!r}")
+        if self.dtype not in DTYPE_NAMES:
+            raise ValueError(f"--dtype must be one of {', '.join(DTYPE_NAMES)}, got {self.dtype!r}")
+        positive = ["replay_size", "model_batch_size", "behaviour_batch_size", "horizon", "episode_length",
+                    "target_update_every", "threads", "heldout_size"]
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        for name in ["episodes", "random_episodes", "model_batches", "behaviour_batches", "eval_episodes",
+                     "heldout_every"]:
+            if getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(self, name)}")
+        if self.random_episodes == 0:
+            raise ValueError("--random-episodes must be at least 1 (the replay buffer must not be empty)")
+        if not (0 <= self.gamma <= 1 and 0 <= self.lam <= 1):
+            raise ValueError(f"--gamma and --lam must lie in [0, 1], got {self.gamma}, {self.lam}")
+        if not (self.lr > 0 and self.grad_clip > 0):
+            raise ValueError(f"--lr and --grad-clip must be positive, got {self.lr}, {self.grad_clip}")
+
+    @classmethod
+    def options(cls) -> list[tuple[str, object, str]]:
+        """(name, default, help) of every field: what ``physmbrl train --help`` lists."""
+        return [(f.name, f.default, f.metadata.get("help", "")) for f in dataclasses.fields(cls)]
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MBRLConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in d.items() if k in names})

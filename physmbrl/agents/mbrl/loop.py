@@ -1,0 +1,172 @@
+"""The training loop, evaluation and the loaders of trained runs.
+
+``train`` runs (or resumes) a run directory: K random episodes, then per learning episode
+the agent's model and behaviour learning and one environment episode, a metrics row and an
+atomic checkpoint; ``load_run`` rebuilds a trained run for evaluation and analysis.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .agent import MBRLAgent, seed_for
+from .config import MBRLConfig
+from .networks import Actor, Critic, DeterministicPolicy
+
+
+def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
+          stop_after: int | None = None, episodes: int | None = None, threads: int | None = None) -> "MBRLAgent":
+    """Run (or continue, with ``resume``) a training run in the run directory ``out``.
+
+    With ``resume`` the configuration stored in the checkpoint is used (``config`` is ignored),
+    except ``episodes`` and ``threads`` when given.  ``stop_after`` ends this call after that
+    many learning episodes (tests use it as a 'kill').
+    """
+    from tqdm import tqdm
+
+    from ...runlog import RunDir
+    from ...runrecord import RunRecord
+
+    run = RunDir(out)
+    if resume:
+        ck = run.load_checkpoint()
+        if ck is None:
+            raise FileNotFoundError(f"--resume {out}: no checkpoint {run.checkpoint_path} to resume from")
+        config = MBRLConfig.from_dict(ck["config"])
+        if episodes is not None:
+            config.episodes = int(episodes)
+        if threads is not None:
+            config.threads = int(threads)
+        torch.set_num_threads(int(config.threads))
+        agent = MBRLAgent(config)
+        agent.load_state_dict(ck)
+        run.truncate_metrics(agent.episode)
+    else:
+        torch.set_num_threads(int(config.threads))
+        if run.checkpoint_path.exists() or (run.path / "metrics.csv").exists():
+            raise FileExistsError(f"{out} already holds a run; continue it with --resume {out} "
+                                  f"or choose another --out")
+        agent = MBRLAgent(config)
+        run.write_record(RunRecord(f"mbrl-{config.model}", urdf=config.urdf, seed=config.seed,
+                                   dtype=config.dtype, hyperparameters=config.to_dict()))
+        t0 = time.perf_counter()
+        returns = agent.collect_random()
+        agent.wall_time += time.perf_counter() - t0
+        run.save_checkpoint(agent.state_dict())
+        if progress:
+            tqdm.write(f"{config.random_episodes} random episodes: mean return {np.mean(returns):.1f}")
+
+    import sys
+    tty = sys.stderr.isatty()
+    bar = tqdm(total=config.episodes, initial=agent.episode, desc=f"mbrl-{config.model} {agent.system.name}",
+               unit="ep", disable=not progress, dynamic_ncols=True)
+    # Inner bar over the N1 + N2 batches of the current episode (interactive terminals only).
+    inner = tqdm(total=config.model_batches + config.behaviour_batches, desc="  batches", unit="batch",
+                 leave=False, disable=not (progress and tty), dynamic_ncols=True)
+    agent.on_batches = inner.update
+    done_now = 0
+    try:
+        while agent.episode < config.episodes:
+            inner.reset()
+            row = agent.train_episode()
+            run.log(row)
+            run.save_checkpoint(agent.state_dict())
+            bar.update(1)
+            bar.set_postfix(ret=f"{row['episode_return']:.1f}", eval=f"{row['eval_return']:.1f}",
+                            dyn=f"{row['dynamics_loss']:.2e}", rew=f"{row['reward_loss']:.2e}",
+                            actor=f"{row['actor_loss']:.2f}", critic=f"{row['critic_loss']:.2f}",
+                            skip=row["skipped_behaviour_batches"] + row["skipped_model_batches"])
+            if not tty and progress:
+                tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+            done_now += 1
+            if stop_after is not None and done_now >= stop_after:
+                break
+        else:
+            run.mark_done()
+    finally:
+        agent.on_batches = None
+        inner.close()
+        bar.close()
+        run.close()
+    return agent
+
+
+def _load_checkpoint_file(path: str | Path) -> dict:
+    p = Path(path)
+    if p.is_dir():
+        p = p / "checkpoint.pt"
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    try:
+        ck = torch.load(p, weights_only=True, map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - corrupt or foreign file
+        raise ValueError(f"{p} is not a readable physmbrl checkpoint: {err}") from None
+    if not isinstance(ck, dict) or ck.get("kind") != "mbrl":
+        raise ValueError(f"{p} is not an MBRL checkpoint (written by `physmbrl train`)")
+    return ck
+
+
+@dataclass
+class LoadedRun:
+    """A trained run, for evaluation and analysis (see :func:`load_run`)."""
+
+    config: MBRLConfig
+    system: object
+    task: object
+    dynamics: nn.Module
+    reward_model: nn.Module
+    actor: Actor
+    critic: Critic
+    policy: DeterministicPolicy
+    replay: dict = field(default_factory=dict)
+    heldout: dict = field(default_factory=dict)
+    counters: dict = field(default_factory=dict)
+    agent: "MBRLAgent | None" = None
+
+
+def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
+    """Rebuild a run's networks and data from its checkpoint.
+
+    ``.dynamics(obs, action)`` and ``.reward_model(next_obs)`` are the learned models,
+    ``.actor`` the stochastic actor, ``.policy`` the deterministic policy, ``.replay`` the
+    replay buffer as numpy arrays (oldest first; keys obs, action, reward, next_obs).
+    """
+    ck = _load_checkpoint_file(run_dir_or_checkpoint)
+    cfg = MBRLConfig.from_dict(ck["config"])
+    if system is None:
+        from ...system import load_system
+        urdf = Path(ck.get("urdf", cfg.urdf))
+        system = load_system(urdf if urdf.is_file() else cfg.urdf)
+    with torch.random.fork_rng(devices=[]):  # building the agent seeds torch; keep the caller's RNG
+        agent = MBRLAgent(cfg, system=system)
+    agent.load_state_dict(ck, networks_only=True)
+    for mod in (agent.dynamics, agent.reward_model, agent.actor, agent.critic):
+        mod.eval()
+    to_np = lambda rb: {k: v.numpy() for k, v in rb.in_order().items()}  # noqa: E731
+    return LoadedRun(cfg, agent.system, agent.task, agent.dynamics, agent.reward_model, agent.actor,
+                     agent.critic, DeterministicPolicy(agent.actor), to_np(agent.replay), to_np(agent.heldout),
+                     dict(ck["counters"]), agent)
+
+
+def load_policy(checkpoint_path: str | Path):
+    """Deprecated: use :func:`physmbrl.analysis.policies.load_policy` (any run, one shape).
+
+    (system, policy): policy maps obs (B, obs_dim) -> deterministic action (B, m), differentiably."""
+    import warnings
+
+    warnings.warn("physmbrl.agents.mbrl.load_policy is deprecated; use physmbrl.analysis.policies.load_policy",
+                  DeprecationWarning, stacklevel=2)
+    run = load_run(checkpoint_path)
+    return run.system, run.policy
+
+
+def evaluate(run: LoadedRun, episodes: int = 10, seed: int = 12345) -> list[float]:
+    """Returns of the deterministic policy over ``episodes`` episodes (env seeds from ``seed``)."""
+    agent = run.agent
+    return [agent.run_episode("eval", seed_for(seed, 3, k))[0] for k in range(episodes)]

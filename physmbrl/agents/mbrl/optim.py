@@ -1,0 +1,82 @@
+"""Optimiser internals: one flat parameter buffer per network and a lean fused AdamW step.
+
+At batch 64 a learning step is dominated by per-tensor overhead, not arithmetic: with each
+network's parameters in one contiguous buffer, gradient clipping and AdamW are a handful of
+ops per network instead of a few per parameter tensor.  Both give the same update as the
+stock ``clip_grad_norm_`` and ``AdamW.step()`` over the separate tensors (tested bitwise).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class FlatParams:
+    """Re-points a network's parameters into one contiguous buffer, and their gradients into another.
+
+    The module keeps working as before (its parameters are views of ``param``); the optimiser
+    sees one tensor per network, so clipping the network's gradient norm and the AdamW update
+    cost a handful of ops instead of a few per parameter tensor.  The update is the same as
+    AdamW / ``clip_grad_norm_`` over the separate tensors.  Gradients must be zeroed with
+    :meth:`zero_grad` (never ``set_to_none``, which would detach the views).
+    """
+
+    def __init__(self, module: nn.Module, exclude: set[str] = frozenset()):
+        # Parameters that never receive a gradient (``exclude``, e.g. the LNN's V-net output
+        # bias: only dV/dq matters) stay outside: AdamW skips a parameter whose grad is None,
+        # so they must not get a zero gradient (and weight decay) here.
+        params = [p for name, p in module.named_parameters() if name not in exclude]
+        self.excluded = sorted(exclude)
+        n = sum(p.numel() for p in params)
+        dtype = params[0].dtype
+        self.param = nn.Parameter(torch.zeros(n, dtype=dtype))
+        self.param.grad = torch.zeros(n, dtype=dtype)
+        o = 0
+        with torch.no_grad():
+            for p in params:
+                k = p.numel()
+                self.param[o:o + k].copy_(p.reshape(-1))
+                p.data = self.param.data[o:o + k].view_as(p)
+                p.grad = self.param.grad[o:o + k].view_as(p)
+                o += k
+        self.module = module
+
+    def zero_grad(self) -> None:
+        self.param.grad.zero_()
+
+    def clip_grad_norm_(self, max_norm: float) -> torch.Tensor:
+        """As ``torch.nn.utils.clip_grad_norm_``: scale by min(1, max_norm / (norm + 1e-6))."""
+        g = self.param.grad
+        norm = torch.linalg.vector_norm(g)
+        g.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+        return norm
+
+
+def lean_adamw_applies(opt: torch.optim.Optimizer) -> bool:
+    """True if :func:`lean_adamw_step` may replace ``opt.step()``: a fused AdamW, one
+    parameter per group, every group with the same hyperparameters, no amsgrad/maximize."""
+    if not isinstance(opt, torch.optim.AdamW):
+        return False
+    keys = ("lr", "betas", "eps", "weight_decay", "amsgrad", "maximize", "fused")
+    g0 = opt.param_groups[0]
+    return (bool(g0.get("fused")) and not g0["amsgrad"] and not g0["maximize"]
+            and all(len(g["params"]) == 1 and all(g[k] == g0[k] for k in keys) for g in opt.param_groups))
+
+
+def lean_adamw_step(opt: torch.optim.AdamW) -> None:
+    """Exactly ``opt.step()`` (the same fused kernel on the same state tensors) without the
+    Python bookkeeping of ``Optimizer.step`` (hooks, grouping, state lookups), which is not
+    small beside a batch-64 model step.  Falls back
+    to ``opt.step()`` until the optimiser's state exists (its first step creates it)."""
+    ps = [g["params"][0] for g in opt.param_groups]
+    state = [opt.state.get(p) for p in ps]
+    if not all(state):
+        opt.step()
+        return
+    g0 = opt.param_groups[0]
+    steps = [s["step"] for s in state]
+    torch._foreach_add_(steps, 1)
+    torch._fused_adamw_(ps, [p.grad for p in ps], [s["exp_avg"] for s in state], [s["exp_avg_sq"] for s in state],
+                        [], steps, amsgrad=False, lr=g0["lr"], beta1=g0["betas"][0], beta2=g0["betas"][1],
+                        weight_decay=g0["weight_decay"], eps=g0["eps"], maximize=False)

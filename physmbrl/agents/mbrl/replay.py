@@ -1,0 +1,66 @@
+"""The replay buffer: a preallocated ring of transitions as torch tensors.
+
+Preallocated so that sampling many batches at once is one ``randint`` and one gather per
+field, with no Python per transition.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+class ReplayBuffer:
+    """Preallocated ring buffer of transitions (obs, action, reward, next_obs) as torch tensors."""
+
+    KEYS = ("obs", "action", "reward", "next_obs")
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, dtype=torch.float64):
+        self.capacity = int(capacity)
+        self.obs = torch.zeros(self.capacity, obs_dim, dtype=dtype)
+        self.action = torch.zeros(self.capacity, action_dim, dtype=dtype)
+        self.reward = torch.zeros(self.capacity, dtype=dtype)
+        self.next_obs = torch.zeros(self.capacity, obs_dim, dtype=dtype)
+        self.ptr = 0  # next slot to write
+        self.size = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, obs, action, reward, next_obs) -> None:
+        """Add a batch of transitions (N, ...) (numpy or torch); overwrites the oldest when full."""
+        data = [torch.as_tensor(np.asarray(x), dtype=self.obs.dtype) for x in (obs, action, reward, next_obs)]
+        n = data[0].shape[0]
+        if n == 0:
+            return
+        if n > self.capacity:  # only the newest `capacity` survive
+            data = [x[-self.capacity:] for x in data]
+            n = self.capacity
+        idx = (self.ptr + torch.arange(n)) % self.capacity
+        for key, x in zip(self.KEYS, data):
+            getattr(self, key)[idx] = x.reshape(getattr(self, key)[idx].shape)
+        self.ptr = (self.ptr + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def sample_indices(self, n_batches: int, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+        """(n_batches, batch_size) uniform indices with replacement."""
+        return torch.randint(self.size, (n_batches, batch_size), generator=generator)
+
+    def in_order(self) -> dict[str, torch.Tensor]:
+        """The stored transitions, oldest first."""
+        if self.size < self.capacity:
+            sl = slice(0, self.size)
+            return {k: getattr(self, k)[sl] for k in self.KEYS}
+        order = (self.ptr + torch.arange(self.capacity)) % self.capacity
+        return {k: getattr(self, k)[order] for k in self.KEYS}
+
+    def state_dict(self) -> dict:
+        return {**{k: getattr(self, k)[: self.size].clone() for k in self.KEYS},
+                "ptr": self.ptr, "size": self.size, "capacity": self.capacity}
+
+    def load_state_dict(self, d: dict) -> None:
+        if int(d["capacity"]) != self.capacity:
+            raise ValueError(f"replay capacity in checkpoint {d['capacity']} != {self.capacity}")
+        self.size, self.ptr = int(d["size"]), int(d["ptr"])
+        for k in self.KEYS:
+            getattr(self, k)[: self.size] = d[k]

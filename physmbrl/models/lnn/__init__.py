@@ -1,0 +1,32 @@
+"""The Lagrangian network (LNN): a learned M(q) = L(q) L(q)^T and V(q), integrated by RK2.
+
+The model-based agent calls this model ~1e4 times per learning episode at batch 64 for model
+learning and backpropagates through ~1e3 imagined 16-step rollouts, so its cost is what the
+paths below are built around.  The acceleration has two implementations of its math:
+
+- the *fast path* (default for the standard MLPs): the two MLPs differentiated in closed
+  form (softplus' = sigmoid; one forward-mode pass of the L-net along q', one reverse pass of
+  each net; no Jacobian is formed), the acceleration, the RK2 step or a whole imagined rollout
+  one autograd node with a hand-derived adjoint.  It runs on one of two kernels with the same
+  formulas in the same order:
+
+  - :mod:`.native` + ``lnn_native.cpp``: the C++ kernel (default; CPU, n <= 16 joints);
+  - :mod:`.torch_kernel`: pure torch, the fallback where no C++ compiler exists, and the
+    line-by-line reference of the C++ kernel in the tests;
+
+- the *generic path* (:mod:`.generic`): ``torch.func.jvp`` of any q -> L(q), q -> V(q), the
+  textbook formulas literally; the path of user-supplied ``l_net`` / ``v_net``, and the test
+  oracle of the fast path, with which it shares no formula.
+
+:meth:`LNN.potential_grad` keeps its own closed-form dV/dq on the fast path: a quantity for
+analysis (G(q) plots), not a form of the acceleration.
+
+Modules: :mod:`.model` (the :class:`LNN` module and its :class:`~physmbrl.models.base.DynamicsModel`
+interface), :mod:`.torch_kernel`, :mod:`.native`, :mod:`.generic`.
+"""
+
+from .generic import acceleration_generic, directional_derivatives, mass_matrix_coriolis_generic
+from .model import DEFAULT_DIAG_EPS, DERIVATIVES, KERNELS, LNN, RALSTON_ALPHA, SoftplusMLP
+
+__all__ = ["LNN", "SoftplusMLP", "acceleration_generic", "mass_matrix_coriolis_generic",
+           "directional_derivatives", "RALSTON_ALPHA", "DERIVATIVES", "KERNELS", "DEFAULT_DIAG_EPS"]

@@ -1,0 +1,213 @@
+"""The native (C++) kernel of the LNN's fast path: its build and load, and its autograd nodes.
+
+``lnn_native.cpp`` computes the same closed-form acceleration and hand-derived adjoint as
+:mod:`.torch_kernel`, line for line, with the matrix products on torch's BLAS and every
+elementwise and n x n step fused into plain loops: at the agent's batch of 64 the per-op
+overhead of the pure-torch version's hundreds of small tensor ops, not the arithmetic,
+is its cost.  On top of the acceleration the kernel has the whole observation-space RK2
+step and a whole imagined rollout (the actor's tanh-Gaussian sampling and the LNN step, T
+times), each with its adjoint, so that one model-learning batch or one behaviour rollout is
+one call without an autograd graph per op.
+
+It is built with torch's extension builder (ninja and a C++ compiler) on first use into
+``$PHYSMBRL_CACHE/torch_ext`` (default ``~/.cache/physmbrl/torch_ext``), keyed by the
+source's bytes and the torch and Python versions; later processes load the cached library.
+Without a compiler, or with ``PHYSMBRL_NATIVE=0``, the LNN uses :mod:`.torch_kernel`.
+
+The autograd nodes here take tensors and the kernel's ``Config``, never the LNN itself.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import warnings
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("lnn_native.cpp")
+_STATE: dict = {}
+
+
+def cache_root() -> Path:
+    env = os.environ.get("PHYSMBRL_CACHE")
+    return (Path(env).expanduser() if env else Path.home() / ".cache" / "physmbrl") / "torch_ext"
+
+
+def native_disabled() -> bool:
+    return os.environ.get("PHYSMBRL_NATIVE", "1").strip().lower() in ("0", "false", "no", "off")
+
+
+def build_error() -> str | None:
+    """Why the kernel is unavailable (None if it loaded or was never tried)."""
+    return _STATE.get("error")
+
+
+def load_lnn_extension(required: bool = False):
+    """The compiled module, or None (with one warning) if it cannot be built.
+
+    ``required=True`` raises :class:`physmbrl.errors.CompilationError` instead.
+    """
+    from ...errors import CompilationError
+
+    if "module" in _STATE:
+        return _STATE["module"]
+    if native_disabled():
+        if required:
+            raise CompilationError("the native LNN kernel is disabled by PHYSMBRL_NATIVE=0")
+        return None
+    if "error" in _STATE:
+        if required:
+            raise CompilationError(_STATE["error"])
+        return None
+    src = SOURCE.read_bytes()
+    key = hashlib.sha256(src + torch.__version__.encode() + sys.version.encode()).hexdigest()[:12]
+    name = f"physmbrl_lnn_{key}"
+    build = cache_root() / name
+    try:
+        import ninja  # the PyPI wheel puts the binary next to the module, maybe not on PATH
+
+        bin_dir = getattr(ninja, "BIN_DIR", None)
+        if bin_dir and bin_dir not in os.environ.get("PATH", "").split(os.pathsep):
+            os.environ["PATH"] = bin_dir + os.pathsep + os.environ.get("PATH", "")
+    except ImportError:
+        pass
+    try:
+        from torch.utils.cpp_extension import load
+
+        build.mkdir(parents=True, exist_ok=True)
+        if not any(build.glob("*.so")):
+            print(f"physmbrl: building the native LNN kernel into {build} (once, ~30 s)",
+                  file=sys.stderr, flush=True)
+        mod = load(name=name, sources=[str(SOURCE)], extra_cflags=["-O3"], build_directory=str(build),
+                   verbose=False)
+    except Exception as e:  # no compiler / ninja / headers: fall back, say why once
+        lines = str(e).strip().splitlines() or [""]
+        first_error = next((ln.strip() for ln in lines if "error" in ln.lower() and "Error building" not in ln), lines[-1])
+        msg = f"native LNN kernel unavailable ({type(e).__name__}: {first_error[:300]})"
+        _STATE["error"] = msg
+        if required:
+            raise CompilationError(msg) from e
+        warnings.warn(f"physmbrl: {msg}; using the pure-torch fast path (same results, slower). "
+                      "Set PHYSMBRL_NATIVE=0 to silence.", RuntimeWarning, stacklevel=2)
+        return None
+    _STATE["module"] = mod
+    return mod
+
+
+def native_kernel(required: bool, n: int, prismatic_idx: list[int], revolute_idx: list[int], n_hidden: int,
+                  diag_eps: float, tril_rows: list[int], tril_cols: list[int]):
+    """(extension module, its ``Config`` for this LNN layout) or None if the kernel is unavailable.
+
+    ``tril_rows[p], tril_cols[p]``: the entry L[row, col] of Cholesky entry p, diagonal first.
+    """
+    ext = load_lnn_extension(required=required)
+    if ext is None:
+        return None
+    return ext, ext.Config(n, prismatic_idx, revolute_idx, n_hidden, diag_eps, tril_rows, tril_cols)
+
+
+class NativeAcceleration(torch.autograd.Function):
+    """q'' (B, n) of (q, v, tau) as one node of the kernel (``forward`` / ``backward``)."""
+
+    @staticmethod
+    def forward(ctx, ext, config, q, v, tau, *params):
+        qdd, ctx.intermediates = ext.forward(config, q, v, tau, list(params))
+        ctx.ext, ctx.config = ext, config
+        ctx.save_for_backward(*params)  # version-checked: no in-place update before backward
+        return qdd
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, qdd_bar):
+        need = ctx.needs_input_grad
+        grads = ctx.ext.backward(ctx.config, qdd_bar, ctx.intermediates, list(ctx.saved_tensors), any(need[5:]))
+        del ctx.intermediates  # free the intermediates now, as autograd would
+        q_bar, v_bar, tau_bar = grads[:3]
+        return (None, None, q_bar if need[2] else None, v_bar if need[3] else None,
+                tau_bar if need[4] else None, *grads[3:])
+
+
+class NativeStep(torch.autograd.Function):
+    """The LNN's whole observation-space step (atan2, torques, two accelerations, the Ralston
+    combination, the trig observation) as one node of the kernel (``step_forward`` /
+    ``step_backward``); ``action_to_torque`` (m, n): tau = clip(a, -1, 1) @ action_to_torque."""
+
+    @staticmethod
+    def forward(ctx, ext, config, action_to_torque, dt, obs, action, *params):
+        out, ctx.intermediates = ext.step_forward(config, obs, action, action_to_torque, dt, list(params))
+        ctx.ext, ctx.config, ctx.action_to_torque, ctx.dt = ext, config, action_to_torque, dt
+        ctx.save_for_backward(*params)  # version-checked: no in-place update before backward
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, out_bar):
+        need = ctx.needs_input_grad
+        grads = ctx.ext.step_backward(ctx.config, out_bar, ctx.intermediates, ctx.action_to_torque, ctx.dt,
+                                      list(ctx.saved_tensors), any(need[6:]))
+        del ctx.intermediates  # free the intermediates now, as autograd would
+        return (None, None, None, None, grads[0] if need[4] else None, grads[1] if need[5] else None, *grads[2:])
+
+
+class NativeImagination(torch.autograd.Function):
+    """A whole imagined rollout, T steps of ``a, logp = actor.sample(s, eps[t]); s = lnn(s, a)``,
+    as one node of the kernel (``imagine_forward`` / ``imagine_backward``): states (T+1, B, obs)
+    and log pi (T, B), differentiable with respect to the actor's parameters only.
+
+    The actor is a ReLU MLP with outputs (mean, raw log std) and the agent's tanh-Gaussian
+    sampling (log std clamped to [log_std_min, log_std_max]); the LNN is frozen (its parameters
+    ``lnn_params`` get no gradient) and ``s0`` is data (no gradient).
+    """
+
+    @staticmethod
+    def forward(ctx, ext, config, action_to_torque, dt, lnn_params, log_std_min, log_std_max, s0, eps,
+                *actor_params):
+        states, logp, ctx.intermediates = ext.imagine_forward(config, s0, eps, action_to_torque, dt,
+                                                              list(actor_params), lnn_params,
+                                                              log_std_min, log_std_max)
+        ctx.ext, ctx.config, ctx.action_to_torque, ctx.dt = ext, config, action_to_torque, dt
+        ctx.lnn_params, ctx.log_std_range = lnn_params, (log_std_min, log_std_max)
+        ctx.save_for_backward(eps, *actor_params)
+        return states, logp
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, states_bar, logp_bar):
+        eps, *actor_params = ctx.saved_tensors
+        grads = ctx.ext.imagine_backward(ctx.config, states_bar, logp_bar, ctx.intermediates, eps,
+                                         ctx.action_to_torque, ctx.dt, actor_params, ctx.lnn_params,
+                                         *ctx.log_std_range)
+        del ctx.intermediates
+        return (None,) * 9 + tuple(grads)
+
+
+@torch.no_grad()
+def step_l1_loss_backward(ext, config, action_to_torque: torch.Tensor, dt: float, params: list[torch.Tensor],
+                     obs: torch.Tensor, action: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean L1 loss of the next observation and its parameter gradients, written into the
+    parameters' ``.grad`` in place: the step's forward and adjoint called directly, without an
+    autograd graph, with autograd's conventions (d|e|/de = sign(e), 0 at 0).
+
+    The same numbers as ``(lnn(obs, action) - target).abs().mean().backward()`` after zeroing
+    the gradients; the V-net's output bias gets no gradient (dV/dq does not depend on it).
+    """
+    y, saved = ext.step_forward(config, obs, action, action_to_torque, dt, params)
+    err = y - target
+    loss = err.abs().mean()
+    g = torch.sign(err).div_(err.numel())
+    grads = ext.step_backward(config, g, saved, action_to_torque, dt, params, True)[2:]
+    dst = [p.grad for p, gr in zip(params, grads) if gr is not None]
+    src = [gr for gr in grads if gr is not None]
+    try:
+        torch._foreach_copy_(dst, src)
+    except (TypeError, RuntimeError):  # a .grad that does not exist yet: create it this once
+        for p, gr in zip(params, grads):
+            if gr is not None:
+                if p.grad is None:
+                    p.grad = gr
+                else:
+                    p.grad.copy_(gr)
+    return loss
