@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 GROUPS: dict[str, tuple[list[str], list[str]]] = {
     "sim": (["physmbrl/sim.py"],
             ["tests/test_system.py", "tests/test_tasks_env.py", "tests/test_derivatives.py",
-             "tests/test_cli_simulate.py"]),
+             "tests/test_cli_simulate.py", "tests/test_sim_checks.py"]),
     "derivatives": (["physmbrl/derivatives.py"], ["tests/test_derivatives.py", "tests/test_lyapunov.py"]),
     "lyapunov": (["physmbrl/analysis/lyapunov.py", "physmbrl/analysis/finite_time.py"], ["tests/test_lyapunov.py"]),
     "lnn": (["physmbrl/models/lnn/*"], ["tests/test_lnn.py"]),

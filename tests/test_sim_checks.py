@@ -1,0 +1,113 @@
+"""The simulator's guards and bookkeeping, written against mutants that survived the physics
+tests (benchmarks/results/mutation/sim.md): non-finite states in q or in v alone, shape
+errors naming what is wrong, batched wrapping of revolute but not prismatic coordinates,
+``check=False``, and ``rollout``'s arrays."""
+
+import numpy as np
+import pytest
+
+from physmbrl.errors import ShapeError, SimulationError
+from physmbrl.sim import Simulator, rollout
+from physmbrl.system import load_system
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return load_system("cartpole")
+
+
+@pytest.mark.parametrize("bad", ["q", "v"])
+def test_step_refuses_a_state_non_finite_in_q_or_v_alone(cartpole, bad):
+    sim = Simulator(cartpole)
+
+    def integrate(q, v, tau, acc):  # an integration that left only one of q, v non-finite
+        q1, v1 = q + 0.1, v + 0.1
+        (q1 if bad == "q" else v1)[1] = np.nan
+        return q1, v1
+
+    sim._integrate = integrate
+    with pytest.raises(SimulationError, match="cartpole: state became non-finite"):
+        sim.step(np.zeros(2), np.zeros(2), np.zeros(2))
+
+
+@pytest.mark.parametrize("bad", ["q", "v"])
+def test_finish_batch_names_the_first_bad_row_for_q_or_v_alone(cartpole, bad):
+    sim = Simulator(cartpole)
+    B = 5
+    q, tau = np.zeros((B, 2)), np.zeros((B, 2))
+    q1, v1 = np.ones((B, 2)), np.ones((B, 2))
+    (q1 if bad == "q" else v1)[3, 0] = np.inf
+    (q1 if bad == "q" else v1)[4, 1] = np.nan
+    with pytest.raises(SimulationError, match=r"cartpole: 2 state\(s\) of the batch became non-finite "
+                                              r"\(first index 3\)"):
+        sim.finish_batch(q, tau, q1.copy(), v1.copy())
+    res = sim.finish_batch(q, tau, q1.copy(), v1.copy(), check=False)  # the caller's choice
+    assert not np.isfinite(res.q if bad == "q" else res.v).all()
+
+
+def test_step_batch_passes_check_on(cartpole):
+    sim = Simulator(cartpole)
+    q = np.zeros((2, 2))
+    tau = np.array([[0.0, 0.0], [np.nan, 0.0]])
+    with pytest.raises(SimulationError, match="first index 1"):
+        sim.step_batch(q, q, tau)
+    res = sim.step_batch(q, q, tau, check=False)
+    assert np.isfinite(res.q[0]).all() and not np.isfinite(res.v[1]).all()
+
+
+@pytest.mark.parametrize("which", ["q", "v", "tau"])
+def test_step_batch_shape_errors_name_the_shapes(cartpole, which):
+    sim = Simulator(cartpole)
+    arrays = {"q": np.zeros((3, 2)), "v": np.zeros((3, 2)), "tau": np.zeros((3, 2))}
+    arrays[which] = np.zeros((3, 3)) if which == "q" else np.zeros((4, 2))
+    shapes = ", ".join(str(arrays[k].shape) for k in ("q", "v", "tau"))
+    with pytest.raises(ShapeError) as err:
+        sim.step_batch(arrays["q"], arrays["v"], arrays["tau"])
+    assert str(err.value) == f"step_batch expects q, v, tau of shape (B, 2); got {shapes}"
+
+
+def test_integer_inputs_are_stepped_as_floats(cartpole):
+    sim = Simulator(cartpole)
+    a = sim.step_batch(np.array([[0, 3]]), np.array([[1, 0]]), np.array([[2, 0]]))
+    b = sim.step_batch(np.array([[0.0, 3.0]]), np.array([[1.0, 0.0]]), np.array([[2.0, 0.0]]))
+    np.testing.assert_array_equal(a.q, b.q)
+    np.testing.assert_array_equal(a.v, b.v)
+
+
+def test_batched_step_wraps_revolute_not_prismatic(cartpole):
+    """A cart beyond x = pi stays where it is; the pole's angle is wrapped to [-pi, pi)."""
+    sim = Simulator(cartpole)
+    q = np.array([[4.0, np.pi - 1e-4], [-5.0, -np.pi + 1e-4]])
+    v = np.array([[1.0, 1.0], [-1.0, -1.0]])
+    res = sim.step_batch(q, v, np.zeros((2, 2)))
+    single = [sim.step(q[i], v[i], np.zeros(2)) for i in range(2)]
+    assert res.q[0, 0] > 4.0 and res.q[1, 0] < -5.0  # the cart moved on, unwrapped
+    assert -np.pi <= res.q[0, 1] < -np.pi + 0.1 and np.pi - 0.1 < res.q[1, 1] < np.pi  # the pole wrapped
+    for i in range(2):
+        np.testing.assert_array_equal(res.q[i], single[i].q)
+        assert res.work[i] == single[i].work == 0.0
+
+
+def test_rollout_arrays_and_errors(cartpole):
+    sim = Simulator(cartpole)
+    T = 7
+    tau = np.zeros((T, 2))
+    tau[:, 0] = 1.0
+    out = rollout(sim, [0.0, 0.3], [0.0, 0.0], tau)
+    assert set(out) == {"q", "v", "tau", "work", "energy"}
+    assert out["q"].shape == out["v"].shape == (T + 1, 2) and out["energy"].shape == (T + 1,)
+    assert out["work"].shape == (T,) and out["tau"].shape == (T, 2)
+    np.testing.assert_array_equal(out["tau"], tau)
+    assert np.isfinite(out["v"]).all()  # every row written, none left uninitialised
+    # the energy balance holds step by step with these arrays
+    dE = np.diff(out["energy"])
+    np.testing.assert_allclose(dE, out["work"], atol=1e-8)
+    with pytest.raises(ShapeError, match="q0 must have 2 entries"):
+        rollout(sim, [0.0], [0.0, 0.0], tau)
+    with pytest.raises(ShapeError, match="v0 must have 2 entries"):
+        rollout(sim, [0.0, 0.0], [0.0], tau)
+
+
+def test_unknown_integrator_names_the_choices(cartpole):
+    with pytest.raises(ValueError, match=r"integrator must be one of .*rk4.*rk2.*, got 'euler'"):
+        Simulator(cartpole, integrator="euler")
