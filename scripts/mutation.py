@@ -35,8 +35,11 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
              "tests/test_cli_simulate.py", "tests/test_sim_checks.py"]),
     "derivatives": (["physmbrl/derivatives.py"], ["tests/test_derivatives.py", "tests/test_lyapunov.py"]),
     "lyapunov": (["physmbrl/analysis/lyapunov.py", "physmbrl/analysis/finite_time.py"], ["tests/test_lyapunov.py"]),
-    "lnn": (["physmbrl/models/lnn/*"], ["tests/test_lnn.py"]),
-    "agent": (["physmbrl/agents/mbrl/*"], ["tests/test_mbrl.py", "tests/test_mbrl_learning.py"]),
+    "lnn": (["physmbrl/models/lnn/*"], ["tests/test_lnn.py", "tests/test_dynamics_interface.py"]),
+    # The agent's learning code; not its config, loop or the paper-style reference (the oracle).
+    "agent": (["physmbrl/agents/mbrl/agent.py", "physmbrl/agents/mbrl/networks.py",
+               "physmbrl/agents/mbrl/replay.py", "physmbrl/agents/mbrl/optim.py"],
+              ["tests/test_mbrl.py", "tests/test_mbrl_learning.py", "tests/test_dynamics_interface.py"]),
 }
 
 
