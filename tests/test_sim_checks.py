@@ -111,3 +111,24 @@ def test_rollout_arrays_and_errors(cartpole):
 def test_unknown_integrator_names_the_choices(cartpole):
     with pytest.raises(ValueError, match=r"integrator must be one of .*rk4.*rk2.*, got 'euler'"):
         Simulator(cartpole, integrator="euler")
+
+
+def test_batched_step_of_continuous_joints_equals_single_steps(erd_double_pendulum_continuous):
+    """Continuous joints (Pinocchio's (cos, sin) configuration) in the batched ABA path too;
+    the single step is itself checked against the revolute twin in test_system.py."""
+    import warnings
+
+    from physmbrl.system import System
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the URDF declares damping, which physmbrl drops
+        s = System(erd_double_pendulum_continuous)
+    assert s.has_continuous
+    sim = Simulator(s)
+    rng = np.random.default_rng(0)
+    q, v, tau = rng.uniform(-3, 3, (4, 2)), rng.uniform(-2, 2, (4, 2)), rng.uniform(-1, 1, (4, 2))
+    res = sim.step_batch(q, v, tau)
+    for i in range(4):
+        one = sim.step(q[i], v[i], tau[i])
+        np.testing.assert_allclose(res.q[i], one.q, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(res.v[i], one.v, rtol=0, atol=1e-12)
