@@ -13,10 +13,11 @@ measured in the same run:
   observations by a small tanh-linear "actor", so the gradient flows through the whole
   imagined trajectory (a proxy for the LNN's share of one behaviour batch, done 1e3 times).
 
-Printed against the paper's published code (one thread): acrobot 25 ms per model batch and
-420 ms per behaviour batch, cart3pole 30 ms / 430 ms.  Times are medians over repetitions of
-wall-clock time and of this thread's CPU time (the CPU time is the steadier number on a
-shared machine).
+Each path's model batch is also given as a ratio to the paper-style path measured in the same
+run ("vs paper-style"); the comparison with the paper's *published* code itself, run beside
+physmbrl from a checkout of it, is ``benchmarks/bench_vs_paper.py``.  Times are medians over
+repetitions of wall-clock time and of this thread's CPU time (the CPU time is the steadier
+number on a shared machine).
 
     .venv/bin/python benchmarks/bench_lnn.py [--systems acrobot cart3pole] [--reps 200]
 """
@@ -36,7 +37,6 @@ from physmbrl.env import resolve_urdf  # noqa: E402
 from physmbrl.models.lnn import LNN  # noqa: E402
 from physmbrl.system import System  # noqa: E402
 
-PAPER = {"acrobot": (25.0, 420.0), "cart3pole": (30.0, 430.0)}
 B, T = 64, 16
 
 
@@ -120,7 +120,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, batch {B}, horizon {T}, float64")
-    print(f"{'system':<10} {'path':<9} {'model batch ms (wall/cpu)':>26} {'vs paper':>9} "
+    print(f"{'system':<10} {'path':<9} {'model batch ms (wall/cpu)':>26} {'vs paper-style':>14} "
           f"{'rollout16 ms (wall/cpu)':>24} {'LNN part of episode s':>22}")
     for name in args.systems:
         system = System(resolve_urdf(name))
@@ -128,18 +128,22 @@ def main(argv=None) -> None:
                  ("fast", dict(derivatives="fast", kernel="torch"), args.reps),
                  ("paper", dict(derivatives="generic"), args.generic_reps),
                  ("generic", dict(derivatives="generic"), args.generic_reps)]
+        rows = []
         for label, kw, reps in paths:
             torch.manual_seed(0)
             model = (PaperStyleLNN if label == "paper" else LNN)(system, **kw)
             mb, ro = workloads(model, system)
             mw, mc = timeit(mb, reps)
             rw, rc = timeit(ro, max(3, reps // 16), warmup=1)
+            rows.append((label, mw, mc, rw, rc))
+        paper_mc = next(mc for label, _, mc, _, _ in rows if label == "paper")
+        for label, mw, mc, rw, rc in rows:
             episode = (1e4 * mc + 1e3 * rc) / 1e3
-            paper_mb = PAPER.get(name, (float("nan"),))[0]
-            print(f"{name:<10} {label:<9} {mw:>12.2f} / {mc:>10.2f} {paper_mb / mc:>8.1f}x "
+            print(f"{name:<10} {label:<9} {mw:>12.2f} / {mc:>10.2f} {paper_mc / mc:>13.1f}x "
                   f"{rw:>11.1f} / {rc:>10.1f} {episode:>22.1f}")
-    print("episode estimate = 1e4 model batches + 1e3 LNN rollouts (CPU times); the paper's "
-          "full acrobot LNN episode is ~680 s, cart3pole ~790 s.")
+    print("episode estimate = 1e4 model batches + 1e3 LNN rollouts (CPU times); vs paper-style = the "
+          "paper-style path's model batch (same run) / this path's; against the paper's published "
+          "code: benchmarks/bench_vs_paper.py")
 
 
 if __name__ == "__main__":

@@ -10,6 +10,9 @@ the ratio is meaningful on a shared, noisy machine; the best of several repeats 
 One episode = N1 = 1e4 model batches + N2 = 1e3 behaviour batches + 1000 environment steps
 (stochastic-policy inference and the RK4 simulator).
 
+The comparison with the paper's *published* code (run beside physmbrl in the same run, from a
+checkout of it) is ``benchmarks/bench_vs_paper.py``; this script prints no paper numbers.
+
     .venv/bin/python benchmarks/bench_mbrl.py [--systems acrobot cart3pole] [--models dnn lnn]
 """
 
@@ -19,10 +22,6 @@ import argparse
 import time
 
 import torch
-
-# The paper's published code on a machine like ours, one thread (issue 4).
-PAPER = {("acrobot", "lnn"): (25.0, 420.0, 680.0), ("acrobot", "dnn"): (3.9, 96.0, 136.0),
-         ("cart3pole", "lnn"): (30.0, 430.0, 790.0)}
 
 
 def best_time(fn, n: int, repeats: int) -> float:
@@ -89,19 +88,15 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {args.dtype}, batch 64, T = 16")
     hdr = ("system", "model", "model batch ms", "behaviour batch ms", "env 1000 steps s", "episode s",
-           "paper baseline (ms, ms, s)", "episode speed-up vs paper", "same-run reference (ms, ms, s)",
-           "speed-up vs reference (model, behaviour, episode)")
+           "same-run reference (ms, ms, s)", "speed-up vs reference (model, behaviour, episode)")
     print("| " + " | ".join(hdr) + " |")
     print("|" + "---|" * len(hdr))
     for system in args.systems:
         for model in args.models:
             r = bench(system, model, args.model_batches, args.behaviour_batches, args.repeats, not args.no_reference,
                       args.dtype)
-            base = PAPER.get((system, model))
             cells = [system, model, f"{1e3 * r['model']:.2f}", f"{1e3 * r['beh']:.1f}", f"{r['env']:.2f}",
                      f"{r['episode']:.0f}"]
-            cells += [f"{base[0]}, {base[1]}, {base[2]}" if base else "-",
-                      f"{base[2] / r['episode']:.1f}x" if base else "-"]
             if "model_ref" in r:
                 cells += [f"{1e3 * r['model_ref']:.2f}, {1e3 * r['beh_ref']:.1f}, {r['episode_ref']:.0f}",
                           f"{r['model_ref'] / r['model']:.1f}x, {r['beh_ref'] / r['beh']:.1f}x, "
@@ -109,6 +104,8 @@ def main() -> None:
             else:
                 cells += ["-", "-"]
             print("| " + " | ".join(cells) + " |", flush=True)
+    print("reference = physmbrl.agents.mbrl.reference (a paper-style implementation, same run); against the "
+          "paper's published code: benchmarks/bench_vs_paper.py --paper-code DIR")
 
 
 if __name__ == "__main__":

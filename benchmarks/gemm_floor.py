@@ -66,8 +66,8 @@ def main() -> None:
     print(f"256-wide products of one behaviour batch: {flops / 1e9:.2f} GFLOP in {1e3 * t_gemm:.1f} ms "
           f"({flops / t_gemm / 1e9:.1f} GFLOP/s)")
     print(f"DNN behaviour batch ({args.system}), same run: {1e3 * t_beh:.1f} ms = {t_beh / t_gemm:.2f}x the floor")
-    print(f"DNN episode floor (1e3 x products): {t_gemm * 1e3:.1f} s vs 136 s of the paper's code "
-          f"-> at most {136 / (t_gemm * 1e3):.1f}x before model batches and env steps")
+    print(f"DNN episode floor (1e3 x products): {t_gemm * 1e3:.1f} s before model batches and env steps "
+          f"(for the paper's code, run benchmarks/bench_vs_paper.py)")
 
 
 if __name__ == "__main__":
