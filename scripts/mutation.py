@@ -33,8 +33,11 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
     "sim": (["physmbrl/sim.py"],
             ["tests/test_system.py", "tests/test_tasks_env.py", "tests/test_derivatives.py",
              "tests/test_cli_simulate.py", "tests/test_sim_checks.py"]),
-    "derivatives": (["physmbrl/derivatives.py"], ["tests/test_derivatives.py", "tests/test_lyapunov.py"]),
-    "lyapunov": (["physmbrl/analysis/lyapunov.py", "physmbrl/analysis/finite_time.py"], ["tests/test_lyapunov.py"]),
+    "derivatives": (["physmbrl/derivatives.py", "physmbrl/integrators.py"],
+                    ["tests/test_derivatives.py", "tests/test_lyapunov.py", "tests/test_derivative_guards.py",
+                     "tests/test_observation.py"]),
+    "lyapunov": (["physmbrl/analysis/lyapunov.py", "physmbrl/analysis/finite_time.py"],
+                 ["tests/test_lyapunov.py", "tests/test_lyapunov_mutants.py"]),
     "lnn": (["physmbrl/models/lnn/*"], ["tests/test_lnn.py", "tests/test_dynamics_interface.py"]),
     # The agent's learning code; not its config, loop or the paper-style reference (the oracle).
     "agent": (["physmbrl/agents/mbrl/agent.py", "physmbrl/agents/mbrl/networks.py",
