@@ -15,6 +15,9 @@
 //
 // Parameters arrive in the order of LNN.kernel_params(): W_0, b_0, ..., W_K, b_K of the
 // L-net, then of the V-net (W as (out, in)).
+//
+// One file (about 700 lines) because it is one extension module: the step, the rollout and
+// their adjoints all reuse the acceleration and its saved-intermediates layout below.
 #include <torch/extension.h>
 
 #include <cmath>
