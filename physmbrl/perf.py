@@ -1,9 +1,9 @@
 """Process-level performance settings for CPU training.
 
 glibc's malloc serves the (1024, 256) float64 activations of a behaviour batch (2 MiB) with
-fresh ``mmap`` pages and returns them on free, so every such tensor pays page faults again:
-measured, 25 % of an acrobot DNN behaviour batch (~70 -> ~55 ms).  Keeping large blocks on
-the heap (high mmap and trim thresholds) removes that cost; the math is unchanged.
+fresh ``mmap`` pages and returns them on free, so every such tensor pays page faults again,
+a large share of a behaviour batch (benchmarks/RESULTS.md).  Keeping large blocks on the heap
+(high mmap and trim thresholds) removes that cost; the math is unchanged.
 """
 
 from __future__ import annotations

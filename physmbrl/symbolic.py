@@ -260,7 +260,7 @@ def step_functions(system: System, integrator: str = "rk2", dt: float | None = N
     s = ca.SX.sym("s", 2 * system.n)
     a = ca.SX.sym("a", system.n_actuators)
     sn = step_expression(system, s, a, integrator, dt)
-    opts = {"cse": True}  # common-subexpression elimination: ~10% fewer operations
+    opts = {"cse": True}  # common-subexpression elimination: fewer operations in the generated C
     step = ca.Function(name, [s, a], [sn], ["s", "a"], ["s_next"], opts)
     # densify: structural zeros (e.g. d/dx of a cart system) would otherwise be left out
     # of the outputs, and the buffered batch evaluation expects dense column-major blocks.
