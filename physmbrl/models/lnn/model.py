@@ -152,7 +152,7 @@ class LNN(DynamicsModel):
         self.register_buffer("_input_jacobian_const", torch.as_tensor(jac_const.reshape(-1), dtype=dtype),
                              persistent=False)
         self.register_buffer("_input_jacobian_trig",
-                             torch.as_tensor(jac_trig.reshape(2 * self.n_r, -1), dtype=dtype), persistent=False)
+                             torch.as_tensor(jac_trig.reshape(2 * self.n_r, n * self.n_in), dtype=dtype), persistent=False)
         # Cholesky entries -> flat matrix: L.flatten() = l_vec @ scatter.  Diagonal first.
         rows = list(range(n))
         cols = list(range(n))
