@@ -23,6 +23,7 @@ import torch
 import torch.utils.cpp_extension
 
 from conftest import load
+from test_lnn import cartpole_M_V
 from physmbrl.errors import CompilationError
 from physmbrl.models.lnn import LNN, acceleration_generic, native
 from physmbrl.models.lnn.native import build_error, cache_root, load_lnn_extension, native_disabled
@@ -36,16 +37,12 @@ I = m * l**2 / 12.0
 MC = 1.0
 
 
-def cartpole_L(q):
-    th = q[..., 1]
-    c = torch.cos(th)
-    M = torch.stack([torch.stack([torch.full_like(c, MC + m), m * r * c], -1),
-                     torch.stack([m * r * c, torch.full_like(c, I + m * r**2)], -1)], -2)
-    return torch.linalg.cholesky(M)
+def cartpole_L(q):  # the true cart-pole, from test_lnn's textbook closed form
+    return torch.linalg.cholesky(cartpole_M_V(q)[0])
 
 
 def cartpole_V(q):
-    return m * G * r * torch.cos(q[..., 1])
+    return cartpole_M_V(q)[1]
 
 
 def native_available():

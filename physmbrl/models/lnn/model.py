@@ -123,8 +123,7 @@ class LNN(DynamicsModel):
         self.n_in = self.n_p + 2 * self.n_r
         self.obs_dim = self.n_in + n
         self.n_actuators = int(system.n_actuators)
-        P = n * (n + 1) // 2
-        self.n_L = P  # entries of L's lower triangle, the L-net's output size
+        P = n * (n + 1) // 2  # entries of L's lower triangle, the L-net's output size
 
         # --- networks ------------------------------------------------------------------
         self.custom = l_net is not None or v_net is not None
@@ -135,11 +134,8 @@ class LNN(DynamicsModel):
         self._standard_v_net = v_net is None
 
         # --- constant index maps as buffers (they follow .to(dtype/device)) ---------------
-        # Joint order <-> [prismatic..., revolute...] order.
-        order = np.concatenate([pri, rev])
-        self._joints_sorted = bool(np.array_equal(order, np.arange(n)))
-        self.register_buffer("_inv_order", torch.as_tensor(np.argsort(order), dtype=torch.long),
-                             persistent=False)
+        # Joints already in [prismatic..., revolute...] order: split() instead of indexing.
+        self._joints_sorted = bool(np.array_equal(np.concatenate([pri, rev]), np.arange(n)))
         self.register_buffer("_prismatic_idx", torch.as_tensor(pri, dtype=torch.long), persistent=False)
         self.register_buffer("_revolute_idx", torch.as_tensor(rev, dtype=torch.long), persistent=False)
         # Input Jacobian dx/dq (B, n, n_in) = constant part + [-sin q_r, cos q_r] @ trig part.
@@ -222,10 +218,6 @@ class LNN(DynamicsModel):
                                  self._prismatic_idx, self._revolute_idx)
 
     # -- coordinates ----------------------------------------------------------------------
-    def _from_sorted(self, x: Tensor) -> Tensor:
-        """[prismatic..., revolute...] order -> joint order (last dim)."""
-        return x if self._joints_sorted else x.index_select(-1, self._inv_order)
-
     def _split(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(prismatic part, revolute part) of a joint-ordered (B, n) tensor."""
         if self._joints_sorted:  # split: one cheap backward node, no zero-filled slices
