@@ -9,6 +9,12 @@ Every training command (``train``, ``sac``) writes the same layout, so ``sweep``
       metrics.csv        one row per episode; columns fixed by the first row
       tb/                TensorBoard event files (same scalars as metrics.csv)
       checkpoint.pt      latest checkpoint, replaced atomically (never half-written)
+      system.urdf        a copy of the URDF the run was trained on (its sha256 is in
+                         config.json and the checkpoint); readers use it when the original
+                         file changed or moved
+      LOCK               holds the PID of the process writing the run; locked (flock) for
+                         the run's life, so a second writer is refused and a killed
+                         writer's lock vanishes with it
       DONE               present once the run finished its budget
 
 Metric names shared by all methods: ``episode``, ``env_steps``, ``eval_return``,
@@ -26,11 +32,18 @@ import time
 from pathlib import Path
 
 from . import __version__
+from .errors import PhysmbrlError
 
 CONFIG = "config.json"
 METRICS = "metrics.csv"
 CHECKPOINT = "checkpoint.pt"
 DONE = "DONE"
+LOCK = "LOCK"
+URDF_COPY = "system.urdf"
+
+
+class RunInUseError(PhysmbrlError):
+    """Another live process is writing the run directory."""
 
 
 class RunDir:
@@ -41,6 +54,44 @@ class RunDir:
         self.path.mkdir(parents=True, exist_ok=True)
         self._tensorboard = tensorboard
         self._writer = None
+        self._lock_fh = None
+
+    # -- exclusive writer ---------------------------------------------------------
+    def acquire(self) -> "RunDir":
+        """Become the run's only writer until :meth:`release` (or this process ends).
+
+        An advisory ``flock`` on ``LOCK``: the kernel drops it when the holder dies, so a
+        run killed with SIGKILL never leaves a lock that blocks ``--resume``.  A second
+        writer is refused with the holder's PID.
+        """
+        if self._lock_fh is not None:
+            return self
+        fh = open(self.path / LOCK, "a+")
+        if not _try_lock(fh):
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            fh.close()
+            raise RunInUseError(f"{self.path} is in use by another physmbrl process (PID {holder}); "
+                                f"wait for it to finish or stop it")
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        self._lock_fh = fh
+        return self
+
+    def release(self) -> None:
+        if self._lock_fh is not None:
+            self._lock_fh.close()  # closing the file drops the flock
+            self._lock_fh = None
+
+    # -- the system the run is of -------------------------------------------------
+    def store_urdf(self, urdf: str | os.PathLike) -> dict:
+        """Copy the run's URDF into the run (``system.urdf``); returns the provenance to record:
+        ``{"urdf": <path as given>, "urdf_sha256": ..., "urdf_text": ...}``."""
+        text = Path(urdf).read_text()
+        atomic_write_text(self.path / URDF_COPY, text)
+        return {"urdf": str(urdf), "urdf_sha256": sha256_text(text), "urdf_text": text}
 
     # -- configuration ------------------------------------------------------------
     def write_config(self, config: dict) -> None:
@@ -140,6 +191,58 @@ class RunDir:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+
+
+def run_urdf(run_dir: str | os.PathLike | None, urdf: str, sha256: str | None = None,
+             text: str | None = None) -> Path:
+    """The URDF file a run must be loaded from: its original ``urdf`` if that still has the
+    content the run was trained on (``sha256``), else the run's own copy (written from
+    ``text`` if the copy is missing), with a warning.  Runs from before provenance was
+    recorded (no ``sha256``) get their original path, unverified."""
+    import warnings
+
+    from .system import resolve_urdf
+
+    orig = resolve_urdf(urdf) if urdf else Path("")
+    if sha256 is None:
+        return orig
+    if orig.is_file() and sha256_text(orig.read_text()) == sha256:
+        return orig
+    copy = Path(run_dir) / URDF_COPY if run_dir is not None else None
+    if copy is None or not copy.is_file() or sha256_text(copy.read_text()) != sha256:
+        if text is None or sha256_text(text) != sha256:
+            raise PhysmbrlError(f"{urdf}: changed or missing since the run was trained, and the run holds "
+                                f"no intact copy of the URDF it was trained on")
+        import tempfile
+        copy = Path(tempfile.mkdtemp(prefix="physmbrl_urdf_")) / URDF_COPY
+        copy.write_text(text)
+    why = "differs from" if orig.is_file() else "is missing; it held"
+    warnings.warn(f"{urdf} {why} the URDF this run was trained on; using the run's copy {copy}",
+                  RuntimeWarning, stacklevel=2)
+    return copy
+
+
+def sha256_text(text: str) -> str:
+    import hashlib
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _try_lock(fh) -> bool:
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        import msvcrt
+        try:
+            fh.seek(0)
+            msvcrt.locking(fh.fileno(), msvcrt.LK_NBLCK, 1)
+            return True
+        except OSError:
+            return False
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
 
 
 def atomic_write_text(path: Path, text: str) -> None:

@@ -12,6 +12,8 @@ import argparse
 
 # Options that are not written as --name-with-dashes of the config field, or need care.
 _SKIP = {"urdf", "model", "episodes", "seed", "dtype", "threads"}
+# What --resume may change; every other option must match the run (or be left out).
+_RESUMABLE = {"episodes", "threads"}
 
 
 def register(sub) -> None:
@@ -21,22 +23,26 @@ def register(sub) -> None:
                     "N1 model batches (dynamics + reward, L1), N2 behaviour batches (imagined T-step "
                     "rollouts, lambda-returns, actor-critic) and one environment episode. Defaults are "
                     "the paper's hyperparameters. Metrics: RUN/metrics.csv and RUN/tb (TensorBoard); "
-                    "a checkpoint after every episode.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "a checkpoint after every episode. One process at a time may write a run directory.")
+    # Options default to SUPPRESS, so that `args` holds exactly the options given: --resume
+    # must tell "not given" from "given with the default value".
+    S = argparse.SUPPRESS
     p.add_argument("urdf", nargs="?", default=None,
                    help="URDF file, or the name of a paper system (e.g. pendulum); not needed with --resume")
-    p.add_argument("--model", default="lnn", help="dynamics model: lnn (Lagrangian network) or dnn (MLP)")
-    p.add_argument("--episodes", type=int, default=None,
-                   help="learning episodes after the random ones [500]; with --resume: a new total "
+    p.add_argument("--model", default=S, help="dynamics model: lnn (Lagrangian network) or dnn (MLP) (default: lnn)")
+    p.add_argument("--episodes", type=int, default=S,
+                   help="learning episodes after the random ones (default: 500); with --resume: a new total "
                         "(default there: the run's own)")
-    p.add_argument("--seed", type=int, default=0, help="seed of initialisation, sampling and environment resets")
+    p.add_argument("--seed", type=int, default=S,
+                   help="seed of initialisation, sampling and environment resets (default: 0)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="run directory (default: runs/<system>_<model>_s<seed>)")
     p.add_argument("--resume", default=None, metavar="DIR",
-                   help="continue the run in DIR from its last checkpoint (its stored hyperparameters are used; "
-                        "only --episodes and --threads may change)")
-    p.add_argument("--dtype", default="float64", choices=("float64", "float32"), help="floating-point type")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+                   help="continue the run in DIR from its last checkpoint, with the system and hyperparameters "
+                        "it was trained with; only --episodes and --threads may change (other options must "
+                        "match the run or be left out)")
+    p.add_argument("--dtype", default=S, choices=("float64", "float32"), help="floating-point type (default: float64)")
+    p.add_argument("--threads", type=int, default=S, help="torch intra-op threads (default: 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = p.add_argument_group("hyperparameters (defaults: the paper's)")
     from ..agents.mbrl.config import MBRLConfig  # torch-free: --help stays fast
@@ -45,45 +51,77 @@ def register(sub) -> None:
         if name in _SKIP:
             continue
         flag = "--" + name.replace("_", "-")
+        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
+        doc = f"{doc} (default: {shown})".replace("%", "%%")
         if isinstance(default, bool):
-            g.add_argument(flag, action="store_true", help=doc)
+            g.add_argument(flag, action="store_true", default=S, help=doc)
         elif isinstance(default, tuple):
-            g.add_argument(flag, type=int, nargs="+", default=list(default), metavar="N", help=doc)
+            g.add_argument(flag, type=int, nargs="+", default=S, metavar="N", help=doc)
         else:
-            g.add_argument(flag, type=type(default), default=default, help=doc)
+            g.add_argument(flag, type=type(default), default=S, help=doc)
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def _given(args) -> dict:
+    """The MBRLConfig fields given on the command line, as config values."""
     import dataclasses
+
+    from ..agents.mbrl import MBRLConfig
+
+    names = {f.name for f in dataclasses.fields(MBRLConfig)} - {"urdf"}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items() if k in names}
+
+
+def _check_resume_options(args, given: dict) -> None:
+    """Refuse, in one line, options of --resume that would change what the run is."""
+    from pathlib import Path
+
+    from ..agents.mbrl.loop import _read_checkpoint
+    from ..runlog import CHECKPOINT, sha256_text
+    from ..system import resolve_urdf
+
+    ck = _read_checkpoint(Path(args.resume) / CHECKPOINT, resume=True)
+    stored = ck["config"]
+    flag = lambda k: "--" + k.replace("_", "-")  # noqa: E731
+    show = lambda v: " ".join(map(str, v)) if isinstance(v, (list, tuple)) else str(v)  # noqa: E731
+    bad = [f"{flag(k)} {show(v)} (the run's: {show(stored.get(k))})" for k, v in given.items()
+           if k not in _RESUMABLE and (tuple(stored.get(k)) if isinstance(stored.get(k), list) else stored.get(k)) != v]
+    if args.urdf is not None:
+        path = resolve_urdf(args.urdf)
+        same = path.is_file() and ("urdf_sha256" not in ck or sha256_text(path.read_text()) == ck["urdf_sha256"])
+        if not same:
+            bad.insert(0, f"URDF {args.urdf} (the run's: {ck.get('urdf', stored.get('urdf'))}, as it was then)")
+    if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
+        bad.append(f"--out {args.out} (the run's directory is {args.resume})")
+    if bad:
+        raise ValueError(f"--resume {args.resume} continues the run as it was configured; these differ from it: "
+                         f"{'; '.join(bad)}. Only --episodes and --threads may change; start a new run "
+                         f"(another --out) to change the others")
+
+
+def run(args) -> int:
     from pathlib import Path
 
     import torch
 
     from ..agents.mbrl import MBRLConfig, train
-    from ..system import load_system, resolve_urdf
     from ..errors import URDFError
+    from ..system import load_system, resolve_urdf
 
-    torch.set_num_threads(max(1, args.threads))
-    kw = {}
-    for f in dataclasses.fields(MBRLConfig):
-        if hasattr(args, f.name):
-            v = getattr(args, f.name)
-            kw[f.name] = tuple(v) if isinstance(v, list) else v
+    given = _given(args)
+    torch.set_num_threads(max(1, given.get("threads", 1)))
     if args.resume:
         if not Path(args.resume).is_dir():
             raise FileNotFoundError(f"--resume {args.resume}: no such run directory")
+        _check_resume_options(args, given)
         train(None, args.resume, resume=True, progress=not args.no_progress,
-              episodes=args.episodes, threads=args.threads)
+              episodes=given.get("episodes"), threads=given.get("threads"))
         return 0
-    if kw.get("episodes") is None:
-        kw["episodes"] = MBRLConfig.episodes
     if args.urdf is None:
         raise URDFError("give a URDF file (or a paper system name), or --resume DIR")
     path = resolve_urdf(args.urdf)
     system = load_system(path)  # fails early, with one line, on a missing or bad URDF
-    kw["urdf"] = str(path)
-    cfg = MBRLConfig(**kw)
+    cfg = MBRLConfig(**{**given, "urdf": str(path)})
     cfg.validate()
     out = args.out or f"runs/{system.name}_{cfg.model}_s{cfg.seed}"
     train(cfg, out, resume=False, progress=not args.no_progress)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -37,6 +38,9 @@ from .config import CHECKPOINT_FORMAT, MBRLConfig
 from .networks import Actor, Critic, lambda_returns
 from .optim import FlatParams, lean_adamw_applies, lean_adamw_step
 from .replay import ReplayBuffer
+
+
+EPISODE_MODES = ("random", "explore", "eval")
 
 
 def seed_for(seed: int, kind: int, episode: int) -> int:
@@ -112,6 +116,11 @@ class MBRLAgent:
         self.skipped_behaviour_total = 0
         self.wall_time = 0.0  # seconds of training, summed over resumed sessions
         self.on_batches = None  # optional callback(n): n more batches done (progress bars)
+        # The URDF the run is of (path as given, content hash, text): checkpoints carry it so
+        # that a changed or moved file cannot silently change what a resumed or loaded run is.
+        from ...runlog import sha256_text
+        text = Path(self.system.path).read_text()
+        self.urdf_provenance = {"urdf": str(self.system.path), "urdf_sha256": sha256_text(text), "urdf_text": text}
 
     def _probe_batch(self):
         """A few valid (obs, action) pairs, to find the dynamics parameters that get no gradient."""
@@ -135,6 +144,8 @@ class MBRLAgent:
     def run_episode(self, mode: str, episode_seed: int) -> tuple[float, dict]:
         """One environment episode.  mode: 'random' (uniform actions), 'explore' (stochastic
         actor, stored in the replay) or 'eval' (deterministic actor, not stored)."""
+        if mode not in EPISODE_MODES:
+            raise ValueError(f"unknown episode mode {mode!r}; choose from {', '.join(EPISODE_MODES)}")
         env, L = self.env, self.cfg.episode_length
         obs, _ = env.reset(seed=episode_seed)
         m = self.action_dim
@@ -323,7 +334,7 @@ class MBRLAgent:
     def state_dict(self) -> dict:
         return {
             "format": CHECKPOINT_FORMAT, "kind": "mbrl", "config": self.cfg.to_dict(),
-            "urdf": str(self.system.path),
+            **self.urdf_provenance,
             "dynamics": self.dynamics.state_dict(), "reward_model": self.reward_model.state_dict(),
             "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
             "critic_target": self.critic_target.state_dict(),

@@ -74,6 +74,9 @@ class MBRLConfig:
                      "heldout_every"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(self, name)}")
+        if self.heldout_every == 1:
+            raise ValueError("--heldout-every 1 would hold out every transition and leave nothing to train on; "
+                             "use 0 (hold out none) or at least 2")
         if self.random_episodes == 0:
             raise ValueError("--random-episodes must be at least 1 (the replay buffer must not be empty)")
         if not (0 <= self.gamma <= 1 and 0 <= self.lam <= 1):

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from .agent import MBRLAgent, seed_for
-from .config import MBRLConfig
+from .config import CHECKPOINT_FORMAT, MBRLConfig
 from .networks import Actor, Critic, DeterministicPolicy
 
 
@@ -28,23 +28,36 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
     except ``episodes`` and ``threads`` when given.  ``stop_after`` ends this call after that
     many learning episodes (tests use it as a 'kill').
     """
+    from ...runlog import RunDir
+
+    run = RunDir(out).acquire()  # the only writer, until this call returns
+    try:
+        return _train_locked(run, config, resume, progress, stop_after, episodes, threads)
+    finally:
+        run.release()
+
+
+def _train_locked(run, config, resume, progress, stop_after, episodes, threads) -> "MBRLAgent":
     from tqdm import tqdm
 
-    from ...runlog import RunDir
+    from ...runlog import run_urdf
     from ...runrecord import RunRecord
+    from ...system import load_system
 
-    run = RunDir(out)
+    out = run.path
     if resume:
-        ck = run.load_checkpoint()
-        if ck is None:
-            raise FileNotFoundError(f"--resume {out}: no checkpoint {run.checkpoint_path} to resume from")
+        ck = _read_checkpoint(run.checkpoint_path, resume=True)
         config = MBRLConfig.from_dict(ck["config"])
         if episodes is not None:
             config.episodes = int(episodes)
         if threads is not None:
             config.threads = int(threads)
         torch.set_num_threads(int(config.threads))
-        agent = MBRLAgent(config)
+        # the system the run was trained on, even if its URDF file changed since
+        system = load_system(run_urdf(out, ck.get("urdf", config.urdf), ck.get("urdf_sha256"), ck.get("urdf_text")))
+        agent = MBRLAgent(config, system=system)
+        if "urdf_sha256" in ck:
+            agent.urdf_provenance = {k: ck[k] for k in ("urdf", "urdf_sha256", "urdf_text")}
         agent.load_state_dict(ck)
         run.truncate_metrics(agent.episode)
     else:
@@ -53,8 +66,10 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
             raise FileExistsError(f"{out} already holds a run; continue it with --resume {out} "
                                   f"or choose another --out")
         agent = MBRLAgent(config)
+        prov = run.store_urdf(agent.system.path)
         run.write_record(RunRecord(f"mbrl-{config.model}", urdf=config.urdf, seed=config.seed,
-                                   dtype=config.dtype, hyperparameters=config.to_dict()))
+                                   dtype=config.dtype, hyperparameters=config.to_dict(),
+                                   extra={"urdf_sha256": prov["urdf_sha256"]}))
         t0 = time.perf_counter()
         returns = agent.collect_random()
         agent.wall_time += time.perf_counter() - t0
@@ -101,14 +116,32 @@ def _load_checkpoint_file(path: str | Path) -> dict:
     p = Path(path)
     if p.is_dir():
         p = p / "checkpoint.pt"
+    return _read_checkpoint(p)
+
+
+def _read_checkpoint(p: Path, resume: bool = False) -> dict:
+    """An MBRL checkpoint, checked: readable (weights_only, never unpickling code), written by
+    ``physmbrl train`` and in the format this version reads; else one line saying which."""
+    what = f"--resume {p.parent}" if resume else str(p)
     if not p.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {p}")
+        raise FileNotFoundError(f"--resume {p.parent}: no checkpoint {p} to resume from" if resume
+                                else f"checkpoint not found: {p}")
     try:
         ck = torch.load(p, weights_only=True, map_location="cpu")
-    except Exception as err:  # noqa: BLE001 - corrupt or foreign file
-        raise ValueError(f"{p} is not a readable physmbrl checkpoint: {err}") from None
+    except Exception as err:  # noqa: BLE001 - corrupt, truncated or foreign file
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        if "weights_only" in first or "Weights only load failed" in first:
+            first = "it holds objects other than tensors and plain data"
+        raise ValueError(f"{what}: {p} is not a readable physmbrl checkpoint ({first})") from None
     if not isinstance(ck, dict) or ck.get("kind") != "mbrl":
-        raise ValueError(f"{p} is not an MBRL checkpoint (written by `physmbrl train`)")
+        from ...runrecord import read_run_record
+        method = read_run_record(p.parent, missing_ok=True).method
+        hint = f" (it is a {method} run" + ("; continue it with `physmbrl sac --resume`)" if method == "sac" else ")")
+        hint = hint if method != "unknown" else ""
+        raise ValueError(f"{what}: {p} is not an MBRL checkpoint written by `physmbrl train`{hint}")
+    if ck.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{p} has checkpoint format {ck.get('format')!r}; this physmbrl reads format "
+                         f"{CHECKPOINT_FORMAT} (written by a different physmbrl version)")
     return ck
 
 
@@ -140,9 +173,14 @@ def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
     ck = _load_checkpoint_file(run_dir_or_checkpoint)
     cfg = MBRLConfig.from_dict(ck["config"])
     if system is None:
+        from ...runlog import run_urdf
         from ...system import load_system
-        urdf = Path(ck.get("urdf", cfg.urdf))
-        system = load_system(urdf if urdf.is_file() else cfg.urdf)
+        p = Path(run_dir_or_checkpoint)
+        run_dir = p if p.is_dir() else p.parent
+        urdf = ck.get("urdf", cfg.urdf)
+        if "urdf_sha256" not in ck and not Path(urdf).is_file():  # runs from before provenance
+            urdf = cfg.urdf
+        system = load_system(run_urdf(run_dir, urdf, ck.get("urdf_sha256"), ck.get("urdf_text")))
     with torch.random.fork_rng(devices=[]):  # building the agent seeds torch; keep the caller's RNG
         agent = MBRLAgent(cfg, system=system)
     agent.load_state_dict(ck, networks_only=True)
