@@ -42,9 +42,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """Warnings as one line naming the command (Python's default adds a source line)."""
+    return f"physmbrl: warning: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import warnings
+    warnings.formatwarning = _one_line_warning
     try:
         return int(args.func(args) or 0)
     except (PhysmbrlError, ValueError, OSError) as err:

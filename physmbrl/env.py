@@ -43,6 +43,8 @@ class PhysmbrlEnv(gym.Env):
 
     @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._q is None:
+            raise RuntimeError("call reset() (or set_state()) before reading state")
         return self._q.copy(), self._v.copy()
 
     def set_state(self, q, v) -> np.ndarray:
@@ -143,6 +145,8 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
         return self._reset_all(), {}
 
     def step(self, actions):
+        if self._q is None:
+            raise RuntimeError("call reset() before step()")
         a = np.asarray(actions, dtype=float)
         shape = (self.num_envs, self.system.n_actuators)
         if a.shape != shape:

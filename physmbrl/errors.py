@@ -31,3 +31,10 @@ class CompilerNotFoundError(PhysmbrlError):
 
 class CompilationError(PhysmbrlError):
     """The C compiler failed on generated code; the message carries its diagnostics."""
+
+
+class PhysicsError(URDFError, ValueError):
+    """The physics of the system cannot be trusted: a link's ``<inertial>`` is unparsable or
+    non-physical, a moving link carries no mass (a singular mass matrix), or gravity or the
+    time step is not a finite number.  The message names the link, joint or attribute and
+    the offending value."""

@@ -17,7 +17,7 @@ import pinocchio as pin
 
 from .errors import ShapeError, SimulationError
 from .integrators import INTEGRATORS, RALSTON_ALPHA, STEPS, check_integrator  # noqa: F401 (re-exported)
-from .system import System
+from .system import System, check_time_step
 
 
 @dataclass
@@ -43,7 +43,7 @@ class Simulator:
                  threads: int | None = None):
         check_integrator(integrator)
         self.system = system
-        self.dt = float(dt if dt is not None else system.dt)
+        self.dt = check_time_step(dt) if dt is not None else system.dt  # PhysicsError if not > 0, finite
         self.integrator = integrator
         self.threads = threads or _default_threads()
         self._model, self._data = system.model, system.data

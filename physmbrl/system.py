@@ -14,11 +14,24 @@ wrap of the package (the simulator after each step, the analysis on its trajecto
 
 Loading.  :func:`load_system` takes a System, a path to a URDF, or the name of one of the
 paper's systems in ``urdf/`` (:data:`PAPER_SYSTEMS`, see README.md, Systems).
+
+Checked at load (:class:`~physmbrl.errors.PhysicsError`, naming the link, joint or attribute
+and the value).  Every link's ``<inertial>`` is read from the XML itself, because urdfdom
+(Pinocchio's parser) prints "Could not parse inertial element" and then *zeroes* it: its mass,
+origin and inertia must be finite numbers, the mass non-negative, the inertia tensor positive
+semi-definite (zero is a point mass) with principal moments obeying the triangle inequality
+(``I1 + I2 >= I3``), both up to :data:`INERTIA_RTOL`; what Pinocchio loaded is compared with
+it.  The mass matrix must be positive definite (:meth:`System._check_mass_matrix`): a moving
+link, or subtree, without mass is named at load.  Massless fixed frames and massless
+intermediate links whose children carry the inertia are fine.  Gravity and dt must be finite
+numbers.  Joint damping and friction, position limits and ``<mimic>`` are ignored by the
+simulator: it warns once at load, naming the joints.
 """
 
 from __future__ import annotations
 
 import math
+import re
 import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -27,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .errors import ShapeError, UnsupportedJointError, URDFError
+from .errors import PhysicsError, ShapeError, UnsupportedJointError, URDFError
 from .paper import SYSTEMS as PAPER_SYSTEMS  # re-exported; the paper's facts live in physmbrl.paper
 
 DEFAULT_DT = 0.01
@@ -40,6 +53,20 @@ _CONTINUOUS = {"JointModelRUBX", "JointModelRUBY", "JointModelRUBZ",
                "JointModelRevoluteUnboundedUnaligned"}
 _PRISMATIC = {"JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"}
 SUPPORTED_JOINTS = "revolute, continuous and prismatic joints on a fixed base"
+
+# A number as urdfdom reads one: optional leading whitespace, nothing after it, no nan/inf.
+_NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+INERTIA_RTOL = 1e-6  # of the largest principal moment: rounding in CAD exports, nothing more
+# Mass-matrix check (at q = 0 and two fixed random configurations): a joint whose diagonal
+# entry is below MASS_MATRIX_RTOL x the largest moves nothing; with the diagonal scaled to 1,
+# a smallest eigenvalue below MASS_MATRIX_RTOL is a singular coupling.  The robots checked
+# (urdf/, example-robot-data's double pendulum, UR5, Panda) have it above 0.05.
+MASS_MATRIX_RTOL = 1e-9
+# Position limits the simulator does not enforce but that restrict nothing either: a revolute
+# range of a full turn (angles are wrapped) and a prismatic rail reaching +-UNBOUNDED_RAIL m
+# (the paper's carts: +-100 m; their task leaves the rail at 2 m).  Others are warned about.
+FULL_TURN_ATOL = 1e-3
+UNBOUNDED_RAIL = 100.0
 
 
 def wrap_angle(theta):
@@ -86,31 +113,160 @@ def _read_urdf_xml(path: Path) -> ET.Element:
     return root
 
 
+def _urdf_number(element: ET.Element, attr: str, at: str) -> float:
+    """``element``'s attribute ``attr`` as urdfdom would read it, else :class:`PhysicsError`."""
+    text = element.get(attr)
+    if text is None:
+        raise PhysicsError(f"{at} <{element.tag}> has no {attr} attribute (urdfdom would zero the link's inertia)")
+    if not _NUMBER.fullmatch(text) or not math.isfinite(float(text)):  # 1e400 reads as inf
+        raise PhysicsError(f'{at} <{element.tag} {attr}="{text}">: {text!r} is not a finite number')
+    return float(text)
+
+
+def _urdf_vector(element: ET.Element, attr: str, at: str) -> np.ndarray:
+    text = element.get(attr)
+    parts = [p for p in text.split(" ") if p]  # urdfdom splits on spaces only
+    where = f'{at} <{element.tag} {attr}="{text}">:'
+    if len(parts) != 3:
+        raise PhysicsError(f"{where} expected 3 finite numbers separated by spaces, got {len(parts)} value(s)")
+    for p in parts:
+        if not _NUMBER.fullmatch(p) or not math.isfinite(float(p)):
+            raise PhysicsError(f"{where} {p!r} is not a finite number")
+    return np.array([float(p) for p in parts])
+
+
+def _check_inertials(root: ET.Element, path: Path, unphysical: str = "refuse") -> dict[str, float]:
+    """Every link's ``<inertial>``, read from the XML: refuses what urdfdom would zero or what is
+    not physical (with ``unphysical="warn"``, a tensor that is not positive semi-definite or
+    breaks the triangle inequality only warns: some published robot URDFs have such links).
+    Returns each link's mass [kg] (0 without an ``<inertial>``)."""
+    def refuse(msg: str) -> None:
+        hint = "; fix the URDF, or load it with System(..., unphysical_inertia='warn') to go on anyway"
+        if unphysical == "warn":
+            warnings.warn(msg, stacklevel=4)
+        else:
+            raise PhysicsError(msg + hint)
+
+    masses: dict[str, float] = {}
+    for link in root.findall("link"):
+        name = link.get("name")
+        masses[name] = 0.0
+        for inertial in link.findall("inertial"):
+            at = f"{path}: link '{name}': <inertial>"
+            origin = inertial.find("origin")
+            if origin is not None:
+                for key in ("xyz", "rpy"):
+                    if origin.get(key) is not None:
+                        _urdf_vector(origin, key, at)
+            mass = inertial.find("mass")
+            if mass is None:
+                raise PhysicsError(f"{at} has no <mass> element (urdfdom would zero the link's inertia)")
+            m = _urdf_number(mass, "value", at)
+            if m < 0:
+                raise PhysicsError(f'{at} <mass value="{mass.get("value")}">: the mass is negative')
+            tensor = inertial.find("inertia")
+            if tensor is None:
+                raise PhysicsError(f"{at} has no <inertia> element (urdfdom would zero the link's inertia)")
+            v = {k: _urdf_number(tensor, k, at) for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
+            I = np.array([[v["ixx"], v["ixy"], v["ixz"]],
+                          [v["ixy"], v["iyy"], v["iyz"]],
+                          [v["ixz"], v["iyz"], v["izz"]]])
+            lam = np.linalg.eigvalsh(I)  # ascending principal moments
+            tol = INERTIA_RTOL * np.abs(lam).max()
+            moments = ", ".join(f"{x:.6g}" for x in lam)
+            if lam[0] < -tol:
+                refuse(f"{at} <inertia> is not positive semi-definite: principal moments "
+                                   f"{moments} kg m^2 (ixx={v['ixx']:g}, iyy={v['iyy']:g}, izz={v['izz']:g}, "
+                                   f"ixy={v['ixy']:g}, ixz={v['ixz']:g}, iyz={v['iyz']:g})")
+            elif lam[0] + lam[1] < lam[2] - tol:
+                refuse(f"{at} <inertia> violates the triangle inequality of its principal "
+                                   f"moments ({lam[0]:.6g} + {lam[1]:.6g} < {lam[2]:.6g} kg m^2): no rigid "
+                                   f"body has this inertia (ixx={v['ixx']:g}, iyy={v['iyy']:g}, "
+                                   f"izz={v['izz']:g}, ixy={v['ixy']:g}, ixz={v['ixz']:g}, iyz={v['iyz']:g})")
+            masses[name] += m
+    return masses
+
+
+def _moving_ancestors(root: ET.Element) -> dict[str, str]:
+    """Link name -> the name of the nearest non-fixed joint above it (``"universe"`` for the
+    links fixed to the root): the Pinocchio joint whose body the link's inertia is merged into."""
+    parent = {j.find("child").get("link"): j for j in root.findall("joint")
+              if j.find("child") is not None and j.find("parent") is not None}
+    out: dict[str, str] = {}
+    for link in root.findall("link"):
+        name, seen = link.get("name"), set()
+        k = name
+        while k in parent and k not in seen:
+            seen.add(k)
+            j = parent[k]
+            if j.get("type") != "fixed":
+                out[name] = j.get("name")
+                break
+            k = j.find("parent").get("link")
+        else:
+            out[name] = "universe"
+    return out
+
+
+def check_scalar(value, name: str, where: str = "") -> float:
+    """``value`` as a finite float, else :class:`PhysicsError` naming ``name`` and the value."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise PhysicsError(f"{where}{name} must be a finite number, got {value!r}") from None
+    if arr.shape != ():
+        raise PhysicsError(f"{where}{name} must be a single number, got {value!r} (shape {arr.shape})")
+    x = float(arr)
+    if not math.isfinite(x):
+        raise PhysicsError(f"{where}{name} must be a finite number, got {value!r}")
+    return x
+
+
+def check_time_step(dt, where: str = "") -> float:
+    """A positive, finite time step, else :class:`PhysicsError`."""
+    x = check_scalar(dt, "time step dt", where)
+    if x <= 0:
+        raise PhysicsError(f"{where}time step dt must be positive, got {dt!r}")
+    return x
+
+
 class System:
     """A URDF as a Pinocchio model with joint kinds, actuation, gravity and time step.
 
     Parameters
     ----------
     urdf : path to the URDF file.
-    gravity : magnitude of gravity along -z.  Default: the ``gravity`` attribute of the
-        URDF's ``<physmbrl>`` element if present, else 9.81.
-    dt : control time step.  Default: the ``dt`` attribute of ``<physmbrl>``, else 0.01.
+    gravity : magnitude of gravity along -z (a finite number).  Default: the ``gravity``
+        attribute of the URDF's ``<physmbrl>`` element if present, else 9.81.
+    dt : control time step (positive, finite).  Default: the ``dt`` attribute of
+        ``<physmbrl>``, else 0.01.
+    unphysical_inertia : ``"refuse"`` (default) or ``"warn"``: what to do with a link whose
+        inertia tensor is not positive semi-definite or breaks the triangle inequality of its
+        principal moments (several published robots, e.g. example-robot-data's ANYmal, have
+        such links).  Non-numbers, missing elements and negative masses are always refused.
+
+    Raises :class:`~physmbrl.errors.PhysicsError` (a ValueError) for the checks listed in the
+    module docstring, and warns (UserWarning, once per load) about what the URDF says but
+    the simulator ignores: damping and friction, position limits, ``<mimic>``.
     """
 
-    def __init__(self, urdf: str | Path, gravity: float | None = None, dt: float | None = None):
+    def __init__(self, urdf: str | Path, gravity: float | None = None, dt: float | None = None,
+                 unphysical_inertia: str = "refuse"):
+        if unphysical_inertia not in ("refuse", "warn"):
+            raise ValueError(f"unphysical_inertia must be 'refuse' or 'warn', got {unphysical_inertia!r}")
         self.path = Path(urdf)
         root = _read_urdf_xml(self.path)
         meta = root.find("physmbrl")
         meta = {} if meta is None else meta.attrib
         self.name = root.get("name") or self.path.stem
+        self.gravity = self._setting("gravity", gravity, meta, DEFAULT_GRAVITY)
+        self.dt = self._setting("dt", dt, meta, DEFAULT_DT)
+        link_masses = _check_inertials(root, self.path, unphysical_inertia)  # before urdfdom can zero a bad one
         try:
             self.model = pin.buildModelFromUrdf(str(self.path))
         except Exception as err:  # Pinocchio raises ValueError/RuntimeError with C++ text
             raise URDFError(f"Pinocchio could not load {self.path}: {err}") from None
-        self.gravity = float(gravity if gravity is not None else meta.get("gravity", DEFAULT_GRAVITY))
-        self.dt = float(dt if dt is not None else meta.get("dt", DEFAULT_DT))
-        if not (self.dt > 0 and math.isfinite(self.dt)):
-            raise URDFError(f"{self.path}: time step dt must be positive, got {self.dt}")
+        self._check_loaded_masses(root, link_masses)
         self.model.gravity.linear = np.array([0.0, 0.0, -self.gravity])
         self.data = self.model.createData()
         self.joints = self._read_joints()
@@ -120,7 +276,103 @@ class System:
                           "(physmbrl simulates frictionless rigid bodies, as the paper)", stacklevel=2)
         if self.n == 0:
             raise URDFError(f"{self.path}: the URDF has no movable joint")
+        self._warn_ignored_joint_elements(root)
         self._build_index_arrays()
+        self._check_mass_matrix()
+
+    # -- checks at load -------------------------------------------------------------------
+    def _setting(self, key: str, given, meta: dict, default: float) -> float:
+        """gravity or dt: the argument if given, else ``<physmbrl key=...>``, else the default."""
+        if given is not None:
+            where, value = f"{self.path}: ", given
+        elif key in meta:
+            where, value = f'{self.path}: <physmbrl {key}="{meta[key]}">: ', meta[key]
+        else:
+            return default
+        return check_time_step(value, where) if key == "dt" else check_scalar(value, key, where)
+
+    def _check_loaded_masses(self, root: ET.Element, link_masses: dict[str, float]) -> None:
+        """What Pinocchio loaded against the XML: urdfdom zeroes an ``<inertial>`` it cannot parse
+        (printing "Could not parse inertial element"); the XML check above mirrors its number
+        syntax, this catches what slips through (e.g. a tab between vector components)."""
+        expected: dict[str, float] = {}
+        links: dict[str, list[str]] = {}
+        for link, joint in _moving_ancestors(root).items():
+            expected[joint] = expected.get(joint, 0.0) + link_masses.get(link, 0.0)
+            links.setdefault(joint, []).append(link)
+        for jid in range(self.model.njoints):
+            name = self.model.names[jid]
+            want, got = expected.get(name, 0.0), float(self.model.inertias[jid].mass)
+            if abs(got - want) > 1e-9 * max(1.0, abs(want)):
+                bad = [x for x in links.get(name, []) if link_masses.get(x, 0.0) != 0.0] or links.get(name, [])
+                raise PhysicsError(
+                    f"{self.path}: urdfdom could not parse the <inertial> of link(s) "
+                    f"{', '.join(repr(x) for x in bad)}: Pinocchio loaded {got:g} kg where the URDF "
+                    f"says {want:g} kg (write its numbers separated by single spaces)")
+
+    def _warn_ignored_joint_elements(self, root: ET.Element) -> None:
+        """Warn once, naming the joints, about position limits and ``<mimic>``, which the
+        simulator ignores (it integrates every joint freely and independently)."""
+        limited = []
+        for x in self.joints:
+            if x.continuous:
+                continue
+            lo = float(self.model.lowerPositionLimit[x.idx_q])
+            hi = float(self.model.upperPositionLimit[x.idx_q])
+            if x.kind == "revolute":
+                free = hi - lo >= 2 * math.pi - FULL_TURN_ATOL
+            else:
+                free = lo <= -UNBOUNDED_RAIL and hi >= UNBOUNDED_RAIL
+            if not free:
+                limited.append(f"{x.name} [{lo:g}, {hi:g}]")
+        if limited:
+            warnings.warn(f"{self.path}: joint position limits in the URDF are ignored (physmbrl does "
+                          f"not enforce them): {', '.join(limited)}", stacklevel=3)
+        mimics = [f"{j.get('name')} (mimics {j.find('mimic').get('joint')})"
+                  for j in root.findall("joint") if j.find("mimic") is not None]
+        if mimics:
+            warnings.warn(f"{self.path}: <mimic> in the URDF is ignored, these joints move "
+                          f"independently: {', '.join(mimics)}", stacklevel=3)
+
+    def _check_mass_matrix(self) -> None:
+        """M(q) positive definite at q = 0 and at two fixed random configurations, else a
+        :class:`PhysicsError` naming the joint(s) and the links they move."""
+        rng = np.random.default_rng(0)
+        data = self.model.createData()
+        pin.computeSubtreeMasses(self.model, data)
+        for q in (np.zeros(self.n), *rng.uniform(-np.pi, np.pi, (2, self.n))):
+            M = self.mass_matrix(q)
+            d = np.diag(M).copy()
+            at = "" if not q.any() else f" at q = [{', '.join(f'{x:.3g}' for x in q)}]"
+            for i in np.flatnonzero(~(d > MASS_MATRIX_RTOL * d.max())):
+                jid = int(i) + 1  # one Pinocchio joint per degree of freedom, in order
+                mass = float(data.mass[jid])
+                links = self._links_moved_by(jid)
+                moved = ("link " if len(links) == 1 else "links ") + ", ".join(repr(x) for x in links)
+                what = ("no mass" if mass <= 0 else
+                        f"{mass:g} kg but no inertia about the joint's axis{at} (the mass lies on the "
+                        "axis and the rotational inertia is zero)")
+                raise PhysicsError(
+                    f"{self.path}: joint '{self.joints[i].name}' moves {moved} with {what}: the mass "
+                    "matrix is singular; give the moving links a positive <mass> and <inertia> "
+                    "(massless fixed frames are fine)")
+            scale = 1.0 / np.sqrt(d)
+            lam, vec = np.linalg.eigh(M * np.outer(scale, scale))
+            if lam[0] <= MASS_MATRIX_RTOL:
+                names = [self.joints[i].name for i in np.flatnonzero(np.abs(vec[:, 0]) >= 0.1)]
+                moved = sorted({x for i in np.flatnonzero(np.abs(vec[:, 0]) >= 0.1)
+                                for x in self._direct_links(int(i) + 1)})
+                raise PhysicsError(
+                    f"{self.path}: the mass matrix is singular{at}: joints "
+                    f"{', '.join(repr(x) for x in names)} move no independent inertia (check the "
+                    f"<mass> and <inertia> of link(s) {', '.join(repr(x) for x in moved)})")
+
+    def _direct_links(self, jid: int) -> list[str]:
+        return [f.name for f in self.model.frames if f.type == pin.FrameType.BODY and f.parentJoint == jid]
+
+    def _links_moved_by(self, jid: int) -> list[str]:
+        sub = set(self.model.subtrees[jid])
+        return [f.name for f in self.model.frames if f.type == pin.FrameType.BODY and f.parentJoint in sub]
 
     # -- structure ------------------------------------------------------------------
     def _read_joints(self) -> list[Joint]:

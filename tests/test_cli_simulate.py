@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from physmbrl.paper import SYSTEMS as PAPER_SYSTEMS
+
 PHYSMBRL = [sys.executable, "-m", "physmbrl.cli"]
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -47,6 +49,8 @@ def test_simulate_example_robot_data_double_pendulum(erd_double_pendulum):
     (["urdf/acrobot.urdf", "--q0", "1", "2", "3"], "--q0 must have 2 entries"),
     (["urdf/acrobot.urdf", "--dt", "5", "--policy", "random"], "diverged"),
     (["urdf/acrobot.urdf", "--q0", "nan", "0"], "NaN"),
+    (["pendulum", "--dt", "nan"], "time step dt must be a finite number, got nan"),
+    (["pendulum", "--steps", str(10**14)], "--steps 100000000000000 is too many: the maximum is 10,000,000"),
 ])
 def test_bad_input_is_one_line_no_traceback(args, message):
     p = run("simulate", *args)
@@ -66,6 +70,81 @@ def test_bad_urdf_files_one_line(tmp_path):
     for f, msg in ((bad, "malformed URDF"), (flo, "joint 'base' is of type 'floating'")):
         p = run("simulate", f)
         assert p.returncode == 2 and "Traceback" not in p.stderr and msg in p.stderr, p.stderr
+
+
+def one_line_error(p) -> str:
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    assert "Traceback" not in p.stderr
+    lines = [x for x in p.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1, p.stderr
+    return lines[0]
+
+
+PENDULUM = (ROOT / "urdf" / "pendulum.urdf").read_text()
+
+
+@pytest.mark.parametrize("old, new, named", [
+    ('ixx="0"', 'ixx="abc"', """link 'link1': <inertial> <inertia ixx="abc">: 'abc' is not a finite number"""),
+    ('<mass value="1.0"/>', '<mass value="0"/>', "joint 'link1_joint' moves link 'link1' with no mass"),
+    ('dt="0.02"', 'dt="abc"', """<physmbrl dt="abc">: time step dt must be a finite number, got 'abc'"""),
+])
+def test_bad_physics_in_urdf_is_one_line_at_load(tmp_path, old, new, named):
+    bad = tmp_path / "bad.urdf"
+    bad.write_text(PENDULUM.replace(old, new))
+    line = one_line_error(run("simulate", bad, "--steps", "10"))
+    assert named in line and str(bad) in line, line
+
+
+def test_huge_steps_refused_before_allocating():
+    line = one_line_error(run("simulate", "acrobot", "--steps", 10**14))
+    assert "the maximum is 10,000,000" in line and "PB of memory" in line, line
+
+
+def test_unreliable_integration_warns_in_one_line_and_exits_0():
+    p = run("simulate", "pendulum", "--dt", "1", "--steps", "200")
+    assert p.returncode == 0, p.stderr
+    lines = [x for x in p.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and "warning: the integration is unreliable at dt = 1 s" in lines[0], p.stderr
+    assert "energy drift reaches 42%" in lines[0] and "threshold 10%" in lines[0]
+    assert "energy drift" in p.stdout  # the summary is still printed
+
+
+@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+def test_default_runs_give_no_energy_warning(name):
+    p = run("simulate", name)
+    assert p.returncode == 0 and p.stderr == "", p.stderr
+
+
+def test_out_directory_is_refused_before_simulating(tmp_path):
+    p = run("simulate", "pendulum", "--steps", "10", "--out", tmp_path)
+    line = one_line_error(p)
+    assert f"--out {tmp_path} is a directory" in line, line
+    assert p.stdout == "" and list(tmp_path.iterdir()) == []  # numpy would have written DIR/.npz
+
+
+def test_out_in_missing_directory_is_refused_before_simulating(tmp_path):
+    target = tmp_path / "nowhere" / "traj.npz"
+    p = run("simulate", "pendulum", "--steps", "10", "--out", target)
+    line = one_line_error(p)
+    assert f"the directory {target.parent} does not exist" in line, line
+    assert p.stdout == ""  # nothing was simulated
+
+
+def test_printed_paths_are_the_written_paths(tmp_path):
+    """numpy appends .npz, matplotlib .png: the summary names the files really written, and
+    an existing file there is overwritten as before."""
+    (tmp_path / "traj.npz").write_bytes(b"old")
+    p = run("simulate", "pendulum", "--steps", "10", "--out", tmp_path / "traj", "--plot", tmp_path / "pic")
+    assert p.returncode == 0, p.stderr
+    assert f"trajectory   {tmp_path / 'traj.npz'}" in p.stdout.splitlines()
+    assert f"plot         {tmp_path / 'pic.png'}" in p.stdout.splitlines()
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["pic.png", "traj.npz"]
+    assert np.load(tmp_path / "traj.npz")["q"].shape == (11, 1)
+
+
+def test_unwritable_plot_format_is_refused_before_simulating(tmp_path):
+    p = run("simulate", "pendulum", "--steps", "10", "--plot", tmp_path / "pic.foo")
+    assert "Matplotlib cannot write '.foo' files" in one_line_error(p) and p.stdout == ""
 
 
 def test_help_explains_every_option():

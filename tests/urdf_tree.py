@@ -19,10 +19,13 @@ JOINTS = [  # name, parent link, child link, type, axis, effort
 ]
 
 
-def _inertia(rng):
-    A = rng.standard_normal((3, 3))
-    I = 0.05 * (A @ A.T) + 0.01 * np.eye(3)
-    return I
+def _inertia(rng, m):
+    """A full, physically consistent inertia tensor: a solid box of mass m with random sides,
+    rotated at random (so its principal moments obey the triangle inequality)."""
+    R, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    a, b, c = rng.uniform(0.1, 0.8, 3)
+    moments = m / 12.0 * np.array([b * b + c * c, a * a + c * c, a * a + b * b])
+    return R @ np.diag(moments) @ R.T
 
 
 def tree_urdf(seed: int = 0) -> str:
@@ -35,7 +38,7 @@ def tree_urdf(seed: int = 0) -> str:
             continue
         m = rng.uniform(0.2, 1.5)
         c = rng.uniform(-0.3, 0.3, 3)
-        I = _inertia(rng)
+        I = _inertia(rng, m)
         out.append(f'  <link name="{name}"><inertial><origin xyz="{c[0]} {c[1]} {c[2]}" rpy="0 0 0"/>'
                    f'<mass value="{m}"/><inertia ixx="{I[0, 0]}" ixy="{I[0, 1]}" ixz="{I[0, 2]}" '
                    f'iyy="{I[1, 1]}" iyz="{I[1, 2]}" izz="{I[2, 2]}"/></inertial></link>')

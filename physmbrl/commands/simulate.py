@@ -16,6 +16,15 @@ joint_names    (n,)         joint names, root to tip
 urdf, system   ()           the URDF path and the robot's name
 dt, format     ()           the time step and the format version (1)
 =============  ===========  ===================================================
+
+Checks.  ``--steps`` is at most :data:`MAX_STEPS` (refused before anything is allocated, with
+the memory the run would need).  ``--out`` and ``--plot`` are checked before simulating: a
+directory or a missing parent directory is refused; a name without ``.npz`` (``--plot``:
+without a suffix) gets it appended, as NumPy (Matplotlib) would, and the summary prints the
+path actually written.  An existing file at that path is overwritten, as before.  When the
+run's own energy check (the relative drift of a passive run, or the relative error of the
+energy balance of a driven one, maximum over the run) exceeds :data:`UNRELIABLE_ENERGY`, a
+one-line warning on stderr says that the integration is unreliable at this dt (exit code 0).
 """
 
 from __future__ import annotations
@@ -23,11 +32,17 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 POLICIES = ("zero", "random", "sine")
 DIVERGED = 1e8  # |q| or |v| beyond this is reported as a diverging simulation
+MAX_STEPS = 10_000_000  # 0.9 GB of trajectory for the acrobot, 3.2 GB for the 9-DoF Panda
+# Relative energy error (see energy_error) above which the integration is called unreliable.
+# Passive runs of every URDF in urdf/ at its default dt stay below 0.025 (1000 steps from the
+# default start, from near upright and from q = 2 rad); the pendulum at dt = 1 s reaches 0.42.
+UNRELIABLE_ENERGY = 0.1
 
 
 def register(sub) -> None:
@@ -71,6 +86,10 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
 
     if steps < 1:
         raise ShapeError(f"--steps must be at least 1, got {steps}")
+    if steps > MAX_STEPS:
+        need = trajectory_bytes(steps, system.n, system.n_actuators)
+        raise ShapeError(f"--steps {steps} is too many: the maximum is {MAX_STEPS:,} "
+                         f"(the trajectory alone would need {_human_bytes(need)} of memory)")
     task = SwingUpTask(system)
     sim = Simulator(system, dt=dt, integrator=integrator)
     rng = np.random.default_rng(seed)
@@ -102,10 +121,64 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
             "urdf": str(system.path), "system": system.name, "dt": sim.dt, "format": 1}
 
 
+def trajectory_bytes(steps: int, n: int, m: int) -> int:
+    """Bytes of the arrays of a trajectory of ``steps`` steps (float64): t, q, v, energy over
+    steps + 1 states, action, tau, work, reward over the steps."""
+    return 8 * ((steps + 1) * (2 * n + 2) + steps * (m + n + 2))
+
+
+def _human_bytes(b: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if b < 1000 or unit == "PB":
+            return f"{b:.3g} {unit}"
+        b /= 1000
+    return f"{b:.3g} EB"  # not reached
+
+
 def energy_scale(traj) -> float:
     """A physical energy scale for relative drift: the spread of kinetic + potential energy."""
     E = traj["energy"]
     return float(max(np.ptp(E), abs(E[0]), 1e-12))
+
+
+def energy_error(traj, passive: bool) -> float:
+    """The run's energy check, relative to :func:`energy_scale`, maximum over the run:
+    |E(t) - E(0)| for a passive run, |E(t) - E(0) - W(t)| (actuator work W) for a driven one."""
+    E = traj["energy"]
+    err = E[1:] - E[0] if passive else E[1:] - E[0] - np.cumsum(traj["work"])
+    return float(np.abs(err).max() / energy_scale(traj))
+
+
+def output_path(path: str, suffix: str, option: str) -> Path:
+    """The file that ``--out``/``--plot`` will really write, checked before simulating.
+
+    NumPy's ``savez`` appends ``.npz`` to a name without it, Matplotlib's ``savefig`` appends
+    ``.png`` to a name without a suffix: the same is done here so that the printed path is
+    the written one.  A directory, or a parent directory that does not exist, is refused.
+    """
+    if path.endswith(("/", "\\")) or Path(path).is_dir():
+        raise IsADirectoryError(f"{option} {path} is a directory; give a file name, e.g. "
+                                f"{Path(path) / ('traj' + suffix)}")
+    if suffix == ".npz":
+        if not path.endswith(".npz"):
+            path += ".npz"
+    elif Path(path).suffix == "":
+        path += suffix
+    else:
+        fmt = Path(path).suffix[1:].lower()
+        import matplotlib
+        matplotlib.use("Agg")
+        from matplotlib.backend_bases import FigureCanvasBase
+        formats = FigureCanvasBase.get_supported_filetypes()
+        if fmt not in formats:
+            raise ValueError(f"{option} {path}: Matplotlib cannot write '.{fmt}' files "
+                             f"(supported: {', '.join('.' + x for x in sorted(formats))})")
+    p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(f"{option} {path} is a directory; give a file name")
+    if not p.parent.is_dir():
+        raise FileNotFoundError(f"{option} {path}: the directory {p.parent} does not exist")
+    return p
 
 
 def plot_trajectory(traj: dict, path: str) -> None:
@@ -135,27 +208,36 @@ def run(args) -> int:
     from ..system import load_system
 
     system = load_system(args.urdf, dt=args.dt)
+    out = output_path(args.out, ".npz", "--out") if args.out else None
+    plot = output_path(args.plot, ".png", "--plot") if args.plot else None
     t0 = time.perf_counter()
     traj = simulate(system, args.steps, args.policy, args.seed, args.q0, args.v0, args.dt, args.integrator)
     wall = time.perf_counter() - t0
     W = np.cumsum(traj["work"])
     balance = traj["energy"][1:] - traj["energy"][0] - W
     scale = energy_scale(traj)
+    passive = args.policy == "zero" or system.n_actuators == 0
     print(system.describe())
     print(f"steps        {args.steps} (dt {traj['dt']} s, {traj['t'][-1]:.2f} s simulated, {args.integrator})")
     print(f"wall time    {wall:.3f} s ({args.steps / wall:,.0f} steps/s incl. energy and reward)")
     print(f"return       {traj['reward'].sum():.3f}")
-    if args.policy == "zero" or system.n_actuators == 0:
+    if passive:
         print(f"energy drift {abs(traj['energy'][-1] - traj['energy'][0]):.3e} J "
               f"(relative {abs(traj['energy'][-1] - traj['energy'][0]) / scale:.3e}, passive run)")
     else:
         print(f"energy balance max |E(t) - E(0) - W(t)| = {np.abs(balance).max():.3e} J "
               f"(relative {np.abs(balance).max() / scale:.3e})")
-    if args.out:
-        np.savez(args.out, **traj)
-        print(f"trajectory   {args.out}")
-    if args.plot:
-        plot_trajectory(traj, args.plot)
-        print(f"plot         {args.plot}")
+    if out is not None:
+        np.savez(out, **traj)
+        print(f"trajectory   {out}")
+    if plot is not None:
+        plot_trajectory(traj, str(plot))
+        print(f"plot         {plot}")
     sys.stdout.flush()
+    err = energy_error(traj, passive)
+    if err > UNRELIABLE_ENERGY:
+        what = "energy drift" if passive else "energy balance error"
+        print(f"physmbrl simulate: warning: the integration is unreliable at dt = {traj['dt']:g} s: "
+              f"the {what} reaches {err:.0%} of the energy scale (threshold {UNRELIABLE_ENERGY:.0%}); "
+              "try a smaller --dt", file=sys.stderr)
     return 0

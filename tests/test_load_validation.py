@@ -1,0 +1,301 @@
+"""Physics checked at load: bad inertials, massless moving links, ignored URDF elements,
+gravity and dt, and the environments' call order.
+
+The bad URDFs are urdf/pendulum.urdf with one value edited (a point mass of 1 kg at 1 m
+below a revolute joint about y), or small trees written here.
+"""
+
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from physmbrl.env import PAPER_SYSTEMS, URDF_DIR, PhysmbrlEnv, PhysmbrlVectorEnv, example_robot_data_dir
+from physmbrl.errors import PhysicsError, URDFError
+from physmbrl.sim import Simulator
+from physmbrl.system import System
+
+PENDULUM = (URDF_DIR / "pendulum.urdf").read_text()
+INERTIAL_ORIGIN = '<origin xyz="0 0 1.0" rpy="0 0 0"/>\n      <mass'
+MASS = '<mass value="1.0"/>'
+INERTIA = '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/>'
+
+
+def edited(tmp_path: Path, old: str, new: str, name: str = "bad.urdf") -> Path:
+    assert PENDULUM.count(old) == 1, old
+    p = tmp_path / name
+    p.write_text(PENDULUM.replace(old, new))
+    return p
+
+
+def load_quietly(path, **kw) -> System:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return System(path, **kw)
+
+
+# -- the inertial, read from the XML ------------------------------------------------------
+@pytest.mark.parametrize("old, new, named", [
+    ('ixx="0"', 'ixx="abc"', '<inertia ixx="abc">'),          # urdfdom zeroes the inertia, keeps the mass
+    (MASS, '<mass value="abc"/>', '<mass value="abc">'),      # urdfdom zeroes the whole inertial
+    (MASS, '<mass value="nan"/>', '<mass value="nan">'),
+    (MASS, '<mass value="inf"/>', '<mass value="inf">'),
+    ('izz="0"', 'izz="1e400"', '<inertia izz="1e400">'),       # overflows to inf
+    ('iyz="0"', 'iyz="0.5 "', '<inertia iyz="0.5 ">'),         # urdfdom refuses trailing blanks
+    (INERTIAL_ORIGIN, INERTIAL_ORIGIN.replace("0 0 1.0", "0 0 abc"), '<origin xyz="0 0 abc">'),
+    (INERTIAL_ORIGIN, INERTIAL_ORIGIN.replace('rpy="0 0 0"', 'rpy="0 nan 0"'), '<origin rpy="0 nan 0">'),
+    (INERTIAL_ORIGIN, INERTIAL_ORIGIN.replace("0 0 1.0", "0 1.0"), '<origin xyz="0 1.0">'),
+])
+def test_unparsable_or_non_finite_inertial_value_names_link_and_value(tmp_path, old, new, named):
+    with pytest.raises(PhysicsError) as err:
+        System(edited(tmp_path, old, new))
+    msg = str(err.value)
+    assert "link 'link1'" in msg and named in msg, msg
+    assert isinstance(err.value, ValueError) and isinstance(err.value, URDFError)
+
+
+@pytest.mark.parametrize("old, new, named", [
+    (MASS, "", "has no <mass> element"),
+    (INERTIA, "", "has no <inertia> element"),
+    (MASS, "<mass/>", "<mass> has no value attribute"),
+    ('ixx="0" ', "", "<inertia> has no ixx attribute"),
+])
+def test_incomplete_inertial_names_link(tmp_path, old, new, named):
+    with pytest.raises(PhysicsError, match="link 'link1'") as err:
+        System(edited(tmp_path, old, new))
+    assert named in str(err.value)
+
+
+def test_negative_mass_is_refused(tmp_path):
+    with pytest.raises(PhysicsError, match=r"""link 'link1': <inertial> <mass value="-1.0">: the mass is negative"""):
+        System(edited(tmp_path, MASS, '<mass value="-1.0"/>'))
+
+
+def test_inertia_not_positive_semi_definite_is_refused(tmp_path):
+    bad = '<inertia ixx="0.01" ixy="0.02" ixz="0" iyy="0.01" iyz="0" izz="0.01"/>'  # moments -0.01, 0.01, 0.03
+    with pytest.raises(PhysicsError, match=r"link 'link1'.*not positive semi-definite.*-0\.01, 0\.01, 0\.03"):
+        System(edited(tmp_path, INERTIA, bad))
+
+
+def test_inertia_violating_the_triangle_inequality_is_refused(tmp_path):
+    bad = '<inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.05"/>'
+    with pytest.raises(PhysicsError, match=r"link 'link1'.*triangle inequality.*0\.01 \+ 0\.01 < 0\.05"):
+        System(edited(tmp_path, INERTIA, bad))
+
+
+def test_triangle_inequality_has_a_rounding_tolerance(tmp_path):
+    """A thin rod (I, I, 0) sits on the boundary; CAD rounding just past it still loads."""
+    ok = '<inertia ixx="0.0833333" ixy="0" ixz="0" iyy="0.0833333" iyz="0" izz="0.08333333333"/>'
+    s = System(edited(tmp_path, INERTIA, ok))
+    assert s.mass_matrix([0.0])[0, 0] == pytest.approx(1.0 + 0.0833333)
+
+
+def test_inertial_that_urdfdom_zeroes_after_the_xml_check_is_caught(tmp_path):
+    """A literal tab between vector components: the XML parser normalises it to a space,
+    urdfdom does not and zeroes the inertial ("Could not parse inertial element").  The
+    comparison of what Pinocchio loaded with the XML refuses it, naming the link."""
+    p = edited(tmp_path, INERTIAL_ORIGIN, INERTIAL_ORIGIN.replace("0 0 1.0", "0\t0\t1.0"))
+    with pytest.raises(PhysicsError, match=r"could not parse the <inertial> of link\(s\) 'link1'.*0 kg.*1 kg"):
+        System(p)
+
+
+# -- the mass matrix ---------------------------------------------------------------------------
+def test_massless_moving_link_is_named_at_load(tmp_path):
+    """Today's failure mode was "state became non-finite" at the first step."""
+    with pytest.raises(PhysicsError, match=r"joint 'link1_joint' moves link 'link1' with no mass: "
+                                           r"the mass matrix is singular"):
+        System(edited(tmp_path, MASS, '<mass value="0"/>'))
+
+
+def test_point_mass_on_the_joint_axis_is_named_at_load(tmp_path):
+    p = edited(tmp_path, INERTIAL_ORIGIN, INERTIAL_ORIGIN.replace("0 0 1.0", "0 1.0 0"))  # on the y axis
+    with pytest.raises(PhysicsError, match=r"joint 'link1_joint' moves link 'link1' with 1 kg but no "
+                                           r"inertia about the joint's axis"):
+        System(p)
+
+
+def _tree(tmp_path, links, joints, name="tree.urdf"):
+    body = "".join(links) + "".join(joints)
+    p = tmp_path / name
+    p.write_text(f'<?xml version="1.0"?><robot name="tree"><link name="world"/>{body}</robot>')
+    return p
+
+
+def _link(name, mass=None, z=0.5, inertia=0.01):
+    if mass is None:
+        return f'<link name="{name}"/>'
+    return (f'<link name="{name}"><inertial><origin xyz="0 0 {z}"/><mass value="{mass}"/>'
+            f'<inertia ixx="{inertia}" ixy="0" ixz="0" iyy="{inertia}" iyz="0" izz="{inertia}"/></inertial></link>')
+
+
+def _joint(name, parent, child, kind="revolute", z=0.0, axis="0 1 0"):
+    limit = '<limit lower="-100" upper="100" effort="1" velocity="10"/>' if kind != "fixed" else ""
+    return (f'<joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
+            f'<origin xyz="0 0 {z}"/><axis xyz="{axis}"/>{limit}</joint>')
+
+
+def test_massless_subtree_names_every_link_of_it(tmp_path):
+    p = _tree(tmp_path, [_link("a", 1.0), _link("b"), _link("c")],
+              [_joint("j1", "world", "a"), _joint("j2", "a", "b", z=1.0), _joint("j3", "b", "c", z=1.0)])
+    with pytest.raises(PhysicsError, match=r"joint 'j2' moves links 'b', 'c' with no mass"):
+        System(p)
+
+
+def test_singular_coupling_names_the_joints(tmp_path):
+    """Two revolute joints about the same axis through the same point, the first link
+    massless: each joint alone moves the rod, together they move nothing independently."""
+    p = _tree(tmp_path, [_link("a"), _link("b", 1.0)],
+              [_joint("j1", "world", "a"), _joint("j2", "a", "b")])
+    with pytest.raises(PhysicsError, match=r"mass matrix is singular: joints 'j1', 'j2' move no independent "
+                                           r"inertia \(check the <mass> and <inertia> of link\(s\) 'a', 'b'\)"):
+        System(p)
+
+
+def test_massless_links_that_keep_the_mass_matrix_definite_load(tmp_path):
+    """A massless fixed frame, a massless cart under a pole, and a massless intermediate
+    link whose child (attached by a fixed joint) carries the mass."""
+    p = _tree(tmp_path,
+              [_link("frame"), _link("cart"), _link("pole", 0.1), _link("arm"), _link("bob", 0.2)],
+              [_joint("mount", "world", "frame", "fixed"),
+               _joint("slider", "frame", "cart", "prismatic", axis="1 0 0"),
+               _joint("hinge", "cart", "pole"),
+               _joint("shoulder", "pole", "arm", z=1.0),
+               _joint("weld", "arm", "bob", "fixed", z=0.5)])
+    s = System(p)
+    assert s.joint_names == ["slider", "hinge", "shoulder"]
+    assert np.linalg.eigvalsh(s.mass_matrix([0.3, 0.5, -0.7]))[0] > 0
+
+
+def test_shipped_urdfs_load_without_warnings():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the paper's +-pi ranges and +-100 m rails are not warned about
+        for name in PAPER_SYSTEMS:
+            System(URDF_DIR / f"{name}.urdf")
+
+
+@pytest.mark.parametrize("urdf", [
+    "double_pendulum_description/urdf/double_pendulum.urdf",
+    "double_pendulum_description/urdf/double_pendulum_continuous.urdf",
+    "ur_description/urdf/ur5_robot.urdf",
+    "ur_description/urdf/ur5_gripper.urdf",
+    "panda_description/urdf/panda.urdf",
+])
+def test_example_robot_data_robots_load(urdf):
+    s = load_quietly(example_robot_data_dir() / urdf)
+    assert s.n in (2, 6, 9)
+
+
+def test_romeo_finger_without_mass_is_named(tmp_path):
+    """A real robot with massless moving fingers (example-robot-data's Romeo)."""
+    p = example_robot_data_dir() / "romeo_description" / "urdf" / "romeo.urdf"
+    with pytest.raises(PhysicsError, match=r"joint '\w*Finger\w*' moves links '\w*Finger\w*Link'.* with no mass"):
+        load_quietly(p)
+
+
+# -- what the URDF says and the simulator ignores ------------------------------------------------
+def test_panda_warns_about_limits_and_mimic_and_loads():
+    p = example_robot_data_dir() / "panda_description" / "urdf" / "panda.urdf"
+    with pytest.warns(UserWarning) as rec:
+        s = System(p)
+    msgs = [str(w.message) for w in rec]
+    limits = next(m for m in msgs if "position limits" in m)
+    assert "physmbrl does not enforce them" in limits
+    for name in ("panda_joint1 [-2.8973, 2.8973]", "panda_joint4 [-3.0718, -0.0698]",
+                 "panda_finger_joint1 [0, 0.04]", "panda_finger_joint2 [0, 0.04]"):
+        assert name in limits, limits
+    mimic = next(m for m in msgs if "<mimic>" in m)
+    assert "panda_finger_joint2 (mimics panda_finger_joint1)" in mimic
+    assert sum("position limits" in m for m in msgs) == 1 and sum("<mimic>" in m for m in msgs) == 1
+    assert s.n == 9  # the mimic joint stays an independent degree of freedom
+
+
+def test_narrow_revolute_limit_warns_naming_the_joint(tmp_path):
+    p = edited(tmp_path, 'lower="-3.141592653589793" upper="3.141592653589793"', 'lower="-1" upper="1.5"')
+    with pytest.warns(UserWarning, match=r"position limits in the URDF are ignored.*: link1_joint \[-1, 1\.5\]"):
+        System(p)
+
+
+def test_short_prismatic_rail_warns_naming_the_joint(tmp_path):
+    p = _tree(tmp_path, [_link("cart", 1.0)],
+              [_joint("slider", "world", "cart", "prismatic", axis="1 0 0").replace('lower="-100"', 'lower="-2"')])
+    with pytest.warns(UserWarning, match=r"position limits.*: slider \[-2, 100\]"):
+        System(p)
+
+
+# -- gravity and dt ----------------------------------------------------------------------------
+@pytest.mark.parametrize("attr, value", [("dt", "abc"), ("dt", "nan"), ("gravity", "abc"), ("gravity", "inf")])
+def test_physmbrl_element_value_names_attribute_and_value(tmp_path, attr, value):
+    old = 'dt="0.02"' if attr == "dt" else 'gravity="9.8"'
+    with pytest.raises(PhysicsError) as err:
+        System(edited(tmp_path, old, f'{attr}="{value}"'))
+    assert f'<physmbrl {attr}="{value}">' in str(err.value) and repr(value) in str(err.value)
+
+
+@pytest.mark.parametrize("gravity, message", [
+    (math.nan, "gravity must be a finite number, got nan"),
+    (math.inf, "gravity must be a finite number, got inf"),
+    ([0.0, 0.0, -9.81], r"gravity must be a single number, got \[0.0, 0.0, -9.81\] \(shape \(3,\)\)"),
+    ("down", "gravity must be a finite number, got 'down'"),
+])
+def test_non_finite_or_wrong_shape_gravity_is_refused(gravity, message):
+    with pytest.raises(PhysicsError, match=message):
+        System(URDF_DIR / "pendulum.urdf", gravity=gravity)
+
+
+def test_gravity_and_dt_given_still_work():
+    s = System(URDF_DIR / "pendulum.urdf", gravity=np.float64(3.0), dt="0.05")
+    assert (s.gravity, s.dt) == (3.0, 0.05)
+
+
+@pytest.mark.parametrize("dt", [math.nan, 0.0, -0.01, math.inf])
+def test_simulator_refuses_a_bad_time_step(dt):
+    s = System(URDF_DIR / "pendulum.urdf")
+    with pytest.raises(PhysicsError, match="time step dt must be"):
+        Simulator(s, dt=dt)
+    with pytest.raises(PhysicsError, match="time step dt must be"):
+        System(URDF_DIR / "pendulum.urdf", dt=dt)
+
+
+# -- environments ------------------------------------------------------------------------------
+def test_vector_env_step_before_reset_is_a_clear_error():
+    venv = PhysmbrlVectorEnv("pendulum", 3, backend="pinocchio")
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        venv.step(np.zeros((3, 1)))
+    venv.reset(seed=0)
+    obs, *_ = venv.step(np.zeros((3, 1)))
+    assert obs.shape == (3, venv.task.obs_dim)
+
+
+def test_single_env_step_and_state_before_reset_are_clear_errors():
+    env = PhysmbrlEnv("pendulum")
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        env.step(np.zeros(1))
+    with pytest.raises(RuntimeError, match=r"call reset\(\)"):
+        env.state
+    env.reset(seed=0)
+    env.step(np.zeros(1))
+    assert env.state[0].shape == (1,)
+
+
+def test_unphysical_inertia_can_be_downgraded_to_a_warning(tmp_path):
+    """The escape hatch for published URDFs with unphysical links: the same tensor that is
+    refused by default loads with a warning naming the link under unphysical_inertia='warn'."""
+    import warnings as _w
+
+    from physmbrl.errors import PhysicsError
+    from physmbrl.system import System
+    text = (Path(__file__).resolve().parent.parent / "urdf" / "pendulum.urdf").read_text()
+    import re
+    bad = re.sub(r'<inertia [^/]*/>', '<inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.5"/>', text, count=1)
+    assert bad != text
+    f = tmp_path / "bad.urdf"
+    f.write_text(bad)
+    with pytest.raises(PhysicsError, match="triangle inequality.*unphysical_inertia='warn'"):
+        System(f)
+    with pytest.warns(UserWarning, match="triangle inequality"):
+        s = System(f, unphysical_inertia="warn")
+    assert s.n == 1
+    with pytest.raises(ValueError, match="unphysical_inertia"):
+        System(f, unphysical_inertia="ignore")
