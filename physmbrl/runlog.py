@@ -178,7 +178,11 @@ class RunDir:
         import torch
         if not self.checkpoint_path.exists():
             return None
-        return torch.load(self.checkpoint_path, weights_only=True, map_location="cpu")
+        try:
+            return torch.load(self.checkpoint_path, weights_only=True, map_location="cpu")
+        except Exception as err:  # noqa: BLE001 - truncated, garbage, or objects beyond plain data
+            raise ValueError(f"{self.checkpoint_path} is not a readable checkpoint "
+                             f"({type(err).__name__}); it was not loaded") from None
 
     def mark_done(self) -> None:
         atomic_write_text(self.path / DONE, time.strftime("%Y-%m-%dT%H:%M:%S") + "\n")

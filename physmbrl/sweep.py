@@ -80,6 +80,8 @@ def _mbrl_argv(model: str):
 
 
 def _sac_argv(spec: RunSpec, resume: bool) -> list[str]:
+    if spec.episodes < 1:
+        raise PhysmbrlError(f"{spec.key}: a budget of {spec.episodes} episodes; it must be at least 1")
     steps = str(spec.episodes * EPISODE_STEPS)
     if resume:
         argv = ["-m", "physmbrl.cli", "sac", "--resume", spec.path, "--steps", steps]
@@ -147,8 +149,10 @@ def plan(out: str | os.PathLike, systems: list[str], methods: list[str], seeds: 
     for s in systems:
         if not Path(resolve_urdf(s)).is_file():
             raise PhysmbrlError(f"--systems: no such URDF or paper system: {s}")
-    if steps is not None and steps % EPISODE_STEPS:
-        raise PhysmbrlError(f"--steps must be a multiple of {EPISODE_STEPS}, got {steps}")
+    if steps is not None and (steps < 1 or steps % EPISODE_STEPS):
+        raise PhysmbrlError(f"--steps must be a positive multiple of {EPISODE_STEPS}, got {steps}")
+    if episodes is not None and episodes < 1:
+        raise PhysmbrlError(f"--episodes must be at least 1, got {episodes}")
     out = Path(out).resolve()
     specs = []
     for system in systems:
@@ -159,11 +163,35 @@ def plan(out: str | os.PathLike, systems: list[str], methods: list[str], seeds: 
             else:  # physmbrl train's --episodes: learning episodes after the K random ones
                 n = (episodes if episodes is not None else
                      paper_steps(method, name) // EPISODE_STEPS - MBRL_RANDOM_EPISODES)
+            if n < 1:
+                raise PhysmbrlError(f"{name}/{method}: a budget of {n} episodes; give a larger --steps/--episodes")
             for seed in seeds:
                 specs.append(RunSpec(name if system == name else str(resolve_urdf(system)), method, seed,
                                      str(out / name / method / f"seed{seed}"), int(n), threads,
                                      list((extra or {}).get(method, []))))
     return specs
+
+
+def run_state(spec: RunSpec) -> str:
+    """What the driver would do with a spec now: 'skip (done)', 'resume' or 'start'."""
+    p = Path(spec.path)
+    return "skip (done)" if (p / "DONE").exists() else "resume" if (p / "checkpoint.pt").exists() else "start"
+
+
+def describe_plan(specs: list[RunSpec]) -> list[str]:
+    """The dry run's lines: per run its budget (episodes; SAC also in environment steps), what
+    the driver would do, and the command line it would run (nothing for a finished run)."""
+    import shlex
+
+    lines = []
+    for s in specs:
+        state = run_state(s)
+        budget = (f"{s.episodes} episodes = {s.episodes * EPISODE_STEPS} env steps" if s.method == "sac" else
+                  f"{s.episodes} learning episodes" if s.method.startswith("mbrl-") else f"{s.episodes} episodes")
+        lines.append(f"{s.key:40s} {budget:36s} {state:12s} {s.path}")
+        if state != "skip (done)":
+            lines.append("    $ " + shlex.join(["python", *METHODS[s.method](s, state == "resume")]))
+    return lines
 
 
 # -- the Ray task -----------------------------------------------------------------------

@@ -202,6 +202,8 @@ def test_load_policy_sac_run_is_sb3_deterministic_and_differentiable(tmp_path):
     model = SAC("MlpPolicy", env, policy_kwargs={"net_arch": [16, 16]}, seed=0, device="cpu")
     (tmp_path / "sac_ckpt_3").mkdir()
     model.save(tmp_path / "sac_ckpt_3" / "model.zip")
+    from physmbrl.agents.sac import write_policy
+    write_policy(model, tmp_path / "sac_ckpt_3" / "policy.pt", episode=3, env_steps=3000)
     torch.save({"episode": 3, "env_steps": 3000, "dir": "sac_ckpt_3"}, tmp_path / "checkpoint.pt")
     (tmp_path / "config.json").write_text(json.dumps({"algorithm": "stable_baselines3.SAC", "urdf": "cartpole",
                                                       "dt": 0.01}))

@@ -289,3 +289,86 @@ def test_replay_of_a_urdf_with_package_meshes():
     cmds = scene.recorder.commands()
     assert info["frames"] == 11
     assert sum(b"_meshfile" in c for c in cmds) >= 3  # base and two links, as mesh data
+
+
+def _server_children(psutil, parent_pid: int, timeout: float = 120.0) -> list:
+    import time
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            kids = [p for p in psutil.Process(parent_pid).children(recursive=True)
+                    if "physmbrl.viz.server" in " ".join(p.cmdline())]
+        except psutil.NoSuchProcess:
+            return []
+        if kids:
+            return kids
+        time.sleep(0.2)
+    return []
+
+
+def _gone(psutil, proc, timeout: float) -> bool:
+    try:
+        proc.wait(timeout)  # works for a process that is not our child too (polls)
+        return True
+    except psutil.TimeoutExpired:
+        return proc.status() == psutil.STATUS_ZOMBIE
+
+
+# The portable fallback alone: a parent starting the server as start_server does, with the Linux
+# parent-death signal disabled in the child (prctl is given an invalid option and fails).
+_WATCHER_ONLY = """
+import os, subprocess, sys, time
+code = ("import physmbrl.viz.server as s; s.PR_SET_PDEATHSIG = 0; s.main(parent_pid=%d)" % os.getpid())
+p = subprocess.Popen([sys.executable, "-u", "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                     stderr=subprocess.DEVNULL, start_new_session=True)
+p.stdout.readline(); p.stdout.readline()
+print("ready", flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.parametrize("how", ["cli", "start_server", "watcher-only"])
+def test_live_server_dies_with_its_parent_on_sigkill(tmp_path, how):
+    """SIGKILL the process that started the meshcat server (`physmbrl replay` in live mode, a bare
+    start_server() caller, or one whose server has only the portable stdin/ppid watcher): the
+    server must not outlive it. Real processes; the server is killed in teardown whatever happens."""
+    import signal
+    import sys
+    import time
+
+    psutil = pytest.importorskip("psutil")
+    if how == "cli":
+        traj = tmp_path / "pend.npz"
+        assert main(["simulate", "pendulum", "--steps", "20", "--out", str(traj)]) == 0
+        cmd = [sys.executable, "-m", "physmbrl.cli", "replay", str(traj), "--serve-seconds", "600"]
+    elif how == "start_server":
+        cmd = [sys.executable, "-c", "import time; from physmbrl.viz.server import start_server; "
+               "s = start_server(); print('ready', flush=True); time.sleep(600)"]
+    else:
+        cmd = [sys.executable, "-c", _WATCHER_ONLY]
+    parent = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    servers = []
+    try:
+        for line in parent.stdout:  # wait until the server is up (its URL printed)
+            if line.startswith(("meshcat ", "ready")):
+                break
+        else:
+            pytest.fail(f"the parent exited before starting the server (rc {parent.wait()})")
+        servers = _server_children(psutil, parent.pid)
+        assert len(servers) == 1, "no meshcat server child found"
+        server = servers[0]
+        assert server.is_running() and server.status() != psutil.STATUS_ZOMBIE
+        t0 = time.monotonic()
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(30)
+        assert _gone(psutil, server, 10.0), "the meshcat server kept running after its parent was SIGKILLed"
+        assert time.monotonic() - t0 < 10.0
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait(30)
+        for s in servers:
+            try:
+                s.kill()
+            except psutil.NoSuchProcess:
+                pass

@@ -52,3 +52,75 @@ def test_solved_is_y_from_exactly_half_of_pooled_episodes(tmp_path):
     assert report.SOLVED_FRACTION == 0.5
     md = report.to_markdown(rows, EPISODES, N_STARTS)
     assert "| Y (5/10) |" in md and "| N (4/9) |" in md
+
+
+# -- which directories are runs, and each run once -------------------------------------------------
+
+def _rows_by_system(rows):
+    return {(r["system"], r["method"]): r["seeds"] for r in rows}
+
+
+def test_a_copied_run_counts_once_and_the_copies_are_named(tmp_path, capsys):
+    import shutil
+
+    from physmbrl.cli import main
+
+    _run(tmp_path, "pendulum", 0, [T])
+    _run(tmp_path, "pendulum", 1, [F])
+    # the same run copied elsewhere under the root, twice (e.g. a backup, a re-organised layout)
+    shutil.copytree(tmp_path / "pendulum" / "sac" / "seed0", tmp_path / "backup" / "seed0")
+    shutil.copytree(tmp_path / "pendulum" / "sac" / "seed0", tmp_path / "old" / "pendulum" / "sac" / "seed0")
+    rows, errors = report.build_table(tmp_path, episodes=EPISODES, n_starts=N_STARTS)
+    assert _rows_by_system(rows) == {("pendulum", "sac"): 2}
+    assert rows[0]["goal_reached"] == "1/2"  # seed 0 once, seed 1 once
+    assert len(errors) == 1 and errors[0].startswith("pendulum/sac/seed0: 3 directories hold this run")
+    kept = tmp_path / "pendulum" / "sac" / "seed0"  # the copy at the sweep layout's own place
+    assert f"using {kept}," in errors[0]
+    assert str(tmp_path / "backup" / "seed0") in errors[0] and str(tmp_path / "old") in errors[0]
+    assert main(["report", str(tmp_path), "--no-compute"]) == 0
+    err = capsys.readouterr().err
+    assert [ln for ln in err.splitlines() if ln.startswith("warning:")] == [f"warning: {errors[0]}"]
+
+
+def test_the_copy_that_got_furthest_is_kept(tmp_path):
+    import shutil
+
+    _run(tmp_path, "pendulum", 0, [T])
+    longer = tmp_path / "elsewhere" / "seed0"
+    shutil.copytree(tmp_path / "pendulum" / "sac" / "seed0", longer)
+    rd = RunDir(longer, tensorboard=False)
+    rd.log({"episode": 2, "env_steps": 2000, "eval_return": 5.0, "episode_return": 5.0, "wall_time": 2.0})
+    rd.close()
+    rows, errors = report.build_table(tmp_path, episodes=EPISODES, n_starts=N_STARTS, compute=False)
+    assert rows[0]["seeds"] == 1 and rows[0]["steps"] == 2000
+    assert f"using {longer}," in errors[0]
+
+
+def test_directories_without_a_run_make_no_rows(tmp_path):
+    _run(tmp_path, "pendulum", 0, [T])
+    lone = tmp_path / "acrobot" / "sac" / "seed0"        # a checkpoint without record or metrics
+    lone.mkdir(parents=True)
+    (lone / "checkpoint.pt").write_bytes(b"x")
+    empty = tmp_path / "reacher" / "sac" / "seed0"       # a record, but not one episode logged
+    RunDir(empty, tensorboard=False).write_config({"method": "sac", "system": "reacher", "seed": 0})
+    (empty / "metrics.csv").write_text("episode,env_steps,eval_return\n")
+    (empty / "checkpoint.pt").write_bytes(b"x")
+    foreign = tmp_path / "notes" / "plots"               # somebody's metrics.csv: no record, not the layout
+    RunDir(foreign, tensorboard=False).log({"episode": 1, "env_steps": 1000, "eval_return": 1.0})
+    tolerated = tmp_path / "cartpole" / "mbrl-lnn" / "seed2"  # no record, but the sweep layout says what it is
+    RunDir(tolerated, tensorboard=False).log({"episode": 1, "env_steps": 1000, "eval_return": 1.0})
+    rows, errors = report.build_table(tmp_path, episodes=EPISODES, n_starts=N_STARTS)
+    assert _rows_by_system(rows) == {("cartpole", "mbrl-lnn"): 1, ("pendulum", "sac"): 1}
+    assert sorted(errors) == sorted([f"{lone}: skipped, not a run (no metrics.csv rows)",
+                                     f"{empty}: skipped, not a run (no metrics.csv rows)",
+                                     f"{foreign}: skipped, not a run (no readable run record config.json, and not "
+                                     "at a SYSTEM/METHOD/seed<k> place of the sweep layout)"])
+    with pytest.raises(FileNotFoundError, match="no run directories"):
+        report.build_table(tmp_path / "acrobot")
+
+
+def test_a_sweep_below_a_directory_named_analysis_is_read(tmp_path):
+    root = tmp_path / "analysis" / "sweep"  # only RUN_DIR/analysis/ below the root is the report's own
+    _run(root, "pendulum", 0, [T])
+    rows, _ = report.build_table(root, episodes=EPISODES, n_starts=N_STARTS)
+    assert _rows_by_system(rows) == {("pendulum", "sac"): 1}

@@ -168,3 +168,35 @@ def test_resume_of_a_sac_run_says_so(tmp_path, capsys):
 def test_heldout_every_one_is_refused(capsys):
     code, err = _cli(capsys, "train", "pendulum", "--heldout-every", "1", "--episodes", "1")
     _one_line_error(code, err, "--heldout-every 1")
+
+
+# -- the same for SAC runs --------------------------------------------------------------------------
+def _tiny_sac(**kw):
+    from physmbrl.agents.sac import SACConfig
+    base = dict(steps=1000, seed=0, learning_starts=200, net_arch=[16, 16], batch_size=32, buffer_size=2000,
+                eval_episodes=1, checkpoint_every=1)
+    return SACConfig(**{**base, **kw})
+
+
+def test_sac_run_directory_has_one_writer(tmp_path):
+    from physmbrl.agents.sac import SACRun
+    holder = RunDir(tmp_path / "sac").acquire()
+    with pytest.raises(RunInUseError, match=f"PID {os.getpid()}"):
+        SACRun("pendulum", tmp_path / "sac", _tiny_sac(), progress=False).run()
+    holder.release()
+    assert not (tmp_path / "sac" / "metrics.csv").exists()  # nothing was written by the refused run
+
+
+def test_sac_run_keeps_the_system_it_was_trained_on(tmp_path):
+    from physmbrl.agents.sac import SACRun
+    from physmbrl.analysis.policies import load_policy
+    urdf = tmp_path / "pendulum.urdf"
+    original = (ROOT / "urdf" / "pendulum.urdf").read_text()
+    urdf.write_text(original)
+    SACRun(str(urdf), tmp_path / "sac", _tiny_sac(), progress=False).run()
+    assert (tmp_path / "sac" / "system.urdf").read_text() == original
+    mass = lambda system: sum(i.mass for i in system.model.inertias)  # noqa: E731
+    m0 = mass(load_policy(tmp_path / "sac").system)
+    urdf.write_text(_heavier(original))
+    with pytest.warns(RuntimeWarning, match="differs from the URDF this run was trained on"):
+        assert mass(load_policy(tmp_path / "sac").system) == m0

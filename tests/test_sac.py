@@ -228,3 +228,47 @@ def test_sac_evaluates_deterministic_policy_on_separate_env(tmp_path, monkeypatc
     assert len(eval_predicts) == 4000 and all(det is True for det in eval_predicts)
     assert any(not det for learning, det in predicts if learning)  # training explores stochastically
     assert len(RunDir(tmp_path).read_metrics()) == 2
+
+
+# -- the step budget: 0 or a negative is an error, the default is stated --------------------------
+
+def _capture_sac_runs(monkeypatch) -> list:
+    """Replace SACRun.run (nothing is trained): the configurations `physmbrl sac` would run."""
+    started = []
+
+    def fake_run(self):
+        started.append(self.cfg)
+        return {"status": "finished", "episodes": 0, "last": {}}
+    monkeypatch.setattr(SACRun, "run", fake_run)
+    return started
+
+
+@pytest.mark.parametrize("opt, value", [("--steps", "0"), ("--steps", "-1000"), ("--steps", "1e6"),
+                                        ("--eval-episodes", "0"), ("--checkpoint-every", "-1")])
+def test_sac_zero_or_negative_counts_are_one_line_errors(tmp_path, monkeypatch, capsys, opt, value):
+    from physmbrl.cli import main
+
+    started = _capture_sac_runs(monkeypatch)
+    with pytest.raises(SystemExit) as exc:
+        main(["sac", "pendulum", "--out", str(tmp_path / "run"), opt, value, "--no-progress"])
+    assert exc.value.code == 2 and started == []  # nothing started (previously: --steps 0 ran 1,000,000 steps)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    (line,) = [ln for ln in err.splitlines() if "error:" in ln]
+    assert f"argument {opt}" in line and value in line
+
+
+def test_sac_default_budget_is_explicit(tmp_path, monkeypatch, capsys):
+    from physmbrl.cli import main
+    from physmbrl.commands.sac import DEFAULT_STEPS
+
+    assert DEFAULT_STEPS == SACConfig().steps == 1_000_000
+    started = _capture_sac_runs(monkeypatch)
+    assert main(["sac", "pendulum", "--out", str(tmp_path / "a"), "--no-progress"]) == 0
+    assert main(["sac", "pendulum", "--out", str(tmp_path / "b"), "--steps", "3000", "--no-progress"]) == 0
+    assert [c.steps for c in started] == [1_000_000, 3000]
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["sac", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "default 1000000" in text and "(default: None)" not in text

@@ -263,3 +263,47 @@ def test_run_killed_before_first_checkpoint_is_restarted(ray_session, tmp_path):
     assert rows[0]["status"] == "finished" and rows[0]["episodes"] == 2
     stale = list(tmp_path.glob("pendulum/fake/seed0.incomplete-*"))
     assert len(stale) == 1 and (stale[0] / "metrics.csv").exists()
+
+
+# -- budgets: 0 or negative is an error; the dry run shows what will run ---------------------------
+
+@pytest.mark.parametrize("opt, value", [("--steps", "0"), ("--steps", "-5000"), ("--episodes", "0")])
+def test_sweep_zero_or_negative_budget_is_a_one_line_error(tmp_path, capsys, opt, value):
+    from physmbrl.cli import main
+
+    with pytest.raises(SystemExit) as exc:  # previously: a dry run of "0 episodes, start", then 1 M steps
+        main(["sweep", "--systems", "pendulum", "--methods", "mbrl-lnn,sac", "--seeds", "0", opt, value,
+              "--out", str(tmp_path / "s"), "--dry-run"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    (line,) = [ln for ln in err.splitlines() if "error:" in ln]
+    assert f"argument {opt}" in line and value in line and "Traceback" not in err
+    with pytest.raises(PhysmbrlError, match="positive multiple"):
+        sw.plan(tmp_path, ["pendulum"], ["sac"], [0], steps=0)
+    with pytest.raises(PhysmbrlError, match="at least 1"):
+        sw.plan(tmp_path, ["pendulum"], ["mbrl-lnn"], [0], episodes=0)
+
+
+def test_sweep_dry_run_prints_the_budgets_and_commands_it_will_run(tmp_path, capsys):
+    import shlex
+
+    from physmbrl.cli import build_parser, main
+
+    out = tmp_path / "s"
+    done = out / "pendulum" / "sac" / "seed1"
+    done.mkdir(parents=True)
+    (done / "DONE").write_text("")
+    assert main(["sweep", "--systems", "pendulum", "--methods", "mbrl-lnn,sac", "--seeds", "0,1", "--steps", "3000",
+                 "--episodes", "2", "--out", str(out), "--sac-args", "--eval-episodes 2", "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    runs = [ln for ln in lines if not ln.startswith("    $ ")]
+    assert len(runs) == 4
+    assert runs[0].startswith("pendulum/mbrl-lnn/seed0") and "2 learning episodes" in runs[0] and "start" in runs[0]
+    assert runs[2].startswith("pendulum/sac/seed0") and "3 episodes = 3000 env steps" in runs[2]
+    assert runs[3].startswith("pendulum/sac/seed1") and "skip (done)" in runs[3]
+    cmds = [shlex.split(ln[len("    $ "):]) for ln in lines if ln.startswith("    $ ")]
+    assert len(cmds) == 3  # the finished run runs nothing
+    sac = build_parser().parse_args(cmds[2][3:])  # after "python -m physmbrl.cli"
+    assert (sac.command, sac.urdf, sac.steps, sac.seed, sac.eval_episodes) == ("sac", "pendulum", 3000, 0, 2)
+    train = cmds[0][3:]
+    assert train[:2] == ["train", "pendulum"] and train[train.index("--episodes") + 1] == "2"

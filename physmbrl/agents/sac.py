@@ -29,6 +29,7 @@ Checkpoints (every ``checkpoint_every`` episodes and at the end), in the run dir
 
     sac_ckpt_<episode>/model.zip          SB3 ``SAC.save`` (policy, critics, optimisers, counters)
     sac_ckpt_<episode>/replay_buffer.pkl  SB3 ``save_replay_buffer``
+    sac_ckpt_<episode>/policy.pt          the deterministic actor alone, weights only (below)
     checkpoint.pt                         {"episode", "env_steps", "wall_time", "metrics_rows",
                                            "dir"}: written last, atomically (RunDir.save_checkpoint)
 
@@ -36,8 +37,30 @@ A new checkpoint is written into a fresh ``sac_ckpt_<episode>`` directory, fsync
 then made current by atomically replacing ``checkpoint.pt``; older directories are deleted
 afterwards. A kill at any moment therefore leaves one complete, consistent checkpoint.
 SB3's ``.zip`` and the replay-buffer file contain **pickled** Python objects (SB3's own format
-for SAC): load only run directories you trust. ``checkpoint.pt`` itself loads with
-``weights_only=True``.
+for SAC): unpickling them runs whatever code the file says. Only ``physmbrl sac --resume`` (and
+the explicit ``physmbrl sac --export-policy``) open them: resume only runs you made.
+``checkpoint.pt`` and ``policy.pt`` load with ``torch.load(..., weights_only=True)``, and every
+analysis reader (report, lyapunov, :func:`physmbrl.analysis.policies.load_policy`) uses only
+those two files.
+
+``policy.pt`` (:data:`POLICY_FORMAT` 1, written by :func:`policy_payload`) is a dict of plain
+types and tensors, enough to rebuild the deterministic actor as a plain torch module
+(:class:`physmbrl.analysis.policies.SACPolicy`) without SB3::
+
+    {"format": "physmbrl-sac-policy", "format_version": 1,
+     "obs_dim": int, "action_dim": int,
+     "hidden": [int, ...],            # widths of the hidden Linear layers (SACConfig.net_arch)
+     "activation": "ReLU",            # torch.nn class after each hidden layer, default arguments
+     "squash": "tanh",                # action = tanh(mu(latent(obs)))
+     "action_low": Tensor (action_dim,) float32, "action_high": Tensor (action_dim,) float32,
+                                      # then low + 0.5 (action + 1) (high - low), as SB3's predict
+     "state_dict": {"latent_pi.<2i>.weight"/".bias": Tensor, "mu.weight": Tensor, "mu.bias": Tensor},
+                                      # SB3's actor parameters under SB3's names (float32)
+     "dtype": "float32", "episode": int, "env_steps": int,
+     "stable_baselines3_version": str}
+
+The module computes ``model.predict(obs, deterministic=True)`` bit for bit (same layers, same
+float32 operations in the same order).
 
 Resuming restores the networks, optimisers, entropy coefficient, step counters and the
 replay buffer; the environment restarts at an episode boundary (checkpoints are only taken
@@ -56,10 +79,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..runlog import CONFIG, RunDir
+from ..runlog import CHECKPOINT, CONFIG, RunDir
 from ..runrecord import SB3_DTYPE, RunRecord, read_run_record
 
 CKPT_PREFIX = "sac_ckpt_"
+POLICY_FILE = "policy.pt"
+POLICY_KIND = "physmbrl-sac-policy"
+POLICY_FORMAT = 1
+# torch.nn activations a policy.pt may name (built with their default arguments)
+POLICY_ACTIVATIONS = ("ReLU", "Tanh", "ELU", "LeakyReLU", "SiLU", "GELU", "Sigmoid", "Softplus", "Mish")
 
 
 @dataclass
@@ -100,6 +128,109 @@ def _fsync_tree(d: Path) -> None:
         os.close(fd)
 
 
+def policy_payload(model, episode: int | None = None, env_steps: int | None = None) -> dict:
+    """The content of ``policy.pt`` (module docstring) for an SB3 SAC ``model``: its actor's
+    weights as tensors plus plain-type architecture facts. Raises ValueError for an actor this
+    format cannot describe (gSDE, a feature extractor other than flattening, extra layers)."""
+    import gymnasium as gym
+    import stable_baselines3
+    import torch
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+    from torch import nn
+
+    actor = model.policy.actor
+    obs_space, act_space = actor.observation_space, actor.action_space
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1
+            and isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1):
+        raise ValueError("policy.pt describes SAC actors on 1-D Box observation and action spaces only")
+    if getattr(actor, "use_sde", False) or not isinstance(actor.mu, nn.Linear):
+        raise ValueError("policy.pt does not describe gSDE actors (use_sde=True)")
+    if type(actor.features_extractor) is not FlattenExtractor:
+        raise ValueError(f"policy.pt does not describe the feature extractor {type(actor.features_extractor).__name__}")
+    layers = list(actor.latent_pi)
+    hidden, activation, last = [], None, int(obs_space.shape[0])
+    for i in range(0, len(layers), 2):
+        lin, act = layers[i], layers[i + 1] if i + 1 < len(layers) else None
+        name = type(act).__name__
+        if not (type(lin) is nn.Linear and lin.bias is not None and lin.in_features == last
+                and name in POLICY_ACTIVATIONS and repr(act) == repr(type(act)())
+                and activation in (None, name)):
+            raise ValueError(f"policy.pt does not describe this actor's hidden layers: {actor.latent_pi}")
+        hidden.append(int(lin.out_features))
+        activation, last = name, int(lin.out_features)
+    state = {k: v.detach().to("cpu", torch.float32).clone() for k, v in actor.state_dict().items()
+             if k.startswith(("latent_pi.", "mu."))}
+    return {"format": POLICY_KIND, "format_version": POLICY_FORMAT,
+            "obs_dim": int(obs_space.shape[0]), "action_dim": int(act_space.shape[0]),
+            "hidden": hidden, "activation": activation or "ReLU", "squash": "tanh",
+            "action_low": torch.as_tensor(act_space.low, dtype=torch.float32).clone(),
+            "action_high": torch.as_tensor(act_space.high, dtype=torch.float32).clone(),
+            "state_dict": state, "dtype": "float32",
+            "episode": None if episode is None else int(episode),
+            "env_steps": int(model.num_timesteps if env_steps is None else env_steps),
+            "stable_baselines3_version": str(stable_baselines3.__version__)}
+
+
+def write_policy(model, path: str | os.PathLike, episode: int | None = None,
+                 env_steps: int | None = None) -> Path:
+    """Write ``policy.pt`` (:func:`policy_payload`) atomically: a temporary file, fsynced, renamed."""
+    import torch
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(policy_payload(model, episode, env_steps), tmp)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def checkpoint_dir(run_dir: str | os.PathLike, ck: dict) -> Path:
+    """The ``sac_ckpt_<episode>`` directory a SAC ``checkpoint.pt`` names; ValueError if the
+    name is not one (a crafted ``"dir"`` must not point elsewhere)."""
+    name = ck.get("dir") if isinstance(ck, dict) else None
+    if not (isinstance(name, str) and name.startswith(CKPT_PREFIX) and Path(name).name == name
+            and "/" not in name and "\\" not in name):
+        raise ValueError(f"{Path(run_dir) / CHECKPOINT}: not a SAC checkpoint (its 'dir' is {name!r}, "
+                         f"expected {CKPT_PREFIX}<episode>)")
+    return Path(run_dir) / name
+
+
+def export_policy(run_dir: str | os.PathLike) -> tuple[Path, bool]:
+    """Write ``policy.pt`` next to the ``model.zip`` of a SAC run's current checkpoint.
+
+    This **unpickles** the run's ``model.zip`` (``SAC.load``): call it only on runs you trust.
+    Returns (path, written); ``written`` is False when the checkpoint already had a policy.pt
+    (nothing is then unpickled).
+    """
+    from stable_baselines3 import SAC
+
+    from ..errors import PhysmbrlError
+
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise PhysmbrlError(f"--export-policy {run_dir}: no such run directory")
+    rec = read_run_record(d, missing_ok=True)
+    if rec.method not in ("sac", "unknown"):
+        raise PhysmbrlError(f"--export-policy {run_dir}: a {rec.method!r} run, not a sac run")
+    try:
+        ck = RunDir(d, tensorboard=False).load_checkpoint() if (d / CHECKPOINT).is_file() else None
+    except Exception as err:  # noqa: BLE001 - weights_only refused a pickle payload, or a corrupt file
+        raise PhysmbrlError(f"--export-policy {run_dir}: {d / CHECKPOINT} is not a readable checkpoint "
+                            f"({type(err).__name__})") from None
+    if not isinstance(ck, dict):
+        raise PhysmbrlError(f"--export-policy {run_dir}: no checkpoint.pt there (not a SAC run directory)")
+    ckd = checkpoint_dir(d, ck)
+    out = ckd / POLICY_FILE
+    if out.is_file():
+        return out, False
+    if not (ckd / "model.zip").is_file():
+        raise PhysmbrlError(f"--export-policy {run_dir}: {ckd / 'model.zip'} is missing")
+    model = SAC.load(ckd / "model.zip", device="cpu")  # unpickles: the user asked for it
+    write_policy(model, out, episode=ck.get("episode"), env_steps=ck.get("env_steps"))
+    return out, True
+
+
 def _float_or_str(v: str):
     try:
         return float(v)
@@ -124,8 +255,13 @@ class SACRun:
         from stable_baselines3.common.vec_env import DummyVecEnv
 
         from ..env import PhysmbrlEnv, load_system
+        from ..runlog import run_urdf
 
-        system = load_system(self.urdf)
+        urdf = self.urdf
+        if self.resume and (self.rundir.path / CONFIG).exists():  # the system the run was trained on
+            rec = read_run_record(self.rundir.path)
+            urdf = run_urdf(self.rundir.path, rec.urdf or self.urdf, rec.extra.get("urdf_sha256"))
+        system = load_system(urdf)
         train_env = DummyVecEnv([lambda: Monitor(PhysmbrlEnv(system))])
         eval_env = Monitor(PhysmbrlEnv(system))
         self.episode_length = train_env.envs[0].unwrapped.task.episode_length
@@ -150,6 +286,7 @@ class SACRun:
         d.mkdir()
         model.save(d / "model.zip")
         model.save_replay_buffer(d / "replay_buffer.pkl")
+        write_policy(model, d / POLICY_FILE, episode=episode, env_steps=env_steps)
         _fsync_tree(d)
         self.rundir.save_checkpoint({"episode": episode, "env_steps": env_steps, "wall_time": wall,
                                      "metrics_rows": len(self.rundir.read_metrics()), "dir": d.name})
@@ -166,7 +303,8 @@ class SACRun:
         ck = self.rundir.load_checkpoint()
         if ck is None:
             return None, None
-        d = self.rundir.path / ck["dir"]
+        d = checkpoint_dir(self.rundir.path, ck)
+        # unpickles model.zip and replay_buffer.pkl (SB3's formats): resume only runs you made
         model = SAC.load(d / "model.zip", env=env, device=self.cfg.device)
         model.load_replay_buffer(d / "replay_buffer.pkl")
         self._clean(keep=d.name)
@@ -175,6 +313,14 @@ class SACRun:
 
     # -- the loop -------------------------------------------------------------------
     def run(self) -> dict:
+        """Train (or continue) the run, as the run directory's only writer (see RunDir.acquire)."""
+        self.rundir.acquire()
+        try:
+            return self._run()
+        finally:
+            self.rundir.release()
+
+    def _run(self) -> dict:
         import torch
         from stable_baselines3.common.evaluation import evaluate_policy
         from stable_baselines3.common.logger import Logger
@@ -205,10 +351,12 @@ class SACRun:
             model.set_random_seed(c.seed + episode)
         if episode == 0 or not (self.rundir.path / CONFIG).exists():
             import stable_baselines3
+            prov = self.rundir.store_urdf(self.system.path)
             self.rundir.write_record(RunRecord(
                 "sac", urdf=self.urdf, seed=c.seed, dtype=SB3_DTYPE, hyperparameters=c.to_dict(),
                 extra={"dt": self.system.dt, "episode_length": L, "episodes": n_episodes,
-                       "stable_baselines3_version": stable_baselines3.__version__}))
+                       "stable_baselines3_version": stable_baselines3.__version__,
+                       "urdf_sha256": prov["urdf_sha256"]}))
         else:  # keep the original record, note the resume (and a changed budget)
             old = read_run_record(self.rundir.path)
             old.hyperparameters["steps"], old.extra["episodes"] = c.steps, n_episodes

@@ -1,11 +1,17 @@
 """The paper's Table 1 from a sweep directory (``physmbrl report SWEEP_DIR``).
 
-Layout read (written by ``physmbrl sweep``; other layouts are tolerated): any directory
-below SWEEP_DIR holding a ``metrics.csv`` or ``checkpoint.pt`` is a run.  Its system, method
-(``mbrl-lnn``, ``mbrl-dnn``, ``sac``) and seed come from its run record
-(:func:`physmbrl.runrecord.read_run_record`); what the record lacks comes from the layout:
-the grand-parent directory's name (system), the parent's (method), ``seed<k>`` (seed).
-Rows are in the paper's order (:mod:`physmbrl.paper`).
+Layout read (written by ``physmbrl sweep``; other layouts are tolerated): a directory below
+SWEEP_DIR is a run when its ``metrics.csv`` has at least one row and it has a run record
+(``config.json``) or, without one, sits at a ``SYSTEM/METHOD/seed<k>`` place of the sweep
+layout; other directories with a ``metrics.csv`` or ``checkpoint.pt`` are skipped with a
+warning.  A run's system, method (``mbrl-lnn``, ``mbrl-dnn``, ``sac``) and seed come from its
+run record (:func:`physmbrl.runrecord.read_run_record`); what the record lacks comes from the
+layout: the grand-parent directory's name (system), the parent's (method), ``seed<k>``
+(seed).  A run is identified by (system, method, seed): when several directories
+hold the same one (a run directory copied elsewhere under SWEEP_DIR, the remains of a killed
+run), one is kept -- the one that got furthest (DONE, then most environment steps), then the
+one at the sweep layout's place ``SYSTEM/METHOD/seed<k>``, then the first by path -- and a
+warning names the others.  Rows are in the paper's order (:mod:`physmbrl.paper`).
 
 One row per (system, method), over its seeds:
 
@@ -81,23 +87,56 @@ def _read_json(p: Path) -> dict:
 
 
 def find_runs(sweep_dir) -> list[RunInfo]:
+    """The runs under ``sweep_dir``, one per (system, method, seed) (module docstring)."""
+    return discover_runs(sweep_dir)[0]
+
+
+def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
+    """(runs, warnings): the runs under ``sweep_dir``, one per (system, method, seed), and one
+    line for each directory skipped (no run record, no metrics) or dropped as a duplicate."""
     from ..runrecord import UNKNOWN, read_run_record
     root = Path(sweep_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"sweep directory not found: {root}")
     dirs = sorted({p.parent for pat in ("metrics.csv", "checkpoint.pt") for p in root.rglob(pat)
-                   if "analysis" not in p.parts})
-    runs = []
+                   if "analysis" not in p.relative_to(root).parts})
+    warnings: list[str] = []
+    found: dict[tuple, list] = {}
     for d in dirs:
-        rec = read_run_record(d, missing_ok=True)  # what the record lacks comes from the sweep layout
+        rows = _metrics(d)
+        if not rows:
+            warnings.append(f"{d}: skipped, not a run (no metrics.csv rows)")
+            continue
+        rec = read_run_record(d, missing_ok=True)
+        rel = d.relative_to(root).parts
+        if rec.method == UNKNOWN and not (len(rel) >= 3 and re.fullmatch(r"seed\d+", d.name)):
+            warnings.append(f"{d}: skipped, not a run (no readable run record config.json, and not at a "
+                            "SYSTEM/METHOD/seed<k> place of the sweep layout)")
+            continue
+        # what the record lacks comes from the sweep layout
         system = rec.system or (d.parent.parent.name if d.parent != root else d.name)
         method = rec.method if rec.method != UNKNOWN else (d.parent.name if d.parent != root else UNKNOWN)
         seed = rec.seed
         if seed is None:
             m = re.search(r"seed(\d+)", d.name)
             seed = int(m.group(1)) if m else None
-        runs.append(RunInfo(d, str(system), str(method), None if seed is None else int(seed)))
-    return runs
+        info = RunInfo(d, str(system), str(method), None if seed is None else int(seed))
+        found.setdefault((info.system, info.method, info.seed), []).append((info, rows))
+    runs = []
+    for (system, method, seed), copies in found.items():
+        def rank(c, system=system, method=method, seed=seed):  # smallest first: the one kept
+            info, rows = c
+            steps = _num(rows[-1].get("env_steps"))
+            canonical = info.path.relative_to(root).parts == (system, method, f"seed{seed}")
+            return (not (info.path / "DONE").exists(), -steps if math.isfinite(steps) else 0.0,
+                    not canonical, str(info.path))
+        copies.sort(key=rank)
+        runs.append(copies[0][0])
+        if len(copies) > 1:
+            warnings.append(f"{system}/{method}/seed{seed}: {len(copies)} directories hold this run; using "
+                            f"{copies[0][0].path}, ignoring " + ", ".join(str(c[0].path) for c in copies[1:]))
+    runs.sort(key=lambda r: str(r.path))
+    return runs, warnings
 
 
 def _metrics(d: Path) -> list[dict]:
@@ -153,7 +192,8 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
     cache_file = info.path / "analysis" / "report_cache.json"
     key = {"mtime": ck.stat().st_mtime, "episodes": episodes, "n_starts": n_starts, "seed": seed}
     cache = _read_json(cache_file) if cache_file.is_file() else {}
-    if cache.get("key") == key:
+    # a cached failure is tried again (e.g. a SAC run given its policy.pt since)
+    if cache.get("key") == key and not cache.get("error"):
         out.update({k: cache[k] for k in ("mle", "reached", "trajectory_error", "error") if k in cache})
         return out
     try:
@@ -187,18 +227,19 @@ def _method_order(m: str) -> tuple:
 
 
 def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool = True, progress: bool = False):
-    """(rows, errors): one dict per (system, method) with the COLUMNS; errors lists runs that failed."""
+    """(rows, errors): one dict per (system, method) with the COLUMNS; errors lists runs that
+    failed, directories skipped as not runs and duplicate copies of a run (one line each)."""
     from tqdm import tqdm
-    runs = find_runs(sweep_dir)
+    runs, skipped = discover_runs(sweep_dir)
     if not runs:
-        raise FileNotFoundError(f"no run directories (with metrics.csv or checkpoint.pt) under {sweep_dir}")
+        raise FileNotFoundError(f"no run directories (with metrics.csv rows) under {sweep_dir}")
     values = {}
     for info in tqdm(runs, desc="report", unit="run", disable=not progress, leave=False):
         values[info.path] = (info, run_values(info, episodes, n_starts, compute))
     groups: dict[tuple, list] = {}
     for info, v in values.values():
         groups.setdefault((info.system, info.method), []).append(v)
-    rows, errors = [], []
+    rows, errors = [], list(skipped)
     for info, v in values.values():
         if v["error"]:
             errors.append(f"{info.path}: {v['error']}")

@@ -1,13 +1,36 @@
 """``physmbrl sac``: the Soft Actor-Critic baseline (stable-baselines3) on a URDF system.
 
 Writes a run directory in the layout of :mod:`physmbrl.runlog` (config.json, metrics.csv,
-tb/, checkpoint.pt, DONE) plus SB3's model and replay buffer; see
-:mod:`physmbrl.agents.sac` for the protocol and the checkpoint format.
+tb/, checkpoint.pt, DONE) plus SB3's model and replay buffer and the weights-only
+``policy.pt``; see :mod:`physmbrl.agents.sac` for the protocol and the checkpoint format.
+``--resume`` and ``--export-policy`` unpickle SB3's files: they are for runs you trust.
 """
 
 from __future__ import annotations
 
 import argparse
+
+DEFAULT_STEPS = 1_000_000  # SACConfig.steps; kept here so that --help imports no torch
+
+
+def positive_int(s: str) -> int:
+    """argparse type: an integer >= 1 (0 or a negative is a one-line usage error)."""
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    return v
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a default only where the help does not already say it."""
+
+    def _get_help_string(self, action):
+        if action.default is None or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
 
 
 def _int_list(s: str) -> list[int]:
@@ -58,19 +81,30 @@ def register(sub) -> None:
                     "After every episode (1000 steps) the deterministic policy is evaluated on a separate "
                     "environment; metrics.csv and TensorBoard (OUT/tb) get eval_return against env_steps, "
                     "as for `physmbrl train`. Checkpoints hold SB3's model .zip and replay buffer "
-                    "(pickle-based SB3 formats: load only runs you trust).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "(pickle-based SB3 formats, opened only by --resume and --export-policy: use those only "
+                    "on runs you made or trust) and policy.pt, the deterministic actor's weights alone "
+                    "(weights-only format), which every analysis command (report, lyapunov) reads instead.",
+        formatter_class=_Formatter)
     p.add_argument("urdf", nargs="?", default=None,
-                   help="URDF file, or the name of a paper system (e.g. pendulum); not needed with --resume")
-    p.add_argument("--steps", type=int, default=None,
-                   help="total environment steps, a multiple of the episode length (1000); default 1000000, "
-                        "with --resume: the run's own budget (a larger value extends it)")
+                   help="URDF file, or the name of a paper system (e.g. pendulum); not needed with --resume "
+                        "or --export-policy")
+    p.add_argument("--steps", type=positive_int, default=None,
+                   help=f"total environment steps, a positive multiple of the episode length (1000); default "
+                        f"{DEFAULT_STEPS}, with --resume: the run's own budget (a larger value extends it)")
     p.add_argument("--seed", type=int, default=0, help="seed of SB3, the environment and the evaluations")
     p.add_argument("--out", default=None, help="run directory (default: runs/sac_<system>_s<seed>)")
     p.add_argument("--resume", default=None, metavar="DIR",
-                   help="continue the run in DIR from its last checkpoint (its config.json gives URDF and options)")
-    p.add_argument("--eval-episodes", type=int, default=1, help="deterministic evaluation episodes after each episode")
-    p.add_argument("--checkpoint-every", type=int, default=10,
+                   help="continue the run in DIR from its last checkpoint (its config.json gives URDF and options). "
+                        "TRUST: resuming unpickles DIR's model.zip and replay_buffer.pkl, which can run any code "
+                        "the files hold: only resume runs you made")
+    p.add_argument("--export-policy", default=None, metavar="RUN_DIR",
+                   help="write policy.pt (the weights-only deterministic actor that report and lyapunov read) "
+                        "for a SAC run made before physmbrl sac wrote it, then exit. TRUST: this unpickles "
+                        "RUN_DIR's model.zip (SB3's format), which can run any code the file holds: only for "
+                        "runs you made or trust")
+    p.add_argument("--eval-episodes", type=positive_int, default=1,
+                   help="deterministic evaluation episodes after each episode")
+    p.add_argument("--checkpoint-every", type=positive_int, default=10,
                    help="episodes between checkpoints (model + the whole replay buffer: about "
                         "(16 obs_dim + 4 act_dim + 12) bytes x --buffer-size, 64 MB for pendulum at 1e6)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
@@ -88,7 +122,16 @@ def run(args) -> int:
     from ..runlog import RunDir
     from ..runrecord import read_run_record
 
+    if args.export_policy:
+        if args.resume or args.urdf:
+            raise PhysmbrlError("--export-policy RUN_DIR takes no URDF and no --resume")
+        from ..agents.sac import export_policy
+        path, written = export_policy(args.export_policy)
+        print(f"{'wrote' if written else 'already there:'} {path}")
+        return 0
     if args.resume:
+        if not Path(args.resume).is_dir():
+            raise PhysmbrlError(f"--resume {args.resume}: no such run directory")
         rd = RunDir(args.resume)
         if not (rd.path / "config.json").exists():
             raise PhysmbrlError(f"--resume {args.resume}: no config.json there (not a run directory)")
@@ -108,7 +151,7 @@ def run(args) -> int:
         urdf = str(resolve_urdf(args.urdf))
         if not Path(urdf).is_file():
             raise PhysmbrlError(f"no such URDF or paper system: {args.urdf}")
-        cfg = sac_config_from_args(args, args.steps or 1_000_000, args.seed)
+        cfg = sac_config_from_args(args, DEFAULT_STEPS if args.steps is None else args.steps, args.seed)
         out = args.out or f"runs/sac_{Path(urdf).stem}_s{args.seed}"
         if RunDir(out).checkpoint_path.exists() or (Path(out) / "DONE").exists():
             raise PhysmbrlError(f"{out} already holds a run: continue it with --resume {out} or choose another --out")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import argparse
+from .sac import _Formatter, positive_int
 
 
 def register(sub) -> None:
@@ -14,18 +14,19 @@ def register(sub) -> None:
                     "skips finished runs (DONE), resumes killed ones from their checkpoints and retries failed "
                     "ones; a failing run never stops the others. Ends with a summary table (also OUT/summary.csv); "
                     "exit code 1 if any run failed.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=_Formatter)
     p.add_argument("--systems", required=True,
                    help="comma-separated paper systems or URDF paths, e.g. acrobot,cart3pole")
     p.add_argument("--methods", default="mbrl-lnn,mbrl-dnn,sac",
                    help="comma-separated methods: mbrl-lnn and mbrl-dnn (physmbrl train --model lnn|dnn), "
                         "sac (physmbrl sac)")
     p.add_argument("--seeds", default="0-4", help="seeds: a range 0-4, a list 0,2,5, or both 0-2,7")
-    p.add_argument("--episodes", type=int, default=None,
+    p.add_argument("--episodes", type=positive_int, default=None,
                    help="learning episodes per MBRL run after its 10 random ones (physmbrl train --episodes); "
                         "default: the paper's budget minus 10, 115 to 1990 by system and model")
-    p.add_argument("--steps", type=int, default=None,
-                   help="environment steps per SAC run, a multiple of 1000 (default: the paper's, 1.25 M or 10 M)")
+    p.add_argument("--steps", type=positive_int, default=None,
+                   help="environment steps per SAC run, a positive multiple of 1000 (default: the paper's, "
+                        "1.25 M or 10 M)")
     p.add_argument("--out", required=True, help="sweep directory")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--address", default=None,
@@ -41,7 +42,9 @@ def register(sub) -> None:
                    help="extra options for every `physmbrl train` run, one quoted string")
     p.add_argument("--sac-args", default="", metavar="'ARGS'",
                    help="extra options for every `physmbrl sac` run, e.g. '--eval-episodes 5'")
-    p.add_argument("--dry-run", action="store_true", help="print the plan (and what would be skipped/resumed) and exit")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the plan: each run's budget, whether it would be skipped, resumed or started, "
+                        "and the command line it would run; then exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -56,8 +59,6 @@ def run(args) -> int:
 
     if args.cpus_per_run <= 0:
         raise PhysmbrlError("--cpus-per-run must be positive")
-    if args.episodes is not None and args.episodes < 1:
-        raise PhysmbrlError("--episodes must be at least 1")
     systems = sw.parse_list(args.systems, "systems")
     methods = sw.parse_list(args.methods, "methods")
     seeds = sw.parse_seeds(args.seeds)
@@ -67,10 +68,8 @@ def run(args) -> int:
     specs = sw.plan(args.out, systems, methods, seeds, episodes=args.episodes, steps=args.steps,
                     threads=threads, extra=extra)
     if args.dry_run:
-        for s in specs:
-            state = ("done, skip" if (Path(s.path) / "DONE").exists() else
-                     "resume" if (Path(s.path) / "checkpoint.pt").exists() else "start")
-            print(f"{s.key:40s} {s.episodes:6d} episodes  {state:10s} {s.path}")
+        for line in sw.describe_plan(specs):
+            print(line)
         return 0
     address = None if args.local else (args.address or os.environ.get("RAY_ADDRESS") or None)
     print(f"sweep: {len(specs)} runs ({len(systems)} systems x {len(methods)} methods x {len(seeds)} seeds) "
