@@ -405,3 +405,32 @@ def test_fit_pendulum_recovers_mass_and_gravity():
     assert np.abs(M - 1.0).max() <= 0.02, np.abs(M - 1.0).max()
     assert np.abs(dV - G_true).max() <= 0.02 * np.abs(G_true).max(), np.abs(dV - G_true).max()
     assert time.process_time() - t0 < 60
+
+
+def test_a_killed_builds_stale_lock_does_not_hang_the_next_process(tmp_path):
+    """torch's extension builder waits forever on the ``lock`` file a killed build leaves;
+    physmbrl holds its own flock while building or loading, so such a file is stale and removed.
+    The built kernel is copied into a fresh cache (no compile) with a stale ``lock`` beside it."""
+    import hashlib
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    from physmbrl.models.lnn import native
+
+    _require_kernel("native")
+    key = hashlib.sha256(native.SOURCE.read_bytes() + torch.__version__.encode() + sys.version.encode()).hexdigest()[:12]
+    built = native.cache_root() / f"physmbrl_lnn_{key}"
+    if not any(built.glob("*.so")):
+        pytest.skip("the native kernel is not built in this cache")
+    cache = tmp_path / "cache"
+    shutil.copytree(built, cache / "torch_ext" / built.name, ignore=shutil.ignore_patterns("lock", "physmbrl.lock"))
+    (cache / "torch_ext" / built.name / "lock").write_text("")  # what a SIGKILLed build leaves
+    env = {**os.environ, "PHYSMBRL_CACHE": str(cache), "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "default"}
+    env.pop("PHYSMBRL_NATIVE", None)
+    code = "from physmbrl.models.lnn.native import load_lnn_extension as f; print('LOADED', f(required=True) is not None)"
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "LOADED True" in r.stdout, r.stderr[-2000:]
+    assert "left by a killed kernel build" in r.stderr
+    assert not (cache / "torch_ext" / built.name / "lock").exists()

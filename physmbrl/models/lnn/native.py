@@ -19,6 +19,7 @@ The autograd nodes here take tensors and the kernel's ``Config``, never the LNN 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import sys
@@ -78,11 +79,13 @@ def load_lnn_extension(required: bool = False):
         from torch.utils.cpp_extension import load
 
         build.mkdir(parents=True, exist_ok=True)
-        if not any(build.glob("*.so")):
-            print(f"physmbrl: building the native LNN kernel into {build} (once, ~30 s)",
-                  file=sys.stderr, flush=True)
-        mod = load(name=name, sources=[str(SOURCE)], extra_cflags=["-O3"], build_directory=str(build),
-                   verbose=False)
+        with _exclusive(build / "physmbrl.lock"):
+            _remove_stale_baton(build)
+            if not any(build.glob("*.so")):
+                print(f"physmbrl: building the native LNN kernel into {build} (once, ~30 s)",
+                      file=sys.stderr, flush=True)
+            mod = load(name=name, sources=[str(SOURCE)], extra_cflags=["-O3"], build_directory=str(build),
+                       verbose=False)
     except Exception as e:  # no compiler / ninja / headers: fall back, say why once
         lines = str(e).strip().splitlines() or [""]
         first_error = next((ln.strip() for ln in lines if "error" in ln.lower() and "Error building" not in ln), lines[-1])
@@ -95,6 +98,33 @@ def load_lnn_extension(required: bool = False):
         return None
     _STATE["module"] = mod
     return mod
+
+
+@contextlib.contextmanager
+def _exclusive(path: Path):
+    """Hold an ``flock`` on ``path`` (blocking): one physmbrl process builds or loads the kernel
+    at a time.  The kernel drops the lock when its holder dies, unlike torch's own ``lock`` file."""
+    with open(path, "a") as fh:
+        try:
+            import fcntl
+        except ImportError:  # Windows: no flock; torch's baton alone
+            yield
+            return
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def _remove_stale_baton(build: Path) -> None:
+    """Delete torch's ``lock`` baton if one is left: while we hold :func:`_exclusive`, no other
+    physmbrl process is building here, so a baton can only be the remains of a killed build
+    (torch would wait on it forever)."""
+    baton = build / "lock"
+    if baton.exists() and os.name != "nt":
+        warnings.warn(f"physmbrl: removing {baton}, left by a killed kernel build", RuntimeWarning, stacklevel=3)
+        baton.unlink(missing_ok=True)
 
 
 def native_kernel(required: bool, n: int, prismatic_idx: list[int], revolute_idx: list[int], n_hidden: int,
