@@ -4,6 +4,7 @@ learn, the episode protocol (modes, seeds, counters, clocks) and what a checkpoi
 Each test names the mutants (benchmarks/results/mutation/agent.md) it kills."""
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -231,3 +232,152 @@ def test_checkpoint_carries_its_format_and_urdf(tmp_path):
     torch.save(ck, path)
     with pytest.raises(ValueError, match=f"checkpoint format {CHECKPOINT_FORMAT + 1}"):
         load_run(tmp_path / "run")
+
+
+# -- second half of the agent mutation report: replay, optimiser, networks, construction, episodes --
+def test_replay_takes_a_single_transition():
+    """Kills ReplayBuffer.add's `if n == 1: return` (a one-transition batch was dropped)."""
+    rb = ReplayBuffer(4, 2, 1)
+    rb.add(np.array([[1.0, 2.0]]), np.array([[0.5]]), np.array([3.0]), np.array([[4.0, 5.0]]))
+    assert len(rb) == 1 and rb.in_order()["reward"].tolist() == [3.0]
+
+
+def test_lean_adamw_applies_only_to_a_fused_plain_adamw_with_one_parameter_per_group():
+    from physmbrl.agents.mbrl import lean_adamw_applies
+    p = [torch.nn.Parameter(torch.zeros(3, dtype=torch.float64)) for _ in range(3)]
+    ok = dict(lr=1e-3, weight_decay=0.01, fused=True)
+    assert lean_adamw_applies(torch.optim.AdamW([{"params": [p[0]]}, {"params": [p[1]]}], **ok))
+    assert not lean_adamw_applies(torch.optim.Adam([p[0]], lr=1e-3, fused=True))
+    assert not lean_adamw_applies(torch.optim.AdamW([p[0]], lr=1e-3, fused=False))
+    assert not lean_adamw_applies(torch.optim.AdamW([p[0]], **ok, amsgrad=True))
+    assert not lean_adamw_applies(torch.optim.AdamW([p[0]], **ok, maximize=True))
+    assert not lean_adamw_applies(torch.optim.AdamW([{"params": [p[0], p[1]]}], **ok))
+    assert not lean_adamw_applies(torch.optim.AdamW([{"params": [p[0]]}, {"params": [p[1]], "lr": 1e-2}], **ok))
+
+
+def test_lean_adamw_step_bypasses_optimizer_step_once_the_state_exists():
+    """Its point is to skip Optimizer.step's bookkeeping: after the first step (which creates the
+    state through opt.step) it must not call opt.step again."""
+    from physmbrl.agents.mbrl import lean_adamw_step
+    p = torch.nn.Parameter(torch.ones(3, dtype=torch.float64))
+    p.grad = torch.ones(3, dtype=torch.float64)
+    opt = torch.optim.AdamW([p], lr=1e-3, fused=True)
+    lean_adamw_step(opt)
+    opt.step = lambda *a, **k: (_ for _ in ()).throw(AssertionError("opt.step called"))
+    before = p.detach().clone()
+    lean_adamw_step(opt)
+    assert not torch.equal(p.detach(), before)
+
+
+def test_flat_params_records_what_it_leaves_out():
+    from physmbrl.agents.mbrl.optim import FlatParams
+    net = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.Linear(3, 1)).double()
+    fp = FlatParams(net, {"1.bias"})
+    assert fp.excluded == ["1.bias"] and fp.param.numel() == 2 * 3 + 3 + 3
+
+
+def test_networks_take_any_leading_batch_shape():
+    """Kills the dim=+1 mutants of Actor.sample and Critic.forward (equal to -1 only for 2-D
+    input): a (T, B, obs) batch gives the (T, B) results of its rows."""
+    from physmbrl.agents.mbrl.networks import Critic
+    torch.manual_seed(0)
+    actor, critic = Actor(3, 2, (8, 8), torch.float64), Critic(3, (8, 8), torch.float64)
+    obs, eps = torch.randn(4, 5, 3, dtype=torch.float64), torch.randn(4, 5, 2, dtype=torch.float64)
+    a, logp = actor.sample(obs, eps)
+    a2, logp2 = actor.sample(obs.reshape(20, 3), eps.reshape(20, 2))
+    assert a.shape == (4, 5, 2) and logp.shape == (4, 5)
+    torch.testing.assert_close(a.reshape(20, 2), a2, rtol=0, atol=0)
+    torch.testing.assert_close(logp.reshape(20), logp2, rtol=0, atol=0)
+    v = critic(obs)
+    assert v.shape == (4, 5)
+    torch.testing.assert_close(v.reshape(20), critic(obs.reshape(20, 3)), rtol=0, atol=0)
+
+
+def test_actor_defaults_are_the_papers_log_std_clamp():
+    actor = Actor(3, 1)
+    assert (actor.log_std_min, actor.log_std_max) == (-20.0, 2.0)
+
+
+def test_agent_is_built_as_configured():
+    """Kills the construction mutants: the given System is used, the task and environment carry
+    the configured episode length and are shared, every network has its configured widths and
+    log-std clamp, the optimisers their weight decay, and the fast paths are on."""
+    from physmbrl.system import load_system
+    system = load_system("pendulum", dt=0.02)
+    cfg = MBRLConfig(urdf="pendulum", **{**TINY, "model_hidden": (12, 12), "reward_hidden": (10, 10),
+                                         "actor_hidden": (9, 9), "critic_hidden": (7, 7), "log_std_max": 1.5,
+                                         "weight_decay": 0.123})
+    ag = MBRLAgent(cfg, system=system)
+    assert ag.system is system and ag.env.task is ag.task and ag.task.episode_length == cfg.episode_length
+    widths = lambda m: [x.out_features for x in m.modules() if isinstance(x, torch.nn.Linear)]  # noqa: E731
+    assert widths(ag.dynamics)[:2] == [12, 12] and widths(ag.reward_model) == [10, 10, 1]
+    assert widths(ag.actor) == [9, 9, 2] and widths(ag.critic) == [7, 7, 1]
+    assert ag.actor.log_std_max == 1.5
+    for opt in (ag.model_opt, ag.behaviour_opt):
+        assert all(g["weight_decay"] == 0.123 and g["lr"] == cfg.lr and g["fused"] for g in opt.param_groups)
+    assert ag._lean_opt is True and ag.fast_reward is True
+    assert ag.env_steps == 0 and ag.wall_time == 0.0 and ag.on_batches is None
+
+
+def test_a_system_without_actuators_is_refused_by_name(tmp_path):
+    text = (Path(__file__).resolve().parent.parent / "urdf" / "pendulum.urdf").read_text()
+    f = tmp_path / "passive.urdf"
+    f.write_text(text.replace('effort="2.0"', 'effort="0"'))
+    with pytest.raises(ValueError, match="no actuated joint"):
+        MBRLAgent(MBRLConfig(urdf=str(f), **TINY))
+
+
+def test_episodes_store_what_they_should_and_explore_with_the_agents_noise():
+    """Kills run_episode mutants: exploration noise from the agent's generator in its dtype
+    (actions re-derived independently), 'eval' stores nothing, counters add up, the returned
+    trajectory's keys line up, a non-finite action names its step, collect_random returns floats."""
+    ag = _agent()
+    L = ag.cfg.episode_length
+    assert ag.env_steps == L and len(ag.replay) + len(ag.heldout) == L
+    returns = ag.collect_random()
+    assert all(type(r) is float for r in returns) and ag.env_steps == 2 * L
+    gen_state = ag.gen.get_state()
+    torch.manual_seed(99)  # the global RNG must not matter
+    ret, traj = ag.run_episode("explore", 7)
+    assert set(traj) == {"obs", "action", "reward", "next_obs"}
+    assert np.array_equal(traj["obs"][1:], traj["next_obs"][:-1]) and ret == pytest.approx(traj["reward"].sum())
+    noise = torch.randn(L, ag.action_dim, generator=torch.Generator().set_state(gen_state), dtype=ag.dtype)
+    with torch.no_grad():
+        expect = ag.actor.sample(torch.as_tensor(traj["obs"]), noise)[0].numpy()
+    np.testing.assert_allclose(traj["action"], expect, rtol=0, atol=1e-15)
+    assert ag.env_steps == 3 * L
+    n_stored = len(ag.replay) + len(ag.heldout)
+    ag.run_episode("eval", 8)
+    assert ag.env_steps == 3 * L and len(ag.replay) + len(ag.heldout) == n_stored
+    with torch.no_grad():
+        ag.flat["actor"].param.fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match="non-finite action at step 0"):
+        ag.run_episode("eval", 9)
+
+
+def test_autograd_reward_path_equals_the_closed_form():
+    """The reward model's autograd fallback (used when the reward net is not a plain ReLU MLP)
+    gives the closed form's loss and gradient; kills its mutants."""
+    ag = _agent()
+    o, a, r, o1 = (x[:64] for x in (ag.replay.obs, ag.replay.action, ag.replay.reward, ag.replay.next_obs))
+    fr = ag.flat["reward_model"]
+    out = {}
+    for fast in (True, False):
+        ag.fast_reward = fast
+        with torch.no_grad():
+            saved = [f.param.detach().clone() for f in ag.flat.values()]
+            opt_state = copy_state(ag.model_opt)
+        dl, rl, ok = ag.model_step(o, a, r, o1)
+        out[fast] = (float(rl), fr.param.grad.clone())
+        with torch.no_grad():
+            for f, s in zip(ag.flat.values(), saved):
+                f.param.copy_(s)
+        ag.model_opt.load_state_dict(opt_state)
+    assert out[True][0] == pytest.approx(out[False][0], rel=1e-14)
+    torch.testing.assert_close(out[True][1], out[False][1], rtol=1e-12, atol=1e-14)
+    assert out[True][1].abs().sum() > 0
+
+
+def copy_state(opt):
+    import copy
+    return copy.deepcopy(opt.state_dict())

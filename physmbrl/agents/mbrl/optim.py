@@ -40,7 +40,6 @@ class FlatParams:
                 p.data = self.param.data[o:o + k].view_as(p)
                 p.grad = self.param.grad[o:o + k].view_as(p)
                 o += k
-        self.module = module
 
     def zero_grad(self) -> None:
         self.param.grad.zero_()
