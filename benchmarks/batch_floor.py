@@ -1,0 +1,209 @@
+"""Where a batch's time goes: its matrix-product floor, its parts, and what is left.
+
+For each batch kind (model batch, behaviour batch) of acrobot MBRL-DNN and MBRL-LNN at the
+paper's hyperparameters, in float32 and float64, one torch thread, CPU time (best of repeats,
+parts timed in the same process right after the whole):
+
+* total: ``MBRLAgent.model_step`` / ``behaviour_step`` on a fixed batch;
+* parts, each timed alone on the same inputs:
+  - model batch: the dynamics loss and its gradient (``l1_loss_backward``: the LNN's native
+    kernel, the DNN's closed form), the reward loss and gradient (closed form), the gradient
+    clipping and finiteness check, the AdamW step;
+  - behaviour batch: the imagined rollout with its graph (``dynamics.imagine``: for the LNN its
+    native kernel), rewards, values, lambda-returns and losses on it, the backward pass, the
+    clipping and check, the AdamW step;
+* floor: every matrix product the batch dispatches (``aten::mm``/``addmm``/``bmm``/``addmv``/
+  ``mv``, recorded with their shapes by ``torch.profiler``, also those the native kernel calls),
+  replayed back to back on random operands of the same shapes: the time no code around the
+  products can go below;
+* ops: how many ATen ops the batch dispatches, and how many host synchronisations
+  (``aten::_local_scalar_dense``, i.e. ``.item()``/``bool(tensor)``) it makes;
+* rest = total - sum of parts (what the isolated parts do not explain: per-op dispatch
+  between them, allocation, Python).
+
+    .venv/bin/python benchmarks/batch_floor.py [--systems acrobot] [--models dnn lnn]
+        [--dtypes float32 float64] [--repeats 5]
+
+Never run it beside other work on the machine (it measures CPU time, but a shared core's
+caches and frequency still move it).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from bench_mbrl import best_time  # same directory: best-of-repeats CPU time per call
+
+PRODUCTS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::addmv", "aten::mv", "aten::baddbmm"}
+
+
+def record_products(fn) -> tuple[list[tuple[str, list]], int, int]:
+    """(name, input shapes) of every matrix product ``fn`` dispatches, the number of ATen ops
+    and the number of host synchronisations."""
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        fn()
+    prods, n_ops, n_sync = [], 0, 0
+    for ev in prof.events():
+        if not ev.name.startswith("aten::"):
+            continue
+        n_ops += 1
+        if ev.name == "aten::_local_scalar_dense":
+            n_sync += 1
+        if ev.name in PRODUCTS:
+            prods.append((ev.name, [list(s) for s in ev.input_shapes]))
+    return prods, n_ops, n_sync
+
+
+def product_replay(prods, dtype):
+    """A function that runs the recorded products back to back on random operands."""
+    g = torch.Generator().manual_seed(0)
+    calls = []
+    for name, shapes in prods:
+        t = [torch.randn(*s, generator=g, dtype=dtype) if s else None for s in shapes]
+        if name == "aten::mm":
+            calls.append((torch.mm, (t[0], t[1])))
+        elif name == "aten::addmm":
+            calls.append((torch.addmm, (t[0], t[1], t[2])))
+        elif name == "aten::bmm":
+            calls.append((torch.bmm, (t[0], t[1])))
+        elif name == "aten::baddbmm":
+            calls.append((torch.baddbmm, (t[0], t[1], t[2])))
+        elif name == "aten::addmv":
+            calls.append((torch.addmv, (t[0], t[1], t[2])))
+        elif name == "aten::mv":
+            calls.append((torch.mv, (t[0], t[1])))
+
+    def run():
+        for f, a in calls:
+            f(*a)
+    flops = 0
+    for name, s in prods:
+        if name in ("aten::mm",):
+            flops += 2 * s[0][0] * s[0][1] * s[1][1]
+        elif name == "aten::addmm":
+            flops += 2 * s[1][0] * s[1][1] * s[2][1]
+        elif name in ("aten::bmm",):
+            flops += 2 * s[0][0] * s[0][1] * s[0][2] * s[1][2]
+        elif name == "aten::baddbmm":
+            flops += 2 * s[1][0] * s[1][1] * s[1][2] * s[2][2]
+        elif name in ("aten::mv", "aten::addmv"):
+            m = s[-2]
+            flops += 2 * m[0] * m[1]
+    return run, flops
+
+
+def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
+    from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig, lambda_returns
+    from physmbrl.agents.mbrl.optim import lean_adamw_step
+    from physmbrl.models.mlp import relu_mlp_l1_backward
+
+    ag = MBRLAgent(MBRLConfig(urdf=system, model=model, random_episodes=1, dtype=dtype))
+    ag.collect_random()
+    cfg = ag.cfg
+    g = torch.Generator().manual_seed(0)
+    idx = torch.randint(len(ag.replay), (64,), generator=g)
+    o, a, r, o1 = ag.replay.obs[idx], ag.replay.action[idx], ag.replay.reward[idx], ag.replay.next_obs[idx]
+    eps = torch.randn(16, 64, ag.action_dim, generator=g, dtype=ag.dtype)
+    fd, fr, fa, fc = (ag.flat[k] for k in ("dynamics", "reward_model", "actor", "critic"))
+    out = {}
+
+    # -- model batch ---------------------------------------------------------------------
+    ag.dynamics.requires_grad_(True)
+    ag.reward_model.requires_grad_(True)
+    step = lambda: ag.model_step(o, a, r, o1)  # noqa: E731
+    for _ in range(3):  # the optimiser state exists, the kernel is loaded
+        step()
+    n = 200
+    m = {"total": best_time(step, n, repeats),
+         "dynamics loss+grad": best_time(lambda: ag.dynamics.l1_loss_backward(o, a, o1), n, repeats),
+         "reward loss+grad": best_time(lambda: relu_mlp_l1_backward(ag.reward_model.net, o1, r.unsqueeze(-1)),
+                                       n, repeats),
+         "clip + check": best_time(lambda: bool(torch.isfinite(fd.clip_grad_norm_(1e9) + fr.clip_grad_norm_(1e9))),
+                                   n, repeats),
+         "AdamW": best_time(lambda: lean_adamw_step(ag.model_opt), n, repeats)}
+    prods, m["ops"], m["syncs"] = record_products(step)
+    run, m["floor flop"] = product_replay(prods, ag.dtype)
+    m["floor"] = best_time(run, n, repeats)
+    m["products"] = len(prods)
+    out["model"] = m
+
+    # -- behaviour batch -----------------------------------------------------------------
+    ag.dynamics.requires_grad_(False)
+    ag.reward_model.requires_grad_(False)
+    step = lambda: ag.behaviour_step(o, eps)  # noqa: E731
+    for _ in range(3):
+        step()
+
+    def heads(S, logp):
+        T, B = logp.shape
+        flat_next = S[1:].reshape(T * B, -1)
+        rewards = ag.reward_model(flat_next).reshape(T, B)
+        next_values = ag.critic_target(flat_next).reshape(T, B)
+        v_lambda = lambda_returns(rewards, next_values, cfg.gamma, cfg.lam)
+        values = ag.critic(S[:-1].detach().reshape(T * B, -1)).reshape(T, B)
+        return (0.5 * (values - v_lambda.detach()).square().sum(0).mean()
+                - (v_lambda - cfg.entropy_weight * logp).sum(0).mean())
+
+    S, logp = ag.imagine(o, eps)
+
+    def backward_only():
+        loss = heads(*ag.imagine(o, eps))
+        loss.backward()
+
+    n = 10
+    b = {"total": best_time(step, n, repeats),
+         "imagination (fwd)": best_time(lambda: ag.imagine(o, eps), n, repeats),
+         "heads + losses (fwd)": best_time(lambda: heads(S.detach().requires_grad_(), logp.detach().requires_grad_()),
+                                           n, repeats)}
+    fwd_bwd = best_time(backward_only, n, repeats)
+    b["backward"] = fwd_bwd - b["imagination (fwd)"] - b["heads + losses (fwd)"]
+    b["clip + check"] = best_time(lambda: bool(torch.isfinite(fa.clip_grad_norm_(1e9) + fc.clip_grad_norm_(1e9))),
+                                  n, repeats)
+    b["AdamW"] = best_time(lambda: lean_adamw_step(ag.behaviour_opt), n, repeats)
+    prods, b["ops"], b["syncs"] = record_products(step)
+    run, b["floor flop"] = product_replay(prods, ag.dtype)
+    b["floor"] = best_time(run, n, repeats)
+    b["products"] = len(prods)
+    out["behaviour"] = b
+    return out
+
+
+PARTS = {"model": ["dynamics loss+grad", "reward loss+grad", "clip + check", "AdamW"],
+         "behaviour": ["imagination (fwd)", "heads + losses (fwd)", "backward", "clip + check", "AdamW"]}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--systems", nargs="+", default=["acrobot"])
+    p.add_argument("--models", nargs="+", default=["dnn", "lnn"])
+    p.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    p.add_argument("--repeats", type=int, default=5)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    rows = []
+    for system in args.systems:
+        for model in args.models:
+            for dtype in args.dtypes:
+                rows.append(((system, model, dtype), bench(system, model, dtype, args.repeats)))
+    for kind in ("model", "behaviour"):
+        unit, scale = ("µs", 1e6) if kind == "model" else ("ms", 1e3)
+        print(f"\n{kind} batch ({unit}, CPU time, 1 thread, best of {args.repeats})\n")
+        cols = ["total", *PARTS[kind], "rest", "floor", "total/floor", "products", "GFLOP/s at floor", "ops", "syncs"]
+        print("| system | model | dtype | " + " | ".join(cols) + " |")
+        print("|" + "---|" * (3 + len(cols)))
+        for (system, model, dtype), res in rows:
+            d = res[kind]
+            rest = d["total"] - sum(d[k] for k in PARTS[kind])
+            vals = [f"{scale * d['total']:.1f}", *[f"{scale * d[k]:.1f}" for k in PARTS[kind]], f"{scale * rest:.1f}",
+                    f"{scale * d['floor']:.1f}", f"{d['total'] / d['floor']:.2f}", str(d["products"]),
+                    f"{d['floor flop'] / d['floor'] / 1e9:.1f}", str(d["ops"]), str(d["syncs"])]
+            print(f"| {system} | {model} | {dtype} | " + " | ".join(vals) + " |")
+
+
+if __name__ == "__main__":
+    main()
