@@ -381,3 +381,15 @@ def test_autograd_reward_path_equals_the_closed_form():
 def copy_state(opt):
     import copy
     return copy.deepcopy(opt.state_dict())
+
+
+def test_lambda_returns_keep_the_input_dtype():
+    """The cached weight matrices are cast to the rewards' dtype (float32 runs): kills the
+    `.to(None)` dtype mutants of the cache, which only float64 tests could not see."""
+    from physmbrl.agents.mbrl import lambda_returns
+    g = torch.Generator().manual_seed(3)
+    r, v = torch.randn(7, 5, generator=g, dtype=torch.float64), torch.randn(7, 5, generator=g, dtype=torch.float64)
+    ref = lambda_returns(r, v, 0.9, 0.7)
+    out = lambda_returns(r.float(), v.float(), 0.9, 0.7)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-5)
