@@ -393,3 +393,16 @@ def test_lambda_returns_keep_the_input_dtype():
     out = lambda_returns(r.float(), v.float(), 0.9, 0.7)
     assert out.dtype == torch.float32
     torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-5)
+
+
+def test_exploration_noise_is_drawn_per_action_dimension():
+    """With two actuators (reacher) each action dimension gets its own noise: kills the
+    randn(L) mutant, which single-actuator systems cannot tell apart."""
+    ag = MBRLAgent(MBRLConfig(urdf="reacher", model="dnn", **TINY))
+    assert ag.action_dim == 2
+    gen_state = ag.gen.get_state()
+    _, traj = ag.run_episode("explore", 3)
+    noise = torch.randn(ag.cfg.episode_length, 2, generator=torch.Generator().set_state(gen_state), dtype=ag.dtype)
+    with torch.no_grad():
+        expect = ag.actor.sample(torch.as_tensor(traj["obs"]), noise)[0].numpy()
+    np.testing.assert_allclose(traj["action"], expect, rtol=0, atol=1e-15)

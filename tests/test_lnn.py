@@ -12,6 +12,7 @@
 """
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -411,7 +412,6 @@ def test_a_killed_builds_stale_lock_does_not_hang_the_next_process(tmp_path):
     """torch's extension builder waits forever on the ``lock`` file a killed build leaves;
     physmbrl holds its own flock while building or loading, so such a file is stale and removed.
     The built kernel is copied into a fresh cache (no compile) with a stale ``lock`` beside it."""
-    import hashlib
     import os
     import shutil
     import subprocess
@@ -420,8 +420,7 @@ def test_a_killed_builds_stale_lock_does_not_hang_the_next_process(tmp_path):
     from physmbrl.models.lnn import native
 
     _require_kernel("native")
-    key = hashlib.sha256(native.SOURCE.read_bytes() + torch.__version__.encode() + sys.version.encode()).hexdigest()[:12]
-    built = native.cache_root() / f"physmbrl_lnn_{key}"
+    built = native.build_dir()
     if not any(built.glob("*.so")):
         pytest.skip("the native kernel is not built in this cache")
     cache = tmp_path / "cache"
@@ -434,3 +433,32 @@ def test_a_killed_builds_stale_lock_does_not_hang_the_next_process(tmp_path):
     assert r.returncode == 0 and "LOADED True" in r.stdout, r.stderr[-2000:]
     assert "left by a killed kernel build" in r.stderr
     assert not (cache / "torch_ext" / built.name / "lock").exists()
+
+
+def test_checkouts_at_different_paths_share_one_build(tmp_path):
+    """The kernel is compiled from a copy of its source inside the build directory, so a second
+    checkout (another path, same source) loads the existing build instead of rebuilding it."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    from physmbrl.models.lnn import native
+
+    _require_kernel("native")
+    built = native.build_dir()
+    so = sorted(built.glob("*.so"))
+    if not so:
+        pytest.skip("the native kernel is not built in this cache")
+    before = so[0].stat().st_mtime_ns
+    root = Path(__file__).resolve().parent.parent
+    shutil.copytree(root / "physmbrl", tmp_path / "checkout" / "physmbrl", ignore=shutil.ignore_patterns("__pycache__"))
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "checkout"), "OMP_NUM_THREADS": "1"}
+    env.pop("PHYSMBRL_NATIVE", None)
+    code = ("import physmbrl, sys; assert physmbrl.__file__.startswith(sys.argv[1]);"
+            "from physmbrl.models.lnn.native import load_lnn_extension as f; print('LOADED', f(required=True) is not None)")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, cwd=tmp_path, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0 and "LOADED True" in r.stdout, r.stderr[-2000:]
+    assert "building the native LNN kernel" not in r.stderr
+    assert so[0].stat().st_mtime_ns == before, "the kernel was rebuilt"

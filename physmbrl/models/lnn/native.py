@@ -46,6 +46,16 @@ def build_error() -> str | None:
     return _STATE.get("error")
 
 
+def build_dir() -> Path:
+    """Where this source, torch and Python build the kernel: ``cache_root()/physmbrl_lnn_<key>``.
+
+    The source is compiled from a copy inside that directory: torch's build file names the
+    source's path, so checkouts at different paths would otherwise rebuild in turn (~45 s each)."""
+    key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode() + sys.version.encode()
+                         + b"src-in-build-dir").hexdigest()[:12]
+    return cache_root() / f"physmbrl_lnn_{key}"
+
+
 def load_lnn_extension(required: bool = False):
     """The compiled module, or None (with one warning) if it cannot be built.
 
@@ -64,9 +74,8 @@ def load_lnn_extension(required: bool = False):
             raise CompilationError(_STATE["error"])
         return None
     src = SOURCE.read_bytes()
-    key = hashlib.sha256(src + torch.__version__.encode() + sys.version.encode()).hexdigest()[:12]
-    name = f"physmbrl_lnn_{key}"
-    build = cache_root() / name
+    build = build_dir()
+    name = build.name
     try:
         import ninja  # the PyPI wheel puts the binary next to the module, maybe not on PATH
 
@@ -81,10 +90,15 @@ def load_lnn_extension(required: bool = False):
         build.mkdir(parents=True, exist_ok=True)
         with _exclusive(build / "physmbrl.lock"):
             _remove_stale_baton(build)
+            source = build / SOURCE.name
+            if not source.is_file() or source.read_bytes() != src:
+                tmp = source.with_suffix(".tmp")
+                tmp.write_bytes(src)
+                os.replace(tmp, source)
             if not any(build.glob("*.so")):
                 print(f"physmbrl: building the native LNN kernel into {build} (once, ~30 s)",
                       file=sys.stderr, flush=True)
-            mod = load(name=name, sources=[str(SOURCE)], extra_cflags=["-O3"], build_directory=str(build),
+            mod = load(name=name, sources=[str(source)], extra_cflags=["-O3"], build_directory=str(build),
                        verbose=False)
     except Exception as e:  # no compiler / ninja / headers: fall back, say why once
         lines = str(e).strip().splitlines() or [""]
