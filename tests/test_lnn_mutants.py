@@ -16,6 +16,7 @@ import os
 import sys
 import types
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -369,11 +370,13 @@ def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch,
     assert load_lnn_extension() is sentinel and len(fake.calls) == 1 and build_error() is None
     kw = fake.calls[0]
     src = native.SOURCE.read_bytes()
-    key = hashlib.sha256(src + torch.__version__.encode() + sys.version.encode()).hexdigest()[:12]
+    key = hashlib.sha256(src + torch.__version__.encode() + sys.version.encode() + b"src-in-build-dir").hexdigest()[:12]
     assert kw["name"] == f"physmbrl_lnn_{key}"
     build = tmp_path / "deep" / "cache" / "torch_ext" / kw["name"]
     assert kw["build_directory"] == str(build) and build.is_dir()
-    assert kw["sources"] == [str(native.SOURCE)] and kw["extra_cflags"] == ["-O3"] and not kw["verbose"]
+    # compiled from a copy of the source inside the build directory (the same path for every checkout)
+    assert kw["sources"] == [str(build / native.SOURCE.name)] and (build / native.SOURCE.name).read_bytes() == src
+    assert kw["extra_cflags"] == ["-O3"] and not kw["verbose"]
     err = capsys.readouterr().err
     assert f"physmbrl: building the native LNN kernel into {build} (once, ~30 s)" in err
     # ninja's pip wheel: its binary directory is put on PATH, once
@@ -395,7 +398,8 @@ def test_key_changes_with_the_source(monkeypatch, tmp_path):
         monkeypatch.setattr(native, "SOURCE", src)
         load_lnn_extension()
         names.append(fake.calls[0]["name"])
-        assert fake.calls[0]["sources"] == [str(src)]
+        compiled = Path(fake.calls[0]["sources"][0])
+        assert compiled.name == src.name and compiled.read_text() == text and compiled.parent.name == names[-1]
     assert names[0] != names[1] and all(len(n) == len("physmbrl_lnn_") + 12 for n in names)
 
 
