@@ -24,6 +24,43 @@ RETURNS = {
     "acro3bot": {"mbrl-dnn": 739.7, "mbrl-lnn": 929.4, "sac": 853.5},
 }
 
+# Table 1's other columns, per method: held-out dynamics error, reward error, solved (Y/N) and
+# trajectory error (SAC has no learned model: None where the paper prints "--").
+DYNAMICS_ERROR = {
+    "reacher": {"mbrl-dnn": 126.57e-5, "mbrl-lnn": 4.7557e-5},
+    "pendulum": {"mbrl-dnn": 108.93e-5, "mbrl-lnn": 3.4559e-5},
+    "cartpole": {"mbrl-dnn": 149.31e-5, "mbrl-lnn": 6.014e-5},
+    "cart2pole": {"mbrl-dnn": 499.94e-5, "mbrl-lnn": 70.389e-5},
+    "acrobot": {"mbrl-dnn": 799.90e-5, "mbrl-lnn": 48.046e-5},
+    "cart3pole": {"mbrl-dnn": 1196.0e-5, "mbrl-lnn": 61.3e-5},
+    "acro3bot": {"mbrl-dnn": 1322.0e-5, "mbrl-lnn": 156.34e-5},
+}
+REWARD_ERROR = {
+    "reacher": {"mbrl-dnn": 7.2217e-4, "mbrl-lnn": 8.4078e-4},
+    "pendulum": {"mbrl-dnn": 8.198e-4, "mbrl-lnn": 8.3962e-4},
+    "cartpole": {"mbrl-dnn": 7.5226e-4, "mbrl-lnn": 8.6215e-4},
+    "cart2pole": {"mbrl-dnn": 16.049e-4, "mbrl-lnn": 8.8135e-4},
+    "acrobot": {"mbrl-dnn": 8.848e-4, "mbrl-lnn": 7.9032e-4},
+    "cart3pole": {"mbrl-dnn": 17.044e-4, "mbrl-lnn": 6.5141e-4},
+    "acro3bot": {"mbrl-dnn": 16.6256e-4, "mbrl-lnn": 10.308e-4},
+}
+SOLVED = {system: {"mbrl-dnn": "Y", "mbrl-lnn": "Y", "sac": "Y"} for system in
+          ("reacher", "pendulum", "cartpole", "cart2pole", "acrobot", "cart3pole", "acro3bot")}
+for _system in ("acrobot", "cart3pole", "acro3bot"):
+    SOLVED[_system]["mbrl-dnn"] = "N"
+TRAJECTORY_ERROR = {
+    "reacher": {"mbrl-dnn": 1.0984, "mbrl-lnn": 0.2036},
+    "pendulum": {"mbrl-dnn": 0.6933, "mbrl-lnn": 0.1099},
+    "cartpole": {"mbrl-dnn": 0.5141, "mbrl-lnn": 0.1645},
+    "cart2pole": {"mbrl-dnn": 2.6164, "mbrl-lnn": 0.9744},
+    "acrobot": {"mbrl-dnn": 4.8975, "mbrl-lnn": 2.2121},
+    "cart3pole": {"mbrl-dnn": 18.2503, "mbrl-lnn": 1.3601},
+    "acro3bot": {"mbrl-dnn": 16.0338, "mbrl-lnn": 2.8153},
+}
+# Table 1: finite-time MLE [1/s] per system (the mean over the three methods' policies).
+SYSTEM_MLE = {"reacher": -0.0051, "pendulum": -0.0811, "cartpole": -0.1617, "cart2pole": 0.3241,
+              "acrobot": 0.4265, "cart3pole": 0.8099, "acro3bot": 0.6230}
+
 # Table 1: environment steps each method was trained for.  The paper gives one budget per
 # method to the three simple systems and a larger one to the four others.
 SIMPLE_SYSTEMS = ("reacher", "pendulum", "cartpole")

@@ -51,7 +51,7 @@ def test_solved_is_y_from_exactly_half_of_pooled_episodes(tmp_path):
     assert got == {s: exp for s, (_, exp) in CASES.items()}
     assert report.SOLVED_FRACTION == 0.5
     md = report.to_markdown(rows, EPISODES, N_STARTS)
-    assert "| Y (5/10) |" in md and "| N (4/9) |" in md
+    assert "| Y (5/10) (Y) |" in md and "| N (4/9) (Y) |" in md  # ours (goal reached) (the paper's)
 
 
 # -- which directories are runs, and each run once -------------------------------------------------
@@ -124,3 +124,49 @@ def test_a_sweep_below_a_directory_named_analysis_is_read(tmp_path):
     _run(root, "pendulum", 0, [T])
     rows, _ = report.build_table(root, episodes=EPISODES, n_starts=N_STARTS)
     assert _rows_by_system(rows) == {("pendulum", "sac"): 1}
+
+
+# -- the paper's values beside ours, the row at equal steps, wall time (issue 14) -----------------
+
+def _mbrl_run(root, system, method, seed, rows):
+    d = root / system / method / f"seed{seed}"
+    rd = RunDir(d, tensorboard=False)
+    rd.write_config({"method": method, "system": system, "seed": seed})
+    for r in rows:
+        rd.log(r)
+    rd.close()
+
+
+def _row(ep, steps, ret, dyn, rew, wall):
+    return {"episode": ep, "env_steps": steps, "eval_return": ret, "episode_return": ret,
+            "heldout_dynamics_error": dyn, "heldout_reward_error": rew, "wall_time": wall}
+
+
+def test_paper_values_equal_steps_row_and_wall_time(tmp_path):
+    # acrobot MBRL-LNN, two seeds run to 200k steps; errors and returns chosen so each cut is checkable
+    for seed, offset in ((0, 0.0), (1, 10.0)):
+        _mbrl_run(tmp_path, "acrobot", "mbrl-lnn", seed, [
+            _row(1, 100_000, 100.0 + offset, 0.04, 0.004, 1800.0),
+            _row(2, 150_000, 300.0 + offset, 0.02, 0.002, 3600.0),
+            _row(3, 200_000, 900.0 + offset, 0.01, 0.001, 7200.0)])
+    _mbrl_run(tmp_path, "acrobot", "mbrl-dnn", 0, [_row(1, 150_000, 50.0, 0.3, 0.01, 3600.0)])
+    rows, errors = report.build_table(tmp_path, compute=False)
+    assert errors == []
+    by = {r["method"]: r for r in rows}
+    assert [r["method"] for r in rows] == ["mbrl-dnn", "mbrl-lnn", "mbrl-lnn @ 150k"]  # dnn did not go beyond
+    full, cut = by["mbrl-lnn"], by["mbrl-lnn @ 150k"]
+    assert full["steps"] == 200_000 and full["dynamics_error"] == pytest.approx(0.01)
+    assert full["wall_hours"] == pytest.approx(2.0)
+    assert cut["steps"] == 150_000 and cut["dynamics_error"] == pytest.approx(0.02)
+    assert cut["reward_error"] == pytest.approx(0.002)
+    # seed-mean of the smoothed curves cut at 150k: (100 + 110) / 2, then ((100+300)/2 + (110+310)/2) / 2
+    assert cut["average_return"] == pytest.approx(205.0)
+    assert full["average_return"] == pytest.approx((100 + 300 + 900 + 110 + 310 + 910) / 6)
+    assert cut["solved"] == "--" and cut["paper_average_return"] is None
+    assert full["paper_average_return"] == 911.8 and full["paper_dynamics_error"] == 48.046e-5
+    assert full["paper_steps"] == 500_000 and full["paper_system_mle"] == 0.4265 and full["paper_solved"] == "Y"
+    assert by["mbrl-dnn"]["paper_solved"] == "N" and by["mbrl-dnn"]["paper_trajectory_error"] == 4.8975
+    md = report.to_markdown(rows)
+    assert "| acrobot | mbrl-lnn | 2 | 0.2 M (0.5 M) | 1.0000e-02 (4.8046e-04) |" in md
+    assert "(911.8)" in md and "| mbrl-lnn @ 150k |" in md
+    assert "Wall time of all runs per system (one core each): acrobot 5.0 h." in md

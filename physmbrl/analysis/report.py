@@ -34,6 +34,17 @@ One row per (system, method), over its seeds:
 - **trajectory error**: :func:`physmbrl.analysis.imagination.analyze_run` (10,000 starts,
   horizon 16), mean over seeds.  MBRL only.
 
+- **wall time**: hours of training per run (the last ``wall_time`` of metrics.csv, summed over
+  resumed sessions), mean over seeds; the Markdown also gives each system's total over runs,
+  so a reader knows what a reproduction costs on one core.
+- **at equal steps**: for a (system, method) whose runs went beyond ``equal_steps`` (150 k by
+  default, the campaign's common budget), a second row ``<method> @ 150k`` with what metrics.csv
+  says at that point: steps, held-out errors (the last row at or before it) and the average
+  return of the curves cut there; the MLE, solved and trajectory error need the checkpoint of
+  that moment, which is not kept, so they are ``--``.
+- The paper's value of each column (:mod:`physmbrl.paper`) is printed beside ours, in
+  parentheses, and written to the CSV as ``paper_<column>``.
+
 Computed values are cached per run in ``RUN_DIR/analysis/report_cache.json``, keyed by the
 checkpoint's modification time and the parameters, so re-running the report is cheap.
 """
@@ -49,13 +60,17 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import paper
 from ..paper import METHODS, SYSTEMS
 
 RETURN_WINDOW = 10
 SOLVED_FRACTION = 0.5
 METHOD_ORDER = list(METHODS)  # Table 1's order
+EQUAL_STEPS = 150_000
 COLUMNS = ["system", "method", "seeds", "steps", "dynamics_error", "reward_error", "average_return", "solved",
-           "goal_reached", "finite_time_mle", "finite_time_mle_std", "system_mle", "trajectory_error"]
+           "goal_reached", "finite_time_mle", "finite_time_mle_std", "system_mle", "trajectory_error", "wall_hours",
+           "paper_steps", "paper_dynamics_error", "paper_reward_error", "paper_average_return", "paper_solved",
+           "paper_system_mle", "paper_trajectory_error"]
 def rules(episodes: int = 5, n_starts: int = 10_000) -> str:
     """The definitions printed under the table."""
     return RULES.format(episodes=episodes, n_starts=f"{n_starts:,}")
@@ -183,6 +198,9 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
     rows = _metrics(info.path)
     last = rows[-1] if rows else {}
     out = {"steps": _num(last.get("env_steps")), "eval_curve": [_num(r.get("eval_return")) for r in rows],
+           "steps_curve": [_num(r.get("env_steps")) for r in rows],
+           "errors_curve": [(_num(r.get("heldout_dynamics_error")), _num(r.get("heldout_reward_error"))) for r in rows],
+           "wall_time": _num(last.get("wall_time")),
            "dynamics_error": _num(last.get("heldout_dynamics_error")),
            "reward_error": _num(last.get("heldout_reward_error")),
            "mle": [], "reached": [], "trajectory_error": float("nan"), "error": ""}
@@ -226,9 +244,31 @@ def _method_order(m: str) -> tuple:
     return (METHOD_ORDER.index(m) if m in METHOD_ORDER else len(METHOD_ORDER), m)
 
 
-def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool = True, progress: bool = False):
-    """(rows, errors): one dict per (system, method) with the COLUMNS; errors lists runs that
-    failed, directories skipped as not runs and duplicate copies of a run (one line each)."""
+def _paper_values(system: str, method: str) -> dict:
+    g = lambda table: table.get(system, {}).get(method)  # noqa: E731
+    return {"paper_steps": paper.steps(method, system) if system in SYSTEMS else None,
+            "paper_dynamics_error": g(paper.DYNAMICS_ERROR), "paper_reward_error": g(paper.REWARD_ERROR),
+            "paper_average_return": g(paper.RETURNS), "paper_solved": g(paper.SOLVED),
+            "paper_system_mle": paper.SYSTEM_MLE.get(system), "paper_trajectory_error": g(paper.TRAJECTORY_ERROR)}
+
+
+def _at_steps(v: dict, limit: float) -> dict:
+    """A run's metrics-file values cut at ``limit`` environment steps (the last row at or before it)."""
+    keep = [i for i, st in enumerate(v["steps_curve"]) if math.isfinite(st) and st <= limit]
+    if not keep:
+        return {"steps": float("nan"), "eval_curve": [], "dynamics_error": float("nan"),
+                "reward_error": float("nan"), "wall_time": float("nan")}
+    k = keep[-1]
+    return {"steps": v["steps_curve"][k], "eval_curve": v["eval_curve"][: k + 1],
+            "dynamics_error": v["errors_curve"][k][0], "reward_error": v["errors_curve"][k][1],
+            "wall_time": float("nan")}
+
+
+def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool = True, progress: bool = False,
+                equal_steps: int | None = EQUAL_STEPS):
+    """(rows, errors): one dict per (system, method) with the COLUMNS, plus an ``@ equal_steps``
+    row where the runs went further (module docstring); errors lists runs that failed,
+    directories skipped as not runs and duplicate copies of a run (one line each)."""
     from tqdm import tqdm
     runs, skipped = discover_runs(sweep_dir)
     if not runs:
@@ -243,10 +283,10 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
     for info, v in values.values():
         if v["error"]:
             errors.append(f"{info.path}: {v['error']}")
+    nanmean = lambda xs: float(np.nanmean(xs)) if np.isfinite(xs).any() else float("nan")  # noqa: E731
     for (system, method), vs in sorted(groups.items(), key=lambda kv: (_system_order(kv[0][0]), _method_order(kv[0][1]))):
         mle = [x for v in vs for x in v["mle"]]
         reached = [x for v in vs for x in v["reached"]]
-        nanmean = lambda xs: float(np.nanmean(xs)) if np.isfinite(xs).any() else float("nan")  # noqa: E731
         rows.append({
             "system": system, "method": method, "seeds": len(vs),
             "steps": nanmean([v["steps"] for v in vs]),
@@ -258,14 +298,28 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
             "finite_time_mle": float(np.mean(mle)) if mle else float("nan"),
             "finite_time_mle_std": float(np.std(mle)) if mle else float("nan"),
             "trajectory_error": nanmean([v["trajectory_error"] for v in vs]),
+            "wall_hours": nanmean([v["wall_time"] for v in vs]) / 3600,
+            **_paper_values(system, method),
         })
+        if equal_steps and any(v["steps"] > equal_steps for v in vs):
+            cut = [_at_steps(v, equal_steps) for v in vs]
+            rows.append({
+                "system": system, "method": f"{method} @ {equal_steps // 1000}k", "seeds": len(vs),
+                "steps": nanmean([c["steps"] for c in cut]),
+                "dynamics_error": nanmean([c["dynamics_error"] for c in cut]) if method != "sac" else float("nan"),
+                "reward_error": nanmean([c["reward_error"] for c in cut]) if method != "sac" else float("nan"),
+                "average_return": average_return([c["eval_curve"] for c in cut]),
+                "solved": "--", "goal_reached": "--", "finite_time_mle": float("nan"),
+                "finite_time_mle_std": float("nan"), "trajectory_error": float("nan"), "wall_hours": float("nan"),
+                **{k: None for k in _paper_values(system, method)},
+            })
     by_system: dict[str, list] = {}
     for r in rows:
-        if math.isfinite(r["finite_time_mle"]):
+        if math.isfinite(r["finite_time_mle"]) and "@" not in r["method"]:
             by_system.setdefault(r["system"], []).append(r["finite_time_mle"])
     for r in rows:
         s = by_system.get(r["system"])
-        r["system_mle"] = float(np.mean(s)) if s else float("nan")
+        r["system_mle"] = float(np.mean(s)) if s and "@" not in r["method"] else float("nan")
     return rows, errors
 
 
@@ -279,16 +333,37 @@ def _f(x: float, spec: str) -> str:
     return "--" if x is None or not math.isfinite(x) else format(x, spec)
 
 
+def _p(r: dict, key: str, spec: str) -> str:
+    """ `` (paper's value)`` after one of our cells, or nothing where the paper has none."""
+    v = r.get(f"paper_{key}")
+    if v is None:
+        return ""
+    if key == "steps":
+        return f" ({_fmt_steps(float(v))})"
+    return f" ({v})" if isinstance(v, str) else f" ({format(v, spec)})"
+
+
 def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> str:
     head = ("| system | method | seeds | steps | dynamics error | reward error | average return | solved (Y/N) "
-            "| finite-time MLE | system MLE | trajectory error |")
-    lines = [head, "|" + "---|" * 11]
+            "| finite-time MLE | system MLE | trajectory error | wall time h/run |")
+    lines = ["Ours, with the paper's Table 1 value in parentheses.", "", head, "|" + "---|" * 12]
     for r in rows:
         lines.append(
-            f"| {r['system']} | {r['method']} | {r['seeds']} | {_fmt_steps(r['steps'])} | "
-            f"{_f(r['dynamics_error'], '.4e')} | {_f(r['reward_error'], '.4e')} | {_f(r['average_return'], '.1f')} | "
-            f"{r['solved']} ({r['goal_reached']}) | {_f(r['finite_time_mle'], '+.4f')} | "
-            f"{_f(r['system_mle'], '+.4f')} | {_f(r['trajectory_error'], '.4f')} |")
+            f"| {r['system']} | {r['method']} | {r['seeds']} | {_fmt_steps(r['steps'])}{_p(r, 'steps', '')} | "
+            f"{_f(r['dynamics_error'], '.4e')}{_p(r, 'dynamics_error', '.4e')} | "
+            f"{_f(r['reward_error'], '.4e')}{_p(r, 'reward_error', '.4e')} | "
+            f"{_f(r['average_return'], '.1f')}{_p(r, 'average_return', '.1f')} | "
+            f"{r['solved']} ({r['goal_reached']}){_p(r, 'solved', '')} | {_f(r['finite_time_mle'], '+.4f')} | "
+            f"{_f(r['system_mle'], '+.4f')}{_p(r, 'system_mle', '+.4f')} | "
+            f"{_f(r['trajectory_error'], '.4f')}{_p(r, 'trajectory_error', '.4f')} | {_f(r.get('wall_hours'), '.2f')} |")
+    totals: dict[str, float] = {}
+    for r in rows:
+        h = r.get("wall_hours")
+        if h is not None and math.isfinite(h):
+            totals[r["system"]] = totals.get(r["system"], 0.0) + h * r["seeds"]
+    if totals:
+        lines += ["", "Wall time of all runs per system (one core each): "
+                  + ", ".join(f"{k} {v:.1f} h" for k, v in totals.items()) + "."]
     return "\n".join(lines) + "\n\n" + rules(episodes, n_starts) + "\n"
 
 
@@ -301,5 +376,6 @@ def write(rows: list[dict], out_dir, episodes: int = 5, n_starts: int = 10_000) 
         w = csv.DictWriter(fh, fieldnames=COLUMNS)
         w.writeheader()
         for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items() if k in COLUMNS})
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else ("" if v is None else v))
+                        for k, v in r.items() if k in COLUMNS})
     return md, cs
