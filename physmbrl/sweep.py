@@ -8,7 +8,8 @@ configuration) and ``OUT/summary.csv`` (one row per run, rewritten at the end).
 
 Idempotence, decided per run by the driver from the run directory:
 
-- ``DONE`` present: skipped (nothing is started);
+- ``DONE`` present: skipped (nothing is started), unless an MBRL run has fewer learning
+  episodes than the budget asked now: it is resumed to the larger budget;
 - ``checkpoint.pt`` present: resumed with the command's ``--resume DIR``;
 - otherwise: started afresh (the remains of a run killed before its first checkpoint, if
   any, are moved aside to ``seed<k>.incomplete-<time>/``).
@@ -172,10 +173,26 @@ def plan(out: str | os.PathLike, systems: list[str], methods: list[str], seeds: 
     return specs
 
 
+def _finished(spec: RunSpec, episodes_done: int, done_marker: bool) -> bool:
+    """A run is finished when it has its DONE marker, except an MBRL run given a larger budget
+    than it ran to (e.g. phase 2 of a campaign extending phase 1's runs): ``train --resume
+    --episodes N`` continues it from its checkpoint."""
+    if not done_marker:
+        return False
+    return not (spec.method.startswith("mbrl-") and episodes_done < spec.episodes
+                and (Path(spec.path) / "checkpoint.pt").exists())
+
+
 def run_state(spec: RunSpec) -> str:
     """What the driver would do with a spec now: 'skip (done)', 'resume' or 'start'."""
+    from .runlog import RunDir
+
     p = Path(spec.path)
-    return "skip (done)" if (p / "DONE").exists() else "resume" if (p / "checkpoint.pt").exists() else "start"
+    if (p / "DONE").exists():
+        n = len(RunDir(p, tensorboard=False).read_metrics())
+        if _finished(spec, n, True):
+            return "skip (done)"
+    return "resume" if (p / "checkpoint.pt").exists() else "start"
 
 
 def describe_plan(specs: list[RunSpec]) -> list[str]:
@@ -251,7 +268,7 @@ def run_result(spec: RunSpec) -> dict:
             "last_eval": evals[-1] if evals else float("nan"),
             "best_eval": max(evals) if evals else float("nan"),
             "wall_time": rows[-1].get("wall_time", float("nan")) if rows else float("nan"),
-            "done": rd.done}
+            "done": _finished(spec, len(rows), rd.done)}
 
 
 SUMMARY_FIELDS = ["system", "method", "seed", "status", "episodes", "budget_episodes", "env_steps",

@@ -63,6 +63,29 @@ def test_plan_layout_and_budgets(tmp_path):
         sw.plan(tmp_path, ["nosuchsystem"], ["sac"], [0])
 
 
+def test_a_finished_mbrl_run_given_a_larger_budget_is_resumed_not_skipped(tmp_path):
+    """Phase 2 of a campaign extends phase 1's runs: a DONE MBRL run with fewer learning
+    episodes than the budget asked now is resumed (train --resume --episodes N); with its own
+    budget it is skipped; a finished SAC run is always skipped."""
+    def finished(spec, n_rows):
+        rd = RunDir(spec.path, tensorboard=False)
+        for k in range(1, n_rows + 1):
+            rd.log({"episode": k, "env_steps": 1000 * (10 + k), "eval_return": 1.0})
+        rd.save_checkpoint({"placeholder": 1})
+        rd.mark_done()
+    small, = sw.plan(tmp_path, ["pendulum"], ["mbrl-lnn"], [0], episodes=3)
+    finished(small, 3)
+    assert sw.run_state(small) == "skip (done)" and sw.run_result(small)["done"]
+    big, = sw.plan(tmp_path, ["pendulum"], ["mbrl-lnn"], [0], episodes=8)
+    assert sw.run_state(big) == "resume" and not sw.run_result(big)["done"]
+    plan = "\n".join(sw.describe_plan([big]))
+    assert "resume" in plan and "--resume" in plan and "--episodes 8" in plan
+    sac, = sw.plan(tmp_path, ["pendulum"], ["sac"], [0], steps=3000)
+    finished(sac, 3)
+    sac_big, = sw.plan(tmp_path, ["pendulum"], ["sac"], [0], steps=9000)
+    assert sw.run_state(sac_big) == "skip (done)"
+
+
 @pytest.fixture(scope="module")
 def ray_session():
     import ray
