@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The reproduction campaign of the paper's Table 1 and Figure (six systems), as resumable sweeps.
+#
+#   bash scripts/campaign.sh [phase1|phase2|phase3|all] [OUT]     # default: all, runs/campaign
+#
+# Rerun the same command in every session: each sweep skips finished runs, resumes killed ones
+# from their checkpoints and extends finished MBRL runs whose budget grew (phase 2 extends
+# phase 1's seed-0 runs). Two runs at a time, one core and one torch thread each.
+#
+# Phase 1, the Figure at equal steps: six systems x {MBRL-LNN, MBRL-DNN} x seeds {0, 1} to
+#   150 k environment steps (10 random + 140 learning episodes), SAC (seed 0) to 150 k.
+# Phase 2, the headline at the paper's budget: MBRL-LNN on acrobot and cart-3-pole to 0.5 M
+#   steps (490 learning episodes, seed 0); MBRL-DNN on acrobot towards 2 M (1990).
+# Phase 3, if time remains: a third seed (phase 1's grid, seed 2); acro-3-bot.
+#
+# DTYPE (default float64, the paper's arithmetic) goes to every `physmbrl train` run; set it to
+# float32 once the float32 evidence (scripts/float32_evidence.sh) shows it learns as well.
+# Afterwards: .venv/bin/physmbrl report OUT; .venv/bin/physmbrl curves OUT --paper.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PHASE=${1:-all}
+OUT=${2:-runs/campaign}
+DTYPE=${DTYPE:-float64}
+PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
+SIX=reacher,pendulum,cartpole,cart2pole,acrobot,cart3pole
+sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus 2 --cpus-per-run 1 --no-progress --out "$OUT" "$@"; }
+
+phase1() {
+  sweep --systems "$SIX" --methods mbrl-lnn,mbrl-dnn --seeds 0,1 --episodes 140 --train-args "--dtype $DTYPE"
+  sweep --systems "$SIX" --methods sac --seeds 0 --steps 150000
+}
+phase2() {
+  sweep --systems acrobot,cart3pole --methods mbrl-lnn --seeds 0 --episodes 490 --train-args "--dtype $DTYPE"
+  sweep --systems acrobot --methods mbrl-dnn --seeds 0 --episodes 1990 --train-args "--dtype $DTYPE"
+}
+phase3() {
+  sweep --systems "$SIX" --methods mbrl-lnn,mbrl-dnn --seeds 2 --episodes 140 --train-args "--dtype $DTYPE"
+  sweep --systems acro3bot --methods mbrl-lnn,mbrl-dnn --seeds 0 --episodes 140 --train-args "--dtype $DTYPE"
+}
+
+case "$PHASE" in
+  phase1) phase1 ;;
+  phase2) phase2 ;;
+  phase3) phase3 ;;
+  all) phase1; phase2; phase3 ;;
+  *) echo "usage: bash scripts/campaign.sh [phase1|phase2|phase3|all] [OUT]" >&2; exit 2 ;;
+esac
