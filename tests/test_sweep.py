@@ -173,7 +173,9 @@ def test_sweep_killed_midway_then_rerun_completes_without_repeating(tmp_path):
     try:
         while time.time() < deadline:
             done = [k for k, d in runs.items() if (d / "DONE").exists()]
-            midway = [k for k, d in runs.items() if (d / "checkpoint.pt").exists() and not (d / "DONE").exists()]
+            # a slowed fake run caught half-way (a SAC run is not slowed: it could finish before the kill)
+            midway = [k for k, d in runs.items()
+                      if k[1] == "fake" and (d / "checkpoint.pt").exists() and not (d / "DONE").exists()]
             if len(done) >= 2 and midway:
                 break
             assert proc.poll() is None, (tmp_path / "first.log").read_text()
