@@ -4,8 +4,8 @@ Reads the run directories written by ``scripts/float32_evidence.sh`` (``OUT/<dty
 <system>_<model>_s<seed>/``) and prints, per run: learning episodes done, the mean evaluation
 return of the last 5 episodes, the best 5-episode moving average, the last held-out dynamics
 and reward errors, the skipped model and behaviour batches, and the mean wall time per
-learning episode; and draws evaluation return against episode, float32 solid and float64
-dashed, one panel per (system, model).
+learning episode; and draws evaluation return and held-out dynamics error against episode, float32 solid and
+float64 dashed, one column per (system, model).
 
     .venv/bin/python benchmarks/float32_evidence.py runs/float32_evidence [--png curves.png] [--csv table.csv]
 """
@@ -46,7 +46,8 @@ def collect(out: Path) -> list[dict]:
                          "skipped_behaviour": int(sum(r["skipped_behaviour_batches"] for r in metrics)),
                          "s_per_episode": float(np.mean([r["model_time"] + r["behaviour_time"] + r["env_time"]
                                                          for r in metrics])),
-                         "curve": ret})
+                         "curve": ret,
+                         "heldout_curve": np.array([r["heldout_dynamics_error"] for r in metrics], float)})
     return rows
 
 
@@ -77,17 +78,21 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     panels = sorted({(r["system"], r["model"]) for r in rows})
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
-    for ax, (system, model) in zip(axes[0], panels):
+    fig, axes = plt.subplots(2, len(panels), figsize=(4.2 * len(panels), 6.4), squeeze=False)
+    for col, (system, model) in enumerate(panels):
+        ax, ax_err = axes[0][col], axes[1][col]
         for r in rows:
             if (r["system"], r["model"]) != (system, model):
                 continue
-            ax.plot(np.arange(1, len(r["curve"]) + 1), r["curve"], "-" if r["dtype"] == "float32" else "--",
-                    color=f"C{r['seed']}", label=f"{r['dtype']} seed {r['seed']}")
+            style = dict(linestyle="-" if r["dtype"] == "float32" else "--", color=f"C{r['seed']}",
+                         label=f"{r['dtype']} seed {r['seed']}")
+            ax.plot(np.arange(1, len(r["curve"]) + 1), r["curve"], **style)
+            ax_err.semilogy(np.arange(1, len(r["heldout_curve"]) + 1), r["heldout_curve"], **style)
         ax.set_title(f"{system} MBRL-{model.upper()}")
-        ax.set_xlabel("learning episode")
         ax.set_ylabel("evaluation return")
         ax.legend(fontsize=7)
+        ax_err.set_xlabel("learning episode")
+        ax_err.set_ylabel("held-out dynamics error")
     fig.tight_layout()
     png = args.png or args.out / "float32_vs_float64.png"
     fig.savefig(png, dpi=110)
