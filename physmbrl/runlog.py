@@ -175,14 +175,9 @@ class RunDir:
 
     def load_checkpoint(self):
         """The latest checkpoint (loaded with weights_only=True: no pickled code), or None."""
-        import torch
         if not self.checkpoint_path.exists():
             return None
-        try:
-            return torch.load(self.checkpoint_path, weights_only=True, map_location="cpu")
-        except Exception as err:  # noqa: BLE001 - truncated, garbage, or objects beyond plain data
-            raise ValueError(f"{self.checkpoint_path} is not a readable checkpoint "
-                             f"({type(err).__name__}); it was not loaded") from None
+        return read_checkpoint(self.checkpoint_path)
 
     def mark_done(self) -> None:
         atomic_write_text(self.path / DONE, time.strftime("%Y-%m-%dT%H:%M:%S") + "\n")
@@ -195,6 +190,17 @@ class RunDir:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+
+
+def read_checkpoint(path: str | os.PathLike):
+    """``torch.load(path, weights_only=True)`` (no pickled code runs), or one ValueError line
+    when the file is truncated, garbage, or holds objects beyond tensors and plain data."""
+    import torch
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - a pickle payload, a truncated file, a foreign format
+        raise ValueError(f"{path}: not a readable physmbrl checkpoint (torch.load(weights_only=True) "
+                         f"refused it: {type(err).__name__}); it was not loaded") from None
 
 
 def run_urdf(run_dir: str | os.PathLike | None, urdf: str, sha256: str | None = None,

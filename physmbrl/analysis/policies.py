@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..runlog import CHECKPOINT
+from ..runlog import CHECKPOINT, read_checkpoint
 from ..runrecord import RunRecord, read_run_record
 
 
@@ -200,7 +200,7 @@ def load_policy(path: str | Path) -> LoadedPolicy:
         return _load_sac(ck_path, record)
     # No record says what the run is (a checkpoint copied on its own, a foreign config.json):
     # the checkpoint does.  An MBRL one is then read twice, as load_run takes a path.
-    ck = _read_checkpoint(ck_path)
+    ck = read_checkpoint(ck_path)
     if isinstance(ck, dict) and ck.get("kind") == "mbrl":
         cfg = ck.get("config", {})
         record = RunRecord(f"mbrl-{cfg.get('model', 'lnn')}", urdf=ck.get("urdf") or cfg.get("urdf", ""),
@@ -219,21 +219,13 @@ def _load_mbrl(ck_path: Path, record: RunRecord) -> LoadedPolicy:
     return LoadedPolicy(run.system, run.policy, record, run)
 
 
-def _read_checkpoint(ck_path: Path):
-    try:
-        return torch.load(ck_path, weights_only=True, map_location="cpu")
-    except Exception as err:  # noqa: BLE001 - a pickle payload, a truncated file, a foreign format
-        raise ValueError(f"{ck_path}: not a readable physmbrl checkpoint (torch.load(weights_only=True) "
-                         f"refused it: {type(err).__name__}); it was not loaded") from None
-
-
 def _load_sac(ck_path: Path, record: RunRecord, ck: dict | None = None) -> LoadedPolicy:
     from ..agents.sac import POLICY_FILE, checkpoint_dir
     from ..system import load_system
 
     d = ck_path.parent
     if ck is None:
-        ck = _read_checkpoint(ck_path)
+        ck = read_checkpoint(ck_path)
     if not (isinstance(ck, dict) and "dir" in ck):
         raise ValueError(f"{ck_path} is neither an MBRL checkpoint (physmbrl train) nor a SAC one (physmbrl sac)")
     ckd = checkpoint_dir(d, ck)
