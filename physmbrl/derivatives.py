@@ -10,7 +10,10 @@ analytically (Carpentier & Mansard 2018), so
 
     df/ds = [[0, I], [dqdd/dq, dqdd/dv]],   df/da = [[0], [M^-1 B]].
 
-The action scaling and the zero torque on passive joints are in ``B``.  The actions are
+The action scaling and the zero torque on passive joints are in ``B``.  Joint friction
+(:mod:`physmbrl.friction`) adds ``tau_friction(v)`` (diagonal in v) to the torque, so by the
+chain rule ``dqdd/dv`` gains ``M^-1 diag(d tau_friction / dv)``, with ABA's derivatives taken
+at the total torque ``B a + tau_friction(v)``.  The actions are
 **not clipped** here: the Jacobians are those of the unclipped map ``a -> B a`` (the
 environment clips to [-1, 1] before applying; inside the box the two coincide).
 
@@ -46,6 +49,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import ShapeError
+from .friction import DEFAULT_COULOMB_SMOOTHING, check_smoothing
 from .integrators import butcher_tableau, rk_step_jacobians  # butcher_tableau re-exported
 from .system import System
 
@@ -67,7 +71,7 @@ def _as_batch(system: System, s, a) -> tuple[np.ndarray, np.ndarray, bool]:
     return s, a, single
 
 
-def dynamics_jacobians(system: System, s, a):
+def dynamics_jacobians(system: System, s, a, coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING):
     """The continuous dynamics f(s, a) = (v, qdd) and its exact Jacobians.
 
     Parameters
@@ -75,6 +79,8 @@ def dynamics_jacobians(system: System, s, a):
     system : the System (its model, actuation matrix and gravity).
     s : state(s) ``concat(q, v)``, shape (2n,) or (B, 2n); q in minimal coordinates.
     a : action(s) in [-1, 1]^m (not clipped here), shape (m,) or (B, m).
+    coulomb_smoothing : eps of the smoothed Coulomb friction f tanh(v / eps) (no effect on a
+        system without Coulomb friction).
 
     Returns
     -------
@@ -83,20 +89,24 @@ def dynamics_jacobians(system: System, s, a):
     df_da : (2n, m) or (B, 2n, m)
     """
     S, Aa, single = _as_batch(system, s, a)
-    f, J, F = _dynamics_jacobians_batch(system, S, Aa @ system.actuation_matrix.T)
+    f, J, F = _dynamics_jacobians_batch(system, S, Aa @ system.actuation_matrix.T, check_smoothing(coulomb_smoothing))
     if single:
         return f[0], J[0], F[0]
     return f, J, F
 
 
-def _dynamics_jacobians_batch(system: System, S: np.ndarray, TAU: np.ndarray):
-    """f, df/ds, df/da for a batch, torques already applied (TAU = A B^T)."""
+def _dynamics_jacobians_batch(system: System, S: np.ndarray, TAU: np.ndarray, eps: float):
+    """f, df/ds, df/da for a batch, torques already applied (TAU = A B^T), joint friction added."""
     n = system.n
     model, data = system.model, system.data
     Bmat = system.actuation_matrix
     nb = S.shape[0]
     Q, V = S[:, :n], S[:, n:]
     QP = system.to_pinocchio(Q)
+    friction = system.friction.any
+    if friction:
+        TAU = TAU + system.friction.torque(V, eps)
+        dtf_dv = system.friction.torque_derivative(V, eps)  # (B, n): the diagonal of d tau_f / dv
     f = np.empty((nb, 2 * n))
     J = np.zeros((nb, 2 * n, 2 * n))
     F = np.zeros((nb, 2 * n, Bmat.shape[1]))
@@ -106,12 +116,13 @@ def _dynamics_jacobians_batch(system: System, S: np.ndarray, TAU: np.ndarray):
         ddq_dq, ddq_dv, minv = pin.computeABADerivatives(model, data, QP[k], V[k], TAU[k])
         f[k, n:] = data.ddq
         J[k, n:, :n] = ddq_dq
-        J[k, n:, n:] = ddq_dv
+        J[k, n:, n:] = ddq_dv + minv * dtf_dv[k] if friction else ddq_dv
         F[k, n:] = minv @ Bmat
     return f, J, F
 
 
-def step_jacobians(system: System, s, a, integrator: str = "rk4", dt: float | None = None):
+def step_jacobians(system: System, s, a, integrator: str = "rk4", dt: float | None = None,
+                   coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING):
     """One integrator step and its exact Jacobians by the chain rule through the stages.
 
     Parameters
@@ -119,6 +130,7 @@ def step_jacobians(system: System, s, a, integrator: str = "rk4", dt: float | No
     system, s, a : as :func:`dynamics_jacobians` (actions not clipped).
     integrator : ``"rk4"`` (classic, the simulator's default) or ``"rk2"`` (Ralston, alpha = 2/3).
     dt : step length; default ``system.dt``.
+    coulomb_smoothing : as :func:`dynamics_jacobians`.
 
     Returns
     -------
@@ -131,7 +143,8 @@ def step_jacobians(system: System, s, a, integrator: str = "rk4", dt: float | No
     h = float(dt if dt is not None else system.dt)
     S, Aa, single = _as_batch(system, s, a)
     TAU = Aa @ system.actuation_matrix.T
-    s_next, ds_ds, ds_da = rk_step_jacobians(lambda si: _dynamics_jacobians_batch(system, si, TAU),
+    eps = check_smoothing(coulomb_smoothing)
+    s_next, ds_ds, ds_da = rk_step_jacobians(lambda si: _dynamics_jacobians_batch(system, si, TAU, eps),
                                              S, Aa.shape[1], h, A, b)
     if single:
         return s_next[0], ds_ds[0], ds_da[0]

@@ -4,6 +4,11 @@ The torque is held constant over a step (zero-order hold), so the work the actua
 over a step is exactly ``tau . (q_next - q)`` with the *unwrapped* positions: the energy
 balance ``E(t) - E(0) = W(t)`` then holds up to the integrator's error alone.
 
+Joint friction (the URDF's ``<dynamics damping friction>``, :mod:`physmbrl.friction`) enters
+as the torque ``tau_friction(v)`` added at every stage; the work it dissipates over a step is
+integrated with the same stages and weights (``h sum_i b_i P(v_i)``), so the balance
+``E(t) - E(0) = W_actuators(t) - W_dissipated(t)`` also holds up to the integrator's error.
+
 Angles are wrapped to [-pi, pi) after each step.  A state that becomes non-finite raises
 :class:`~physmbrl.errors.SimulationError` rather than propagating NaNs silently.
 """
@@ -16,7 +21,8 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import ShapeError, SimulationError
-from .integrators import INTEGRATORS, RALSTON_ALPHA, STEPS, check_integrator  # noqa: F401 (re-exported)
+from .friction import DEFAULT_COULOMB_SMOOTHING, check_smoothing
+from .integrators import BUTCHER_TABLEAUX, INTEGRATORS, RALSTON_ALPHA, STEPS, check_integrator  # noqa: F401
 from .system import System, check_time_step
 
 
@@ -25,6 +31,7 @@ class StepResult:
     q: np.ndarray  # wrapped positions after the step
     v: np.ndarray
     work: np.ndarray | float  # work done by the actuators over the step
+    dissipated: np.ndarray | float = 0.0  # work dissipated by joint friction over the step (>= 0)
 
 
 def _default_threads() -> int:
@@ -40,11 +47,12 @@ class Simulator:
     """
 
     def __init__(self, system: System, dt: float | None = None, integrator: str = "rk4",
-                 threads: int | None = None):
+                 threads: int | None = None, coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING):
         check_integrator(integrator)
         self.system = system
         self.dt = check_time_step(dt) if dt is not None else system.dt  # PhysicsError if not > 0, finite
         self.integrator = integrator
+        self.coulomb_smoothing = check_smoothing(coulomb_smoothing)  # eps of f tanh(v / eps)
         self.threads = threads or _default_threads()
         self._model, self._data = system.model, system.data
         self._pool = None
@@ -67,17 +75,32 @@ class Simulator:
 
     # -- one step ---------------------------------------------------------------------
     def _integrate(self, q, v, tau, acc):
-        return STEPS[self.integrator](acc, q, v, tau, self.dt)
+        """(q_next, v_next, dissipated work): the step, friction added at every stage."""
+        step = STEPS[self.integrator]
+        friction = self.system.friction
+        if not friction.any:  # frictionless: exactly the plain step
+            q_next, v_next = step(acc, q, v, tau, self.dt)
+            return q_next, v_next, 0.0
+        eps, powers = self.coulomb_smoothing, []
+
+        def acc_with_friction(qs, vs, ts):
+            tf = friction.torque(vs, eps)
+            powers.append(-np.einsum("...i,...i->...", tf, vs))  # dissipated power at this stage
+            return acc(qs, vs, ts + tf)
+
+        q_next, v_next = step(acc_with_friction, q, v, tau, self.dt)
+        weights = BUTCHER_TABLEAUX[self.integrator][1]  # the stages are evaluated in tableau order
+        return q_next, v_next, self.dt * sum(b * p for b, p in zip(weights, powers))
 
     def step(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> StepResult:
         """Advance one state by one step with joint torques ``tau`` (n,)."""
-        q_next, v_next = self._integrate(q, v, tau, self._acc)
+        q_next, v_next, dissipated = self._integrate(q, v, tau, self._acc)
         if not (np.isfinite(q_next).all() and np.isfinite(v_next).all()):
             raise SimulationError(f"{self.system.name}: state became non-finite "
                                   f"(q={q}, v={v}, tau={tau})")
         work = float(tau @ (q_next - q))
         self.system.wrap_in_place(q_next)
-        return StepResult(q_next, v_next, work)
+        return StepResult(q_next, v_next, work, float(dissipated))
 
     def step_batch(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, check: bool = True) -> StepResult:
         """Advance a batch of states (B, n) by one step; returns arrays (B, n) and work (B,)."""
@@ -88,8 +111,10 @@ class Simulator:
         if q.ndim != 2 or q.shape[1] != n or v.shape != q.shape or tau.shape != q.shape:
             raise ShapeError(f"step_batch expects q, v, tau of shape (B, {n}); "
                              f"got {q.shape}, {v.shape}, {tau.shape}")
-        q_next, v_next = self._integrate(q, v, tau, self._acc_batch)
-        return self.finish_batch(q, tau, q_next, v_next, check)
+        q_next, v_next, dissipated = self._integrate(q, v, tau, self._acc_batch)
+        res = self.finish_batch(q, tau, q_next, v_next, check)
+        res.dissipated = dissipated
+        return res
 
     def finish_batch(self, q, tau, q_next, v_next, check: bool = True) -> StepResult:
         """What follows any batched integration (this one or a compiled step): the
@@ -106,7 +131,8 @@ class Simulator:
 def rollout(sim: Simulator, q0, v0, torques) -> dict[str, np.ndarray]:
     """Simulate from (q0, v0) under a sequence of torques (T, n); returns arrays over time.
 
-    Keys: q, v (T+1, n), tau (T, n), work (T,), energy (T+1,).
+    Keys: q, v (T+1, n), tau (T, n), work (T,) (actuators), dissipated (T,) (joint friction),
+    energy (T+1,): E[t] - E[0] = sum(work[:t]) - sum(dissipated[:t]) up to the integrator's error.
     """
     s = sim.system
     q = s.check_q(q0, "q0").copy()
@@ -116,10 +142,11 @@ def rollout(sim: Simulator, q0, v0, torques) -> dict[str, np.ndarray]:
     Q = np.empty((T + 1, s.n))
     V = np.empty((T + 1, s.n))
     W = np.empty(T)
+    D = np.empty(T)
     Q[0], V[0] = q, v
     for t in range(T):
         res = sim.step(q, v, torques[t])
         q, v = res.q, res.v
-        Q[t + 1], V[t + 1], W[t] = q, v, res.work
+        Q[t + 1], V[t + 1], W[t], D[t] = q, v, res.work, res.dissipated
     E = np.array([s.energy(a, b) for a, b in zip(Q, V)])
-    return {"q": Q, "v": V, "tau": torques, "work": W, "energy": E}
+    return {"q": Q, "v": V, "tau": torques, "work": W, "dissipated": D, "energy": E}

@@ -18,7 +18,8 @@ of 1-DoF revolute, continuous and prismatic joints.  Continuous joints use physm
 minimal angle coordinate.
 
 Steps.  :func:`step_expression` integrates f(s, a) = (v, qdd) with ``tau = B a`` (the
-system's actuation matrix; actions are not clipped inside the CasADi functions) by classic
+system's actuation matrix; actions are not clipped inside the CasADi functions) plus the
+joints' friction torque of :mod:`physmbrl.friction` by classic
 RK4 or Ralston RK2 (alpha = 2/3) of :mod:`physmbrl.integrators`, exactly as
 :class:`physmbrl.sim.Simulator` does; the result is unwrapped.  :func:`compile_step` wraps
 the step and its Jacobians (by CasADi's AD) as ``casadi.Function``s, generates C, compiles
@@ -56,6 +57,7 @@ import pinocchio as pin
 
 from . import __version__
 from .errors import CompilationError, CompilerNotFoundError, ShapeError, UnsupportedJointError
+from .friction import DEFAULT_COULOMB_SMOOTHING, check_smoothing
 from .integrators import STEPS, check_integrator
 from .system import SUPPORTED_JOINTS, System
 
@@ -156,6 +158,10 @@ def model_fingerprint(system: System) -> str:
             h.update(np.ascontiguousarray(r[k], dtype=np.float64).tobytes())
     h.update(np.asarray(system.model.gravity.linear, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(system.actuation_matrix, dtype=np.float64).tobytes())
+    if system.has_friction:  # frictionless models keep the key (and the cached libraries) they had
+        h.update(b"friction")
+        h.update(np.ascontiguousarray(system.friction.damping, dtype=np.float64).tobytes())
+        h.update(np.ascontiguousarray(system.friction.coulomb, dtype=np.float64).tobytes())
     return h.hexdigest()
 
 
@@ -216,22 +222,27 @@ def aba(system: System, q, v, tau):
     return ca.vertcat(*qdd)
 
 
-def dynamics_expression(system: System, s, a):
-    """f(s, a) = (v, qdd) with tau = B a (B the actuation matrix; no clipping)."""
+def dynamics_expression(system: System, s, a, coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING):
+    """f(s, a) = (v, qdd) with tau = B a + tau_friction(v) (B the actuation matrix; no clipping;
+    joint friction of :mod:`physmbrl.friction`, Coulomb smoothed by ``coulomb_smoothing``)."""
     n = system.n
     tau = ca.mtimes(ca.DM(system.actuation_matrix), a) if system.n_actuators else ca.DM.zeros(n)
     q, v = s[:n], s[n:]
+    if system.has_friction:
+        tau = tau + system.friction.torque(v, check_smoothing(coulomb_smoothing))
     return ca.vertcat(v, aba(system, q, v, tau))
 
 
-def dynamics_function(system: System) -> ca.Function:
+def dynamics_function(system: System, coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING) -> ca.Function:
     """``casadi.Function('dynamics', [s (2n), a (m)], [f (2n)])`` in SX."""
     s = ca.SX.sym("s", 2 * system.n)
     a = ca.SX.sym("a", system.n_actuators)
-    return ca.Function("dynamics", [s, a], [dynamics_expression(system, s, a)], ["s", "a"], ["f"])
+    return ca.Function("dynamics", [s, a], [dynamics_expression(system, s, a, coulomb_smoothing)],
+                       ["s", "a"], ["f"])
 
 
-def step_expression(system: System, s, a, integrator: str = "rk2", dt: float | None = None):
+def step_expression(system: System, s, a, integrator: str = "rk2", dt: float | None = None,
+                    coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING):
     """One RK4 or Ralston-RK2 step of f from s under a constant action a (unwrapped result).
 
     The simulator's own step (:mod:`physmbrl.integrators`) on ``q = s[:n]``, ``v = s[n:]``
@@ -241,7 +252,7 @@ def step_expression(system: System, s, a, integrator: str = "rk2", dt: float | N
     step = STEPS[check_integrator(integrator)]
     h = float(dt if dt is not None else system.dt)
     n = system.n
-    f = dynamics_function(system)  # one SX graph per stage call, inlined below
+    f = dynamics_function(system, coulomb_smoothing)  # one SX graph per stage call, inlined below
 
     def acc(q, v, a):
         return f(ca.vertcat(q, v), a)[n:]
@@ -251,7 +262,8 @@ def step_expression(system: System, s, a, integrator: str = "rk2", dt: float | N
 
 
 def step_functions(system: System, integrator: str = "rk2", dt: float | None = None,
-                   name: str = "physmbrl_step") -> tuple[ca.Function, ca.Function]:
+                   name: str = "physmbrl_step", coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING
+                   ) -> tuple[ca.Function, ca.Function]:
     """(step, step_jac) as SX ``casadi.Function``s.
 
     ``step(s, a) -> s_next``; ``step_jac(s, a) -> (s_next, ds_next_ds, ds_next_da)`` with the
@@ -259,7 +271,7 @@ def step_functions(system: System, integrator: str = "rk2", dt: float | None = N
     """
     s = ca.SX.sym("s", 2 * system.n)
     a = ca.SX.sym("a", system.n_actuators)
-    sn = step_expression(system, s, a, integrator, dt)
+    sn = step_expression(system, s, a, integrator, dt, coulomb_smoothing)
     opts = {"cse": True}  # common-subexpression elimination: fewer operations in the generated C
     step = ca.Function(name, [s, a], [sn], ["s", "a"], ["s_next"], opts)
     # densify: structural zeros (e.g. d/dx of a cart system) would otherwise be left out
@@ -288,10 +300,13 @@ def find_compiler() -> str | None:
     return None
 
 
-def step_cache_key(system: System, integrator: str, dt: float, cflags: str) -> str:
+def step_cache_key(system: System, integrator: str, dt: float, cflags: str,
+                   coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING) -> str:
     h = hashlib.sha256()
     h.update(model_fingerprint(system).encode())
     h.update(np.float64(dt).tobytes())
+    if system.friction.has_coulomb:
+        h.update(b"coulomb_smoothing" + np.float64(coulomb_smoothing).tobytes())
     h.update(f"|{integrator}|{cflags}|physmbrl {__version__}|rev {CODEGEN_REVISION}"
              f"|casadi {ca.__version__}".encode())
     return h.hexdigest()[:20]
@@ -433,7 +448,7 @@ class CompiledStep:
 def compile_step(system: System, integrator: str = "rk2", dt: float | None = None, *,
                  compile: bool | str = "auto", cache: str | Path | None = None,
                  cflags: str = DEFAULT_CFLAGS, parallelization: str = "serial",
-                 threads: int = 1) -> CompiledStep:
+                 threads: int = 1, coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING) -> CompiledStep:
     """The true RK2 (default) or RK4 step of ``system`` as a batched, compiled function.
 
     Parameters
@@ -449,16 +464,19 @@ def compile_step(system: System, integrator: str = "rk2", dt: float | None = Non
     cflags : compiler flags; part of the cache key.
     parallelization, threads : how ``Function.map`` spreads a batch: ``"serial"`` or
         ``"thread"`` with ``threads`` workers.
+    coulomb_smoothing : eps of the joints' smoothed Coulomb friction (:mod:`physmbrl.friction`);
+        part of the cache key where the system has Coulomb friction.
     """
     check_integrator(integrator)
     if compile not in ("auto", True, False):
         raise ValueError(f"compile must be 'auto', True or False, got {compile!r}")
     h = float(dt if dt is not None else system.dt)
     kw = dict(integrator=integrator, dt=h, parallelization=parallelization, threads=threads)
-    key = step_cache_key(system, integrator, h, cflags)
+    eps = check_smoothing(coulomb_smoothing)
+    key = step_cache_key(system, integrator, h, cflags, eps)
     name = f"physmbrl_{integrator}_{key}"
     if compile is False:
-        step, jac = step_functions(system, integrator, h, name)
+        step, jac = step_functions(system, integrator, h, name, eps)
         return CompiledStep(system, step, jac, compiled=False, library=None, **kw)
     lib = Path(cache if cache is not None else cache_dir()).expanduser() / f"{name}.so"
     if not lib.is_file():
@@ -471,9 +489,9 @@ def compile_step(system: System, integrator: str = "rk2", dt: float | None = Non
                                                   "to use CasADi's (slower) virtual machine")
             warnings.warn(msg + "; falling back to CasADi's virtual machine (several times slower). "
                                 "Install gcc or set CC to compile it.", CompilerWarning, stacklevel=2)
-            step, jac = step_functions(system, integrator, h, name)
+            step, jac = step_functions(system, integrator, h, name, eps)
             return CompiledStep(system, step, jac, compiled=False, library=None, **kw)
-        step, jac = step_functions(system, integrator, h, name)
+        step, jac = step_functions(system, integrator, h, name, eps)
         C = CompiledStep.CHUNK
         chunks = [f.map(f"{f.name()}_x{C}", "serial", C, [], []) for f in (step, jac)]
         _compile([step, jac, *chunks], lib, compiler, cflags)

@@ -24,7 +24,8 @@ semi-definite (zero is a point mass) with principal moments obeying the triangle
 it.  The mass matrix must be positive definite (:meth:`System._check_mass_matrix`): a moving
 link, or subtree, without mass is named at load.  Massless fixed frames and massless
 intermediate links whose children carry the inertia are fine.  Gravity and dt must be finite
-numbers.  Joint damping and friction, position limits and ``<mimic>`` are ignored by the
+numbers.  Joint ``<dynamics damping friction>`` must be non-negative numbers: they are
+simulated (:mod:`physmbrl.friction`).  Position limits and ``<mimic>`` are ignored by the
 simulator: it warns once at load, naming the joints.
 """
 
@@ -41,6 +42,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import PhysicsError, ShapeError, UnsupportedJointError, URDFError
+from .friction import DEFAULT_COULOMB_SMOOTHING, JointFriction
 from .paper import SYSTEMS as PAPER_SYSTEMS  # re-exported; the paper's facts live in physmbrl.paper
 
 DEFAULT_DT = 0.01
@@ -187,6 +189,20 @@ def _check_inertials(root: ET.Element, path: Path, unphysical: str = "refuse") -
     return masses
 
 
+def _check_joint_dynamics(root: ET.Element, path: Path) -> None:
+    """Every joint's ``<dynamics damping friction>``: finite, non-negative numbers (else
+    :class:`PhysicsError` naming the joint; before urdfdom prints its own, vaguer errors)."""
+    for j in root.iter("joint"):
+        dyn = j.find("dynamics")
+        if dyn is None:
+            continue
+        at = f"{path}: joint '{j.get('name')}':"
+        for attr in ("damping", "friction"):
+            if dyn.get(attr) is not None and _urdf_number(dyn, attr, at) < 0:
+                raise PhysicsError(f'{at} <dynamics {attr}="{dyn.get(attr)}"> is negative; '
+                                   "friction coefficients must be >= 0 (they dissipate energy)")
+
+
 def _moving_ancestors(root: ET.Element) -> dict[str, str]:
     """Link name -> the name of the nearest non-fixed joint above it (``"universe"`` for the
     links fixed to the root): the Pinocchio joint whose body the link's inertia is merged into."""
@@ -247,7 +263,8 @@ class System:
 
     Raises :class:`~physmbrl.errors.PhysicsError` (a ValueError) for the checks listed in the
     module docstring, and warns (UserWarning, once per load) about what the URDF says but
-    the simulator ignores: damping and friction, position limits, ``<mimic>``.
+    the simulator ignores: position limits, ``<mimic>``.  Joint damping and Coulomb friction
+    are simulated: ``friction`` (:class:`~physmbrl.friction.JointFriction`) holds them.
     """
 
     def __init__(self, urdf: str | Path, gravity: float | None = None, dt: float | None = None,
@@ -262,6 +279,7 @@ class System:
         self.gravity = self._setting("gravity", gravity, meta, DEFAULT_GRAVITY)
         self.dt = self._setting("dt", dt, meta, DEFAULT_DT)
         link_masses = _check_inertials(root, self.path, unphysical_inertia)  # before urdfdom can zero a bad one
+        _check_joint_dynamics(root, self.path)
         try:
             self.model = pin.buildModelFromUrdf(str(self.path))
         except Exception as err:  # Pinocchio raises ValueError/RuntimeError with C++ text
@@ -271,11 +289,9 @@ class System:
         self.data = self.model.createData()
         self.joints = self._read_joints()
         self.n = len(self.joints)
-        if np.any(self.model.damping != 0) or np.any(self.model.friction != 0):
-            warnings.warn(f"{self.path}: joint damping/friction in the URDF is ignored "
-                          "(physmbrl simulates frictionless rigid bodies, as the paper)", stacklevel=2)
         if self.n == 0:
             raise URDFError(f"{self.path}: the URDF has no movable joint")
+        self.friction = self._read_friction()
         self._warn_ignored_joint_elements(root)
         self._build_index_arrays()
         self._check_mass_matrix()
@@ -309,6 +325,22 @@ class System:
                     f"{self.path}: urdfdom could not parse the <inertial> of link(s) "
                     f"{', '.join(repr(x) for x in bad)}: Pinocchio loaded {got:g} kg where the URDF "
                     f"says {want:g} kg (write its numbers separated by single spaces)")
+
+    def _read_friction(self) -> JointFriction:
+        """Every joint's ``<dynamics damping friction>`` as Pinocchio loaded it (physmbrl's
+        joint order; checked in the XML by :func:`_check_joint_dynamics` before loading)."""
+        idx_v = [x.idx_v for x in self.joints]
+        return JointFriction(damping=np.array(self.model.damping)[idx_v].astype(float),
+                             coulomb=np.array(self.model.friction)[idx_v].astype(float))
+
+    @property
+    def has_friction(self) -> bool:
+        """True if some joint has damping or Coulomb friction (the URDF's ``<dynamics>``)."""
+        return self.friction.any
+
+    def friction_torque(self, v, coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING):
+        """tau_friction(v) (..., n) of :mod:`physmbrl.friction` (zeros for a frictionless system)."""
+        return self.friction.torque(np.asarray(v, float), coulomb_smoothing)
 
     def _warn_ignored_joint_elements(self, root: ET.Element) -> None:
         """Warn once, naming the joints, about position limits and ``<mimic>``, which the
@@ -442,9 +474,11 @@ class System:
     def describe(self) -> str:
         """A short human-readable summary of the system."""
         rows = [f"{self.name}: {self.n} DoF, dt={self.dt}, g={self.gravity}"]
-        for x in self.joints:
+        for i, x in enumerate(self.joints):
             act = f"actuated x{x.scale:g}" if x.actuated else "passive"
-            rows.append(f"  {x.name:<16} {x.kind:<9}{' (continuous)' if x.continuous else ''} {act}")
+            d, f = self.friction.damping[i], self.friction.coulomb[i]
+            fr = f", damping {d:g}, Coulomb {f:g}" if d or f else ""
+            rows.append(f"  {x.name:<16} {x.kind:<9}{' (continuous)' if x.continuous else ''} {act}{fr}")
         return "\n".join(rows)
 
     # -- coordinates --------------------------------------------------------------------
@@ -505,10 +539,14 @@ class System:
         return pin.nonLinearEffects(self.model, self.data, self.to_pinocchio(np.asarray(q, float)),
                                     np.asarray(v, float)).copy()
 
-    def acceleration(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """Forward dynamics qdd = M^-1 (tau - C v - G) by Pinocchio's ABA."""
-        return pin.aba(self.model, self.data, self.to_pinocchio(np.asarray(q, float)),
-                       np.asarray(v, float), np.asarray(tau, float)).copy()
+    def acceleration(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray,
+                     coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING) -> np.ndarray:
+        """Forward dynamics qdd = M^-1 (tau + tau_friction(v) - C v - G) by Pinocchio's ABA."""
+        v = np.asarray(v, float)
+        tau = np.asarray(tau, float)
+        if self.has_friction:
+            tau = tau + self.friction.torque(v, coulomb_smoothing)
+        return pin.aba(self.model, self.data, self.to_pinocchio(np.asarray(q, float)), v, tau).copy()
 
     def kinetic_energy(self, q, v) -> float:
         return float(pin.computeKineticEnergy(self.model, self.data, self.to_pinocchio(np.asarray(q, float)),

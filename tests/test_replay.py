@@ -282,7 +282,7 @@ def test_replay_of_a_urdf_with_package_meshes():
     except FileNotFoundError as err:
         pytest.skip(str(err))
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # its joint damping is ignored
+        warnings.simplefilter("ignore", UserWarning)  # its position limits are ignored (warned)
         s = load_system(urdf)
     q = np.stack([np.linspace(0, 1, 11), np.zeros(11)], axis=1)
     scene, info = replay_scene(s, q, 0.02)

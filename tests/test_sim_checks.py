@@ -23,7 +23,7 @@ def test_step_refuses_a_state_non_finite_in_q_or_v_alone(cartpole, bad):
     def integrate(q, v, tau, acc):  # an integration that left only one of q, v non-finite
         q1, v1 = q + 0.1, v + 0.1
         (q1 if bad == "q" else v1)[1] = np.nan
-        return q1, v1
+        return q1, v1, 0.0  # (q, v, work dissipated by friction)
 
     sim._integrate = integrate
     with pytest.raises(SimulationError, match="cartpole: state became non-finite"):
@@ -94,7 +94,8 @@ def test_rollout_arrays_and_errors(cartpole):
     tau = np.zeros((T, 2))
     tau[:, 0] = 1.0
     out = rollout(sim, [0.0, 0.3], [0.0, 0.0], tau)
-    assert set(out) == {"q", "v", "tau", "work", "energy"}
+    assert set(out) == {"q", "v", "tau", "work", "dissipated", "energy"}
+    assert not out["dissipated"].any()  # the cartpole's URDF has no <dynamics>
     assert out["q"].shape == out["v"].shape == (T + 1, 2) and out["energy"].shape == (T + 1,)
     assert out["work"].shape == (T,) and out["tau"].shape == (T, 2)
     np.testing.assert_array_equal(out["tau"], tau)
@@ -121,7 +122,7 @@ def test_batched_step_of_continuous_joints_equals_single_steps(erd_double_pendul
     from physmbrl.system import System
 
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the URDF declares damping, which physmbrl drops
+        warnings.simplefilter("ignore")  # its position limits are ignored (warned)
         s = System(erd_double_pendulum_continuous)
     assert s.has_continuous
     sim = Simulator(s)

@@ -54,8 +54,9 @@ def test_casadi_dynamics_equal_pin_aba_at_1000_states(name):
     out = np.asarray(f(S.T, A.T)).T
     n = s.n
     assert np.array_equal(out[:, :n], S[:, n:])
+    # ABA at the total torque: actuators plus the URDF's joint friction (erd's damping 0.05)
     ref = np.array([pin.aba(s.model, s.data, s.to_pinocchio(S[k, :n]), S[k, n:],
-                            s.actuation_matrix @ A[k]) for k in range(1000)])
+                            s.actuation_matrix @ A[k] + s.friction_torque(S[k, n:])) for k in range(1000)])
     assert np.abs(ref).max() > 10  # the states exercise large accelerations
     assert np.abs(out[:, n:] - ref).max() <= 1e-10
 

@@ -340,9 +340,17 @@ def test_continuous_joints_match_revolute(erd_double_pendulum, erd_double_pendul
         np.testing.assert_allclose(ra.v, rb.v, atol=1e-12)
 
 
-def test_damping_in_urdf_warns(erd_double_pendulum):
-    with pytest.warns(UserWarning, match="damping"):
-        System(erd_double_pendulum)
+def test_damping_in_a_published_urdf_is_read(erd_double_pendulum):
+    """example-robot-data's double pendulum declares <dynamics damping="0.05"/> on both joints:
+    simulated now (tests/test_friction.py), no longer warned about and dropped."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        s = System(erd_double_pendulum)
+    assert not [w for w in caught if "damping" in str(w.message)]
+    np.testing.assert_array_equal(s.friction.damping, [0.05, 0.05])
+    np.testing.assert_array_equal(s.friction.coulomb, [0.0, 0.0])
 
 
 # -- refused input ----------------------------------------------------------------------

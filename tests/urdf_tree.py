@@ -75,7 +75,7 @@ def load_test_system(name: str):
     from physmbrl.system import System
 
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # erd's URDF has damping, which physmbrl ignores
+        warnings.simplefilter("ignore")  # erd's URDF has position limits, which physmbrl ignores
         if name in PAPER_SYSTEMS:
             return System(URDF_DIR / f"{name}.urdf")
         if name == "random_tree":

@@ -10,6 +10,7 @@ q, v           (T+1, n)     joint positions (angles wrapped to [-pi, pi)) and ve
 action         (T, m)       actions in [-1, 1] per actuator (m may be 0)
 tau            (T, n)       joint torques / forces applied over each step
 work           (T,)         work done by the actuators over each step [J]
+dissipated     (T,)         work dissipated by joint friction over each step [J] (>= 0)
 energy         (T+1,)       total mechanical energy T + V [J]
 reward         (T,)         task reward of the state reached by each step
 joint_names    (n,)         joint names, root to tip
@@ -22,8 +23,9 @@ the memory the run would need).  ``--out`` and ``--plot`` are checked before sim
 directory or a missing parent directory is refused; a name without ``.npz`` (``--plot``:
 without a suffix) gets it appended, as NumPy (Matplotlib) would, and the summary prints the
 path actually written.  An existing file at that path is overwritten, as before.  When the
-run's own energy check (the relative drift of a passive run, or the relative error of the
-energy balance of a driven one, maximum over the run) exceeds :data:`UNRELIABLE_ENERGY`, a
+run's own energy check (the relative error of the energy balance
+``E(t) - E(0) = W_actuators(t) - W_dissipated(t)``, maximum over the run; for a passive,
+frictionless run that is the energy drift) exceeds :data:`UNRELIABLE_ENERGY`, a
 one-line warning on stderr says that the integration is unreliable at this dt (exit code 0).
 """
 
@@ -35,6 +37,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from ..friction import DEFAULT_COULOMB_SMOOTHING
 
 POLICIES = ("zero", "random", "sine")
 DIVERGED = 1e8  # |q| or |v| beyond this is reported as a diverging simulation
@@ -63,6 +67,9 @@ def register(sub) -> None:
     p.add_argument("--v0", type=float, nargs="+", default=None, metavar="V",
                    help="initial joint velocities, one per joint (default: zero)")
     p.add_argument("--integrator", choices=("rk4", "rk2"), default="rk4", help="integration scheme")
+    p.add_argument("--coulomb-smoothing", type=float, default=DEFAULT_COULOMB_SMOOTHING, metavar="EPS",
+                   help="velocity eps of the joints' smoothed Coulomb friction f tanh(v / eps) "
+                        "(only for URDFs whose <dynamics> has friction)")
     p.add_argument("--out", default=None, metavar="TRAJ.npz", help="write the trajectory here")
     p.add_argument("--plot", default=None, metavar="TRAJ.png", help="draw joint positions and energy here")
     p.set_defaults(func=run)
@@ -78,7 +85,8 @@ def policy_actions(policy: str, steps: int, m: int, dt: float, rng: np.random.Ge
 
 
 def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v0=None,
-             dt: float | None = None, integrator: str = "rk4") -> dict:
+             dt: float | None = None, integrator: str = "rk4",
+             coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING) -> dict:
     """Simulate and return the trajectory dictionary described in the module docstring."""
     from ..errors import ShapeError, SimulationError
     from ..sim import Simulator
@@ -91,7 +99,7 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
         raise ShapeError(f"--steps {steps} is too many: the maximum is {MAX_STEPS:,} "
                          f"(the trajectory alone would need {_human_bytes(need)} of memory)")
     task = SwingUpTask(system)
-    sim = Simulator(system, dt=dt, integrator=integrator)
+    sim = Simulator(system, dt=dt, integrator=integrator, coulomb_smoothing=coulomb_smoothing)
     rng = np.random.default_rng(seed)
     q, v = task.initial_state(rng)
     if q0 is not None:
@@ -105,6 +113,7 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
     Q = np.empty((steps + 1, system.n))
     V = np.empty_like(Q)
     W = np.empty(steps)
+    D = np.empty(steps)
     R = np.empty(steps)
     Q[0], V[0] = q, v
     for k in range(steps):
@@ -113,18 +122,18 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
         if np.abs(q).max() > DIVERGED or np.abs(v).max() > DIVERGED:
             raise SimulationError(f"the simulation diverged at step {k + 1} (|v| = {np.abs(v).max():.3g}); "
                                   f"try a smaller --dt than {sim.dt}")
-        Q[k + 1], V[k + 1], W[k] = q, v, res.work
+        Q[k + 1], V[k + 1], W[k], D[k] = q, v, res.work, res.dissipated
         R[k] = task.reward(q, v)
     E = np.array([system.energy(a, b) for a, b in zip(Q, V)])
     return {"t": np.arange(steps + 1) * sim.dt, "q": Q, "v": V, "action": actions, "tau": torques,
-            "work": W, "energy": E, "reward": R, "joint_names": np.array(system.joint_names),
+            "work": W, "dissipated": D, "energy": E, "reward": R, "joint_names": np.array(system.joint_names),
             "urdf": str(system.path), "system": system.name, "dt": sim.dt, "format": 1}
 
 
 def trajectory_bytes(steps: int, n: int, m: int) -> int:
     """Bytes of the arrays of a trajectory of ``steps`` steps (float64): t, q, v, energy over
-    steps + 1 states, action, tau, work, reward over the steps."""
-    return 8 * ((steps + 1) * (2 * n + 2) + steps * (m + n + 2))
+    steps + 1 states, action, tau, work, dissipated, reward over the steps."""
+    return 8 * ((steps + 1) * (2 * n + 2) + steps * (m + n + 3))
 
 
 def _human_bytes(b: float) -> str:
@@ -141,12 +150,16 @@ def energy_scale(traj) -> float:
     return float(max(np.ptp(E), abs(E[0]), 1e-12))
 
 
-def energy_error(traj, passive: bool) -> float:
-    """The run's energy check, relative to :func:`energy_scale`, maximum over the run:
-    |E(t) - E(0)| for a passive run, |E(t) - E(0) - W(t)| (actuator work W) for a driven one."""
+def energy_balance(traj) -> np.ndarray:
+    """E(t) - E(0) - W_actuators(t) + W_dissipated(t), t = 1..T: zero up to the integrator's error."""
     E = traj["energy"]
-    err = E[1:] - E[0] if passive else E[1:] - E[0] - np.cumsum(traj["work"])
-    return float(np.abs(err).max() / energy_scale(traj))
+    return E[1:] - E[0] - np.cumsum(traj["work"]) + np.cumsum(traj.get("dissipated", 0.0))
+
+
+def energy_error(traj) -> float:
+    """The run's energy check: max |:func:`energy_balance`| relative to :func:`energy_scale`
+    (for a passive, frictionless run, the energy drift)."""
+    return float(np.abs(energy_balance(traj)).max() / energy_scale(traj))
 
 
 def output_path(path: str, suffix: str, option: str) -> Path:
@@ -196,6 +209,10 @@ def plot_trajectory(traj: dict, path: str) -> None:
     W = np.concatenate([[0.0], np.cumsum(traj["work"])])
     ax[1].plot(t, traj["energy"] - traj["energy"][0], label="E(t) - E(0)")
     ax[1].plot(t, W, "--", label="W(t) (actuator work)")
+    if np.any(traj["dissipated"]):
+        D = np.concatenate([[0.0], np.cumsum(traj["dissipated"])])
+        ax[1].plot(t, -D, ":", label="-W_diss(t) (joint friction)")
+        ax[1].plot(t, W - D, "-.", label="W(t) - W_diss(t)")
     ax[1].set_ylabel("energy [J]")
     ax[1].set_xlabel("time [s]")
     ax[1].legend(loc="upper right", fontsize=8)
@@ -211,12 +228,12 @@ def run(args) -> int:
     out = output_path(args.out, ".npz", "--out") if args.out else None
     plot = output_path(args.plot, ".png", "--plot") if args.plot else None
     t0 = time.perf_counter()
-    traj = simulate(system, args.steps, args.policy, args.seed, args.q0, args.v0, args.dt, args.integrator)
+    traj = simulate(system, args.steps, args.policy, args.seed, args.q0, args.v0, args.dt, args.integrator,
+                    args.coulomb_smoothing)
     wall = time.perf_counter() - t0
-    W = np.cumsum(traj["work"])
-    balance = traj["energy"][1:] - traj["energy"][0] - W
+    balance = energy_balance(traj)
     scale = energy_scale(traj)
-    passive = args.policy == "zero" or system.n_actuators == 0
+    passive = (args.policy == "zero" or system.n_actuators == 0) and not system.has_friction
     print(system.describe())
     print(f"steps        {args.steps} (dt {traj['dt']} s, {traj['t'][-1]:.2f} s simulated, {args.integrator})")
     print(f"wall time    {wall:.3f} s ({args.steps / wall:,.0f} steps/s incl. energy and reward)")
@@ -224,6 +241,11 @@ def run(args) -> int:
     if passive:
         print(f"energy drift {abs(traj['energy'][-1] - traj['energy'][0]):.3e} J "
               f"(relative {abs(traj['energy'][-1] - traj['energy'][0]) / scale:.3e}, passive run)")
+    elif system.has_friction:
+        print(f"dissipated   {traj['dissipated'].sum():.4g} J by joint friction, actuator work "
+              f"{traj['work'].sum():.4g} J")
+        print(f"energy balance max |E(t) - E(0) - W(t) + W_diss(t)| = {np.abs(balance).max():.3e} J "
+              f"(relative {np.abs(balance).max() / scale:.3e})")
     else:
         print(f"energy balance max |E(t) - E(0) - W(t)| = {np.abs(balance).max():.3e} J "
               f"(relative {np.abs(balance).max() / scale:.3e})")
@@ -234,7 +256,7 @@ def run(args) -> int:
         plot_trajectory(traj, str(plot))
         print(f"plot         {plot}")
     sys.stdout.flush()
-    err = energy_error(traj, passive)
+    err = energy_error(traj)
     if err > UNRELIABLE_ENERGY:
         what = "energy drift" if passive else "energy balance error"
         print(f"physmbrl simulate: warning: the integration is unreliable at dt = {traj['dt']:g} s: "
