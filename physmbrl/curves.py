@@ -30,9 +30,9 @@ from . import paper
 from .runlog import METRICS, RunDir
 from .runrecord import UNKNOWN, read_run_record
 
-METHOD_ORDER = ["mbrl-lnn", "mbrl-dnn", "sac"]  # legend order
-METHOD_LABEL = {"mbrl-lnn": "MBRL-LNN", "mbrl-dnn": "MBRL-DNN", "sac": "SAC"}
-METHOD_COLOR = {"mbrl-lnn": "tab:blue", "mbrl-dnn": "tab:orange", "sac": "tab:green"}
+METHOD_ORDER = ["mbrl-lnn", "mbrl-dlnn", "mbrl-dnn", "sac"]  # legend order
+METHOD_LABEL = {"mbrl-lnn": "MBRL-LNN", "mbrl-dlnn": "MBRL-DLNN", "mbrl-dnn": "MBRL-DNN", "sac": "SAC"}
+METHOD_COLOR = {"mbrl-lnn": "tab:blue", "mbrl-dlnn": "tab:purple", "mbrl-dnn": "tab:orange", "sac": "tab:green"}
 # The paper's facts live in physmbrl.paper; these names stay for existing imports.
 SYSTEM_ORDER = list(paper.SYSTEMS)
 PAPER_RETURNS = paper.RETURNS

@@ -95,6 +95,7 @@ def _sac_argv(spec: RunSpec, resume: bool) -> list[str]:
 METHODS: dict[str, Callable[[RunSpec, bool], list[str]]] = {
     "mbrl-lnn": _mbrl_argv("lnn"),
     "mbrl-dnn": _mbrl_argv("dnn"),
+    "mbrl-dlnn": _mbrl_argv("dlnn"),
     "sac": _sac_argv,
 }
 

@@ -18,7 +18,7 @@ def register(sub) -> None:
     p.add_argument("--systems", required=True,
                    help="comma-separated paper systems or URDF paths, e.g. acrobot,cart3pole")
     p.add_argument("--methods", default="mbrl-lnn,mbrl-dnn,sac",
-                   help="comma-separated methods: mbrl-lnn and mbrl-dnn (physmbrl train --model lnn|dnn), "
+                   help="comma-separated methods: mbrl-lnn, mbrl-dnn and mbrl-dlnn (physmbrl train --model lnn|dnn|dlnn), "
                         "sac (physmbrl sac)")
     p.add_argument("--seeds", default="0-4", help="seeds: a range 0-4, a list 0,2,5, or both 0-2,7")
     p.add_argument("--episodes", type=positive_int, default=None,

@@ -29,7 +29,8 @@ def register(sub) -> None:
     S = argparse.SUPPRESS
     p.add_argument("urdf", nargs="?", default=None,
                    help="URDF file, or the name of a paper system (e.g. pendulum); not needed with --resume")
-    p.add_argument("--model", default=S, help="dynamics model: lnn (Lagrangian network) or dnn (MLP) (default: lnn)")
+    p.add_argument("--model", default=S, help="dynamics model: lnn (Lagrangian network), dnn (MLP) or dlnn (Lagrangian network with learned "
+                        "joint friction D(q) and Coulomb terms) (default: lnn)")
     p.add_argument("--episodes", type=int, default=S,
                    help="learning episodes after the random ones (default: 500); with --resume: a new total "
                         "(default there: the run's own)")

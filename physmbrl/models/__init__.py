@@ -2,7 +2,7 @@
 
 Every dynamics model is a :class:`DynamicsModel`::
 
-    model = make_dynamics_model("lnn", system)      # or "dnn"
+    model = make_dynamics_model("lnn", system)      # or "dnn", or "dlnn" (LNN + learned friction)
     next_obs = model(obs, action)                    # (B, obs_dim), (B, m) in [-1, 1] -> (B, obs_dim)
     model.predict(obs, action)                       # the same, detached, no graph
     loss = model.l1_loss_backward(obs, action, next_obs)   # model learning: loss, grads in .grad
@@ -23,7 +23,7 @@ from .dnn import DNN, observation_dim
 from .mlp import mlp
 from .reward import RewardModel
 
-DYNAMICS_MODELS = ("dnn", "lnn")
+DYNAMICS_MODELS = ("dnn", "lnn", "dlnn")
 
 __all__ = ["DNN", "DynamicsModel", "RewardModel", "make_dynamics_model", "make_reward_model", "mlp",
            "observation_dim", "DYNAMICS_MODELS"]
@@ -31,7 +31,7 @@ __all__ = ["DNN", "DynamicsModel", "RewardModel", "make_dynamics_model", "make_r
 
 def make_dynamics_model(kind: str, system, hidden: Sequence[int] = (64, 64),
                         dtype: torch.dtype = torch.float64, compile: bool = False) -> DynamicsModel:
-    """A dynamics model of the given kind (``"dnn"`` or ``"lnn"``) for ``system``.
+    """A dynamics model of the given kind (``"dnn"``, ``"lnn"`` or ``"dlnn"``) for ``system``.
 
     ``compile`` is deprecated and ignored (``LNN(compile=True)`` warns; the DNN ignores it)."""
     if kind == "dnn":
@@ -39,6 +39,9 @@ def make_dynamics_model(kind: str, system, hidden: Sequence[int] = (64, 64),
     if kind == "lnn":
         from .lnn import LNN
         return LNN(system, hidden=tuple(hidden), dtype=dtype, compile=compile)
+    if kind == "dlnn":
+        from .lnn import DLNN
+        return DLNN(system, hidden=tuple(hidden), dtype=dtype, compile=compile)
     raise ValueError(f"unknown dynamics model {kind!r}; choose one of {', '.join(DYNAMICS_MODELS)}")
 
 

@@ -24,7 +24,8 @@ class MBRLConfig:
     """Every hyperparameter of MBRL; defaults are the paper's (Tables 2 and 3)."""
 
     urdf: str = option("", "URDF file of the system (or the name of one of the paper's systems).")
-    model: str = option("lnn", "Dynamics model: lnn (Lagrangian network) or dnn (plain MLP).")
+    model: str = option("lnn", "Dynamics model: lnn (Lagrangian network), dnn (plain MLP) or dlnn (Lagrangian "
+                                   "network with learned joint friction).")
     episodes: int = option(500, "Learning episodes after the random ones (paper's code: 500).")
     seed: int = option(0, "Seed of network initialisation, replay sampling, actor noise and environment resets.")
     random_episodes: int = option(10, "K: episodes of uniformly random actions that initialise the replay buffer.")

@@ -22,11 +22,13 @@ paths below are built around.  The acceleration has two implementations of its m
 analysis (G(q) plots), not a form of the acceleration.
 
 Modules: :mod:`.model` (the :class:`LNN` module and its :class:`~physmbrl.models.base.DynamicsModel`
-interface), :mod:`.torch_kernel`, :mod:`.native`, :mod:`.generic`.
+interface), :mod:`.dissipative` (:class:`DLNN`: the LNN plus learned joint friction),
+:mod:`.torch_kernel`, :mod:`.native`, :mod:`.generic`.
 """
 
 from .generic import acceleration_generic, directional_derivatives, mass_matrix_coriolis_generic
+from .dissipative import DLNN
 from .model import DEFAULT_DIAG_EPS, DERIVATIVES, KERNELS, LNN, RALSTON_ALPHA, SoftplusMLP
 
-__all__ = ["LNN", "SoftplusMLP", "acceleration_generic", "mass_matrix_coriolis_generic",
+__all__ = ["LNN", "DLNN", "SoftplusMLP", "acceleration_generic", "mass_matrix_coriolis_generic",
            "directional_derivatives", "RALSTON_ALPHA", "DERIVATIVES", "KERNELS", "DEFAULT_DIAG_EPS"]
