@@ -184,3 +184,25 @@ def test_agent_learns_with_dlnn_model_and_behaviour_batches(rough_acrobot):
     b = ag.learn_behaviour()
     assert b["skipped_behaviour_batches"] == 0 and math.isfinite(b["actor_loss"])
     assert all(torch.equal(v, frozen[k]) for k, v in ag.dynamics.state_dict().items())
+
+
+def test_energy_balance_of_damped_trajectories_accounts_for_dissipation(rough_acrobot):
+    """The trajectory check's energy balance subtracts the dissipated work: along the true
+    damped RK2 trajectory (and the true DLNN's, the same) its residual is far below the work
+    friction dissipates per step."""
+    from physmbrl.analysis.trajectory_check import compare_trajectories
+    from physmbrl.friction import DEFAULT_COULOMB_SMOOTHING
+
+    s = rough_acrobot
+    rng = np.random.default_rng(4)
+    q, v = rng.uniform(-1, 1, (8, 2)), rng.uniform(-3, 3, (8, 2))
+    obs0 = SwingUpTask(s).observation(q, v)
+    acts = rng.uniform(-1, 1, (16, 8, 1))
+    cmp = compare_trajectories(s, true_dlnn(s, DEFAULT_COULOMB_SMOOTHING), obs0, actions=acts, compile=False)
+    assert cmp.state_error.max() < 1e-8  # the true DLNN is the true step
+    dissipated = 0.5 * s.dt * (s.friction.power(cmp.v_true[:-1]) + s.friction.power(cmp.v_true[1:]))
+    assert dissipated.mean() > 1e-3
+    # measured when written: 3 % (the RK2 step's own residual and the trapezoid rule's across
+    # the steep Coulomb law at v = 0); without the dissipated work it would be ~100 %
+    assert cmp.energy_error_true.max() < 0.1 * dissipated.mean()
+    assert cmp.energy_error.max() < 0.1 * dissipated.mean()

@@ -27,7 +27,8 @@ Definitions (t = 1..T, b over the batch, k over observation components):
   work under a zero-order hold, dq the unwrapped position change (revolute differences
   wrapped to [-pi, pi)).  The same quantity on the true trajectory,
   ``energy_error_true``, is the RK2 integrator's own residual: the floor any model is
-  measured against.  ``energy_error_cumulative`` is |E_t - E_0 - sum_{s<t} W_s|.
+  measured against.  ``energy_error_cumulative`` is |E_t - E_0 - sum_{s<t} W_s|.  With joint
+  friction W_t also subtracts the work friction dissipates (trapezoid rule on its power).
 
 Inputs may be numpy arrays or torch tensors; outputs are numpy arrays.
 """
@@ -115,18 +116,25 @@ def _to_numpy(x) -> np.ndarray:
 
 
 def energy_balance_error(system: System, q: np.ndarray, v: np.ndarray, tau: np.ndarray,
-                         dq: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                         dq: np.ndarray | None = None, dt: float | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-step |E_{t+1} - E_t - W_t| along trajectories q, v (T+1, B, n) under torques (T, B, n).
 
     ``dq`` (T, B, n) is the unwrapped position change per step; default: consecutive
-    differences with revolute ones wrapped to [-pi, pi).  Returns (error (T, B), work (T, B),
-    cumulative error (T, B)).
+    differences with revolute ones wrapped to [-pi, pi).  For a system with joint friction W_t
+    is the actuators' work minus the dissipated work, the latter by the trapezoid rule on the
+    friction's power at the two ends of the step (``dt``, default ``system.dt``): an O(dt^3)
+    approximation per step, of the order of the RK2 step's own residual.  Returns (error
+    (T, B), work (T, B), cumulative error (T, B)).
     """
     T1, nb, n = q.shape
     if dq is None:
         dq = system.wrap_in_place(np.diff(q, axis=0))
     E = system.energy(q.reshape(-1, n), v.reshape(-1, n)).reshape(T1, nb)
     W = np.einsum("tbi,tbi->tb", tau, dq)
+    if system.has_friction:
+        P = system.friction.power(v)  # (T+1, B), the system's default Coulomb smoothing
+        W = W - 0.5 * float(dt if dt is not None else system.dt) * (P[:-1] + P[1:])
     err = np.abs(np.diff(E, axis=0) - W)
     cum = np.abs(E[1:] - E[0] - np.cumsum(W, axis=0))
     return err, W, cum
