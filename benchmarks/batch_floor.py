@@ -13,9 +13,9 @@ parts timed in the same process right after the whole):
     native kernel), rewards, values, lambda-returns and losses on it, the backward pass, the
     clipping and check, the AdamW step;
 * floor: every matrix product the batch dispatches (``aten::mm``/``addmm``/``bmm``/``addmv``/
-  ``mv``, recorded with their shapes by ``torch.profiler``, also those the native kernel calls),
-  replayed back to back on random operands of the same shapes: the time no code around the
-  products can go below;
+  ``mv``, recorded with their shapes by ``torch.profiler``, and those the native kernel calls on
+  BLAS directly, recorded by the kernel), replayed back to back on random operands of the same
+  shapes: the time no code around the products can go below;
 * ops: how many ATen ops the batch dispatches, and how many host synchronisations
   (``aten::_local_scalar_dense``, i.e. ``.item()``/``bool(tensor)``) it makes;
 * rest = total - sum of parts (what the isolated parts do not explain: per-op dispatch
@@ -44,10 +44,16 @@ def record_products(fn) -> tuple[list[tuple[str, list]], int, int]:
     and the number of host synchronisations."""
     from torch.profiler import ProfilerActivity, profile
 
+    from physmbrl.models.lnn.native import load_lnn_extension
+
+    ext = load_lnn_extension()  # its products are BLAS calls, not ATen ops: it records them itself
     fn()
+    if ext is not None:
+        ext.record_products(True)
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
         fn()
-    prods, n_ops, n_sync = [], 0, 0
+    kernel = ext.record_products(False) if ext is not None else []
+    prods, n_ops, n_sync = [("aten::mm", [[M, K], [K, N]]) for M, N, K in kernel], 0, 0
     for ev in prof.events():
         if not ev.name.startswith("aten::"):
             continue

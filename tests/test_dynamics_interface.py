@@ -180,8 +180,8 @@ def rollout_and_grads(fn, actor, s0, eps, w, wl):
 @pytest.mark.parametrize("frozen", [True, False])
 @pytest.mark.parametrize("kind", KINDS)
 def test_imagine_equals_the_step_by_step_loop(kind, frozen):
-    """States, log pi and the actor's gradients; a frozen LNN on the native kernel rolls out
-    in one kernel call, every other case is the loop itself."""
+    """States, log pi and the actor's gradients; a frozen LNN on the native kernel and a frozen
+    DNN roll out in one kernel call, every other case is the loop itself."""
     s = load("cart3pole")
     model = make(kind, s)
     obs, _, _ = batch(s, 4)
@@ -192,9 +192,10 @@ def test_imagine_equals_the_step_by_step_loop(kind, frozen):
     w = torch.randn(T + 1, B, obs_dim, generator=g, dtype=DT)
     wl = torch.randn(T, B, generator=g, dtype=DT)
     model.requires_grad_(not frozen)
-    if isinstance(model, LNN):
+    if isinstance(model, (LNN, DNN)):
         native = model.native_imagination_kernel(actor, obs) is not None
-        assert native == (kind == "lnn-native" and frozen)
+        kernel = kind == "lnn-native" or (kind == "dnn" and load_lnn_extension() is not None)
+        assert native == (kernel and frozen)
         assert model.native_imagination_kernel(actor, obs.clone().requires_grad_()) is None
     mine = rollout_and_grads(lambda s0, e: model.imagine(actor, s0, e), actor, obs, eps, w, wl)
     ref = rollout_and_grads(lambda s0, e: step_by_step(model, actor, s0, e), actor, obs, eps, w, wl)

@@ -5,7 +5,7 @@ does with one (predict held-out transitions, take a model-learning step, imagine
 for behaviour learning) goes through the three methods below, so the agent never needs to
 know which model it holds.  The defaults here are plain autograd; a model overrides one
 where it has a faster way to compute the same numbers (the DNN's closed-form ReLU-MLP
-gradient, the LNN's native kernel).
+gradient and native imagined rollout, the LNN's native kernel).
 """
 
 from __future__ import annotations

@@ -27,6 +27,10 @@ class DNN(DynamicsModel):
     hidden : hidden layer sizes (paper: 64, 64).
     dtype : parameter dtype (paper: float64).
     activation : hidden activation (paper's code: ReLU).
+
+    ``direct_native`` (attribute, default True): :meth:`imagine` is one call of the native
+    kernel where it can (see :meth:`native_imagination_kernel`); False gives the step-by-step
+    autograd loop (the same numbers; the tests compare the two).
     """
 
     def __init__(self, system, hidden: Sequence[int] = (64, 64), dtype: torch.dtype = torch.float64,
@@ -38,6 +42,7 @@ class DNN(DynamicsModel):
         self.register_buffer("action_scale", torch.as_tensor(system.scales, dtype=dtype).reshape(-1))
         # Decided once: model learning calls l1_loss_backward ~1e4 times per episode.
         self.closed_form_l1 = is_relu_mlp(self.net)
+        self.direct_native = True
 
     def features(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The network's input: [obs, clip(action, -1, 1) * scales]."""
@@ -52,3 +57,26 @@ class DNN(DynamicsModel):
         if self.closed_form_l1:
             return relu_mlp_l1_backward(self.net, self.features(obs, action), next_obs)
         return super().l1_loss_backward(obs, action, next_obs)
+
+    def native_imagination_kernel(self, actor, s0: torch.Tensor):
+        """The native extension if :meth:`imagine` may be one kernel call, else None: as
+        :meth:`LNN.native_imagination_kernel <physmbrl.models.lnn.LNN.native_imagination_kernel>`,
+        it needs ``direct_native``, a frozen model (behaviour learning) that is a ReLU MLP, a
+        ReLU-MLP actor (``actor.net``), a CPU start state that needs no gradient (replay data)
+        and the kernel (built on first use, shared with the LNN)."""
+        if (not self.direct_native or not self.closed_form_l1 or s0.requires_grad or not s0.is_cpu
+                or not self.action_scale.is_cpu or not is_relu_mlp(getattr(actor, "net", None))
+                or any(p.requires_grad for p in self.parameters())):
+            return None
+        from .lnn.native import load_lnn_extension  # the LNN package, imported only when needed
+        return load_lnn_extension()
+
+    def imagine(self, actor, s0: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`DynamicsModel.imagine`; one kernel call where :meth:`native_imagination_kernel`
+        allows (the actor's sampling is then the kernel's copy of the agent's ``Actor.sample``)."""
+        ext = self.native_imagination_kernel(actor, s0)
+        if ext is None:
+            return super().imagine(actor, s0, eps)
+        from .lnn.native import NativeMLPImagination
+        return NativeMLPImagination.apply(ext, self.action_scale, list(self.net.parameters()), actor.log_std_min,
+                                          actor.log_std_max, s0, eps, *actor.net.parameters())

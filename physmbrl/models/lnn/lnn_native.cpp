@@ -1,32 +1,447 @@
 // Native kernel of the LNN's closed-form acceleration and its hand-derived adjoint, of the
-// whole observation-space RK2 step, and of a whole imagined rollout of behaviour learning.
+// whole observation-space RK2 step, of whole imagined rollouts of behaviour learning (the
+// tanh-Gaussian actor with the LNN's step, or with a ReLU-MLP dynamics model's: the DNN), and of
+// a ReLU MLP's L1 loss gradient (model learning of the DNN and of the reward model).
 //
-// The acceleration computes exactly the quantities of torch_kernel.py (acceleration_forward /
-// acceleration_backward, same names, same order), with the matrix products on torch's BLAS
-// (at::mm) and every elementwise and n x n step fused into plain loops: at the agent's batch
-// of 64 the cost of the pure-torch version is the per-op overhead of its many small tensor
-// ops, so here one acceleration is a dozen BLAS calls and a handful of passes over the data.
+// Why raw BLAS and one workspace per call.  At the agent's batch of 64 one acceleration is a
+// dozen small matrix products and a few passes over (64 x 64) arrays; through ATen each of them
+// is an op dispatch, a tensor allocation and often a view (narrow, t()), which together cost
+// about as much as the arithmetic.  So inside a call nothing is an ATen op: the matrix products
+// call the BLAS torch itself calls (MKL's Fortran sgemm_/dgemm_, exported by the torch CPU
+// wheel's libtorch_cpu.so) on raw pointers, everything else is plain loops, and every
+// intermediate lives in one buffer per call, carved into pieces (see Carver): the intermediates a
+// backward needs in a buffer that a SavedTensors / ImagineSaved object holds until then, the
+// rest in a scratch buffer freed at the end of the call.  The only ATen ops of a call allocate
+// the tensors it returns.  Where a torch build does not export the BLAS symbols, the products
+// fall back to at::mm_out / addmm_ on tensors wrapping the pointers.
 //
-// Two things differ from the Python version only in layout, not in math:
+// The acceleration computes the quantities of torch_kernel.py (acceleration_forward /
+// acceleration_backward, same names, same order).  Two things differ only in layout:
 //  - the L-net's forward pass and its JVP share each matrix product: the rows [h; h_dot] are
-//    stacked into one (2B, H) matrix (the "_both" tensors), and so are their adjoints;
+//    stacked into one (2B, H) matrix (the "_both" arrays), and so are their adjoints;
 //  - M^{-1} r is a forward/back substitution on L per sample (n is small).
-// "<name>_bar" is the adjoint of the forward quantity <name>.
+// "<name>_bar" is the adjoint of the forward quantity <name>.  All matrices are row-major; a
+// weight W is (out, in).
 //
-// Parameters arrive in the order of LNN.kernel_params(): W_0, b_0, ..., W_K, b_K of the
-// L-net, then of the V-net (W as (out, in)).
+// Parameters arrive in the order of LNN.kernel_params(): W_0, b_0, ..., W_K, b_K of the L-net,
+// then of the V-net; an actor's or a ReLU MLP's as W_0, b_0, ... of its Linear layers.
 //
-// One file (about 700 lines) because it is one extension module: the step, the rollout and
-// their adjoints all reuse the acceleration and its saved-intermediates layout below.
+// One file because it is one extension module: the step, the rollouts and their adjoints reuse
+// the acceleration, the ReLU MLP and the actor below.
 #include <torch/extension.h>
 
+#include <algorithm>
+#include <array>
+#include <climits>
 #include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <memory>
+#include <tuple>
 #include <vector>
+
+// Fortran BLAS (32-bit integers), as MKL in the torch CPU wheel exports it.  Weak: on a torch
+// build without them the symbols resolve to null and the products go through ATen.
+extern "C" {
+void sgemm_(const char* transa, const char* transb, const int* m, const int* n, const int* k, const float* alpha,
+            const float* a, const int* lda, const float* b, const int* ldb, const float* beta, float* c,
+            const int* ldc) __attribute__((weak));
+void dgemm_(const char* transa, const char* transb, const int* m, const int* n, const int* k, const double* alpha,
+            const double* a, const int* lda, const double* b, const int* ldb, const double* beta, double* c,
+            const int* ldc) __attribute__((weak));
+}
+
+#pragma GCC diagnostic ignored "-Wpsabi"  // 32-byte vector arguments of inlined helpers: no ABI crosses a call
 
 namespace {
 
 using at::Tensor;
 
+// ---------------------------------------------------------------------------------------
+// Matrix products
+// ---------------------------------------------------------------------------------------
+bool aten_products = false;  // tests: the ATen fallback even where BLAS is exported (use_direct_blas(False))
+// benchmarks: while set (record_products), the (M, N, K) of every product, which ATen's profiler no longer sees
+std::unique_ptr<std::vector<std::array<int64_t, 3>>> recorded_products;
+
+bool direct_blas() { return !aten_products && sgemm_ != nullptr && dgemm_ != nullptr; }
+
+void fortran_gemm(const char* ta, const char* tb, const int* m, const int* n, const int* k, const float* alpha,
+                  const float* a, const int* lda, const float* b, const int* ldb, const float* beta, float* c,
+                  const int* ldc) {
+  sgemm_(ta, tb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
+}
+void fortran_gemm(const char* ta, const char* tb, const int* m, const int* n, const int* k, const double* alpha,
+                  const double* a, const int* lda, const double* b, const int* ldb, const double* beta, double* c,
+                  const int* ldc) {
+  dgemm_(ta, tb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
+}
+
+// C (M x N) = op(A) op(B) + beta C, row-major with row strides lda, ldb, ldc; op(A) is M x K
+// (A is stored K x M if trans_a), op(B) is K x N.  beta = 0: C is only written.
+template <typename T>
+void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B,
+          int64_t ldb, T beta, T* C, int64_t ldc) {
+  if (M == 0 || N == 0) return;
+  if (K == 0) {  // an empty sum (BLAS would reject the leading dimension 0)
+    for (int64_t i = 0; i < M; ++i)
+      for (int64_t j = 0; j < N; ++j) C[i * ldc + j] = beta == T(0) ? T(0) : beta * C[i * ldc + j];
+    return;
+  }
+  if (direct_blas()) {
+    TORCH_CHECK(std::max({M, N, K, lda, ldb, ldc}) <= INT_MAX, "native kernel: matrix too large for BLAS");
+    if (recorded_products) recorded_products->push_back({M, N, K});  // (the fallback's are ATen ops)
+    // row-major C = op(A) op(B) is column-major C^T = op(B)^T op(A)^T: the operands swap places
+    // (as torch's at::mm does for row-major operands)
+    const char ta = trans_b ? 'T' : 'N', tb = trans_a ? 'T' : 'N';
+    const int m = int(N), n = int(M), k = int(K), la = int(ldb), lb = int(lda), lc = int(ldc);
+    const T one = 1;
+    fortran_gemm(&ta, &tb, &m, &n, &k, &one, B, &la, A, &lb, &beta, C, &lc);
+    return;
+  }
+  at::NoGradGuard no_grad;
+  const auto opt = at::TensorOptions().dtype(c10::CppTypeToScalarType<T>::value);
+  auto wrap = [&](const T* p, int64_t rows, int64_t cols, int64_t ld) {
+    return at::from_blob(const_cast<T*>(p), {rows, cols}, {ld, 1}, opt);
+  };
+  const Tensor a = trans_a ? wrap(A, K, M, lda).t() : wrap(A, M, K, lda);
+  const Tensor b = trans_b ? wrap(B, N, K, ldb).t() : wrap(B, K, N, ldb);
+  Tensor c = wrap(C, M, N, ldc);
+  if (beta == T(0))
+    at::mm_out(c, a, b);
+  else
+    c.addmm_(a, b, beta);
+}
+
+// C (M x N) = A B^T + beta C, A (M x K), B (N x K): a layer's pre-activation h W^T
+template <typename T>
+void mm_nt(int64_t M, int64_t N, int64_t K, const T* A, const T* B, T beta, T* C) {
+  gemm(false, true, M, N, K, A, K, B, K, beta, C, N);
+}
+// C (M x N) = A B + beta C, A (M x K), B (K x N): back through a layer, g W
+template <typename T>
+void mm_nn(int64_t M, int64_t N, int64_t K, const T* A, const T* B, T beta, T* C) {
+  gemm(false, false, M, N, K, A, K, B, N, beta, C, N);
+}
+// C (M x N) = A^T B + beta C, A (K x M), B (K x N): a weight's gradient g^T h
+template <typename T>
+void mm_tn(int64_t M, int64_t N, int64_t K, const T* A, const T* B, T beta, T* C) {
+  gemm(true, false, M, N, K, A, M, B, N, beta, C, N);
+}
+
+// out (cols) = [out +] sum of the rows of X (rows x cols): a bias' gradient
+template <typename T>
+void sum_rows(int64_t rows, int64_t cols, const T* X, T* out, bool accumulate) {
+  if (!accumulate) std::fill(out, out + cols, T(0));
+  for (int64_t r = 0; r < rows; ++r)
+    for (int64_t j = 0; j < cols; ++j) out[j] += X[r * cols + j];
+}
+
+// Rows of Y (rows x cols) = bias: an addmm's starting value (then gemm with beta = 1, as at::addmm)
+template <typename T>
+void fill_rows(int64_t rows, int64_t cols, const T* bias, T* Y) {
+  for (int64_t r = 0; r < rows; ++r) std::memcpy(Y + r * cols, bias, cols * sizeof(T));
+}
+
+// ---------------------------------------------------------------------------------------
+// Workspace: one allocation per call, carved into pieces
+// ---------------------------------------------------------------------------------------
+class Buffer {  // raw memory (64-byte aligned) for `size` elements, shared by copies
+ public:
+  Buffer() = default;
+  Buffer(int64_t size, size_t elem_bytes) : size_(size) {
+    const size_t bytes = size_t(size) * elem_bytes;
+    if (bytes == 0) return;
+    void* p = std::aligned_alloc(64, (bytes + 63) / 64 * 64);
+    TORCH_CHECK(p != nullptr, "native kernel: cannot allocate ", bytes, " bytes");
+    p_.reset(p, std::free);
+  }
+  template <typename T>
+  T* data() const { return static_cast<T*>(p_.get()); }
+  int64_t size() const { return size_; }
+
+ private:
+  std::shared_ptr<void> p_;
+  int64_t size_ = 0;
+};
+
+// Hands out consecutive 64-byte aligned pieces of a buffer.  Without a buffer it only counts: a
+// layout run once on a counting Carver and once on the buffer sizes it, then carves it.
+template <typename T>
+class Carver {
+ public:
+  explicit Carver(T* base = nullptr) : base_(base) {}
+  T* take(int64_t count) {
+    T* p = base_ ? base_ + used_ : nullptr;
+    used_ += (count + kAlign - 1) / kAlign * kAlign;
+    return p;
+  }
+  int64_t used() const { return used_; }
+
+ private:
+  static constexpr int64_t kAlign = 64 / sizeof(T);
+  T* base_;
+  int64_t used_ = 0;
+};
+
+// A buffer carved by `layout` (a callable on a Carver<T>&, which sets the pointers it takes).
+template <typename T, typename Layout>
+Buffer carve_buffer(Layout&& layout) {
+  Carver<T> count;
+  layout(count);
+  Buffer buf(count.used(), sizeof(T));
+  Carver<T> carve(buf.data<T>());
+  layout(carve);
+  return buf;
+}
+
+// Runs `layout` on a buffer a forward carved, for its backward: the same pointers, provided the
+// layout still has the forward's size (same parameter shapes), else an error, not a stray read.
+template <typename T, typename Layout>
+void recarve(const Buffer& buf, Layout&& layout) {
+  Carver<T> count;
+  layout(count);
+  TORCH_CHECK(count.used() == buf.size(), "native kernel: these intermediates are of other parameter shapes");
+  Carver<T> carve(buf.data<T>());
+  layout(carve);
+}
+
+// ---------------------------------------------------------------------------------------
+// Elementwise functions (scalar)
+// ---------------------------------------------------------------------------------------
+template <typename T>
+inline T sigm(T z) { return T(1) / (T(1) + std::exp(-z)); }
+template <typename T>
+inline T softplus(T z) { return z > T(20) ? z : std::log1p(std::exp(z)); }  // torch's beta=1, threshold=20
+template <typename T>
+inline T clamp(T x, T lo, T hi) { return x < lo ? lo : (x > hi ? hi : x); }  // NaN stays NaN, as at::clamp
+template <typename T>
+inline T relu(T x) { return x < T(0) ? T(0) : x; }  // NaN stays NaN, as at::relu
+template <typename T>
+inline T inside(T x, T lo, T hi) { return T(x >= lo && x <= hi); }  // a clamp's gradient mask (1 at the bounds)
+
+// ---------------------------------------------------------------------------------------
+// Vectorised elementwise work: sigmoid and softplus of the LNN's hidden layers, the ReLU
+// ---------------------------------------------------------------------------------------
+// Sigmoid and softplus are most of the transcendental work (~1e4 values per acceleration): as scalar std::exp /
+// std::log1p they would cost several times torch's vectorised kernels.  So they run on GCC/Clang
+// vector extensions (32-byte packs; AVX2 + FMA where the CPU has them, by function cloning, which
+// can move a result by an ulp) with exp and log1p written out as polynomials:  e = exp(-|z|),
+// sigmoid(z) = 1/(1+e) for z >= 0 and e/(1+e) below, softplus(z) = max(z, 0) + log1p(e), and
+// softplus(z) = z above torch's threshold 20; within 2 ulp of the exact values wherever they are
+// normal numbers (checked from -800 to 800), exact at +-inf, NaN propagates, and exp(-|z|) below
+// the normal range is 0.
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define PHYSMBRL_SIMD_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
+#else
+#define PHYSMBRL_SIMD_CLONES
+#endif
+
+template <typename T>
+struct Simd;
+template <>
+struct Simd<float> {
+  typedef float V __attribute__((vector_size(32)));
+  typedef uint32_t UV __attribute__((vector_size(32)));
+  typedef uint32_t U;
+  static constexpr float exp_min = -87.6f;  // exp below: 0 (above, 2^k with k >= -126 is normal)
+  static constexpr float round_magic = 0x1.8p23f;  // x + magic rounds x to an integer kept in the low bits
+  static constexpr float ln2_hi = 0.693359375f, ln2_lo = -2.12194440e-4f;  // ln 2 = hi + lo, k hi exact
+  static constexpr U exp_bias = 127;
+  static constexpr int mantissa_bits = 23, exp_degree = 7, log1p_terms = 6;
+};
+template <>
+struct Simd<double> {
+  typedef double V __attribute__((vector_size(32)));
+  typedef uint64_t UV __attribute__((vector_size(32)));
+  typedef uint64_t U;
+  static constexpr double exp_min = -708.7;  // k >= -1022
+  static constexpr double round_magic = 0x1.8p52;
+  static constexpr double ln2_hi = 0x1.62e42fee00000p-1, ln2_lo = 0x1.a39ef35793c76p-33;
+  static constexpr U exp_bias = 1023;
+  static constexpr int mantissa_bits = 52, exp_degree = 13, log1p_terms = 12;
+};
+
+constexpr double kInvFactorial[] = {1.0,           1.0,           1.0 / 2,        1.0 / 6,         1.0 / 24,
+                                    1.0 / 120,     1.0 / 720,     1.0 / 5040,     1.0 / 40320,     1.0 / 362880,
+                                    1.0 / 3628800, 1.0 / 39916800, 1.0 / 479001600, 1.0 / 6227020800.0};
+
+// (The helpers are always_inline: compiled into each clone of the functions that use them.)
+
+template <typename To, typename From>
+__attribute__((always_inline)) inline To bit_cast(const From& x) {  // std::bit_cast of C++20
+  static_assert(sizeof(To) == sizeof(From), "bit_cast: sizes differ");
+  To y;
+  std::memcpy(&y, &x, sizeof(To));
+  return y;
+}
+
+// exp(x) for x <= 0 (and NaN): x = k ln2 + r, |r| <= ln2/2, exp(x) = 2^k exp(r), exp(r) by its
+// Taylor polynomial (the first omitted term < 1e-17 relative in double, < 1e-8 in float)
+template <typename T>
+__attribute__((always_inline)) inline typename Simd<T>::V exp_nonpositive(typename Simd<T>::V x) {
+  using S = Simd<T>;
+  using V = typename S::V;
+  using UV = typename S::UV;
+  const V zero = V{}, lo = zero + S::exp_min;
+  const V xc = x < lo ? lo : x;
+  const V kr = xc * T(1.4426950408889634074) + S::round_magic;  // magic + k
+  const V k = kr - S::round_magic;
+  const V r = (xc - k * S::ln2_hi) - k * S::ln2_lo;
+  V p = zero + T(kInvFactorial[S::exp_degree]);
+  for (int j = S::exp_degree - 1; j >= 0; --j) p = p * r + T(kInvFactorial[j]);
+  const UV kbits = bit_cast<UV>(kr) - bit_cast<typename S::U>(S::round_magic);  // k
+  const V two_k = bit_cast<V>((kbits + S::exp_bias) << S::mantissa_bits);
+  const V e = p * two_k;
+  return x < lo ? zero : (x != x ? x : e);
+}
+
+// log1p(t) for 0 <= t <= 1 (and NaN): for t > 1/2, log1p(t) = ln 2 + log1p(u), u = (t - 1)/2
+// (exact), else u = t; then log1p(u) = 2 atanh(s), s = u / (2 + u), |s| <= 1/5, by its series
+// 2 s sum_j s^(2j) / (2j + 1) (the first omitted term < 2e-17 relative in double, < 1e-8 in float)
+template <typename T>
+__attribute__((always_inline)) inline typename Simd<T>::V log1p_unit(typename Simd<T>::V t) {
+  using S = Simd<T>;
+  using V = typename S::V;
+  const V zero = V{}, half = zero + T(0.5);
+  const auto upper = t > half;
+  const V u = upper ? (t - T(1)) * T(0.5) : t;
+  const V s = u / (u + T(2)), w = s * s;
+  V p = zero + T(1.0 / (2 * (S::log1p_terms - 1) + 1));
+  for (int j = S::log1p_terms - 2; j >= 0; --j) p = p * w + T(1.0 / (2 * j + 1));
+  return (upper ? zero + T(0.69314718055994530942) : zero) + s * T(2) * p;
+}
+
+// sigmoid(z) and softplus(z) of one pack
+template <typename T>
+__attribute__((always_inline)) inline void sigmoid_softplus_pack(typename Simd<T>::V z, typename Simd<T>::V& sg,
+                                                                 typename Simd<T>::V& sp) {
+  using V = typename Simd<T>::V;
+  const V zero = V{};
+  const V e = exp_nonpositive<T>(z < zero ? z : -z);  // exp(-|z|)
+  const V inv = (zero + T(1)) / (e + T(1));
+  sg = z >= zero ? inv : e * inv;
+  const V small = (z > zero ? z : zero) + log1p_unit<T>(e);
+  sp = z > zero + T(20) ? z : small;
+}
+
+// sg = sigmoid(Z + bias) and, where sp is given, sp = softplus(Z + bias); Z rows x cols, bias per
+// column.  Whole packs are loaded and stored as such, a row's last partial pack through a padded copy.
+template <typename T>
+PHYSMBRL_SIMD_CLONES void sigmoid_softplus(int64_t rows, int64_t cols, const T* Z, const T* bias, T* sg, T* sp) {
+  using V = typename Simd<T>::V;
+  constexpr int64_t W = sizeof(V) / sizeof(T);
+  for (int64_t i = 0; i < rows; ++i) {
+    const T* zr = Z + i * cols;
+    T *gr = sg + i * cols, *pr = sp ? sp + i * cols : nullptr;
+    int64_t j = 0;
+    for (; j + W <= cols; j += W) {
+      V z, b, s, p;
+      std::memcpy(&z, zr + j, sizeof(V));
+      std::memcpy(&b, bias + j, sizeof(V));
+      sigmoid_softplus_pack<T>(z + b, s, p);
+      std::memcpy(gr + j, &s, sizeof(V));
+      if (pr) std::memcpy(pr + j, &p, sizeof(V));
+    }
+    if (j < cols) {
+      T buf[4][W] = {};  // z, bias, sigmoid, softplus of the last columns, zero-padded
+      const int64_t w = cols - j;
+      std::memcpy(buf[0], zr + j, w * sizeof(T));
+      std::memcpy(buf[1], bias + j, w * sizeof(T));
+      V z, b, s, p;
+      std::memcpy(&z, buf[0], sizeof(V));
+      std::memcpy(&b, buf[1], sizeof(V));
+      sigmoid_softplus_pack<T>(z + b, s, p);
+      std::memcpy(buf[2], &s, sizeof(V));
+      std::memcpy(buf[3], &p, sizeof(V));
+      std::memcpy(gr + j, buf[2], w * sizeof(T));
+      if (pr) std::memcpy(pr + j, buf[3], w * sizeof(T));
+    }
+  }
+}
+
+// x = relu(x) and g *= [h > 0] (the ReLU's gradient mask, as a product: NaN stays NaN), in packs
+// (as plain loops GCC compiles the comparisons to branches)
+template <typename T>
+PHYSMBRL_SIMD_CLONES void relu_inplace(int64_t n, T* x) {
+  using V = typename Simd<T>::V;
+  constexpr int64_t W = sizeof(V) / sizeof(T);
+  int64_t i = 0;
+  for (; i + W <= n; i += W) {
+    V v;
+    std::memcpy(&v, x + i, sizeof(V));
+    v = v < V{} ? V{} : v;
+    std::memcpy(x + i, &v, sizeof(V));
+  }
+  for (; i < n; ++i) x[i] = relu(x[i]);
+}
+template <typename T>
+PHYSMBRL_SIMD_CLONES void relu_mask(int64_t n, const T* h, T* g) {
+  using V = typename Simd<T>::V;
+  constexpr int64_t W = sizeof(V) / sizeof(T);
+  int64_t i = 0;
+  for (; i + W <= n; i += W) {
+    V hv, gv;
+    std::memcpy(&hv, h + i, sizeof(V));
+    std::memcpy(&gv, g + i, sizeof(V));
+    gv *= hv > V{} ? V{} + T(1) : V{};
+    std::memcpy(g + i, &gv, sizeof(V));
+  }
+  for (; i < n; ++i) g[i] *= T(h[i] > T(0));
+}
+
+// ---------------------------------------------------------------------------------------
+// Inputs
+// ---------------------------------------------------------------------------------------
+at::ScalarType float_dtype(const Tensor& t, const char* name) {
+  TORCH_CHECK(t.device().is_cpu(), "the native LNN kernel runs on CPU tensors only (", name, ")");
+  TORCH_CHECK(t.scalar_type() == at::kDouble || t.scalar_type() == at::kFloat, "float32 or float64 only (", name,
+              ")");
+  return t.scalar_type();
+}
+
+// t as a contiguous tensor of dtype st and the given shape (a copy only if it is not contiguous)
+Tensor checked(const Tensor& t, at::IntArrayRef shape, at::ScalarType st, const char* name) {
+  TORCH_CHECK(t.defined(), name, " is missing");
+  TORCH_CHECK(t.device().is_cpu(), "the native LNN kernel runs on CPU tensors only (", name, ")");
+  TORCH_CHECK(t.scalar_type() == st, name, " must be of dtype ", st, ", got ", t.scalar_type());
+  TORCH_CHECK(t.sizes() == shape, name, " must be ", shape, ", got ", t.sizes());
+  return t.contiguous();
+}
+
+// One Linear layer: W (out, in), b (out)
+template <typename T>
+struct Dense {
+  const T* W;
+  const T* b;
+  int64_t in, out;
+};
+
+// The n_layers Linear layers at prm[first], prm[first + 1], ... (W, b each), checked to chain n_in -> n_out
+template <typename T>
+std::vector<Dense<T>> dense_layers(const std::vector<Tensor>& prm, size_t first, size_t n_layers, int64_t n_in,
+                                   int64_t n_out, at::ScalarType st, const char* what) {
+  TORCH_CHECK(n_layers >= 1 && prm.size() >= first + 2 * n_layers, what, ": expected ", n_layers, " layers");
+  std::vector<Dense<T>> layers;
+  int64_t in = n_in;
+  for (size_t l = 0; l < n_layers; ++l) {
+    const Tensor &W = prm[first + 2 * l], &b = prm[first + 2 * l + 1];
+    TORCH_CHECK(W.device().is_cpu() && b.device().is_cpu(), "the native LNN kernel runs on CPU tensors only");
+    TORCH_CHECK(W.is_contiguous() && b.is_contiguous() && W.scalar_type() == st && b.scalar_type() == st, what,
+                ": parameters must be contiguous and of the inputs' dtype");
+    TORCH_CHECK(W.dim() == 2 && W.size(1) == in && b.dim() == 1 && b.size(0) == W.size(0), what, ": layer ", l,
+                " has weight ", W.sizes(), " and bias ", b.sizes(), ", expected (out, ", in, ") and (out)");
+    layers.push_back({W.data_ptr<T>(), b.data_ptr<T>(), in, W.size(0)});
+    in = W.size(0);
+  }
+  TORCH_CHECK(in == n_out, what, ": output width ", in, ", expected ", n_out);
+  return layers;
+}
+
+// ---------------------------------------------------------------------------------------
+// The LNN's layout
+// ---------------------------------------------------------------------------------------
 struct Config {
   int64_t n, n_p, n_r, n_hidden, n_tril;  // joints, prismatic, revolute, hidden layers, Cholesky entries
   double eps;                             // diag(L) = softplus(.) + eps
@@ -40,29 +455,15 @@ struct Config {
         revolute(std::move(revolute_)), tril_row(std::move(tril_row_)), tril_col(std::move(tril_col_)) {
     TORCH_CHECK(tril_row.size() == tril_col.size(), "tril_row/tril_col length mismatch");
     TORCH_CHECK(n_tril == n * (n + 1) / 2, "expected n(n+1)/2 Cholesky entries");
+    TORCH_CHECK(n_p + n_r == n, "every joint must be prismatic or revolute");
+    for (const auto* idx : {&prismatic, &revolute, &tril_row, &tril_col})
+      for (int64_t j : *idx) TORCH_CHECK(j >= 0 && j < n, "joint index ", j, " out of range");
     for (int64_t p = 0; p < n_tril; ++p) {
       TORCH_CHECK((p < n) == (tril_row[p] == tril_col[p]), "Cholesky entries must list the diagonal first");
       tril_flat.push_back(tril_row[p] * n + tril_col[p]);
     }
   }
 };
-
-// Intermediate tensors of one forward, kept on the C++ side until its backward: returning
-// them to Python for save_for_backward would cost a Python object per tensor per call.
-struct SavedTensors {
-  std::vector<Tensor> t;
-};
-
-template <typename T>
-inline T sigm(T z) { return T(1) / (T(1) + std::exp(-z)); }
-template <typename T>
-inline T softplus(T z) { return z > T(20) ? z : std::log1p(std::exp(z)); }  // torch's beta=1, threshold=20
-
-// Saved-tensor layout (forward output after q''):
-enum Saved { V = 0, COS_SIN_Q, DLAG_DX_COS_SIN, L_OUT, L_OUT_DOT, SIGMOID_OUT, DLVEC_DOUT, DKIN_DLVEC,
-             DKIN_DOUT, L_MAT, L_DOT_MAT, LT_V, LDOTT_V, QDD, N_FIXED_SAVED };
-// then l_h_both[0..K] (K+1), and K each of l_sigmoid, l_z_dot, l_grad_h, l_grad_z, v_h, v_sigmoid,
-// v_grad_h, v_grad_z
 
 // Solve (L L^T) x = r for one sample; L row-major n x n lower triangular.
 template <typename T>
@@ -80,400 +481,437 @@ inline void chol_solve(const T* L, const T* r, T* x, int64_t n) {
   }
 }
 
+// ---------------------------------------------------------------------------------------
+// The acceleration q'' = M^{-1}(tau + d(T - V)/dq - Mdot v) and its adjoint, on B samples
+// ---------------------------------------------------------------------------------------
 template <typename T>
-std::vector<Tensor> forward_impl(const Config& c, const Tensor& q_, const Tensor& v_, const Tensor& tau_,
-                                 const std::vector<Tensor>& prm) {
-  const int64_t B = q_.size(0), n = c.n, np_ = c.n_p, nr = c.n_r, K = c.n_hidden, NP = c.n_tril;
-  const int64_t nin = np_ + 2 * nr;
-  TORCH_CHECK(n <= 16, "the native LNN kernel supports at most 16 joints");
-  Tensor q = q_.contiguous(), v = v_.contiguous(), tau = tau_.contiguous();
-  auto opt = q.options();
-  auto lW = [&](int64_t l) -> const Tensor& { return prm[2 * l]; };
-  auto lb = [&](int64_t l) -> const Tensor& { return prm[2 * l + 1]; };
-  auto vW = [&](int64_t l) -> const Tensor& { return prm[2 * (K + 1) + 2 * l]; };
-  auto vb = [&](int64_t l) -> const Tensor& { return prm[2 * (K + 1) + 2 * l + 1]; };
-  const T* qp = q.data_ptr<T>();
-  const T* vp = v.data_ptr<T>();
-  const T* tp = tau.data_ptr<T>();
+class Acceleration {
+ public:
+  // One forward's intermediates, read by its backward: per-sample arrays, then per-layer blocks
+  // (layer l's array at an offset, see the accessors)
+  struct Saved {
+    T *v, *cos_q, *sin_q, *dlag_dx_cos, *dlag_dx_sin, *l_out_dot, *sigmoid_out, *dlvec_dout, *dkin_dlvec,
+        *dkin_dout, *L, *L_dot, *LT_v, *LdotT_v, *qdd;
+    T *l_h_both, *l_sigmoid, *l_z_dot, *l_grad_h, *v_h, *v_sigmoid, *v_grad_h;
+  };
+  // Temporaries of a forward or a backward
+  struct Scratch {
+    T *Z, *l_out_both, *Mdot_v, *gz, *dkin_dx, *dV_dx;  // forward (gz also backward)
+    T *L_bar, *dlag_dx_bar, *cos_q_bar, *sin_q_bar, *g0, *g1, *z_bar, *v_sigmoid_bar, *l_sigmoid_bar, *x_bar,
+        *dkin_dout_bar, *l_out_both_bar, *hb0, *hb1, *z_both_bar;
+  };
 
-  // x = [q_p, cos q_r, sin q_r], x_dot = [v_p, -sin q_r v_r, cos q_r v_r], stacked (2B, nin)
-  Tensor x_both = at::empty({2 * B, nin}, opt);
-  Tensor cos_sin_q = at::empty({2, B, nr}, opt);
-  {
-    T *x = x_both.data_ptr<T>(), *dx = x + B * nin, *cc = cos_sin_q.data_ptr<T>(), *ss = cc + B * nr;
+  Acceleration(const Config& c, const std::vector<Tensor>& prm, at::ScalarType st)
+      : c_(c), n(c.n), np_(c.n_p), nr(c.n_r), K(c.n_hidden), NP(c.n_tril), nin(c.n_p + 2 * c.n_r) {
+    TORCH_CHECK(n <= 16, "the native LNN kernel supports at most 16 joints");
+    TORCH_CHECK((int64_t)prm.size() == 4 * (K + 1), "expected the L-net and V-net parameters");
+    l_ = dense_layers<T>(prm, 0, K + 1, nin, NP, st, "L-net");
+    v_ = dense_layers<T>(prm, 2 * (K + 1), K + 1, nin, 1, st, "V-net");
+    wmax_ = std::max(nin, NP);
+    for (int64_t i = 0; i <= K; ++i) {
+      l_in_off_.push_back(l_in_total_);
+      l_in_total_ += l_[i].in;
+      if (i >= 1) {
+        v_in_off_.push_back(v_in_total_);  // v_h(0) is x itself
+        v_in_total_ += v_[i].in;
+      } else {
+        v_in_off_.push_back(0);
+      }
+      if (i < K) {
+        l_hid_off_.push_back(l_hid_total_);
+        l_hid_total_ += l_[i].out;
+        v_hid_off_.push_back(v_hid_total_);
+        v_hid_total_ += v_[i].out;
+      }
+      wmax_ = std::max({wmax_, l_[i].in, l_[i].out, v_[i].in, v_[i].out});
+    }
+  }
+
+  void carve(Carver<T>& cv, int64_t B, Saved& s) const {
+    s.v = cv.take(B * n);
+    s.cos_q = cv.take(B * nr);
+    s.sin_q = cv.take(B * nr);
+    s.dlag_dx_cos = cv.take(B * nr);
+    s.dlag_dx_sin = cv.take(B * nr);
+    for (T** p : {&s.l_out_dot, &s.sigmoid_out, &s.dlvec_dout, &s.dkin_dlvec, &s.dkin_dout}) *p = cv.take(B * NP);
+    s.L = cv.take(B * n * n);
+    s.L_dot = cv.take(B * n * n);
+    s.LT_v = cv.take(B * n);
+    s.LdotT_v = cv.take(B * n);
+    s.qdd = cv.take(B * n);
+    s.l_h_both = cv.take(2 * B * l_in_total_);
+    s.l_sigmoid = cv.take(B * l_hid_total_);
+    s.l_z_dot = cv.take(B * l_hid_total_);
+    s.l_grad_h = cv.take(B * l_hid_total_);
+    s.v_h = cv.take(B * v_in_total_);
+    s.v_sigmoid = cv.take(B * v_hid_total_);
+    s.v_grad_h = cv.take(B * v_hid_total_);
+  }
+
+  void carve(Carver<T>& cv, int64_t B, Scratch& w) const {
+    w.Z = cv.take(2 * B * wmax_);
+    w.l_out_both = cv.take(2 * B * NP);
+    w.Mdot_v = cv.take(B * n);
+    w.gz = cv.take(B * wmax_);
+    w.dkin_dx = cv.take(B * nin);
+    w.dV_dx = cv.take(B * nin);
+    w.L_bar = cv.take(B * n * n);
+    w.dlag_dx_bar = cv.take(B * nin);
+    w.cos_q_bar = cv.take(B * nr);
+    w.sin_q_bar = cv.take(B * nr);
+    w.g0 = cv.take(B * wmax_);
+    w.g1 = cv.take(B * wmax_);
+    w.z_bar = cv.take(B * wmax_);
+    w.v_sigmoid_bar = cv.take(B * v_hid_total_);
+    w.l_sigmoid_bar = cv.take(B * l_hid_total_);
+    w.x_bar = cv.take(B * nin);
+    w.dkin_dout_bar = cv.take(B * NP);
+    w.l_out_both_bar = cv.take(2 * B * NP);
+    w.hb0 = cv.take(2 * B * wmax_);
+    w.hb1 = cv.take(2 * B * wmax_);
+    w.z_both_bar = cv.take(2 * B * wmax_);
+  }
+
+  // q'' into s.qdd from q, tau (B, n) and v (B, n) with row stride ldv
+  void forward(int64_t B, const T* q, const T* v, int64_t ldv, const T* tau, const Saved& s,
+               const Scratch& w) const {
+    // x = [q_p, cos q_r, sin q_r], x_dot = [v_p, -sin q_r v_r, cos q_r v_r], stacked (2B, nin)
+    T* x = l_h_both(s, B, 0);
+    T* dx = x + B * nin;
     for (int64_t b = 0; b < B; ++b) {
+      T* vb = s.v + b * n;
+      for (int64_t i = 0; i < n; ++i) vb[i] = v[b * ldv + i];
       for (int64_t i = 0; i < np_; ++i) {
-        x[b * nin + i] = qp[b * n + c.prismatic[i]];
-        dx[b * nin + i] = vp[b * n + c.prismatic[i]];
+        x[b * nin + i] = q[b * n + c_.prismatic[i]];
+        dx[b * nin + i] = vb[c_.prismatic[i]];
       }
       for (int64_t r = 0; r < nr; ++r) {
-        const int64_t j = c.revolute[r];
-        const T co = std::cos(qp[b * n + j]), si = std::sin(qp[b * n + j]), vj = vp[b * n + j];
+        const int64_t j = c_.revolute[r];
+        const T co = std::cos(q[b * n + j]), si = std::sin(q[b * n + j]), vj = vb[j];
         x[b * nin + np_ + r] = co;
         x[b * nin + np_ + nr + r] = si;
         dx[b * nin + np_ + r] = -si * vj;
         dx[b * nin + np_ + nr + r] = co * vj;
-        cc[b * nr + r] = co;
-        ss[b * nr + r] = si;
+        s.cos_q[b * nr + r] = co;
+        s.sin_q[b * nr + r] = si;
       }
     }
-  }
-  // L-net hidden layers on [h; h_dot]: z = h W^T + b, z_dot = h_dot W^T, sg = sigmoid(z), h' = softplus(z),
-  // h_dot' = sg z_dot
-  std::vector<Tensor> l_h_both{x_both}, l_sigmoid, l_z_dot;
-  // (the transcendental functions on torch's vectorised kernels, the rest fused)
-  for (int64_t l = 0; l < K; ++l) {
-    Tensor Z = at::mm(l_h_both.back(), lW(l).t());
-    const int64_t H = Z.size(1);
-    Tensor zt = at::add(Z.narrow(0, 0, B), lb(l));
-    Tensor sg = at::sigmoid(zt);
-    Tensor nxt = at::empty({2 * B, H}, opt);
-    Tensor top = nxt.narrow(0, 0, B), bot = nxt.narrow(0, B, B);
-    at::softplus_out(top, zt, 1, 20);
-    at::mul_out(bot, sg, Z.narrow(0, B, B));
-    l_z_dot.push_back(Z.narrow(0, B, B));
-    l_sigmoid.push_back(sg);
-    l_h_both.push_back(nxt);
-  }
-  // Output layer -> (l_vec, l_vec_dot) -> L, L_dot; LT_v = L^T v, LdotT_v = L_dot^T v,
-  // Mdot_v = L_dot LT_v + L LdotT_v, dkin_dlvec_p = v_i (LT_v)_j at entry p = (i, j),
-  // dkin_dout = dlvec_dout * dkin_dlvec
-  Tensor l_out_both = at::mm(l_h_both.back(), lW(K).t());
-  Tensor l_out = at::empty({B, NP}, opt), sigmoid_out = at::zeros({B, NP}, opt);
-  Tensor dlvec_dout = at::empty({B, NP}, opt);
-  Tensor dkin_dlvec = at::empty({B, NP}, opt), dkin_dout = at::empty({B, NP}, opt);
-  Tensor L_mat = at::zeros({B, n, n}, opt), L_dot_mat = at::zeros({B, n, n}, opt);
-  Tensor LT_v = at::empty({B, n}, opt), LdotT_v = at::empty({B, n}, opt), qdd = at::empty({B, n}, opt);
-  Tensor Mdot_v = at::empty({B, n}, opt);
-  {
-    const T *od = l_out_both.data_ptr<T>(), *dod = od + B * NP, *bias = lb(K).template data_ptr<T>();
-    T *o = l_out.data_ptr<T>(), *sp = sigmoid_out.data_ptr<T>(), *g = dlvec_dout.data_ptr<T>(),
-      *ga = dkin_dlvec.data_ptr<T>(), *ct = dkin_dout.data_ptr<T>(), *L = L_mat.data_ptr<T>(),
-      *Ld = L_dot_mat.data_ptr<T>(), *up = LT_v.data_ptr<T>(), *wp = LdotT_v.data_ptr<T>(), *mp = Mdot_v.data_ptr<T>();
-    const T eps = (T)c.eps;
-    for (int64_t b = 0; b < B; ++b) {
-      T* Lb = L + b * n * n;
-      T* Ldb = Ld + b * n * n;
-      const T* vb_ = vp + b * n;
-      for (int64_t p = 0; p < NP; ++p) {
-        const int64_t i = b * NP + p;
-        const T ov = od[i] + bias[p];
-        o[i] = ov;
-        T lp, gg;  // l_vec and dlvec_dout of entry p
-        if (p < n) {
-          const T s = sigm(ov);
-          sp[i] = s;
-          lp = softplus(ov) + eps;
-          gg = s;
-        } else {
-          lp = ov;
-          gg = T(1);
+    // L-net hidden layers on [h; h_dot]: z = h W^T + b, z_dot = h_dot W^T, sg = sigmoid(z),
+    // h' = softplus(z), h_dot' = sg z_dot
+    for (int64_t l = 0; l < K; ++l) {
+      const Dense<T>& d = l_[l];
+      const int64_t H = d.out;
+      mm_nt<T>(2 * B, H, d.in, l_h_both(s, B, l), d.W, 0, w.Z);
+      T *sg = l_sigmoid(s, B, l), *nxt = l_h_both(s, B, l + 1), *zd = l_z_dot(s, B, l);
+      sigmoid_softplus(B, H, w.Z, d.b, sg, nxt);
+      const T* Zd = w.Z + B * H;
+      for (int64_t i = 0; i < B * H; ++i) {
+        zd[i] = Zd[i];
+        nxt[B * H + i] = sg[i] * Zd[i];
+      }
+    }
+    // Output layer -> (l_vec, l_vec_dot) -> L, L_dot; LT_v = L^T v, LdotT_v = L_dot^T v,
+    // Mdot_v = L_dot LT_v + L LdotT_v, dkin_dlvec_p = v_i (LT_v)_j at entry p = (i, j),
+    // dkin_dout = dlvec_dout * dkin_dlvec
+    mm_nt<T>(2 * B, NP, l_[K].in, l_h_both(s, B, K), l_[K].W, 0, w.l_out_both);
+    std::fill(s.L, s.L + B * n * n, T(0));
+    std::fill(s.L_dot, s.L_dot + B * n * n, T(0));
+    {
+      const T *od = w.l_out_both, *dod = od + B * NP, *bias = l_[K].b;
+      const T eps = T(c_.eps);
+      for (int64_t b = 0; b < B; ++b) {
+        T *Lb = s.L + b * n * n, *Ldb = s.L_dot + b * n * n;
+        const T* vb = s.v + b * n;
+        for (int64_t p = 0; p < NP; ++p) {
+          const int64_t i = b * NP + p;
+          const T ov = od[i] + bias[p];
+          T lp, gg;  // l_vec and dlvec_dout of entry p
+          if (p < n) {
+            const T sgv = sigm(ov);
+            s.sigmoid_out[i] = sgv;
+            lp = softplus(ov) + eps;
+            gg = sgv;
+          } else {
+            s.sigmoid_out[i] = 0;
+            lp = ov;
+            gg = T(1);
+          }
+          s.l_out_dot[i] = dod[i];
+          s.dlvec_dout[i] = gg;
+          Lb[c_.tril_flat[p]] = lp;
+          Ldb[c_.tril_flat[p]] = gg * dod[i];
         }
-        g[i] = gg;
-        Lb[c.tril_flat[p]] = lp;
-        Ldb[c.tril_flat[p]] = gg * dod[i];
-      }
-      T* ub = up + b * n;
-      T* wb = wp + b * n;
-      for (int64_t i = 0; i < n; ++i) {
-        T su = 0, sw = 0;
-        for (int64_t k = i; k < n; ++k) {
-          su += Lb[k * n + i] * vb_[k];
-          sw += Ldb[k * n + i] * vb_[k];
+        T *ub = s.LT_v + b * n, *wb = s.LdotT_v + b * n;
+        for (int64_t i = 0; i < n; ++i) {
+          T su = 0, sw = 0;
+          for (int64_t k = i; k < n; ++k) {
+            su += Lb[k * n + i] * vb[k];
+            sw += Ldb[k * n + i] * vb[k];
+          }
+          ub[i] = su;
+          wb[i] = sw;
         }
-        ub[i] = su;
-        wb[i] = sw;
+        for (int64_t i = 0; i < n; ++i) {
+          T acc = 0;
+          for (int64_t k = 0; k <= i; ++k) acc += Ldb[i * n + k] * ub[k] + Lb[i * n + k] * wb[k];
+          w.Mdot_v[b * n + i] = acc;
+        }
+        for (int64_t p = 0; p < NP; ++p) {
+          const int64_t i = b * NP + p;
+          s.dkin_dlvec[i] = vb[c_.tril_row[p]] * ub[c_.tril_col[p]];
+          s.dkin_dout[i] = s.dlvec_dout[i] * s.dkin_dlvec[i];
+        }
       }
-      for (int64_t i = 0; i < n; ++i) {
-        T acc = 0;
-        for (int64_t k = 0; k <= i; ++k) acc += Ldb[i * n + k] * ub[k] + Lb[i * n + k] * wb[k];
-        mp[b * n + i] = acc;
-      }
-      for (int64_t p = 0; p < NP; ++p) {
-        const int64_t i = b * NP + p;
-        ga[i] = vb_[c.tril_row[p]] * ub[c.tril_col[p]];
-        ct[i] = g[i] * ga[i];
+    }
+    // L-net reverse pass with cotangent dkin_dout: grad_h_K = dkin_dout W_K, grad_z_l = grad_h_l * sig_l,
+    // grad_h_{l-1} = grad_z_l W_l (grad_h_{-1} = dkin_dx)
+    mm_nn<T>(B, l_[K].in, NP, s.dkin_dout, l_[K].W, 0, K > 0 ? l_grad_h(s, B, K - 1) : w.dkin_dx);
+    for (int64_t l = K - 1; l >= 0; --l) {
+      const int64_t H = l_[l].out;
+      const T *gh = l_grad_h(s, B, l), *sg = l_sigmoid(s, B, l);
+      for (int64_t i = 0; i < B * H; ++i) w.gz[i] = gh[i] * sg[i];
+      mm_nn<T>(B, l_[l].in, H, w.gz, l_[l].W, 0, l > 0 ? l_grad_h(s, B, l - 1) : w.dkin_dx);
+    }
+    // V-net hidden layers (V itself is not needed) and reverse pass with cotangent 1 (from W_K)
+    for (int64_t l = 0; l < K; ++l) {
+      const Dense<T>& d = v_[l];
+      mm_nt<T>(B, d.out, d.in, v_h(s, B, l), d.W, 0, w.Z);
+      sigmoid_softplus(B, d.out, w.Z, d.b, v_sigmoid(s, B, l), l < K - 1 ? v_h(s, B, l + 1) : nullptr);
+    }
+    {
+      T* g = K > 0 ? v_grad_h(s, B, K - 1) : w.dV_dx;
+      for (int64_t b = 0; b < B; ++b) std::memcpy(g + b * v_[K].in, v_[K].W, v_[K].in * sizeof(T));
+    }
+    for (int64_t l = K - 1; l >= 0; --l) {
+      const int64_t H = v_[l].out;
+      const T *gh = v_grad_h(s, B, l), *sg = v_sigmoid(s, B, l);
+      for (int64_t i = 0; i < B * H; ++i) w.gz[i] = gh[i] * sg[i];
+      mm_nn<T>(B, v_[l].in, H, w.gz, v_[l].W, 0, l > 0 ? v_grad_h(s, B, l - 1) : w.dV_dx);
+    }
+    // dlag_dq = d(v^T M v / 2 - V)/dq via x(q); rhs = tau + dlag_dq - Mdot_v; q'' = (L L^T)^{-1} rhs
+    {
+      const T *gL = w.dkin_dx, *gV = w.dV_dx;
+      T rhs[16];
+      for (int64_t b = 0; b < B; ++b) {
+        for (int64_t i = 0; i < np_; ++i) rhs[c_.prismatic[i]] = gL[b * nin + i] - gV[b * nin + i];
+        for (int64_t r = 0; r < nr; ++r) {
+          const int64_t ic = b * nin + np_ + r, is = ic + nr, k = b * nr + r;
+          const T gc = gL[ic] - gV[ic], gs = gL[is] - gV[is];
+          s.dlag_dx_cos[k] = gc;
+          s.dlag_dx_sin[k] = gs;
+          rhs[c_.revolute[r]] = s.cos_q[k] * gs - s.sin_q[k] * gc;
+        }
+        for (int64_t i = 0; i < n; ++i) rhs[i] += tau[b * n + i] - w.Mdot_v[b * n + i];
+        chol_solve(s.L + b * n * n, rhs, s.qdd + b * n, n);
       }
     }
   }
-  // L-net reverse pass with cotangent dkin_dout: grad_h_K = dkin_dout W_K, grad_z_l = grad_h_l * sig_l,
-  // grad_h_{l-1} = grad_z_l W_l
-  std::vector<Tensor> l_grad_h(K), l_grad_z(K);
-  Tensor g = at::mm(dkin_dout, lW(K));
-  for (int64_t l = K - 1; l >= 0; --l) {
-    l_grad_h[l] = g;
-    l_grad_z[l] = g * l_sigmoid[l];
-    g = at::mm(l_grad_z[l], lW(l));
-  }
-  Tensor dkin_dx = g;
-  // V-net hidden layers (V itself is not needed) and reverse pass with cotangent 1 (from W_K)
-  std::vector<Tensor> v_h{x_both.narrow(0, 0, B)}, v_sigmoid, v_grad_h(K), v_grad_z(K);
-  for (int64_t l = 0; l < K; ++l) {
-    Tensor Z = at::addmm(vb(l), v_h.back(), vW(l).t());
-    v_sigmoid.push_back(at::sigmoid(Z));
-    if (l < K - 1) v_h.push_back(at::softplus(Z, 1, 20));
-  }
-  g = vW(K).expand({B, vW(K).size(1)}).contiguous();
-  for (int64_t l = K - 1; l >= 0; --l) {
-    v_grad_h[l] = g;
-    v_grad_z[l] = g * v_sigmoid[l];
-    g = at::mm(v_grad_z[l], vW(l));
-  }
-  // dlag_dq = d(v^T M v / 2 - V)/dq via x(q); rhs = tau + dlag_dq - Mdot_v; q'' = (L L^T)^{-1} rhs
-  Tensor dlag_dx_cos_sin = at::empty({2, B, nr}, opt);
-  {
-    const T *gL = dkin_dx.data_ptr<T>(), *gV = g.data_ptr<T>(), *cc = cos_sin_q.data_ptr<T>(), *ss = cc + B * nr,
-            *L = L_mat.data_ptr<T>(), *mp = Mdot_v.data_ptr<T>();
-    T *gc = dlag_dx_cos_sin.data_ptr<T>(), *gs = gc + B * nr, *qd = qdd.data_ptr<T>();
-    T rhs[16];
-    for (int64_t b = 0; b < B; ++b) {
-      for (int64_t i = 0; i < np_; ++i) rhs[c.prismatic[i]] = gL[b * nin + i] - gV[b * nin + i];
-      for (int64_t r = 0; r < nr; ++r) {
-        const int64_t ic = b * nin + np_ + r, is = ic + nr, k = b * nr + r;
-        gc[k] = gL[ic] - gV[ic];
-        gs[k] = gL[is] - gV[is];
-        rhs[c.revolute[r]] = cc[k] * gs[k] - ss[k] * gc[k];
-      }
-      for (int64_t i = 0; i < n; ++i) rhs[i] += tp[b * n + i] - mp[b * n + i];
-      chol_solve(L + b * n * n, rhs, qd + b * n, n);
-    }
-  }
-  std::vector<Tensor> res{qdd, v, cos_sin_q, dlag_dx_cos_sin, l_out, l_out_both.narrow(0, B, B), sigmoid_out,
-                          dlvec_dout, dkin_dlvec, dkin_dout, L_mat, L_dot_mat, LT_v, LdotT_v, qdd};
-  for (auto* vec : {&l_h_both, &l_sigmoid, &l_z_dot, &l_grad_h, &l_grad_z, &v_h, &v_sigmoid, &v_grad_h,
-                    &v_grad_z})
-    for (auto& t : *vec) res.push_back(t);
-  return res;
-}
 
-template <typename T>
-std::vector<Tensor> backward_impl(const Config& c, const Tensor& qdd_bar_, const std::vector<Tensor>& sv,
-                                  const std::vector<Tensor>& prm, bool wgrad) {
-  const int64_t n = c.n, np_ = c.n_p, nr = c.n_r, K = c.n_hidden, NP = c.n_tril, nin = np_ + 2 * nr;
-  const Tensor& v = sv[V];
-  const int64_t B = v.size(0);
-  auto opt = v.options();
-  Tensor qdd_bar = qdd_bar_.contiguous();
-  auto lW = [&](int64_t l) -> const Tensor& { return prm[2 * l]; };
-  auto vW = [&](int64_t l) -> const Tensor& { return prm[2 * (K + 1) + 2 * l]; };
-  const int64_t o0 = N_FIXED_SAVED;
-  auto l_h_both = [&](int64_t l) -> const Tensor& { return sv[o0 + l]; };
-  auto l_sigmoid = [&](int64_t l) -> const Tensor& { return sv[o0 + (K + 1) + l]; };
-  auto l_z_dot = [&](int64_t l) -> const Tensor& { return sv[o0 + (K + 1) + K + l]; };
-  auto l_grad_h = [&](int64_t l) -> const Tensor& { return sv[o0 + (K + 1) + 2 * K + l]; };
-  auto l_grad_z = [&](int64_t l) -> const Tensor& { return sv[o0 + (K + 1) + 3 * K + l]; };
-  auto v_h = [&](int64_t l) -> const Tensor& { return sv[o0 + (K + 1) + 4 * K + l]; };
-  auto v_sigmoid = [&](int64_t l) -> const Tensor& { return sv[o0 + (K + 1) + 5 * K + l]; };
-  auto v_grad_h = [&](int64_t l) -> const Tensor& { return sv[o0 + (K + 1) + 6 * K + l]; };
-  auto v_grad_z = [&](int64_t l) -> const Tensor& { return sv[o0 + (K + 1) + 7 * K + l]; };
-  const T *vp = v.data_ptr<T>(), *cc = sv[COS_SIN_Q].data_ptr<T>(), *ss = cc + B * nr,
-          *gc = sv[DLAG_DX_COS_SIN].data_ptr<T>(), *gs = gc + B * nr, *L = sv[L_MAT].data_ptr<T>(),
-          *Ld = sv[L_DOT_MAT].data_ptr<T>(), *qd = sv[QDD].data_ptr<T>(), *gp = qdd_bar.data_ptr<T>();
-
-  // rhs_bar = M^{-1} qdd_bar; L_bar = ((A + A^T) L), A = -rhs_bar qdd^T; dlag_dx_bar (of dkin_dx - dV_dx)
-  Tensor rhs_bar = at::empty({B, n}, opt), L_bar = at::empty({B, n, n}, opt);
-  Tensor dlag_dx_bar = at::empty({B, nin}, opt), cos_sin_q_bar = at::empty({2, B, nr}, opt);
-  {
-    T *r = rhs_bar.data_ptr<T>(), *Lbp = L_bar.data_ptr<T>(), *gxp = dlag_dx_bar.data_ptr<T>(),
-      *cb = cos_sin_q_bar.data_ptr<T>(), *sb = cb + B * nr;
+  // Adjoint of forward: q_bar, v_bar, tau_bar (B, n) from qdd_bar (B, n).  grads: null, or the
+  // parameters' gradients in kernel_params order (the V-net's output bias gets none, may be
+  // null), written or, with accumulate, added to.
+  void backward(int64_t B, const T* qdd_bar, const Saved& s, const Scratch& w, T* q_bar, T* v_bar, T* tau_bar,
+                T* const* grads, bool accumulate) const {
+    const T beta0 = accumulate ? T(1) : T(0);  // for a gradient's first term
+    auto lWg = [&](int64_t l) { return grads[2 * l]; };
+    auto lbg = [&](int64_t l) { return grads[2 * l + 1]; };
+    auto vWg = [&](int64_t l) { return grads[2 * (K + 1) + 2 * l]; };
+    auto vbg = [&](int64_t l) { return grads[2 * (K + 1) + 2 * l + 1]; };
+    // tau_bar = rhs_bar = M^{-1} qdd_bar; L_bar = ((A + A^T) L), A = -rhs_bar qdd^T; dlag_dx_bar
+    // (of dkin_dx - dV_dx); cos_q_bar, sin_q_bar
     for (int64_t b = 0; b < B; ++b) {
-      T* rr = r + b * n;
-      const T* Lb = L + b * n * n;
-      const T* qb = qd + b * n;
-      chol_solve(Lb, gp + b * n, rr, n);
-      T* Lo = Lbp + b * n * n;
+      T* rr = tau_bar + b * n;
+      const T *Lb = s.L + b * n * n, *qb = s.qdd + b * n;
+      chol_solve(Lb, qdd_bar + b * n, rr, n);
+      T* Lo = w.L_bar + b * n * n;
       for (int64_t i = 0; i < n; ++i)
         for (int64_t j = 0; j < n; ++j) {
           T acc = 0;
           for (int64_t k = j; k < n; ++k) acc += -(rr[i] * qb[k] + rr[k] * qb[i]) * Lb[k * n + j];
           Lo[i * n + j] = acc;
         }
-      for (int64_t i = 0; i < np_; ++i) gxp[b * nin + i] = rr[c.prismatic[i]];
-      for (int64_t q = 0; q < nr; ++q) {
-        const int64_t k = b * nr + q;
-        const T gqr = rr[c.revolute[q]];
-        gxp[b * nin + np_ + q] = -ss[k] * gqr;
-        gxp[b * nin + np_ + nr + q] = cc[k] * gqr;
-        cb[k] = gs[k] * gqr;
-        sb[k] = -gc[k] * gqr;
+      T* gx = w.dlag_dx_bar + b * nin;
+      for (int64_t i = 0; i < np_; ++i) gx[i] = rr[c_.prismatic[i]];
+      for (int64_t r = 0; r < nr; ++r) {
+        const int64_t k = b * nr + r;
+        const T gqr = rr[c_.revolute[r]];
+        gx[np_ + r] = -s.sin_q[k] * gqr;
+        gx[np_ + nr + r] = s.cos_q[k] * gqr;
+        w.cos_q_bar[k] = s.dlag_dx_sin[k] * gqr;
+        w.sin_q_bar[k] = -s.dlag_dx_cos[k] * gqr;
       }
     }
-  }
-  std::vector<Tensor> l_param_bar(2 * (K + 1)), v_param_bar(2 * (K + 1));
-  // V-net reverse chain adjoint (g = -dlag_dx_bar), then its forward chain
-  std::vector<Tensor> v_sigmoid_bar(K);
-  Tensor g = -dlag_dx_bar;
-  for (int64_t l = 0; l < K; ++l) {
-    if (wgrad) v_param_bar[2 * l] = at::mm(v_grad_z(l).t(), g);
-    Tensor grad_z_bar = at::mm(g, vW(l).t());
-    v_sigmoid_bar[l] = grad_z_bar * v_grad_h(l);
-    g = grad_z_bar * v_sigmoid(l);
-  }
-  if (wgrad) v_param_bar[2 * K] = g.sum(0, true);
-  Tensor h_bar;
-  for (int64_t l = K - 1; l >= 0; --l) {
-    const Tensor& sgt = v_sigmoid(l);
-    const int64_t H = sgt.size(1);
-    Tensor z_bar = at::empty({B, H}, opt);
-    const T *s = sgt.data_ptr<T>(), *sb = v_sigmoid_bar[l].data_ptr<T>();
-    const T* hb = h_bar.defined() ? h_bar.data_ptr<T>() : nullptr;
-    T* zb = z_bar.data_ptr<T>();
-    for (int64_t i = 0; i < B * H; ++i) {
-      T val = sb[i] * s[i] * (T(1) - s[i]);
-      if (hb) val += hb[i] * s[i];
-      zb[i] = val;
+    // V-net reverse chain adjoint (g = -dlag_dx_bar): grad_z_bar = g W_l^T,
+    // v_sigmoid_bar_l = grad_z_bar * grad_h_l, g = grad_z_bar * sig_l
+    const T* g = w.g0;
+    for (int64_t i = 0; i < B * nin; ++i) w.g0[i] = -w.dlag_dx_bar[i];
+    for (int64_t l = 0; l < K; ++l) {
+      const Dense<T>& d = v_[l];
+      const int64_t H = d.out;
+      const T *gh = v_grad_h(s, B, l), *sg = v_sigmoid(s, B, l);
+      if (grads) {  // grad_z_l^T g
+        for (int64_t i = 0; i < B * H; ++i) w.gz[i] = gh[i] * sg[i];
+        mm_tn<T>(H, d.in, B, w.gz, g, beta0, vWg(l));
+      }
+      mm_nt<T>(B, H, d.in, g, d.W, 0, w.z_bar);
+      T* nxt = g == w.g0 ? w.g1 : w.g0;
+      T* vsb = v_sigmoid_bar(w, B, l);
+      for (int64_t i = 0; i < B * H; ++i) {
+        vsb[i] = w.z_bar[i] * gh[i];
+        nxt[i] = w.z_bar[i] * sg[i];
+      }
+      g = nxt;
     }
-    if (wgrad) {
-      v_param_bar[2 * l] = v_param_bar[2 * l] + at::mm(z_bar.t(), v_h(l));
-      v_param_bar[2 * l + 1] = z_bar.sum(0);
+    if (grads) sum_rows(B, v_[K].in, g, vWg(K), accumulate);
+    // V-net forward chain adjoint: z_bar = v_sigmoid_bar sg (1 - sg) + h_bar sg, h_bar = z_bar W_l
+    // (-> x_bar, the V-net's part of the gradient of x)
+    const T* h_bar = nullptr;
+    for (int64_t l = K - 1; l >= 0; --l) {
+      const Dense<T>& d = v_[l];
+      const int64_t H = d.out;
+      const T *sg = v_sigmoid(s, B, l), *vsb = v_sigmoid_bar(w, B, l);
+      T* zb = w.z_bar;
+      for (int64_t i = 0; i < B * H; ++i) zb[i] = vsb[i] * sg[i] * (T(1) - sg[i]);
+      if (h_bar)
+        for (int64_t i = 0; i < B * H; ++i) zb[i] += h_bar[i] * sg[i];
+      if (grads) {
+        mm_tn<T>(H, d.in, B, zb, v_h(s, B, l), 1, vWg(l));
+        sum_rows(B, H, zb, vbg(l), accumulate);
+      }
+      T* dst = l > 0 ? (h_bar == w.g0 ? w.g1 : w.g0) : w.x_bar;
+      mm_nn<T>(B, d.in, H, zb, d.W, 0, dst);
+      h_bar = dst;
     }
-    h_bar = at::mm(z_bar, vW(l));
-  }
-  Tensor x_bar = h_bar;
-  // L-net reverse chain adjoint (g = dlag_dx_bar)
-  std::vector<Tensor> l_sigmoid_bar(K);
-  g = dlag_dx_bar;
-  for (int64_t l = 0; l < K; ++l) {
-    if (wgrad) l_param_bar[2 * l] = at::mm(l_grad_z(l).t(), g);
-    Tensor grad_z_bar = at::mm(g, lW(l).t());
-    l_sigmoid_bar[l] = grad_z_bar * l_grad_h(l);
-    g = grad_z_bar * l_sigmoid(l);
-  }
-  if (wgrad) l_param_bar[2 * K] = at::mm(sv[DKIN_DOUT].t(), g);
-  Tensor dkin_dout_bar = at::mm(g, lW(K).t());
-  // n x n algebra: back through dkin_dout = dlvec_dout * dkin_dlvec, Mdot_v = L_dot LT_v + L LdotT_v,
-  // LT_v = L^T v, LdotT_v = L_dot^T v, L = mat(l_vec), L_dot = mat(l_vec_dot), and l_vec, dlvec_dout,
-  // l_vec_dot from l_out, l_out_dot -> l_out_both_bar = [l_out_bar; l_out_dot_bar]
-  Tensor l_out_both_bar = at::empty({2 * B, NP}, opt), v_bar = at::empty({B, n}, opt);
-  {
-    const T *cbp = dkin_dout_bar.data_ptr<T>(), *dkin_dlvec = sv[DKIN_DLVEC].data_ptr<T>(),
-            *dlvec_dout = sv[DLVEC_DOUT].data_ptr<T>(), *up = sv[LT_V].data_ptr<T>(), *wp = sv[LDOTT_V].data_ptr<T>(),
-            *l_out_dot = sv[L_OUT_DOT].data_ptr<T>(), *sigmoid_out = sv[SIGMOID_OUT].data_ptr<T>(),
-            *r = rhs_bar.data_ptr<T>();
-    T *ob = l_out_both_bar.data_ptr<T>(), *dob = ob + B * NP, *vbp = v_bar.data_ptr<T>(), *Lbp = L_bar.data_ptr<T>();
-    T v_LTv_bar[256], L_dot_bar[256], LT_v_bar[16], LdotT_v_bar[16], Mdot_v_bar[16];
-    for (int64_t b = 0; b < B; ++b) {
-      const T *vb_ = vp + b * n, *LT_v = up + b * n, *LdotT_v = wp + b * n, *Lb = L + b * n * n,
-              *Ldm = Ld + b * n * n;
-      T* Lo = Lbp + b * n * n;
-      T* vo = vbp + b * n;
-      for (int64_t k = 0; k < n * n; ++k) v_LTv_bar[k] = 0;
-      for (int64_t p = 0; p < NP; ++p) v_LTv_bar[c.tril_flat[p]] = cbp[b * NP + p] * dlvec_dout[b * NP + p];
-      for (int64_t i = 0; i < n; ++i) Mdot_v_bar[i] = -r[b * n + i];
-      for (int64_t i = 0; i < n; ++i) {
-        T a = 0, ubv = 0, wbv = 0;
-        for (int64_t j = 0; j < n; ++j) {
-          a += v_LTv_bar[i * n + j] * LT_v[j];
-          ubv += v_LTv_bar[j * n + i] * vb_[j] + Ldm[j * n + i] * Mdot_v_bar[j];
-          wbv += Lb[j * n + i] * Mdot_v_bar[j];
+    if (K == 0) std::fill(w.x_bar, w.x_bar + B * nin, T(0));  // a linear V: dV/dx is constant
+    // L-net reverse chain adjoint (g = dlag_dx_bar), then dkin_dout_bar = g W_K^T
+    g = w.dlag_dx_bar;
+    for (int64_t l = 0; l < K; ++l) {
+      const Dense<T>& d = l_[l];
+      const int64_t H = d.out;
+      const T *gh = l_grad_h(s, B, l), *sg = l_sigmoid(s, B, l);
+      if (grads) {
+        for (int64_t i = 0; i < B * H; ++i) w.gz[i] = gh[i] * sg[i];
+        mm_tn<T>(H, d.in, B, w.gz, g, beta0, lWg(l));
+      }
+      mm_nt<T>(B, H, d.in, g, d.W, 0, w.z_bar);
+      T* nxt = g == w.g0 ? w.g1 : w.g0;
+      T* lsb = l_sigmoid_bar(w, B, l);
+      for (int64_t i = 0; i < B * H; ++i) {
+        lsb[i] = w.z_bar[i] * gh[i];
+        nxt[i] = w.z_bar[i] * sg[i];
+      }
+      g = nxt;
+    }
+    if (grads) mm_tn<T>(NP, l_[K].in, B, s.dkin_dout, g, beta0, lWg(K));
+    mm_nt<T>(B, NP, l_[K].in, g, l_[K].W, 0, w.dkin_dout_bar);
+    // n x n algebra: back through dkin_dout = dlvec_dout * dkin_dlvec, Mdot_v = L_dot LT_v + L LdotT_v,
+    // LT_v = L^T v, LdotT_v = L_dot^T v, L = mat(l_vec), L_dot = mat(l_vec_dot), and l_vec, dlvec_dout,
+    // l_vec_dot from l_out, l_out_dot -> l_out_both_bar = [l_out_bar; l_out_dot_bar]; v_bar's first terms
+    {
+      const T* cbp = w.dkin_dout_bar;
+      T *ob = w.l_out_both_bar, *dob = ob + B * NP;
+      T v_LTv_bar[256], L_dot_bar[256], LT_v_bar[16], LdotT_v_bar[16], Mdot_v_bar[16];
+      for (int64_t b = 0; b < B; ++b) {
+        const T *vb = s.v + b * n, *LT_v = s.LT_v + b * n, *LdotT_v = s.LdotT_v + b * n, *Lb = s.L + b * n * n,
+                *Ldm = s.L_dot + b * n * n;
+        T* Lo = w.L_bar + b * n * n;
+        T* vo = v_bar + b * n;
+        std::fill(v_LTv_bar, v_LTv_bar + n * n, T(0));
+        for (int64_t p = 0; p < NP; ++p) v_LTv_bar[c_.tril_flat[p]] = cbp[b * NP + p] * s.dlvec_dout[b * NP + p];
+        for (int64_t i = 0; i < n; ++i) Mdot_v_bar[i] = -tau_bar[b * n + i];
+        for (int64_t i = 0; i < n; ++i) {
+          T a = 0, ubv = 0, wbv = 0;
+          for (int64_t j = 0; j < n; ++j) {
+            a += v_LTv_bar[i * n + j] * LT_v[j];
+            ubv += v_LTv_bar[j * n + i] * vb[j] + Ldm[j * n + i] * Mdot_v_bar[j];
+            wbv += Lb[j * n + i] * Mdot_v_bar[j];
+          }
+          vo[i] = a;
+          LT_v_bar[i] = ubv;
+          LdotT_v_bar[i] = wbv;
         }
-        vo[i] = a;
-        LT_v_bar[i] = ubv;
-        LdotT_v_bar[i] = wbv;
-      }
-      for (int64_t i = 0; i < n; ++i) {
-        T a = 0;
-        for (int64_t j = 0; j < n; ++j) {
-          Lo[i * n + j] += Mdot_v_bar[i] * LdotT_v[j] + vb_[i] * LT_v_bar[j];
-          L_dot_bar[i * n + j] = Mdot_v_bar[i] * LT_v[j] + vb_[i] * LdotT_v_bar[j];
-          a += Lb[i * n + j] * LT_v_bar[j] + Ldm[i * n + j] * LdotT_v_bar[j];
+        for (int64_t i = 0; i < n; ++i) {
+          T a = 0;
+          for (int64_t j = 0; j < n; ++j) {
+            Lo[i * n + j] += Mdot_v_bar[i] * LdotT_v[j] + vb[i] * LT_v_bar[j];
+            L_dot_bar[i * n + j] = Mdot_v_bar[i] * LT_v[j] + vb[i] * LdotT_v_bar[j];
+            a += Lb[i * n + j] * LT_v_bar[j] + Ldm[i * n + j] * LdotT_v_bar[j];
+          }
+          vo[i] += a;
         }
-        vo[i] += a;
+        for (int64_t p = 0; p < NP; ++p) {
+          const int64_t i = b * NP + p;
+          const T l_vec_bar = Lo[c_.tril_flat[p]], l_vec_dot_bar = L_dot_bar[c_.tril_flat[p]];
+          const T dlvec_dout_bar = cbp[i] * s.dkin_dlvec[i] + l_vec_dot_bar * s.l_out_dot[i];
+          const T so = s.sigmoid_out[i];
+          dob[i] = l_vec_dot_bar * s.dlvec_dout[i];
+          ob[i] = p < n ? (l_vec_bar + dlvec_dout_bar * (T(1) - so)) * so : l_vec_bar;
+        }
       }
-      for (int64_t p = 0; p < NP; ++p) {
-        const int64_t i = b * NP + p;
-        const T l_vec_bar = Lo[c.tril_flat[p]], l_vec_dot_bar = L_dot_bar[c.tril_flat[p]];
-        const T dlvec_dout_bar = cbp[i] * dkin_dlvec[i] + l_vec_dot_bar * l_out_dot[i];
-        dob[i] = l_vec_dot_bar * dlvec_dout[i];
-        ob[i] = p < n ? (l_vec_bar + dlvec_dout_bar * (T(1) - sigmoid_out[i])) * sigmoid_out[i] : l_vec_bar;
+    }
+    // output layer and hidden layers of the L-net, on stacked [z_bar; z_dot_bar]
+    if (grads) {
+      mm_tn<T>(NP, l_[K].in, 2 * B, w.l_out_both_bar, l_h_both(s, B, K), 1, lWg(K));
+      sum_rows(B, NP, w.l_out_both_bar, lbg(K), accumulate);
+    }
+    T* hb = w.hb0;  // [h_bar; h_dot_bar]
+    mm_nn<T>(2 * B, l_[K].in, NP, w.l_out_both_bar, l_[K].W, 0, hb);
+    for (int64_t l = K - 1; l >= 0; --l) {
+      const Dense<T>& d = l_[l];
+      const int64_t H = d.out;
+      const T *sg = l_sigmoid(s, B, l), *e = l_z_dot(s, B, l), *sb = l_sigmoid_bar(w, B, l), *db = hb + B * H;
+      T *zb = w.z_both_bar, *eb = zb + B * H;
+      for (int64_t i = 0; i < B * H; ++i) {
+        const T sgv = sg[i];
+        const T sbv = sb[i] + db[i] * e[i];
+        eb[i] = db[i] * sgv;
+        zb[i] = hb[i] * sgv + sbv * sgv * (T(1) - sgv);
       }
+      if (grads) {
+        mm_tn<T>(H, d.in, 2 * B, zb, l_h_both(s, B, l), 1, lWg(l));
+        sum_rows(B, H, zb, lbg(l), accumulate);
+      }
+      T* nxt = hb == w.hb0 ? w.hb1 : w.hb0;
+      mm_nn<T>(2 * B, d.in, H, zb, d.W, 0, nxt);
+      hb = nxt;
     }
-  }
-  // output layer and hidden layers of the L-net, on stacked [z_bar; z_dot_bar]
-  if (wgrad) {
-    l_param_bar[2 * K] = l_param_bar[2 * K] + at::mm(l_out_both_bar.t(), l_h_both(K));
-    l_param_bar[2 * K + 1] = l_out_both_bar.narrow(0, 0, B).sum(0);
-  }
-  Tensor h_both_bar = at::mm(l_out_both_bar, lW(K));
-  for (int64_t l = K - 1; l >= 0; --l) {
-    const int64_t H = l_sigmoid(l).size(1);
-    Tensor z_both_bar = at::empty({2 * B, H}, opt);
-    const T *s = l_sigmoid(l).template data_ptr<T>(), *e = l_z_dot(l).template data_ptr<T>(),
-            *sb = l_sigmoid_bar[l].data_ptr<T>(), *hb = h_both_bar.data_ptr<T>(), *db = hb + B * H;
-    T *zb = z_both_bar.data_ptr<T>(), *eb = zb + B * H;
-    for (int64_t i = 0; i < B * H; ++i) {
-      const T sgv = s[i];
-      const T sbv = sb[i] + db[i] * e[i];
-      eb[i] = db[i] * sgv;
-      zb[i] = hb[i] * sgv + sbv * sgv * (T(1) - sgv);
-    }
-    if (wgrad) {
-      l_param_bar[2 * l] = l_param_bar[2 * l] + at::mm(z_both_bar.t(), l_h_both(l));
-      l_param_bar[2 * l + 1] = z_both_bar.narrow(0, 0, B).sum(0);
-    }
-    h_both_bar = at::mm(z_both_bar, lW(l));
-  }
-  // back through x(q), x_dot(q, v)
-  Tensor q_bar = at::empty({B, n}, opt);
-  {
-    const T *xb = x_bar.data_ptr<T>(), *hb = h_both_bar.data_ptr<T>(), *db = hb + B * nin,
-            *cb = cos_sin_q_bar.data_ptr<T>(), *sb = cb + B * nr;
-    T *qb = q_bar.data_ptr<T>(), *vb_ = v_bar.data_ptr<T>();
+    // back through x(q), x_dot(q, v)
+    const T *xb = w.x_bar, *db = hb + B * nin;
     for (int64_t b = 0; b < B; ++b) {
       for (int64_t i = 0; i < np_; ++i) {
-        const int64_t j = c.prismatic[i], k = b * nin + i;
-        qb[b * n + j] = xb[k] + hb[k];
-        vb_[b * n + j] += db[k];
+        const int64_t j = c_.prismatic[i], k = b * nin + i;
+        q_bar[b * n + j] = xb[k] + hb[k];
+        v_bar[b * n + j] += db[k];
       }
-      for (int64_t q = 0; q < nr; ++q) {
-        const int64_t j = c.revolute[q], k = b * nr + q, ic = b * nin + np_ + q, is = ic + nr;
-        const T vr = vp[b * n + j], co = cc[k], si = ss[k];
+      for (int64_t r = 0; r < nr; ++r) {
+        const int64_t j = c_.revolute[r], k = b * nr + r, ic = b * nin + np_ + r, is = ic + nr;
+        const T vr = s.v[b * n + j], co = s.cos_q[k], si = s.sin_q[k];
         const T xc = xb[ic] + hb[ic], xs = xb[is] + hb[is], dc = db[ic], ds = db[is];
-        const T cbar = cb[k] + xc + ds * vr, sbar = sb[k] + xs - dc * vr;
-        qb[b * n + j] = co * sbar - si * cbar;
-        vb_[b * n + j] += co * ds - si * dc;
+        const T cbar = w.cos_q_bar[k] + xc + ds * vr, sbar = w.sin_q_bar[k] + xs - dc * vr;
+        q_bar[b * n + j] = co * sbar - si * cbar;
+        v_bar[b * n + j] += co * ds - si * dc;
       }
     }
   }
-  std::vector<Tensor> res{q_bar, v_bar, rhs_bar};
-  for (int64_t l = 0; l <= K; ++l) {
-    res.push_back(wgrad ? l_param_bar[2 * l] : Tensor());
-    res.push_back(wgrad ? l_param_bar[2 * l + 1] : Tensor());
-  }
-  for (int64_t l = 0; l <= K; ++l) {
-    res.push_back(wgrad ? v_param_bar[2 * l] : Tensor());
-    res.push_back(Tensor());
-  }
-  if (wgrad)
-    for (int64_t l = 0; l < K; ++l) res[3 + 2 * (K + 1) + 2 * l + 1] = v_param_bar[2 * l + 1];
-  return res;
-}
 
-void check_inputs(const Config& c, const Tensor& q, const std::vector<Tensor>& prm) {
-  TORCH_CHECK(q.device().is_cpu(), "the native LNN kernel runs on CPU tensors only");
-  TORCH_CHECK(q.dim() == 2 && q.size(1) == c.n, "q must be (B, n)");
-  TORCH_CHECK(q.scalar_type() == at::kDouble || q.scalar_type() == at::kFloat, "float32 or float64 only");
-  TORCH_CHECK((int64_t)prm.size() == 4 * (c.n_hidden + 1), "expected the L-net and V-net parameters");
-  for (const auto& p : prm)
-    TORCH_CHECK(p.is_contiguous() && p.scalar_type() == q.scalar_type(),
-                "parameters must be contiguous and of q's dtype");
-}
+ private:
+  // layer l's array in a per-layer block
+  T* l_h_both(const Saved& s, int64_t B, int64_t l) const { return s.l_h_both + 2 * B * l_in_off_[l]; }
+  T* l_sigmoid(const Saved& s, int64_t B, int64_t l) const { return s.l_sigmoid + B * l_hid_off_[l]; }
+  T* l_z_dot(const Saved& s, int64_t B, int64_t l) const { return s.l_z_dot + B * l_hid_off_[l]; }
+  T* l_grad_h(const Saved& s, int64_t B, int64_t l) const { return s.l_grad_h + B * l_hid_off_[l]; }
+  T* v_h(const Saved& s, int64_t B, int64_t l) const { return l == 0 ? s.l_h_both : s.v_h + B * v_in_off_[l]; }
+  T* v_sigmoid(const Saved& s, int64_t B, int64_t l) const { return s.v_sigmoid + B * v_hid_off_[l]; }
+  T* v_grad_h(const Saved& s, int64_t B, int64_t l) const { return s.v_grad_h + B * v_hid_off_[l]; }
+  T* v_sigmoid_bar(const Scratch& w, int64_t B, int64_t l) const { return w.v_sigmoid_bar + B * v_hid_off_[l]; }
+  T* l_sigmoid_bar(const Scratch& w, int64_t B, int64_t l) const { return w.l_sigmoid_bar + B * l_hid_off_[l]; }
 
-std::vector<Tensor> forward(const Config& c, const Tensor& q, const Tensor& v, const Tensor& tau,
-                            const std::vector<Tensor>& prm) {
-  check_inputs(c, q, prm);
-  at::NoGradGuard ng;
-  if (q.scalar_type() == at::kDouble) return forward_impl<double>(c, q, v, tau, prm);
-  return forward_impl<float>(c, q, v, tau, prm);
-}
-
-std::vector<Tensor> backward(const Config& c, const Tensor& qdd_bar, const std::vector<Tensor>& saved,
-                             const std::vector<Tensor>& prm, bool wgrad) {
-  at::NoGradGuard ng;
-  if (qdd_bar.scalar_type() == at::kDouble) return backward_impl<double>(c, qdd_bar, saved, prm, wgrad);
-  return backward_impl<float>(c, qdd_bar, saved, prm, wgrad);
-}
-
+  const Config& c_;
+  const int64_t n, np_, nr, K, NP, nin;
+  std::vector<Dense<T>> l_, v_;  // L-net, V-net: K hidden layers and the output layer each
+  std::vector<int64_t> l_in_off_, l_hid_off_, v_in_off_, v_hid_off_;  // offsets of a layer's array in its block
+  int64_t l_in_total_ = 0, l_hid_total_ = 0, v_in_total_ = 0, v_hid_total_ = 0, wmax_;
+};
 
 // ---------------------------------------------------------------------------------------
 // One Ralston RK2 step in observation space (LNN.forward): obs, action -> next obs.
@@ -481,250 +919,765 @@ std::vector<Tensor> backward(const Config& c, const Tensor& qdd_bar, const std::
 // ---------------------------------------------------------------------------------------
 constexpr double RALSTON_ALPHA = 2.0 / 3.0;
 
-std::vector<Tensor> step_forward(const Config& c, const Tensor& obs_, const Tensor& action_,
-                                 const Tensor& action_to_torque, double dt, const std::vector<Tensor>& prm) {
-  at::NoGradGuard ng;
-  Tensor obs = obs_.contiguous(), action = action_.contiguous();
-  const int64_t B = obs.size(0), n = c.n, np_ = c.n_p, nr = c.n_r, od = np_ + 2 * nr + n;
-  TORCH_CHECK(obs.device().is_cpu() && action.device().is_cpu(), "the native LNN kernel runs on CPU tensors only");
-  TORCH_CHECK(obs.dim() == 2 && obs.size(1) == od, "obs must be (B, ", od, ")");
-  TORCH_CHECK(action.dim() == 2 && action.size(0) == B && action.size(1) == action_to_torque.size(0),
-              "action must be (B, ", action_to_torque.size(0), ")");
-  TORCH_CHECK(action.scalar_type() == obs.scalar_type(), "obs and action must have the same dtype");
-  // q, v from the observation; tau from the clipped action
-  Tensor q = at::empty({B, n}, obs.options()), v = obs.narrow(1, np_ + 2 * nr, n).contiguous();
-  Tensor tau = at::matmul(action.clamp(-1.0, 1.0), action_to_torque);
-  AT_DISPATCH_FLOATING_TYPES(obs.scalar_type(), "lnn_step_q", [&] {
-    const scalar_t* o = obs.data_ptr<scalar_t>();
-    scalar_t* qp = q.data_ptr<scalar_t>();
+template <typename T>
+class LnnStep {
+ public:
+  struct Saved {
+    const T* obs;     // the step's inputs (set by the caller)
+    const T* action;
+    T* qn;            // q of the next observation
+    typename Acceleration<T>::Saved a1, a2;
+  };
+  struct Scratch {
+    typename Acceleration<T>::Scratch acc;
+    T *q, *tau, *q2, *v2, *vn;                                                    // forward
+    T *qn_bar, *vn_bar, *a2_bar, *q2_bar, *v2_acc_bar, *tau2_bar, *v2_bar, *q_bar, *v_bar, *a1_bar, *q1_bar,
+        *v1_bar, *tau1_bar;                                                       // backward
+  };
+
+  LnnStep(const Config& c, const Tensor& action_to_torque, double dt, const std::vector<Tensor>& prm,
+          at::ScalarType st)
+      : c_(c), acc_(c, prm, st), n(c.n), np_(c.n_p), nr(c.n_r), nin(c.n_p + 2 * c.n_r),
+        od(c.n_p + 2 * c.n_r + c.n), dt_(dt) {
+    TORCH_CHECK(action_to_torque.dim() == 2 && action_to_torque.size(1) == n, "action_to_torque must be (m, ", n,
+                ")");
+    m = action_to_torque.size(0);
+    a2t_tensor_ = checked(action_to_torque, {m, n}, st, "action_to_torque");
+    a2t_ = a2t_tensor_.data_ptr<T>();
+  }
+
+  int64_t obs_dim() const { return od; }
+  int64_t action_dim() const { return m; }
+
+  void carve(Carver<T>& cv, int64_t B, Saved& s) const {
+    s.qn = cv.take(B * n);
+    acc_.carve(cv, B, s.a1);
+    acc_.carve(cv, B, s.a2);
+  }
+  void carve(Carver<T>& cv, int64_t B, Scratch& w) const {
+    acc_.carve(cv, B, w.acc);
+    for (T** p : {&w.q, &w.tau, &w.q2, &w.v2, &w.vn, &w.qn_bar, &w.vn_bar, &w.a2_bar, &w.q2_bar, &w.v2_acc_bar,
+                  &w.tau2_bar, &w.v2_bar, &w.q_bar, &w.v_bar, &w.a1_bar, &w.q1_bar, &w.v1_bar, &w.tau1_bar})
+      *p = cv.take(B * n);
+  }
+
+  // out (B, od): the next observation of s.obs, s.action
+  void forward(int64_t B, const Saved& s, const Scratch& w, T* out) const {
+    const T al = T(RALSTON_ALPHA * dt_), h = T(dt_), w2 = T(1.0 / (2.0 * RALSTON_ALPHA)),
+            w1 = T(1.0 - 1.0 / (2.0 * RALSTON_ALPHA));
+    // q from the observation (atan2), v its velocities, tau = clip(a) @ action_to_torque
     for (int64_t b = 0; b < B; ++b) {
-      for (int64_t i = 0; i < np_; ++i) qp[b * n + c.prismatic[i]] = o[b * od + i];
-      for (int64_t r = 0; r < nr; ++r)
-        qp[b * n + c.revolute[r]] = std::atan2(o[b * od + np_ + 2 * r + 1], o[b * od + np_ + 2 * r]);
-    }
-  });
-  const double al = RALSTON_ALPHA, w2 = 1.0 / (2.0 * al), w1 = 1.0 - w2;
-  std::vector<Tensor> f1 = forward(c, q, v, tau, prm);  // checks the parameters
-  Tensor a1 = f1[0];
-  Tensor q2 = q + (al * dt) * v, v2 = v + (al * dt) * a1;
-  std::vector<Tensor> f2 = forward(c, q2, v2, tau, prm);
-  Tensor a2 = f2[0];
-  Tensor qn = q + dt * (w1 * v + w2 * v2);
-  Tensor vn = v + dt * (w1 * a1 + w2 * a2);
-  Tensor out = at::empty({B, od}, obs.options());
-  AT_DISPATCH_FLOATING_TYPES(obs.scalar_type(), "lnn_step_obs", [&] {
-    const scalar_t *qp = qn.data_ptr<scalar_t>(), *vp = vn.data_ptr<scalar_t>();
-    scalar_t* o = out.data_ptr<scalar_t>();
-    for (int64_t b = 0; b < B; ++b) {
-      for (int64_t i = 0; i < np_; ++i) o[b * od + i] = qp[b * n + c.prismatic[i]];
-      for (int64_t r = 0; r < nr; ++r) {
-        const scalar_t a = qp[b * n + c.revolute[r]];
-        o[b * od + np_ + 2 * r] = std::cos(a);
-        o[b * od + np_ + 2 * r + 1] = std::sin(a);
+      const T* o = s.obs + b * od;
+      T* qb = w.q + b * n;
+      for (int64_t i = 0; i < np_; ++i) qb[c_.prismatic[i]] = o[i];
+      for (int64_t r = 0; r < nr; ++r) qb[c_.revolute[r]] = std::atan2(o[np_ + 2 * r + 1], o[np_ + 2 * r]);
+      for (int64_t j = 0; j < n; ++j) {
+        T acc = 0;
+        for (int64_t i = 0; i < m; ++i) acc += clamp(s.action[b * m + i], T(-1), T(1)) * a2t_[i * n + j];
+        w.tau[b * n + j] = acc;
       }
-      for (int64_t i = 0; i < n; ++i) o[b * od + np_ + 2 * nr + i] = vp[b * n + i];
     }
-  });
-  // [out, obs, action, qn, n1, *saved1, *saved2]
-  std::vector<Tensor> res{out, obs, action, qn, at::empty({(int64_t)f1.size() - 1}, at::kLong)};
-  res.insert(res.end(), f1.begin() + 1, f1.end());
-  res.insert(res.end(), f2.begin() + 1, f2.end());
-  return res;
+    // a1 = q''(q, v); q2 = q + al h v, v2 = v + al h a1; a2 = q''(q2, v2)
+    acc_.forward(B, w.q, s.obs + nin, od, w.tau, s.a1, w.acc);
+    const T *v = s.a1.v, *a1 = s.a1.qdd;
+    for (int64_t i = 0; i < B * n; ++i) {
+      w.q2[i] = w.q[i] + al * v[i];
+      w.v2[i] = v[i] + al * a1[i];
+    }
+    acc_.forward(B, w.q2, w.v2, n, w.tau, s.a2, w.acc);
+    // q' = q + h (w1 v + w2 v2), v' = v + h (w1 a1 + w2 a2), as an observation
+    const T* a2 = s.a2.qdd;
+    for (int64_t i = 0; i < B * n; ++i) {
+      s.qn[i] = w.q[i] + h * (w1 * v[i] + w2 * w.v2[i]);
+      w.vn[i] = v[i] + h * (w1 * a1[i] + w2 * a2[i]);
+    }
+    for (int64_t b = 0; b < B; ++b) {
+      T* o = out + b * od;
+      const T* qb = s.qn + b * n;
+      for (int64_t i = 0; i < np_; ++i) o[i] = qb[c_.prismatic[i]];
+      for (int64_t r = 0; r < nr; ++r) {
+        const T a = qb[c_.revolute[r]];
+        o[np_ + 2 * r] = std::cos(a);
+        o[np_ + 2 * r + 1] = std::sin(a);
+      }
+      for (int64_t i = 0; i < n; ++i) o[nin + i] = w.vn[b * n + i];
+    }
+  }
+
+  // obs_bar (B, od) and action_bar (B, m) from the next observation's gradient gout (B, od);
+  // grads: null, or the parameters' gradients (written), as Acceleration::backward
+  void backward(int64_t B, const T* gout, const Saved& s, const Scratch& w, T* obs_bar, T* action_bar,
+                T* const* grads = nullptr) const {
+    const T al = T(RALSTON_ALPHA * dt_), hw2 = T(dt_ * (1.0 / (2.0 * RALSTON_ALPHA))),
+            hw1 = T(dt_ * (1.0 - 1.0 / (2.0 * RALSTON_ALPHA)));
+    // qn_bar through (cos, sin) of qn; vn_bar
+    for (int64_t b = 0; b < B; ++b) {
+      const T* g = gout + b * od;
+      T* qb = w.qn_bar + b * n;
+      for (int64_t i = 0; i < np_; ++i) qb[c_.prismatic[i]] = g[i];
+      for (int64_t r = 0; r < nr; ++r) {
+        const int64_t j = c_.revolute[r];
+        const T a = s.qn[b * n + j];
+        qb[j] = -std::sin(a) * g[np_ + 2 * r] + std::cos(a) * g[np_ + 2 * r + 1];
+      }
+      for (int64_t i = 0; i < n; ++i) w.vn_bar[b * n + i] = g[nin + i];
+    }
+    // q' = q + h (w1 v + w2 v2), v' = v + h (w1 a1 + w2 a2); q2 = q + al h v, v2 = v + al h a1
+    for (int64_t i = 0; i < B * n; ++i) w.a2_bar[i] = hw2 * w.vn_bar[i];
+    acc_.backward(B, w.a2_bar, s.a2, w.acc, w.q2_bar, w.v2_acc_bar, w.tau2_bar, grads, false);
+    for (int64_t i = 0; i < B * n; ++i) {
+      w.q_bar[i] = w.qn_bar[i] + w.q2_bar[i];
+      w.v2_bar[i] = hw2 * w.qn_bar[i] + w.v2_acc_bar[i];
+      w.v_bar[i] = w.vn_bar[i] + hw1 * w.qn_bar[i] + al * w.q2_bar[i] + w.v2_bar[i];
+      w.a1_bar[i] = hw1 * w.vn_bar[i] + al * w.v2_bar[i];
+    }
+    acc_.backward(B, w.a1_bar, s.a1, w.acc, w.q1_bar, w.v1_bar, w.tau1_bar, grads, true);
+    // tau = clip(a) @ action_to_torque: action_bar = (tau_bar action_to_torque^T) * [-1 <= a <= 1]
+    for (int64_t b = 0; b < B; ++b)
+      for (int64_t i = 0; i < m; ++i) {
+        T acc = 0;
+        for (int64_t j = 0; j < n; ++j) acc += (w.tau1_bar[b * n + j] + w.tau2_bar[b * n + j]) * a2t_[i * n + j];
+        action_bar[b * m + i] = acc * inside(s.action[b * m + i], T(-1), T(1));
+      }
+    // obs_bar: q_r = atan2(s, c), v
+    for (int64_t b = 0; b < B; ++b) {
+      const T* o = s.obs + b * od;
+      T* ob = obs_bar + b * od;
+      const T *qb = w.q_bar + b * n, *q1 = w.q1_bar + b * n;
+      for (int64_t i = 0; i < np_; ++i) ob[i] = qb[c_.prismatic[i]] + q1[c_.prismatic[i]];
+      for (int64_t r = 0; r < nr; ++r) {
+        const int64_t j = c_.revolute[r];
+        const T co = o[np_ + 2 * r], si = o[np_ + 2 * r + 1];
+        const T rr = co * co + si * si, g = qb[j] + q1[j];
+        ob[np_ + 2 * r] = -si / rr * g;
+        ob[np_ + 2 * r + 1] = co / rr * g;
+      }
+      for (int64_t i = 0; i < n; ++i) ob[nin + i] = w.v_bar[b * n + i] + w.v1_bar[b * n + i];
+    }
+  }
+
+ private:
+  const Config& c_;
+  Acceleration<T> acc_;
+  const int64_t n, np_, nr, nin, od;
+  int64_t m;
+  double dt_;
+  Tensor a2t_tensor_;  // keeps a2t_ alive if action_to_torque had to be made contiguous
+  const T* a2t_;
+};
+
+// ---------------------------------------------------------------------------------------
+// A ReLU MLP (Linear, ReLU, ..., Linear), forward and adjoint on B rows
+// ---------------------------------------------------------------------------------------
+template <typename T>
+class ReluMlp {
+ public:
+  ReluMlp(const std::vector<Tensor>& prm, int64_t n_in, int64_t n_out, at::ScalarType st, const char* what)
+      : layers_(dense_layers<T>(prm, 0, prm.size() / 2, n_in, n_out, st, what)) {
+    TORCH_CHECK(prm.size() % 2 == 0, what, ": expected (weight, bias) pairs");
+    wmax_ = n_in;
+    for (size_t l = 0; l < layers_.size(); ++l) {
+      if (l + 1 < layers_.size()) {
+        hid_off_.push_back(hid_total_);
+        hid_total_ += layers_[l].out;
+      }
+      wmax_ = std::max(wmax_, layers_[l].out);
+    }
+  }
+  int64_t hidden_total() const { return hid_total_; }  // a row of the hidden outputs' block
+  int64_t widest() const { return wmax_; }
+
+  // out (B, n_out) = net(x); hidden (B x hidden_total()) receives the hidden layers' outputs.
+  // The layers as torch's Linear: the bias, then the product added (at::addmm).
+  void forward(int64_t B, const T* x, T* hidden, T* out) const {
+    const T* h = x;
+    for (size_t l = 0; l < layers_.size(); ++l) {
+      const Dense<T>& d = layers_[l];
+      const bool last = l + 1 == layers_.size();
+      T* dst = last ? out : hidden + B * hid_off_[l];
+      fill_rows(B, d.out, d.b, dst);
+      mm_nt<T>(B, d.out, d.in, h, d.W, 1, dst);
+      if (!last) relu_inplace(B * d.out, dst);
+      h = dst;
+    }
+  }
+
+  // From gout (B, n_out): grads (2 per layer, W then b; null for none) += or = (accumulate) the
+  // parameters' gradients, gx (B, n_in; null for none) = the input's.  g0, g1: B x widest() scratch.
+  void backward(int64_t B, const T* x, const T* hidden, const T* gout, T* g0, T* g1, T* const* grads,
+                bool accumulate, T* gx) const {
+    const T* go = gout;
+    for (int64_t l = (int64_t)layers_.size() - 1; l >= 0; --l) {
+      const Dense<T>& d = layers_[l];
+      const T* inp = l > 0 ? hidden + B * hid_off_[l - 1] : x;
+      if (grads) {
+        mm_tn<T>(d.out, d.in, B, go, inp, accumulate ? T(1) : T(0), grads[2 * l]);
+        sum_rows(B, d.out, go, grads[2 * l + 1], accumulate);
+      }
+      if (l > 0) {  // through the ReLU: the gradient where its output is positive
+        T* nxt = go == g0 ? g1 : g0;
+        mm_nn<T>(B, d.in, d.out, go, d.W, 0, nxt);
+        relu_mask(B * d.in, inp, nxt);
+        go = nxt;
+      } else if (gx) {
+        mm_nn<T>(B, d.in, d.out, go, d.W, 0, gx);
+      }
+    }
+  }
+
+ private:
+  std::vector<Dense<T>> layers_;
+  std::vector<int64_t> hid_off_;
+  int64_t hid_total_ = 0, wmax_;
+};
+
+// ---------------------------------------------------------------------------------------
+// The agent's tanh-Gaussian actor (Actor.sample in physmbrl.agents.mbrl.networks):
+// (mu, raw) = net(s), log_std = clamp(raw), a = tanh(mu + exp(log_std) eps),
+// log pi = sum(-eps^2/2 - log_std - log sqrt(2 pi)) - sum(log(clamp(1 - a^2, 1e-6)))
+// ---------------------------------------------------------------------------------------
+constexpr double LOG_SQRT_2PI = 0.91893853320467274178;  // 0.5 * log(2 pi)
+constexpr double TANH_CLAMP = 1e-6;
+
+template <typename T>
+class TanhGaussianActor {
+ public:
+  struct Saved {
+    T *hidden, *raw, *std, *a, *one_minus_a2, *one_minus_a2_clamped;
+  };
+  struct Scratch {
+    T *out, *g0, *g1;
+  };
+
+  TanhGaussianActor(const std::vector<Tensor>& prm, int64_t obs_dim, int64_t action_dim, double log_std_min,
+                    double log_std_max, at::ScalarType st)
+      : net_(prm, obs_dim, 2 * action_dim, st, "actor"), od(obs_dim), m(action_dim), lo_(T(log_std_min)),
+        hi_(T(log_std_max)) {}
+
+  void carve(Carver<T>& cv, int64_t B, Saved& s) const {
+    s.hidden = cv.take(B * net_.hidden_total());
+    for (T** p : {&s.raw, &s.std, &s.a, &s.one_minus_a2, &s.one_minus_a2_clamped}) *p = cv.take(B * m);
+  }
+  void carve(Carver<T>& cv, int64_t B, Scratch& w) const {
+    w.out = cv.take(B * 2 * m);
+    w.g0 = cv.take(B * std::max(net_.widest(), 2 * m));
+    w.g1 = cv.take(B * std::max(net_.widest(), 2 * m));
+  }
+
+  // s.a and logp (B) from the state x (B, od) and the noise e (B, m)
+  void forward(int64_t B, const T* x, const T* e, const Saved& s, const Scratch& w, T* logp) const {
+    net_.forward(B, x, s.hidden, w.out);
+    for (int64_t b = 0; b < B; ++b) {
+      T gauss = 0, squash = 0;
+      for (int64_t i = 0; i < m; ++i) {
+        const int64_t k = b * m + i;
+        const T mu = w.out[b * 2 * m + i], raw = w.out[b * 2 * m + m + i], ek = e[k];
+        const T log_std = clamp(raw, lo_, hi_);
+        const T sd = std::exp(log_std);
+        const T a = std::tanh(mu + sd * ek);
+        const T one_minus_a2 = T(1) - a * a;
+        const T clamped = one_minus_a2 < T(TANH_CLAMP) ? T(TANH_CLAMP) : one_minus_a2;  // NaN stays NaN
+        s.raw[k] = raw;
+        s.std[k] = sd;
+        s.a[k] = a;
+        s.one_minus_a2[k] = one_minus_a2;
+        s.one_minus_a2_clamped[k] = clamped;
+        gauss += T(-0.5) * (ek * ek) - log_std - T(LOG_SQRT_2PI);
+        squash += std::log(clamped);
+      }
+      logp[b] = gauss - squash;
+    }
+  }
+
+  // From a_bar (B, m) and logp_bar (B; null for none): grads += the parameters' gradients, x_bar
+  // (B, od; null for none) = the state's
+  void backward(int64_t B, const T* x, const T* e, const T* a_bar, const T* logp_bar, const Saved& s,
+                const Scratch& w, T* const* grads, T* x_bar) const {
+    for (int64_t b = 0; b < B; ++b) {
+      const T gl = logp_bar ? logp_bar[b] : T(0);
+      for (int64_t i = 0; i < m; ++i) {
+        const int64_t k = b * m + i;
+        const T a = s.a[k], oma2 = s.one_minus_a2[k];
+        const T ga = a_bar[k] + gl * (T(2) * a / s.one_minus_a2_clamped[k]) * T(oma2 >= T(TANH_CLAMP));
+        const T gx = ga * oma2;
+        w.out[b * 2 * m + i] = gx;
+        w.out[b * 2 * m + m + i] = (gx * e[k] * s.std[k] - gl) * inside(s.raw[k], lo_, hi_);
+      }
+    }
+    net_.backward(B, x, s.hidden, w.out, w.g0, w.g1, grads, true, x_bar);
+  }
+
+ private:
+  ReluMlp<T> net_;
+  const int64_t od, m;
+  const T lo_, hi_;
+};
+
+// ---------------------------------------------------------------------------------------
+// A ReLU-MLP dynamics model's step (the DNN: physmbrl.models.dnn):
+// next obs = net([obs, clip(a, -1, 1) * action_scale])
+// ---------------------------------------------------------------------------------------
+template <typename T>
+class ReluMlpStep {
+ public:
+  struct Saved {
+    const T* obs;  // the step's inputs (set by the caller)
+    const T* action;
+    T *x, *hidden;  // the net's input and hidden outputs
+  };
+  struct Scratch {
+    T *g0, *g1, *gx;
+  };
+
+  ReluMlpStep(const std::vector<Tensor>& prm, const Tensor& action_scale, int64_t obs_dim, at::ScalarType st)
+      : od(obs_dim), m(action_scale.numel()),
+        net_(prm, obs_dim + action_scale.numel(), obs_dim, st, "dynamics model") {
+    scale_tensor_ = checked(action_scale, {m}, st, "action_scale");
+    scale_ = scale_tensor_.data_ptr<T>();
+  }
+
+  int64_t obs_dim() const { return od; }
+  int64_t action_dim() const { return m; }
+
+  void carve(Carver<T>& cv, int64_t B, Saved& s) const {
+    s.x = cv.take(B * (od + m));
+    s.hidden = cv.take(B * net_.hidden_total());
+  }
+  void carve(Carver<T>& cv, int64_t B, Scratch& w) const {
+    w.g0 = cv.take(B * net_.widest());
+    w.g1 = cv.take(B * net_.widest());
+    w.gx = cv.take(B * (od + m));
+  }
+
+  void forward(int64_t B, const Saved& s, const Scratch&, T* out) const {
+    for (int64_t b = 0; b < B; ++b) {
+      T* xb = s.x + b * (od + m);
+      std::memcpy(xb, s.obs + b * od, od * sizeof(T));
+      for (int64_t i = 0; i < m; ++i) xb[od + i] = clamp(s.action[b * m + i], T(-1), T(1)) * scale_[i];
+    }
+    net_.forward(B, s.x, s.hidden, out);
+  }
+
+  // obs_bar (B, od), action_bar (B, m) from gout (B, od) (the model's parameters get none)
+  void backward(int64_t B, const T* gout, const Saved& s, const Scratch& w, T* obs_bar, T* action_bar) const {
+    net_.backward(B, s.x, s.hidden, gout, w.g0, w.g1, nullptr, false, w.gx);
+    for (int64_t b = 0; b < B; ++b) {
+      const T* g = w.gx + b * (od + m);
+      std::memcpy(obs_bar + b * od, g, od * sizeof(T));
+      for (int64_t i = 0; i < m; ++i)
+        action_bar[b * m + i] = g[od + i] * scale_[i] * inside(s.action[b * m + i], T(-1), T(1));
+    }
+  }
+
+ private:
+  const int64_t od, m;
+  ReluMlp<T> net_;
+  Tensor scale_tensor_;
+  const T* scale_;
+};
+
+// ---------------------------------------------------------------------------------------
+// A whole imagined rollout of behaviour learning: T times a_t, logp_t = actor(s_t, eps_t),
+// s_{t+1} = step(s_t, a_t), forward and adjoint (actor weights only; the model is frozen there).
+// Same expressions as the agent's Actor.sample and DynamicsModel.imagine; kept here so that a
+// behaviour rollout is one call instead of T actor and step nodes in autograd.  The dynamics
+// step is the template parameter Step (LnnStep or ReluMlpStep).
+// ---------------------------------------------------------------------------------------
+enum class Rollout { LNN = 1, MLP = 2 };
+
+struct ImagineSaved {
+  Buffer buf;  // the states, and per step the actor's and the dynamics step's intermediates
+  Rollout kind;
+  int64_t T, B;
+  at::ScalarType dtype;
+};
+
+template <typename T, typename Step>
+struct RolloutLayout {
+  RolloutLayout(const TanhGaussianActor<T>& actor_, const Step& step_, int64_t n_steps, int64_t B_)
+      : actor(actor_), step(step_), T_(n_steps), B(B_), od(step_.obs_dim()) {}
+  const TanhGaussianActor<T>& actor;
+  const Step& step;
+  const int64_t T_, B, od;
+  T* states = nullptr;  // s_0 .. s_T, (T+1, B, od)
+  std::vector<typename TanhGaussianActor<T>::Saved> act;
+  std::vector<typename Step::Saved> dyn;
+
+  void operator()(Carver<T>& cv) {
+    states = cv.take((T_ + 1) * B * od);
+    act.resize(T_);
+    dyn.resize(T_);
+    for (int64_t t = 0; t < T_; ++t) {
+      actor.carve(cv, B, act[t]);
+      step.carve(cv, B, dyn[t]);
+      dyn[t].obs = states + t * B * od;
+      dyn[t].action = act[t].a;
+    }
+  }
+};
+
+template <typename T, typename Step>
+struct RolloutScratch {
+  typename TanhGaussianActor<T>::Scratch act;
+  typename Step::Scratch dyn;
+  T *g, *gs, *ga, *gs_actor;
+
+  void carve(Carver<T>& cv, const TanhGaussianActor<T>& actor, const Step& step, int64_t B) {
+    actor.carve(cv, B, act);
+    step.carve(cv, B, dyn);
+    g = cv.take(B * step.obs_dim());
+    gs = cv.take(B * step.obs_dim());
+    gs_actor = cv.take(B * step.obs_dim());
+    ga = cv.take(B * step.action_dim());
+  }
+};
+
+void check_rollout_inputs(const Tensor& s0, const Tensor& eps, int64_t od, int64_t m) {
+  float_dtype(s0, "s0");
+  TORCH_CHECK(s0.dim() == 2 && s0.size(1) == od, "s0 must be (B, ", od, ")");
+  TORCH_CHECK(eps.dim() == 3 && eps.size(1) == s0.size(0) && eps.size(2) == m, "eps must be (T, B, ", m, ")");
+  TORCH_CHECK(eps.scalar_type() == s0.scalar_type() && eps.device().is_cpu(), "eps must be of s0's dtype");
 }
 
-// Gradients of (obs, action, *params) from the next observation's gradient.
-std::vector<Tensor> step_backward(const Config& c, const Tensor& gout_, const std::vector<Tensor>& sv,
-                                  const Tensor& action_to_torque, double dt, const std::vector<Tensor>& prm,
-                                  bool wgrad) {
-  at::NoGradGuard ng;
-  Tensor gout = gout_.contiguous();
-  const Tensor &obs = sv[0], &action = sv[1], &qn = sv[2];
-  const int64_t ns = sv[3].size(0);
-  std::vector<Tensor> s1(sv.begin() + 4, sv.begin() + 4 + ns), s2(sv.begin() + 4 + ns, sv.end());
-  const int64_t B = obs.size(0), n = c.n, np_ = c.n_p, nr = c.n_r, od = np_ + 2 * nr + n;
-  const double al = RALSTON_ALPHA, w2 = 1.0 / (2.0 * al), w1 = 1.0 - w2;
-  Tensor qnbar = at::empty({B, n}, obs.options());
-  AT_DISPATCH_FLOATING_TYPES(obs.scalar_type(), "lnn_step_qnbar", [&] {
-    const scalar_t *g = gout.data_ptr<scalar_t>(), *qp = qn.data_ptr<scalar_t>();
-    scalar_t* qb = qnbar.data_ptr<scalar_t>();
-    for (int64_t b = 0; b < B; ++b) {
-      for (int64_t i = 0; i < np_; ++i) qb[b * n + c.prismatic[i]] = g[b * od + i];
-      for (int64_t r = 0; r < nr; ++r) {
-        const int64_t j = c.revolute[r];
-        const scalar_t a = qp[b * n + j];
-        qb[b * n + j] = -std::sin(a) * g[b * od + np_ + 2 * r] + std::cos(a) * g[b * od + np_ + 2 * r + 1];
-      }
-    }
-  });
-  Tensor vnbar = gout.narrow(1, np_ + 2 * nr, n);
-  // q' = q + h (w1 v + w2 v2), v' = v + h (w1 a1 + w2 a2); q2 = q + al h v, v2 = v + al h a1
-  Tensor a2bar = (dt * w2) * vnbar;
-  std::vector<Tensor> g2 = backward(c, a2bar, s2, prm, wgrad);
-  Tensor qbar = qnbar + g2[0];
-  Tensor v2bar = (dt * w2) * qnbar + g2[1];
-  Tensor vbar = vnbar + (dt * w1) * qnbar + (al * dt) * g2[0] + v2bar;
-  Tensor a1bar = (dt * w1) * vnbar + (al * dt) * v2bar;
-  std::vector<Tensor> g1 = backward(c, a1bar, s1, prm, wgrad);
-  qbar = qbar + g1[0];
-  vbar = vbar + g1[1];
-  Tensor taubar = g1[2] + g2[2];
-  Tensor abar = at::matmul(taubar, action_to_torque.t()) * at::logical_and(action >= -1.0, action <= 1.0);
-  Tensor obsbar = at::empty({B, od}, obs.options());
-  AT_DISPATCH_FLOATING_TYPES(obs.scalar_type(), "lnn_step_obsbar", [&] {
-    const scalar_t *o = obs.data_ptr<scalar_t>(), *qb = qbar.data_ptr<scalar_t>();
-    const Tensor vc = vbar.contiguous();
-    const scalar_t* vb_ = vc.data_ptr<scalar_t>();
-    scalar_t* ob = obsbar.data_ptr<scalar_t>();
-    for (int64_t b = 0; b < B; ++b) {
-      for (int64_t i = 0; i < np_; ++i) ob[b * od + i] = qb[b * n + c.prismatic[i]];
-      for (int64_t r = 0; r < nr; ++r) {  // q_r = atan2(s, c)
-        const scalar_t co = o[b * od + np_ + 2 * r], si = o[b * od + np_ + 2 * r + 1];
-        const scalar_t rr = co * co + si * si, g = qb[b * n + c.revolute[r]];
-        ob[b * od + np_ + 2 * r] = -si / rr * g;
-        ob[b * od + np_ + 2 * r + 1] = co / rr * g;
-      }
-      for (int64_t i = 0; i < n; ++i) ob[b * od + np_ + 2 * nr + i] = vb_[b * n + i];
-    }
-  });
-  std::vector<Tensor> res{obsbar, abar};
-  for (size_t i = 3; i < g1.size(); ++i) {
-    if (g1[i].defined() && g2[i].defined()) res.push_back(g1[i] + g2[i]);
-    else res.push_back(Tensor());
+template <typename T, typename Step>
+std::tuple<Tensor, Tensor, ImagineSaved> rollout_forward(const Step& step, const TanhGaussianActor<T>& actor,
+                                                         Rollout kind, const Tensor& s0_, const Tensor& eps_) {
+  const int64_t od = step.obs_dim(), m = step.action_dim();
+  check_rollout_inputs(s0_, eps_, od, m);
+  const Tensor s0 = s0_.contiguous(), eps = eps_.contiguous();
+  const int64_t T_ = eps.size(0), B = s0.size(0);
+  RolloutLayout<T, Step> sv(actor, step, T_, B);
+  Buffer saved = carve_buffer<T>(sv);
+  RolloutScratch<T, Step> w;
+  Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { w.carve(cv, actor, step, B); });
+  Tensor S = at::empty({T_ + 1, B, od}, s0.options()), L = at::empty({T_, B}, s0.options());
+  std::memcpy(sv.states, s0.data_ptr<T>(), B * od * sizeof(T));
+  const T* e = eps.data_ptr<T>();
+  T* logp = L.data_ptr<T>();
+  for (int64_t t = 0; t < T_; ++t) {
+    actor.forward(B, sv.states + t * B * od, e + t * B * m, sv.act[t], w.act, logp + t * B);
+    step.forward(B, sv.dyn[t], w.dyn, sv.states + (t + 1) * B * od);
+  }
+  std::memcpy(S.data_ptr<T>(), sv.states, (T_ + 1) * B * od * sizeof(T));
+  return {S, L, ImagineSaved{saved, kind, T_, B, s0.scalar_type()}};
+}
+
+// Gradients of the actor's parameters from those of S (T+1, B, obs) and log pi (T, B) (either undefined: 0).
+template <typename T, typename Step>
+std::vector<Tensor> rollout_backward(const Step& step, const TanhGaussianActor<T>& actor, Rollout kind,
+                                     const Tensor& gS_, const Tensor& glogp_, const ImagineSaved& saved,
+                                     const Tensor& eps_, const std::vector<Tensor>& aprm) {
+  const int64_t od = step.obs_dim(), m = step.action_dim(), T_ = saved.T, B = saved.B;
+  const at::ScalarType st = saved.dtype;
+  TORCH_CHECK(saved.kind == kind, "these intermediates are of another rollout kernel");
+  const Tensor eps = checked(eps_, {T_, B, m}, st, "eps");
+  const Tensor gS = gS_.defined() ? checked(gS_, {T_ + 1, B, od}, st, "the states' gradient") : Tensor();
+  const Tensor glogp = glogp_.defined() ? checked(glogp_, {T_, B}, st, "log pi's gradient") : Tensor();
+  RolloutLayout<T, Step> sv(actor, step, T_, B);
+  recarve<T>(saved.buf, sv);  // the forward's pointers into its buffer
+  RolloutScratch<T, Step> w;
+  Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { w.carve(cv, actor, step, B); });
+  std::vector<Tensor> grads;
+  std::vector<T*> gp;
+  for (const Tensor& p : aprm) {
+    grads.push_back(at::empty(p.sizes(), p.options()));
+    gp.push_back(grads.back().data_ptr<T>());
+    std::fill(gp.back(), gp.back() + p.numel(), T(0));
+  }
+  const T *e = eps.data_ptr<T>(), *gSp = gS.defined() ? gS.data_ptr<T>() : nullptr,
+          *glp = glogp.defined() ? glogp.data_ptr<T>() : nullptr;
+  const int64_t BO = B * od;
+  if (gSp)
+    std::memcpy(w.g, gSp + T_ * BO, BO * sizeof(T));
+  else
+    std::fill(w.g, w.g + BO, T(0));
+  for (int64_t t = T_ - 1; t >= 0; --t) {
+    // s_{t+1} = step(s_t, a_t); a_t, logp_t = actor(s_t, eps_t)  (s_0 is data: no gradient)
+    step.backward(B, w.g, sv.dyn[t], w.dyn, w.gs, w.ga);
+    actor.backward(B, sv.states + t * BO, e + t * B * m, w.ga, glp ? glp + t * B : nullptr, sv.act[t], w.act,
+                   gp.data(), t > 0 ? w.gs_actor : nullptr);
+    if (t == 0) break;
+    for (int64_t i = 0; i < BO; ++i) w.g[i] = w.gs[i] + w.gs_actor[i];
+    if (gSp)
+      for (int64_t i = 0; i < BO; ++i) w.g[i] += gSp[t * BO + i];
+  }
+  return grads;
+}
+
+// ---------------------------------------------------------------------------------------
+// The module's functions (float32 and float64)
+// ---------------------------------------------------------------------------------------
+enum class Kind { ACCELERATION = 1, STEP = 2 };
+
+// The intermediates of one forward / step_forward, held for its backward.
+struct SavedTensors {
+  Buffer buf;
+  Kind kind;
+  int64_t B;
+  at::ScalarType dtype;
+};
+
+template <typename F>
+auto dispatch(at::ScalarType st, F&& f) {
+  if (st == at::kDouble) return f(double());
+  return f(float());
+}
+
+void check_saved(const SavedTensors& sv, Kind kind, at::ScalarType st, const char* fn) {
+  TORCH_CHECK(sv.kind == kind, fn, ": these intermediates are of another kernel function");
+  TORCH_CHECK(sv.dtype == st, fn, ": the gradient's dtype differs from the forward's");
+}
+
+// Output tensors for parameter gradients (the V-net's output bias: none); all undefined without wgrad
+template <typename T>
+std::vector<Tensor> gradient_tensors(const std::vector<Tensor>& prm, bool wgrad, std::vector<T*>& ptrs) {
+  std::vector<Tensor> res(prm.size());
+  ptrs.assign(prm.size(), nullptr);
+  if (!wgrad) return res;
+  for (size_t i = 0; i + 1 < prm.size(); ++i) {
+    res[i] = at::empty(prm[i].sizes(), prm[i].options());
+    ptrs[i] = res[i].data_ptr<T>();
   }
   return res;
 }
 
-// ---------------------------------------------------------------------------------------
-// A whole imagined rollout of behaviour learning: the tanh-Gaussian actor (a ReLU MLP) and
-// the LNN step, T times, forward and adjoint (actor weights only; the LNN is frozen there).
-// Same expressions as the agent's Actor.sample (physmbrl.agents) and DynamicsModel.imagine; kept
-// here so that a behaviour rollout is one call instead of T actor and step nodes in autograd.
-// ---------------------------------------------------------------------------------------
-constexpr double LOG_SQRT_2PI = 0.91893853320467274178;  // 0.5 * log(2 pi)
+std::tuple<Tensor, SavedTensors> forward(const Config& c, const Tensor& q_, const Tensor& v_, const Tensor& tau_,
+                                         const std::vector<Tensor>& prm) {
+  const at::ScalarType st = float_dtype(q_, "q");
+  TORCH_CHECK(q_.dim() == 2 && q_.size(1) == c.n, "q must be (B, n)");
+  const int64_t B = q_.size(0), n = c.n;
+  const Tensor q = q_.contiguous(), v = checked(v_, {B, n}, st, "v"), tau = checked(tau_, {B, n}, st, "tau");
+  return dispatch(st, [&](auto zero) -> std::tuple<Tensor, SavedTensors> {
+    using T = decltype(zero);
+    Acceleration<T> acc(c, prm, st);
+    typename Acceleration<T>::Saved s;
+    typename Acceleration<T>::Scratch w;
+    Buffer saved = carve_buffer<T>([&](Carver<T>& cv) { acc.carve(cv, B, s); });
+    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { acc.carve(cv, B, w); });
+    acc.forward(B, q.data_ptr<T>(), v.data_ptr<T>(), n, tau.data_ptr<T>(), s, w);
+    Tensor qdd = at::empty({B, n}, q.options());
+    std::memcpy(qdd.data_ptr<T>(), s.qdd, B * n * sizeof(T));
+    return {qdd, SavedTensors{saved, Kind::ACCELERATION, B, st}};
+  });
+}
 
-struct ImagineSaved {
-  std::vector<Tensor> S;                      // s_0 .. s_T
-  std::vector<std::vector<Tensor>> act;       // per step: h_1..h_{K-1}, raw, std, a, 1 - a^2, clamped
-  std::vector<SavedTensors> dyn;              // per step: the LNN step's intermediates
-};
+// [q_bar, v_bar, tau_bar, *param grads] (param grads undefined without wgrad; the V-net's output bias: none)
+std::vector<Tensor> backward(const Config& c, const Tensor& qdd_bar_, const SavedTensors& sv,
+                             const std::vector<Tensor>& prm, bool wgrad) {
+  check_saved(sv, Kind::ACCELERATION, qdd_bar_.scalar_type(), "backward");
+  const int64_t B = sv.B, n = c.n;
+  const Tensor qdd_bar = checked(qdd_bar_, {B, n}, sv.dtype, "qdd_bar");
+  return dispatch(sv.dtype, [&](auto zero) {
+    using T = decltype(zero);
+    Acceleration<T> acc(c, prm, sv.dtype);
+    typename Acceleration<T>::Saved s;
+    typename Acceleration<T>::Scratch w;
+    recarve<T>(sv.buf, [&](Carver<T>& cv) { acc.carve(cv, B, s); });
+    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { acc.carve(cv, B, w); });
+    std::vector<Tensor> res;
+    for (int i = 0; i < 3; ++i) res.push_back(at::empty({B, n}, qdd_bar.options()));
+    std::vector<T*> gp;
+    std::vector<Tensor> grads = gradient_tensors<T>(prm, wgrad, gp);
+    acc.backward(B, qdd_bar.data_ptr<T>(), s, w, res[0].data_ptr<T>(), res[1].data_ptr<T>(), res[2].data_ptr<T>(),
+                 wgrad ? gp.data() : nullptr, false);
+    res.insert(res.end(), grads.begin(), grads.end());
+    return res;
+  });
+}
 
+// The saved buffer of step_forward: its own copies of obs and action (returned), then LnnStep::Saved
+template <typename T>
+std::pair<T*, T*> carve_step(Carver<T>& cv, const LnnStep<T>& step, int64_t B, typename LnnStep<T>::Saved& s) {
+  T* obs = cv.take(B * step.obs_dim());
+  T* action = cv.take(B * step.action_dim());
+  step.carve(cv, B, s);
+  s.obs = obs;
+  s.action = action;
+  return {obs, action};
+}
+
+std::tuple<Tensor, SavedTensors> step_forward(const Config& c, const Tensor& obs_, const Tensor& action_,
+                                              const Tensor& action_to_torque, double dt,
+                                              const std::vector<Tensor>& prm) {
+  const at::ScalarType st = float_dtype(obs_, "obs");
+  TORCH_CHECK(action_.device().is_cpu(), "the native LNN kernel runs on CPU tensors only");
+  const int64_t od = c.n_p + 2 * c.n_r + c.n, m = action_to_torque.size(0);
+  TORCH_CHECK(obs_.dim() == 2 && obs_.size(1) == od, "obs must be (B, ", od, ")");
+  const int64_t B = obs_.size(0);
+  TORCH_CHECK(action_.dim() == 2 && action_.size(0) == B && action_.size(1) == m, "action must be (B, ", m, ")");
+  TORCH_CHECK(action_.scalar_type() == st, "obs and action must have the same dtype");
+  const Tensor obs = obs_.contiguous(), action = action_.contiguous();
+  return dispatch(st, [&](auto zero) -> std::tuple<Tensor, SavedTensors> {
+    using T = decltype(zero);
+    LnnStep<T> step(c, action_to_torque, dt, prm, st);
+    typename LnnStep<T>::Saved s;
+    typename LnnStep<T>::Scratch w;
+    std::pair<T*, T*> copies;
+    Buffer saved = carve_buffer<T>([&](Carver<T>& cv) { copies = carve_step(cv, step, B, s); });
+    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { step.carve(cv, B, w); });
+    std::memcpy(copies.first, obs.data_ptr<T>(), B * od * sizeof(T));
+    std::memcpy(copies.second, action.data_ptr<T>(), B * m * sizeof(T));
+    Tensor out = at::empty({B, od}, obs.options());
+    step.forward(B, s, w, out.data_ptr<T>());
+    return {out, SavedTensors{saved, Kind::STEP, B, st}};
+  });
+}
+
+// [obs_bar, action_bar, *param grads] (param grads undefined without wgrad; the V-net's output bias: none)
+std::vector<Tensor> step_backward(const Config& c, const Tensor& gout_, const SavedTensors& sv,
+                                  const Tensor& action_to_torque, double dt, const std::vector<Tensor>& prm,
+                                  bool wgrad) {
+  check_saved(sv, Kind::STEP, gout_.scalar_type(), "step_backward");
+  const int64_t B = sv.B, od = c.n_p + 2 * c.n_r + c.n;
+  const Tensor gout = checked(gout_, {B, od}, sv.dtype, "the next observation's gradient");
+  return dispatch(sv.dtype, [&](auto zero) {
+    using T = decltype(zero);
+    LnnStep<T> step(c, action_to_torque, dt, prm, sv.dtype);
+    typename LnnStep<T>::Saved s;
+    typename LnnStep<T>::Scratch w;
+    recarve<T>(sv.buf, [&](Carver<T>& cv) { carve_step(cv, step, B, s); });
+    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { step.carve(cv, B, w); });
+    std::vector<Tensor> res{at::empty({B, od}, gout.options()), at::empty({B, step.action_dim()}, gout.options())};
+    std::vector<T*> gp;
+    std::vector<Tensor> grads = gradient_tensors<T>(prm, wgrad, gp);
+    step.backward(B, gout.data_ptr<T>(), s, w, res[0].data_ptr<T>(), res[1].data_ptr<T>(),
+                  wgrad ? gp.data() : nullptr);
+    res.insert(res.end(), grads.begin(), grads.end());
+    return res;
+  });
+}
+
+// An imagined rollout of the LNN: states (T+1, B, obs), log pi (T, B), the intermediates
 std::tuple<Tensor, Tensor, ImagineSaved> imagine_forward(const Config& c, const Tensor& s0, const Tensor& eps,
                                                          const Tensor& action_to_torque, double dt,
                                                          const std::vector<Tensor>& aprm,
                                                          const std::vector<Tensor>& lprm, double log_std_min,
                                                          double log_std_max) {
-  at::NoGradGuard ng;
-  const int64_t T = eps.size(0), m = eps.size(2), KA = (int64_t)aprm.size() / 2;
-  ImagineSaved sv;
-  sv.S.push_back(s0.contiguous());
-  std::vector<Tensor> logps;
-  for (int64_t t = 0; t < T; ++t) {
-    const Tensor& s = sv.S.back();
-    const Tensor e = eps[t];
-    std::vector<Tensor> actor_saved;
-    Tensor h = s;
-    for (int64_t l = 0; l < KA - 1; ++l) {
-      h = at::addmm(aprm[2 * l + 1], h, aprm[2 * l].t()).relu_();
-      actor_saved.push_back(h);
-    }
-    Tensor out = at::addmm(aprm[2 * KA - 1], h, aprm[2 * KA - 2].t());
-    Tensor mu = out.narrow(1, 0, m), raw = out.narrow(1, m, m);
-    Tensor log_std = raw.clamp(log_std_min, log_std_max);
-    Tensor stdv = log_std.exp();
-    Tensor a = at::tanh(at::addcmul(mu, stdv, e));
-    Tensor one_minus_a2 = 1.0 - a.square();
-    Tensor one_minus_a2_clamped = one_minus_a2.clamp_min(1e-6);
-    Tensor logp = (-0.5 * e.square() - log_std - LOG_SQRT_2PI).sum(-1) - at::log(one_minus_a2_clamped).sum(-1);
-    actor_saved.insert(actor_saved.end(), {raw, stdv, a, one_minus_a2, one_minus_a2_clamped});
-    std::vector<Tensor> r = step_forward(c, s, a, action_to_torque, dt, lprm);
-    sv.S.push_back(r[0]);
-    sv.dyn.push_back(SavedTensors{std::vector<Tensor>(r.begin() + 1, r.end())});
-    sv.act.push_back(std::move(actor_saved));
-    logps.push_back(logp);
-  }
-  Tensor S = at::stack(sv.S), L = at::stack(logps);
-  return {S, L, std::move(sv)};
+  const at::ScalarType st = float_dtype(s0, "s0");
+  return dispatch(st, [&](auto zero) {
+    using T = decltype(zero);
+    LnnStep<T> step(c, action_to_torque, dt, lprm, st);
+    TanhGaussianActor<T> actor(aprm, step.obs_dim(), step.action_dim(), log_std_min, log_std_max, st);
+    return rollout_forward<T>(step, actor, Rollout::LNN, s0, eps);
+  });
 }
 
-// Gradients of the actor's parameters from those of S (T+1, B, obs) and log pi (T, B).
-std::vector<Tensor> imagine_backward(const Config& c, const Tensor& gS_, const Tensor& glogp_, const ImagineSaved& sv,
-                                     const Tensor& eps, const Tensor& action_to_torque, double dt,
-                                     const std::vector<Tensor>& aprm, const std::vector<Tensor>& lprm,
+std::vector<Tensor> imagine_backward(const Config& c, const Tensor& gS, const Tensor& glogp,
+                                     const ImagineSaved& sv, const Tensor& eps, const Tensor& action_to_torque,
+                                     double dt, const std::vector<Tensor>& aprm, const std::vector<Tensor>& lprm,
                                      double log_std_min, double log_std_max) {
-  at::NoGradGuard ng;
-  const int64_t T = eps.size(0), KA = (int64_t)aprm.size() / 2;
-  const bool have_gS = gS_.defined(), have_gl = glogp_.defined();
-  std::vector<Tensor> grads(aprm.size());
-  for (size_t i = 0; i < aprm.size(); ++i) grads[i] = at::zeros_like(aprm[i]);
-  Tensor g = have_gS ? gS_[T].clone() : at::zeros_like(sv.S[T]);
-  for (int64_t t = T - 1; t >= 0; --t) {
-    // s_{t+1} = LNN(s_t, a_t)
-    std::vector<Tensor> gl = step_backward(c, g, sv.dyn[t].t, action_to_torque, dt, lprm, false);
-    Tensor gs = gl[0], ga = gl[1];
-    // a_t, logp_t = actor(s_t, eps_t)
-    const std::vector<Tensor>& actor_saved = sv.act[t];
-    const Tensor &raw = actor_saved[KA - 1], &stdv = actor_saved[KA], &a = actor_saved[KA + 1],
-                 &one_minus_a2 = actor_saved[KA + 2], &one_minus_a2_clamped = actor_saved[KA + 3];
-    Tensor gla = have_gl ? glogp_[t].unsqueeze(-1) : at::zeros_like(a.narrow(1, 0, 1));
-    Tensor ga_tot = ga + gla * (2.0 * a / one_minus_a2_clamped) * (one_minus_a2 >= 1e-6);
-    Tensor gx = ga_tot * one_minus_a2;
-    Tensor g_raw = (gx * eps[t] * stdv - gla) * at::logical_and(raw >= log_std_min, raw <= log_std_max);
-    Tensor go = at::cat({gx, g_raw}, 1);
-    for (int64_t l = KA - 1; l >= 0; --l) {
-      const Tensor& inp = l > 0 ? actor_saved[l - 1] : sv.S[t];
-      grads[2 * l].addmm_(go.t(), inp);
-      grads[2 * l + 1].add_(go.sum(0));
-      if (l > 0) go = at::mm(go, aprm[2 * l]).mul_(actor_saved[l - 1] > 0);
-      else if (t > 0) go = at::mm(go, aprm[0]);  // s_0 comes from the replay: no gradient
+  return dispatch(sv.dtype, [&](auto zero) {
+    using T = decltype(zero);
+    LnnStep<T> step(c, action_to_torque, dt, lprm, sv.dtype);
+    TanhGaussianActor<T> actor(aprm, step.obs_dim(), step.action_dim(), log_std_min, log_std_max, sv.dtype);
+    return rollout_backward<T>(step, actor, Rollout::LNN, gS, glogp, sv, eps, aprm);
+  });
+}
+
+// An imagined rollout of a ReLU-MLP dynamics model (next obs = net([obs, clip(a) * action_scale]))
+std::tuple<Tensor, Tensor, ImagineSaved> mlp_imagine_forward(const Tensor& s0, const Tensor& eps,
+                                                             const Tensor& action_scale,
+                                                             const std::vector<Tensor>& aprm,
+                                                             const std::vector<Tensor>& dprm, double log_std_min,
+                                                             double log_std_max) {
+  const at::ScalarType st = float_dtype(s0, "s0");
+  TORCH_CHECK(s0.dim() == 2, "s0 must be (B, obs)");
+  return dispatch(st, [&](auto zero) {
+    using T = decltype(zero);
+    ReluMlpStep<T> step(dprm, action_scale, s0.size(1), st);
+    TanhGaussianActor<T> actor(aprm, step.obs_dim(), step.action_dim(), log_std_min, log_std_max, st);
+    return rollout_forward<T>(step, actor, Rollout::MLP, s0, eps);
+  });
+}
+
+std::vector<Tensor> mlp_imagine_backward(const Tensor& gS, const Tensor& glogp, const ImagineSaved& sv,
+                                         const Tensor& eps, const Tensor& action_scale,
+                                         const std::vector<Tensor>& aprm, const std::vector<Tensor>& dprm,
+                                         double log_std_min, double log_std_max) {
+  TORCH_CHECK(!aprm.empty() && aprm[0].dim() == 2, "expected the actor's parameters");
+  return dispatch(sv.dtype, [&](auto zero) {
+    using T = decltype(zero);
+    ReluMlpStep<T> step(dprm, action_scale, aprm[0].size(1), sv.dtype);
+    TanhGaussianActor<T> actor(aprm, step.obs_dim(), step.action_dim(), log_std_min, log_std_max, sv.dtype);
+    return rollout_backward<T>(step, actor, Rollout::MLP, gS, glogp, sv, eps, aprm);
+  });
+}
+
+// Mean L1 loss |net(x) - target|.mean() of a ReLU MLP (a 0-d tensor) and its parameters' gradients,
+// written into grads (contiguous, one per parameter), with autograd's conventions (d|e|/de = sign(e),
+// 0 at 0 and at NaN, as torch.sign): models.mlp.relu_mlp_l1_backward in one call.
+Tensor mlp_l1_backward(const Tensor& x_, const Tensor& target_, const std::vector<Tensor>& prm,
+                       const std::vector<Tensor>& grads) {
+  const at::ScalarType st = float_dtype(x_, "x");
+  TORCH_CHECK(x_.dim() == 2 && target_.dim() == 2 && target_.size(0) == x_.size(0),
+              "x, target must be (B, in), (B, out)");
+  const int64_t B = x_.size(0), n_out = target_.size(1);
+  const Tensor x = x_.contiguous(), target = checked(target_, {B, n_out}, st, "target");
+  TORCH_CHECK(grads.size() == prm.size(), "expected one gradient tensor per parameter");
+  for (size_t i = 0; i < prm.size(); ++i)
+    TORCH_CHECK(grads[i].defined() && grads[i].is_contiguous() && grads[i].sizes() == prm[i].sizes() &&
+                    grads[i].scalar_type() == st && grads[i].device().is_cpu(),
+                "gradient ", i, " must be a contiguous CPU tensor of its parameter's shape and dtype");
+  return dispatch(st, [&](auto zero) {
+    using T = decltype(zero);
+    const ReluMlp<T> net(prm, x.size(1), n_out, st, "ReLU MLP");
+    T *hidden, *out, *g0, *g1;
+    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) {
+      hidden = cv.take(B * net.hidden_total());
+      out = cv.take(B * n_out);
+      g0 = cv.take(B * net.widest());
+      g1 = cv.take(B * net.widest());
+    });
+    net.forward(B, x.data_ptr<T>(), hidden, out);
+    // err = out - target, loss = mean |err| (summed in long double), out = sign(err) / numel
+    const T* y = target.data_ptr<T>();
+    const int64_t N = B * n_out;
+    long double sum = 0;
+    for (int64_t i = 0; i < N; ++i) {
+      const T e = out[i] - y[i];
+      sum += std::abs(e);
+      out[i] = (T(e > T(0)) - T(e < T(0))) / T(N);
     }
-    if (t == 0) break;
-    g = gs + go;
-    if (have_gS) g = g + gS_[t];
-  }
-  return grads;
-}
-
-std::tuple<Tensor, SavedTensors> forward_py(const Config& c, const Tensor& q, const Tensor& v, const Tensor& tau,
-                                            const std::vector<Tensor>& prm) {
-  std::vector<Tensor> r = forward(c, q, v, tau, prm);
-  Tensor out = r[0];
-  return {out, SavedTensors{std::vector<Tensor>(r.begin() + 1, r.end())}};
-}
-
-std::vector<Tensor> backward_py(const Config& c, const Tensor& qdd_bar, const SavedTensors& sv,
-                                const std::vector<Tensor>& prm, bool wgrad) {
-  return backward(c, qdd_bar, sv.t, prm, wgrad);
-}
-
-std::tuple<Tensor, SavedTensors> step_forward_py(const Config& c, const Tensor& obs, const Tensor& action,
-                                                 const Tensor& action_to_torque, double dt,
-                                                 const std::vector<Tensor>& prm) {
-  std::vector<Tensor> r = step_forward(c, obs, action, action_to_torque, dt, prm);
-  Tensor out = r[0];
-  return {out, SavedTensors{std::vector<Tensor>(r.begin() + 1, r.end())}};
-}
-
-std::vector<Tensor> step_backward_py(const Config& c, const Tensor& gout, const SavedTensors& sv,
-                                     const Tensor& action_to_torque, double dt, const std::vector<Tensor>& prm,
-                                     bool wgrad) {
-  return step_backward(c, gout, sv.t, action_to_torque, dt, prm, wgrad);
+    Tensor loss = at::empty({}, x.options());
+    *loss.data_ptr<T>() = T(sum / N);
+    std::vector<T*> gp;
+    for (const Tensor& g : grads) gp.push_back(g.data_ptr<T>());
+    net.backward(B, x.data_ptr<T>(), hidden, out, g0, g1, gp.data(), false, nullptr);
+    return loss;
+  });
 }
 
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.doc() = "physmbrl: native LNN acceleration (closed form) and its adjoint";
+  m.doc() = "physmbrl: native LNN acceleration (closed form) and its adjoint, the LNN step, imagined rollouts, "
+            "a ReLU MLP's L1 loss gradient";
   pybind11::class_<Config>(m, "Config")
       .def(pybind11::init<int64_t, std::vector<int64_t>, std::vector<int64_t>, int64_t, double,
                           std::vector<int64_t>, std::vector<int64_t>>(),
            pybind11::arg("n"), pybind11::arg("prismatic"), pybind11::arg("revolute"), pybind11::arg("n_hidden"),
            pybind11::arg("eps"), pybind11::arg("tril_row"), pybind11::arg("tril_col"));
   pybind11::class_<SavedTensors>(m, "SavedTensors");
-  m.def("forward", &forward_py, "q'' and the intermediates its backward needs");
-  m.def("backward", &backward_py, "gradients of (q, v, tau, *params)");
-  m.def("step_forward", &step_forward_py, "next observation (Ralston RK2) and the intermediates its backward needs");
-  m.def("step_backward", &step_backward_py, "gradients of (obs, action, *params)");
+  m.def("forward", &forward, "q'' and the intermediates its backward needs");
+  m.def("backward", &backward, "gradients of (q, v, tau, *params)");
+  m.def("step_forward", &step_forward, "next observation (Ralston RK2) and the intermediates its backward needs");
+  m.def("step_backward", &step_backward, "gradients of (obs, action, *params)");
   pybind11::class_<ImagineSaved>(m, "ImagineSaved");
-  m.def("imagine_forward", &imagine_forward, "states (T+1, B, obs), log pi (T, B) of an imagined rollout");
+  m.def("imagine_forward", &imagine_forward, "states (T+1, B, obs), log pi (T, B) of an imagined LNN rollout");
   m.def("imagine_backward", &imagine_backward, "gradients of the actor's parameters");
+  m.def("mlp_imagine_forward", &mlp_imagine_forward,
+        "states (T+1, B, obs), log pi (T, B) of an imagined rollout of a ReLU-MLP dynamics model");
+  m.def("mlp_imagine_backward", &mlp_imagine_backward, "gradients of the actor's parameters");
+  m.def("mlp_l1_backward", &mlp_l1_backward,
+        "mean L1 loss of a ReLU MLP; its parameters' gradients written into the given tensors");
+  m.def("direct_blas", &direct_blas, "whether the matrix products call BLAS directly (else through ATen)");
+  m.def("use_direct_blas", [](bool on) { aten_products = !on; },
+        "tests: False routes the matrix products through ATen, as on a torch build without BLAS symbols");
+  m.def("record_products", [](bool on) {
+        std::vector<std::array<int64_t, 3>> done;
+        if (recorded_products) done.swap(*recorded_products);
+        recorded_products.reset(on ? new std::vector<std::array<int64_t, 3>>() : nullptr);
+        return done;
+      }, "benchmarks: start (True) or stop (False) recording the (M, N, K) of the kernel's matrix products; "
+         "returns those recorded since the last start");
 }

@@ -1,13 +1,16 @@
 """The native (C++) kernel of the LNN's fast path: its build and load, and its autograd nodes.
 
 ``lnn_native.cpp`` computes the same closed-form acceleration and hand-derived adjoint as
-:mod:`.torch_kernel`, line for line, with the matrix products on torch's BLAS and every
-elementwise and n x n step fused into plain loops: at the agent's batch of 64 the per-op
-overhead of the pure-torch version's hundreds of small tensor ops, not the arithmetic,
-is its cost.  On top of the acceleration the kernel has the whole observation-space RK2
-step and a whole imagined rollout (the actor's tanh-Gaussian sampling and the LNN step, T
-times), each with its adjoint, so that one model-learning batch or one behaviour rollout is
-one call without an autograd graph per op.
+:mod:`.torch_kernel`, line for line, with the matrix products on BLAS (called directly on raw
+pointers) and every elementwise and n x n step fused into plain loops over one workspace per
+call: at the agent's batch of 64 the per-op overhead of the pure-torch version's hundreds of
+small tensor ops, not the arithmetic, is its cost, and a kernel call dispatches no ATen op
+but the allocations of the tensors it returns.  On top of the acceleration the kernel has the
+whole observation-space RK2 step and a whole imagined rollout (the actor's tanh-Gaussian
+sampling and the LNN step, T times), each with its adjoint, so that one model-learning batch
+or one behaviour rollout is one call without an autograd graph per op.  The same rollout runs
+with a ReLU-MLP dynamics model's step instead (the DNN's :meth:`~physmbrl.models.DNN.imagine`,
+node :class:`NativeMLPImagination`): the extension and all its autograd nodes live here.
 
 It is built with torch's extension builder (ninja and a C++ compiler) on first use into
 ``$PHYSMBRL_CACHE/torch_ext`` (default ``~/.cache/physmbrl/torch_ext``), keyed by the
@@ -226,6 +229,32 @@ class NativeImagination(torch.autograd.Function):
                                          *ctx.log_std_range)
         del ctx.intermediates
         return (None,) * 9 + tuple(grads)
+
+
+class NativeMLPImagination(torch.autograd.Function):
+    """:class:`NativeImagination` for a ReLU-MLP dynamics model (the DNN): T steps of
+    ``a, logp = actor.sample(s, eps[t]); s = net([s, clip(a, -1, 1) * action_scale])``, as one
+    node of the kernel (``mlp_imagine_forward`` / ``mlp_imagine_backward``); differentiable with
+    respect to the actor's parameters only (the model's ``model_params`` are frozen, ``s0`` is data).
+    """
+
+    @staticmethod
+    def forward(ctx, ext, action_scale, model_params, log_std_min, log_std_max, s0, eps, *actor_params):
+        states, logp, ctx.intermediates = ext.mlp_imagine_forward(s0, eps, action_scale, list(actor_params),
+                                                                  model_params, log_std_min, log_std_max)
+        ctx.ext, ctx.action_scale, ctx.model_params = ext, action_scale, model_params
+        ctx.log_std_range = (log_std_min, log_std_max)
+        ctx.save_for_backward(eps, *actor_params)
+        return states, logp
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, states_bar, logp_bar):
+        eps, *actor_params = ctx.saved_tensors
+        grads = ctx.ext.mlp_imagine_backward(states_bar, logp_bar, ctx.intermediates, eps, ctx.action_scale,
+                                             actor_params, ctx.model_params, *ctx.log_std_range)
+        del ctx.intermediates
+        return (None,) * 7 + tuple(grads)
 
 
 @torch.no_grad()
