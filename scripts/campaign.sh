@@ -13,14 +13,14 @@
 #   steps (490 learning episodes, seed 0); MBRL-DNN on acrobot towards 2 M (1990).
 # Phase 3, if time remains: a third seed (phase 1's grid, seed 2); acro-3-bot.
 #
-# DTYPE (default float64, the paper's arithmetic) goes to every `physmbrl train` run; set it to
-# float32 once the float32 evidence (scripts/float32_evidence.sh) shows it learns as well.
+# DTYPE (default float32, `physmbrl train`'s default since the float32 evidence of
+# scripts/float32_evidence.sh; float64 is the paper's arithmetic) goes to every `physmbrl train` run.
 # Afterwards: .venv/bin/physmbrl report OUT; .venv/bin/physmbrl curves OUT --paper.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PHASE=${1:-all}
 OUT=${2:-runs/campaign}
-DTYPE=${DTYPE:-float64}
+DTYPE=${DTYPE:-float32}
 PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
 SIX=reacher,pendulum,cartpole,cart2pole,acrobot,cart3pole
 sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus 2 --cpus-per-run 1 --no-progress --out "$OUT" "$@"; }

@@ -17,7 +17,8 @@ from physmbrl.agents.mbrl.networks import Actor
 torch.set_num_threads(1)
 TINY = dict(random_episodes=1, model_batches=4, behaviour_batches=3, episode_length=30, horizon=4,
             heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(32, 32), critic_hidden=(32, 32),
-            model_hidden=(16, 16), reward_hidden=(16, 16), target_update_every=2)
+            model_hidden=(16, 16), reward_hidden=(16, 16), target_update_every=2,
+            dtype="float64")  # the exact-mean checks below need float64 arithmetic (the default is float32)
 
 
 def _agent(model="dnn", **kw):

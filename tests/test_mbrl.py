@@ -22,7 +22,8 @@ torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parent.parent
 TINY = dict(random_episodes=1, model_batches=20, behaviour_batches=3, episode_length=30, horizon=4,
             heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(32, 32), critic_hidden=(32, 32),
-            model_hidden=(16, 16), reward_hidden=(16, 16), target_update_every=2)
+            model_hidden=(16, 16), reward_hidden=(16, 16), target_update_every=2,
+            dtype="float64")  # these tests compare with float64 references (the default is float32)
 TIME_COLUMNS = {"wall_time", "model_time", "behaviour_time", "env_time"}
 
 
@@ -137,7 +138,7 @@ def test_native_imagination_matches_step_by_step(system):
 
     if load_lnn_extension() is None:
         pytest.skip("no native kernel here")
-    ag = MBRLAgent(MBRLConfig(urdf=system, model="lnn", random_episodes=1, seed=3))
+    ag = MBRLAgent(MBRLConfig(urdf=system, model="lnn", random_episodes=1, seed=3, dtype="float64"))
     ag.collect_random()
     m = ag.action_dim
     with torch.no_grad():  # spread log std over rows: some below -20, some above 2, most inside
@@ -176,7 +177,7 @@ def test_direct_native_lnn_model_batch_equals_autograd():
         pytest.skip("no native kernel here")
     agents = []
     for direct in (True, False):
-        ag = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", random_episodes=1, seed=5))
+        ag = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", random_episodes=1, seed=5, dtype="float64"))
         ag.collect_random()
         ag.dynamics.direct_native = direct
         agents.append(ag)
@@ -189,7 +190,7 @@ def test_direct_native_lnn_model_batch_equals_autograd():
         assert float(res[0][0]) == pytest.approx(float(res[1][0]), rel=1e-13, abs=0)
     p0, p1 = agents[0].flat["dynamics"].param.detach(), agents[1].flat["dynamics"].param.detach()
     assert float((p0 - p1).abs().max()) <= 1e-13
-    fresh = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", seed=5)).flat["dynamics"].param.detach()
+    fresh = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", seed=5, dtype="float64")).flat["dynamics"].param.detach()
     assert float((p0 - fresh).abs().max()) > 1e-6
 
 

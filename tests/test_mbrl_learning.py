@@ -17,7 +17,7 @@ torch.set_num_threads(1)
 def _agent(system="pendulum", model="dnn", **kw):
     base = dict(urdf=system, model=model, random_episodes=2, episode_length=60, heldout_every=7, heldout_size=100,
                 model_batches=0, behaviour_batches=0, eval_episodes=0, actor_hidden=(32, 32),
-                critic_hidden=(32, 32))
+                critic_hidden=(32, 32), dtype="float64")  # exact comparisons with the float64 simulator
     return MBRLAgent(MBRLConfig(**{**base, **kw}))
 
 
@@ -107,7 +107,10 @@ def test_defaults_are_the_papers_tables_2_and_3():
                   behaviour_batch_size=64, behaviour_batches=1_000, horizon=16, gamma=0.99, lam=0.95,
                   entropy_weight=1e-4, grad_clip=100.0, lr=3e-4)
     assert {k: getattr(c, k) for k in table2} == table2
-    assert (c.episode_length, c.target_update_every, c.weight_decay, c.dtype) == (1000, 100, 0.01, "float64")
+    assert (c.episode_length, c.target_update_every, c.weight_decay) == (1000, 100, 0.01)
+    # the paper computes in float64; physmbrl's default is float32, which learns as well
+    # (benchmarks/RESULTS.md, "float32 against float64"); --dtype float64 is the paper's arithmetic
+    assert c.dtype == "float32"
     ag = MBRLAgent(MBRLConfig(urdf="cart3pole", model="lnn", random_episodes=1))
     m, n, obs = 2, 4, 11  # cart3pole: 2 actuators, 4 joints, 11 observations
 

@@ -148,7 +148,7 @@ def mbrl_run(tmp_path_factory):
     cfg = MBRLConfig(urdf="pendulum", model="dnn", episodes=1, random_episodes=1, model_batches=20,
                      behaviour_batches=3, episode_length=30, horizon=4, heldout_every=5, heldout_size=20,
                      eval_episodes=1, actor_hidden=(32, 32), critic_hidden=(32, 32), model_hidden=(16, 16),
-                     reward_hidden=(16, 16), target_update_every=2)
+                     reward_hidden=(16, 16), target_update_every=2, dtype="float64")
     train(cfg, d, progress=False)
     return d, cfg
 

@@ -56,7 +56,8 @@ class MBRLConfig:
     heldout_every: int = option(50, "Every this-many-th environment transition is held out (not trained on); "
                                     "0: none.")
     heldout_size: int = option(1000, "Capacity of the held-out buffer (the newest held-out transitions are kept).")
-    dtype: str = option("float64", "Floating-point type of networks and buffers: float64 (paper) or float32.")
+    dtype: str = option("float32", "Floating-point type of networks and buffers: float32 (default: learns as well "
+                                   "and is 1.4-2x faster, benchmarks/RESULTS.md) or float64 (the paper's arithmetic).")
     threads: int = option(1, "torch intra-op threads.")
 
 
