@@ -12,10 +12,15 @@ and test_mbrl.py: its direct calls against the step-by-step autograd versions):
   passes; an imagined action is a tanh, so it never lies beyond the clip range): float64 to
   1e-10; float32 as close to a float64 reference as the generic float32 loop is;
 - the native L1 loss gradient of a ReLU MLP (model learning of the DNN and the reward model)
-  against the torch ops it replaces.
+  against the torch ops it replaces;
+- with two torch threads, the step and the rollouts split their batch into two row chunks run in
+  parallel: the same numbers as one thread up to summation order, and reproducible bit for bit.
 """
 
 import copy
+import os
+import sys
+import threading
 from collections import Counter
 
 import numpy as np
@@ -347,3 +352,127 @@ def test_relu_mlp_l1_backward_native_equals_the_torch_ops(dtype, tol):
     relu_mlp_l1_backward(net, x, y)
     for p, g in zip(params, out[False][1:]):
         assert float((p.grad - g).abs().max()) <= tol * max(1.0, float(g.abs().max()))
+
+
+def parallel_build():
+    """Skip where the kernel cannot run its row chunks in parallel (an OpenMP runtime without
+    GOMP_parallel); on Linux with an OpenMP torch (libgomp) it must."""
+    ext = need_native()
+    if sys.platform.startswith("linux") and torch.backends.openmp.is_available():
+        assert ext.parallel_chunks()
+    if not ext.parallel_chunks():
+        pytest.skip("this build runs row chunks serially")
+
+
+def worker_cpu_seconds() -> float:
+    """CPU time of this process's threads but the calling one (Linux)."""
+    me, total = threading.get_native_id(), 0
+    for tid in os.listdir("/proc/self/task"):
+        if int(tid) != me:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_two_threads_run_the_chunks_on_torchs_pool_without_extra_threads():
+    """The second chunk runs on another thread (it spends CPU time), one of torch's OpenMP pool:
+    no thread is created by the calls (MKL starts no nested team inside a chunk)."""
+    ext = need_native()
+    parallel_build()
+    calls = Calls(ext, DT)
+    try:
+        torch.set_num_threads(2)
+        if torch.get_num_threads() != 2:
+            pytest.skip("torch cannot use 2 threads here")
+        a = torch.randn(512, 512, dtype=DT)
+        (a @ a).sum()  # torch's pool is up
+        n_threads, cpu = len(os.listdir("/proc/self/task")), worker_cpu_seconds()
+        for _ in range(20):
+            calls.imagine()
+        assert len(os.listdir("/proc/self/task")) == n_threads
+        assert worker_cpu_seconds() - cpu > 0.02  # of ~0.1 s per call
+    finally:
+        torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("B", [64, 47])
+@pytest.mark.parametrize("name", ["step", "imagine", "mlp_imagine"])
+def test_two_threads_split_the_batch_and_agree_with_one(name, B):
+    """With 2 torch threads the LNN step and the rollouts (LNN, DNN) run their batch as 2 row
+    chunks in parallel (47 rows: 24 + 23), each chunk's parameter gradients summed after:
+    outputs and gradients equal the single-threaded ones up to rounding (float64, 1e-12 of
+    each quantity's scale), and a second 2-thread call gives the same bits (fixed chunks, fixed
+    summation order).  One thread: one chunk (the single-threaded code)."""
+    ext = need_native()
+    parallel_build()
+    calls = Calls(ext, DT, B=B)
+    assert torch.get_num_threads() == 1 and ext.row_chunks(B) == 1
+    one = getattr(calls, name)()
+    try:
+        torch.set_num_threads(2)
+        if torch.get_num_threads() != 2:
+            pytest.skip("torch cannot use 2 threads here")
+        assert ext.row_chunks(B) == 2 and ext.row_chunks(31) == 1  # at least 16 rows a chunk
+        two = getattr(calls, name)()
+        again = getattr(calls, name)()
+    finally:
+        torch.set_num_threads(1)
+    assert len(one) == len(two) == len(again) == calls.outputs[name] + (name == "step")  # the V-net's output bias: None
+    for a, b, c in zip(one, two, again):
+        assert (a is None) == (b is None) == (c is None)
+        if a is None:
+            continue
+        assert torch.equal(b, c)
+        assert float((a - b).abs().max()) <= 1e-12 * max(1.0, float(a.abs().max())), name
+    assert all(float(g.abs().max()) > 0 for g in one[2:] if g is not None)
+
+
+@pytest.mark.parametrize("name", ["step", "imagine", "mlp_imagine"])
+def test_two_thread_float32_calls_are_reproducible(name):
+    """float32 with 2 threads: the same bits call after call, and finite."""
+    ext = need_native()
+    parallel_build()
+    calls = Calls(ext, torch.float32)
+    try:
+        torch.set_num_threads(2)
+        if torch.get_num_threads() != 2:
+            pytest.skip("torch cannot use 2 threads here")
+        assert ext.row_chunks(64) == 2
+        first, second = getattr(calls, name)(), getattr(calls, name)()
+    finally:
+        torch.set_num_threads(1)
+    for a, b in zip(first, second):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert torch.equal(a, b) and bool(torch.isfinite(a).all())
+
+
+def test_a_backward_uses_its_forwards_chunks():
+    """The intermediates record the forward's chunking: a backward after the thread count changed
+    reads them right (the same gradients as a backward on the forward's thread count)."""
+    ext = need_native()
+    parallel_build()
+    calls = Calls(ext, DT)
+    e, a2t, dt = ext, calls.lnn.action_to_torque, calls.lnn.dt
+    try:
+        torch.set_num_threads(2)
+        if torch.get_num_threads() != 2:
+            pytest.skip("torch cannot use 2 threads here")
+        y, sv = e.step_forward(calls.cfg, calls.obs, calls.act, a2t, dt, calls.prm)
+        ref = e.step_backward(calls.cfg, calls.g_obs, sv, a2t, dt, calls.prm, True)
+        y, sv = e.step_forward(calls.cfg, calls.obs, calls.act, a2t, dt, calls.prm)
+        S, logp, isv = e.imagine_forward(calls.cfg, calls.obs, calls.eps, a2t, dt, calls.aprm, calls.prm, -20.0, 2.0)
+        iref = e.imagine_backward(calls.cfg, calls.gS, calls.glogp, isv, calls.eps, a2t, dt, calls.aprm, calls.prm,
+                                  -20.0, 2.0)
+        S, logp, isv = e.imagine_forward(calls.cfg, calls.obs, calls.eps, a2t, dt, calls.aprm, calls.prm, -20.0, 2.0)
+    finally:
+        torch.set_num_threads(1)
+    got = e.step_backward(calls.cfg, calls.g_obs, sv, a2t, dt, calls.prm, True)
+    igot = e.imagine_backward(calls.cfg, calls.gS, calls.glogp, isv, calls.eps, a2t, dt, calls.aprm, calls.prm,
+                              -20.0, 2.0)
+    for a, b in zip(list(ref) + list(iref), list(got) + list(igot)):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert torch.equal(a, b)

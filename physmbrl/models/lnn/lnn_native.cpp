@@ -15,6 +15,11 @@
 // the tensors it returns.  Where a torch build does not export the BLAS symbols, the products
 // fall back to at::mm_out / addmm_ on tensors wrapping the pointers.
 //
+// Threads.  With torch's intra-op thread count above 1, the LNN step and the imagined rollouts
+// (forward and adjoint) split their batch's rows into one chunk per thread and run the chunks in
+// parallel, each on single-threaded BLAS and its own pieces of the buffers, the parameters'
+// gradients summed in chunk order after (see RowChunks); with one thread nothing changes.
+//
 // The acceleration computes the quantities of torch_kernel.py (acceleration_forward /
 // acceleration_backward, same names, same order).  Two things differ only in layout:
 //  - the L-net's forward pass and its JVP share each matrix product: the rows [h; h_dot] are
@@ -28,6 +33,7 @@
 //
 // One file because it is one extension module: the step, the rollouts and their adjoints reuse
 // the acceleration, the ReLU MLP and the actor below.
+#include <ATen/Parallel.h>
 #include <torch/extension.h>
 
 #include <algorithm>
@@ -37,7 +43,10 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <exception>
+#include <functional>
 #include <memory>
+#include <mutex>
 #include <tuple>
 #include <vector>
 
@@ -50,6 +59,9 @@ void sgemm_(const char* transa, const char* transb, const int* m, const int* n, 
 void dgemm_(const char* transa, const char* transb, const int* m, const int* n, const int* k, const double* alpha,
             const double* a, const int* lda, const double* b, const int* ldb, const double* beta, double* c,
             const int* ldc) __attribute__((weak));
+// MKL's thread count of the calling thread (returns the previous one; 0: the global setting): the C
+// function, which mkl_service.h names mkl_set_num_threads_local (the lowercase symbol is Fortran's, int*)
+int MKL_Set_Num_Threads_Local(int nt) __attribute__((weak));
 }
 
 #pragma GCC diagnostic ignored "-Wpsabi"  // 32-byte vector arguments of inlined helpers: no ABI crosses a call
@@ -64,6 +76,7 @@ using at::Tensor;
 bool aten_products = false;  // tests: the ATen fallback even where BLAS is exported (use_direct_blas(False))
 // benchmarks: while set (record_products), the (M, N, K) of every product, which ATen's profiler no longer sees
 std::unique_ptr<std::vector<std::array<int64_t, 3>>> recorded_products;
+std::mutex recorded_products_mutex;  // products of row chunks run in parallel (see RowChunks)
 
 bool direct_blas() { return !aten_products && sgemm_ != nullptr && dgemm_ != nullptr; }
 
@@ -91,7 +104,10 @@ void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* 
   }
   if (direct_blas()) {
     TORCH_CHECK(std::max({M, N, K, lda, ldb, ldc}) <= INT_MAX, "native kernel: matrix too large for BLAS");
-    if (recorded_products) recorded_products->push_back({M, N, K});  // (the fallback's are ATen ops)
+    if (recorded_products) {  // (the fallback's are ATen ops)
+      std::lock_guard<std::mutex> lock(recorded_products_mutex);
+      recorded_products->push_back({M, N, K});
+    }
     // row-major C = op(A) op(B) is column-major C^T = op(B)^T op(A)^T: the operands swap places
     // (as torch's at::mm does for row-major operands)
     const char ta = trans_b ? 'T' : 'N', tb = trans_a ? 'T' : 'N';
@@ -205,6 +221,156 @@ void recarve(const Buffer& buf, Layout&& layout) {
   TORCH_CHECK(count.used() == buf.size(), "native kernel: these intermediates are of other parameter shapes");
   Carver<T> carve(buf.data<T>());
   layout(carve);
+}
+
+// ---------------------------------------------------------------------------------------
+// Row chunks: a call's batch split across torch's intra-op threads
+// ---------------------------------------------------------------------------------------
+// With torch's intra-op thread count above 1, the calls that pay for it (the LNN step and the
+// imagined rollouts, forward and adjoint) split their batch's rows into chunks, one per thread
+// (at least kMinChunkRows rows each: B = 64 on 2 threads is 2 x 32), and run each chunk's whole
+// computation in parallel (torch's own OpenMP pool, warm between calls: see for_each_chunk) on
+// its own pieces of the call's buffers, with single-threaded BLAS: inside an OpenMP parallel
+// region MKL runs sequentially by itself (nested parallelism is off), and mkl_set_num_threads_local(1)
+// makes sure where MKL exports it (the calls create no thread: test_native_kernel.py).  At the agent's batch of 64 this grain pays where MKL's own
+// threading of each small product does not (its products are too small to split well).
+// Rows are independent, so a chunk's outputs are the whole batch's rows up to the products'
+// rounding; the parameters' gradients, sums over rows, are each chunk's, added up after the
+// parallel region in chunk order.  The chunking is fixed by B and the thread count (and
+// recorded with the intermediates, so that a backward uses its forward's), hence a run with the
+// same thread count is reproducible; with one chunk the code is the single-threaded one, with
+// the same buffer layout.
+constexpr int64_t kMinChunkRows = 16;
+
+// at::parallel_for of torch's OpenMP backend is a template whose `omp parallel` compiles into the
+// caller, and this file is built without -fopenmp (there it would run the chunks one after the
+// other).  So there the chunks go to GOMP_parallel, what GCC compiles `omp parallel` into, of the
+// OpenMP runtime torch loaded (its own libgomp): torch's pool, as at::parallel_for would use.
+#if AT_PARALLEL_OPENMP && !defined(_OPENMP)
+#define PHYSMBRL_GOMP_PARALLEL 1
+extern "C" {
+void GOMP_parallel(void (*fn)(void*), void* data, unsigned num_threads, unsigned flags) __attribute__((weak));
+int omp_get_thread_num(void) __attribute__((weak));
+int omp_get_num_threads(void) __attribute__((weak));
+}
+#endif
+
+// whether chunks run in parallel (else there is always one chunk)
+bool parallel_chunks() {
+#ifdef PHYSMBRL_GOMP_PARALLEL
+  return GOMP_parallel != nullptr && omp_get_thread_num != nullptr && omp_get_num_threads != nullptr;
+#else
+  return true;
+#endif
+}
+
+struct RowChunks {  // chunk c: the rows first[c] .. first[c] + rows[c] - 1
+  std::vector<int64_t> first, rows;
+  int64_t count() const { return (int64_t)rows.size(); }
+};
+
+// B rows in C chunks, as equal as they can be (the first B % C chunks one row longer)
+RowChunks split_rows(int64_t B, int64_t C) {
+  TORCH_CHECK(C >= 1 && (C == 1 || C <= B), "native kernel: cannot split ", B, " rows into ", C, " chunks");
+  RowChunks ch;
+  for (int64_t c = 0, r = 0; c < C; ++c) {
+    const int64_t n = B / C + (c < B % C ? 1 : 0);
+    ch.first.push_back(r);
+    ch.rows.push_back(n);
+    r += n;
+  }
+  return ch;
+}
+
+// The number of chunks for a batch of B rows now: 1 with one thread, or inside a parallel region
+int64_t chunk_count(int64_t B) {
+  if (at::in_parallel_region() || !parallel_chunks()) return 1;
+  return std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), B / kMinChunkRows));
+}
+
+// The calling thread's MKL on one thread while it lives (where MKL exports the setting)
+class SequentialBlas {
+ public:
+  SequentialBlas() : on_(MKL_Set_Num_Threads_Local != nullptr) {
+    if (on_) prev_ = MKL_Set_Num_Threads_Local(1);
+  }
+  ~SequentialBlas() {
+    if (on_) MKL_Set_Num_Threads_Local(prev_);
+  }
+  SequentialBlas(const SequentialBlas&) = delete;
+  SequentialBlas& operator=(const SequentialBlas&) = delete;
+
+ private:
+  bool on_;
+  int prev_ = 0;
+};
+
+#ifdef PHYSMBRL_GOMP_PARALLEL
+// One parallel region's work: thread k of the team runs the chunks k, k + team size, ...; the
+// first exception is rethrown after the region
+struct ChunkRegion {
+  const std::function<void(int64_t)>* f;
+  int64_t C;
+  std::mutex m;
+  std::exception_ptr error;
+
+  static void run(void* p) {
+    auto* r = static_cast<ChunkRegion*>(p);
+    try {
+      SequentialBlas sequential;
+      const int64_t team = std::max(1, omp_get_num_threads());
+      for (int64_t c = omp_get_thread_num(); c < r->C; c += team) (*r->f)(c);
+    } catch (...) {
+      std::lock_guard<std::mutex> lock(r->m);
+      if (!r->error) r->error = std::current_exception();
+    }
+  }
+};
+#endif
+
+// f(c) for every chunk c < C: in the calling thread if C = 1, else in parallel, one chunk per thread
+template <typename F>
+void for_each_chunk(int64_t C, const F& f) {
+  if (C == 1) {
+    f(int64_t(0));
+    return;
+  }
+#ifdef PHYSMBRL_GOMP_PARALLEL
+  const std::function<void(int64_t)> fn = [&f](int64_t c) { f(c); };
+  ChunkRegion region{&fn, C, {}, nullptr};
+  GOMP_parallel(&ChunkRegion::run, &region, 0, 0);  // 0 threads: the team torch's thread count sets
+  if (region.error) std::rethrow_exception(region.error);
+#else
+  at::parallel_for(0, C, 1, [&](int64_t begin, int64_t end) {
+    SequentialBlas sequential;
+    for (int64_t c = begin; c < end; ++c) f(c);
+  });
+#endif
+}
+
+// Parameter gradients of the chunks after the first: pointers into one buffer, null where
+// `like` (chunk 0's) is null; sizes[i] elements for gradient i
+template <typename T>
+Buffer chunk_gradients(int64_t C, const std::vector<T*>& like, const std::vector<int64_t>& sizes,
+                       std::vector<std::vector<T*>>& ptrs) {
+  ptrs.assign(C, like);
+  if (C == 1) return Buffer();
+  return carve_buffer<T>([&](Carver<T>& cv) {
+    for (int64_t c = 1; c < C; ++c)
+      for (size_t i = 0; i < like.size(); ++i) ptrs[c][i] = like[i] ? cv.take(sizes[i]) : nullptr;
+  });
+}
+
+// chunk 0's gradients += those of chunks 1, 2, ... (in that order)
+template <typename T>
+void add_chunk_gradients(const std::vector<std::vector<T*>>& ptrs, const std::vector<int64_t>& sizes) {
+  for (size_t c = 1; c < ptrs.size(); ++c)
+    for (size_t i = 0; i < sizes.size(); ++i) {
+      T* dst = ptrs[0][i];
+      const T* src = ptrs[c][i];
+      if (!dst) continue;
+      for (int64_t k = 0; k < sizes[i]; ++k) dst[k] += src[k];
+    }
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1286,33 +1452,40 @@ class ReluMlpStep {
 enum class Rollout { LNN = 1, MLP = 2 };
 
 struct ImagineSaved {
-  Buffer buf;  // the states, and per step the actor's and the dynamics step's intermediates
+  Buffer buf;  // the states, and per row chunk and step the actor's and the dynamics step's intermediates
   Rollout kind;
   int64_t T, B;
   at::ScalarType dtype;
+  int64_t chunks;  // row chunks (RowChunks) of the forward
 };
 
+// The states of all rows, then per row chunk (one: the whole batch) and step the actor's and the
+// step's intermediates of the chunk's rows; a chunk's state at step t is its rows of s_t
 template <typename T, typename Step>
 struct RolloutLayout {
-  RolloutLayout(const TanhGaussianActor<T>& actor_, const Step& step_, int64_t n_steps, int64_t B_)
-      : actor(actor_), step(step_), T_(n_steps), B(B_), od(step_.obs_dim()) {}
+  RolloutLayout(const TanhGaussianActor<T>& actor_, const Step& step_, int64_t n_steps, int64_t B_,
+                const RowChunks& chunks_)
+      : actor(actor_), step(step_), T_(n_steps), B(B_), od(step_.obs_dim()), chunks(chunks_) {}
   const TanhGaussianActor<T>& actor;
   const Step& step;
   const int64_t T_, B, od;
+  const RowChunks& chunks;
   T* states = nullptr;  // s_0 .. s_T, (T+1, B, od)
-  std::vector<typename TanhGaussianActor<T>::Saved> act;
-  std::vector<typename Step::Saved> dyn;
+  std::vector<std::vector<typename TanhGaussianActor<T>::Saved>> act;  // [chunk][t]
+  std::vector<std::vector<typename Step::Saved>> dyn;
 
   void operator()(Carver<T>& cv) {
     states = cv.take((T_ + 1) * B * od);
-    act.resize(T_);
-    dyn.resize(T_);
-    for (int64_t t = 0; t < T_; ++t) {
-      actor.carve(cv, B, act[t]);
-      step.carve(cv, B, dyn[t]);
-      dyn[t].obs = states + t * B * od;
-      dyn[t].action = act[t].a;
-    }
+    const int64_t C = chunks.count();
+    act.assign(C, std::vector<typename TanhGaussianActor<T>::Saved>(T_));
+    dyn.assign(C, std::vector<typename Step::Saved>(T_));
+    for (int64_t c = 0; c < C; ++c)
+      for (int64_t t = 0; t < T_; ++t) {
+        actor.carve(cv, chunks.rows[c], act[c][t]);
+        step.carve(cv, chunks.rows[c], dyn[c][t]);
+        dyn[c][t].obs = states + (t * B + chunks.first[c]) * od;
+        dyn[c][t].action = act[c][t].a;
+      }
   }
 };
 
@@ -1346,20 +1519,28 @@ std::tuple<Tensor, Tensor, ImagineSaved> rollout_forward(const Step& step, const
   check_rollout_inputs(s0_, eps_, od, m);
   const Tensor s0 = s0_.contiguous(), eps = eps_.contiguous();
   const int64_t T_ = eps.size(0), B = s0.size(0);
-  RolloutLayout<T, Step> sv(actor, step, T_, B);
+  const RowChunks ch = split_rows(B, chunk_count(B));
+  const int64_t C = ch.count();
+  RolloutLayout<T, Step> sv(actor, step, T_, B, ch);
   Buffer saved = carve_buffer<T>(sv);
-  RolloutScratch<T, Step> w;
-  Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { w.carve(cv, actor, step, B); });
+  std::vector<RolloutScratch<T, Step>> w(C);
+  Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) {
+    for (int64_t c = 0; c < C; ++c) w[c].carve(cv, actor, step, ch.rows[c]);
+  });
   Tensor S = at::empty({T_ + 1, B, od}, s0.options()), L = at::empty({T_, B}, s0.options());
   std::memcpy(sv.states, s0.data_ptr<T>(), B * od * sizeof(T));
   const T* e = eps.data_ptr<T>();
   T* logp = L.data_ptr<T>();
-  for (int64_t t = 0; t < T_; ++t) {
-    actor.forward(B, sv.states + t * B * od, e + t * B * m, sv.act[t], w.act, logp + t * B);
-    step.forward(B, sv.dyn[t], w.dyn, sv.states + (t + 1) * B * od);
-  }
+  for_each_chunk(C, [&](int64_t c) {  // the chunk's rows r0 .. r0 + Bc - 1 of every step
+    const int64_t r0 = ch.first[c], Bc = ch.rows[c];
+    for (int64_t t = 0; t < T_; ++t) {
+      actor.forward(Bc, sv.states + (t * B + r0) * od, e + (t * B + r0) * m, sv.act[c][t], w[c].act,
+                    logp + t * B + r0);
+      step.forward(Bc, sv.dyn[c][t], w[c].dyn, sv.states + ((t + 1) * B + r0) * od);
+    }
+  });
   std::memcpy(S.data_ptr<T>(), sv.states, (T_ + 1) * B * od * sizeof(T));
-  return {S, L, ImagineSaved{saved, kind, T_, B, s0.scalar_type()}};
+  return {S, L, ImagineSaved{saved, kind, T_, B, s0.scalar_type(), C}};
 }
 
 // Gradients of the actor's parameters from those of S (T+1, B, obs) and log pi (T, B) (either undefined: 0).
@@ -1373,34 +1554,51 @@ std::vector<Tensor> rollout_backward(const Step& step, const TanhGaussianActor<T
   const Tensor eps = checked(eps_, {T_, B, m}, st, "eps");
   const Tensor gS = gS_.defined() ? checked(gS_, {T_ + 1, B, od}, st, "the states' gradient") : Tensor();
   const Tensor glogp = glogp_.defined() ? checked(glogp_, {T_, B}, st, "log pi's gradient") : Tensor();
-  RolloutLayout<T, Step> sv(actor, step, T_, B);
+  TORCH_CHECK(saved.chunks >= 1 && saved.chunks <= std::max<int64_t>(B, 1), "native kernel: bad row chunks");
+  const RowChunks ch = split_rows(B, saved.chunks);
+  const int64_t C = ch.count();
+  RolloutLayout<T, Step> sv(actor, step, T_, B, ch);
   recarve<T>(saved.buf, sv);  // the forward's pointers into its buffer
-  RolloutScratch<T, Step> w;
-  Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { w.carve(cv, actor, step, B); });
+  std::vector<RolloutScratch<T, Step>> w(C);
+  Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) {
+    for (int64_t c = 0; c < C; ++c) w[c].carve(cv, actor, step, ch.rows[c]);
+  });
   std::vector<Tensor> grads;
   std::vector<T*> gp;
+  std::vector<int64_t> sizes;
   for (const Tensor& p : aprm) {
     grads.push_back(at::empty(p.sizes(), p.options()));
     gp.push_back(grads.back().data_ptr<T>());
+    sizes.push_back(p.numel());
     std::fill(gp.back(), gp.back() + p.numel(), T(0));
   }
+  std::vector<std::vector<T*>> cgp;  // per chunk: its gradients (chunk 0: the outputs')
+  Buffer chunk_grads = chunk_gradients<T>(C, gp, sizes, cgp);
   const T *e = eps.data_ptr<T>(), *gSp = gS.defined() ? gS.data_ptr<T>() : nullptr,
           *glp = glogp.defined() ? glogp.data_ptr<T>() : nullptr;
   const int64_t BO = B * od;
-  if (gSp)
-    std::memcpy(w.g, gSp + T_ * BO, BO * sizeof(T));
-  else
-    std::fill(w.g, w.g + BO, T(0));
-  for (int64_t t = T_ - 1; t >= 0; --t) {
-    // s_{t+1} = step(s_t, a_t); a_t, logp_t = actor(s_t, eps_t)  (s_0 is data: no gradient)
-    step.backward(B, w.g, sv.dyn[t], w.dyn, w.gs, w.ga);
-    actor.backward(B, sv.states + t * BO, e + t * B * m, w.ga, glp ? glp + t * B : nullptr, sv.act[t], w.act,
-                   gp.data(), t > 0 ? w.gs_actor : nullptr);
-    if (t == 0) break;
-    for (int64_t i = 0; i < BO; ++i) w.g[i] = w.gs[i] + w.gs_actor[i];
+  for_each_chunk(C, [&](int64_t c) {  // the chunk's rows r0 .. r0 + Bc - 1 of every step
+    const int64_t r0 = ch.first[c], Bc = ch.rows[c], BOc = Bc * od;
+    const RolloutScratch<T, Step>& wc = w[c];
+    if (c > 0)
+      for (size_t i = 0; i < sizes.size(); ++i) std::fill(cgp[c][i], cgp[c][i] + sizes[i], T(0));
     if (gSp)
-      for (int64_t i = 0; i < BO; ++i) w.g[i] += gSp[t * BO + i];
-  }
+      std::memcpy(wc.g, gSp + T_ * BO + r0 * od, BOc * sizeof(T));
+    else
+      std::fill(wc.g, wc.g + BOc, T(0));
+    for (int64_t t = T_ - 1; t >= 0; --t) {
+      // s_{t+1} = step(s_t, a_t); a_t, logp_t = actor(s_t, eps_t)  (s_0 is data: no gradient)
+      step.backward(Bc, wc.g, sv.dyn[c][t], wc.dyn, wc.gs, wc.ga);
+      actor.backward(Bc, sv.states + t * BO + r0 * od, e + (t * B + r0) * m, wc.ga,
+                     glp ? glp + t * B + r0 : nullptr, sv.act[c][t], wc.act, cgp[c].data(),
+                     t > 0 ? wc.gs_actor : nullptr);
+      if (t == 0) break;
+      for (int64_t i = 0; i < BOc; ++i) wc.g[i] = wc.gs[i] + wc.gs_actor[i];
+      if (gSp)
+        for (int64_t i = 0; i < BOc; ++i) wc.g[i] += gSp[t * BO + r0 * od + i];
+    }
+  });
+  add_chunk_gradients(cgp, sizes);
   return grads;
 }
 
@@ -1415,6 +1613,7 @@ struct SavedTensors {
   Kind kind;
   int64_t B;
   at::ScalarType dtype;
+  int64_t chunks = 1;  // row chunks (RowChunks) of the forward (step_forward's; forward's: 1)
 };
 
 template <typename F>
@@ -1510,16 +1709,27 @@ std::tuple<Tensor, SavedTensors> step_forward(const Config& c, const Tensor& obs
   return dispatch(st, [&](auto zero) -> std::tuple<Tensor, SavedTensors> {
     using T = decltype(zero);
     LnnStep<T> step(c, action_to_torque, dt, prm, st);
-    typename LnnStep<T>::Saved s;
-    typename LnnStep<T>::Scratch w;
-    std::pair<T*, T*> copies;
-    Buffer saved = carve_buffer<T>([&](Carver<T>& cv) { copies = carve_step(cv, step, B, s); });
-    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { step.carve(cv, B, w); });
-    std::memcpy(copies.first, obs.data_ptr<T>(), B * od * sizeof(T));
-    std::memcpy(copies.second, action.data_ptr<T>(), B * m * sizeof(T));
+    const RowChunks ch = split_rows(B, chunk_count(B));
+    const int64_t C = ch.count();
+    std::vector<typename LnnStep<T>::Saved> s(C);  // per row chunk (one: the whole batch)
+    std::vector<typename LnnStep<T>::Scratch> w(C);
+    std::vector<std::pair<T*, T*>> copies(C);
+    Buffer saved = carve_buffer<T>([&](Carver<T>& cv) {
+      for (int64_t k = 0; k < C; ++k) copies[k] = carve_step(cv, step, ch.rows[k], s[k]);
+    });
+    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) {
+      for (int64_t k = 0; k < C; ++k) step.carve(cv, ch.rows[k], w[k]);
+    });
     Tensor out = at::empty({B, od}, obs.options());
-    step.forward(B, s, w, out.data_ptr<T>());
-    return {out, SavedTensors{saved, Kind::STEP, B, st}};
+    const T *o = obs.data_ptr<T>(), *a = action.data_ptr<T>();
+    T* y = out.data_ptr<T>();
+    for_each_chunk(C, [&](int64_t k) {
+      const int64_t r0 = ch.first[k], Bc = ch.rows[k];
+      std::memcpy(copies[k].first, o + r0 * od, Bc * od * sizeof(T));
+      std::memcpy(copies[k].second, a + r0 * m, Bc * m * sizeof(T));
+      step.forward(Bc, s[k], w[k], y + r0 * od);
+    });
+    return {out, SavedTensors{saved, Kind::STEP, B, st, C}};
   });
 }
 
@@ -1533,15 +1743,32 @@ std::vector<Tensor> step_backward(const Config& c, const Tensor& gout_, const Sa
   return dispatch(sv.dtype, [&](auto zero) {
     using T = decltype(zero);
     LnnStep<T> step(c, action_to_torque, dt, prm, sv.dtype);
-    typename LnnStep<T>::Saved s;
-    typename LnnStep<T>::Scratch w;
-    recarve<T>(sv.buf, [&](Carver<T>& cv) { carve_step(cv, step, B, s); });
-    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { step.carve(cv, B, w); });
-    std::vector<Tensor> res{at::empty({B, od}, gout.options()), at::empty({B, step.action_dim()}, gout.options())};
+    TORCH_CHECK(sv.chunks >= 1 && sv.chunks <= std::max<int64_t>(B, 1), "step_backward: bad row chunks");
+    const RowChunks ch = split_rows(B, sv.chunks);
+    const int64_t C = ch.count(), m = step.action_dim();
+    std::vector<typename LnnStep<T>::Saved> s(C);
+    std::vector<typename LnnStep<T>::Scratch> w(C);
+    recarve<T>(sv.buf, [&](Carver<T>& cv) {
+      for (int64_t k = 0; k < C; ++k) carve_step(cv, step, ch.rows[k], s[k]);
+    });
+    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) {
+      for (int64_t k = 0; k < C; ++k) step.carve(cv, ch.rows[k], w[k]);
+    });
+    std::vector<Tensor> res{at::empty({B, od}, gout.options()), at::empty({B, m}, gout.options())};
     std::vector<T*> gp;
     std::vector<Tensor> grads = gradient_tensors<T>(prm, wgrad, gp);
-    step.backward(B, gout.data_ptr<T>(), s, w, res[0].data_ptr<T>(), res[1].data_ptr<T>(),
-                  wgrad ? gp.data() : nullptr);
+    std::vector<int64_t> sizes;
+    for (const Tensor& p : prm) sizes.push_back(p.numel());
+    std::vector<std::vector<T*>> cgp;  // per chunk: its gradients (chunk 0: the outputs'), written
+    Buffer chunk_grads = chunk_gradients<T>(wgrad ? C : 1, gp, sizes, cgp);
+    const T* g = gout.data_ptr<T>();
+    T *ob = res[0].data_ptr<T>(), *ab = res[1].data_ptr<T>();
+    for_each_chunk(C, [&](int64_t k) {
+      const int64_t r0 = ch.first[k];
+      step.backward(ch.rows[k], g + r0 * od, s[k], w[k], ob + r0 * od, ab + r0 * m,
+                    wgrad ? cgp[k].data() : nullptr);
+    });
+    if (wgrad) add_chunk_gradients(cgp, sizes);
     res.insert(res.end(), grads.begin(), grads.end());
     return res;
   });
@@ -1621,6 +1848,8 @@ Tensor mlp_l1_backward(const Tensor& x_, const Tensor& target_, const std::vecto
   return dispatch(st, [&](auto zero) {
     using T = decltype(zero);
     const ReluMlp<T> net(prm, x.size(1), n_out, st, "ReLU MLP");
+    // products this small (batch 64, 64 wide) lose on more than one BLAS thread
+    SequentialBlas sequential;
     T *hidden, *out, *g0, *g1;
     Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) {
       hidden = cv.take(B * net.hidden_total());
@@ -1670,6 +1899,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("mlp_imagine_backward", &mlp_imagine_backward, "gradients of the actor's parameters");
   m.def("mlp_l1_backward", &mlp_l1_backward,
         "mean L1 loss of a ReLU MLP; its parameters' gradients written into the given tensors");
+  m.def("parallel_chunks", &parallel_chunks,
+        "whether this build runs row chunks in parallel (else there is always one chunk)");
+  m.def("row_chunks", &chunk_count,
+        "the number of row chunks (threads) a step or rollout call on a batch of B rows uses now (see RowChunks)",
+        pybind11::arg("B"));
   m.def("direct_blas", &direct_blas, "whether the matrix products call BLAS directly (else through ATen)");
   m.def("use_direct_blas", [](bool on) { aten_products = !on; },
         "tests: False routes the matrix products through ATen, as on a torch build without BLAS symbols");
