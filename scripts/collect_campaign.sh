@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Copy a campaign's small results into the repository (never checkpoints or replay buffers):
+# every run's config.json, metrics.csv and DONE marker, the campaign's COMMAND and sweep.json, and the
+# Table-1 report from metrics.csv alone (`physmbrl report --no-compute`; the MLE, solved and
+# trajectory-error columns need `physmbrl report OUT` on the checkpoints).
+#
+#   bash scripts/collect_campaign.sh [OUT] [DEST]    # defaults: runs/campaign benchmarks/results/campaign
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-runs/campaign}
+DEST=${2:-benchmarks/results/campaign}
+mkdir -p "$DEST"
+for f in COMMAND sweep.json; do [ -f "$OUT/$f" ] && cp "$OUT/$f" "$DEST/"; done
+find "$OUT" -name metrics.csv | while read -r m; do
+  d=$(dirname "$m"); rel=${d#"$OUT"/}
+  mkdir -p "$DEST/$rel"
+  cp "$m" "$d/config.json" "$DEST/$rel/" 2>/dev/null || true
+  if [ -f "$d/DONE" ]; then cp "$d/DONE" "$DEST/$rel/"; fi
+done
+OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --no-compute --out "$DEST" > /dev/null
+echo "collected $OUT into $DEST"
