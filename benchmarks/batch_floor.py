@@ -4,7 +4,10 @@ For each batch kind (model batch, behaviour batch) of acrobot MBRL-DNN and MBRL-
 paper's hyperparameters, in float32 and float64, one torch thread, CPU time (best of repeats,
 parts timed in the same process right after the whole):
 
-* total: ``MBRLAgent.model_step`` / ``behaviour_step`` on a fixed batch;
+* total: what training runs, per batch, on a fixed batch: for model batches a chunk of 200
+  end to end in the native kernel (``MBRLAgent.native_model_learning``) where it applies, else
+  ``MBRLAgent.model_step``; for behaviour batches ``behaviour_step``;
+* per-batch path (model batches): ``MBRLAgent.model_step``, one batch at a time from Python;
 * parts, each timed alone on the same inputs:
   - model batch: the dynamics loss and its gradient (``l1_loss_backward``: the LNN's native
     kernel, the DNN's closed form), the reward loss and gradient (closed form), the gradient
@@ -18,8 +21,8 @@ parts timed in the same process right after the whole):
   shapes: the time no code around the products can go below;
 * ops: how many ATen ops the batch dispatches, and how many host synchronisations
   (``aten::_local_scalar_dense``, i.e. ``.item()``/``bool(tensor)``) it makes;
-* rest = total - sum of parts (what the isolated parts do not explain: per-op dispatch
-  between them, allocation, Python).
+* rest = total (model batches: the per-batch path) - sum of parts (what the isolated parts do
+  not explain: per-op dispatch between them, allocation, Python).
 
     .venv/bin/python benchmarks/batch_floor.py [--systems acrobot] [--models dnn lnn]
         [--dtypes float32 float64] [--repeats 5]
@@ -125,13 +128,20 @@ def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
     for _ in range(3):  # the optimiser state exists, the kernel is loaded
         step()
     n = 200
-    m = {"total": best_time(step, n, repeats),
+    m = {"per-batch path": best_time(step, n, repeats),
          "dynamics loss+grad": best_time(lambda: ag.dynamics.l1_loss_backward(o, a, o1), n, repeats),
          "reward loss+grad": best_time(lambda: relu_mlp_l1_backward(ag.reward_model.net, o1, r.unsqueeze(-1)),
                                        n, repeats),
          "clip + check": best_time(lambda: bool(torch.isfinite(fd.clip_grad_norm_(1e9) + fr.clip_grad_norm_(1e9))),
                                    n, repeats),
          "AdamW": best_time(lambda: lean_adamw_step(ag.model_opt), n, repeats)}
+    # What training runs: a chunk of batches end to end in the native kernel where it applies
+    # (MBRLAgent.native_model_learning), else the per-batch path; per batch.
+    native = ag.native_model_learning()
+    m["total"] = m["per-batch path"]
+    if native is not None:
+        rep = [t.unsqueeze(0).expand(n, *t.shape).contiguous() for t in (o, a, r, o1)]
+        m["total"] = best_time(lambda: native(*rep), 1, repeats) / n
     prods, m["ops"], m["syncs"] = record_products(step)
     run, m["floor flop"] = product_replay(prods, ag.dtype)
     m["floor"] = best_time(run, n, repeats)
@@ -199,13 +209,15 @@ def main() -> None:
     for kind in ("model", "behaviour"):
         unit, scale = ("µs", 1e6) if kind == "model" else ("ms", 1e3)
         print(f"\n{kind} batch ({unit}, CPU time, 1 thread, best of {args.repeats})\n")
-        cols = ["total", *PARTS[kind], "rest", "floor", "total/floor", "products", "GFLOP/s at floor", "ops", "syncs"]
+        lead = ["total", "per-batch path"] if kind == "model" else ["total"]
+        cols = [*lead, *PARTS[kind], "rest", "floor", "total/floor", "products", "GFLOP/s at floor", "ops", "syncs"]
         print("| system | model | dtype | " + " | ".join(cols) + " |")
         print("|" + "---|" * (3 + len(cols)))
         for (system, model, dtype), res in rows:
             d = res[kind]
-            rest = d["total"] - sum(d[k] for k in PARTS[kind])
-            vals = [f"{scale * d['total']:.1f}", *[f"{scale * d[k]:.1f}" for k in PARTS[kind]], f"{scale * rest:.1f}",
+            rest = d[lead[-1]] - sum(d[k] for k in PARTS[kind])  # what the parts of the per-batch path leave
+            vals = [*[f"{scale * d[k]:.1f}" for k in lead], *[f"{scale * d[k]:.1f}" for k in PARTS[kind]],
+                    f"{scale * rest:.1f}",
                     f"{scale * d['floor']:.1f}", f"{d['total'] / d['floor']:.2f}", str(d["products"]),
                     f"{d['floor flop'] / d['floor'] / 1e9:.1f}", str(d["ops"]), str(d["syncs"])]
             print(f"| {system} | {model} | {dtype} | " + " | ".join(vals) + " |")

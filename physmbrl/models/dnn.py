@@ -9,12 +9,13 @@ so the network sees the physical torques/forces of the actuated joints, as in th
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import torch
 
 from ..observation import observation_dim  # noqa: F401 (re-exported: models.observation_dim)
-from .base import DynamicsModel
+from .base import DynamicsModel, bound_gradients
 from .mlp import is_relu_mlp, mlp, relu_mlp_l1_backward
 
 
@@ -57,6 +58,19 @@ class DNN(DynamicsModel):
         if self.closed_form_l1:
             return relu_mlp_l1_backward(self.net, self.features(obs, action), next_obs)
         return super().l1_loss_backward(obs, action, next_obs)
+
+    def native_learning_kernel(self):
+        """As :meth:`DynamicsModel.native_learning_kernel`: the native kernel's
+        ``mlp_model_learning`` (the loss of :meth:`l1_loss_backward`), with this model's
+        parameters and gradients bound; it needs ``direct_native``, a ReLU MLP on the CPU and
+        the kernel."""
+        if not self.direct_native or not self.closed_form_l1 or not self.action_scale.is_cpu:
+            return None
+        from .lnn.native import load_lnn_extension  # the LNN package, imported only when needed
+        ext = load_lnn_extension()
+        if ext is None:
+            return None
+        return functools.partial(ext.mlp_model_learning, self.action_scale, *bound_gradients(list(self.net.parameters())))
 
     def native_imagination_kernel(self, actor, s0: torch.Tensor):
         """The native extension if :meth:`imagine` may be one kernel call, else None: as

@@ -105,6 +105,9 @@ class MBRLAgent:
         self._lean_opt = lean_adamw_applies(self.model_opt) and lean_adamw_applies(self.behaviour_opt)
         # Closed-form gradient of the reward model's L1 loss (see relu_mlp_l1_backward).
         self.fast_reward = is_relu_mlp(self.reward_model.net)
+        # Model batches in chunks end to end in the native kernel where it applies
+        # (native_model_learning); False: one model_step per batch (the same numbers).
+        self.native_model = True
 
         self.replay = ReplayBuffer(cfg.replay_size, self.obs_dim, self.action_dim, dt)
         self.heldout = ReplayBuffer(cfg.heldout_size, self.obs_dim, self.action_dim, dt)
@@ -201,6 +204,35 @@ class MBRLAgent:
             lean_adamw_step(self.model_opt) if self._lean_opt else self.model_opt.step()
         return dyn_loss, rew_loss, ok
 
+    def native_model_learning(self):
+        """A function running k model batches end to end in the native kernel, or None.
+
+        ``f(O, A, R, O1) -> (losses (k, 2), ok (k))`` does for each batch what
+        :meth:`model_step` does (the tests compare the two), with no Python between batches.
+        It needs the dynamics model's native learning kernel
+        (:meth:`~physmbrl.models.base.DynamicsModel.native_learning_kernel`), a ReLU-MLP reward
+        model, the lean AdamW and the optimiser's state (created by the first
+        :meth:`model_step`).
+        """
+        if not (self._lean_opt and self.fast_reward and self.native_model):
+            return None
+        fd, fr = self.flat["dynamics"], self.flat["reward_model"]
+        state = [self.model_opt.state.get(f.param) for f in (fd, fr)]
+        if not all(state):
+            return None
+        kernel = self.dynamics.native_learning_kernel()
+        if kernel is None:
+            return None
+        g = self.model_opt.param_groups[0]
+        hyper = [g["lr"], *g["betas"], g["eps"], g["weight_decay"], self.cfg.grad_clip]
+        rparams = list(self.reward_model.net.parameters())
+        opt = [[f.param.detach(), f.param.grad, st["exp_avg"], st["exp_avg_sq"]] for f, st in zip((fd, fr), state)]
+
+        def run(O, A, R, O1):
+            return kernel(rparams, [p.grad for p in rparams], O, A, R, O1, *opt, state[0]["step"],
+                          state[1]["step"], hyper)
+        return run
+
     def learn_model(self, n_batches: int | None = None, chunk: int = 500) -> dict:
         cfg = self.cfg
         N = cfg.model_batches if n_batches is None else n_batches
@@ -209,15 +241,25 @@ class MBRLAgent:
         losses = torch.zeros(max(N, 1), 2, dtype=self.dtype)
         skipped = 0
         rb = self.replay
+        native = self.native_model_learning()
+        retry = native is None  # once more after the first step (which creates the optimiser's state)
         for start in range(0, N, chunk):
             k = min(chunk, N - start)
             idx = rb.sample_indices(k, cfg.model_batch_size, self.gen)
             O, A, R, O1 = rb.obs[idx], rb.action[idx], rb.reward[idx], rb.next_obs[idx]
-            for i in range(k):
+            i = 0
+            while i < k and native is None:  # per batch
                 dl, rl, ok = self.model_step(O[i], A[i], R[i], O1[i])
                 losses[start + i, 0] = dl
                 losses[start + i, 1] = rl
                 skipped += not ok
+                i += 1
+                if retry:
+                    native, retry = self.native_model_learning(), False
+            if i < k:
+                L, ok = native(O[i:], A[i:], R[i:], O1[i:])
+                losses[start + i:start + k] = L
+                skipped += int((~ok).sum())
             if self.on_batches:
                 self.on_batches(k)
         self.skipped_model_total += skipped

@@ -1424,9 +1424,11 @@ class ReluMlpStep {
     net_.forward(B, s.x, s.hidden, out);
   }
 
-  // obs_bar (B, od), action_bar (B, m) from gout (B, od) (the model's parameters get none)
-  void backward(int64_t B, const T* gout, const Saved& s, const Scratch& w, T* obs_bar, T* action_bar) const {
-    net_.backward(B, s.x, s.hidden, gout, w.g0, w.g1, nullptr, false, w.gx);
+  // obs_bar (B, od), action_bar (B, m) from gout (B, od); grads (the net's, 2 per layer, written):
+  // the parameters' gradients, or null for none (behaviour learning: the model is frozen)
+  void backward(int64_t B, const T* gout, const Saved& s, const Scratch& w, T* obs_bar, T* action_bar,
+                T* const* grads = nullptr) const {
+    net_.backward(B, s.x, s.hidden, gout, w.g0, w.g1, grads, false, w.gx);
     for (int64_t b = 0; b < B; ++b) {
       const T* g = w.gx + b * (od + m);
       std::memcpy(obs_bar + b * od, g, od * sizeof(T));
@@ -1830,6 +1832,53 @@ std::vector<Tensor> mlp_imagine_backward(const Tensor& gS, const Tensor& glogp, 
   });
 }
 
+// The mean L1 loss's adjoint in place: out (N values) := sign(out - target) / N, autograd's
+// d|e|/de (0 at 0 and at NaN, as torch.sign); returns sum |out - target| (in long double)
+template <typename T>
+long double l1_adjoint(int64_t N, const T* target, T* out) {
+  long double sum = 0;
+  for (int64_t i = 0; i < N; ++i) {
+    const T e = out[i] - target[i];
+    sum += std::abs(e);
+    out[i] = (T(e > T(0)) - T(e < T(0))) / T(N);
+  }
+  return sum;
+}
+
+// A ReLU MLP's mean L1 loss |net(x) - target|.mean() on B rows and its parameters' gradients,
+// written into grads (2 per layer)
+template <typename T>
+class ReluMlpL1 {
+ public:
+  explicit ReluMlpL1(const ReluMlp<T>& net) : net_(net) {}
+  void carve(Carver<T>& cv, int64_t B, int64_t n_out) {
+    hidden_ = cv.take(B * net_.hidden_total());
+    out_ = cv.take(B * n_out);
+    g0_ = cv.take(B * net_.widest());
+    g1_ = cv.take(B * net_.widest());
+  }
+  T operator()(int64_t B, int64_t n_out, const T* x, const T* target, T* const* grads) const {
+    net_.forward(B, x, hidden_, out_);
+    const long double sum = l1_adjoint(B * n_out, target, out_);
+    net_.backward(B, x, hidden_, out_, g0_, g1_, grads, false, nullptr);
+    return T(sum / (B * n_out));
+  }
+
+ private:
+  const ReluMlp<T>& net_;
+  T *hidden_, *out_, *g0_, *g1_;
+};
+
+void check_gradients(const std::vector<Tensor>& prm, const std::vector<Tensor>& grads, at::ScalarType st,
+                     const char* what) {
+  TORCH_CHECK(grads.size() == prm.size(), what, ": expected one gradient tensor per parameter");
+  for (size_t i = 0; i < prm.size(); ++i)
+    TORCH_CHECK(grads[i].numel() == 0 || (grads[i].is_contiguous() && grads[i].sizes() == prm[i].sizes() &&
+                                          grads[i].scalar_type() == st && grads[i].device().is_cpu()),
+                what, ": gradient ", i, " must be a contiguous CPU tensor of its parameter's shape and dtype",
+                " (or empty: none)");
+}
+
 // Mean L1 loss |net(x) - target|.mean() of a ReLU MLP (a 0-d tensor) and its parameters' gradients,
 // written into grads (contiguous, one per parameter), with autograd's conventions (d|e|/de = sign(e),
 // 0 at 0 and at NaN, as torch.sign): models.mlp.relu_mlp_l1_backward in one call.
@@ -1840,39 +1889,283 @@ Tensor mlp_l1_backward(const Tensor& x_, const Tensor& target_, const std::vecto
               "x, target must be (B, in), (B, out)");
   const int64_t B = x_.size(0), n_out = target_.size(1);
   const Tensor x = x_.contiguous(), target = checked(target_, {B, n_out}, st, "target");
-  TORCH_CHECK(grads.size() == prm.size(), "expected one gradient tensor per parameter");
-  for (size_t i = 0; i < prm.size(); ++i)
-    TORCH_CHECK(grads[i].defined() && grads[i].is_contiguous() && grads[i].sizes() == prm[i].sizes() &&
-                    grads[i].scalar_type() == st && grads[i].device().is_cpu(),
-                "gradient ", i, " must be a contiguous CPU tensor of its parameter's shape and dtype");
+  check_gradients(prm, grads, st, "mlp_l1_backward");
   return dispatch(st, [&](auto zero) {
     using T = decltype(zero);
     const ReluMlp<T> net(prm, x.size(1), n_out, st, "ReLU MLP");
     // products this small (batch 64, 64 wide) lose on more than one BLAS thread
     SequentialBlas sequential;
-    T *hidden, *out, *g0, *g1;
-    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) {
-      hidden = cv.take(B * net.hidden_total());
-      out = cv.take(B * n_out);
-      g0 = cv.take(B * net.widest());
-      g1 = cv.take(B * net.widest());
-    });
-    net.forward(B, x.data_ptr<T>(), hidden, out);
-    // err = out - target, loss = mean |err| (summed in long double), out = sign(err) / numel
-    const T* y = target.data_ptr<T>();
-    const int64_t N = B * n_out;
-    long double sum = 0;
-    for (int64_t i = 0; i < N; ++i) {
-      const T e = out[i] - y[i];
-      sum += std::abs(e);
-      out[i] = (T(e > T(0)) - T(e < T(0))) / T(N);
+    ReluMlpL1<T> l1(net);
+    Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { l1.carve(cv, B, n_out); });
+    std::vector<T*> gp;
+    for (const Tensor& g : grads) {
+      TORCH_CHECK(g.numel() > 0, "mlp_l1_backward: every parameter needs a gradient tensor");
+      gp.push_back(g.data_ptr<T>());
     }
     Tensor loss = at::empty({}, x.options());
-    *loss.data_ptr<T>() = T(sum / N);
-    std::vector<T*> gp;
-    for (const Tensor& g : grads) gp.push_back(g.data_ptr<T>());
-    net.backward(B, x.data_ptr<T>(), hidden, out, g0, g1, gp.data(), false, nullptr);
+    *loss.data_ptr<T>() = l1(B, n_out, x.data_ptr<T>(), target.data_ptr<T>(), gp.data());
     return loss;
+  });
+}
+
+// ---------------------------------------------------------------------------------------
+// Model learning end to end: k batches of MBRLAgent.model_step in one call.  Per batch: the
+// dynamics model's mean L1 loss of the next observation and its gradient, the reward model's
+// mean L1 loss and gradient, each network's gradient clipped to a norm of at most max_norm, the
+// batch skipped (no update) if any norm or loss is not finite, else one AdamW step of both
+// networks.  The same expressions as the Python path (the tests compare the two); at batch 64
+// that path spends more time between its kernels than in them.
+// ---------------------------------------------------------------------------------------
+struct AdamWHyper {
+  double lr, beta1, beta2, eps, weight_decay, max_norm;
+};
+
+AdamWHyper adamw_hyper(const std::vector<double>& v) {
+  TORCH_CHECK(v.size() == 6, "expected [lr, beta1, beta2, eps, weight_decay, max_norm]");
+  TORCH_CHECK(v[0] > 0 && v[1] >= 0 && v[1] < 1 && v[2] >= 0 && v[2] < 1 && v[3] >= 0 && v[5] > 0,
+              "AdamW hyperparameters out of range: lr ", v[0], ", betas ", v[1], ", ", v[2], ", eps ", v[3],
+              ", max_norm ", v[5]);
+  return {v[0], v[1], v[2], v[3], v[4], v[5]};
+}
+
+// One network's flat parameter buffer and its gradient and AdamW moments (torch's fused AdamW state)
+template <typename T>
+struct FlatAdamW {
+  T *param, *grad, *exp_avg, *exp_avg_sq;
+  int64_t size;
+
+  // torch.nn.utils.clip_grad_norm_ of the physmbrl optimiser (FlatParams.clip_grad_norm_):
+  // g *= min(1, max_norm / (|g| + 1e-6)), written as torch evaluates it (max_norm * 1/(|g| + 1e-6))
+  T clip(double max_norm) const {
+    double ss = 0;
+    for (int64_t i = 0; i < size; ++i) ss += double(grad[i]) * double(grad[i]);
+    const T norm = T(std::sqrt(ss));
+    T scale = (T(1) / (norm + T(1e-6))) * T(max_norm);
+    scale = scale > T(1) ? T(1) : scale;  // NaN stays NaN, as at::clamp
+    if (!(scale == T(1)))
+      for (int64_t i = 0; i < size; ++i) grad[i] *= scale;
+    return norm;
+  }
+
+  // One step of torch's fused AdamW (decoupled weight decay; no amsgrad, no maximize), step >= 1
+  void step(double step, const AdamWHyper& h) const {
+    const double bc1 = 1 - std::pow(h.beta1, step), bc2 = 1 - std::pow(h.beta2, step);
+    const T step_size = T(h.lr / bc1), bc2_sqrt = T(std::sqrt(bc2)), decay = T(1 - h.lr * h.weight_decay),
+            w1 = T(1 - h.beta1), b2 = T(h.beta2), w2 = T(1 - h.beta2), eps = T(h.eps);
+    const bool small = std::abs(w1) < T(0.5);
+    for (int64_t i = 0; i < size; ++i) {
+      const T g = grad[i], p = param[i] * decay, m0 = exp_avg[i];
+      const T m = small ? m0 + w1 * (g - m0) : g - (g - m0) * (T(1) - w1);  // exp_avg.lerp_(g, 1 - beta1)
+      const T v = exp_avg_sq[i] * b2 + w2 * g * g;
+      exp_avg[i] = m;
+      exp_avg_sq[i] = v;
+      param[i] = p - step_size * m / (std::sqrt(v) / bc2_sqrt + eps);
+    }
+  }
+};
+
+// [params, grads, exp_avgs, exp_avg_sqs] of one network -> FlatAdamW, checked
+template <typename T>
+FlatAdamW<T> flat_adamw(const std::vector<Tensor>& t, at::ScalarType st, const char* what) {
+  TORCH_CHECK(t.size() == 4, what, ": expected [param, grad, exp_avg, exp_avg_sq]");
+  const int64_t size = t[0].numel();
+  for (const Tensor& x : t)
+    TORCH_CHECK(x.dim() == 1 && x.numel() == size && x.is_contiguous() && x.scalar_type() == st &&
+                    x.device().is_cpu(),
+                what, ": the flat parameter, gradient and AdamW moments must be contiguous 1-d CPU tensors of ",
+                size, " elements and of the inputs' dtype");
+  return {t[0].data_ptr<T>(), t[1].data_ptr<T>(), t[2].data_ptr<T>(), t[3].data_ptr<T>(), size};
+}
+
+// Per-parameter gradient pointers, each checked to lie in the network's flat gradient buffer (the
+// clipping and AdamW read the gradients there); with last_none the last parameter has none (null)
+template <typename T>
+std::vector<T*> gradient_pointers(const std::vector<Tensor>& prm, const std::vector<Tensor>& grads,
+                                  const FlatAdamW<T>& flat, at::ScalarType st, const char* what,
+                                  bool last_none = false) {
+  check_gradients(prm, grads, st, what);
+  std::vector<T*> gp;
+  for (size_t i = 0; i < grads.size(); ++i) {
+    if (last_none && i + 1 == grads.size()) {
+      gp.push_back(nullptr);  // whatever was passed for it
+      continue;
+    }
+    TORCH_CHECK(grads[i].numel() > 0, what, ": parameter ", i, " has no gradient tensor");
+    T* g = grads[i].data_ptr<T>();
+    TORCH_CHECK(g >= flat.grad && g + grads[i].numel() <= flat.grad + flat.size, what, ": gradient ", i,
+                " is not a view of the network's flat gradient buffer");
+    gp.push_back(g);
+  }
+  return gp;
+}
+
+struct ModelBatches {  // the k batches of one call: obs, action (k, B, .), reward (k, B), next obs
+  Tensor obs, action, reward, next_obs;
+  int64_t k, B, od, m;
+};
+
+ModelBatches model_batches(const Tensor& O, const Tensor& A, const Tensor& R, const Tensor& O1, int64_t od,
+                           int64_t m, at::ScalarType st) {
+  TORCH_CHECK(O.dim() == 3 && O.size(2) == od, "obs must be (k, B, ", od, ")");
+  const int64_t k = O.size(0), B = O.size(1);
+  TORCH_CHECK(B >= 1, "empty model batches");
+  return {checked(O, {k, B, od}, st, "obs"), checked(A, {k, B, m}, st, "action"),
+          checked(R, {k, B}, st, "reward"), checked(O1, {k, B, od}, st, "next_obs"), k, B, od, m};
+}
+
+// The loop; dyn(i, grads) -> the dynamics loss of batch i, its gradients written into grads
+template <typename T, typename DynamicsL1>
+std::tuple<Tensor, Tensor> model_learning_loop(const ModelBatches& mb, DynamicsL1& dyn,
+                                               const std::vector<Tensor>& rprm, const std::vector<Tensor>& rgrads,
+                                               const std::vector<Tensor>& dyn_opt,
+                                               const std::vector<Tensor>& rew_opt, Tensor dyn_step,
+                                               Tensor rew_step, const AdamWHyper& h, at::ScalarType st) {
+  const FlatAdamW<T> fd = flat_adamw<T>(dyn_opt, st, "dynamics optimiser"),
+                     fr = flat_adamw<T>(rew_opt, st, "reward optimiser");
+  const ReluMlp<T> reward(rprm, mb.od, 1, st, "reward model");
+  const std::vector<T*> rgp = gradient_pointers<T>(rprm, rgrads, fr, st, "reward model");
+  for (const Tensor& s : {dyn_step, rew_step})
+    TORCH_CHECK(s.numel() == 1 && s.device().is_cpu(), "the AdamW steps must be one-element CPU tensors");
+  double sd = dyn_step.item<double>(), sr = rew_step.item<double>();
+  ReluMlpL1<T> rew_l1(reward);
+  Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) { rew_l1.carve(cv, mb.B, 1); });
+  Tensor losses = at::empty({mb.k, 2}, mb.obs.options());
+  Tensor ok = at::empty({mb.k}, mb.obs.options().dtype(at::kBool));
+  T* L = losses.data_ptr<T>();
+  bool* okp = ok.data_ptr<bool>();
+  const T* r = mb.reward.data_ptr<T>();
+  const T* o1 = mb.next_obs.data_ptr<T>();
+  for (int64_t i = 0; i < mb.k; ++i) {
+    const T dl = dyn(i);
+    T rl;
+    {
+      SequentialBlas sequential;  // products this small lose on more than one BLAS thread
+      rl = rew_l1(mb.B, 1, o1 + i * mb.B * mb.od, r + i * mb.B, rgp.data());
+    }
+    const T nd = fd.clip(h.max_norm), nr = fr.clip(h.max_norm);
+    const bool good = std::isfinite(nd + nr + dl + rl);  // the agent's check, in the same order
+    if (good) {
+      sd += 1;
+      sr += 1;
+      fd.step(float(sd), h);  // torch keeps the step count in float32
+      fr.step(float(sr), h);
+    }
+    L[2 * i] = dl;
+    L[2 * i + 1] = rl;
+    okp[i] = good;
+  }
+  dyn_step.fill_(sd);
+  rew_step.fill_(sr);
+  return {losses, ok};
+}
+
+// k LNN model batches: the dynamics loss is that of the Ralston RK2 step (step_forward / step_backward),
+// its rows split into chunks on torch's threads as step_forward does
+std::tuple<Tensor, Tensor> lnn_model_learning(const Config& c, const Tensor& action_to_torque, double dt,
+                                              const std::vector<Tensor>& prm, const std::vector<Tensor>& grads,
+                                              const std::vector<Tensor>& rprm, const std::vector<Tensor>& rgrads,
+                                              const Tensor& O, const Tensor& A, const Tensor& R, const Tensor& O1,
+                                              const std::vector<Tensor>& dyn_opt,
+                                              const std::vector<Tensor>& rew_opt, Tensor dyn_step,
+                                              Tensor rew_step, const std::vector<double>& hyper) {
+  const AdamWHyper h = adamw_hyper(hyper);
+  const at::ScalarType st = float_dtype(O, "obs");
+  const int64_t od = c.n_p + 2 * c.n_r + c.n;
+  const ModelBatches mb = model_batches(O, A, R, O1, od, action_to_torque.size(0), st);
+  return dispatch(st, [&](auto zero) {
+    using T = decltype(zero);
+    LnnStep<T> step(c, action_to_torque, dt, prm, st);
+    const FlatAdamW<T> fd = flat_adamw<T>(dyn_opt, st, "dynamics optimiser");
+    // the V-net's output bias (the last parameter) gets no gradient: dV/dq does not depend on it
+    const std::vector<T*> gp = gradient_pointers<T>(prm, grads, fd, st, "LNN", true);
+    const int64_t B = mb.B, m = mb.m;
+    const RowChunks ch = split_rows(B, chunk_count(B));
+    const int64_t C = ch.count();
+    std::vector<typename LnnStep<T>::Saved> s(C);
+    std::vector<typename LnnStep<T>::Scratch> w(C);
+    std::vector<int64_t> sizes;
+    for (const Tensor& p : prm) sizes.push_back(p.numel());
+    std::vector<std::vector<T*>> cgp;
+    Buffer chunk_grads = chunk_gradients<T>(C, gp, sizes, cgp);
+    T *y, *obs_bar, *action_bar;
+    Buffer buf = carve_buffer<T>([&](Carver<T>& cv) {
+      for (int64_t k = 0; k < C; ++k) {
+        step.carve(cv, ch.rows[k], s[k]);
+        step.carve(cv, ch.rows[k], w[k]);
+      }
+      y = cv.take(B * od);
+      obs_bar = cv.take(B * od);
+      action_bar = cv.take(B * m);
+    });
+    std::vector<long double> sums(C);
+    const T *o = mb.obs.data_ptr<T>(), *a = mb.action.data_ptr<T>(), *o1 = mb.next_obs.data_ptr<T>();
+    auto dyn = [&](int64_t i) -> T {
+      const T *oi = o + i * B * od, *ai = a + i * B * m, *ti = o1 + i * B * od;
+      for_each_chunk(C, [&](int64_t k) {
+        const int64_t r0 = ch.first[k], Bc = ch.rows[k];
+        s[k].obs = oi + r0 * od;
+        s[k].action = ai + r0 * m;
+        T* yk = y + r0 * od;
+        step.forward(Bc, s[k], w[k], yk);
+        // the chunk's share of the adjoint: sign(err) / (B od), as step_l1_loss_backward
+        long double sum = 0;
+        for (int64_t j = 0; j < Bc * od; ++j) {
+          const T e = yk[j] - ti[r0 * od + j];
+          sum += std::abs(e);
+          yk[j] = (T(e > T(0)) - T(e < T(0))) / T(B * od);
+        }
+        sums[k] = sum;
+        step.backward(Bc, yk, s[k], w[k], obs_bar + r0 * od, action_bar + r0 * m, cgp[k].data());
+      });
+      add_chunk_gradients(cgp, sizes);
+      long double total = 0;
+      for (int64_t k = 0; k < C; ++k) total += sums[k];
+      return T(total / (B * od));
+    };
+    return model_learning_loop<T>(mb, dyn, rprm, rgrads, dyn_opt, rew_opt, dyn_step, rew_step, h, st);
+  });
+}
+
+// k ReLU-MLP (DNN) model batches: next obs = net([obs, clip(a) * action_scale])
+std::tuple<Tensor, Tensor> mlp_model_learning(const Tensor& action_scale, const std::vector<Tensor>& prm,
+                                              const std::vector<Tensor>& grads, const std::vector<Tensor>& rprm,
+                                              const std::vector<Tensor>& rgrads, const Tensor& O, const Tensor& A,
+                                              const Tensor& R, const Tensor& O1,
+                                              const std::vector<Tensor>& dyn_opt,
+                                              const std::vector<Tensor>& rew_opt, Tensor dyn_step,
+                                              Tensor rew_step, const std::vector<double>& hyper) {
+  const AdamWHyper h = adamw_hyper(hyper);
+  const at::ScalarType st = float_dtype(O, "obs");
+  TORCH_CHECK(O.dim() == 3, "obs must be (k, B, obs)");
+  const int64_t od = O.size(2);
+  const ModelBatches mb = model_batches(O, A, R, O1, od, action_scale.numel(), st);
+  return dispatch(st, [&](auto zero) {
+    using T = decltype(zero);
+    ReluMlpStep<T> step(prm, action_scale, od, st);
+    const FlatAdamW<T> fd = flat_adamw<T>(dyn_opt, st, "dynamics optimiser");
+    const std::vector<T*> gp = gradient_pointers<T>(prm, grads, fd, st, "dynamics model");
+    const int64_t B = mb.B, m = mb.m;
+    typename ReluMlpStep<T>::Saved s;
+    typename ReluMlpStep<T>::Scratch w;
+    T *y, *obs_bar, *action_bar;
+    Buffer buf = carve_buffer<T>([&](Carver<T>& cv) {
+      step.carve(cv, B, s);
+      step.carve(cv, B, w);
+      y = cv.take(B * od);
+      obs_bar = cv.take(B * od);
+      action_bar = cv.take(B * m);
+    });
+    const T *o = mb.obs.data_ptr<T>(), *a = mb.action.data_ptr<T>(), *o1 = mb.next_obs.data_ptr<T>();
+    auto dyn = [&](int64_t i) -> T {
+      SequentialBlas sequential;
+      s.obs = o + i * B * od;
+      s.action = a + i * B * m;
+      step.forward(B, s, w, y);
+      const long double sum = l1_adjoint(B * od, o1 + i * B * od, y);
+      step.backward(B, y, s, w, obs_bar, action_bar, gp.data());
+      return T(sum / (B * od));
+    };
+    return model_learning_loop<T>(mb, dyn, rprm, rgrads, dyn_opt, rew_opt, dyn_step, rew_step, h, st);
   });
 }
 
@@ -1899,6 +2192,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("mlp_imagine_backward", &mlp_imagine_backward, "gradients of the actor's parameters");
   m.def("mlp_l1_backward", &mlp_l1_backward,
         "mean L1 loss of a ReLU MLP; its parameters' gradients written into the given tensors");
+  m.def("lnn_model_learning", &lnn_model_learning,
+        "k LNN model-learning batches end to end (losses, clipping, skip check, AdamW): (losses (k, 2), ok (k))");
+  m.def("mlp_model_learning", &mlp_model_learning,
+        "k ReLU-MLP model-learning batches end to end (losses, clipping, skip check, AdamW): (losses, ok)");
   m.def("parallel_chunks", &parallel_chunks,
         "whether this build runs row chunks in parallel (else there is always one chunk)");
   m.def("row_chunks", &chunk_count,

@@ -22,6 +22,7 @@ How q'' is computed: see the package docstring (:mod:`physmbrl.models.lnn`).
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import Callable, Sequence
 
@@ -32,7 +33,7 @@ from torch import Tensor, nn
 
 from ...integrators import RALSTON_ALPHA, ralston_step  # noqa: F401 (RALSTON_ALPHA re-exported)
 from ...observation import ObservationCodec
-from ..base import DynamicsModel
+from ..base import DynamicsModel, bound_gradients
 from ..mlp import is_relu_mlp
 from .generic import acceleration_generic, directional_derivatives
 from .native import NativeAcceleration, NativeImagination, NativeStep, native_kernel, step_l1_loss_backward
@@ -341,6 +342,17 @@ class LNN(DynamicsModel):
             return super().l1_loss_backward(obs, action, next_obs)
         return step_l1_loss_backward(*native, self.action_to_torque, self.dt, self.kernel_params(), obs, action,
                                 next_obs)
+
+    def native_learning_kernel(self):
+        """As :meth:`DynamicsModel.native_learning_kernel`: the native kernel's
+        ``lnn_model_learning`` (the loss of :meth:`l1_loss_backward`), with this LNN's
+        parameters and gradients bound, where :meth:`direct_native_kernel` allows."""
+        native = self.direct_native_kernel()
+        if native is None:
+            return None
+        ext, config = native
+        return functools.partial(ext.lnn_model_learning, config, self.action_to_torque, self.dt,
+                                 *bound_gradients(self.kernel_params()))
 
     def imagine(self, actor, s0: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
         """As :meth:`DynamicsModel.imagine`; one kernel call where :meth:`native_imagination_kernel`
