@@ -6,8 +6,11 @@ parts timed in the same process right after the whole):
 
 * total: what training runs, per batch, on a fixed batch: for model batches a chunk of 200
   end to end in the native kernel (``MBRLAgent.native_model_learning``) where it applies, else
-  ``MBRLAgent.model_step``; for behaviour batches ``behaviour_step``;
+  ``MBRLAgent.model_step``; for behaviour batches ``behaviour_step`` (its heads in the native
+  kernel, ``MBRLAgent.native_behaviour_heads``, where they apply);
 * per-batch path (model batches): ``MBRLAgent.model_step``, one batch at a time from Python;
+  autograd heads path (behaviour batches): ``behaviour_step`` with the heads (reward, critics,
+  lambda-returns, losses) in torch ops and autograd (``agent.native_heads = False``);
 * parts, each timed alone on the same inputs:
   - model batch: the dynamics loss and its gradient (``l1_loss_backward``: the LNN's native
     kernel, the DNN's closed form), the reward loss and gradient (closed form), the gradient
@@ -19,9 +22,11 @@ parts timed in the same process right after the whole):
   ``mv``, recorded with their shapes by ``torch.profiler``, and those the native kernel calls on
   BLAS directly, recorded by the kernel), replayed back to back on random operands of the same
   shapes: the time no code around the products can go below;
+* hot floor: the same products with their operands in cache (each distinct shape timed alone,
+  times its count): a lower bound, where the replay floor charges every call cold operands;
 * ops: how many ATen ops the batch dispatches, and how many host synchronisations
   (``aten::_local_scalar_dense``, i.e. ``.item()``/``bool(tensor)``) it makes;
-* rest = total (model batches: the per-batch path) - sum of parts (what the isolated parts do
+* rest = the per-batch / autograd heads path - sum of parts (what the isolated parts do
   not explain: per-op dispatch between them, allocation, Python).
 
     .venv/bin/python benchmarks/batch_floor.py [--systems acrobot] [--models dnn lnn]
@@ -106,6 +111,20 @@ def product_replay(prods, dtype):
     return run, flops
 
 
+def hot_floor(prods, dtype, repeats: int) -> float:
+    """The products' time with their operands in cache: each distinct (product, shapes) timed
+    alone on one set of operands, times how often the batch calls it.  A lower bound the
+    replay floor is not: it gives every call its own operands, so its weights come from memory
+    even where the batch reuses one weight matrix for many calls (the actor's 16 steps)."""
+    from collections import Counter
+
+    total = 0.0
+    for (name, shapes), count in Counter((n, tuple(map(tuple, s))) for n, s in prods).items():
+        run, _ = product_replay([(name, [list(x) for x in shapes])], dtype)
+        total += count * best_time(run, 20, repeats)
+    return total
+
+
 def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
     from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig, lambda_returns
     from physmbrl.agents.mbrl.optim import lean_adamw_step
@@ -145,6 +164,7 @@ def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
     prods, m["ops"], m["syncs"] = record_products(step)
     run, m["floor flop"] = product_replay(prods, ag.dtype)
     m["floor"] = best_time(run, n, repeats)
+    m["hot floor"] = hot_floor(prods, ag.dtype, repeats)
     m["products"] = len(prods)
     out["model"] = m
 
@@ -172,7 +192,8 @@ def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
         loss.backward()
 
     n = 10
-    b = {"total": best_time(step, n, repeats),
+    ag.native_heads = False  # the parts below are those of the autograd path
+    b = {"autograd heads path": best_time(step, n, repeats),
          "imagination (fwd)": best_time(lambda: ag.imagine(o, eps), n, repeats),
          "heads + losses (fwd)": best_time(lambda: heads(S.detach().requires_grad_(), logp.detach().requires_grad_()),
                                            n, repeats)}
@@ -181,9 +202,12 @@ def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
     b["clip + check"] = best_time(lambda: bool(torch.isfinite(fa.clip_grad_norm_(1e9) + fc.clip_grad_norm_(1e9))),
                                   n, repeats)
     b["AdamW"] = best_time(lambda: lean_adamw_step(ag.behaviour_opt), n, repeats)
+    ag.native_heads = True  # what training runs: the heads in the native kernel where they apply
+    b["total"] = best_time(step, n, repeats)
     prods, b["ops"], b["syncs"] = record_products(step)
     run, b["floor flop"] = product_replay(prods, ag.dtype)
     b["floor"] = best_time(run, n, repeats)
+    b["hot floor"] = hot_floor(prods, ag.dtype, repeats)
     b["products"] = len(prods)
     out["behaviour"] = b
     return out
@@ -209,8 +233,8 @@ def main() -> None:
     for kind in ("model", "behaviour"):
         unit, scale = ("µs", 1e6) if kind == "model" else ("ms", 1e3)
         print(f"\n{kind} batch ({unit}, CPU time, 1 thread, best of {args.repeats})\n")
-        lead = ["total", "per-batch path"] if kind == "model" else ["total"]
-        cols = [*lead, *PARTS[kind], "rest", "floor", "total/floor", "products", "GFLOP/s at floor", "ops", "syncs"]
+        lead = ["total", "per-batch path"] if kind == "model" else ["total", "autograd heads path"]
+        cols = [*lead, *PARTS[kind], "rest", "floor", "total/floor", "hot floor", "total/hot floor", "products", "GFLOP/s at floor", "ops", "syncs"]
         print("| system | model | dtype | " + " | ".join(cols) + " |")
         print("|" + "---|" * (3 + len(cols)))
         for (system, model, dtype), res in rows:
@@ -218,7 +242,8 @@ def main() -> None:
             rest = d[lead[-1]] - sum(d[k] for k in PARTS[kind])  # what the parts of the per-batch path leave
             vals = [*[f"{scale * d[k]:.1f}" for k in lead], *[f"{scale * d[k]:.1f}" for k in PARTS[kind]],
                     f"{scale * rest:.1f}",
-                    f"{scale * d['floor']:.1f}", f"{d['total'] / d['floor']:.2f}", str(d["products"]),
+                    f"{scale * d['floor']:.1f}", f"{d['total'] / d['floor']:.2f}",
+                    f"{scale * d['hot floor']:.1f}", f"{d['total'] / d['hot floor']:.2f}", str(d["products"]),
                     f"{d['floor flop'] / d['floor'] / 1e9:.1f}", str(d["ops"]), str(d["syncs"])]
             print(f"| {system} | {model} | {dtype} | " + " | ".join(vals) + " |")
 

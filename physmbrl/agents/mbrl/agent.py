@@ -108,6 +108,10 @@ class MBRLAgent:
         # Model batches in chunks end to end in the native kernel where it applies
         # (native_model_learning); False: one model_step per batch (the same numbers).
         self.native_model = True
+        # The heads of behaviour learning in the native kernel where it applies
+        # (native_behaviour_heads); False: behaviour_losses and autograd (the same numbers).
+        self.native_heads = True
+        self._heads = None  # (kernel or None, reward, critic, target parameters), decided on first use
 
         self.replay = ReplayBuffer(cfg.replay_size, self.obs_dim, self.action_dim, dt)
         self.heldout = ReplayBuffer(cfg.heldout_size, self.obs_dim, self.action_dim, dt)
@@ -286,12 +290,49 @@ class MBRLAgent:
         actor_loss = -(v_lambda - cfg.entropy_weight * logp).sum(0).mean()
         return critic_loss, actor_loss
 
+    def native_behaviour_heads(self):
+        """The native kernel if :meth:`behaviour_step` may run its heads there, else None.
+
+        The heads are what follows the imagined rollout: the reward model, the target critic and
+        the critic on the imagined states, the lambda-returns, both losses and their adjoint up
+        to the rollout (the critic's gradients written, the states' and log pi's gradients
+        handed to the rollout's backward).  The same numbers as :meth:`behaviour_losses` and
+        autograd (the tests compare the two), without an autograd graph over the 1024-row
+        products.  It needs ``native_heads``, ReLU-MLP reward model and critics, and the kernel.
+        """
+        if not self.native_heads:
+            return None
+        if self._heads is None:
+            nets = (self.reward_model.net, self.critic.net, self.critic_target.net)
+            ext = None
+            if all(is_relu_mlp(n) for n in nets) and all(p.is_cpu for n in nets for p in n.parameters()):
+                from ...models.lnn.native import load_lnn_extension
+                ext = load_lnn_extension()
+            self._heads = (ext, *[list(n.parameters()) for n in nets])
+        return self._heads[0]
+
+    def _native_heads_backward(self, ext, s0: torch.Tensor, eps: torch.Tensor):
+        """(critic loss, actor loss) of one behaviour batch; the critic's gradients written by the
+        kernel, the actor's accumulated by the rollout's backward."""
+        cfg = self.cfg
+        _, rparams, cparams, tparams = self._heads
+        S, logp = self.imagine(s0, eps)
+        losses, gS, glogp = ext.behaviour_heads(S.detach(), logp.detach(), rparams, cparams,
+                                                [p.grad for p in cparams], tparams, cfg.gamma, cfg.lam,
+                                                cfg.entropy_weight)
+        torch.autograd.backward((S, logp), (gS, glogp))
+        return losses[0], losses[1]
+
     def behaviour_step(self, s0: torch.Tensor, eps: torch.Tensor):
         fa, fc = self.flat["actor"], self.flat["critic"]
-        critic_loss, actor_loss = self.behaviour_losses(s0, eps)
+        ext = self.native_behaviour_heads()
         fa.zero_grad()
-        fc.zero_grad()
-        (critic_loss + actor_loss).backward()
+        if ext is not None:
+            critic_loss, actor_loss = self._native_heads_backward(ext, s0, eps)
+        else:
+            critic_loss, actor_loss = self.behaviour_losses(s0, eps)
+            fc.zero_grad()
+            (critic_loss + actor_loss).backward()
         n_act = fa.clip_grad_norm_(self.cfg.grad_clip)
         n_cri = fc.clip_grad_norm_(self.cfg.grad_clip)
         ok = _params_finite(n_act + n_cri + actor_loss.detach() + critic_loss.detach())

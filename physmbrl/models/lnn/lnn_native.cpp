@@ -2169,6 +2169,113 @@ std::tuple<Tensor, Tensor> mlp_model_learning(const Tensor& action_scale, const 
   });
 }
 
+// ---------------------------------------------------------------------------------------
+// The heads of behaviour learning on an imagined rollout (MBRLAgent.behaviour_losses and the
+// backward pass up to the rollout): with N = T B rows (row t B + b),
+//   r = reward(S[1:]), V' = target(S[1:]), V = critic(S[:-1])            (ReLU MLPs)
+//   c_t = r_t + coef_t V'_t, coef_t = gamma (1 - lam) (t < T-1), gamma (t = T-1)
+//   V_lam(t) = c_t + gamma lam V_lam(t+1), V_lam(T-1) = c_{T-1}          (the paper's recursion)
+//   critic loss = 0.5 sum_t (V - V_lam)^2 / B,  actor loss = -sum_t (V_lam - alpha log pi) / B
+// and the adjoint: the critic's parameter gradients (written; its input is detached), the
+// gradients of the states (S[1:] through the reward model and the target critic; S[0] none) and
+// of log pi (alpha / B), which the rollout's backward carries to the actor.  The row chunks
+// of the three networks run on torch's threads (their weight gradients summed after).
+// ---------------------------------------------------------------------------------------
+std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const std::vector<Tensor>& rprm,
+                                    const std::vector<Tensor>& cprm, const std::vector<Tensor>& cgrads,
+                                    const std::vector<Tensor>& tprm, double gamma, double lam, double alpha) {
+  const at::ScalarType st = float_dtype(S_, "states");
+  TORCH_CHECK(S_.dim() == 3 && S_.size(0) >= 2, "states must be (T+1, B, obs) with T >= 1");
+  const int64_t T = S_.size(0) - 1, B = S_.size(1), od = S_.size(2), N = T * B;
+  TORCH_CHECK(B >= 1, "empty behaviour batch");
+  const Tensor S = S_.contiguous(), logp = checked(logp_, {T, B}, st, "log pi");
+  check_gradients(cprm, cgrads, st, "critic");
+  return dispatch(st, [&](auto zero) {
+    using Tp = decltype(zero);
+    const ReluMlp<Tp> reward(rprm, od, 1, st, "reward model"), critic(cprm, od, 1, st, "critic"),
+        target(tprm, od, 1, st, "target critic");
+    std::vector<Tp*> gp;
+    for (const Tensor& g : cgrads) {
+      TORCH_CHECK(g.numel() > 0, "critic: every parameter needs a gradient tensor");
+      gp.push_back(g.data_ptr<Tp>());
+    }
+    std::vector<int64_t> sizes;
+    for (const Tensor& p : cprm) sizes.push_back(p.numel());
+    const RowChunks ch = split_rows(N, chunk_count(N));
+    const int64_t C = ch.count();
+    std::vector<std::vector<Tp*>> cgp;
+    Buffer chunk_grads = chunk_gradients<Tp>(C, gp, sizes, cgp);
+    const int64_t wmax = std::max({reward.widest(), critic.widest(), target.widest()});
+    Tp *hr, *hc, *ht, *r, *vc, *vt, *gr, *gt;
+    std::vector<Tp*> g0(C), g1(C);
+    Buffer buf = carve_buffer<Tp>([&](Carver<Tp>& cv) {
+      hr = cv.take(N * reward.hidden_total());
+      hc = cv.take(N * critic.hidden_total());
+      ht = cv.take(N * target.hidden_total());
+      for (Tp** q : {&r, &vc, &vt, &gr, &gt}) *q = cv.take(N);
+      for (int64_t k = 0; k < C; ++k) {
+        g0[k] = cv.take(ch.rows[k] * wmax);
+        g1[k] = cv.take(ch.rows[k] * wmax);
+      }
+    });
+    Tensor gS = at::zeros({T + 1, B, od}, S.options()), glogp = at::empty({T, B}, S.options());
+    const Tp* s0 = S.data_ptr<Tp>();
+    const Tp* s1 = s0 + B * od;  // S[1:]
+    Tp* gs1 = gS.data_ptr<Tp>() + B * od;
+    // forward of the three networks, by row chunks
+    for_each_chunk(C, [&](int64_t k) {
+      const int64_t r0 = ch.first[k], n = ch.rows[k];
+      reward.forward(n, s1 + r0 * od, hr + r0 * reward.hidden_total(), r + r0);
+      target.forward(n, s1 + r0 * od, ht + r0 * target.hidden_total(), vt + r0);
+      critic.forward(n, s0 + r0 * od, hc + r0 * critic.hidden_total(), vc + r0);
+    });
+    // lambda-returns, losses and the heads' output gradients (serial: O(N))
+    const Tp g = Tp(gamma), gl = Tp(gamma * lam), a = Tp(alpha), inv_b = Tp(1) / Tp(B);
+    const Tp* lp = logp.data_ptr<Tp>();
+    Tp* glp = glogp.data_ptr<Tp>();
+    long double closs = 0, aloss = 0;
+    for (int64_t b = 0; b < B; ++b) {
+      Tp vl = 0;  // V_lam(t + 1) (none after T - 1)
+      for (int64_t t = T - 1; t >= 0; --t) {  // V_lam backwards in t
+        const int64_t i = t * B + b;
+        const Tp coef = t == T - 1 ? g : Tp(gamma * (1 - lam));
+        vl = r[i] + coef * vt[i] + gl * vl;
+        const Tp d = vc[i] - vl;
+        closs += 0.5L * d * d;
+        aloss -= (long double)vl - (long double)(a * lp[i]);
+        vc[i] = d * inv_b;  // dL_critic / dV
+      }
+      Tp gc = 0;
+      for (int64_t t = 0; t < T; ++t) {  // dL_actor / dc_t = -(1/B) sum_{j <= t} (gamma lam)^(t - j), forwards
+        const int64_t i = t * B + b;
+        gc = -inv_b + gl * gc;
+        const Tp coef = t == T - 1 ? g : Tp(gamma * (1 - lam));
+        gr[i] = gc;         // through r_t
+        gt[i] = coef * gc;  // through V'_t
+        glp[i] = a * inv_b;
+      }
+    }
+    // backward of the three networks, by row chunks: the critic's weights, the states' gradient
+    Tensor gs_t = at::empty({N, od}, S.options());
+    Tp* gst = gs_t.data_ptr<Tp>();
+    for_each_chunk(C, [&](int64_t k) {
+      const int64_t r0 = ch.first[k], n = ch.rows[k];
+      critic.backward(n, s0 + r0 * od, hc + r0 * critic.hidden_total(), vc + r0, g0[k], g1[k], cgp[k].data(),
+                      false, nullptr);
+      reward.backward(n, s1 + r0 * od, hr + r0 * reward.hidden_total(), gr + r0, g0[k], g1[k], nullptr, false,
+                      gs1 + r0 * od);
+      target.backward(n, s1 + r0 * od, ht + r0 * target.hidden_total(), gt + r0, g0[k], g1[k], nullptr, false,
+                      gst + r0 * od);
+      for (int64_t j = r0 * od; j < (r0 + n) * od; ++j) gs1[j] += gst[j];
+    });
+    add_chunk_gradients(cgp, sizes);
+    Tensor losses = at::empty({2}, S.options());
+    losses.data_ptr<Tp>()[0] = Tp(closs / B);
+    losses.data_ptr<Tp>()[1] = Tp(aloss / B);
+    return std::vector<Tensor>{losses, gS, glogp};
+  });
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -2192,6 +2299,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("mlp_imagine_backward", &mlp_imagine_backward, "gradients of the actor's parameters");
   m.def("mlp_l1_backward", &mlp_l1_backward,
         "mean L1 loss of a ReLU MLP; its parameters' gradients written into the given tensors");
+  m.def("behaviour_heads", &behaviour_heads,
+        "losses of behaviour learning on an imagined rollout and their adjoint: ([critic, actor], dS, dlogp); "
+        "the critic's gradients written");
   m.def("lnn_model_learning", &lnn_model_learning,
         "k LNN model-learning batches end to end (losses, clipping, skip check, AdamW): (losses (k, 2), ok (k))");
   m.def("mlp_model_learning", &mlp_model_learning,

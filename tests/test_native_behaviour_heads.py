@@ -1,0 +1,134 @@
+"""The heads of behaviour learning in the native kernel (``MBRLAgent.native_behaviour_heads``).
+
+After the imagined rollout: reward model, target critic and critic on the imagined states, the
+lambda-returns, both losses and their adjoint (critic gradients; the states' and log pi's
+gradients for the rollout's backward).  Checked against ``behaviour_losses`` + autograd (and,
+through ``test_mbrl.test_updates_equal_paper_style_reference``, against the paper-style
+reference), in float64 and float32, on two threads, with a non-finite state, and bad input.
+"""
+
+import pytest
+import torch
+from torch import nn
+
+from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
+
+torch.set_num_threads(1)
+
+
+def agent(model="lnn", dtype="float64", **kw):
+    ag = MBRLAgent(MBRLConfig(urdf="acrobot", model=model, dtype=dtype, seed=0, random_episodes=1,
+                              episode_length=200, **kw))
+    ag.collect_random()
+    ag.dynamics.requires_grad_(False)
+    ag.reward_model.requires_grad_(False)
+    if ag.native_behaviour_heads() is None:
+        pytest.skip("no native kernel here")
+    return ag
+
+
+def batch(ag, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    s0 = ag.replay.obs[torch.randint(len(ag.replay), (64,), generator=g)]
+    eps = torch.randn(16, 64, ag.action_dim, generator=g, dtype=ag.dtype)
+    return s0, eps
+
+
+def losses_and_grads(ag, s0, eps, native):
+    """Both losses and the actor's and critic's gradients, by the native heads or by autograd."""
+    fa, fc = ag.flat["actor"], ag.flat["critic"]
+    fa.zero_grad()
+    fc.zero_grad()
+    if native:
+        cl, al = ag._native_heads_backward(ag.native_behaviour_heads(), s0, eps)
+    else:
+        cl, al = ag.behaviour_losses(s0, eps)
+        (cl + al).backward()
+    return [cl.detach().clone(), al.detach().clone(), fa.param.grad.clone(), fc.param.grad.clone()]
+
+
+def close(a, b, rtol):
+    for x, y in zip(a, b):
+        assert float((x - y).abs().max()) <= rtol * max(1.0, float(y.abs().max()))
+
+
+@pytest.mark.parametrize("model", ["lnn", "dnn"])
+def test_native_heads_equal_autograd_float64(model):
+    ag = agent(model)
+    s0, eps = batch(ag)
+    native, ref = losses_and_grads(ag, s0, eps, True), losses_and_grads(ag, s0, eps, False)
+    close(native, ref, 1e-12)
+    assert float(native[2].abs().max()) > 0 and float(native[3].abs().max()) > 0
+
+
+def test_native_heads_with_a_long_horizon_and_other_discounts():
+    """T = 40, gamma = 0.9, lam = 0.5, entropy weight 0.3: the recursion and its adjoint, not
+    only the paper's constants."""
+    ag = agent("dnn", horizon=40, gamma=0.9, lam=0.5, entropy_weight=0.3)
+    s0, _ = batch(ag)
+    eps = torch.randn(40, 64, 1, generator=torch.Generator().manual_seed(3), dtype=ag.dtype)
+    close(losses_and_grads(ag, s0, eps, True), losses_and_grads(ag, s0, eps, False), 1e-12)
+
+
+def test_native_heads_float32_agree_with_autograd_to_float32_precision():
+    ag = agent("lnn", dtype="float32")
+    s0, eps = batch(ag)
+    close(losses_and_grads(ag, s0, eps, True), losses_and_grads(ag, s0, eps, False), 2e-5)
+
+
+def test_two_threads_split_the_heads_and_agree_with_one():
+    from physmbrl.models.lnn.native import load_lnn_extension
+
+    ag = agent("dnn")
+    s0, eps = batch(ag)
+    one = losses_and_grads(ag, s0, eps, True)
+    try:
+        torch.set_num_threads(2)
+        if torch.get_num_threads() != 2 or load_lnn_extension().row_chunks(1024) != 2:
+            pytest.skip("no two-thread chunks here")
+        two = losses_and_grads(ag, s0, eps, True)
+        again = losses_and_grads(ag, s0, eps, True)
+    finally:
+        torch.set_num_threads(1)
+    close(two, one, 1e-12)
+    assert all(torch.equal(x, y) for x, y in zip(two, again))  # fixed chunks, fixed summation order
+
+
+def test_a_non_finite_state_skips_the_batch():
+    ag = agent("dnn")
+    s0, eps = batch(ag)
+    s0 = s0.clone()
+    s0[5, 0] = float("nan")
+    before = ag.flat["actor"].param.detach().clone(), ag.flat["critic"].param.detach().clone()
+    cl, al, ok = ag.behaviour_step(s0, eps)
+    assert not ok and not (torch.isfinite(cl) and torch.isfinite(al))
+    assert torch.equal(ag.flat["actor"].param.detach(), before[0])
+    assert torch.equal(ag.flat["critic"].param.detach(), before[1])
+
+
+def test_heads_fall_back_to_autograd_where_they_do_not_apply():
+    ag = agent("dnn")
+    ag.native_heads = False
+    assert ag.native_behaviour_heads() is None
+    other = agent("dnn")
+    other.critic.net[1] = nn.Tanh()  # not a ReLU MLP: the kernel's critic would be wrong
+    other._heads = None
+    assert other.native_behaviour_heads() is None
+    s0, eps = batch(other)
+    cl, al, ok = other.behaviour_step(s0, eps)
+    assert ok
+
+
+def test_heads_reject_bad_input_with_a_clear_message():
+    ag = agent("dnn")
+    ext = ag.native_behaviour_heads()
+    _, r, c, t = ag._heads
+    S = torch.randn(17, 64, 6, dtype=torch.float64)
+    with pytest.raises(RuntimeError, match=r"log pi must be \[16, 64\]"):
+        ext.behaviour_heads(S, torch.zeros(15, 64, dtype=torch.float64), r, c, [p.grad for p in c], t, 0.99, 0.95, 0.1)
+    with pytest.raises(RuntimeError, match="critic: output width 256, expected 1"):
+        ext.behaviour_heads(S, torch.zeros(16, 64, dtype=torch.float64), r, c[:4], [p.grad for p in c[:4]], t,
+                            0.99, 0.95, 0.1)
+    with pytest.raises(RuntimeError, match="states must be"):
+        ext.behaviour_heads(S[:1], torch.zeros(0, 64, dtype=torch.float64), r, c, [p.grad for p in c], t, 0.99,
+                            0.95, 0.1)
