@@ -1,4 +1,4 @@
-"""Write notebooks/mass_matrix.ipynb and notebooks/imagination.ipynb (without outputs).
+"""Write notebooks/mass_matrix.ipynb, imagination.ipynb and dissipation.ipynb (without outputs).
 
 The notebooks are generated so that they stay reviewable as code; edit this file, then run
 ``.venv/bin/python scripts/make_notebooks.py``.  tests/test_notebooks.py executes both with
@@ -405,9 +405,210 @@ plt.show()"""),
     return nb
 
 
+DISSIPATION_FIT_CODE = '''\
+def transitions(system, n, rng, v_scale=3.0, x_range=2.0):
+    """n random states over the configuration space, random actions, one true RK4 step each
+    (the simulator applies the URDF's damping and Coulomb friction)."""
+    task = SwingUpTask(system)
+    sim = Simulator(system, threads=1)
+    q = np.zeros((n, system.n))
+    q[:, system.revolute_idx] = rng.uniform(-np.pi, np.pi, (n, len(system.revolute_idx)))
+    q[:, system.prismatic_idx] = rng.uniform(-x_range, x_range, (n, len(system.prismatic_idx)))
+    v = rng.normal(0.0, v_scale, (n, system.n))
+    a = rng.uniform(-1.0, 1.0, (n, system.n_actuators))
+    nxt = sim.step_batch(q, v, system.torques(a))
+    return [torch.as_tensor(x) for x in (task.observation(q, v), a, task.observation(nxt.q, nxt.v))]
+
+
+def fit(model, data, steps, batch, lr, dt, seed=0):
+    """L1 one-step loss on the next observation, divided by dt^2 (friction changes the next
+    state by O(dt^2 d v): unscaled, its gradient is lost beside Adam's epsilon), Adam with a
+    cosine schedule."""
+    obs, act, nxt = data
+    gen = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    losses = []
+    for k in range(steps):
+        i = torch.randint(len(obs), (batch,), generator=gen)
+        loss = (model(obs[i], act[i]) - nxt[i]).abs().mean() / dt**2
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+    return losses
+'''
+
+
+def dissipation_notebook():
+    cells = [
+        new_markdown_cell("""\
+# Learned vs true joint friction
+
+The dissipative Lagrangian network (DLNN, `--model dlnn`) adds learned friction to the LNN:
+q̈ = M⁻¹(τ − C q̇ − ∂V/∂q − D(q) q̇ − f tanh(q̇/ε)), with D(q) = L_D(q) L_D(q)ᵀ positive
+semi-definite from its own network and one Coulomb coefficient fᵢ ≥ 0 per joint. The damped
+systems (`urdf/*_damped.urdf`) declare joint damping dᵢ and Coulomb friction fᵢ, so the true
+dissipation matrix is the constant D = diag(d). Here we compare what a DLNN learned with
+that truth over the configuration space, and we roll the DLNN, the plain LNN (whose
+energy-conserving prior is now wrong) and the simulator from one state with no action, to
+see which model loses energy as the robot does.
+
+With no trained run given, the notebook fits both models itself on random simulator
+transitions. The **small** budget fits the damped pendulum only, in well under a minute on
+a CPU; **full** fits the three damped systems (several minutes). Every number printed below
+is from the budget that ran."""),
+        new_code_cell("""\
+# Parameters: the only cell to edit.
+BUDGET = "small"   # "small" (the damped pendulum, under a minute) or "full" (three systems, several minutes)
+RUNS = {}          # optional trained DLNN runs, e.g. {"acrobot_damped": "runs/acrobot_damped/mbrl-dlnn/seed0"}
+SEED = 0
+SYSTEMS = None     # None: the budget's systems"""),
+        new_code_cell("""\
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from physmbrl.env import load_system
+from physmbrl.models import make_dynamics_model
+from physmbrl.sim import Simulator, rollout
+from physmbrl.tasks import SwingUpTask
+
+torch.set_num_threads(1)
+B = {"small": dict(systems=["pendulum_damped"], transitions=4000, steps=400, batch=128, lr=1e-2, grid=41),
+     "full": dict(systems=["pendulum_damped", "cartpole_damped", "acrobot_damped"], transitions=20000,
+                  steps=3000, batch=256, lr=1e-2, grid=41)}[BUDGET]
+SYSTEMS = SYSTEMS or B["systems"]
+print(BUDGET, B)"""),
+        new_code_cell(DISSIPATION_FIT_CODE),
+        new_code_cell('''\
+def learned_models(name):
+    """(system, {"DLNN": model, "LNN": model}, how): a trained DLNN run's model if one is
+    given, else both fitted here on the same transitions."""
+    system = load_system(name)
+    data = transitions(system, B["transitions"], np.random.default_rng(SEED))
+    models, how = {}, {}
+    for kind in ("dlnn", "lnn"):
+        if kind == "dlnn" and name in RUNS:
+            from physmbrl.agents.mbrl import load_run
+            run = load_run(RUNS[name])
+            if not hasattr(run.dynamics, "dissipation_matrix"):
+                raise ValueError(f"{RUNS[name]} is not a DLNN run")
+            models["DLNN"], how["DLNN"] = run.dynamics, f"run {RUNS[name]}"
+            continue
+        torch.manual_seed(SEED)
+        model = make_dynamics_model(kind, system)
+        losses = fit(model, data, B["steps"], B["batch"], B["lr"], system.dt, SEED)
+        models[kind.upper()] = model
+        how[kind.upper()] = f"fitted here: {B['steps']} steps, final loss {np.mean(losses[-20:]):.3g}"
+    return system, models, how
+
+
+fitted = {name: learned_models(name) for name in SYSTEMS}
+for name, (_, _, how) in fitted.items():
+    for kind, text in how.items():
+        print(f"{name:16s} {kind:5s} {text}")'''),
+        new_markdown_cell("""\
+## D(q) against the URDF's damping
+
+Along a sweep of each joint over its range (revolute: [−π, π], prismatic: [−2, 2] m, the
+other joints at 0), the learned D(q) against the true diag(d). The relative error is the RMS
+over the sweeps of ‖D̂(q) − D‖_F, divided by ‖D‖_F. The learned Coulomb coefficients are
+printed beside the URDF's."""),
+        new_code_cell('''\
+def sweep(system, j, k):
+    """k configurations along joint j (the others at 0)."""
+    lo, hi = (-2.0, 2.0) if system.joints[j].kind == "prismatic" else (-np.pi, np.pi)
+    Q = np.zeros((k, system.n))
+    Q[:, j] = np.linspace(lo, hi, k)
+    return Q
+
+
+def compare_dissipation(system, model, k):
+    """Learned D(q) and Coulomb f against the URDF's, on the sweeps of every joint."""
+    d_true = np.diag(system.friction.damping)
+    Q = np.concatenate([sweep(system, j, k) for j in range(system.n)])
+    with torch.no_grad():
+        D = model.dissipation_matrix(torch.as_tensor(Q, dtype=model.dtype)).double().numpy()
+        f = model.coulomb_coefficients()
+    err = np.sqrt(np.mean(np.sum((D - d_true) ** 2, axis=(1, 2)))) / np.linalg.norm(d_true)
+    return {"D": D, "Q": Q, "D_error": float(err),
+            "coulomb": None if f is None else f.double().numpy(), "coulomb_true": system.friction.coulomb}
+
+
+results = {name: compare_dissipation(system, models["DLNN"], B["grid"]) for name, (system, models, _) in fitted.items()}
+for name, r in results.items():
+    system = fitted[name][0]
+    print(f"{name}: damping d = {system.friction.damping}, learned diag D(q) mean "
+          f"{np.diagonal(r['D'], axis1=1, axis2=2).mean(0).round(4)}; relative error of D(q) {100 * r['D_error']:.1f} %")
+    if r["coulomb"] is not None:
+        print(f"{'':{len(name)}}  Coulomb f = {r['coulomb_true']}, learned {r['coulomb'].round(4)}")'''),
+        new_code_cell("""\
+for name, r in results.items():
+    system, k = fitted[name][0], B["grid"]
+    fig, axes = plt.subplots(1, system.n, figsize=(4.5 * system.n, 3.2), squeeze=False)
+    for j in range(system.n):
+        ax, rows = axes[0, j], slice(j * k, (j + 1) * k)
+        x = r["Q"][rows, j]
+        for i in range(system.n):
+            line, = ax.plot(x, r["D"][rows, i, i], label=f"learned D[{i},{i}]")
+            ax.axhline(system.friction.damping[i], color=line.get_color(), ls="--", lw=1, label=f"URDF d[{i}]")
+        ax.set_xlabel(f"{system.joints[j].name} ({'m' if system.joints[j].kind == 'prismatic' else 'rad'})")
+        ax.set_title(f"{name}: sweep of joint {j}")
+    axes[0, 0].set_ylabel("damping (SI)")
+    axes[0, -1].legend(fontsize=7)
+    fig.tight_layout()
+plt.show()"""),
+        new_markdown_cell("""\
+## Energy of a passive rollout
+
+From one state at rest (every revolute joint at 1 rad, every cart at 0), no action, 1000
+steps (an episode): the simulator's energy E(t) against the true energy of the states each
+model predicts (its own rollout, one step at a time). The LNN conserves its own energy by
+construction, so it cannot follow the decay; the DLNN can."""),
+        new_code_cell('''\
+def passive_energies(system, models, steps=1000):
+    """E(t) of the simulator and of each model's own passive rollout (true energy of its states)."""
+    task, sim = SwingUpTask(system), Simulator(system)
+    q0 = np.zeros(system.n)
+    q0[system.revolute_idx] = 1.0
+    v0 = np.zeros(system.n)
+    out = {"truth": rollout(sim, q0, v0, np.zeros((steps, system.n)))["energy"]}
+    for kind, model in models.items():
+        obs = torch.as_tensor(task.observation(q0[None], v0[None]), dtype=model.dtype)
+        act = torch.zeros(1, system.n_actuators, dtype=model.dtype)
+        E = [system.energy(q0, v0)]
+        for _ in range(steps):
+            obs = model.predict(obs, act)
+            q, v = task.state_from_observation(obs.double().numpy())
+            E.append(system.energy(q[0], v[0]))
+        out[kind] = np.array(E)
+    return out
+
+
+energies = {name: passive_energies(system, models) for name, (system, models, _) in fitted.items()}
+for name, e in energies.items():
+    print(f"{name}: energy lost in 1000 steps: " + ", ".join(f"{k} {e[k][0] - e[k][-1]:.4f} J" for k in e))
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    t = np.arange(len(e["truth"])) * fitted[name][0].dt
+    for k, E in e.items():
+        ax.plot(t, E, label=k, ls="-" if k == "truth" else "--")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("E (J)")
+    ax.set_title(f"{name}: passive rollout, no action")
+    ax.legend()
+plt.show()'''),
+    ]
+    nb = new_notebook(cells=cells)
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    return nb
+
+
 def main() -> None:
     OUT.mkdir(exist_ok=True)
-    for name, nb in (("mass_matrix", mass_matrix_notebook()), ("imagination", imagination_notebook())):
+    for name, nb in (("mass_matrix", mass_matrix_notebook()), ("imagination", imagination_notebook()),
+                     ("dissipation", dissipation_notebook())):
         for i, cell in enumerate(nb.cells):  # stable ids: regenerating changes nothing
             cell.id = f"{name.replace('_', '-')}-{i:02d}"
         nbformat.validate(nb)
