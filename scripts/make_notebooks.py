@@ -476,7 +476,7 @@ from physmbrl.sim import Simulator, rollout
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)
-B = {"small": dict(systems=["pendulum_damped"], transitions=4000, steps=400, batch=128, lr=1e-2, grid=41),
+B = {"small": dict(systems=["pendulum_damped"], transitions=4000, steps=800, batch=128, lr=1e-2, grid=41),
      "full": dict(systems=["pendulum_damped", "cartpole_damped", "acrobot_damped"], transitions=20000,
                   steps=3000, batch=256, lr=1e-2, grid=41)}[BUDGET]
 SYSTEMS = SYSTEMS or B["systems"]

@@ -30,7 +30,7 @@ from nbclient import NotebookClient
 from nbformat.v4 import new_code_cell
 
 ROOT = Path(__file__).resolve().parent.parent
-NOTEBOOKS = ["mass_matrix.ipynb", "imagination.ipynb"]
+NOTEBOOKS = ["mass_matrix.ipynb", "imagination.ipynb", "dissipation.ipynb"]
 PROBE = "PHYSMBRL_PROBE "
 
 
@@ -369,3 +369,98 @@ def test_imagination_notebook(tmp_path, monkeypatch):
         assert float(m.group(1)) == pytest.approx(H * res["dt"])
         for got, key in zip(m.groups()[1:], ("state_error", "position_error", "velocity_error", "energy_error")):
             assert float(got) == pytest.approx(e[key][H], rel=6e-3), (name, key)
+
+
+# -- dissipation.ipynb ------------------------------------------------------------------
+DISSIPATION_PROBE = '''\
+import contextlib
+import io
+import json
+from physmbrl.viz.replay import simulator_step_fn
+
+
+class _TrueFriction:
+    """A "DLNN" whose D(q) is c times the URDF's diag(d) and whose Coulomb f is the URDF's."""
+
+    def __init__(self, system, c=1.0):
+        self.s, self.c, self.dtype = system, c, torch.float64
+
+    def dissipation_matrix(self, q):
+        return self.c * torch.diag(torch.as_tensor(self.s.friction.damping)).expand(len(q), -1, -1)
+
+    def coulomb_coefficients(self):
+        return torch.as_tensor(self.s.friction.coulomb)
+
+
+class _TrueStep:
+    """The true simulator as a dynamics model (RK4, as `simulate`): the oracle of the rollout."""
+
+    def __init__(self, system):
+        self.step, self.dtype = simulator_step_fn(system, SwingUpTask(system)), torch.float64
+
+    def predict(self, obs, action):
+        return torch.as_tensor(self.step(obs.numpy(), action.numpy()))
+
+
+_ref = {}
+with contextlib.redirect_stdout(io.StringIO()):
+    for _tag, _c in (("oracle", 1.0), ("oracle_x1.1", 1.1)):
+        _ref[_tag] = {name: compare_dissipation(system, _TrueFriction(system, _c), B["grid"])["D_error"]
+                      for name, (system, _, _) in fitted.items()}
+    _ref["true_step"] = {name: passive_energies(system, {"oracle": _TrueStep(system)}) for name, (system, _, _)
+                         in fitted.items()}
+print("PHYSMBRL_PROBE " + json.dumps({
+    "systems": list(fitted), "steps": B["steps"],
+    "D_error": {k: r["D_error"] for k, r in results.items()},
+    "coulomb": {k: r["coulomb"].tolist() for k, r in results.items()},
+    "damping": {k: fitted[k][0].friction.damping.tolist() for k in fitted},
+    "energies": {k: {m: np.asarray(E).tolist() for m, E in e.items()} for k, e in energies.items()},
+    "oracle": _ref["oracle"], "oracle_x1.1": _ref["oracle_x1.1"],
+    "true_step": {k: {m: np.asarray(E).tolist() for m, E in e.items()} for k, e in _ref["true_step"].items()},
+}))
+'''
+
+# The small budget (seed 0, the damped pendulum, d = 0.1, f = 0.05), measured when written
+# with the fit at 800 steps (the budget), cut to 40, and 0 (the initialised DLNN):
+#                                   800 steps   40 steps   untrained   bound
+#   relative error of D(q)            0.048       1.00       0.51       0.15
+#   energy lost in 1000 steps [J]:
+#     truth 13.58; DLNN               13.66       1.75       1.12       within 10 % of the truth
+#                  LNN                -0.005      0.04       6.57       within 5 % of the truth's, in size
+# (the learned Coulomb coefficient, 0.067 after 800 steps, is not bounded: the untrained
+# 0.049 is nearer 0.05 by chance).
+DISSIPATION_BOUND = 0.15
+
+
+def test_dissipation_notebook(tmp_path, monkeypatch):
+    nb = run_notebook(ROOT / "notebooks" / "dissipation.ipynb", tmp_path, monkeypatch,
+                      probe=lambda nb: DISSIPATION_PROBE)
+    nbformat.write(nb, str(tmp_path / "dissipation.out.ipynb"))
+    res = probe_result(nb)
+    text = text_without_probe(nb)
+    assert res["systems"] == ["pendulum_damped"] and res["steps"] == 800
+    assert images(nb) >= 2  # the D(q) sweeps and the passive energies
+    name = "pendulum_damped"
+    assert res["damping"][name] == [0.1]  # the URDF's (scripts/make_urdfs.py)
+    # The comparison is right: the truth scores 0, the truth scaled by 1.1 exactly 10 %.
+    assert res["oracle"][name] == pytest.approx(0.0, abs=1e-12)
+    assert res["oracle_x1.1"][name] == pytest.approx(0.1, abs=1e-12)
+    # The rollout is right: the true simulator run the notebook's way gives the truth's energies.
+    e, o = res["energies"][name], res["true_step"][name]
+    assert len(e["truth"]) == len(e["DLNN"]) == len(e["LNN"]) == 1001
+    np.testing.assert_allclose(o["oracle"], o["truth"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(e["truth"], o["truth"], atol=0, rtol=0)
+    # The fitted DLNN learned the damping and the decay; the LNN cannot lose energy.
+    assert res["D_error"][name] <= DISSIPATION_BOUND, res["D_error"][name]
+    lost = {k: E[0] - E[-1] for k, E in e.items()}
+    assert lost["truth"] > 10.0
+    assert abs(lost["DLNN"] - lost["truth"]) <= 0.1 * lost["truth"], lost
+    assert abs(lost["LNN"]) <= 0.05 * lost["truth"], lost
+    # What is printed is these numbers.
+    m = re.search(r"relative error of D\(q\) ([\d.]+) %", text)
+    assert m and float(m.group(1)) == pytest.approx(100 * res["D_error"][name], abs=0.051)
+    m = re.search(r"energy lost in 1000 steps: truth (\S+) J, DLNN (\S+) J, LNN (\S+) J", text)
+    assert m, text
+    for got, key in zip(m.groups(), ("truth", "DLNN", "LNN")):
+        assert float(got) == pytest.approx(lost[key], abs=6e-5)
+
