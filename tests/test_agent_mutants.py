@@ -55,6 +55,7 @@ def test_learn_model_runs_the_batches_asked_and_reports_their_mean(model):
     """Kills learn_model mutants: chunk bound N+start, losses in float32 or in the wrong column
     or row, mean over the wrong axis, dynamics loss reported as the reward loss, progress None."""
     ag = _agent(model)
+    ag.native_model = False  # the per-batch path (the native chunks: test_native_model_learning.py)
     calls, seen = _record(ag, "model_step"), _progress(ag)
     m = ag.learn_model(5, chunk=2)
     assert len(calls) == 5 and seen == [2, 2, 1]

@@ -435,6 +435,18 @@ def test_a_killed_builds_stale_lock_does_not_hang_the_next_process(tmp_path):
     assert not (cache / "torch_ext" / built.name / "lock").exists()
 
 
+def test_environments_with_torch_elsewhere_build_apart(monkeypatch, tmp_path):
+    """Two environments (torch installed at two paths) get two build directories: torch's build
+    file names its headers' and libraries' paths, so one shared directory would rebuild each time
+    the other environment loads the kernel."""
+    from physmbrl.models.lnn import native
+
+    here = native.build_dir()
+    assert native.build_dir() == here  # stable
+    monkeypatch.setattr(torch, "__file__", str(tmp_path / "other-venv" / "torch" / "__init__.py"))
+    assert native.build_dir() != here and native.build_dir().parent == here.parent
+
+
 def test_checkouts_at_different_paths_share_one_build(tmp_path):
     """The kernel is compiled from a copy of its source inside the build directory, so a second
     checkout (another path, same source) loads the existing build instead of rebuilding it."""

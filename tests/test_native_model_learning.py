@@ -212,3 +212,31 @@ def test_the_kernel_rejects_bad_input_with_a_clear_message():
     with pytest.raises(RuntimeError, match="hyperparameters out of range"):
         kernel(rparams, [p.grad for p in rparams], O, A, R, O1, *opt, sd["step"], sr["step"],
                [3e-4, 1.5, 0.999, 1e-8, 0.01, 100.0])
+
+
+def test_learn_model_counts_the_batches_the_kernel_skipped():
+    """The agent's bookkeeping of the native chunks: skipped batches counted (per call and in
+    total) and the reported means are those of the kernel's losses."""
+    ag = agent("dnn")
+    need_native(ag)
+    first_step(ag)
+    real = ag.native_model_learning
+    seen = []
+
+    def flaky():
+        f = real()
+
+        def g(*t):
+            L, ok = f(*t)
+            ok[0] = False
+            seen.append(L.clone())
+            return L, ok
+        return g
+    ag.native_model_learning = flaky
+    before = ag.skipped_model_total
+    m = ag.learn_model(7, chunk=3)  # chunks of 3, 3, 1: three kernel calls
+    assert m["skipped_model_batches"] == 3 and ag.skipped_model_total == before + 3
+    L = torch.cat(seen)
+    assert len(L) == 7
+    assert m["dynamics_loss"] == pytest.approx(float(L[:, 0].mean()), rel=1e-12)
+    assert m["reward_loss"] == pytest.approx(float(L[:, 1].mean()), rel=1e-12)

@@ -53,8 +53,12 @@ def build_dir() -> Path:
     """Where this source, torch and Python build the kernel: ``cache_root()/physmbrl_lnn_<key>``.
 
     The source is compiled from a copy inside that directory: torch's build file names the
-    source's path, so checkouts at different paths would otherwise rebuild in turn (~45 s each)."""
+    source's path, so checkouts at different paths would otherwise rebuild in turn (~45 s each).
+    The key includes where torch is installed: its build file also names torch's headers and
+    libraries, so two environments (two virtualenvs with the same torch) sharing one directory
+    would rebuild in turn too."""
     key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode() + sys.version.encode()
+                         + str(Path(torch.__file__).resolve().parent).encode()
                          + b"src-in-build-dir").hexdigest()[:12]
     return cache_root() / f"physmbrl_lnn_{key}"
 
