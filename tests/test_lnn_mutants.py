@@ -370,7 +370,9 @@ def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch,
     assert load_lnn_extension() is sentinel and len(fake.calls) == 1 and build_error() is None
     kw = fake.calls[0]
     src = native.SOURCE.read_bytes()
-    key = hashlib.sha256(src + torch.__version__.encode() + sys.version.encode() + b"src-in-build-dir").hexdigest()[:12]
+    where = str(Path(torch.__file__).resolve().parent).encode()  # torch's location: one build per environment
+    key = hashlib.sha256(src + torch.__version__.encode() + sys.version.encode() + where
+                         + b"src-in-build-dir").hexdigest()[:12]
     assert kw["name"] == f"physmbrl_lnn_{key}"
     build = tmp_path / "deep" / "cache" / "torch_ext" / kw["name"]
     assert kw["build_directory"] == str(build) and build.is_dir()
