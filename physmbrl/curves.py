@@ -164,7 +164,10 @@ def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = F
     systems = list(dict.fromkeys(c.system for c in curves))
     ncol = min(len(systems), 4)
     nrow = math.ceil(len(systems) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.4 * nrow), squeeze=False)
+    # at least 6 inches wide: the title and the note below must fit over a single subplot too
+    fig, axes = plt.subplots(nrow, ncol, figsize=(max(4.2 * ncol, 6.0), 3.4 * nrow), squeeze=False)
+    from matplotlib.ticker import FuncFormatter
+    steps_k = FuncFormatter(lambda x, _: f"{x / 1e6:g} M" if x >= 1e6 else f"{x / 1e3:g} k")
     for ax in axes.flat[len(systems):]:
         ax.set_visible(False)
     for ax, system in zip(axes.flat, systems):
@@ -182,6 +185,7 @@ def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = F
                 ax.axhline(pv, color=color, ls=":", lw=1, alpha=0.7)
         ax.set_title(system)
         ax.set_xlabel("environment steps")
+        ax.xaxis.set_major_formatter(steps_k)  # 150 k, not 150000 (the labels ran together)
         ax.set_ylabel("evaluation return")
         ax.set_ylim(-20, 1020)
         ax.grid(alpha=0.3)
@@ -191,7 +195,7 @@ def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = F
             + ("; dotted: the paper's Table 1" if paper else ""))
     fig.suptitle(title or "Training curves", fontsize=11)
     import textwrap
-    note = "\n".join(textwrap.wrap(note, 40 + 45 * ncol))
+    note = "\n".join(textwrap.wrap(note, 40 + 45 * max(ncol, 1.5)))
     fig.text(0.5, 0.005, note, ha="center", va="bottom", fontsize=7)
     fig.tight_layout(rect=(0, 0.02 + 0.03 * note.count("\n") + 0.03 / nrow, 1, 0.97))
     out = Path(out)

@@ -2,7 +2,8 @@
 # Copy a campaign's small results into the repository (never checkpoints or replay buffers):
 # every run's config.json, metrics.csv and DONE marker, the campaign's COMMAND and sweep.json, and the
 # Table-1 report from metrics.csv alone (`physmbrl report --no-compute`; the MLE, solved and
-# trajectory-error columns need `physmbrl report OUT` on the checkpoints).
+# trajectory-error columns need `physmbrl report OUT` on the checkpoints), and the Figure so far
+# (`physmbrl curves --paper`: curves.png, its table in curves.txt).
 #
 #   bash scripts/collect_campaign.sh [OUT] [DEST]    # defaults: runs/campaign benchmarks/results/campaign
 set -euo pipefail
@@ -18,4 +19,7 @@ find "$OUT" -name metrics.csv | while read -r m; do
   if [ -f "$d/DONE" ]; then cp "$d/DONE" "$DEST/$rel/"; fi
 done
 OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --no-compute --out "$DEST" > /dev/null
+# the Figure so far: mean and min-max band over seeds, the paper's returns dotted
+OMP_NUM_THREADS=1 .venv/bin/physmbrl curves "$DEST" --paper --out "$DEST/curves.png" \
+    --title "Reproduction campaign (in progress): mean and min-max over seeds" > "$DEST/curves.txt"
 echo "collected $OUT into $DEST"
