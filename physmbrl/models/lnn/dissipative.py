@@ -20,9 +20,11 @@
 The dissipation enters as a torque, so the LNN's acceleration kernel (native or pure torch,
 the fast path's closed-form M, C and dV/dq) is reused unchanged with tau + tau_dissipation,
 and its adjoint carries the gradient back to the D-net through tau.  What is not reused: the
-LNN's direct native calls that bypass autograd (the whole-step L1 gradient of model learning
-and the whole imagined rollout), which know nothing of D; a DLNN goes through autograd per
-RK2 step instead (the documented fallback: the same numbers, slower).  The plain LNN is
+LNN's whole-step native calls (the RK2 step as one autograd node, the whole-step L1 gradient
+and the chunked model learning, the whole imagined rollout), which know nothing of D: they
+are switched off here (:meth:`native_step_kernel`, :meth:`direct_native_kernel`), so a DLNN
+composes each RK2 step of native accelerations under autograd (the documented fallback: the
+same numbers, slower).  The plain LNN is
 untouched: it is a different class.
 """
 
@@ -77,7 +79,10 @@ class DLNN(LNN):
         self.coulomb_raw = nn.Parameter(torch.full((n,), DIAGONAL_SHIFT)) if coulomb else None
         self.to(dtype)
 
-    # -- the LNN's direct native calls know nothing of D: autograd per step instead ------------
+    # -- the LNN's whole-step native calls know nothing of D: autograd per step instead --------
+    def native_step_kernel(self):
+        return None
+
     def direct_native_kernel(self):
         return None
 
@@ -120,14 +125,3 @@ class DLNN(LNN):
     def acceleration(self, q: Tensor, v: Tensor, tau: Tensor) -> Tensor:
         """q'' of the LNN at the torque tau + tau_dissipation(q, v)."""
         return super().acceleration(q, v, tau + self.dissipation_torque(q, v))
-
-    def forward(self, obs: Tensor, action: Tensor) -> Tensor:
-        """Next observation: the Ralston RK2 step of :meth:`acceleration` (autograd per step)."""
-        if obs.dtype != self.dtype:
-            obs = obs.to(self.dtype)
-        if action.dtype != self.dtype:
-            action = action.to(self.dtype)
-        lead = obs.shape[:-1]
-        q, v = self.state_from_obs(obs.reshape(-1, obs.shape[-1]))
-        q1, v1 = self.step(q, v, self.torques(action.reshape(-1, action.shape[-1])))
-        return self.obs_from_state(q1, v1).reshape(*lead, -1)

@@ -197,6 +197,12 @@ class LNN(DynamicsModel):
             self.__dict__["_native"] = handle = handle or False
         return handle or None
 
+    def native_step_kernel(self):
+        """The native handle that :meth:`forward` runs the whole RK2 step on (one autograd
+        node), or None: then the step is composed of :meth:`acceleration` calls (which a
+        subclass may extend, as the DLNN does with its dissipation)."""
+        return self._native_handle()
+
     def direct_native_kernel(self):
         """The native handle that :meth:`l1_loss_backward` and :meth:`imagine` call directly,
         or None (``direct_native`` off, the generic path, or no native kernel)."""
@@ -324,7 +330,7 @@ class LNN(DynamicsModel):
         if obs.dim() != 2 and self.derivatives == "fast":  # any leading dimensions: one batch
             out = self.forward(obs.reshape(-1, obs.shape[-1]), action.reshape(-1, action.shape[-1]))
             return out.reshape(*obs.shape[:-1], out.shape[-1])
-        native = self._native_handle() if self.derivatives == "fast" and obs.is_cpu else None
+        native = self.native_step_kernel() if self.derivatives == "fast" and obs.is_cpu else None
         if native is not None:
             return NativeStep.apply(*native, self.action_to_torque, self.dt, obs, action, *self.kernel_params())
         q, v = self.state_from_obs(obs)
