@@ -332,3 +332,24 @@ def test_sweep_dry_run_prints_the_budgets_and_commands_it_will_run(tmp_path, cap
     assert (sac.command, sac.urdf, sac.steps, sac.seed, sac.eval_episodes) == ("sac", "pendulum", 3000, 0, 2)
     train = cmds[0][3:]
     assert train[:2] == ["train", "pendulum"] and train[train.index("--episodes") + 1] == "2"
+
+
+def test_train_args_reach_every_mbrl_method(tmp_path, capsys):
+    """--train-args goes to every `physmbrl train` run, the DLNN's too (it was dropped for
+    mbrl-dlnn: its runs ran the paper's full budget instead of the options given)."""
+    import shlex
+
+    from physmbrl.cli import main
+
+    assert main(["sweep", "--systems", "pendulum_damped", "--methods", "mbrl-lnn,mbrl-dnn,mbrl-dlnn,sac",
+                 "--seeds", "0", "--episodes", "2", "--out", str(tmp_path / "s"),
+                 "--train-args", "--model-batches 7 --horizon 4", "--sac-args", "--eval-episodes 2",
+                 "--dry-run"]) == 0
+    cmds = [shlex.split(ln[len("    $ "):]) for ln in capsys.readouterr().out.splitlines() if ln.startswith("    $ ")]
+    by_method = {c[c.index("--model") + 1] if "--model" in c else "sac": c for c in cmds}
+    assert set(by_method) == {"lnn", "dnn", "dlnn", "sac"}
+    for model in ("lnn", "dnn", "dlnn"):
+        c = by_method[model]
+        assert c[-4:] == ["--model-batches", "7", "--horizon", "4"], c
+    assert "--model-batches" not in by_method["sac"] and by_method["sac"][-2:] == ["--eval-episodes", "2"]
+

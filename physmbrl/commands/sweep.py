@@ -62,8 +62,9 @@ def run(args) -> int:
     systems = sw.parse_list(args.systems, "systems")
     methods = sw.parse_list(args.methods, "methods")
     seeds = sw.parse_seeds(args.seeds)
-    extra = {"mbrl-lnn": shlex.split(args.train_args), "mbrl-dnn": shlex.split(args.train_args),
-             "sac": shlex.split(args.sac_args)}
+    # every method that runs `physmbrl train` (mbrl-lnn, mbrl-dnn, mbrl-dlnn) gets --train-args
+    extra = {m: shlex.split(args.train_args) for m in sw.METHODS if m.startswith("mbrl-")}
+    extra["sac"] = shlex.split(args.sac_args)
     threads = max(1, int(round(args.cpus_per_run)))
     specs = sw.plan(args.out, systems, methods, seeds, episodes=args.episodes, steps=args.steps,
                     threads=threads, extra=extra)
