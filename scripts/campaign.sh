@@ -13,7 +13,7 @@
 #   steps (490 learning episodes, seed 0); MBRL-DNN on acrobot towards 2 M (1990).
 # Phase 3, if time remains: a third seed (phase 1's grid, seed 2); acro-3-bot.
 #
-# DTYPE (default float32, `physmbrl train`'s default since the float32 evidence of
+# CPUS (default 2) runs at a time. DTYPE (default float32, `physmbrl train`'s default since the float32 evidence of
 # scripts/float32_evidence.sh; float64 is the paper's arithmetic) goes to every `physmbrl train` run.
 # Afterwards: .venv/bin/physmbrl report OUT; .venv/bin/physmbrl curves OUT --paper.
 set -euo pipefail
@@ -23,7 +23,8 @@ OUT=${2:-runs/campaign}
 DTYPE=${DTYPE:-float32}
 PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
 SIX=reacher,pendulum,cartpole,cart2pole,acrobot,cart3pole
-sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus 2 --cpus-per-run 1 --no-progress --out "$OUT" "$@"; }
+CPUS=${CPUS:-2}  # runs at a time (one core each); 1 leaves a core to another experiment
+sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus "$CPUS" --cpus-per-run 1 --no-progress --out "$OUT" "$@"; }
 
 phase1() {
   sweep --systems "$SIX" --methods mbrl-lnn,mbrl-dnn --seeds 0,1 --episodes 140 --train-args "--dtype $DTYPE"
