@@ -6,6 +6,7 @@
 # (`physmbrl curves --paper`: curves.png, its table in curves.txt).
 #
 #   bash scripts/collect_campaign.sh [OUT] [DEST]    # defaults: runs/campaign benchmarks/results/campaign
+#   TITLE='Friction experiment (in progress)' bash scripts/collect_campaign.sh runs/friction benchmarks/results/friction
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/campaign}
@@ -21,5 +22,5 @@ done
 OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --no-compute --out "$DEST" > /dev/null
 # the Figure so far: mean and min-max band over seeds, the paper's returns dotted
 OMP_NUM_THREADS=1 .venv/bin/physmbrl curves "$DEST" --paper --out "$DEST/curves.png" \
-    --title "Reproduction campaign (in progress): mean and min-max over seeds" > "$DEST/curves.txt"
+    --title "${TITLE:-Reproduction campaign (in progress): mean and min-max over seeds}" > "$DEST/curves.txt"
 echo "collected $OUT into $DEST"
