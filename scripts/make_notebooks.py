@@ -15,7 +15,7 @@ from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "notebooks"
 
-FIT_CODE = '''\
+TRANSITIONS_CODE = '''\
 def transitions(system, n, rng, v_scale=2.0, x_range=2.0):
     """n random states over the configuration space, random actions, one true RK4 step each."""
     task = SwingUpTask(system)
@@ -27,7 +27,9 @@ def transitions(system, n, rng, v_scale=2.0, x_range=2.0):
     a = rng.uniform(-1.0, 1.0, (n, system.n_actuators))
     nxt = sim.step_batch(q, v, system.torques(a))
     return [torch.as_tensor(x) for x in (task.observation(q, v), a, task.observation(nxt.q, nxt.v))]
+'''
 
+FIT_CODE = TRANSITIONS_CODE + '''
 
 def fit(model, data, steps, batch, lr, seed=0):
     """L1 one-step loss on the next observation (the paper's model loss), AdamW."""
@@ -405,20 +407,8 @@ plt.show()"""),
     return nb
 
 
-DISSIPATION_FIT_CODE = '''\
-def transitions(system, n, rng, v_scale=3.0, x_range=2.0):
-    """n random states over the configuration space, random actions, one true RK4 step each
-    (the simulator applies the URDF's damping and Coulomb friction)."""
-    task = SwingUpTask(system)
-    sim = Simulator(system, threads=1)
-    q = np.zeros((n, system.n))
-    q[:, system.revolute_idx] = rng.uniform(-np.pi, np.pi, (n, len(system.revolute_idx)))
-    q[:, system.prismatic_idx] = rng.uniform(-x_range, x_range, (n, len(system.prismatic_idx)))
-    v = rng.normal(0.0, v_scale, (n, system.n))
-    a = rng.uniform(-1.0, 1.0, (n, system.n_actuators))
-    nxt = sim.step_batch(q, v, system.torques(a))
-    return [torch.as_tensor(x) for x in (task.observation(q, v), a, task.observation(nxt.q, nxt.v))]
-
+# the same transitions (the simulator applies the URDF's damping and Coulomb friction), another fit
+DISSIPATION_FIT_CODE = TRANSITIONS_CODE + '''
 
 def fit(model, data, steps, batch, lr, dt, seed=0):
     """L1 one-step loss on the next observation, divided by dt^2 (friction changes the next
@@ -487,7 +477,7 @@ def learned_models(name):
     """(system, {"DLNN": model, "LNN": model}, how): a trained DLNN run's model if one is
     given, else both fitted here on the same transitions."""
     system = load_system(name)
-    data = transitions(system, B["transitions"], np.random.default_rng(SEED))
+    data = transitions(system, B["transitions"], np.random.default_rng(SEED), v_scale=3.0)
     models, how = {}, {}
     for kind in ("dlnn", "lnn"):
         if kind == "dlnn" and name in RUNS:

@@ -1832,15 +1832,16 @@ std::vector<Tensor> mlp_imagine_backward(const Tensor& gS, const Tensor& glogp, 
   });
 }
 
-// The mean L1 loss's adjoint in place: out (N values) := sign(out - target) / N, autograd's
-// d|e|/de (0 at 0 and at NaN, as torch.sign); returns sum |out - target| (in long double)
+// The mean L1 loss's adjoint in place: out (N values) := sign(out - target) / N_mean, autograd's
+// d|e|/de (0 at 0 and at NaN, as torch.sign), N_mean the count the mean is over (N, or the whole
+// batch's for one row chunk of it); returns sum |out - target| (in long double)
 template <typename T>
-long double l1_adjoint(int64_t N, const T* target, T* out) {
+long double l1_adjoint(int64_t N, const T* target, T* out, int64_t N_mean) {
   long double sum = 0;
   for (int64_t i = 0; i < N; ++i) {
     const T e = out[i] - target[i];
     sum += std::abs(e);
-    out[i] = (T(e > T(0)) - T(e < T(0))) / T(N);
+    out[i] = (T(e > T(0)) - T(e < T(0))) / T(N_mean);
   }
   return sum;
 }
@@ -1859,7 +1860,7 @@ class ReluMlpL1 {
   }
   T operator()(int64_t B, int64_t n_out, const T* x, const T* target, T* const* grads) const {
     net_.forward(B, x, hidden_, out_);
-    const long double sum = l1_adjoint(B * n_out, target, out_);
+    const long double sum = l1_adjoint(B * n_out, target, out_, B * n_out);
     net_.backward(B, x, hidden_, out_, g0_, g1_, grads, false, nullptr);
     return T(sum / (B * n_out));
   }
@@ -2017,11 +2018,10 @@ ModelBatches model_batches(const Tensor& O, const Tensor& A, const Tensor& R, co
 template <typename T, typename DynamicsL1>
 std::tuple<Tensor, Tensor> model_learning_loop(const ModelBatches& mb, DynamicsL1& dyn,
                                                const std::vector<Tensor>& rprm, const std::vector<Tensor>& rgrads,
-                                               const std::vector<Tensor>& dyn_opt,
-                                               const std::vector<Tensor>& rew_opt, Tensor dyn_step,
-                                               Tensor rew_step, const AdamWHyper& h, at::ScalarType st) {
-  const FlatAdamW<T> fd = flat_adamw<T>(dyn_opt, st, "dynamics optimiser"),
-                     fr = flat_adamw<T>(rew_opt, st, "reward optimiser");
+                                               const FlatAdamW<T>& fd, const std::vector<Tensor>& rew_opt,
+                                               Tensor dyn_step, Tensor rew_step, const AdamWHyper& h,
+                                               at::ScalarType st) {
+  const FlatAdamW<T> fr = flat_adamw<T>(rew_opt, st, "reward optimiser");
   const ReluMlp<T> reward(rprm, mb.od, 1, st, "reward model");
   const std::vector<T*> rgp = gradient_pointers<T>(rprm, rgrads, fr, st, "reward model");
   for (const Tensor& s : {dyn_step, rew_step})
@@ -2108,13 +2108,7 @@ std::tuple<Tensor, Tensor> lnn_model_learning(const Config& c, const Tensor& act
         T* yk = y + r0 * od;
         step.forward(Bc, s[k], w[k], yk);
         // the chunk's share of the adjoint: sign(err) / (B od), as step_l1_loss_backward
-        long double sum = 0;
-        for (int64_t j = 0; j < Bc * od; ++j) {
-          const T e = yk[j] - ti[r0 * od + j];
-          sum += std::abs(e);
-          yk[j] = (T(e > T(0)) - T(e < T(0))) / T(B * od);
-        }
-        sums[k] = sum;
+        sums[k] = l1_adjoint(Bc * od, ti + r0 * od, yk, B * od);
         step.backward(Bc, yk, s[k], w[k], obs_bar + r0 * od, action_bar + r0 * m, cgp[k].data());
       });
       add_chunk_gradients(cgp, sizes);
@@ -2122,7 +2116,7 @@ std::tuple<Tensor, Tensor> lnn_model_learning(const Config& c, const Tensor& act
       for (int64_t k = 0; k < C; ++k) total += sums[k];
       return T(total / (B * od));
     };
-    return model_learning_loop<T>(mb, dyn, rprm, rgrads, dyn_opt, rew_opt, dyn_step, rew_step, h, st);
+    return model_learning_loop<T>(mb, dyn, rprm, rgrads, fd, rew_opt, dyn_step, rew_step, h, st);
   });
 }
 
@@ -2161,11 +2155,11 @@ std::tuple<Tensor, Tensor> mlp_model_learning(const Tensor& action_scale, const 
       s.obs = o + i * B * od;
       s.action = a + i * B * m;
       step.forward(B, s, w, y);
-      const long double sum = l1_adjoint(B * od, o1 + i * B * od, y);
+      const long double sum = l1_adjoint(B * od, o1 + i * B * od, y, B * od);
       step.backward(B, y, s, w, obs_bar, action_bar, gp.data());
       return T(sum / (B * od));
     };
-    return model_learning_loop<T>(mb, dyn, rprm, rgrads, dyn_opt, rew_opt, dyn_step, rew_step, h, st);
+    return model_learning_loop<T>(mb, dyn, rprm, rgrads, fd, rew_opt, dyn_step, rew_step, h, st);
   });
 }
 
