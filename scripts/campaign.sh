@@ -22,7 +22,9 @@ PHASE=${1:-all}
 OUT=${2:-runs/campaign}
 DTYPE=${DTYPE:-float32}
 PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
-SIX=reacher,pendulum,cartpole,cart2pole,acrobot,cart3pole
+# The chaotic systems first: they carry the paper's claims (2) and (3), and on a new machine (run
+# directories gone) the runs start over, so the most informative ones run first.
+SIX=acrobot,cart2pole,cart3pole,pendulum,cartpole,reacher
 CPUS=${CPUS:-2}  # runs at a time (one core each); 1 leaves a core to another experiment
 sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus "$CPUS" --cpus-per-run 1 --no-progress --out "$OUT" "$@"; }
 

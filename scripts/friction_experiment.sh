@@ -15,9 +15,11 @@ OUT=${2:-runs/friction}
 EPISODES=${EPISODES:-90}
 PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
 export OMP_NUM_THREADS=1
-for model in $MODELS; do
-  for system in pendulum_damped cartpole_damped acrobot_damped; do
-    for seed in 0 1; do
+# System, then seed, then model: each system's comparison of the models is complete before the
+# next system starts (a session may end, or a new machine start over, at any point).
+for system in pendulum_damped cartpole_damped acrobot_damped; do
+  for seed in 0 1; do
+    for model in $MODELS; do
       run="$OUT/$system/mbrl-$model/seed$seed"
       if [ -f "$run/DONE" ]; then echo "$run: done"; continue; fi
       if [ -f "$run/checkpoint.pt" ]; then
