@@ -6,8 +6,10 @@ parts timed in the same process right after the whole):
 
 * total: what training runs, per batch, on a fixed batch: for model batches a chunk of 200
   end to end in the native kernel (``MBRLAgent.native_model_learning``) where it applies, else
-  ``MBRLAgent.model_step``; for behaviour batches ``behaviour_step`` (its heads in the native
-  kernel, ``MBRLAgent.native_behaviour_heads``, where they apply);
+  ``MBRLAgent.model_step``; for behaviour batches a chunk of 10 end to end in the native kernel
+  (``MBRLAgent.native_behaviour_learning``) where it applies, else ``behaviour_step``;
+* native heads path (behaviour batches): ``behaviour_step``, one batch at a time from Python,
+  its heads in the native kernel (``MBRLAgent.native_behaviour_heads``);
 * per-batch path (model batches): ``MBRLAgent.model_step``, one batch at a time from Python;
   autograd heads path (behaviour batches): ``behaviour_step`` with the heads (reward, critics,
   lambda-returns, losses) in torch ops and autograd (``agent.native_heads = False``);
@@ -202,8 +204,15 @@ def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
     b["clip + check"] = best_time(lambda: bool(torch.isfinite(fa.clip_grad_norm_(1e9) + fc.clip_grad_norm_(1e9))),
                                   n, repeats)
     b["AdamW"] = best_time(lambda: lean_adamw_step(ag.behaviour_opt), n, repeats)
-    ag.native_heads = True  # what training runs: the heads in the native kernel where they apply
-    b["total"] = best_time(step, n, repeats)
+    ag.native_heads = True  # the per-batch path with the heads in the native kernel
+    b["native heads path"] = best_time(step, n, repeats)
+    # What training runs: a chunk of batches end to end in the native kernel where it applies
+    # (MBRLAgent.native_behaviour_learning), else the per-batch path; per batch.
+    native = ag.native_behaviour_learning()
+    b["total"] = b["native heads path"]
+    if native is not None:
+        S0, E = (t.unsqueeze(0).expand(n, *t.shape).contiguous() for t in (o, eps))
+        b["total"] = best_time(lambda: native(S0, E), 1, repeats) / n
     prods, b["ops"], b["syncs"] = record_products(step)
     run, b["floor flop"] = product_replay(prods, ag.dtype)
     b["floor"] = best_time(run, n, repeats)
@@ -233,7 +242,7 @@ def main() -> None:
     for kind in ("model", "behaviour"):
         unit, scale = ("µs", 1e6) if kind == "model" else ("ms", 1e3)
         print(f"\n{kind} batch ({unit}, CPU time, 1 thread, best of {args.repeats})\n")
-        lead = ["total", "per-batch path"] if kind == "model" else ["total", "autograd heads path"]
+        lead = ["total", "per-batch path"] if kind == "model" else ["total", "native heads path", "autograd heads path"]
         cols = [*lead, *PARTS[kind], "rest", "floor", "total/floor", "hot floor", "total/hot floor", "products", "GFLOP/s at floor", "ops", "syncs"]
         print("| system | model | dtype | " + " | ".join(cols) + " |")
         print("|" + "---|" * (3 + len(cols)))

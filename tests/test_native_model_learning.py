@@ -64,13 +64,17 @@ def first_step(*agents):
         ag.model_step(*(t[0] for t in b))
 
 
-@pytest.mark.parametrize("model", ["lnn", "dnn"])
+@pytest.mark.parametrize("model", ["lnn", "dnn", "dlnn"])
 def test_native_model_batches_equal_the_paper_style_reference(model):
     """Four batches in one native call against four steps of the straightforward implementation
-    (autograd, clip_grad_norm_, stock AdamW per network): losses and parameters to 1e-12."""
-    ag = agent(model)
+    (autograd, clip_grad_norm_, stock AdamW per network): losses and parameters to 1e-12.  The
+    DLNN's reference composes each RK2 step under autograd with the torch dissipation torque."""
+    ag = agent(model, urdf="acrobot_damped" if model == "dlnn" else "acrobot")
     need_native(ag)
     ref = ReferenceMBRL(ag)
+    if model == "dlnn":
+        ref.dynamics.native_dissipation = False
+        assert ref.dynamics.native_step_kernel() is None
     b = batches(ag, 1, seed=99)
     ag.model_step(*(t[0] for t in b))
     ref.model_step(*(t[0] for t in b))
@@ -89,7 +93,7 @@ def test_native_model_batches_equal_the_paper_style_reference(model):
     assert float(ag.model_opt.state[ag.flat["dynamics"].param]["step"]) == 5
 
 
-@pytest.mark.parametrize("model", ["lnn", "dnn"])
+@pytest.mark.parametrize("model", ["lnn", "dnn", "dlnn"])
 def test_clipping_and_a_skipped_batch_as_the_per_batch_path(model):
     """Clipping active on every batch (max norm 1e-3), and a batch with a NaN observation in the
     middle: the kernel reports it not ok, leaves the parameters and the step count as they were,
@@ -178,6 +182,7 @@ def test_learn_model_runs_the_kernel_and_gives_the_per_batch_numbers(model):
 
 def test_models_without_a_learning_kernel_take_the_per_batch_path():
     ag = agent("dlnn", urdf="pendulum_damped")
+    ag.dynamics.native_dissipation = False  # the DLNN's composed autograd path
     first_step(ag)
     assert ag.dynamics.native_learning_kernel() is None and ag.native_model_learning() is None
     m = ag.learn_model(2)

@@ -63,6 +63,17 @@ class DynamicsModel(nn.Module):
         """
         return None
 
+    def native_behaviour_kernel(self, actor):
+        """A native function that runs many behaviour-learning batches end to end, or None.
+
+        Where a frozen model offers one (the LNN's, the DLNN's and the ReLU-MLP DNN's, on the
+        native kernel, with a ReLU-MLP ``actor.net``), the agent runs a whole chunk of behaviour
+        batches (rollout, heads, adjoint, clipping, AdamW, target copy) in one call, with this
+        model's parameters already bound (see ``MBRLAgent.native_behaviour_learning``).  None
+        here: a model without one takes the per-batch path.
+        """
+        return None
+
     def imagine(self, actor, s0: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
         """Roll ``actor`` and this model for T = len(eps) steps from ``s0`` (B, obs_dim).
 

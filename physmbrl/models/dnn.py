@@ -85,6 +85,16 @@ class DNN(DynamicsModel):
         from .lnn.native import load_lnn_extension  # the LNN package, imported only when needed
         return load_lnn_extension()
 
+    def native_behaviour_kernel(self, actor):
+        """As :meth:`DynamicsModel.native_behaviour_kernel`: the native kernel's
+        ``mlp_behaviour_learning`` with this (frozen) model bound, under the conditions of
+        :meth:`native_imagination_kernel`."""
+        probe = torch.empty(0, dtype=self.action_scale.dtype)  # replay data: a start state needs no gradient
+        ext = self.native_imagination_kernel(actor, probe)
+        if ext is None:
+            return None
+        return functools.partial(ext.mlp_behaviour_learning, self.action_scale, list(self.net.parameters()))
+
     def imagine(self, actor, s0: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """As :meth:`DynamicsModel.imagine`; one kernel call where :meth:`native_imagination_kernel`
         allows (the actor's sampling is then the kernel's copy of the agent's ``Actor.sample``)."""

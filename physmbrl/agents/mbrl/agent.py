@@ -112,6 +112,9 @@ class MBRLAgent:
         # (native_behaviour_heads); False: behaviour_losses and autograd (the same numbers).
         self.native_heads = True
         self._heads = None  # (kernel or None, reward, critic, target parameters), decided on first use
+        # Behaviour batches in chunks end to end in the native kernel where it applies
+        # (native_behaviour_learning); False: one behaviour_step per batch (the same numbers).
+        self.native_behaviour = True
 
         self.replay = ReplayBuffer(cfg.replay_size, self.obs_dim, self.action_dim, dt)
         self.heldout = ReplayBuffer(cfg.heldout_size, self.obs_dim, self.action_dim, dt)
@@ -344,6 +347,41 @@ class MBRLAgent:
                     torch._foreach_copy_(list(self.critic_target.parameters()), list(self.critic.parameters()))
         return critic_loss.detach(), actor_loss.detach(), ok
 
+    def native_behaviour_learning(self):
+        """A function running k behaviour batches end to end in the native kernel, or None.
+
+        ``f(S0 (k, B, obs), EPS (k, T, B, m)) -> (losses (k, 2), ok (k))`` does for each batch
+        what :meth:`behaviour_step` does (the tests compare the two): the rollout, the heads, the
+        adjoint, the clipping, the skip check, AdamW and the target copy, and it advances
+        ``critic_updates``; no Python, tensor or autograd node between batches.  It needs
+        ``native_behaviour``, the native heads (:meth:`native_behaviour_heads`), the lean AdamW,
+        the optimiser's state (created by the first :meth:`behaviour_step`) and the frozen
+        dynamics model's kernel (:meth:`~physmbrl.models.base.DynamicsModel.native_behaviour_kernel`).
+        """
+        if not (self.native_behaviour and self._lean_opt) or self.native_behaviour_heads() is None:
+            return None
+        fa, fc = self.flat["actor"], self.flat["critic"]
+        state = [self.behaviour_opt.state.get(f.param) for f in (fa, fc)]
+        if not all(state):
+            return None
+        kernel = self.dynamics.native_behaviour_kernel(self.actor)
+        if kernel is None:
+            return None
+        cfg = self.cfg
+        g = self.behaviour_opt.param_groups[0]
+        hyper = [g["lr"], *g["betas"], g["eps"], g["weight_decay"], cfg.grad_clip]
+        _, rparams, cparams, tparams = self._heads
+        aparams = list(self.actor.net.parameters())
+        opt = [[f.param.detach(), f.param.grad, st["exp_avg"], st["exp_avg_sq"]] for f, st in zip((fa, fc), state)]
+
+        def run(S0, EPS):
+            losses, ok, self.critic_updates = kernel(
+                aparams, [p.grad for p in aparams], opt[0], state[0]["step"], cparams, [p.grad for p in cparams],
+                opt[1], state[1]["step"], tparams, rparams, S0, EPS, hyper, cfg.gamma, cfg.lam, cfg.entropy_weight,
+                self.actor.log_std_min, self.actor.log_std_max, self.critic_updates, cfg.target_update_every)
+            return losses, ok
+        return run
+
     def learn_behaviour(self, n_batches: int | None = None, chunk: int = 100) -> dict:
         cfg = self.cfg
         N = cfg.behaviour_batches if n_batches is None else n_batches
@@ -355,12 +393,15 @@ class MBRLAgent:
         skipped = 0
         B, T, m = cfg.behaviour_batch_size, cfg.horizon, self.action_dim
         try:
+            native = self.native_behaviour_learning()
+            retry = native is None  # once more after the first step (which creates the optimiser's state)
             for start in range(0, N, chunk):
                 k = min(chunk, N - start)
                 idx = self.replay.sample_indices(k, B, self.gen)
                 S0 = self.replay.obs[idx]
                 EPS = torch.randn(k, T, B, m, generator=self.gen, dtype=self.dtype)
-                for i in range(k):
+                i = 0
+                while i < k and native is None:  # per batch
                     try:
                         cl, al, ok = self.behaviour_step(S0[i], EPS[i])
                     except (RuntimeError, FloatingPointError):  # e.g. a singular LNN mass matrix
@@ -369,6 +410,14 @@ class MBRLAgent:
                     losses[start + i, 0], losses[start + i, 1] = cl, al
                     ok_mask[start + i] = ok
                     skipped += not ok
+                    i += 1
+                    if retry:
+                        native, retry = self.native_behaviour_learning(), False
+                if i < k:
+                    L, ok = native(S0[i:], EPS[i:])
+                    losses[start + i:start + k] = L
+                    ok_mask[start + i:start + k] = ok
+                    skipped += int((~ok).sum())
                 if self.on_batches:
                     self.on_batches(k)
         finally:

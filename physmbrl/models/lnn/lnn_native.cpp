@@ -611,6 +611,12 @@ std::vector<Dense<T>> dense_layers(const std::vector<Tensor>& prm, size_t first,
 struct Config {
   int64_t n, n_p, n_r, n_hidden, n_tril;  // joints, prismatic, revolute, hidden layers, Cholesky entries
   double eps;                             // diag(L) = softplus(.) + eps
+  // The DLNN's learned friction (see Dissipation): 0 none (the LNN), 1 "full" (D(q) = L_D L_D^T
+  // from the D-net), 2 "joint" (D = diag(softplus(d_raw))); Coulomb terms f = softplus(c_raw)
+  // smoothed as -f tanh(v / coulomb_eps); diag(L_D) = sqrt(softplus(. + diagonal_shift)).
+  int64_t dissipation = 0;
+  bool coulomb = false;
+  double coulomb_eps = 1.0, diagonal_shift = 0.0;
   std::vector<int64_t> prismatic, revolute;  // joint indices
   std::vector<int64_t> tril_row, tril_col, tril_flat;  // Cholesky entry p is L[row, col], flat row * n + col
 
@@ -1080,6 +1086,242 @@ class Acceleration {
 };
 
 // ---------------------------------------------------------------------------------------
+// The DLNN's dissipation torque tau_D(q, v) = -D(q) v - f tanh(v / eps) and its adjoint, on B
+// samples (DLNN.dissipation_torque, the same expressions):
+//  - "full": D = L_D L_D^T; the D-net (softplus MLP on x(q), the L-net's input and output
+//    layout, diagonal first) gives z; diag(L_D) = sqrt(softplus(z_p + shift)), below it z raw;
+//  - "joint": D = diag(d), d = softplus(d_raw) (one parameter vector);
+//  - Coulomb (optional): f = softplus(c_raw), one parameter vector after D's.
+// It enters the step as a torque (tau + tau_D at each RK2 stage): the acceleration is the LNN's,
+// unchanged, and the torque's adjoint from it carries the gradient to q, v and D's parameters.
+// Parameters: those of Config-layout prm after the L-net's and V-net's 4 (K + 1).
+// ---------------------------------------------------------------------------------------
+template <typename T>
+class Dissipation {
+ public:
+  struct Saved {
+    T *x, *h, *sg, *out, *L, *u, *th, *v;  // x(q); hidden outputs, sigmoids per layer; z; L_D; L_D^T v; tanh(v/eps); v
+  };
+  struct Scratch {
+    T *Z, *g0, *g1, *out_bar, *x_bar;
+  };
+
+  Dissipation(const Config& c, const std::vector<Tensor>& prm, size_t first, at::ScalarType st)
+      : c_(c), kind_(c.dissipation), n(c.n), np_(c.n_p), nr(c.n_r), K(c.n_hidden), NP(c.n_tril),
+        nin(c.n_p + 2 * c.n_r) {
+    TORCH_CHECK(kind_ >= 0 && kind_ <= 2, "dissipation must be 0 (none), 1 (full) or 2 (joint)");
+    TORCH_CHECK(kind_ != 0 || !c.coulomb, "Coulomb terms need a dissipation kind");
+    if (kind_ == 0) {
+      TORCH_CHECK(prm.size() == first, "expected the L-net and V-net parameters only");
+      return;
+    }
+    TORCH_CHECK(c.coulomb_eps > 0, "the Coulomb smoothing must be positive");
+    size_t next = first;
+    if (kind_ == 1) {
+      d_ = dense_layers<T>(prm, first, K + 1, nin, NP, st, "D-net");
+      next += 2 * (K + 1);
+      wmax_ = std::max(nin, NP);
+      for (int64_t l = 0; l <= K; ++l) {
+        wmax_ = std::max({wmax_, d_[l].in, d_[l].out});
+        if (l < K) {
+          hid_off_.push_back(hid_total_);
+          hid_total_ += d_[l].out;
+        }
+      }
+    } else {
+      d_raw_ = vector_param(prm, next++, st, "d_raw", n);
+    }
+    if (c.coulomb) c_raw_ = vector_param(prm, next++, st, "coulomb_raw", n);
+    TORCH_CHECK(prm.size() == next, "expected ", next, " LNN and dissipation parameters, got ", prm.size());
+    n_params_ = next - first;
+  }
+
+  bool active() const { return kind_ != 0; }
+  size_t n_params() const { return n_params_; }
+
+  void carve(Carver<T>& cv, int64_t B, Saved& s) const {
+    if (!active()) return;
+    s.v = cv.take(B * n);
+    s.th = c_.coulomb ? cv.take(B * n) : nullptr;
+    if (kind_ != 1) return;
+    s.x = cv.take(B * nin);
+    s.h = cv.take(B * hid_total_);
+    s.sg = cv.take(B * hid_total_);
+    s.out = cv.take(B * NP);
+    s.L = cv.take(B * n * n);
+    s.u = cv.take(B * n);
+  }
+  void carve(Carver<T>& cv, int64_t B, Scratch& w) const {
+    if (kind_ != 1) return;
+    w.Z = cv.take(B * wmax_);
+    w.g0 = cv.take(B * wmax_);
+    w.g1 = cv.take(B * wmax_);
+    w.out_bar = cv.take(B * NP);
+    w.x_bar = cv.take(B * nin);
+  }
+
+  // tau_out (B, n) = tau + tau_D(q, v); q, tau (B, n), v (B, n) with row stride ldv
+  void forward(int64_t B, const T* q, const T* v, int64_t ldv, const T* tau, const Saved& s, const Scratch& w,
+               T* tau_out) const {
+    for (int64_t b = 0; b < B; ++b)
+      for (int64_t i = 0; i < n; ++i) s.v[b * n + i] = v[b * ldv + i];
+    if (kind_ == 1) {
+      for (int64_t b = 0; b < B; ++b) {  // x = [q_p, cos q_r, sin q_r]
+        T* x = s.x + b * nin;
+        for (int64_t i = 0; i < np_; ++i) x[i] = q[b * n + c_.prismatic[i]];
+        for (int64_t r = 0; r < nr; ++r) {
+          const T a = q[b * n + c_.revolute[r]];
+          x[np_ + r] = std::cos(a);
+          x[np_ + nr + r] = std::sin(a);
+        }
+      }
+      const T* h = s.x;
+      for (int64_t l = 0; l < K; ++l) {  // h' = softplus(h W^T + b), sg = sigmoid(.)
+        const Dense<T>& d = d_[l];
+        mm_nt<T>(B, d.out, d.in, h, d.W, 0, w.Z);
+        T* nxt = s.h + B * hid_off_[l];
+        sigmoid_softplus(B, d.out, w.Z, d.b, s.sg + B * hid_off_[l], nxt);
+        h = nxt;
+      }
+      const Dense<T>& o = d_[K];
+      fill_rows(B, NP, o.b, s.out);
+      mm_nt<T>(B, NP, o.in, h, o.W, 1, s.out);
+      const T shift = T(c_.diagonal_shift);
+      for (int64_t b = 0; b < B; ++b) {
+        const T *z = s.out + b * NP, *vb = s.v + b * n;
+        T *L = s.L + b * n * n, *u = s.u + b * n, *to = tau_out + b * n;
+        std::fill(L, L + n * n, T(0));
+        for (int64_t p = 0; p < NP; ++p)
+          L[c_.tril_flat[p]] = p < n ? std::sqrt(softplus(z[p] + shift)) : z[p];
+        for (int64_t j = 0; j < n; ++j) {  // u = L^T v
+          T acc = 0;
+          for (int64_t i = j; i < n; ++i) acc += L[i * n + j] * vb[i];
+          u[j] = acc;
+        }
+        for (int64_t i = 0; i < n; ++i) {  // tau - L u
+          T acc = 0;
+          for (int64_t j = 0; j <= i; ++j) acc += L[i * n + j] * u[j];
+          to[i] = tau[b * n + i] - acc;
+        }
+      }
+    } else {
+      for (int64_t b = 0; b < B; ++b)
+        for (int64_t i = 0; i < n; ++i) tau_out[b * n + i] = tau[b * n + i] - softplus(d_raw_[i]) * s.v[b * n + i];
+    }
+    if (c_.coulomb) {
+      const T inv_eps = T(1) / T(c_.coulomb_eps);
+      for (int64_t b = 0; b < B; ++b)
+        for (int64_t i = 0; i < n; ++i) {
+          const T th = std::tanh(s.v[b * n + i] * inv_eps);
+          s.th[b * n + i] = th;
+          tau_out[b * n + i] -= softplus(c_raw_[i]) * th;
+        }
+    }
+  }
+
+  // From the torque's adjoint tau_bar (B, n): q_bar, v_bar (B, n) += the dissipation's share;
+  // grads (null: none): D's parameters' gradients, then Coulomb's, written or added (accumulate)
+  void backward(int64_t B, const T* tau_bar, const Saved& s, const Scratch& w, T* q_bar, T* v_bar,
+                T* const* grads, bool accumulate) const {
+    if (kind_ == 1) {
+      const T shift = T(c_.diagonal_shift);
+      for (int64_t b = 0; b < B; ++b) {
+        const T *L = s.L + b * n * n, *u = s.u + b * n, *vb = s.v + b * n, *tb = tau_bar + b * n,
+                *z = s.out + b * NP;
+        T wv[16], Lb[16 * 16];
+        for (int64_t j = 0; j < n; ++j) {  // wv = L^T tau_bar; tau_D = -L L^T v: v_bar -= L wv
+          T acc = 0;
+          for (int64_t i = j; i < n; ++i) acc += L[i * n + j] * tb[i];
+          wv[j] = acc;
+        }
+        for (int64_t i = 0; i < n; ++i) {
+          T acc = 0;
+          for (int64_t j = 0; j <= i; ++j) acc += L[i * n + j] * wv[j];
+          v_bar[b * n + i] -= acc;
+        }
+        for (int64_t i = 0; i < n; ++i)  // L_bar = -(tau_bar u^T + v wv^T), lower triangle
+          for (int64_t j = 0; j <= i; ++j) Lb[i * n + j] = -(tb[i] * u[j] + vb[i] * wv[j]);
+        T* ob = w.out_bar + b * NP;
+        for (int64_t p = 0; p < NP; ++p) {
+          const T lb = Lb[c_.tril_flat[p]];
+          ob[p] = p < n ? lb * sigm(z[p] + shift) / (T(2) * L[c_.tril_flat[p]]) : lb;
+        }
+      }
+      // back through the D-net: its parameters' gradients, the input's x_bar
+      const T* go = w.out_bar;
+      for (int64_t l = K; l >= 0; --l) {
+        const Dense<T>& d = d_[l];
+        const T* inp = l > 0 ? s.h + B * hid_off_[l - 1] : s.x;
+        if (grads) {
+          mm_tn<T>(d.out, d.in, B, go, inp, accumulate ? T(1) : T(0), grads[2 * l]);
+          sum_rows(B, d.out, go, grads[2 * l + 1], accumulate);
+        }
+        T* nxt = l > 0 ? (go == w.g0 ? w.g1 : w.g0) : w.x_bar;
+        mm_nn<T>(B, d.in, d.out, go, d.W, 0, nxt);
+        if (l > 0) {  // through softplus: its derivative sigmoid
+          const T* sg = s.sg + B * hid_off_[l - 1];
+          for (int64_t i = 0; i < B * d.in; ++i) nxt[i] *= sg[i];
+        }
+        go = nxt;
+      }
+      for (int64_t b = 0; b < B; ++b) {  // x(q): q_bar
+        const T *xb = w.x_bar + b * nin, *x = s.x + b * nin;
+        for (int64_t i = 0; i < np_; ++i) q_bar[b * n + c_.prismatic[i]] += xb[i];
+        for (int64_t r = 0; r < nr; ++r)
+          q_bar[b * n + c_.revolute[r]] += -x[np_ + nr + r] * xb[np_ + r] + x[np_ + r] * xb[np_ + nr + r];
+      }
+    } else {
+      T* g = grads ? grads[0] : nullptr;
+      if (g && !accumulate) std::fill(g, g + n, T(0));
+      for (int64_t i = 0; i < n; ++i) {
+        const T d = softplus(d_raw_[i]), ds = sigm(d_raw_[i]);
+        T acc = 0;
+        for (int64_t b = 0; b < B; ++b) {
+          v_bar[b * n + i] -= d * tau_bar[b * n + i];
+          acc -= tau_bar[b * n + i] * s.v[b * n + i];
+        }
+        if (g) g[i] += acc * ds;
+      }
+    }
+    if (c_.coulomb) {
+      const T inv_eps = T(1) / T(c_.coulomb_eps);
+      T* g = grads ? grads[n_params_ - 1] : nullptr;
+      if (g && !accumulate) std::fill(g, g + n, T(0));
+      for (int64_t i = 0; i < n; ++i) {
+        const T f = softplus(c_raw_[i]), fs = sigm(c_raw_[i]);
+        T acc = 0;
+        for (int64_t b = 0; b < B; ++b) {
+          const T th = s.th[b * n + i], tb = tau_bar[b * n + i];
+          v_bar[b * n + i] -= f * (T(1) - th * th) * inv_eps * tb;
+          acc -= tb * th;
+        }
+        if (g) g[i] += acc * fs;
+      }
+    }
+  }
+
+ private:
+  static const T* vector_param(const std::vector<Tensor>& prm, size_t i, at::ScalarType st, const char* what,
+                               int64_t n) {
+    TORCH_CHECK(prm.size() > i, "missing the dissipation parameter ", what);
+    const Tensor& p = prm[i];
+    TORCH_CHECK(p.device().is_cpu() && p.is_contiguous() && p.scalar_type() == st && p.dim() == 1 &&
+                    p.numel() == n,
+                what, ": must be a contiguous 1-d CPU tensor of ", n, " elements and of the inputs' dtype");
+    return p.data_ptr<T>();
+  }
+
+  const Config& c_;
+  const int64_t kind_, n, np_, nr, K, NP, nin;
+  std::vector<Dense<T>> d_;
+  std::vector<int64_t> hid_off_;
+  int64_t hid_total_ = 0, wmax_ = 0;
+  const T* d_raw_ = nullptr;
+  const T* c_raw_ = nullptr;
+  size_t n_params_ = 0;
+};
+
+// ---------------------------------------------------------------------------------------
 // One Ralston RK2 step in observation space (LNN.forward): obs, action -> next obs.
 // obs = [q_prismatic, (cos q_r, sin q_r) interleaved, v]; tau = clip(a, -1, 1) @ action_to_torque (m, n).
 // ---------------------------------------------------------------------------------------
@@ -1093,18 +1335,20 @@ class LnnStep {
     const T* action;
     T* qn;            // q of the next observation
     typename Acceleration<T>::Saved a1, a2;
+    typename Dissipation<T>::Saved d1, d2;  // the DLNN's (nothing for the LNN)
   };
   struct Scratch {
     typename Acceleration<T>::Scratch acc;
-    T *q, *tau, *q2, *v2, *vn;                                                    // forward
+    typename Dissipation<T>::Scratch dis;
+    T *q, *tau, *q2, *v2, *vn, *tau1, *tau2;  // forward (tau1, tau2: each stage's tau + tau_D, the DLNN's)
     T *qn_bar, *vn_bar, *a2_bar, *q2_bar, *v2_acc_bar, *tau2_bar, *v2_bar, *q_bar, *v_bar, *a1_bar, *q1_bar,
         *v1_bar, *tau1_bar;                                                       // backward
   };
 
   LnnStep(const Config& c, const Tensor& action_to_torque, double dt, const std::vector<Tensor>& prm,
           at::ScalarType st)
-      : c_(c), acc_(c, prm, st), n(c.n), np_(c.n_p), nr(c.n_r), nin(c.n_p + 2 * c.n_r),
-        od(c.n_p + 2 * c.n_r + c.n), dt_(dt) {
+      : c_(c), acc_(c, lagrangian(c, prm), st), dis_(c, prm, 4 * (c.n_hidden + 1), st), n(c.n), np_(c.n_p),
+        nr(c.n_r), nin(c.n_p + 2 * c.n_r), od(c.n_p + 2 * c.n_r + c.n), dt_(dt) {
     TORCH_CHECK(action_to_torque.dim() == 2 && action_to_torque.size(1) == n, "action_to_torque must be (m, ", n,
                 ")");
     m = action_to_torque.size(0);
@@ -1119,12 +1363,20 @@ class LnnStep {
     s.qn = cv.take(B * n);
     acc_.carve(cv, B, s.a1);
     acc_.carve(cv, B, s.a2);
+    dis_.carve(cv, B, s.d1);
+    dis_.carve(cv, B, s.d2);
   }
   void carve(Carver<T>& cv, int64_t B, Scratch& w) const {
     acc_.carve(cv, B, w.acc);
+    dis_.carve(cv, B, w.dis);
     for (T** p : {&w.q, &w.tau, &w.q2, &w.v2, &w.vn, &w.qn_bar, &w.vn_bar, &w.a2_bar, &w.q2_bar, &w.v2_acc_bar,
                   &w.tau2_bar, &w.v2_bar, &w.q_bar, &w.v_bar, &w.a1_bar, &w.q1_bar, &w.v1_bar, &w.tau1_bar})
       *p = cv.take(B * n);
+    w.tau1 = w.tau2 = w.tau;  // the LNN: both stages at tau
+    if (dis_.active()) {
+      w.tau1 = cv.take(B * n);
+      w.tau2 = cv.take(B * n);
+    }
   }
 
   // out (B, od): the next observation of s.obs, s.action
@@ -1144,13 +1396,15 @@ class LnnStep {
       }
     }
     // a1 = q''(q, v); q2 = q + al h v, v2 = v + al h a1; a2 = q''(q2, v2)
-    acc_.forward(B, w.q, s.obs + nin, od, w.tau, s.a1, w.acc);
+    if (dis_.active()) dis_.forward(B, w.q, s.obs + nin, od, w.tau, s.d1, w.dis, w.tau1);
+    acc_.forward(B, w.q, s.obs + nin, od, w.tau1, s.a1, w.acc);
     const T *v = s.a1.v, *a1 = s.a1.qdd;
     for (int64_t i = 0; i < B * n; ++i) {
       w.q2[i] = w.q[i] + al * v[i];
       w.v2[i] = v[i] + al * a1[i];
     }
-    acc_.forward(B, w.q2, w.v2, n, w.tau, s.a2, w.acc);
+    if (dis_.active()) dis_.forward(B, w.q2, w.v2, n, w.tau, s.d2, w.dis, w.tau2);
+    acc_.forward(B, w.q2, w.v2, n, w.tau2, s.a2, w.acc);
     // q' = q + h (w1 v + w2 v2), v' = v + h (w1 a1 + w2 a2), as an observation
     const T* a2 = s.a2.qdd;
     for (int64_t i = 0; i < B * n; ++i) {
@@ -1191,6 +1445,8 @@ class LnnStep {
     // q' = q + h (w1 v + w2 v2), v' = v + h (w1 a1 + w2 a2); q2 = q + al h v, v2 = v + al h a1
     for (int64_t i = 0; i < B * n; ++i) w.a2_bar[i] = hw2 * w.vn_bar[i];
     acc_.backward(B, w.a2_bar, s.a2, w.acc, w.q2_bar, w.v2_acc_bar, w.tau2_bar, grads, false);
+    T* const* dgrads = grads ? grads + 4 * (c_.n_hidden + 1) : nullptr;  // the dissipation's parameters
+    if (dis_.active()) dis_.backward(B, w.tau2_bar, s.d2, w.dis, w.q2_bar, w.v2_acc_bar, dgrads, false);
     for (int64_t i = 0; i < B * n; ++i) {
       w.q_bar[i] = w.qn_bar[i] + w.q2_bar[i];
       w.v2_bar[i] = hw2 * w.qn_bar[i] + w.v2_acc_bar[i];
@@ -1198,6 +1454,7 @@ class LnnStep {
       w.a1_bar[i] = hw1 * w.vn_bar[i] + al * w.v2_bar[i];
     }
     acc_.backward(B, w.a1_bar, s.a1, w.acc, w.q1_bar, w.v1_bar, w.tau1_bar, grads, true);
+    if (dis_.active()) dis_.backward(B, w.tau1_bar, s.d1, w.dis, w.q1_bar, w.v1_bar, dgrads, true);
     // tau = clip(a) @ action_to_torque: action_bar = (tau_bar action_to_torque^T) * [-1 <= a <= 1]
     for (int64_t b = 0; b < B; ++b)
       for (int64_t i = 0; i < m; ++i) {
@@ -1223,8 +1480,16 @@ class LnnStep {
   }
 
  private:
+  // The L-net's and V-net's parameters, the acceleration's (the DLNN's dissipation parameters follow)
+  static std::vector<Tensor> lagrangian(const Config& c, const std::vector<Tensor>& prm) {
+    const size_t k = 4 * (c.n_hidden + 1);
+    TORCH_CHECK(prm.size() >= k, "expected the L-net and V-net parameters");
+    return std::vector<Tensor>(prm.begin(), prm.begin() + k);
+  }
+
   const Config& c_;
   Acceleration<T> acc_;
+  Dissipation<T> dis_;
   const int64_t n, np_, nr, nin, od;
   int64_t m;
   double dt_;
@@ -1514,6 +1779,52 @@ void check_rollout_inputs(const Tensor& s0, const Tensor& eps, int64_t od, int64
   TORCH_CHECK(eps.scalar_type() == s0.scalar_type() && eps.device().is_cpu(), "eps must be of s0's dtype");
 }
 
+// The rollout's forward on carved buffers (sv.states' first B rows hold s_0): the states, and log pi
+// (T, B) into logp; e the noise (T, B, m)
+template <typename T, typename Step>
+void run_rollout_forward(const Step& step, const TanhGaussianActor<T>& actor, const RolloutLayout<T, Step>& sv,
+                         const std::vector<RolloutScratch<T, Step>>& w, const T* e, T* logp) {
+  const int64_t od = sv.od, m = step.action_dim(), T_ = sv.T_, B = sv.B;
+  for_each_chunk(sv.chunks.count(), [&](int64_t c) {  // the chunk's rows r0 .. r0 + Bc - 1 of every step
+    const int64_t r0 = sv.chunks.first[c], Bc = sv.chunks.rows[c];
+    for (int64_t t = 0; t < T_; ++t) {
+      actor.forward(Bc, sv.states + (t * B + r0) * od, e + (t * B + r0) * m, sv.act[c][t], w[c].act,
+                    logp + t * B + r0);
+      step.forward(Bc, sv.dyn[c][t], w[c].dyn, sv.states + ((t + 1) * B + r0) * od);
+    }
+  });
+}
+
+// Its adjoint from the gradients of the states gSp (T+1, B, od; row block 0 unread) and of log pi glp
+// (T, B), either null for none: cgp[c] the actor's gradients of chunk c (written), summed into chunk 0's
+template <typename T, typename Step>
+void run_rollout_backward(const Step& step, const TanhGaussianActor<T>& actor, const RolloutLayout<T, Step>& sv,
+                          const std::vector<RolloutScratch<T, Step>>& w, const T* e, const T* gSp, const T* glp,
+                          const std::vector<std::vector<T*>>& cgp, const std::vector<int64_t>& sizes) {
+  const int64_t od = sv.od, m = step.action_dim(), T_ = sv.T_, B = sv.B, BO = B * od;
+  for_each_chunk(sv.chunks.count(), [&](int64_t c) {  // the chunk's rows r0 .. r0 + Bc - 1 of every step
+    const int64_t r0 = sv.chunks.first[c], Bc = sv.chunks.rows[c], BOc = Bc * od;
+    const RolloutScratch<T, Step>& wc = w[c];
+    for (size_t i = 0; i < sizes.size(); ++i) std::fill(cgp[c][i], cgp[c][i] + sizes[i], T(0));
+    if (gSp)
+      std::memcpy(wc.g, gSp + T_ * BO + r0 * od, BOc * sizeof(T));
+    else
+      std::fill(wc.g, wc.g + BOc, T(0));
+    for (int64_t t = T_ - 1; t >= 0; --t) {
+      // s_{t+1} = step(s_t, a_t); a_t, logp_t = actor(s_t, eps_t)  (s_0 is data: no gradient)
+      step.backward(Bc, wc.g, sv.dyn[c][t], wc.dyn, wc.gs, wc.ga);
+      actor.backward(Bc, sv.states + t * BO + r0 * od, e + (t * B + r0) * m, wc.ga,
+                     glp ? glp + t * B + r0 : nullptr, sv.act[c][t], wc.act, cgp[c].data(),
+                     t > 0 ? wc.gs_actor : nullptr);
+      if (t == 0) break;
+      for (int64_t i = 0; i < BOc; ++i) wc.g[i] = wc.gs[i] + wc.gs_actor[i];
+      if (gSp)
+        for (int64_t i = 0; i < BOc; ++i) wc.g[i] += gSp[t * BO + r0 * od + i];
+    }
+  });
+  add_chunk_gradients(cgp, sizes);
+}
+
 template <typename T, typename Step>
 std::tuple<Tensor, Tensor, ImagineSaved> rollout_forward(const Step& step, const TanhGaussianActor<T>& actor,
                                                          Rollout kind, const Tensor& s0_, const Tensor& eps_) {
@@ -1531,16 +1842,7 @@ std::tuple<Tensor, Tensor, ImagineSaved> rollout_forward(const Step& step, const
   });
   Tensor S = at::empty({T_ + 1, B, od}, s0.options()), L = at::empty({T_, B}, s0.options());
   std::memcpy(sv.states, s0.data_ptr<T>(), B * od * sizeof(T));
-  const T* e = eps.data_ptr<T>();
-  T* logp = L.data_ptr<T>();
-  for_each_chunk(C, [&](int64_t c) {  // the chunk's rows r0 .. r0 + Bc - 1 of every step
-    const int64_t r0 = ch.first[c], Bc = ch.rows[c];
-    for (int64_t t = 0; t < T_; ++t) {
-      actor.forward(Bc, sv.states + (t * B + r0) * od, e + (t * B + r0) * m, sv.act[c][t], w[c].act,
-                    logp + t * B + r0);
-      step.forward(Bc, sv.dyn[c][t], w[c].dyn, sv.states + ((t + 1) * B + r0) * od);
-    }
-  });
+  run_rollout_forward(step, actor, sv, w, eps.data_ptr<T>(), L.data_ptr<T>());
   std::memcpy(S.data_ptr<T>(), sv.states, (T_ + 1) * B * od * sizeof(T));
   return {S, L, ImagineSaved{saved, kind, T_, B, s0.scalar_type(), C}};
 }
@@ -1572,35 +1874,11 @@ std::vector<Tensor> rollout_backward(const Step& step, const TanhGaussianActor<T
     grads.push_back(at::empty(p.sizes(), p.options()));
     gp.push_back(grads.back().data_ptr<T>());
     sizes.push_back(p.numel());
-    std::fill(gp.back(), gp.back() + p.numel(), T(0));
   }
   std::vector<std::vector<T*>> cgp;  // per chunk: its gradients (chunk 0: the outputs')
   Buffer chunk_grads = chunk_gradients<T>(C, gp, sizes, cgp);
-  const T *e = eps.data_ptr<T>(), *gSp = gS.defined() ? gS.data_ptr<T>() : nullptr,
-          *glp = glogp.defined() ? glogp.data_ptr<T>() : nullptr;
-  const int64_t BO = B * od;
-  for_each_chunk(C, [&](int64_t c) {  // the chunk's rows r0 .. r0 + Bc - 1 of every step
-    const int64_t r0 = ch.first[c], Bc = ch.rows[c], BOc = Bc * od;
-    const RolloutScratch<T, Step>& wc = w[c];
-    if (c > 0)
-      for (size_t i = 0; i < sizes.size(); ++i) std::fill(cgp[c][i], cgp[c][i] + sizes[i], T(0));
-    if (gSp)
-      std::memcpy(wc.g, gSp + T_ * BO + r0 * od, BOc * sizeof(T));
-    else
-      std::fill(wc.g, wc.g + BOc, T(0));
-    for (int64_t t = T_ - 1; t >= 0; --t) {
-      // s_{t+1} = step(s_t, a_t); a_t, logp_t = actor(s_t, eps_t)  (s_0 is data: no gradient)
-      step.backward(Bc, wc.g, sv.dyn[c][t], wc.dyn, wc.gs, wc.ga);
-      actor.backward(Bc, sv.states + t * BO + r0 * od, e + (t * B + r0) * m, wc.ga,
-                     glp ? glp + t * B + r0 : nullptr, sv.act[c][t], wc.act, cgp[c].data(),
-                     t > 0 ? wc.gs_actor : nullptr);
-      if (t == 0) break;
-      for (int64_t i = 0; i < BOc; ++i) wc.g[i] = wc.gs[i] + wc.gs_actor[i];
-      if (gSp)
-        for (int64_t i = 0; i < BOc; ++i) wc.g[i] += gSp[t * BO + r0 * od + i];
-    }
-  });
-  add_chunk_gradients(cgp, sizes);
+  run_rollout_backward(step, actor, sv, w, eps.data_ptr<T>(), gS.defined() ? gS.data_ptr<T>() : nullptr,
+                       glogp.defined() ? glogp.data_ptr<T>() : nullptr, cgp, sizes);
   return grads;
 }
 
@@ -1629,13 +1907,19 @@ void check_saved(const SavedTensors& sv, Kind kind, at::ScalarType st, const cha
   TORCH_CHECK(sv.dtype == st, fn, ": the gradient's dtype differs from the forward's");
 }
 
+// The index of the V-net's output bias in the parameters: it gets no gradient (dV/dq does not
+// depend on it); the DLNN's dissipation parameters come after it
+size_t v_bias_index(const Config& c) { return 4 * (c.n_hidden + 1) - 1; }
+
 // Output tensors for parameter gradients (the V-net's output bias: none); all undefined without wgrad
 template <typename T>
-std::vector<Tensor> gradient_tensors(const std::vector<Tensor>& prm, bool wgrad, std::vector<T*>& ptrs) {
+std::vector<Tensor> gradient_tensors(const Config& c, const std::vector<Tensor>& prm, bool wgrad,
+                                     std::vector<T*>& ptrs) {
   std::vector<Tensor> res(prm.size());
   ptrs.assign(prm.size(), nullptr);
   if (!wgrad) return res;
-  for (size_t i = 0; i + 1 < prm.size(); ++i) {
+  for (size_t i = 0; i < prm.size(); ++i) {
+    if (i == v_bias_index(c)) continue;
     res[i] = at::empty(prm[i].sizes(), prm[i].options());
     ptrs[i] = res[i].data_ptr<T>();
   }
@@ -1678,7 +1962,7 @@ std::vector<Tensor> backward(const Config& c, const Tensor& qdd_bar_, const Save
     std::vector<Tensor> res;
     for (int i = 0; i < 3; ++i) res.push_back(at::empty({B, n}, qdd_bar.options()));
     std::vector<T*> gp;
-    std::vector<Tensor> grads = gradient_tensors<T>(prm, wgrad, gp);
+    std::vector<Tensor> grads = gradient_tensors<T>(c, prm, wgrad, gp);
     acc.backward(B, qdd_bar.data_ptr<T>(), s, w, res[0].data_ptr<T>(), res[1].data_ptr<T>(), res[2].data_ptr<T>(),
                  wgrad ? gp.data() : nullptr, false);
     res.insert(res.end(), grads.begin(), grads.end());
@@ -1758,7 +2042,7 @@ std::vector<Tensor> step_backward(const Config& c, const Tensor& gout_, const Sa
     });
     std::vector<Tensor> res{at::empty({B, od}, gout.options()), at::empty({B, m}, gout.options())};
     std::vector<T*> gp;
-    std::vector<Tensor> grads = gradient_tensors<T>(prm, wgrad, gp);
+    std::vector<Tensor> grads = gradient_tensors<T>(c, prm, wgrad, gp);
     std::vector<int64_t> sizes;
     for (const Tensor& p : prm) sizes.push_back(p.numel());
     std::vector<std::vector<T*>> cgp;  // per chunk: its gradients (chunk 0: the outputs'), written
@@ -1979,15 +2263,15 @@ FlatAdamW<T> flat_adamw(const std::vector<Tensor>& t, at::ScalarType st, const c
 }
 
 // Per-parameter gradient pointers, each checked to lie in the network's flat gradient buffer (the
-// clipping and AdamW read the gradients there); with last_none the last parameter has none (null)
+// clipping and AdamW read the gradients there); parameter `none` (if any) has none (null)
 template <typename T>
 std::vector<T*> gradient_pointers(const std::vector<Tensor>& prm, const std::vector<Tensor>& grads,
                                   const FlatAdamW<T>& flat, at::ScalarType st, const char* what,
-                                  bool last_none = false) {
+                                  int64_t none = -1) {
   check_gradients(prm, grads, st, what);
   std::vector<T*> gp;
   for (size_t i = 0; i < grads.size(); ++i) {
-    if (last_none && i + 1 == grads.size()) {
+    if ((int64_t)i == none) {
       gp.push_back(nullptr);  // whatever was passed for it
       continue;
     }
@@ -2076,8 +2360,8 @@ std::tuple<Tensor, Tensor> lnn_model_learning(const Config& c, const Tensor& act
     using T = decltype(zero);
     LnnStep<T> step(c, action_to_torque, dt, prm, st);
     const FlatAdamW<T> fd = flat_adamw<T>(dyn_opt, st, "dynamics optimiser");
-    // the V-net's output bias (the last parameter) gets no gradient: dV/dq does not depend on it
-    const std::vector<T*> gp = gradient_pointers<T>(prm, grads, fd, st, "LNN", true);
+    // the V-net's output bias gets no gradient: dV/dq does not depend on it
+    const std::vector<T*> gp = gradient_pointers<T>(prm, grads, fd, st, "LNN", (int64_t)v_bias_index(c));
     const int64_t B = mb.B, m = mb.m;
     const RowChunks ch = split_rows(B, chunk_count(B));
     const int64_t C = ch.count();
@@ -2175,49 +2459,43 @@ std::tuple<Tensor, Tensor> mlp_model_learning(const Tensor& action_scale, const 
 // of log pi (alpha / B), which the rollout's backward carries to the actor.  The row chunks
 // of the three networks run on torch's threads (their weight gradients summed after).
 // ---------------------------------------------------------------------------------------
-std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const std::vector<Tensor>& rprm,
-                                    const std::vector<Tensor>& cprm, const std::vector<Tensor>& cgrads,
-                                    const std::vector<Tensor>& tprm, double gamma, double lam, double alpha) {
-  const at::ScalarType st = float_dtype(S_, "states");
-  TORCH_CHECK(S_.dim() == 3 && S_.size(0) >= 2, "states must be (T+1, B, obs) with T >= 1");
-  const int64_t T = S_.size(0) - 1, B = S_.size(1), od = S_.size(2), N = T * B;
-  TORCH_CHECK(B >= 1, "empty behaviour batch");
-  const Tensor S = S_.contiguous(), logp = checked(logp_, {T, B}, st, "log pi");
-  check_gradients(cprm, cgrads, st, "critic");
-  return dispatch(st, [&](auto zero) {
-    using Tp = decltype(zero);
-    const ReluMlp<Tp> reward(rprm, od, 1, st, "reward model"), critic(cprm, od, 1, st, "critic"),
-        target(tprm, od, 1, st, "target critic");
-    std::vector<Tp*> gp;
-    for (const Tensor& g : cgrads) {
-      TORCH_CHECK(g.numel() > 0, "critic: every parameter needs a gradient tensor");
-      gp.push_back(g.data_ptr<Tp>());
-    }
-    std::vector<int64_t> sizes;
-    for (const Tensor& p : cprm) sizes.push_back(p.numel());
-    const RowChunks ch = split_rows(N, chunk_count(N));
+template <typename Tp>
+class BehaviourHeads {
+ public:
+  // cgrads: the critic's gradient pointers (written by run); T steps of B rows of od values
+  BehaviourHeads(const std::vector<Tensor>& rprm, const std::vector<Tensor>& cprm, std::vector<Tp*> cgrads,
+                 const std::vector<Tensor>& tprm, int64_t T, int64_t B, int64_t od, at::ScalarType st)
+      : reward(rprm, od, 1, st, "reward model"), critic(cprm, od, 1, st, "critic"),
+        target(tprm, od, 1, st, "target critic"), T_(T), B_(B), od_(od), N(T * B),
+        ch(split_rows(T * B, chunk_count(T * B))) {
     const int64_t C = ch.count();
-    std::vector<std::vector<Tp*>> cgp;
-    Buffer chunk_grads = chunk_gradients<Tp>(C, gp, sizes, cgp);
+    for (const Tensor& p : cprm) sizes.push_back(p.numel());
+    chunk_grads = chunk_gradients<Tp>(C, cgrads, sizes, cgp);
     const int64_t wmax = std::max({reward.widest(), critic.widest(), target.widest()});
-    Tp *hr, *hc, *ht, *r, *vc, *vt, *gr, *gt;
-    std::vector<Tp*> g0(C), g1(C);
-    Buffer buf = carve_buffer<Tp>([&](Carver<Tp>& cv) {
+    g0.resize(C);
+    g1.resize(C);
+    buf = carve_buffer<Tp>([&](Carver<Tp>& cv) {
       hr = cv.take(N * reward.hidden_total());
       hc = cv.take(N * critic.hidden_total());
       ht = cv.take(N * target.hidden_total());
       for (Tp** q : {&r, &vc, &vt, &gr, &gt}) *q = cv.take(N);
+      gst = cv.take(N * od);
       for (int64_t k = 0; k < C; ++k) {
         g0[k] = cv.take(ch.rows[k] * wmax);
         g1[k] = cv.take(ch.rows[k] * wmax);
       }
     });
-    Tensor gS = at::zeros({T + 1, B, od}, S.options()), glogp = at::empty({T, B}, S.options());
-    const Tp* s0 = S.data_ptr<Tp>();
-    const Tp* s1 = s0 + B * od;  // S[1:]
-    Tp* gs1 = gS.data_ptr<Tp>() + B * od;
+  }
+
+  // From the states S (T+1, B, od) and log pi lp (T, B): the critic's gradients (written), the
+  // states' gS (rows of S[1:] written; S[0]'s untouched) and log pi's glp; returns (critic, actor) loss
+  std::pair<Tp, Tp> run(const Tp* S, const Tp* lp, Tp* gS, Tp* glp, double gamma, double lam, double alpha) {
+    const int64_t od = od_, T = T_, B = B_;
+    const Tp* s0 = S;
+    const Tp* s1 = S + B * od;  // S[1:]
+    Tp* gs1 = gS + B * od;
     // forward of the three networks, by row chunks
-    for_each_chunk(C, [&](int64_t k) {
+    for_each_chunk(ch.count(), [&](int64_t k) {
       const int64_t r0 = ch.first[k], n = ch.rows[k];
       reward.forward(n, s1 + r0 * od, hr + r0 * reward.hidden_total(), r + r0);
       target.forward(n, s1 + r0 * od, ht + r0 * target.hidden_total(), vt + r0);
@@ -2225,8 +2503,6 @@ std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const
     });
     // lambda-returns, losses and the heads' output gradients (serial: O(N))
     const Tp g = Tp(gamma), gl = Tp(gamma * lam), a = Tp(alpha), inv_b = Tp(1) / Tp(B);
-    const Tp* lp = logp.data_ptr<Tp>();
-    Tp* glp = glogp.data_ptr<Tp>();
     long double closs = 0, aloss = 0;
     for (int64_t b = 0; b < B; ++b) {
       Tp vl = 0;  // V_lam(t + 1) (none after T - 1)
@@ -2250,9 +2526,7 @@ std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const
       }
     }
     // backward of the three networks, by row chunks: the critic's weights, the states' gradient
-    Tensor gs_t = at::empty({N, od}, S.options());
-    Tp* gst = gs_t.data_ptr<Tp>();
-    for_each_chunk(C, [&](int64_t k) {
+    for_each_chunk(ch.count(), [&](int64_t k) {
       const int64_t r0 = ch.first[k], n = ch.rows[k];
       critic.backward(n, s0 + r0 * od, hc + r0 * critic.hidden_total(), vc + r0, g0[k], g1[k], cgp[k].data(),
                       false, nullptr);
@@ -2263,10 +2537,175 @@ std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const
       for (int64_t j = r0 * od; j < (r0 + n) * od; ++j) gs1[j] += gst[j];
     });
     add_chunk_gradients(cgp, sizes);
+    return {Tp(closs / B), Tp(aloss / B)};
+  }
+
+ private:
+  const ReluMlp<Tp> reward, critic, target;
+  const int64_t T_, B_, od_, N;
+  const RowChunks ch;
+  std::vector<int64_t> sizes;
+  std::vector<std::vector<Tp*>> cgp;  // per row chunk: the critic's gradients (chunk 0: the caller's)
+  Buffer chunk_grads, buf;
+  Tp *hr, *hc, *ht, *r, *vc, *vt, *gr, *gt, *gst;
+  std::vector<Tp*> g0, g1;
+};
+
+std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const std::vector<Tensor>& rprm,
+                                    const std::vector<Tensor>& cprm, const std::vector<Tensor>& cgrads,
+                                    const std::vector<Tensor>& tprm, double gamma, double lam, double alpha) {
+  const at::ScalarType st = float_dtype(S_, "states");
+  TORCH_CHECK(S_.dim() == 3 && S_.size(0) >= 2, "states must be (T+1, B, obs) with T >= 1");
+  const int64_t T = S_.size(0) - 1, B = S_.size(1), od = S_.size(2);
+  TORCH_CHECK(B >= 1, "empty behaviour batch");
+  const Tensor S = S_.contiguous(), logp = checked(logp_, {T, B}, st, "log pi");
+  check_gradients(cprm, cgrads, st, "critic");
+  return dispatch(st, [&](auto zero) {
+    using Tp = decltype(zero);
+    std::vector<Tp*> gp;
+    for (const Tensor& g : cgrads) {
+      TORCH_CHECK(g.numel() > 0, "critic: every parameter needs a gradient tensor");
+      gp.push_back(g.data_ptr<Tp>());
+    }
+    BehaviourHeads<Tp> heads(rprm, cprm, gp, tprm, T, B, od, st);
+    Tensor gS = at::zeros({T + 1, B, od}, S.options()), glogp = at::empty({T, B}, S.options());
+    const auto [closs, aloss] = heads.run(S.data_ptr<Tp>(), logp.data_ptr<Tp>(), gS.data_ptr<Tp>(),
+                                          glogp.data_ptr<Tp>(), gamma, lam, alpha);
     Tensor losses = at::empty({2}, S.options());
-    losses.data_ptr<Tp>()[0] = Tp(closs / B);
-    losses.data_ptr<Tp>()[1] = Tp(aloss / B);
+    losses.data_ptr<Tp>()[0] = closs;
+    losses.data_ptr<Tp>()[1] = aloss;
     return std::vector<Tensor>{losses, gS, glogp};
+  });
+}
+
+// ---------------------------------------------------------------------------------------
+// Behaviour learning end to end: k batches of MBRLAgent.behaviour_step in one call.  Per batch:
+// the imagined rollout (run_rollout_forward), the heads (BehaviourHeads: the critic's gradient
+// written), the rollout's adjoint (the actor's gradient written), each network's gradient clipped
+// to a norm of at most max_norm, the batch skipped (no update) if a norm or loss is not finite,
+// else one AdamW step of the actor and the critic and, every target_every applied updates, the
+// critic copied into the target critic.  The same expressions as the Python path (the tests
+// compare the two), with no tensor, autograd node or Python between batches.
+// ---------------------------------------------------------------------------------------
+struct BehaviourNets {  // everything of behaviour learning but the dynamics model
+  std::vector<Tensor> aprm, agrads, actor_opt, cprm, cgrads, critic_opt, tprm, rprm;
+  Tensor actor_step, critic_step;
+};
+
+template <typename T, typename Step>
+std::tuple<Tensor, Tensor, int64_t> behaviour_learning_loop(const Step& step, const BehaviourNets& nets,
+                                                            const Tensor& S0_, const Tensor& EPS_,
+                                                            const std::vector<double>& hyper, double gamma,
+                                                            double lam, double alpha, double log_std_min,
+                                                            double log_std_max, int64_t updates,
+                                                            int64_t target_every, at::ScalarType st) {
+  const AdamWHyper h = adamw_hyper(hyper);
+  const int64_t od = step.obs_dim(), m = step.action_dim();
+  TORCH_CHECK(S0_.dim() == 3 && S0_.size(2) == od && S0_.size(1) >= 1, "start states must be (k, B, ", od, ")");
+  const int64_t k = S0_.size(0), B = S0_.size(1);
+  TORCH_CHECK(EPS_.dim() == 4 && EPS_.size(0) == k && EPS_.size(1) >= 1 && EPS_.size(2) == B && EPS_.size(3) == m,
+              "noise must be (k, T, B, ", m, ") with T >= 1, got ", EPS_.sizes());
+  const int64_t T_ = EPS_.size(1);
+  TORCH_CHECK(target_every >= 1, "target_every must be at least 1");
+  const Tensor S0 = checked(S0_, {k, B, od}, st, "start states"), EPS = checked(EPS_, {k, T_, B, m}, st, "noise");
+  const FlatAdamW<T> fa = flat_adamw<T>(nets.actor_opt, st, "actor optimiser"),
+                     fc = flat_adamw<T>(nets.critic_opt, st, "critic optimiser");
+  const std::vector<T*> agp = gradient_pointers<T>(nets.aprm, nets.agrads, fa, st, "actor");
+  const std::vector<T*> cgp = gradient_pointers<T>(nets.cprm, nets.cgrads, fc, st, "critic");
+  TORCH_CHECK(nets.tprm.size() == nets.cprm.size(), "the target critic must have the critic's parameters");
+  for (size_t i = 0; i < nets.tprm.size(); ++i)
+    TORCH_CHECK(nets.tprm[i].sizes() == nets.cprm[i].sizes() && nets.tprm[i].is_contiguous() &&
+                    nets.tprm[i].scalar_type() == st && nets.tprm[i].data_ptr() != nets.cprm[i].data_ptr(),
+                "target critic parameter ", i, ": expected a separate contiguous copy of the critic's");
+  for (const Tensor& s : {nets.actor_step, nets.critic_step})
+    TORCH_CHECK(s.numel() == 1 && s.device().is_cpu(), "the AdamW steps must be one-element CPU tensors");
+  const TanhGaussianActor<T> actor(nets.aprm, od, m, log_std_min, log_std_max, st);
+  const RowChunks ch = split_rows(B, chunk_count(B));
+  const int64_t C = ch.count();
+  RolloutLayout<T, Step> sv(actor, step, T_, B, ch);
+  Buffer saved = carve_buffer<T>(sv);
+  std::vector<RolloutScratch<T, Step>> w(C);
+  T *logp, *gS, *glogp;
+  Buffer scratch = carve_buffer<T>([&](Carver<T>& cv) {
+    for (int64_t c = 0; c < C; ++c) w[c].carve(cv, actor, step, ch.rows[c]);
+    logp = cv.take(T_ * B);
+    gS = cv.take((T_ + 1) * B * od);
+    glogp = cv.take(T_ * B);
+  });
+  std::vector<int64_t> asizes;
+  for (const Tensor& p : nets.aprm) asizes.push_back(p.numel());
+  std::vector<std::vector<T*>> acgp;  // per row chunk: the actor's gradients (chunk 0: the flat buffer's)
+  Buffer achunks = chunk_gradients<T>(C, agp, asizes, acgp);
+  BehaviourHeads<T> heads(nets.rprm, nets.cprm, cgp, nets.tprm, T_, B, od, st);
+  double sa = nets.actor_step.item<double>(), sc = nets.critic_step.item<double>();
+  Tensor losses = at::empty({k, 2}, S0.options());
+  Tensor ok = at::empty({k}, S0.options().dtype(at::kBool));
+  T* L = losses.data_ptr<T>();
+  bool* okp = ok.data_ptr<bool>();
+  const T *s0 = S0.data_ptr<T>(), *eps = EPS.data_ptr<T>();
+  for (int64_t i = 0; i < k; ++i) {
+    const T* e = eps + i * T_ * B * m;
+    std::memcpy(sv.states, s0 + i * B * od, B * od * sizeof(T));
+    run_rollout_forward(step, actor, sv, w, e, logp);
+    const auto [cl, al] = heads.run(sv.states, logp, gS, glogp, gamma, lam, alpha);
+    run_rollout_backward(step, actor, sv, w, e, gS, glogp, acgp, asizes);
+    const T na = fa.clip(h.max_norm), nc = fc.clip(h.max_norm);
+    const bool good = std::isfinite(na + nc + al + cl);  // the agent's check, in the same order
+    if (good) {
+      sa += 1;
+      sc += 1;
+      fa.step(float(sa), h);  // torch keeps the step count in float32
+      fc.step(float(sc), h);
+      if (++updates % target_every == 0)
+        for (size_t j = 0; j < nets.cprm.size(); ++j)
+          std::memcpy(nets.tprm[j].data_ptr<T>(), nets.cprm[j].data_ptr<T>(), nets.cprm[j].numel() * sizeof(T));
+    }
+    L[2 * i] = cl;
+    L[2 * i + 1] = al;
+    okp[i] = good;
+  }
+  nets.actor_step.fill_(sa);
+  nets.critic_step.fill_(sc);
+  return {losses, ok, updates};
+}
+
+// k behaviour batches on the LNN (or DLNN: its Config's dissipation) as the dynamics model
+std::tuple<Tensor, Tensor, int64_t> lnn_behaviour_learning(
+    const Config& c, const Tensor& action_to_torque, double dt, const std::vector<Tensor>& lprm,
+    const std::vector<Tensor>& aprm, const std::vector<Tensor>& agrads, const std::vector<Tensor>& actor_opt,
+    Tensor actor_step, const std::vector<Tensor>& cprm, const std::vector<Tensor>& cgrads,
+    const std::vector<Tensor>& critic_opt, Tensor critic_step, const std::vector<Tensor>& tprm,
+    const std::vector<Tensor>& rprm, const Tensor& S0, const Tensor& EPS, const std::vector<double>& hyper,
+    double gamma, double lam, double alpha, double log_std_min, double log_std_max, int64_t updates,
+    int64_t target_every) {
+  const at::ScalarType st = float_dtype(S0, "start states");
+  const BehaviourNets nets{aprm, agrads, actor_opt, cprm, cgrads, critic_opt, tprm, rprm, actor_step, critic_step};
+  return dispatch(st, [&](auto zero) {
+    using T = decltype(zero);
+    LnnStep<T> step(c, action_to_torque, dt, lprm, st);
+    return behaviour_learning_loop<T>(step, nets, S0, EPS, hyper, gamma, lam, alpha, log_std_min, log_std_max,
+                                      updates, target_every, st);
+  });
+}
+
+// k behaviour batches on a ReLU-MLP dynamics model (the DNN)
+std::tuple<Tensor, Tensor, int64_t> mlp_behaviour_learning(
+    const Tensor& action_scale, const std::vector<Tensor>& dprm, const std::vector<Tensor>& aprm,
+    const std::vector<Tensor>& agrads, const std::vector<Tensor>& actor_opt, Tensor actor_step,
+    const std::vector<Tensor>& cprm, const std::vector<Tensor>& cgrads, const std::vector<Tensor>& critic_opt,
+    Tensor critic_step, const std::vector<Tensor>& tprm, const std::vector<Tensor>& rprm, const Tensor& S0,
+    const Tensor& EPS, const std::vector<double>& hyper, double gamma, double lam, double alpha,
+    double log_std_min, double log_std_max, int64_t updates, int64_t target_every) {
+  const at::ScalarType st = float_dtype(S0, "start states");
+  TORCH_CHECK(S0.dim() == 3 && !dprm.empty() && dprm[0].dim() == 2 &&
+                  S0.size(2) + action_scale.numel() == dprm[0].size(1),
+              "start states must be (k, B, obs) with obs + actions the dynamics model's input width");
+  const BehaviourNets nets{aprm, agrads, actor_opt, cprm, cgrads, critic_opt, tprm, rprm, actor_step, critic_step};
+  return dispatch(st, [&](auto zero) {
+    using T = decltype(zero);
+    ReluMlpStep<T> step(dprm, action_scale, S0.size(2), st);
+    return behaviour_learning_loop<T>(step, nets, S0, EPS, hyper, gamma, lam, alpha, log_std_min, log_std_max,
+                                      updates, target_every, st);
   });
 }
 
@@ -2279,7 +2718,13 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       .def(pybind11::init<int64_t, std::vector<int64_t>, std::vector<int64_t>, int64_t, double,
                           std::vector<int64_t>, std::vector<int64_t>>(),
            pybind11::arg("n"), pybind11::arg("prismatic"), pybind11::arg("revolute"), pybind11::arg("n_hidden"),
-           pybind11::arg("eps"), pybind11::arg("tril_row"), pybind11::arg("tril_col"));
+           pybind11::arg("eps"), pybind11::arg("tril_row"), pybind11::arg("tril_col"))
+      .def_readwrite("dissipation", &Config::dissipation,
+                     "the DLNN's dissipation in the step, rollout and learning calls: 0 none (the LNN), 1 full, "
+                     "2 joint; its parameters follow the L-net's and V-net's")
+      .def_readwrite("coulomb", &Config::coulomb, "learned Coulomb terms (their parameter last)")
+      .def_readwrite("coulomb_eps", &Config::coulomb_eps, "eps of the Coulomb law f tanh(v / eps)")
+      .def_readwrite("diagonal_shift", &Config::diagonal_shift, "diag(L_D) = sqrt(softplus(z + shift))");
   pybind11::class_<SavedTensors>(m, "SavedTensors");
   m.def("forward", &forward, "q'' and the intermediates its backward needs");
   m.def("backward", &backward, "gradients of (q, v, tau, *params)");
@@ -2296,6 +2741,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("behaviour_heads", &behaviour_heads,
         "losses of behaviour learning on an imagined rollout and their adjoint: ([critic, actor], dS, dlogp); "
         "the critic's gradients written");
+  m.def("lnn_behaviour_learning", &lnn_behaviour_learning,
+        "k behaviour batches end to end on the LNN (rollout, heads, adjoint, clipping, skip check, AdamW, "
+        "target copy): (losses (k, 2) [critic, actor], ok (k), critic updates)");
+  m.def("mlp_behaviour_learning", &mlp_behaviour_learning,
+        "k behaviour batches end to end on a ReLU-MLP dynamics model: (losses (k, 2), ok (k), critic updates)");
   m.def("lnn_model_learning", &lnn_model_learning,
         "k LNN model-learning batches end to end (losses, clipping, skip check, AdamW): (losses (k, 2), ok (k))");
   m.def("mlp_model_learning", &mlp_model_learning,

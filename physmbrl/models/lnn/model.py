@@ -180,9 +180,17 @@ class LNN(DynamicsModel):
         return self.action_to_torque.dtype
 
     # -- the kernels ----------------------------------------------------------------------
-    def kernel_params(self) -> list[Tensor]:
-        """The L-net's then the V-net's parameters: the order the fast-path kernels take them in."""
+    def lagrangian_params(self) -> list[Tensor]:
+        """The L-net's then the V-net's parameters: the order the acceleration kernels take them in."""
         return [*self.l_net.parameters(), *self.v_net.parameters()]
+
+    def kernel_params(self) -> list[Tensor]:
+        """The parameters the native step, rollout and learning calls take: the L-net's and the
+        V-net's (:meth:`lagrangian_params`), and a subclass's after them (the DLNN's dissipation)."""
+        return self.lagrangian_params()
+
+    def _configure_native(self, config) -> None:
+        """Set a subclass's fields of the kernel's Config (the LNN's: none)."""
 
     def _native_handle(self):
         """(extension module, its Config for this model) or None for the pure-torch kernel."""
@@ -194,6 +202,8 @@ class LNN(DynamicsModel):
             handle = native_kernel(self.kernel == "native", self.n, self._prismatic_idx.tolist(),
                                    self._revolute_idx.tolist(), len(self.hidden), self.diag_eps,
                                    self._tril_rows, self._tril_cols)
+            if handle:
+                self._configure_native(handle[1])
             self.__dict__["_native"] = handle = handle or False
         return handle or None
 
@@ -313,8 +323,8 @@ class LNN(DynamicsModel):
             return out.reshape(q.shape)
         native = self._native_handle()
         if native is not None:
-            return NativeAcceleration.apply(*native, q, v, tau, *self.kernel_params())
-        return TorchAcceleration.apply(self._torch_kernel_layout(), q, v, tau, *self.kernel_params())
+            return NativeAcceleration.apply(*native, q, v, tau, *self.lagrangian_params())
+        return TorchAcceleration.apply(self._torch_kernel_layout(), q, v, tau, *self.lagrangian_params())
 
     def step(self, q: Tensor, v: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
         """One Ralston RK2 step over dt with torque held constant (the simulator's RK2, from
@@ -359,6 +369,19 @@ class LNN(DynamicsModel):
         ext, config = native
         return functools.partial(ext.lnn_model_learning, config, self.action_to_torque, self.dt,
                                  *bound_gradients(self.kernel_params()))
+
+    def native_behaviour_kernel(self, actor):
+        """As :meth:`DynamicsModel.native_behaviour_kernel`: the native kernel's
+        ``lnn_behaviour_learning`` with this (frozen) model bound, where a rollout could be one
+        kernel call (:meth:`native_imagination_kernel`)."""
+        if not is_relu_mlp(getattr(actor, "net", None)) or any(p.requires_grad for p in self.parameters()):
+            return None
+        native = self.direct_native_kernel()
+        if native is None:
+            return None
+        ext, config = native
+        return functools.partial(ext.lnn_behaviour_learning, config, self.action_to_torque, self.dt,
+                                 self.kernel_params())
 
     def imagine(self, actor, s0: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
         """As :meth:`DynamicsModel.imagine`; one kernel call where :meth:`native_imagination_kernel`

@@ -18,7 +18,7 @@ T, ``dlag_*`` of T - V; ``*_dot`` a time derivative (the JVP along v); ``grad_h`
 the reverse pass's gradient at a hidden layer's output / pre-activation; in the backward,
 ``<name>_bar`` is the adjoint of the forward quantity ``<name>``.
 
-Parameters are taken in the order of :meth:`LNN.kernel_params`: W_0, b_0, ..., W_K, b_K of
+Parameters are taken in the order of :meth:`LNN.lagrangian_params`: W_0, b_0, ..., W_K, b_K of
 the L-net, then of the V-net (K hidden layers).
 """
 
