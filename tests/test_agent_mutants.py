@@ -93,6 +93,7 @@ def test_learn_behaviour_reports_the_mean_of_its_good_batches_and_counts_the_res
     ok_mask index, a failed batch counted as good (ok = True) or its NaN losses replaced by
     None, the running total overwritten, critic_updates counted down, EPS in float32."""
     ag = _agent()
+    ag.native_behaviour = False  # the per-batch loop (the native chunks' bookkeeping: test_native_behaviour_learning)
     calls, seen = _record(ag, "behaviour_step", fail_on=(1,)), _progress(ag)
     b = ag.learn_behaviour(5, chunk=2)
     assert len(calls) == 5 and seen == [2, 2, 1]

@@ -8,6 +8,7 @@ False``; the DLNN's steps composed under autograd), for the LNN, the DNN and the
 clipping and the target copy active, a skipped batch, float32, two threads and bad input.
 """
 
+import numpy as np
 import pytest
 import torch
 
@@ -145,6 +146,30 @@ def test_learn_behaviour_runs_the_kernel_and_gives_the_per_batch_numbers(model):
     assert ma["actor_loss"] == pytest.approx(mb["actor_loss"], rel=1e-12)
     assert_states_close(state_of(a), state_of(b), 1e-12)
     assert all(not p.requires_grad is False for p in a.dynamics.parameters())  # unfrozen after
+
+
+def test_learn_behaviour_counts_the_batches_the_kernel_skipped():
+    """A NaN start state in the second batch of each native chunk: learn_behaviour counts both as
+    skipped, averages the losses of the good ones only, and counts only applied updates."""
+    ag = agent("dnn")
+    need_native(ag)
+    real = ag.native_behaviour_learning
+
+    def poisoned():
+        f = real()
+        if f is None:
+            return None
+
+        def run(S0, EPS):
+            S0 = S0.clone()
+            S0[1, 0, 0] = float("nan")
+            return f(S0, EPS)
+        return run
+    ag.native_behaviour_learning = poisoned
+    b = ag.learn_behaviour(7, chunk=4)  # batches 0 (per batch), 1-3 and 4-6 (native: 2 and 5 poisoned)
+    assert b["skipped_behaviour_batches"] == 2 and ag.skipped_behaviour_total == 2
+    assert ag.critic_updates == 5
+    assert np.isfinite(b["critic_loss"]) and np.isfinite(b["actor_loss"])
 
 
 def test_float32_native_behaviour_batches_agree_with_the_per_batch_path():
