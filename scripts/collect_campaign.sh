@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Copy a campaign's small results into the repository (never checkpoints or replay buffers):
 # every run's config.json, metrics.csv and DONE marker, the campaign's COMMAND and sweep.json, and the
-# Table-1 report from metrics.csv alone (`physmbrl report --no-compute`; the MLE, solved and
+# Table-1 report from the collected metrics.csv files alone (`physmbrl report --no-compute`; the MLE, solved and
 # trajectory-error columns need `physmbrl report OUT` on the checkpoints), and the Figure so far
 # (`physmbrl curves --paper`: curves.png, its table in curves.txt).
 #
@@ -13,13 +13,20 @@ OUT=${1:-runs/campaign}
 DEST=${2:-benchmarks/results/campaign}
 mkdir -p "$DEST"
 for f in COMMAND sweep.json; do [ -f "$OUT/$f" ] && cp "$OUT/$f" "$DEST/"; done
+# A run that started over on a new machine (its run directory gone) does not replace the results an
+# earlier machine committed until it has as many episodes: until then DEST keeps the earlier run's.
 find "$OUT" -name metrics.csv | while read -r m; do
   d=$(dirname "$m"); rel=${d#"$OUT"/}
+  if [ -f "$DEST/$rel/metrics.csv" ] && [ "$(wc -l < "$m")" -lt "$(wc -l < "$DEST/$rel/metrics.csv")" ]; then
+    echo "$rel: keeping the committed metrics.csv ($(($(wc -l < "$DEST/$rel/metrics.csv") - 1)) episodes; this rerun has $(($(wc -l < "$m") - 1)))"
+    continue
+  fi
   mkdir -p "$DEST/$rel"
   cp "$m" "$d/config.json" "$DEST/$rel/" 2>/dev/null || true
-  if [ -f "$d/DONE" ]; then cp "$d/DONE" "$DEST/$rel/"; fi
+  if [ -f "$d/DONE" ]; then cp "$d/DONE" "$DEST/$rel/"; else rm -f "$DEST/$rel/DONE"; fi
 done
-OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --no-compute --out "$DEST" > /dev/null
+# the table from the collected results (this machine's runs and those kept from earlier machines)
+OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$DEST" --no-compute --out "$DEST" > /dev/null
 # the Figure so far: mean and min-max band over seeds, the paper's returns dotted
 OMP_NUM_THREADS=1 .venv/bin/physmbrl curves "$DEST" --paper --out "$DEST/curves.png" \
     --title "${TITLE:-Reproduction campaign (in progress): mean and min-max over seeds}" > "$DEST/curves.txt"
