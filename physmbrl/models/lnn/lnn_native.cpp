@@ -1,7 +1,9 @@
 // Native kernel of the LNN's closed-form acceleration and its hand-derived adjoint, of the
-// whole observation-space RK2 step, of whole imagined rollouts of behaviour learning (the
-// tanh-Gaussian actor with the LNN's step, or with a ReLU-MLP dynamics model's: the DNN), and of
-// a ReLU MLP's L1 loss gradient (model learning of the DNN and of the reward model).
+// whole observation-space RK2 step (with the DLNN's dissipation torque where its Config asks),
+// of whole imagined rollouts of behaviour learning (the tanh-Gaussian actor with the LNN's
+// step, or with a ReLU-MLP dynamics model's: the DNN), of a ReLU MLP's L1 loss gradient (model
+// learning of the DNN and of the reward model), and of model learning and behaviour learning
+// end to end (chunks of batches with their clipping and AdamW steps).
 //
 // Why raw BLAS and one workspace per call.  At the agent's batch of 64 one acceleration is a
 // dozen small matrix products and a few passes over (64 x 64) arrays; through ATen each of them

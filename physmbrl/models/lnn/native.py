@@ -11,6 +11,9 @@ sampling and the LNN step, T times), each with its adjoint, so that one model-le
 or one behaviour rollout is one call without an autograd graph per op.  The same rollout runs
 with a ReLU-MLP dynamics model's step instead (the DNN's :meth:`~physmbrl.models.DNN.imagine`,
 node :class:`NativeMLPImagination`): the extension and all its autograd nodes live here.
+The DLNN's dissipation runs inside the step and rollout calls (its ``Config.dissipation``), and
+whole chunks of model-learning and behaviour-learning batches are single calls
+(``*_model_learning``, ``*_behaviour_learning``; the agent binds their arguments).
 
 It is built with torch's extension builder (ninja and a C++ compiler) on first use into
 ``$PHYSMBRL_CACHE/torch_ext`` (default ``~/.cache/physmbrl/torch_ext``), keyed by the
