@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from native_chunks import assert_states_close, count_chunks
 from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
 
 torch.set_num_threads(1)
@@ -60,13 +61,6 @@ def state_of(ag):
                 st["step"].clone()]
     out += [p.detach().clone() for p in ag.critic_target.parameters()]
     return out + [torch.tensor(float(ag.critic_updates))]
-
-
-def assert_states_close(a, b, rtol):
-    assert len(a) == len(b)
-    for x, y in zip(a, b):
-        scale = max(1.0, float(y.abs().max()))
-        assert float((x - y).abs().max()) <= rtol * scale, (float((x - y).abs().max()), scale)
 
 
 def first_step(*agents):
@@ -132,13 +126,7 @@ def test_learn_behaviour_runs_the_kernel_and_gives_the_per_batch_numbers(model):
     a, b = agent(model), agent(model)
     need_native(a)
     b.native_behaviour = False
-    calls = []
-    real = a.native_behaviour_learning
-
-    def spy():
-        f = real()
-        return None if f is None else (lambda *t: calls.append(len(t[0])) or f(*t))
-    a.native_behaviour_learning = spy
+    calls = count_chunks(a, "native_behaviour_learning")
     ma, mb = a.learn_behaviour(7, chunk=4), b.learn_behaviour(7, chunk=4)
     assert calls == [3, 3]  # chunk 1: one per-batch step (creates the state), then 3; chunk 2: 3
     assert ma["skipped_behaviour_batches"] == mb["skipped_behaviour_batches"] == 0

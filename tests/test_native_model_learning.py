@@ -11,6 +11,7 @@ and bad input.
 import pytest
 import torch
 
+from native_chunks import assert_states_close, count_chunks
 from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
 from physmbrl.agents.mbrl.reference import ReferenceMBRL
 
@@ -48,12 +49,6 @@ def state_of(ag):
         out += [f.param.detach().clone(), f.param.grad.clone(), st["exp_avg"].clone(), st["exp_avg_sq"].clone(),
                 st["step"].clone()]
     return out
-
-
-def assert_states_close(a, b, rtol):
-    for x, y in zip(a, b):
-        scale = max(1.0, float(y.abs().max()))
-        assert float((x - y).abs().max()) <= rtol * scale, (float((x - y).abs().max()), scale)
 
 
 def first_step(*agents):
@@ -165,13 +160,7 @@ def test_learn_model_runs_the_kernel_and_gives_the_per_batch_numbers(model):
     a, b = agent(model), agent(model)
     need_native(a)
     b.native_model = False
-    calls = []
-    real = a.native_model_learning
-
-    def spy():
-        f = real()
-        return None if f is None else (lambda *t: calls.append(len(t[0])) or f(*t))
-    a.native_model_learning = spy
+    calls = count_chunks(a, "native_model_learning")
     ma, mb = a.learn_model(6, chunk=4), b.learn_model(6, chunk=4)
     assert calls == [3, 2]  # chunk 1: one per-batch step (creates the state), then 3; chunk 2: 2
     assert ma["skipped_model_batches"] == mb["skipped_model_batches"] == 0

@@ -72,25 +72,31 @@ class DNN(DynamicsModel):
             return None
         return functools.partial(ext.mlp_model_learning, self.action_scale, *bound_gradients(list(self.net.parameters())))
 
-    def native_imagination_kernel(self, actor, s0: torch.Tensor):
-        """The native extension if :meth:`imagine` may be one kernel call, else None: as
-        :meth:`LNN.native_imagination_kernel <physmbrl.models.lnn.LNN.native_imagination_kernel>`,
-        it needs ``direct_native``, a frozen model (behaviour learning) that is a ReLU MLP, a
-        ReLU-MLP actor (``actor.net``), a CPU start state that needs no gradient (replay data)
-        and the kernel (built on first use, shared with the LNN)."""
-        if (not self.direct_native or not self.closed_form_l1 or s0.requires_grad or not s0.is_cpu
-                or not self.action_scale.is_cpu or not is_relu_mlp(getattr(actor, "net", None))
-                or any(p.requires_grad for p in self.parameters())):
+    def _native_rollout_kernel(self, actor):
+        """The native extension if this model and ``actor`` allow a rollout in the kernel, else
+        None: ``direct_native``, a frozen model (behaviour learning) that is a ReLU MLP on the
+        CPU, a ReLU-MLP actor (``actor.net``) and the kernel (built on first use, shared with the
+        LNN)."""
+        if (not self.direct_native or not self.closed_form_l1 or not self.action_scale.is_cpu
+                or not is_relu_mlp(getattr(actor, "net", None)) or any(p.requires_grad for p in self.parameters())):
             return None
         from .lnn.native import load_lnn_extension  # the LNN package, imported only when needed
         return load_lnn_extension()
 
+    def native_imagination_kernel(self, actor, s0: torch.Tensor):
+        """The native extension if :meth:`imagine` may be one kernel call, else None: as
+        :meth:`LNN.native_imagination_kernel <physmbrl.models.lnn.LNN.native_imagination_kernel>`,
+        the conditions of :meth:`_native_rollout_kernel` and a CPU start state that needs no
+        gradient (replay data)."""
+        if s0.requires_grad or not s0.is_cpu:
+            return None
+        return self._native_rollout_kernel(actor)
+
     def native_behaviour_kernel(self, actor):
         """As :meth:`DynamicsModel.native_behaviour_kernel`: the native kernel's
         ``mlp_behaviour_learning`` with this (frozen) model bound, under the conditions of
-        :meth:`native_imagination_kernel`."""
-        probe = torch.empty(0, dtype=self.action_scale.dtype)  # replay data: a start state needs no gradient
-        ext = self.native_imagination_kernel(actor, probe)
+        :meth:`_native_rollout_kernel` (its start states are replay data)."""
+        ext = self._native_rollout_kernel(actor)
         if ext is None:
             return None
         return functools.partial(ext.mlp_behaviour_learning, self.action_scale, list(self.net.parameters()))

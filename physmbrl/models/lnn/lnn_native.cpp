@@ -2251,6 +2251,22 @@ struct FlatAdamW {
   }
 };
 
+// The update of one batch for a pair of networks trained together (dynamics and reward model; actor and
+// critic): clip each network's gradient, check that the norms and losses are finite (the agent's check,
+// summed in its order: norm_a + norm_b + loss_a + loss_b), then advance both step counts and take both
+// AdamW steps. A non-finite batch leaves parameters, moments and step counts as they were. -> applied?
+template <typename T>
+bool step_pair(const FlatAdamW<T>& a, const FlatAdamW<T>& b, double& step_a, double& step_b, T loss_a, T loss_b,
+               const AdamWHyper& h) {
+  const T na = a.clip(h.max_norm), nb = b.clip(h.max_norm);
+  if (!std::isfinite(na + nb + loss_a + loss_b)) return false;
+  step_a += 1;
+  step_b += 1;
+  a.step(float(step_a), h);  // torch keeps the step count in float32
+  b.step(float(step_b), h);
+  return true;
+}
+
 // [params, grads, exp_avgs, exp_avg_sqs] of one network -> FlatAdamW, checked
 template <typename T>
 FlatAdamW<T> flat_adamw(const std::vector<Tensor>& t, at::ScalarType st, const char* what) {
@@ -2328,14 +2344,7 @@ std::tuple<Tensor, Tensor> model_learning_loop(const ModelBatches& mb, DynamicsL
       SequentialBlas sequential;  // products this small lose on more than one BLAS thread
       rl = rew_l1(mb.B, 1, o1 + i * mb.B * mb.od, r + i * mb.B, rgp.data());
     }
-    const T nd = fd.clip(h.max_norm), nr = fr.clip(h.max_norm);
-    const bool good = std::isfinite(nd + nr + dl + rl);  // the agent's check, in the same order
-    if (good) {
-      sd += 1;
-      sr += 1;
-      fd.step(float(sd), h);  // torch keeps the step count in float32
-      fr.step(float(sr), h);
-    }
+    const bool good = step_pair(fd, fr, sd, sr, dl, rl, h);
     L[2 * i] = dl;
     L[2 * i + 1] = rl;
     okp[i] = good;
@@ -2651,17 +2660,10 @@ std::tuple<Tensor, Tensor, int64_t> behaviour_learning_loop(const Step& step, co
     run_rollout_forward(step, actor, sv, w, e, logp);
     const auto [cl, al] = heads.run(sv.states, logp, gS, glogp, gamma, lam, alpha);
     run_rollout_backward(step, actor, sv, w, e, gS, glogp, acgp, asizes);
-    const T na = fa.clip(h.max_norm), nc = fc.clip(h.max_norm);
-    const bool good = std::isfinite(na + nc + al + cl);  // the agent's check, in the same order
-    if (good) {
-      sa += 1;
-      sc += 1;
-      fa.step(float(sa), h);  // torch keeps the step count in float32
-      fc.step(float(sc), h);
-      if (++updates % target_every == 0)
-        for (size_t j = 0; j < nets.cprm.size(); ++j)
-          std::memcpy(nets.tprm[j].data_ptr<T>(), nets.cprm[j].data_ptr<T>(), nets.cprm[j].numel() * sizeof(T));
-    }
+    const bool good = step_pair(fa, fc, sa, sc, al, cl, h);
+    if (good && ++updates % target_every == 0)  // the target critic's copy counts applied updates only
+      for (size_t j = 0; j < nets.cprm.size(); ++j)
+        std::memcpy(nets.tprm[j].data_ptr<T>(), nets.cprm[j].data_ptr<T>(), nets.cprm[j].numel() * sizeof(T));
     L[2 * i] = cl;
     L[2 * i + 1] = al;
     okp[i] = good;
