@@ -166,6 +166,12 @@ def test_report_cli(tiny_sweep, capsys):
     lnn = keyed[("pendulum", "mbrl-lnn")]
     assert lnn["solved"] in ("Y", "N") and math.isfinite(float(lnn["finite_time_mle"]))
     assert math.isfinite(float(lnn["trajectory_error"])) and float(lnn["steps"]) > 0
+    # one seed: the row's trajectory and energy errors are analyze's (same starts, seed 0, horizon 16)
+    res = im.analyze_run(tiny_sweep / "pendulum" / "mbrl-lnn" / "seed0", n_starts=100)
+    assert float(lnn["trajectory_error"]) == pytest.approx(res.trajectory_error, rel=1e-5)
+    assert float(lnn["energy_error"]) == pytest.approx(float(np.mean(res.energy_error)), rel=1e-5)
+    assert float(lnn["energy_error"]) > 10 * float(np.mean(res.energy_error_true))  # a 1-episode model, not the floor
+    assert "| energy error |" in md
     sac = keyed[("acrobot", "sac")]  # metrics only: returns, no MLE
     assert float(sac["average_return"]) == 20.0 and sac["solved"] == "--"
     assert (tiny_sweep / "pendulum" / "mbrl-lnn" / "seed0" / "analysis" / "report_cache.json").is_file()

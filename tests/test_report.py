@@ -23,11 +23,12 @@ def _run(root, system, seed, reached):
     rd.close()
     ck = d / "checkpoint.pt"
     ck.write_bytes(b"placeholder: never loaded, the cache below answers")
-    key = {"mtime": ck.stat().st_mtime, "episodes": EPISODES, "n_starts": N_STARTS, "seed": 0}
+    key = {"mtime": ck.stat().st_mtime, "episodes": EPISODES, "n_starts": N_STARTS, "seed": 0,
+           "version": report.CACHE_VERSION}
     (d / "analysis").mkdir()
     (d / "analysis" / "report_cache.json").write_text(json.dumps(
         {"key": key, "mle": [0.1] * len(reached), "reached": list(reached), "trajectory_error": float("nan"),
-         "error": ""}))
+         "energy_error": float("nan"), "error": ""}))
 
 
 T, F = True, False

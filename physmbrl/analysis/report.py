@@ -33,7 +33,10 @@ One row per (system, method), over its seeds:
   ``system MLE`` averages the methods' values, as the paper reports one per system.
 - **trajectory error**: :func:`physmbrl.analysis.imagination.analyze_run` (10,000 starts,
   horizon 16), mean over seeds.  MBRL only.
-
+- **energy error**: on the same imagined trajectories, the per-step energy-balance error
+  |E(s_t) - E(s_t-1) - W_t-1| (W the actuators' work minus what joint friction dissipates),
+  mean over steps, starts and seeds.  An energy-conserving model of a frictionless system
+  keeps it near the RK2 floor; on a damped system it shows whether a model dissipates.
 - **wall time**: hours of training per run (the last ``wall_time`` of metrics.csv, summed over
   resumed sessions), mean over seeds; the Markdown also gives each system's total over runs,
   so a reader knows what a reproduction costs on one core.
@@ -67,10 +70,15 @@ RETURN_WINDOW = 10
 SOLVED_FRACTION = 0.5
 METHOD_ORDER = list(METHODS)  # Table 1's order
 EQUAL_STEPS = 150_000
+CACHE_VERSION = 2  # 2: the imagined energy error cached too (older caches are recomputed)
+CACHED = ("mle", "reached", "trajectory_error", "energy_error", "error")
 COLUMNS = ["system", "method", "seeds", "steps", "dynamics_error", "reward_error", "average_return", "solved",
-           "goal_reached", "finite_time_mle", "finite_time_mle_std", "system_mle", "trajectory_error", "wall_hours",
+           "goal_reached", "finite_time_mle", "finite_time_mle_std", "system_mle", "trajectory_error", "energy_error",
+           "wall_hours",
            "paper_steps", "paper_dynamics_error", "paper_reward_error", "paper_average_return", "paper_solved",
            "paper_system_mle", "paper_trajectory_error"]
+
+
 def rules(episodes: int = 5, n_starts: int = 10_000) -> str:
     """The definitions printed under the table."""
     return RULES.format(episodes=episodes, n_starts=f"{n_starts:,}")
@@ -83,7 +91,9 @@ RULES = (
     "reward errors: mean absolute error on held-out transitions (last logged value). Finite-time MLE [1/s]: "
     "from the episode start to the goal (or the episode end), mean over {episodes} episodes per seed and over "
     "seeds; system MLE: mean over methods. Trajectory error: sum over 16 imagined steps of the L1 state error, "
-    "{n_starts} replay starts.")
+    "{n_starts} replay starts. Energy error [J]: on the same imagined trajectories, the mean over steps and starts "
+    "of |E(s_t) - E(s_t-1) - W_t-1|, W the actuators' work minus the work joint friction dissipates (zero in a "
+    "model that conserves energy exactly; the paper's section on imaginary trajectories).")
 
 
 @dataclass
@@ -203,16 +213,17 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
            "wall_time": _num(last.get("wall_time")),
            "dynamics_error": _num(last.get("heldout_dynamics_error")),
            "reward_error": _num(last.get("heldout_reward_error")),
-           "mle": [], "reached": [], "trajectory_error": float("nan"), "error": ""}
+           "mle": [], "reached": [], "trajectory_error": float("nan"), "energy_error": float("nan"), "error": ""}
     ck = info.path / "checkpoint.pt"
     if not compute or not ck.is_file():
         return out
     cache_file = info.path / "analysis" / "report_cache.json"
-    key = {"mtime": ck.stat().st_mtime, "episodes": episodes, "n_starts": n_starts, "seed": seed}
+    key = {"mtime": ck.stat().st_mtime, "episodes": episodes, "n_starts": n_starts, "seed": seed,
+           "version": CACHE_VERSION}
     cache = _read_json(cache_file) if cache_file.is_file() else {}
     # a cached failure is tried again (e.g. a SAC run given its policy.pt since)
     if cache.get("key") == key and not cache.get("error"):
-        out.update({k: cache[k] for k in ("mle", "reached", "trajectory_error", "error") if k in cache})
+        out.update({k: cache[k] for k in CACHED if k in cache})
         return out
     try:
         from .finite_time import finite_time_mle
@@ -223,14 +234,13 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
         if info.method.startswith("mbrl"):
             from .imagination import analyze_run
             loaded = lp.loaded if lp.method.startswith("mbrl") else None  # the checkpoint is read once
-            out["trajectory_error"] = analyze_run(info.path, n_starts=n_starts, seed=seed,
-                                                  loaded=loaded).trajectory_error
+            im = analyze_run(info.path, n_starts=n_starts, seed=seed, loaded=loaded)
+            out["trajectory_error"], out["energy_error"] = im.trajectory_error, float(np.mean(im.energy_error))
     except Exception as err:  # noqa: BLE001 - one bad run must not stop the table
         out["error"] = f"{type(err).__name__}: {err}"
     try:
         cache_file.parent.mkdir(exist_ok=True)
-        cache_file.write_text(json.dumps({"key": key, **{k: out[k] for k in ("mle", "reached", "trajectory_error",
-                                                                              "error")}}, indent=1))
+        cache_file.write_text(json.dumps({"key": key, **{k: out[k] for k in CACHED}}, indent=1))
     except OSError:
         pass
     return out
@@ -298,6 +308,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
             "finite_time_mle": float(np.mean(mle)) if mle else float("nan"),
             "finite_time_mle_std": float(np.std(mle)) if mle else float("nan"),
             "trajectory_error": nanmean([v["trajectory_error"] for v in vs]),
+            "energy_error": nanmean([v["energy_error"] for v in vs]),
             "wall_hours": nanmean([v["wall_time"] for v in vs]) / 3600,
             **_paper_values(system, method),
         })
@@ -310,7 +321,8 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
                 "reward_error": nanmean([c["reward_error"] for c in cut]) if method != "sac" else float("nan"),
                 "average_return": average_return([c["eval_curve"] for c in cut]),
                 "solved": "--", "goal_reached": "--", "finite_time_mle": float("nan"),
-                "finite_time_mle_std": float("nan"), "trajectory_error": float("nan"), "wall_hours": float("nan"),
+                "finite_time_mle_std": float("nan"), "trajectory_error": float("nan"), "energy_error": float("nan"),
+                "wall_hours": float("nan"),
                 **{k: None for k in _paper_values(system, method)},
             })
     by_system: dict[str, list] = {}
@@ -345,8 +357,8 @@ def _p(r: dict, key: str, spec: str) -> str:
 
 def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> str:
     head = ("| system | method | seeds | steps | dynamics error | reward error | average return | solved (Y/N) "
-            "| finite-time MLE | system MLE | trajectory error | wall time h/run |")
-    lines = ["Ours, with the paper's Table 1 value in parentheses.", "", head, "|" + "---|" * 12]
+            "| finite-time MLE | system MLE | trajectory error | energy error | wall time h/run |")
+    lines = ["Ours, with the paper's Table 1 value in parentheses.", "", head, "|" + "---|" * 13]
     for r in rows:
         lines.append(
             f"| {r['system']} | {r['method']} | {r['seeds']} | {_fmt_steps(r['steps'])}{_p(r, 'steps', '')} | "
@@ -355,7 +367,8 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
             f"{_f(r['average_return'], '.1f')}{_p(r, 'average_return', '.1f')} | "
             f"{r['solved']} ({r['goal_reached']}){_p(r, 'solved', '')} | {_f(r['finite_time_mle'], '+.4f')} | "
             f"{_f(r['system_mle'], '+.4f')}{_p(r, 'system_mle', '+.4f')} | "
-            f"{_f(r['trajectory_error'], '.4f')}{_p(r, 'trajectory_error', '.4f')} | {_f(r.get('wall_hours'), '.2f')} |")
+            f"{_f(r['trajectory_error'], '.4f')}{_p(r, 'trajectory_error', '.4f')} | {_f(r.get('energy_error'), '.3e')} | "
+            f"{_f(r.get('wall_hours'), '.2f')} |")
     totals: dict[str, float] = {}
     for r in rows:
         h = r.get("wall_hours")

@@ -10,8 +10,9 @@ def register(sub) -> None:
         "report", help="assemble the paper's Table 1 (Markdown + CSV) from a sweep directory",
         description="Assemble Table 1 of the paper from SWEEP_DIR/<system>/<method>/seed<k>/ run directories "
                     "(physmbrl sweep; other layouts are tolerated): system, method, steps, dynamics error, "
-                    "reward error, average return, solved (Y/N), finite-time MLE and trajectory error, one row "
-                    "per (system, method) over its seeds. The MLE, the goal (solved) and the trajectory error "
+                    "reward error, average return, solved (Y/N), finite-time MLE, trajectory error and the imagined "
+                    "trajectories' energy error, one row per (system, method) over its seeds. The MLE, the goal "
+                    "(solved) and the trajectory and energy errors "
                     "are computed from each run's checkpoint and cached in RUN_DIR/analysis/. The rules are "
                     "printed under the table; see physmbrl/analysis/report.py.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -20,7 +21,7 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=int, default=5, help="finite-time-MLE (and goal) episodes per run")
     p.add_argument("--starts", type=int, default=10_000, help="imagination start states per MBRL run")
     p.add_argument("--no-compute", action="store_true",
-                   help="only read metrics.csv (no MLE, solved or trajectory error; fast)")
+                   help="only read metrics.csv (no MLE, solved, trajectory or energy error; fast)")
     p.set_defaults(func=run)
 
 
