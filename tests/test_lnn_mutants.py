@@ -370,14 +370,21 @@ def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch,
     assert load_lnn_extension() is sentinel and len(fake.calls) == 1 and build_error() is None
     kw = fake.calls[0]
     src = native.SOURCE.read_bytes()
+    headers = sorted((native.SOURCE.parent / "native_kernel").glob("*.h"))
+    assert len(headers) >= 10 and all(f'#include "native_kernel/{h.name}"'.encode() in src for h in headers)
     where = str(Path(torch.__file__).resolve().parent).encode()  # torch's location: one build per environment
-    key = hashlib.sha256(src + torch.__version__.encode() + sys.version.encode() + where
+    digest = b"".join(f"{len(r)}:{r}:{len(d)}:".encode() + d for r, d in
+                      [(native.SOURCE.name, src)] + [(f"native_kernel/{h.name}", h.read_bytes()) for h in headers])
+    key = hashlib.sha256(digest + torch.__version__.encode() + sys.version.encode() + where
                          + b"src-in-build-dir").hexdigest()[:12]
     assert kw["name"] == f"physmbrl_lnn_{key}"
     build = tmp_path / "deep" / "cache" / "torch_ext" / kw["name"]
     assert kw["build_directory"] == str(build) and build.is_dir()
-    # compiled from a copy of the source inside the build directory (the same path for every checkout)
+    # compiled from a copy of the source and of its headers inside the build directory (the same
+    # paths for every checkout)
     assert kw["sources"] == [str(build / native.SOURCE.name)] and (build / native.SOURCE.name).read_bytes() == src
+    for h in headers:
+        assert (build / "native_kernel" / h.name).read_bytes() == h.read_bytes()
     assert kw["extra_cflags"] == ["-O3"] and not kw["verbose"]
     err = capsys.readouterr().err
     assert f"physmbrl: building the native LNN kernel into {build} (once, ~30 s)" in err
@@ -403,6 +410,27 @@ def test_key_changes_with_the_source(monkeypatch, tmp_path):
         compiled = Path(fake.calls[0]["sources"][0])
         assert compiled.name == src.name and compiled.read_text() == text and compiled.parent.name == names[-1]
     assert names[0] != names[1] and all(len(n) == len("physmbrl_lnn_") + 12 for n in names)
+
+
+def test_key_changes_with_a_header_and_the_headers_are_copied(monkeypatch, tmp_path):
+    """A change in one header (not in the .cpp) builds anew, from copies of the new headers."""
+    src = tmp_path / "k.cpp"
+    src.write_text('#include "native_kernel/a.h"\n')
+    (tmp_path / "native_kernel").mkdir()
+    names = []
+    for text in ("int a;", "int b;", "int b;"):
+        (tmp_path / "native_kernel" / "a.h").write_text(text)
+        (tmp_path / "native_kernel" / "z.h").write_text("int z;")
+        fake = _fresh_build_env(monkeypatch, tmp_path, object())
+        monkeypatch.setattr(native, "SOURCE", src)
+        load_lnn_extension()
+        names.append(fake.calls[0]["name"])
+        build = Path(fake.calls[0]["build_directory"])
+        assert (build / "native_kernel" / "a.h").read_text() == text
+        assert (build / "native_kernel" / "z.h").read_text() == "int z;"
+    assert names[0] != names[1] and names[1] == names[2]
+    # moving bytes from one file into another is another kernel
+    assert native._files_digest({"a": b"xy", "b": b""}) != native._files_digest({"a": b"x", "b": b"y"})
 
 
 LONG = "x" * 400

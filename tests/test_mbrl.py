@@ -276,9 +276,11 @@ def test_resume_is_identical_to_uninterrupted_run(tmp_path):
 
 @pytest.mark.parametrize("model", ["dnn", "lnn"])
 def test_resume_after_sigkill_via_cli(tmp_path, model):
-    """Kill the real CLI process for certain in the middle of a run (alive, two of six episodes
-    written, not done), resume it, and compare every metric with an uninterrupted run."""
-    opts = ["--model", model, "--episodes", "6", "--no-progress", "--random-episodes", "1", "--model-batches", "30",
+    """Kill the real CLI process for certain in the middle of a run (alive, at least two of eight
+    episodes written, not done), resume it, and compare every metric with an uninterrupted run.
+    (Eight episodes of 100 model batches: on a loaded machine the poll below may wake late, and a
+    run of six 30-batch episodes once finished before it did.)"""
+    opts = ["--model", model, "--episodes", "8", "--no-progress", "--random-episodes", "1", "--model-batches", "100",
             "--behaviour-batches", "4", "--episode-length", "40", "--horizon", "4", "--actor-hidden", "32", "32",
             "--critic-hidden", "32", "32", "--model-hidden", "16", "16", "--heldout-every", "5"]
     cli = [sys.executable, "-m", "physmbrl.cli", "train", "pendulum"]
@@ -297,12 +299,12 @@ def test_resume_after_sigkill_via_cli(tmp_path, model):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     killed = RunDir(tmp_path / "killed")
-    assert 2 <= len(killed.read_metrics()) < 6 and not killed.done
+    assert 2 <= len(killed.read_metrics()) < 8 and not killed.done
     r = subprocess.run(cli[:-1] + ["--resume", str(tmp_path / "killed"), "--no-progress"], env=env, cwd=ROOT,
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert _rows(tmp_path / "straight") == _rows(tmp_path / "killed")
-    assert len(_rows(tmp_path / "straight")) == 6 and RunDir(tmp_path / "killed").done
+    assert len(_rows(tmp_path / "straight")) == 8 and RunDir(tmp_path / "killed").done
 
 
 def test_load_policy_is_differentiable_and_eval_runs(tmp_path):

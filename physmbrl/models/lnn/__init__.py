@@ -10,7 +10,8 @@ paths below are built around.  The acceleration has two implementations of its m
   one autograd node with a hand-derived adjoint.  It runs on one of two kernels with the same
   formulas in the same order:
 
-  - :mod:`.native` + ``lnn_native.cpp``: the C++ kernel (default; CPU, n <= 16 joints);
+  - :mod:`.native` + ``lnn_native.cpp`` (its parts in ``native_kernel/*.h``): the C++ kernel
+    (default; CPU, n <= 16 joints);
   - :mod:`.torch_kernel`: pure torch, the fallback where no C++ compiler exists, and the
     line-by-line reference of the C++ kernel in the tests;
 

@@ -17,7 +17,8 @@ whole chunks of model-learning and behaviour-learning batches are single calls
 
 It is built with torch's extension builder (ninja and a C++ compiler) on first use into
 ``$PHYSMBRL_CACHE/torch_ext`` (default ``~/.cache/physmbrl/torch_ext``), keyed by the
-source's bytes and the torch and Python versions; later processes load the cached library.
+bytes of the source and its headers (``native_kernel/*.h``, one concept each) and by the torch
+and Python versions; later processes load the cached library.
 Without a compiler, or with ``PHYSMBRL_NATIVE=0``, the LNN uses :mod:`.torch_kernel`.
 
 The autograd nodes here take tensors and the kernel's ``Config``, never the LNN itself.
@@ -35,6 +36,26 @@ from pathlib import Path
 import torch
 
 SOURCE = Path(__file__).with_name("lnn_native.cpp")
+HEADER_DIR = "native_kernel"  # the kernel's headers, beside SOURCE (one concept each; SOURCE includes them)
+
+
+def source_files(source: Path | None = None) -> dict[str, bytes]:
+    """The kernel's files as {path relative to the source's directory: bytes}: the source, then
+    its headers (``native_kernel/*.h``) sorted by name.  Together they are what is compiled, what
+    is copied into the build directory, and what the build's key hashes."""
+    source = SOURCE if source is None else source
+    files = {source.name: source.read_bytes()}
+    for h in sorted((source.parent / HEADER_DIR).glob("*.h")):
+        files[f"{HEADER_DIR}/{h.name}"] = h.read_bytes()
+    return files
+
+
+def _files_digest(files: dict[str, bytes]) -> bytes:
+    """The files' names and bytes, length-prefixed so that no two file sets hash alike."""
+    out = b""
+    for name, data in files.items():
+        out += f"{len(name)}:{name}:{len(data)}:".encode() + data
+    return out
 _STATE: dict = {}
 
 
@@ -60,7 +81,7 @@ def build_dir() -> Path:
     The key includes where torch is installed: its build file also names torch's headers and
     libraries, so two environments (two virtualenvs with the same torch) sharing one directory
     would rebuild in turn too."""
-    key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode() + sys.version.encode()
+    key = hashlib.sha256(_files_digest(source_files()) + torch.__version__.encode() + sys.version.encode()
                          + str(Path(torch.__file__).resolve().parent).encode()
                          + b"src-in-build-dir").hexdigest()[:12]
     return cache_root() / f"physmbrl_lnn_{key}"
@@ -83,7 +104,7 @@ def load_lnn_extension(required: bool = False):
         if required:
             raise CompilationError(_STATE["error"])
         return None
-    src = SOURCE.read_bytes()
+    files = source_files()
     build = build_dir()
     name = build.name
     try:
@@ -100,11 +121,14 @@ def load_lnn_extension(required: bool = False):
         build.mkdir(parents=True, exist_ok=True)
         with _exclusive(build / "physmbrl.lock"):
             _remove_stale_baton(build)
+            for rel, data in files.items():  # the source and its headers, at the same relative paths
+                copy = build / rel
+                if not copy.is_file() or copy.read_bytes() != data:
+                    copy.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = copy.with_name(copy.name + ".tmp")
+                    tmp.write_bytes(data)
+                    os.replace(tmp, copy)
             source = build / SOURCE.name
-            if not source.is_file() or source.read_bytes() != src:
-                tmp = source.with_suffix(".tmp")
-                tmp.write_bytes(src)
-                os.replace(tmp, source)
             if not any(build.glob("*.so")):
                 print(f"physmbrl: building the native LNN kernel into {build} (once, ~30 s)",
                       file=sys.stderr, flush=True)
