@@ -231,6 +231,33 @@ class Acceleration {
     }
   }
 
+  // The reverse chain of a softplus net's input-gradient chain (the V-net's dV/dx, the L-net's
+  // d(l_out)/dx): from g (B, in), for l = 0..K-1: z_bar = g W_l^T, sigmoid_bar_l = z_bar * grad_h_l,
+  // g <- z_bar * sg_l; with gradients, W_l's += (grad_h_l * sg_l)^T g (beta0 for its first term).
+  // Returns the last g (in w.g0 or w.g1; the first g may be either or neither).
+  template <typename WGrad, typename GradH, typename Sig, typename SigBar>
+  const T* reverse_chain(const std::vector<Dense<T>>& net, int64_t B, const T* g, const Scratch& w, bool with_grads,
+                         T beta0, WGrad wgrad, GradH grad_h, Sig sigmoid, SigBar sigmoid_bar) const {
+    for (int64_t l = 0; l < K; ++l) {
+      const Dense<T>& d = net[l];
+      const int64_t H = d.out;
+      const T *gh = grad_h(l), *sg = sigmoid(l);
+      if (with_grads) {  // grad_z_l^T g
+        for (int64_t i = 0; i < B * H; ++i) w.gz[i] = gh[i] * sg[i];
+        mm_tn<T>(H, d.in, B, w.gz, g, beta0, wgrad(l));
+      }
+      mm_nt<T>(B, H, d.in, g, d.W, 0, w.z_bar);
+      T* nxt = g == w.g0 ? w.g1 : w.g0;
+      T* sb = sigmoid_bar(l);
+      for (int64_t i = 0; i < B * H; ++i) {
+        sb[i] = w.z_bar[i] * gh[i];
+        nxt[i] = w.z_bar[i] * sg[i];
+      }
+      g = nxt;
+    }
+    return g;
+  }
+
   // Adjoint of forward: q_bar, v_bar, tau_bar (B, n) from qdd_bar (B, n).  grads: null, or the
   // parameters' gradients in kernel_params order (the V-net's output bias gets none, may be
   // null), written or, with accumulate, added to.
@@ -267,25 +294,10 @@ class Acceleration {
     }
     // V-net reverse chain adjoint (g = -dlag_dx_bar): grad_z_bar = g W_l^T,
     // v_sigmoid_bar_l = grad_z_bar * grad_h_l, g = grad_z_bar * sig_l
-    const T* g = w.g0;
     for (int64_t i = 0; i < B * nin; ++i) w.g0[i] = -w.dlag_dx_bar[i];
-    for (int64_t l = 0; l < K; ++l) {
-      const Dense<T>& d = v_[l];
-      const int64_t H = d.out;
-      const T *gh = v_grad_h(s, B, l), *sg = v_sigmoid(s, B, l);
-      if (grads) {  // grad_z_l^T g
-        for (int64_t i = 0; i < B * H; ++i) w.gz[i] = gh[i] * sg[i];
-        mm_tn<T>(H, d.in, B, w.gz, g, beta0, vWg(l));
-      }
-      mm_nt<T>(B, H, d.in, g, d.W, 0, w.z_bar);
-      T* nxt = g == w.g0 ? w.g1 : w.g0;
-      T* vsb = v_sigmoid_bar(w, B, l);
-      for (int64_t i = 0; i < B * H; ++i) {
-        vsb[i] = w.z_bar[i] * gh[i];
-        nxt[i] = w.z_bar[i] * sg[i];
-      }
-      g = nxt;
-    }
+    const T* g = reverse_chain(
+        v_, B, w.g0, w, grads != nullptr, beta0, vWg, [&](int64_t l) { return v_grad_h(s, B, l); },
+        [&](int64_t l) { return v_sigmoid(s, B, l); }, [&](int64_t l) { return v_sigmoid_bar(w, B, l); });
     if (grads) sum_rows(B, v_[K].in, g, vWg(K), accumulate);
     // V-net forward chain adjoint: z_bar = v_sigmoid_bar sg (1 - sg) + h_bar sg, h_bar = z_bar W_l
     // (-> x_bar, the V-net's part of the gradient of x)
@@ -308,24 +320,9 @@ class Acceleration {
     }
     if (K == 0) std::fill(w.x_bar, w.x_bar + B * nin, T(0));  // a linear V: dV/dx is constant
     // L-net reverse chain adjoint (g = dlag_dx_bar), then dkin_dout_bar = g W_K^T
-    g = w.dlag_dx_bar;
-    for (int64_t l = 0; l < K; ++l) {
-      const Dense<T>& d = l_[l];
-      const int64_t H = d.out;
-      const T *gh = l_grad_h(s, B, l), *sg = l_sigmoid(s, B, l);
-      if (grads) {
-        for (int64_t i = 0; i < B * H; ++i) w.gz[i] = gh[i] * sg[i];
-        mm_tn<T>(H, d.in, B, w.gz, g, beta0, lWg(l));
-      }
-      mm_nt<T>(B, H, d.in, g, d.W, 0, w.z_bar);
-      T* nxt = g == w.g0 ? w.g1 : w.g0;
-      T* lsb = l_sigmoid_bar(w, B, l);
-      for (int64_t i = 0; i < B * H; ++i) {
-        lsb[i] = w.z_bar[i] * gh[i];
-        nxt[i] = w.z_bar[i] * sg[i];
-      }
-      g = nxt;
-    }
+    g = reverse_chain(
+        l_, B, w.dlag_dx_bar, w, grads != nullptr, beta0, lWg, [&](int64_t l) { return l_grad_h(s, B, l); },
+        [&](int64_t l) { return l_sigmoid(s, B, l); }, [&](int64_t l) { return l_sigmoid_bar(w, B, l); });
     if (grads) mm_tn<T>(NP, l_[K].in, B, s.dkin_dout, g, beta0, lWg(K));
     mm_nt<T>(B, NP, l_[K].in, g, l_[K].W, 0, w.dkin_dout_bar);
     // n x n algebra: back through dkin_dout = dlvec_dout * dkin_dlvec, Mdot_v = L_dot LT_v + L LdotT_v,
