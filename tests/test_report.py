@@ -171,3 +171,31 @@ def test_paper_values_equal_steps_row_and_wall_time(tmp_path):
     assert "| acrobot | mbrl-lnn | 2 | 0.2 M (0.5 M) | 1.0000e-02 (4.8046e-04) |" in md
     assert "(911.8)" in md and "| mbrl-lnn @ 150k |" in md
     assert "Wall time of all runs per system (one core each): acrobot 5.0 h." in md
+
+
+def test_a_row_uses_the_finished_seeds_where_any_has_finished(tmp_path):
+    """A seed just started (3 evaluations) beside a finished one must not cut the finished one's
+    curve short (the seed-mean curve is truncated to the shortest), nor enter its steps and
+    errors; where no seed has finished, the row is all seeds so far."""
+    _mbrl_run(tmp_path, "acrobot", "mbrl-dnn", 0, [_row(k, 10_000 * k, 100.0 * k, 0.01, 0.001, 100.0 * k)
+                                                   for k in range(1, 15)])
+    (tmp_path / "acrobot" / "mbrl-dnn" / "seed0" / "DONE").write_text("x\n")
+    _mbrl_run(tmp_path, "acrobot", "mbrl-dnn", 1, [_row(k, 10_000 * k, 1.0, 0.5, 0.05, 100.0 * k) for k in (1, 2, 3)])
+    for seed in (0, 1):  # neither finished: both count
+        _mbrl_run(tmp_path, "acrobot", "mbrl-lnn", seed, [_row(k, 10_000 * k, 10.0 * seed, 0.02, 0.002, 50.0 * k)
+                                                          for k in (1, 2)])
+    rows, _ = report.build_table(tmp_path, compute=False)
+    by = {r["method"]: r for r in rows}
+    dnn, lnn = by["mbrl-dnn"], by["mbrl-lnn"]
+    assert (dnn["seeds"], dnn["seeds_left_out"]) == (1, 1)
+    assert dnn["steps"] == 140_000 and dnn["dynamics_error"] == pytest.approx(0.01)
+    # seed 0 alone: the best 10-evaluation trailing mean of 100, 200, ..., 1400 is that of 500..1400
+    assert dnn["average_return"] == pytest.approx(950.0)
+    assert dnn["wall_hours"] == pytest.approx(1400.0 / 3600)
+    assert set(by) == {"mbrl-dnn", "mbrl-lnn"}  # 140 k steps: no row at equal steps
+    assert (lnn["seeds"], lnn["seeds_left_out"]) == (2, 0) and lnn["average_return"] == pytest.approx(5.0)
+    md = report.to_markdown(rows)
+    assert "| acrobot | mbrl-dnn | 1 (+1 unfinished) | 0.14 M (2 M) |" in md
+    assert "| acrobot | mbrl-lnn | 2 | 20000 (0.5 M) |" in md
+    report.write(rows, tmp_path / "out")
+    assert (tmp_path / "out" / "table1.csv").read_text().splitlines()[0].startswith("system,method,seeds,seeds_left_out,")

@@ -13,7 +13,9 @@ run), one is kept -- the one that got furthest (DONE, then most environment step
 one at the sweep layout's place ``SYSTEM/METHOD/seed<k>``, then the first by path -- and a
 warning names the others.  Rows are in the paper's order (:mod:`physmbrl.paper`).
 
-One row per (system, method), over its seeds:
+One row per (system, method), over its seeds: its finished runs (``DONE``) where any has
+finished, so that a seed just started does not cut the others' curves short (the seeds cell
+says how many unfinished runs a row leaves out: ``1 (+1 unfinished)``), else all its runs so far.
 
 - **steps**: environment steps of the runs (the mean of each seed's last ``env_steps``).
 - **dynamics error / reward error**: mean absolute error per component of the learned
@@ -72,7 +74,7 @@ METHOD_ORDER = list(METHODS)  # Table 1's order
 EQUAL_STEPS = 150_000
 CACHE_VERSION = 2  # 2: the imagined energy error cached too (older caches are recomputed)
 CACHED = ("mle", "reached", "trajectory_error", "energy_error", "error")
-COLUMNS = ["system", "method", "seeds", "steps", "dynamics_error", "reward_error", "average_return", "solved",
+COLUMNS = ["system", "method", "seeds", "seeds_left_out", "steps", "dynamics_error", "reward_error", "average_return", "solved",
            "goal_reached", "finite_time_mle", "finite_time_mle_std", "system_mle", "trajectory_error", "energy_error",
            "wall_hours",
            "paper_steps", "paper_dynamics_error", "paper_reward_error", "paper_average_return", "paper_solved",
@@ -85,7 +87,8 @@ def rules(episodes: int = 5, n_starts: int = 10_000) -> str:
 
 
 RULES = (
-    "Average return: best value of the seed-mean eval-return curve after a trailing moving average over "
+    "Seeds: a row's finished runs where any has finished (the unfinished runs it leaves out in parentheses), "
+    "else its runs so far. Average return: best value of the seed-mean eval-return curve after a trailing moving average over "
     f"{RETURN_WINDOW} evaluations. Solved: Y when the final policies reach the goal (the upright reward term "
     "stays >= 0.95 for 0.5 s) in at least half of the finite-time-MLE episodes pooled over seeds. Dynamics and "
     "reward errors: mean absolute error on held-out transitions (last logged value). Finite-time MLE [1/s]: "
@@ -102,6 +105,7 @@ class RunInfo:
     system: str
     method: str
     seed: int | None
+    done: bool = False  # finished its budget (the run directory's DONE marker)
 
 
 def _read_json(p: Path) -> dict:
@@ -145,7 +149,7 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
         if seed is None:
             m = re.search(r"seed(\d+)", d.name)
             seed = int(m.group(1)) if m else None
-        info = RunInfo(d, str(system), str(method), None if seed is None else int(seed))
+        info = RunInfo(d, str(system), str(method), None if seed is None else int(seed), (d / "DONE").exists())
         found.setdefault((info.system, info.method, info.seed), []).append((info, rows))
     runs = []
     for (system, method, seed), copies in found.items():
@@ -287,8 +291,13 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
     for info in tqdm(runs, desc="report", unit="run", disable=not progress, leave=False):
         values[info.path] = (info, run_values(info, episodes, n_starts, compute))
     groups: dict[tuple, list] = {}
+    left_out: dict[tuple, int] = {}
     for info, v in values.values():
-        groups.setdefault((info.system, info.method), []).append(v)
+        groups.setdefault((info.system, info.method), []).append((info, v))
+    for key, members in groups.items():  # finished runs only, where any has finished
+        finished = [v for info, v in members if info.done]
+        groups[key] = finished or [v for _, v in members]
+        left_out[key] = len(members) - len(finished) if finished else 0
     rows, errors = [], list(skipped)
     for info, v in values.values():
         if v["error"]:
@@ -298,7 +307,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
         mle = [x for v in vs for x in v["mle"]]
         reached = [x for v in vs for x in v["reached"]]
         rows.append({
-            "system": system, "method": method, "seeds": len(vs),
+            "system": system, "method": method, "seeds": len(vs), "seeds_left_out": left_out[(system, method)],
             "steps": nanmean([v["steps"] for v in vs]),
             "dynamics_error": nanmean([v["dynamics_error"] for v in vs]) if method != "sac" else float("nan"),
             "reward_error": nanmean([v["reward_error"] for v in vs]) if method != "sac" else float("nan"),
@@ -316,6 +325,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
             cut = [_at_steps(v, equal_steps) for v in vs]
             rows.append({
                 "system": system, "method": f"{method} @ {equal_steps // 1000}k", "seeds": len(vs),
+                "seeds_left_out": left_out[(system, method)],
                 "steps": nanmean([c["steps"] for c in cut]),
                 "dynamics_error": nanmean([c["dynamics_error"] for c in cut]) if method != "sac" else float("nan"),
                 "reward_error": nanmean([c["reward_error"] for c in cut]) if method != "sac" else float("nan"),
@@ -333,6 +343,11 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
         s = by_system.get(r["system"])
         r["system_mle"] = float(np.mean(s)) if s and "@" not in r["method"] else float("nan")
     return rows, errors
+
+
+def _fmt_seeds(r: dict) -> str:
+    k = r.get("seeds_left_out") or 0
+    return f"{r['seeds']} (+{k} unfinished)" if k else str(r["seeds"])
 
 
 def _fmt_steps(x: float) -> str:
@@ -361,7 +376,7 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
     lines = ["Ours, with the paper's Table 1 value in parentheses.", "", head, "|" + "---|" * 13]
     for r in rows:
         lines.append(
-            f"| {r['system']} | {r['method']} | {r['seeds']} | {_fmt_steps(r['steps'])}{_p(r, 'steps', '')} | "
+            f"| {r['system']} | {r['method']} | {_fmt_seeds(r)} | {_fmt_steps(r['steps'])}{_p(r, 'steps', '')} | "
             f"{_f(r['dynamics_error'], '.4e')}{_p(r, 'dynamics_error', '.4e')} | "
             f"{_f(r['reward_error'], '.4e')}{_p(r, 'reward_error', '.4e')} | "
             f"{_f(r['average_return'], '.1f')}{_p(r, 'average_return', '.1f')} | "
