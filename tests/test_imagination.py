@@ -171,7 +171,14 @@ def test_report_cli(tiny_sweep, capsys):
     assert float(lnn["trajectory_error"]) == pytest.approx(res.trajectory_error, rel=1e-5)
     assert float(lnn["energy_error"]) == pytest.approx(float(np.mean(res.energy_error)), rel=1e-5)
     assert float(lnn["energy_error"]) > 10 * float(np.mean(res.energy_error_true))  # a 1-episode model, not the floor
-    assert "| energy error |" in md
+    assert "| energy error |" in md and "| MLE, whole episode |" in md
+    # the MLE columns are finite_time_mle's (same 2 episodes, seed 0): to the goal, and the whole episode
+    from physmbrl.analysis.finite_time import finite_time_mle
+    from physmbrl.analysis.policies import load_policy
+    lp = load_policy(tiny_sweep / "pendulum" / "mbrl-lnn" / "seed0")
+    ft = finite_time_mle(lp.system, lp.policy, episodes=2, seed=0)
+    assert float(lnn["finite_time_mle"]) == pytest.approx(float(np.mean(ft.mle)), rel=1e-5)
+    assert float(lnn["mle_whole_episode"]) == pytest.approx(float(np.mean(ft.whole_episode)), rel=1e-5)
     sac = keyed[("acrobot", "sac")]  # metrics only: returns, no MLE
     assert float(sac["average_return"]) == 20.0 and sac["solved"] == "--"
     assert (tiny_sweep / "pendulum" / "mbrl-lnn" / "seed0" / "analysis" / "report_cache.json").is_file()

@@ -199,3 +199,34 @@ def test_a_row_uses_the_finished_seeds_where_any_has_finished(tmp_path):
     assert "| acrobot | mbrl-lnn | 2 | 20000 (0.5 M) |" in md
     report.write(rows, tmp_path / "out")
     assert (tmp_path / "out" / "table1.csv").read_text().splitlines()[0].startswith("system,method,seeds,seeds_left_out,")
+
+
+def test_the_whole_episode_mle_is_its_own_column(tmp_path, monkeypatch):
+    """The goal-cut MLE and the whole-episode MLE come from their own fields of finite_time_mle's
+    result, are cached, and reach their own columns (values chosen apart: a swap shows)."""
+    import types
+
+    import numpy as np
+
+    from physmbrl.analysis import finite_time, policies
+    _run(tmp_path, "pendulum", 0, [T])
+    (tmp_path / "pendulum" / "sac" / "seed0" / "analysis" / "report_cache.json").unlink()  # computed, not cached
+    fake = types.SimpleNamespace(mle=np.array([0.25, 0.75]), whole_episode=np.array([-2.0, -1.0]),
+                                 reached=np.array([True, False]))
+    monkeypatch.setattr(policies, "load_policy", lambda path: types.SimpleNamespace(
+        system="pendulum", policy=None, method="sac", loaded=None))
+    monkeypatch.setattr(finite_time, "finite_time_mle", lambda system, policy, episodes, seed: fake)
+    rows, errors = report.build_table(tmp_path, episodes=2, n_starts=N_STARTS)
+    assert errors == []
+    r = rows[0]
+    assert r["finite_time_mle"] == pytest.approx(0.5) and r["mle_whole_episode"] == pytest.approx(-1.5)
+    assert r["goal_reached"] == "1/2"
+    md = report.to_markdown(rows)
+    # goal-cut, whole episode, system MLE (the goal-cut one's mean over methods; the paper's beside it)
+    assert "| Y (1/2) (Y) | +0.5000 | -1.5000 | +0.5000 (-0.0811) |" in md
+    cache = json.loads((tmp_path / "pendulum" / "sac" / "seed0" / "analysis" / "report_cache.json").read_text())
+    assert cache["mle"] == [0.25, 0.75] and cache["mle_whole_episode"] == [-2.0, -1.0]
+    # and from the cache, without computing again
+    monkeypatch.setattr(finite_time, "finite_time_mle", None)
+    again, _ = report.build_table(tmp_path, episodes=2, n_starts=N_STARTS)
+    assert again[0]["mle_whole_episode"] == pytest.approx(-1.5)

@@ -33,6 +33,9 @@ says how many unfinished runs a row leaves out: ``1 (+1 unfinished)``), else all
 - **finite-time MLE**: :func:`physmbrl.analysis.finite_time.finite_time_mle` of each seed's
   final deterministic policy over ``episodes`` episodes, averaged over episodes and seeds.
   ``system MLE`` averages the methods' values, as the paper reports one per system.
+  ``MLE, whole episode``: the same episodes' estimate over the whole episode, ignoring the goal
+  (``FiniteTimeMLE.whole_episode``): the paper does not say where its estimate stops beyond
+  "once the agent reaches the goal state", and the sign can differ (swing-up against balancing).
 - **trajectory error**: :func:`physmbrl.analysis.imagination.analyze_run` (10,000 starts,
   horizon 16), mean over seeds.  MBRL only.
 - **energy error**: on the same imagined trajectories, the per-step energy-balance error
@@ -72,11 +75,11 @@ RETURN_WINDOW = 10
 SOLVED_FRACTION = 0.5
 METHOD_ORDER = list(METHODS)  # Table 1's order
 EQUAL_STEPS = 150_000
-CACHE_VERSION = 2  # 2: the imagined energy error cached too (older caches are recomputed)
-CACHED = ("mle", "reached", "trajectory_error", "energy_error", "error")
+CACHE_VERSION = 3  # 2: the imagined energy error; 3: the whole-episode MLE (older caches are recomputed)
+CACHED = ("mle", "mle_whole_episode", "reached", "trajectory_error", "energy_error", "error")
 COLUMNS = ["system", "method", "seeds", "seeds_left_out", "steps", "dynamics_error", "reward_error", "average_return", "solved",
-           "goal_reached", "finite_time_mle", "finite_time_mle_std", "system_mle", "trajectory_error", "energy_error",
-           "wall_hours",
+           "goal_reached", "finite_time_mle", "finite_time_mle_std", "mle_whole_episode", "system_mle",
+           "trajectory_error", "energy_error", "wall_hours",
            "paper_steps", "paper_dynamics_error", "paper_reward_error", "paper_average_return", "paper_solved",
            "paper_system_mle", "paper_trajectory_error"]
 
@@ -93,7 +96,8 @@ RULES = (
     "stays >= 0.95 for 0.5 s) in at least half of the finite-time-MLE episodes pooled over seeds. Dynamics and "
     "reward errors: mean absolute error on held-out transitions (last logged value). Finite-time MLE [1/s]: "
     "from the episode start to the goal (or the episode end), mean over {episodes} episodes per seed and over "
-    "seeds; system MLE: mean over methods. Trajectory error: sum over 16 imagined steps of the L1 state error, "
+    "seeds; MLE, whole episode: the same episodes' estimate over the whole episode, ignoring the goal (the "
+    "balancing phase included); system MLE: mean over methods (of the goal-cut estimate). Trajectory error: sum over 16 imagined steps of the L1 state error, "
     "{n_starts} replay starts. Energy error [J]: on the same imagined trajectories, the mean over steps and starts "
     "of |E(s_t) - E(s_t-1) - W_t-1|, W the actuators' work minus the work joint friction dissipates (zero in a "
     "model that conserves energy exactly; the paper's section on imaginary trajectories).")
@@ -217,7 +221,8 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
            "wall_time": _num(last.get("wall_time")),
            "dynamics_error": _num(last.get("heldout_dynamics_error")),
            "reward_error": _num(last.get("heldout_reward_error")),
-           "mle": [], "reached": [], "trajectory_error": float("nan"), "energy_error": float("nan"), "error": ""}
+           "mle": [], "mle_whole_episode": [], "reached": [], "trajectory_error": float("nan"),
+           "energy_error": float("nan"), "error": ""}
     ck = info.path / "checkpoint.pt"
     if not compute or not ck.is_file():
         return out
@@ -235,6 +240,7 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
         lp = load_policy(info.path)
         res = finite_time_mle(lp.system, lp.policy, episodes=episodes, seed=seed)
         out["mle"], out["reached"] = [float(x) for x in res.mle], [bool(x) for x in res.reached]
+        out["mle_whole_episode"] = [float(x) for x in res.whole_episode]
         if info.method.startswith("mbrl"):
             from .imagination import analyze_run
             loaded = lp.loaded if lp.method.startswith("mbrl") else None  # the checkpoint is read once
@@ -305,6 +311,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
     nanmean = lambda xs: float(np.nanmean(xs)) if np.isfinite(xs).any() else float("nan")  # noqa: E731
     for (system, method), vs in sorted(groups.items(), key=lambda kv: (_system_order(kv[0][0]), _method_order(kv[0][1]))):
         mle = [x for v in vs for x in v["mle"]]
+        mle_whole = [x for v in vs for x in v.get("mle_whole_episode", [])]
         reached = [x for v in vs for x in v["reached"]]
         rows.append({
             "system": system, "method": method, "seeds": len(vs), "seeds_left_out": left_out[(system, method)],
@@ -315,6 +322,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
             "solved": ("Y" if np.mean(reached) >= SOLVED_FRACTION else "N") if reached else "--",
             "goal_reached": f"{int(np.sum(reached))}/{len(reached)}" if reached else "--",
             "finite_time_mle": float(np.mean(mle)) if mle else float("nan"),
+            "mle_whole_episode": float(np.mean(mle_whole)) if mle_whole else float("nan"),
             "finite_time_mle_std": float(np.std(mle)) if mle else float("nan"),
             "trajectory_error": nanmean([v["trajectory_error"] for v in vs]),
             "energy_error": nanmean([v["energy_error"] for v in vs]),
@@ -330,7 +338,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
                 "dynamics_error": nanmean([c["dynamics_error"] for c in cut]) if method != "sac" else float("nan"),
                 "reward_error": nanmean([c["reward_error"] for c in cut]) if method != "sac" else float("nan"),
                 "average_return": average_return([c["eval_curve"] for c in cut]),
-                "solved": "--", "goal_reached": "--", "finite_time_mle": float("nan"),
+                "solved": "--", "goal_reached": "--", "finite_time_mle": float("nan"), "mle_whole_episode": float("nan"),
                 "finite_time_mle_std": float("nan"), "trajectory_error": float("nan"), "energy_error": float("nan"),
                 "wall_hours": float("nan"),
                 **{k: None for k in _paper_values(system, method)},
@@ -372,8 +380,8 @@ def _p(r: dict, key: str, spec: str) -> str:
 
 def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> str:
     head = ("| system | method | seeds | steps | dynamics error | reward error | average return | solved (Y/N) "
-            "| finite-time MLE | system MLE | trajectory error | energy error | wall time h/run |")
-    lines = ["Ours, with the paper's Table 1 value in parentheses.", "", head, "|" + "---|" * 13]
+            "| finite-time MLE | MLE, whole episode | system MLE | trajectory error | energy error | wall time h/run |")
+    lines = ["Ours, with the paper's Table 1 value in parentheses.", "", head, "|" + "---|" * 14]
     for r in rows:
         lines.append(
             f"| {r['system']} | {r['method']} | {_fmt_seeds(r)} | {_fmt_steps(r['steps'])}{_p(r, 'steps', '')} | "
@@ -381,6 +389,7 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
             f"{_f(r['reward_error'], '.4e')}{_p(r, 'reward_error', '.4e')} | "
             f"{_f(r['average_return'], '.1f')}{_p(r, 'average_return', '.1f')} | "
             f"{r['solved']} ({r['goal_reached']}){_p(r, 'solved', '')} | {_f(r['finite_time_mle'], '+.4f')} | "
+            f"{_f(r.get('mle_whole_episode'), '+.4f')} | "
             f"{_f(r['system_mle'], '+.4f')}{_p(r, 'system_mle', '+.4f')} | "
             f"{_f(r['trajectory_error'], '.4f')}{_p(r, 'trajectory_error', '.4f')} | {_f(r.get('energy_error'), '.3e')} | "
             f"{_f(r.get('wall_hours'), '.2f')} |")
