@@ -46,6 +46,7 @@ class Run:
     path: Path
     steps: np.ndarray
     returns: np.ndarray
+    done: bool = False  # finished its budget (the run directory's DONE marker)
 
 
 @dataclass
@@ -60,6 +61,7 @@ class Curve:
     n: np.ndarray = None          # seeds contributing at each step
     best_avg: float = math.nan    # best average return after convergence
     best_avg_step: int = 0
+    unfinished: int = 0           # seeds whose runs have not finished (no DONE marker)
 
 
 def _identify(d: Path) -> tuple[str, str, int | str]:
@@ -98,7 +100,7 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
             continue
         system, method, seed = _identify(d)
         runs.append(Run(system, method, seed, d, np.array([r["env_steps"] for r in rows], dtype=float),
-                        np.array([r["eval_return"] for r in rows], dtype=float)))
+                        np.array([r["eval_return"] for r in rows], dtype=float), (d / "DONE").exists()))
     return runs
 
 
@@ -128,6 +130,7 @@ def aggregate(runs: list[Run], window: int = 10) -> list[Curve]:
         ma = trailing_average(mean, max(1, int(window)))
         k = int(np.argmax(ma))
         c.best_avg, c.best_avg_step = float(ma[k]), int(steps[k])
+        c.unfinished = sum(not r.done for r in rs)
         curves.append(c)
     return sorted(curves, key=lambda c: (_order(SYSTEM_ORDER, c.system), _order(METHOD_ORDER, c.method)))
 
@@ -147,12 +150,18 @@ def summary_rows(curves: list[Curve], window: int = 10) -> list[dict]:
     rows = []
     for c in curves:
         paper = PAPER_RETURNS.get(c.system, {}).get(c.method)
-        rows.append({"system": c.system, "method": c.method, "seeds": len(c.seeds),
+        rows.append({"system": c.system, "method": c.method, "seeds": len(c.seeds), "unfinished": c.unfinished,
                      "env_steps": int(c.steps[-1]), "last_mean": float(c.mean[-1]),
                      "max_eval": float(np.nanmax(c.hi)), "best_avg": c.best_avg, "best_avg_step": c.best_avg_step,
                      "paper_return": paper,
                      "steps_to_paper": first_step_reaching(c, paper) if paper is not None else None})
     return rows
+
+
+def legend_label(c: Curve) -> str:
+    """``MBRL-LNN (2 seeds)``, or ``MBRL-LNN (2 seeds, 1 unfinished)`` while some still run."""
+    label = f"{METHOD_LABEL.get(c.method, c.method)} ({len(c.seeds)} seed{'s' * (len(c.seeds) != 1)}"
+    return label + (f", {c.unfinished} unfinished)" if c.unfinished else ")")
 
 
 def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = False,
@@ -173,8 +182,7 @@ def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = F
     for ax, system in zip(axes.flat, systems):
         for c in (c for c in curves if c.system == system):
             color = METHOD_COLOR.get(c.method)
-            label = f"{METHOD_LABEL.get(c.method, c.method)} ({len(c.seeds)} seed{'s' * (len(c.seeds) != 1)})"
-            line, = ax.plot(c.steps, c.mean, color=color, lw=1.4, label=label)
+            line, = ax.plot(c.steps, c.mean, color=color, lw=1.4, label=legend_label(c))
             color = line.get_color()
             if len(c.seeds) > 1:
                 ax.fill_between(c.steps, c.lo, c.hi, color=color, alpha=0.2, lw=0)

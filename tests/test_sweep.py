@@ -243,9 +243,11 @@ def test_curves_aggregate_and_plot(tmp_path):
     # a `physmbrl train` run directory elsewhere: method from its "model", system from its URDF
     _fake_run(tmp_path / "lnn_run", {"algorithm": "mbrl", "model": "lnn", "urdf": "urdf/pendulum.urdf", "seed": 0},
               [100, 500, 100, 100])
+    (sweep / "pendulum" / "sac" / "seed0" / "DONE").write_text("x\n")
     runs = cv.find_runs([sweep, tmp_path / "lnn_run"])
     assert sorted((r.system, r.method, r.seed) for r in runs) == [
         ("pendulum", "mbrl-lnn", 0), ("pendulum", "sac", 0), ("pendulum", "sac", 1)]
+    assert sorted((r.seed, r.done) for r in runs if r.method == "sac") == [(0, True), (1, False)]
     curves = {c.method: c for c in cv.aggregate(runs, window=2)}
     sac = curves["sac"]
     np.testing.assert_allclose(sac.steps, [1000, 2000, 3000, 4000, 5000])
@@ -258,6 +260,12 @@ def test_curves_aggregate_and_plot(tmp_path):
     lnn = curves["mbrl-lnn"]
     assert lnn.best_avg == pytest.approx(300.0)  # (100+500)/2, not the single 500
     assert cv.first_step_reaching(lnn, 400) == 2000 and cv.first_step_reaching(sac, 400) is None
+    assert sac.unfinished == 1 and lnn.unfinished == 1  # seed 1 of SAC; the LNN run has no DONE
+    assert {r["method"]: r["unfinished"] for r in cv.summary_rows([sac, lnn])} == {"sac": 1, "mbrl-lnn": 1}
+    assert cv.legend_label(sac) == "SAC (2 seeds, 1 unfinished)"
+    assert cv.legend_label(lnn) == "MBRL-LNN (1 seed, 1 unfinished)"
+    lnn.unfinished = 0
+    assert cv.legend_label(lnn) == "MBRL-LNN (1 seed)"
     png = tmp_path / "c.png"
     assert main(["curves", str(sweep), str(tmp_path / "lnn_run"), "--out", str(png), "--window", "2", "--paper"]) == 0
     assert png.stat().st_size > 10_000
