@@ -35,12 +35,12 @@ def run(args) -> int:
         raise PhysmbrlError("no run with evaluation returns found in " + ", ".join(args.dirs))
     curves = cv.aggregate(runs, args.window)
     out = cv.plot(curves, args.out, window=args.window, paper=args.paper, title=args.title)
-    print(f"{'system':10s} {'method':9s} {'seeds':>5s} {'env steps':>10s} {'last mean':>9s} {'max eval':>8s} "
+    print(f"{'system':10s} {'method':9s} {'seeds':>5s} {'unfinished':>10s} {'env steps':>10s} {'last mean':>9s} {'max eval':>8s} "
           f"{'best avg':>8s} {'at step':>8s} {'paper':>6s} {'steps to paper':>14s}")
     for r in cv.summary_rows(curves, args.window):
         paper = "-" if r["paper_return"] is None else f"{r['paper_return']:.1f}"
         reach = "-" if r["steps_to_paper"] is None else str(r["steps_to_paper"])
-        print(f"{r['system']:10s} {r['method']:9s} {r['seeds']:5d} {r['env_steps']:10d} {r['last_mean']:9.1f} "
+        print(f"{r['system']:10s} {r['method']:9s} {r['seeds']:5d} {r['unfinished']:10d} {r['env_steps']:10d} {r['last_mean']:9.1f} "
               f"{r['max_eval']:8.1f} {r['best_avg']:8.1f} {r['best_avg_step']:8d} {paper:>6s} {reach:>14s}")
     print(f"figure: {out}")
     return 0
