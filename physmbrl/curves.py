@@ -93,14 +93,15 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
             dirs.extend(found)
     runs = []
     for d in dict.fromkeys(dirs):
-        rows = RunDir(d, tensorboard=False).read_metrics()
+        rd = RunDir(d, tensorboard=False)
+        rows = rd.read_metrics()
         rows = [r for r in rows if isinstance(r.get("eval_return"), (int, float)) and
                 isinstance(r.get("env_steps"), (int, float)) and math.isfinite(r["eval_return"])]
         if not rows:
             continue
         system, method, seed = _identify(d)
         runs.append(Run(system, method, seed, d, np.array([r["env_steps"] for r in rows], dtype=float),
-                        np.array([r["eval_return"] for r in rows], dtype=float), (d / "DONE").exists()))
+                        np.array([r["eval_return"] for r in rows], dtype=float), rd.done))
     return runs
 
 

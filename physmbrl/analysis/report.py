@@ -127,6 +127,7 @@ def find_runs(sweep_dir) -> list[RunInfo]:
 def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
     """(runs, warnings): the runs under ``sweep_dir``, one per (system, method, seed), and one
     line for each directory skipped (no run record, no metrics) or dropped as a duplicate."""
+    from ..runlog import DONE
     from ..runrecord import UNKNOWN, read_run_record
     root = Path(sweep_dir)
     if not root.is_dir():
@@ -153,7 +154,7 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
         if seed is None:
             m = re.search(r"seed(\d+)", d.name)
             seed = int(m.group(1)) if m else None
-        info = RunInfo(d, str(system), str(method), None if seed is None else int(seed), (d / "DONE").exists())
+        info = RunInfo(d, str(system), str(method), None if seed is None else int(seed), (d / DONE).exists())
         found.setdefault((info.system, info.method, info.seed), []).append((info, rows))
     runs = []
     for (system, method, seed), copies in found.items():
@@ -161,7 +162,7 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
             info, rows = c
             steps = _num(rows[-1].get("env_steps"))
             canonical = info.path.relative_to(root).parts == (system, method, f"seed{seed}")
-            return (not (info.path / "DONE").exists(), -steps if math.isfinite(steps) else 0.0,
+            return (not info.done, -steps if math.isfinite(steps) else 0.0,
                     not canonical, str(info.path))
         copies.sort(key=rank)
         runs.append(copies[0][0])
@@ -311,7 +312,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
     nanmean = lambda xs: float(np.nanmean(xs)) if np.isfinite(xs).any() else float("nan")  # noqa: E731
     for (system, method), vs in sorted(groups.items(), key=lambda kv: (_system_order(kv[0][0]), _method_order(kv[0][1]))):
         mle = [x for v in vs for x in v["mle"]]
-        mle_whole = [x for v in vs for x in v.get("mle_whole_episode", [])]
+        mle_whole = [x for v in vs for x in v["mle_whole_episode"]]
         reached = [x for v in vs for x in v["reached"]]
         rows.append({
             "system": system, "method": method, "seeds": len(vs), "seeds_left_out": left_out[(system, method)],

@@ -56,6 +56,8 @@ def _files_digest(files: dict[str, bytes]) -> bytes:
     for name, data in files.items():
         out += f"{len(name)}:{name}:{len(data)}:".encode() + data
     return out
+
+
 _STATE: dict = {}
 
 
@@ -73,7 +75,7 @@ def build_error() -> str | None:
     return _STATE.get("error")
 
 
-def build_dir() -> Path:
+def build_dir(files: dict[str, bytes] | None = None) -> Path:
     """Where this source, torch and Python build the kernel: ``cache_root()/physmbrl_lnn_<key>``.
 
     The source is compiled from a copy inside that directory: torch's build file names the
@@ -81,7 +83,8 @@ def build_dir() -> Path:
     The key includes where torch is installed: its build file also names torch's headers and
     libraries, so two environments (two virtualenvs with the same torch) sharing one directory
     would rebuild in turn too."""
-    key = hashlib.sha256(_files_digest(source_files()) + torch.__version__.encode() + sys.version.encode()
+    files = source_files() if files is None else files  # the caller's, if it has read them already
+    key = hashlib.sha256(_files_digest(files) + torch.__version__.encode() + sys.version.encode()
                          + str(Path(torch.__file__).resolve().parent).encode()
                          + b"src-in-build-dir").hexdigest()[:12]
     return cache_root() / f"physmbrl_lnn_{key}"
@@ -105,7 +108,7 @@ def load_lnn_extension(required: bool = False):
             raise CompilationError(_STATE["error"])
         return None
     files = source_files()
-    build = build_dir()
+    build = build_dir(files)
     name = build.name
     try:
         import ninja  # the PyPI wheel puts the binary next to the module, maybe not on PATH
