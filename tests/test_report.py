@@ -197,6 +197,8 @@ def test_a_row_uses_the_finished_seeds_where_any_has_finished(tmp_path):
     md = report.to_markdown(rows)
     assert "| acrobot | mbrl-dnn | 1 (+1 unfinished) | 0.14 M (2 M) |" in md
     assert "| acrobot | mbrl-lnn | 2 | 20000 (0.5 M) |" in md
+    # the total counts the finished seed in the row and, apart, the 300 s the left-out seed has run
+    assert "acrobot 0.4 h (+0.1 h so far in 1 unfinished run)" in md
     report.write(rows, tmp_path / "out")
     assert (tmp_path / "out" / "table1.csv").read_text().splitlines()[0].startswith("system,method,seeds,seeds_left_out,")
 

@@ -44,7 +44,8 @@ says how many unfinished runs a row leaves out: ``1 (+1 unfinished)``), else all
   keeps it near the RK2 floor; on a damped system it shows whether a model dissipates.
 - **wall time**: hours of training per run (the last ``wall_time`` of metrics.csv, summed over
   resumed sessions), mean over seeds; the Markdown also gives each system's total over runs,
-  so a reader knows what a reproduction costs on one core.
+  so a reader knows what a reproduction costs on one core, and apart the hours so far of the
+  unfinished runs a row leaves out.
 - **at equal steps**: for a (system, method) whose runs went beyond ``equal_steps`` (150 k by
   default, the campaign's common budget), a second row ``<method> @ 150k`` with what metrics.csv
   says at that point: steps, held-out errors (the last row at or before it) and the average
@@ -299,12 +300,15 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
         values[info.path] = (info, run_values(info, episodes, n_starts, compute))
     groups: dict[tuple, list] = {}
     left_out: dict[tuple, int] = {}
+    left_out_hours: dict[tuple, float] = {}
     for info, v in values.values():
         groups.setdefault((info.system, info.method), []).append((info, v))
     for key, members in groups.items():  # finished runs only, where any has finished
         finished = [v for info, v in members if info.done]
         groups[key] = finished or [v for _, v in members]
         left_out[key] = len(members) - len(finished) if finished else 0
+        unfinished = [v["wall_time"] for info, v in members if finished and not info.done]
+        left_out_hours[key] = float(np.nansum(unfinished)) / 3600 if unfinished else 0.0
     rows, errors = [], list(skipped)
     for info, v in values.values():
         if v["error"]:
@@ -328,6 +332,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
             "trajectory_error": nanmean([v["trajectory_error"] for v in vs]),
             "energy_error": nanmean([v["energy_error"] for v in vs]),
             "wall_hours": nanmean([v["wall_time"] for v in vs]) / 3600,
+            "wall_hours_left_out": left_out_hours[(system, method)],
             **_paper_values(system, method),
         })
         if equal_steps and any(v["steps"] > equal_steps for v in vs):
@@ -395,13 +400,23 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
             f"{_f(r['trajectory_error'], '.4f')}{_p(r, 'trajectory_error', '.4f')} | {_f(r.get('energy_error'), '.3e')} | "
             f"{_f(r.get('wall_hours'), '.2f')} |")
     totals: dict[str, float] = {}
+    unfinished: dict[str, tuple[int, float]] = {}  # the runs a row leaves out still cost their hours
     for r in rows:
         h = r.get("wall_hours")
         if h is not None and math.isfinite(h):
             totals[r["system"]] = totals.get(r["system"], 0.0) + h * r["seeds"]
+        if r.get("seeds_left_out") and "@" not in r["method"]:
+            n, hours = unfinished.get(r["system"], (0, 0.0))
+            unfinished[r["system"]] = (n + r["seeds_left_out"], hours + r.get("wall_hours_left_out", 0.0))
+
+    def _total(system: str, hours: float) -> str:
+        if system not in unfinished:
+            return f"{system} {hours:.1f} h"
+        n, extra = unfinished[system]
+        return f"{system} {hours:.1f} h (+{extra:.1f} h so far in {n} unfinished run{'s' if n > 1 else ''})"
     if totals:
         lines += ["", "Wall time of all runs per system (one core each): "
-                  + ", ".join(f"{k} {v:.1f} h" for k, v in totals.items()) + "."]
+                  + ", ".join(_total(k, v) for k, v in totals.items()) + "."]
     return "\n".join(lines) + "\n\n" + rules(episodes, n_starts) + "\n"
 
 
