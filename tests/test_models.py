@@ -50,7 +50,7 @@ def test_closed_form_l1_gradients_equal_autograd():
     for p in net.parameters():
         p.grad = torch.full_like(p, 123.0)  # written, not accumulated
     loss2 = relu_mlp_l1_backward(net, x, y)
-    assert float(loss2) == pytest.approx(float(loss), abs=1e-15)
+    assert float(loss2) == pytest.approx(loss.item(), abs=1e-15)
     for g, p in zip(ref, net.parameters()):
         torch.testing.assert_close(p.grad, g, atol=1e-14, rtol=0)
 
