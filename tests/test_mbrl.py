@@ -256,6 +256,31 @@ def test_non_finite_batches_are_skipped_and_counted():
     assert np.isnan(b["actor_loss"])
 
 
+@pytest.mark.parametrize("native", [True, False])
+def test_a_skipped_model_batch_stays_out_of_the_logged_losses(native):
+    """One non-finite transition spoils the few batches that draw it: they are skipped, and the
+    episode's logged losses are the mean of the applied batches (finite), as in behaviour learning."""
+    ag = MBRLAgent(tiny(model_batch_size=4))
+    ag.native_model = native
+    ag.collect_random()
+    ag.replay.reward[0] = float("nan")
+    step, seen = ag.model_step, []
+
+    def spy(*batch):  # the per-batch path: each batch's losses and whether it was applied
+        out = step(*batch)
+        seen.append(out)
+        return out
+    ag.model_step = spy
+    m = ag.learn_model(20)
+    assert 0 < m["skipped_model_batches"] < 20
+    assert np.isfinite(m["dynamics_loss"]) and np.isfinite(m["reward_loss"])
+    if not native:
+        good = [(float(d), float(r)) for d, r, ok in seen if ok]
+        assert len(good) == 20 - m["skipped_model_batches"]
+        assert m["reward_loss"] == pytest.approx(np.mean([r for _, r in good]), rel=1e-12)
+        assert m["dynamics_loss"] == pytest.approx(np.mean([d for d, _ in good]), rel=1e-12)
+
+
 # -- checkpoints, resume ---------------------------------------------------------------
 def _rows(path):
     return [{k: v for k, v in row.items() if k not in TIME_COLUMNS} for row in RunDir(path).read_metrics()]

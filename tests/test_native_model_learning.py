@@ -210,7 +210,7 @@ def test_the_kernel_rejects_bad_input_with_a_clear_message():
 
 def test_learn_model_counts_the_batches_the_kernel_skipped():
     """The agent's bookkeeping of the native chunks: skipped batches counted (per call and in
-    total) and the reported means are those of the kernel's losses."""
+    total) and the reported means are those of the kernel's losses over the applied batches."""
     ag = agent("dnn")
     need_native(ag)
     first_step(ag)
@@ -232,5 +232,6 @@ def test_learn_model_counts_the_batches_the_kernel_skipped():
     assert m["skipped_model_batches"] == 3 and ag.skipped_model_total == before + 3
     L = torch.cat(seen)
     assert len(L) == 7
-    assert m["dynamics_loss"] == pytest.approx(float(L[:, 0].mean()), rel=1e-12)
-    assert m["reward_loss"] == pytest.approx(float(L[:, 1].mean()), rel=1e-12)
+    applied = L[[1, 2, 4, 5]]  # the first batch of each chunk was marked skipped
+    assert m["dynamics_loss"] == pytest.approx(float(applied[:, 0].mean()), rel=1e-12)
+    assert m["reward_loss"] == pytest.approx(float(applied[:, 1].mean()), rel=1e-12)

@@ -22,9 +22,10 @@ For a trained MBRL run (:func:`analyze_run`):
    environment transition, never trained on).  Runs with no held-out buffer fall back to the
    newest 10 % of the replay (``heldout_source = "replay-tail"``: these *were* trained on).
 
-Steps 2-4 are :func:`physmbrl.analysis.trajectory_check.compare_trajectories` (issue 3's
-tool), called through a thin wrapper that evaluates the model with gradients enabled: the
-LNN differentiates internally, which ``compare_trajectories``' ``torch.no_grad`` would stop.
+Steps 2-4 are :func:`physmbrl.analysis.trajectory_check.compare_trajectories`, called with
+the model wrapped in :class:`Predictor`: a :class:`~physmbrl.models.base.DynamicsModel`'s own
+``predict`` (the LNN differentiates V and L in forward mode inside it, which needs no graph),
+or any other torch callable under ``torch.no_grad``.
 """
 
 from __future__ import annotations

@@ -26,7 +26,8 @@ The math is that of the paper's published code; differences, none changing an up
 * Replay indices are drawn with replacement (``torch.randint``), many batches at once; the
   paper's code draws each batch without replacement (``random.sample``).
 * A batch whose loss or gradient norm is not finite is skipped and counted, for model batches
-  too (the paper's code checks the gradients of behaviour batches only).
+  too (the paper's code checks the gradients of behaviour batches only); the losses logged per
+  episode are the mean over the applied batches.
 * A small held-out set: every ``heldout_every``-th environment transition goes to a separate
   buffer instead of the replay and is never trained on; the dynamics and reward errors on it
   are logged each episode (``heldout_every=0`` disables it and reproduces the paper's data).

@@ -246,6 +246,7 @@ class MBRLAgent:
         self.dynamics.requires_grad_(True)
         self.reward_model.requires_grad_(True)
         losses = torch.zeros(max(N, 1), 2, dtype=self.dtype)
+        ok_mask = torch.zeros(max(N, 1), dtype=torch.bool)  # skipped batches stay out of the logged mean
         skipped = 0
         rb = self.replay
         native = self.native_model_learning()
@@ -259,6 +260,7 @@ class MBRLAgent:
                 dl, rl, ok = self.model_step(O[i], A[i], R[i], O1[i])
                 losses[start + i, 0] = dl
                 losses[start + i, 1] = rl
+                ok_mask[start + i] = ok
                 skipped += not ok
                 i += 1
                 if retry:
@@ -266,11 +268,13 @@ class MBRLAgent:
             if i < k:
                 L, ok = native(O[i:], A[i:], R[i:], O1[i:])
                 losses[start + i:start + k] = L
+                ok_mask[start + i:start + k] = ok
                 skipped += int((~ok).sum())
             if self.on_batches:
                 self.on_batches(k)
         self.skipped_model_total += skipped
-        mean = losses[:N].mean(0) if N else torch.full((2,), float("nan"))
+        good = losses[:N][ok_mask[:N]]
+        mean = good.mean(0) if len(good) else torch.full((2,), float("nan"))
         return {"dynamics_loss": float(mean[0]), "reward_loss": float(mean[1]), "skipped_model_batches": skipped}
 
     # -- behaviour learning ------------------------------------------------------------
