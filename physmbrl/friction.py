@@ -31,6 +31,9 @@ from dataclasses import dataclass
 import numpy as np
 
 DEFAULT_COULOMB_SMOOTHING = 0.01
+# The largest h * lam on the negative real axis for which an explicit step of v' = -lam v stays
+# bounded: 2 for the two-stage schemes (RK2), 2.785 for classical RK4.
+REAL_AXIS_STABILITY = {"rk2": 2.0, "rk4": 2.785}
 
 
 def check_smoothing(eps) -> float:
@@ -88,6 +91,13 @@ class JointFriction:
 
     def describe(self) -> str:
         return ", ".join(f"d={d:g} f={f:g}" for d, f in zip(self.damping, self.coulomb))
+
+    def rates(self, inverse_mass_diagonal, eps: float = DEFAULT_COULOMB_SMOOTHING) -> np.ndarray:
+        """Per joint, the rate [1/s] at which friction alone damps the joint's velocity near
+        v = 0: (d_i + f_i / eps) (M^-1)_ii, the largest slope of -tau_friction_i times the
+        joint's inverse inertia.  An explicit step is stable only while dt times it stays below
+        :data:`REAL_AXIS_STABILITY` (an estimate: it ignores the coupling of the joints)."""
+        return (self.damping + self.coulomb / eps) * np.asarray(inverse_mass_diagonal, dtype=float)
 
 
 def _is_casadi(x) -> bool:

@@ -89,6 +89,10 @@ def test_friction_torque_law_and_its_derivative():
     fd = (fr.torque(v + h, eps) - fr.torque(v - h, eps)) / (2 * h)
     np.testing.assert_allclose(fr.torque_derivative(v, eps), fd, rtol=1e-6)
     assert np.all(fr.power(v, eps) >= 0)
+    # the stiffness rate is the largest slope of -tau_friction (at v = 0) over the joint's inertia
+    minv = np.array([0.5, 4.0])
+    np.testing.assert_allclose(fr.rates(minv, eps), -fr.torque_derivative(np.zeros(2), eps) * minv, rtol=1e-12)
+    np.testing.assert_allclose(fr.rates(minv, eps), [0.15, 80.0], rtol=1e-12)
 
 
 # -- closed forms ---------------------------------------------------------------------------
@@ -106,6 +110,31 @@ def test_damped_pendulum_small_angle_decay_rate_and_frequency(tmp_path, d):
     closed = A * np.exp(-gamma * t) * (np.cos(w * t) + gamma / w * np.sin(w * t))
     # nonlinearity ~ A^3; the integrator's error ~ dt^4: 1e-4 of A is far above both
     np.testing.assert_allclose(th, closed, atol=1e-4 * A)
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "rk2"])
+def test_divergence_from_stiff_damping_names_the_joint_and_a_stable_dt(tmp_path, integrator):
+    """d = 500 on the pendulum (I = 1): the stiff eigenvalue is -(d - g/d) ~ -500, so the explicit
+    step is stable below dt = 2.785/500 (RK4) or 2/500 (RK2): a bit below it the simulation
+    decays, a bit above it diverges, and the message names the joint and that bound."""
+    from physmbrl.commands.simulate import divergence_advice, simulate
+    from physmbrl.errors import SimulationError
+    s = load_system(with_dynamics(tmp_path, "pendulum", [500.0], [0.0]))
+    limit = {"rk4": 2.785, "rk2": 2.0}[integrator] / 500.0
+    traj = simulate(s, 3000, q0=[np.pi + 0.5], dt=0.95 * limit, integrator=integrator)
+    assert np.abs(traj["v"][-1]).max() < 1.0
+    with pytest.raises(SimulationError) as err:
+        simulate(s, 3000, q0=[np.pi + 0.5], dt=1.05 * limit, integrator=integrator)
+    msg = str(err.value)
+    assert f"the friction of joint {s.joint_names[0]!r} is too stiff" in msg and "about 500 1/s" in msg
+    assert f"dt below about {limit:.2g} s" in msg and "coulomb-smoothing" not in msg  # viscous: no eps advice
+    # smoothed Coulomb friction saturates (it chatters instead of diverging), but near v = 0 it is
+    # the viscous law f/eps: the same bound, and the advice adds the smoothing
+    f = load_system(with_dynamics(tmp_path, "pendulum", [0.0], [5.0], name="coulomb"))  # f/eps = 500
+    advice = divergence_advice(f, Simulator(f, dt=1.5 * limit, integrator=integrator), np.array([np.pi]))
+    assert f"dt below about {limit:.2g} s; use a smaller --dt or a larger --coulomb-smoothing" in advice
+    assert divergence_advice(f, Simulator(f, dt=0.9 * limit, integrator=integrator),
+                             np.array([np.pi])) == f"try a smaller --dt than {0.9 * limit}"
 
 
 def test_coulomb_pendulum_loses_4f_over_mgl_of_amplitude_per_swing(tmp_path):

@@ -116,6 +116,47 @@ class SACConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def validate(self, episode_length: int | None = None) -> None:
+        """Refuse a value SB3 would take and misuse (or fail on only once training runs), naming
+        its command-line option; ``episode_length`` (default: the swing-up task's) must divide
+        ``steps``.  Called before a run directory is made."""
+        flag = lambda name: "--lr" if name == "learning_rate" else "--" + name.replace("_", "-")  # noqa: E731
+        for name in ("steps", "eval_episodes", "checkpoint_every", "threads", "buffer_size", "batch_size",
+                     "train_freq", "gradient_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{flag(name)} must be at least 1, got {getattr(self, name)}")
+        if self.learning_starts < 0:
+            raise ValueError(f"--learning-starts must be non-negative, got {self.learning_starts}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be non-negative, got {self.seed}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"--lr must be positive, got {self.learning_rate}")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"--tau must lie in (0, 1], got {self.tau}")
+        if not 0 <= self.gamma <= 1:
+            raise ValueError(f"--gamma must lie in [0, 1], got {self.gamma}")
+        ent = str(self.ent_coef)
+        init = ent[len("auto_"):] if ent.startswith("auto_") else (None if ent == "auto" else ent)
+        try:
+            ok = init is None or float(init) > 0
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(f"--ent-coef must be 'auto', 'auto_<initial value>' or a fixed value, all positive, "
+                             f"got {ent!r}")
+        if str(self.target_entropy) != "auto":
+            try:
+                float(self.target_entropy)
+            except ValueError:
+                raise ValueError(f"--target-entropy must be 'auto' or a number, got {self.target_entropy!r}") from None
+        if not self.net_arch or any(int(h) < 1 for h in self.net_arch):
+            raise ValueError(f"--net-arch must be one or more layer sizes of at least 1, got {self.net_arch}")
+        if episode_length is None:
+            from ..tasks import SwingUpTask
+            episode_length = SwingUpTask.episode_length
+        if self.steps % episode_length:
+            raise ValueError(f"--steps must be a multiple of the episode length {episode_length}, got {self.steps}")
+
 
 def _fsync_tree(d: Path) -> None:
     for f in d.iterdir():
@@ -243,6 +284,7 @@ class SACRun:
 
     def __init__(self, urdf: str, out: str | os.PathLike, cfg: SACConfig, resume: bool = False,
                  progress: bool = True):
+        cfg.validate()  # before the run directory exists: a refused option leaves nothing behind
         self.urdf = str(urdf)
         self.cfg = cfg
         self.rundir = RunDir(out)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .argtypes import Formatter, seed_int
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -16,13 +18,13 @@ def register(sub) -> None:
                     "transitions. Writes imagination_per_step.csv, imagination_summary.csv and the plots "
                     "energy_error_vs_time[_SYSTEM].png and state_error_vs_time[_SYSTEM].png (all runs of a "
                     "system in one plot, e.g. DNN and LNN side by side).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=Formatter)
     p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories of `physmbrl train` (or checkpoints)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output directory (default: RUN_DIR/analysis for one run, ./analysis for several)")
     p.add_argument("--starts", type=int, default=10_000, help="start states drawn from each replay buffer")
     p.add_argument("--horizon", type=int, default=16, help="imagination horizon (steps)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the start-state draw")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the start-state draw")
     p.set_defaults(func=run)
 
 

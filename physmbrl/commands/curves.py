@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .argtypes import Formatter
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -13,7 +15,7 @@ def register(sub) -> None:
                     "after convergence (dashed) = the maximum over the seed-mean curve of its trailing moving "
                     "average over --window evaluations. Also prints a table per (system, method), with the "
                     "first environment step at which the seed-mean curve reaches the paper's Table 1 return.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=Formatter)
     p.add_argument("dirs", nargs="+", metavar="DIR",
                    help="sweep directories (OUT/<system>/<method>/seed<k>/) and/or run directories")
     p.add_argument("--out", default="curves.png", help="image file to write (.png, .pdf, .svg)")

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import argparse
 
+from .argtypes import Formatter, seed_int
+
 
 def register(sub) -> None:
     p = sub.add_parser(
         "eval", help="evaluate the deterministic policy of a `physmbrl train` checkpoint",
         description="Run the deterministic policy (tanh of the actor's mean) of a checkpoint written by "
                     "`physmbrl train` for some episodes on the true system and report the returns.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=Formatter)
     p.add_argument("checkpoint", help="checkpoint.pt, or the run directory holding it")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
-    p.add_argument("--seed", type=int, default=12345, help="seed of the initial-state noise")
+    p.add_argument("--seed", type=seed_int, default=12345, help="seed of the initial-state noise")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.set_defaults(func=run)
 

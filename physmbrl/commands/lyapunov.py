@@ -13,6 +13,8 @@ Without ``--checkpoint`` the system is passive (zero action).
 from __future__ import annotations
 
 import argparse
+
+from .argtypes import Formatter, seed_int
 import sys
 
 
@@ -26,12 +28,12 @@ def register(sub) -> None:
                     "--hold-time seconds), or over the whole episode if it never is. Prints the MLE of each "
                     "episode and mean +- std, and plots the running estimates. --spectrum K gives the K "
                     "leading exponents (Benettin QR).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=Formatter)
     p.add_argument("urdf", help="URDF file, or the name of a paper system (e.g. pendulum)")
     p.add_argument("--checkpoint", default=None, metavar="CKPT",
                    help="checkpoint.pt or run directory of a trained policy; omit for the passive system")
     p.add_argument("--episodes", type=int, default=10, help="episodes (different initial-state noise)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the initial states and initial tangent vectors")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the initial states and initial tangent vectors")
     p.add_argument("--episode-length", type=int, default=None,
                    help="steps per episode (default: the task's, 1000)")
     p.add_argument("--integrator", choices=("rk4", "rk2"), default="rk4",
@@ -96,6 +98,9 @@ def run(args) -> int:
     if not 0 < args.upright <= 1.0 or args.hold_time < 0:
         raise ValueError("--upright must lie in (0, 1] and --hold-time be non-negative")
     system = load_system(args.urdf)
+    if not 1 <= args.spectrum <= 2 * system.n:  # before a checkpoint is loaded
+        raise ValueError(f"--spectrum must be between 1 and the state dimension 2n = {2 * system.n} of "
+                         f"{system.name}, got {args.spectrum}")
     policy, label = None, "passive (zero action)"
     if args.checkpoint:
         from ..analysis.policies import load_policy

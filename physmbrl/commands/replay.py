@@ -19,6 +19,8 @@ model's open-loop error after at most ``horizon`` steps (see :mod:`physmbrl.viz.
 from __future__ import annotations
 
 import argparse
+
+from .argtypes import Formatter, seed_int
 import sys
 import time
 from pathlib import Path
@@ -29,15 +31,6 @@ DEFAULT_HORIZON = 16  # the paper's imagination horizon T
 DEFAULT_RUN_GHOSTS = 3
 
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows a default only where there is one to show."""
-
-    def _get_help_string(self, action):
-        if action.default is None or action.default is False or "default" in (action.help or ""):
-            return action.help
-        return super()._get_help_string(action)
-
-
 def register(sub) -> None:
     p = sub.add_parser(
         "replay", help="animate a trajectory or a trained run in meshcat (live, or one HTML file)",
@@ -45,7 +38,7 @@ def register(sub) -> None:
                     "the true robot in its URDF colours and, for a run, translucent violet ghosts "
                     "imagining the same motion with the learned dynamics model. Without --html a "
                     "meshcat server is started on 127.0.0.1 (only) and its URL printed.",
-        formatter_class=_Formatter)
+        formatter_class=Formatter)
     p.add_argument("source", metavar="TRAJ.npz|RUN_DIR",
                    help="a trajectory file from `physmbrl simulate`, or a run directory (or its checkpoint.pt)")
     p.add_argument("--html", default=None, metavar="OUT.html",
@@ -60,7 +53,7 @@ def register(sub) -> None:
     p.add_argument("--episode", type=int, default=None, metavar="K",
                    help="with a run: show the K-th contiguous stretch of its replay buffer (0 = first, "
                         "-1 = last) instead of a fresh rollout of its deterministic policy")
-    p.add_argument("--seed", type=int, default=0,
+    p.add_argument("--seed", type=seed_int, default=0,
                    help="with a run: seed of the initial state of the policy rollout")
     p.add_argument("--steps", type=int, default=None, metavar="N",
                    help="show only the first N steps (default: all)")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .argtypes import Formatter
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -15,7 +17,7 @@ def register(sub) -> None:
                     "(solved) and the trajectory and energy errors "
                     "are computed from each run's checkpoint and cached in RUN_DIR/analysis/. The rules are "
                     "printed under the table; see physmbrl/analysis/report.py.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=Formatter)
     p.add_argument("sweep_dir", metavar="SWEEP_DIR", help="sweep directory")
     p.add_argument("--out", default=None, metavar="DIR", help="where table1.md and table1.csv go (default SWEEP_DIR)")
     p.add_argument("--episodes", type=int, default=5, help="finite-time-MLE (and goal) episodes per run")

@@ -10,27 +10,9 @@ from __future__ import annotations
 
 import argparse
 
+from .argtypes import Formatter, positive_int, seed_int
+
 DEFAULT_STEPS = 1_000_000  # SACConfig.steps; kept here so that --help imports no torch
-
-
-def positive_int(s: str) -> int:
-    """argparse type: an integer >= 1 (0 or a negative is a one-line usage error)."""
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
-    return v
-
-
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows a default only where the help does not already say it."""
-
-    def _get_help_string(self, action):
-        if action.default is None or "default" in (action.help or ""):
-            return action.help
-        return super()._get_help_string(action)
 
 
 def _int_list(s: str) -> list[int]:
@@ -84,14 +66,14 @@ def register(sub) -> None:
                     "(pickle-based SB3 formats, opened only by --resume and --export-policy: use those only "
                     "on runs you made or trust) and policy.pt, the deterministic actor's weights alone "
                     "(weights-only format), which every analysis command (report, lyapunov) reads instead.",
-        formatter_class=_Formatter)
+        formatter_class=Formatter)
     p.add_argument("urdf", nargs="?", default=None,
                    help="URDF file, or the name of a paper system (e.g. pendulum); not needed with --resume "
                         "or --export-policy")
     p.add_argument("--steps", type=positive_int, default=None,
                    help=f"total environment steps, a positive multiple of the episode length (1000); default "
                         f"{DEFAULT_STEPS}, with --resume: the run's own budget (a larger value extends it)")
-    p.add_argument("--seed", type=int, default=0, help="seed of SB3, the environment and the evaluations")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of SB3, the environment and the evaluations")
     p.add_argument("--out", default=None, help="run directory (default: runs/sac_<system>_s<seed>)")
     p.add_argument("--resume", default=None, metavar="DIR",
                    help="continue the run in DIR from its last checkpoint (its config.json gives URDF and options). "
@@ -107,7 +89,7 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=positive_int, default=10,
                    help="episodes between checkpoints (model + the whole replay buffer: about "
                         "(16 obs_dim + 4 act_dim + 12) bytes x --buffer-size, 64 MB for pendulum at 1e6)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_sac_options(p)
     p.set_defaults(func=run)
@@ -119,7 +101,7 @@ def run(args) -> int:
     from ..agents.sac import SACConfig, SACRun
     from ..system import resolve_urdf
     from ..errors import PhysmbrlError
-    from ..runlog import RunDir
+    from ..runlog import CHECKPOINT, DONE, RunDir
     from ..runrecord import read_run_record
 
     if args.export_policy:
@@ -153,10 +135,9 @@ def run(args) -> int:
             raise PhysmbrlError(f"no such URDF or paper system: {args.urdf}")
         cfg = sac_config_from_args(args, DEFAULT_STEPS if args.steps is None else args.steps, args.seed)
         out = args.out or f"runs/sac_{Path(urdf).stem}_s{args.seed}"
-        if RunDir(out).checkpoint_path.exists() or (Path(out) / "DONE").exists():
+        if (Path(out) / CHECKPOINT).exists() or (Path(out) / DONE).exists():  # looked at, not created
             raise PhysmbrlError(f"{out} already holds a run: continue it with --resume {out} or choose another --out")
-    if cfg.steps < 1 or cfg.eval_episodes < 1 or cfg.checkpoint_every < 1:
-        raise PhysmbrlError("--steps, --eval-episodes and --checkpoint-every must be positive")
+    cfg.validate()  # every option, before the run directory is made
     res = SACRun(urdf, out, cfg, resume=bool(args.resume), progress=not args.no_progress).run()
     rows = RunDir(out).read_metrics()
     if rows:

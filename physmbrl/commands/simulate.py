@@ -32,6 +32,8 @@ one-line warning on stderr says that the integration is unreliable at this dt (e
 from __future__ import annotations
 
 import argparse
+
+from .argtypes import Formatter, seed_int
 import sys
 import time
 from pathlib import Path
@@ -54,24 +56,27 @@ def register(sub) -> None:
         "simulate", help="simulate a URDF with the exact dynamics and save the trajectory",
         description="Simulate a URDF with Pinocchio's exact dynamics (RK4 on ABA), print a summary "
                     "and optionally save the trajectory (.npz) and a plot (.png).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=Formatter)
     p.add_argument("urdf", help="URDF file, or the name of a paper system (e.g. acrobot)")
-    p.add_argument("--steps", type=int, default=1000, help="number of control steps")
+    p.add_argument("--steps", type=int, default=1000, help=f"number of control steps (at most {MAX_STEPS:,})")
     p.add_argument("--dt", type=float, default=None,
                    help="time step [s]; default: the URDF's <physmbrl dt>, else 0.01")
     p.add_argument("--policy", choices=POLICIES, default="zero",
                    help="actions: zero (passive), random (uniform in [-1, 1]), sine (0.5 Hz, phase-shifted per actuator)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the initial-state noise and the random policy")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the initial-state noise and the random policy")
     p.add_argument("--q0", type=float, nargs="+", default=None, metavar="Q",
-                   help="initial joint positions, one per joint (default: the task's hanging-down start)")
+                   help="initial joint positions, one per joint, in URDF joint order: rad for revolute, m for "
+                        "prismatic joints (default: the task's hanging-down start)")
     p.add_argument("--v0", type=float, nargs="+", default=None, metavar="V",
-                   help="initial joint velocities, one per joint (default: zero)")
+                   help="initial joint velocities, one per joint: rad/s or m/s (default: zero)")
     p.add_argument("--integrator", choices=("rk4", "rk2"), default="rk4", help="integration scheme")
     p.add_argument("--coulomb-smoothing", type=float, default=DEFAULT_COULOMB_SMOOTHING, metavar="EPS",
-                   help="velocity eps of the joints' smoothed Coulomb friction f tanh(v / eps) "
-                        "(only for URDFs whose <dynamics> has friction)")
-    p.add_argument("--out", default=None, metavar="TRAJ.npz", help="write the trajectory here")
-    p.add_argument("--plot", default=None, metavar="TRAJ.png", help="draw joint positions and energy here")
+                   help="velocity eps [rad/s or m/s] of the joints' smoothed Coulomb friction f tanh(v / eps) "
+                        "(only for URDFs whose <dynamics> has friction; a smaller eps is stiffer and may need "
+                        "a smaller --dt)")
+    p.add_argument("--out", default=None, metavar="TRAJ.npz", help="write the trajectory here (.npz appended if missing)")
+    p.add_argument("--plot", default=None, metavar="TRAJ.png",
+                   help="draw joint positions and the energy balance here (.png appended if the name has no suffix)")
     p.set_defaults(func=run)
 
 
@@ -82,6 +87,27 @@ def policy_actions(policy: str, steps: int, m: int, dt: float, rng: np.random.Ge
         return rng.uniform(-1.0, 1.0, (steps, m))
     t = np.arange(steps)[:, None] * dt
     return np.sin(2 * np.pi * 0.5 * t + np.arange(m)[None, :] * np.pi / 2)
+
+
+def divergence_advice(system, sim, q) -> str:
+    """What to change after a divergence: where joint friction is too stiff for the explicit step
+    (see :meth:`~physmbrl.friction.JointFriction.rates`), the joint and a time step that would be
+    stable, and the Coulomb smoothing where the Coulomb part dominates; else a smaller --dt."""
+    from ..friction import REAL_AXIS_STABILITY
+
+    fr = system.friction
+    if fr.any:
+        minv = np.diag(np.linalg.inv(system.mass_matrix(q)))
+        rates = fr.rates(minv, sim.coulomb_smoothing)
+        i = int(np.argmax(rates))
+        limit = REAL_AXIS_STABILITY[sim.integrator]
+        if rates[i] * sim.dt > limit:
+            coulomb_part = fr.coulomb[i] / sim.coulomb_smoothing > fr.damping[i]
+            return (f"the friction of joint {system.joint_names[i]!r} is too stiff for dt = {sim.dt:g} s: it damps "
+                    f"the joint at about {rates[i]:.3g} 1/s (its (d + f/eps) over its inertia), which "
+                    f"{sim.integrator.upper()} follows only for dt below about {limit / rates[i]:.2g} s; use a "
+                    f"smaller --dt" + (" or a larger --coulomb-smoothing" if coulomb_part else ""))
+    return f"try a smaller --dt than {sim.dt}"
 
 
 def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v0=None,
@@ -121,7 +147,7 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
         q, v = res.q, res.v
         if np.abs(q).max() > DIVERGED or np.abs(v).max() > DIVERGED:
             raise SimulationError(f"the simulation diverged at step {k + 1} (|v| = {np.abs(v).max():.3g}); "
-                                  f"try a smaller --dt than {sim.dt}")
+                                  + divergence_advice(system, sim, Q[0]))
         Q[k + 1], V[k + 1], W[k], D[k] = q, v, res.work, res.dissipated
         R[k] = task.reward(q, v)
     E = np.array([system.energy(a, b) for a, b in zip(Q, V)])
@@ -222,6 +248,7 @@ def plot_trajectory(traj: dict, path: str) -> None:
 
 
 def run(args) -> int:
+    from ..sim import Simulator
     from ..system import load_system
 
     system = load_system(args.urdf, dt=args.dt)
@@ -261,5 +288,7 @@ def run(args) -> int:
         what = "energy drift" if passive else "energy balance error"
         print(f"physmbrl simulate: warning: the integration is unreliable at dt = {traj['dt']:g} s: "
               f"the {what} reaches {err:.0%} of the energy scale (threshold {UNRELIABLE_ENERGY:.0%}); "
-              "try a smaller --dt", file=sys.stderr)
+              + divergence_advice(system, Simulator(system, dt=traj["dt"], integrator=args.integrator,
+                                                    coulomb_smoothing=args.coulomb_smoothing), traj["q"][0]),
+              file=sys.stderr)
     return 0

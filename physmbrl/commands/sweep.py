@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .sac import _Formatter, positive_int
+from .argtypes import Formatter, positive_int
 
 
 def register(sub) -> None:
@@ -14,7 +14,7 @@ def register(sub) -> None:
                     "skips finished runs (DONE), resumes killed ones from their checkpoints and retries failed "
                     "ones; a failing run never stops the others. Ends with a summary table (also OUT/summary.csv); "
                     "exit code 1 if any run failed.",
-        formatter_class=_Formatter)
+        formatter_class=Formatter)
     p.add_argument("--systems", required=True,
                    help="comma-separated paper systems or URDF paths, e.g. acrobot,cart3pole")
     p.add_argument("--methods", default="mbrl-lnn,mbrl-dnn,sac",
@@ -65,6 +65,7 @@ def run(args) -> int:
     # every method that runs `physmbrl train` (mbrl-lnn, mbrl-dnn, mbrl-dlnn) gets --train-args
     extra = {m: shlex.split(args.train_args) for m in sw.METHODS if m.startswith("mbrl-")}
     extra["sac"] = shlex.split(args.sac_args)
+    check_run_args(shlex.split(args.train_args), extra["sac"])
     threads = max(1, int(round(args.cpus_per_run)))
     specs = sw.plan(args.out, systems, methods, seeds, episodes=args.episodes, steps=args.steps,
                     threads=threads, extra=extra)
@@ -86,3 +87,33 @@ def run(args) -> int:
     if failed:
         print(f"{len(failed)} run(s) failed; their logs: " + ", ".join(f"{r['path']}/sweep.log" for r in failed))
     return 1 if failed else 0
+
+
+def check_run_args(train_args: list[str], sac_args: list[str]) -> None:
+    """Parse and validate --train-args and --sac-args as `physmbrl train` and `physmbrl sac`
+    would, so that a typo fails the sweep at once, in one line, instead of every run."""
+    import argparse
+
+    from ..agents.mbrl.config import MBRLConfig
+    from ..errors import PhysmbrlError
+    from . import sac, train
+
+    class Parser(argparse.ArgumentParser):
+        def error(self, message):
+            raise PhysmbrlError(f"{flag}: {message}")
+
+    root = Parser(prog="physmbrl")
+    sub = root.add_subparsers()
+    train.register(sub)
+    sac.register(sub)
+    for flag, command, extra in (("--train-args", "train", train_args), ("--sac-args", "sac", sac_args)):
+        if not extra:
+            continue
+        ns = root.parse_args([command, "pendulum", *extra])
+        try:
+            if command == "train":
+                MBRLConfig(**{**train._given(ns), "urdf": "pendulum"}).validate()
+            else:
+                sac.sac_config_from_args(ns, sac.DEFAULT_STEPS, 0).validate()
+        except ValueError as err:
+            raise PhysmbrlError(f"{flag}: {err}") from None

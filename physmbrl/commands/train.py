@@ -1,4 +1,4 @@
-"""``physmbrl train``: model-based RL (the paper's Algorithm 1) with a DNN or LNN dynamics model.
+"""``physmbrl train``: model-based RL (the paper's Algorithm 1) with a DNN, LNN or DLNN dynamics model.
 
 Writes a run directory (see :mod:`physmbrl.runlog`): config.json, metrics.csv (one row per
 learning episode), tb/ (TensorBoard), checkpoint.pt (after every episode, atomically) and
@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 
+from .argtypes import seed_int
+
 # Options that are not written as --name-with-dashes of the config field, or need care.
 _SKIP = {"urdf", "model", "episodes", "seed", "dtype", "threads"}
 # What --resume may change; every other option must match the run (or be left out).
@@ -18,7 +20,7 @@ _RESUMABLE = {"episodes", "threads"}
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "train", help="train MBRL (DNN or LNN dynamics model) on a URDF system",
+        "train", help="train MBRL (DNN, LNN or DLNN dynamics model) on a URDF system",
         description="Model-based RL of the paper (Algorithm 1): K random episodes, then per episode "
                     "N1 model batches (dynamics + reward, L1), N2 behaviour batches (imagined T-step "
                     "rollouts, lambda-returns, actor-critic) and one environment episode. Defaults are "
@@ -29,12 +31,12 @@ def register(sub) -> None:
     S = argparse.SUPPRESS
     p.add_argument("urdf", nargs="?", default=None,
                    help="URDF file, or the name of a paper system (e.g. pendulum); not needed with --resume")
-    p.add_argument("--model", default=S, help="dynamics model: lnn (Lagrangian network), dnn (MLP) or dlnn (Lagrangian network with learned "
+    p.add_argument("--model", default=S, metavar="{lnn,dnn,dlnn}", help="dynamics model: lnn (Lagrangian network), dnn (MLP) or dlnn (Lagrangian network with learned "
                         "joint friction D(q) and Coulomb terms) (default: lnn)")
     p.add_argument("--episodes", type=int, default=S,
                    help="learning episodes after the random ones (default: 500); with --resume: a new total "
                         "(default there: the run's own)")
-    p.add_argument("--seed", type=int, default=S,
+    p.add_argument("--seed", type=seed_int, default=S,
                    help="seed of initialisation, sampling and environment resets (default: 0)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="run directory (default: runs/<system>_<model>_s<seed>)")

@@ -86,6 +86,17 @@ class MBRLConfig:
             raise ValueError(f"--gamma and --lam must lie in [0, 1], got {self.gamma}, {self.lam}")
         if not (self.lr > 0 and self.grad_clip > 0):
             raise ValueError(f"--lr and --grad-clip must be positive, got {self.lr}, {self.grad_clip}")
+        for name in ["entropy_weight", "weight_decay"]:
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(self, name)}")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError(f"--log-std-min must be below --log-std-max, got {self.log_std_min} and "
+                             f"{self.log_std_max}")
+        for name in ["model_hidden", "reward_hidden", "actor_hidden", "critic_hidden"]:
+            sizes = tuple(getattr(self, name))
+            if not sizes or any(int(h) < 1 for h in sizes):
+                raise ValueError(f"--{name.replace('_', '-')} must be one or more layer sizes of at least 1, "
+                                 f"got {','.join(map(str, sizes)) or 'none'}")
 
     @classmethod
     def options(cls) -> list[tuple[str, object, str]]:

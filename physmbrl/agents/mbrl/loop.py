@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ...runlog import CHECKPOINT
 from .agent import MBRLAgent, seed_for
 from .config import CHECKPOINT_FORMAT, MBRLConfig
 from .networks import Actor, Critic, DeterministicPolicy
@@ -122,7 +123,9 @@ def _load_checkpoint_file(path: str | Path) -> dict:
 def _read_checkpoint(p: Path, resume: bool = False) -> dict:
     """An MBRL checkpoint, checked: readable (weights_only, never unpickling code), written by
     ``physmbrl train`` and in the format this version reads; else one line saying which."""
-    what = f"--resume {p.parent}" if resume else str(p)
+    import zipfile
+
+    prefix = f"--resume {p.parent}: " if resume else ""
     if not p.is_file():
         raise FileNotFoundError(f"--resume {p.parent}: no checkpoint {p} to resume from" if resume
                                 else f"checkpoint not found: {p}")
@@ -130,15 +133,17 @@ def _read_checkpoint(p: Path, resume: bool = False) -> dict:
         ck = torch.load(p, weights_only=True, map_location="cpu")
     except Exception as err:  # noqa: BLE001 - corrupt, truncated or foreign file
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        if "weights_only" in first or "Weights only load failed" in first:
+        if not zipfile.is_zipfile(p):  # torch.save's format is a zip archive: this is another file
+            first = f"not a torch checkpoint; give a run directory or its {CHECKPOINT}"
+        elif "weights_only" in first or "Weights only load failed" in first:
             first = "it holds objects other than tensors and plain data"
-        raise ValueError(f"{what}: {p} is not a readable physmbrl checkpoint ({first})") from None
+        raise ValueError(f"{prefix}{p} is not a readable physmbrl checkpoint ({first})") from None
     if not isinstance(ck, dict) or ck.get("kind") != "mbrl":
         from ...runrecord import read_run_record
         method = read_run_record(p.parent, missing_ok=True).method
         hint = f" (it is a {method} run" + ("; continue it with `physmbrl sac --resume`)" if method == "sac" else ")")
         hint = hint if method != "unknown" else ""
-        raise ValueError(f"{what}: {p} is not an MBRL checkpoint written by `physmbrl train`{hint}")
+        raise ValueError(f"{prefix}{p} is not an MBRL checkpoint written by `physmbrl train`{hint}")
     if ck.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{p} has checkpoint format {ck.get('format')!r}; this physmbrl reads format "
                          f"{CHECKPOINT_FORMAT} (written by a different physmbrl version)")
