@@ -7,7 +7,8 @@ Coordinates.  physmbrl uses *minimal* coordinates: one position ``q[i]`` and one
 ``v[i]`` per degree of freedom (``n = model.nv``).  For revolute and prismatic joints this
 is Pinocchio's configuration itself.  Continuous (unbounded revolute) joints, which
 Pinocchio stores as ``(cos q, sin q)``, are supported: :meth:`System.to_pinocchio`
-converts.  Floating, planar, spherical and other multi-DoF joints are refused.
+converts.  Floating, planar and other multi-DoF joints (and types URDF does not define, such as
+spherical) are refused.  There is no floating base: the URDF's root link is fixed to the world.
 
 Angles.  Revolute coordinates are kept in [-pi, pi) by :func:`wrap_angle`, the one angle
 wrap of the package (the simulator after each step, the analysis on its trajectories).
@@ -25,12 +26,17 @@ it.  The mass matrix must be positive definite (:meth:`System._check_mass_matrix
 link, or subtree, without mass is named at load.  Massless fixed frames and massless
 intermediate links whose children carry the inertia are fine.  Gravity and dt must be finite
 numbers.  Joint ``<dynamics damping friction>`` must be non-negative numbers: they are
-simulated (:mod:`physmbrl.friction`).  Position limits and ``<mimic>`` are ignored by the
-simulator: it warns once at load, naming the joints.
+simulated (:mod:`physmbrl.friction`).  Every joint's type, parent, child, ``<origin>``,
+``<axis>`` (a non-zero direction) and ``<limit>`` (finite numbers, effort and velocity present
+and, on a moving joint, non-negative) are read from the XML too (:class:`~physmbrl.errors.URDFError`
+naming the joint), before urdfdom could print C++ errors and refuse the file without naming it.
+Position limits and ``<mimic>`` are ignored by the simulator: it warns once at load, naming the
+joints.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
 import warnings
@@ -55,6 +61,10 @@ _CONTINUOUS = {"JointModelRUBX", "JointModelRUBY", "JointModelRUBZ",
                "JointModelRevoluteUnboundedUnaligned"}
 _PRISMATIC = {"JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"}
 SUPPORTED_JOINTS = "revolute, continuous and prismatic joints on a fixed base"
+# URDF's joint types (urdfdom refuses any other), those physmbrl loads, and those that move.
+URDF_JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed", "floating", "planar")
+_LOADED_TYPES = "plus fixed joints"
+_MOVING_TYPES = ("revolute", "continuous", "prismatic")
 
 # A number as urdfdom reads one: optional leading whitespace, nothing after it, no nan/inf.
 _NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
@@ -97,43 +107,81 @@ class Joint:
         return self.scale > 0.0
 
 
+def bundled_systems() -> list[str]:
+    """The names :func:`resolve_urdf` resolves: the URDFs in ``urdf/`` (the paper's systems and
+    their damped variants)."""
+    return sorted(p.stem for p in URDF_DIR.glob("*.urdf"))
+
+
+def _not_a_urdf_file(path: Path) -> str:
+    """Why ``path`` (not a regular file) cannot be read, naming the bundled systems for a bare name."""
+    if path.is_dir():
+        return f"{path} is a directory, not a URDF file"
+    if path.exists():
+        return f"{path} is not a regular file"
+    msg = f"URDF file not found: {path}"
+    if path.suffix == "" and len(path.parts) == 1:  # a name, as resolve_urdf reads one
+        names = bundled_systems()
+        close = difflib.get_close_matches(path.name, names, n=1)
+        guess = f" (did you mean '{close[0]}'?)" if close else ""
+        msg += f", and no bundled system has that name{guess}; bundled systems: {', '.join(names)}"
+    return msg
+
+
 def _read_urdf_xml(path: Path) -> ET.Element:
+    """The URDF's XML, with the checks urdfdom would otherwise fail on with C++ errors on stderr
+    and a message that names no joint: the ``<robot>`` name, every joint's name, type, parent
+    and child."""
     if not path.is_file():
-        raise URDFError(f"URDF file not found: {path}")
+        raise URDFError(_not_a_urdf_file(path))
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as err:
         raise URDFError(f"malformed URDF {path}: {err}") from None
     if root.tag != "robot":
         raise URDFError(f"malformed URDF {path}: root element is <{root.tag}>, expected <robot>")
-    for j in root.iter("joint"):
-        kind = j.get("type")
-        if kind in ("floating", "planar"):
+    if root.get("name") is None:
+        raise URDFError(f"malformed URDF {path}: <robot> has no name attribute (urdfdom requires one)")
+    for j in root.findall("joint"):  # urdfdom reads <robot>'s children only (not <transmission>'s)
+        name, kind = j.get("name"), j.get("type")
+        if name is None:
+            raise URDFError(f"malformed URDF {path}: a <joint> has no name attribute")
+        if kind is None:
+            raise URDFError(f"{path}: joint '{name}' has no type attribute; physmbrl supports "
+                            f"{SUPPORTED_JOINTS}, {_LOADED_TYPES}")
+        if kind not in _MOVING_TYPES and kind != "fixed":
+            what = "" if kind in URDF_JOINT_TYPES else ", which is not a URDF joint type"
             raise UnsupportedJointError(
-                f"{path}: joint '{j.get('name')}' is of type '{kind}'; "
-                f"physmbrl supports {SUPPORTED_JOINTS}")
+                f"{path}: joint '{name}' is of type '{kind}'{what}; "
+                f"physmbrl supports {SUPPORTED_JOINTS}, {_LOADED_TYPES}")
+        for tag in ("parent", "child"):
+            if j.find(tag) is None or j.find(tag).get("link") is None:
+                raise URDFError(f'malformed URDF {path}: joint \'{name}\' has no <{tag} link="..."/>')
     return root
 
 
-def _urdf_number(element: ET.Element, attr: str, at: str) -> float:
-    """``element``'s attribute ``attr`` as urdfdom would read it, else :class:`PhysicsError`."""
+def _urdf_number(element: ET.Element, attr: str, at: str, error: type[URDFError] = PhysicsError,
+                 missing: str = "urdfdom would zero the link's inertia") -> float:
+    """``element``'s attribute ``attr`` as urdfdom would read it, else ``error`` (by default
+    :class:`PhysicsError`); ``missing`` says why a missing attribute matters."""
     text = element.get(attr)
     if text is None:
-        raise PhysicsError(f"{at} <{element.tag}> has no {attr} attribute (urdfdom would zero the link's inertia)")
+        raise error(f"{at} <{element.tag}> has no {attr} attribute ({missing})")
     if not _NUMBER.fullmatch(text) or not math.isfinite(float(text)):  # 1e400 reads as inf
-        raise PhysicsError(f'{at} <{element.tag} {attr}="{text}">: {text!r} is not a finite number')
+        raise error(f'{at} <{element.tag} {attr}="{text}">: {text!r} is not a finite number')
     return float(text)
 
 
-def _urdf_vector(element: ET.Element, attr: str, at: str) -> np.ndarray:
+def _urdf_vector(element: ET.Element, attr: str, at: str,
+                 error: type[URDFError] = PhysicsError) -> np.ndarray:
     text = element.get(attr)
     parts = [p for p in text.split(" ") if p]  # urdfdom splits on spaces only
     where = f'{at} <{element.tag} {attr}="{text}">:'
     if len(parts) != 3:
-        raise PhysicsError(f"{where} expected 3 finite numbers separated by spaces, got {len(parts)} value(s)")
+        raise error(f"{where} expected 3 finite numbers separated by spaces, got {len(parts)} value(s)")
     for p in parts:
         if not _NUMBER.fullmatch(p) or not math.isfinite(float(p)):
-            raise PhysicsError(f"{where} {p!r} is not a finite number")
+            raise error(f"{where} {p!r} is not a finite number")
     return np.array([float(p) for p in parts])
 
 
@@ -201,6 +249,54 @@ def _check_joint_dynamics(root: ET.Element, path: Path) -> None:
             if dyn.get(attr) is not None and _urdf_number(dyn, attr, at) < 0:
                 raise PhysicsError(f'{at} <dynamics {attr}="{dyn.get(attr)}"> is negative; '
                                    "friction coefficients must be >= 0 (they dissipate energy)")
+
+
+def _check_joints(root: ET.Element, path: Path) -> None:
+    """Every joint's ``<origin>``, ``<axis>`` and ``<limit>`` as urdfdom and Pinocchio read them
+    (else :class:`URDFError` naming the joint; urdfdom would print C++ errors and refuse the file
+    without naming it, Pinocchio would name neither).  The axis of a moving joint must be a
+    direction: Pinocchio normalises it, and a zero one moves nothing."""
+    for j in root.findall("joint"):
+        name, kind = j.get("name"), j.get("type")
+        at = f"{path}: joint '{name}':"
+        origin = j.find("origin")
+        if origin is not None:
+            for key in ("xyz", "rpy"):
+                if origin.get(key) is not None:
+                    _urdf_vector(origin, key, at, URDFError)
+        axis = j.find("axis")
+        if kind in _MOVING_TYPES and axis is not None:  # no <axis> at all is URDF's default, +x
+            text = axis.get("xyz")
+            if text is None:
+                raise URDFError(f"{at} <axis> has no xyz attribute (urdfdom would make the axis zero); "
+                                f"give the {kind} joint's direction, e.g. <axis xyz=\"0 1 0\"/>")
+            a = _urdf_vector(axis, "xyz", at, URDFError)
+            norm2 = float(a @ a)
+            if norm2 == 0.0 and not a.any():
+                raise URDFError(f'{at} <axis xyz="{text}"> is the zero vector: a {kind} joint needs '
+                                "a non-zero axis (e.g. 0 1 0)")
+            if not 0.0 < norm2 < math.inf:  # e.g. 1e-200: Pinocchio cannot normalise it
+                raise URDFError(f'{at} <axis xyz="{text}"> cannot be normalised in double precision '
+                                f"(squared length {norm2:g}); write it as a unit vector")
+        limit = j.find("limit")
+        if limit is None:
+            if kind in _MOVING_TYPES:  # urdfdom requires it (revolute, prismatic); Pinocchio gives inf
+                raise URDFError(f"{at} the {kind} joint has no <limit> element; add <limit effort=\"...\" "
+                                "velocity=\"...\"/>: physmbrl reads the actuation scale from effort "
+                                "(0 = passive)")
+            continue
+        for attr in ("lower", "upper", "effort", "velocity"):  # urdfdom parses them on every joint
+            if attr in ("lower", "upper") and limit.get(attr) is None:
+                continue  # optional, 0 by default
+            why = ("urdfdom requires it; it is physmbrl's actuation scale, 0 = passive" if attr == "effort"
+                   else "urdfdom requires it")
+            x = _urdf_number(limit, attr, at, URDFError, why)
+            if kind in _MOVING_TYPES and attr == "effort" and x < 0:
+                raise URDFError(f'{at} <limit effort="{limit.get(attr)}"> is negative; use a '
+                                "non-negative actuation scale (0 = passive)")
+            if kind in _MOVING_TYPES and attr == "velocity" and x < 0:
+                raise URDFError(f'{at} <limit velocity="{limit.get(attr)}"> is negative; '
+                                "a velocity limit must be >= 0 (Pinocchio refuses it)")
 
 
 def _moving_ancestors(root: ET.Element) -> dict[str, str]:
@@ -280,6 +376,7 @@ class System:
         self.dt = self._setting("dt", dt, meta, DEFAULT_DT)
         link_masses = _check_inertials(root, self.path, unphysical_inertia)  # before urdfdom can zero a bad one
         _check_joint_dynamics(root, self.path)
+        _check_joints(root, self.path)
         try:
             self.model = pin.buildModelFromUrdf(str(self.path))
         except Exception as err:  # Pinocchio raises ValueError/RuntimeError with C++ text
@@ -527,7 +624,11 @@ class System:
     # -- dynamics quantities (single state) ---------------------------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q), symmetric (Pinocchio's CRBA fills the upper triangle only)."""
-        M = pin.crba(self.model, self.data, self.to_pinocchio(np.asarray(q, float)))
+        q = np.asarray(q, float)
+        if q.shape != (self.n,):
+            raise ShapeError(f"{self.name}: mass_matrix expects q of shape ({self.n},) "
+                             f"({', '.join(self.joint_names)}), got shape {q.shape}")
+        M = pin.crba(self.model, self.data, self.to_pinocchio(q))
         return np.triu(M) + np.triu(M, 1).T
 
     def gravity_vector(self, q: np.ndarray) -> np.ndarray:
@@ -560,6 +661,11 @@ class System:
         """Total mechanical energy T + V, for one state (n,) or a batch (B, n)."""
         q = np.asarray(q, float)
         v = np.asarray(v, float)
+        if q.ndim not in (1, 2) or q.shape[-1:] != (self.n,):
+            raise ShapeError(f"{self.name}: energy expects q of shape ({self.n},) or (B, {self.n}) "
+                             f"({', '.join(self.joint_names)}), got shape {q.shape}")
+        if v.shape != q.shape:
+            raise ShapeError(f"{self.name}: energy expects v of the shape of q {q.shape}, got shape {v.shape}")
         if q.ndim == 1:
             return self.kinetic_energy(q, v) + self.potential_energy(q)
         return np.array([self.kinetic_energy(a, b) + self.potential_energy(a) for a, b in zip(q, v)])

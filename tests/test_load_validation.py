@@ -1,5 +1,6 @@
-"""Physics checked at load: bad inertials, massless moving links, ignored URDF elements,
-gravity and dt, and the environments' call order.
+"""Physics checked at load: bad inertials, massless moving links, joints urdfdom would refuse
+without naming them, unknown system names, ignored URDF elements, gravity and dt, and the
+environments' call order.
 
 The bad URDFs are urdf/pendulum.urdf with one value edited (a point mass of 1 kg at 1 m
 below a revolute joint about y), or small trees written here.
@@ -13,14 +14,17 @@ import numpy as np
 import pytest
 
 from physmbrl.env import PAPER_SYSTEMS, URDF_DIR, PhysmbrlEnv, PhysmbrlVectorEnv, example_robot_data_dir
-from physmbrl.errors import PhysicsError, URDFError
+from physmbrl.errors import PhysicsError, UnsupportedJointError, URDFError
 from physmbrl.sim import Simulator
-from physmbrl.system import System
+from physmbrl.system import System, bundled_systems, load_system
 
 PENDULUM = (URDF_DIR / "pendulum.urdf").read_text()
 INERTIAL_ORIGIN = '<origin xyz="0 0 1.0" rpy="0 0 0"/>\n      <mass'
 MASS = '<mass value="1.0"/>'
 INERTIA = '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/>'
+REVOLUTE = 'type="revolute"'
+AXIS = '<axis xyz="0 1 0"/>'
+LIMIT = '<limit lower="-3.141592653589793" upper="3.141592653589793" effort="2.0" velocity="1000.0"/>'
 
 
 def edited(tmp_path: Path, old: str, new: str, name: str = "bad.urdf") -> Path:
@@ -175,16 +179,26 @@ def test_shipped_urdfs_load_without_warnings():
             System(URDF_DIR / f"{name}.urdf")
 
 
-@pytest.mark.parametrize("urdf", [
-    "double_pendulum_description/urdf/double_pendulum.urdf",
-    "double_pendulum_description/urdf/double_pendulum_continuous.urdf",
-    "ur_description/urdf/ur5_robot.urdf",
-    "ur_description/urdf/ur5_gripper.urdf",
-    "panda_description/urdf/panda.urdf",
+@pytest.mark.parametrize("urdf, n", [
+    ("double_pendulum_description/urdf/double_pendulum.urdf", 2),
+    ("double_pendulum_description/urdf/double_pendulum_continuous.urdf", 2),
+    ("ur_description/urdf/ur5_robot.urdf", 6),
+    ("ur_description/urdf/ur5_gripper.urdf", 6),
+    ("panda_description/urdf/panda.urdf", 9),
+    ("baxter_description/urdf/baxter.urdf", 19),
+    ("solo_description/robots/solo.urdf", 8),
 ])
-def test_example_robot_data_robots_load(urdf):
+def test_example_robot_data_robots_load(urdf, n, capfd):
     s = load_quietly(example_robot_data_dir() / urdf)
-    assert s.n in (2, 6, 9)
+    assert s.n == n == s.model.nv
+    assert capfd.readouterr().err == ""  # nothing from urdfdom
+
+
+def test_legged_robot_loads_with_its_root_link_fixed_to_the_world():
+    """URDF declares no floating base: solo's base link is welded to the world (README, Systems)."""
+    s = load_quietly(example_robot_data_dir() / "solo_description" / "robots" / "solo.urdf")
+    assert s.model.nq == s.model.nv == 8 and s.joint_kinds == ["revolute"] * 8
+    assert s.model.names[s.model.frames[s.model.getFrameId("base_link")].parentJoint] == "universe"
 
 
 def test_romeo_finger_without_mass_is_named(tmp_path):
@@ -192,6 +206,125 @@ def test_romeo_finger_without_mass_is_named(tmp_path):
     p = example_robot_data_dir() / "romeo_description" / "urdf" / "romeo.urdf"
     with pytest.raises(PhysicsError, match=r"joint '\w*Finger\w*' moves links '\w*Finger\w*Link'.* with no mass"):
         load_quietly(p)
+
+
+# -- joints, read from the XML before urdfdom prints C++ errors and names no joint ---------------
+def refused(tmp_path, capfd, *edits, error=URDFError) -> str:
+    """The message of loading pendulum.urdf with ``edits`` (old, new, old, new...); asserts it is
+    one line naming the file and the joint, and that urdfdom printed nothing on stderr."""
+    text = PENDULUM
+    for old, new in zip(edits[::2], edits[1::2]):
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    p = tmp_path / "bad.urdf"
+    p.write_text(text)
+    with pytest.raises(error) as err:
+        System(p)
+    msg = str(err.value)
+    assert "\n" not in msg and str(p) in msg, msg
+    assert capfd.readouterr().err == ""
+    return msg
+
+
+@pytest.mark.parametrize("kind, what", [("spherical", ", which is not a URDF joint type"),
+                                        ("bogus", ", which is not a URDF joint type"), ("planar", "")],
+                         ids=["spherical", "bogus", "planar"])
+def test_unsupported_joint_type_names_the_joint_its_type_and_the_supported_types(tmp_path, capfd, kind, what):
+    msg = refused(tmp_path, capfd, REVOLUTE, f'type="{kind}"', error=UnsupportedJointError)
+    assert f"joint 'link1_joint' is of type '{kind}'{what}; physmbrl supports revolute, continuous and " \
+           "prismatic joints on a fixed base, plus fixed joints" in msg, msg
+
+
+@pytest.mark.parametrize("old, new, named", [
+    (f" {REVOLUTE}", "", "joint 'link1_joint' has no type attribute"),
+    ('effort="2.0"', 'effort="abc"', """joint 'link1_joint': <limit effort="abc">: 'abc' is not a finite number"""),
+    ('effort="2.0"', 'effort="nan"', """joint 'link1_joint': <limit effort="nan">: 'nan' is not a finite number"""),
+    ('effort="2.0" ', "", "joint 'link1_joint': <limit> has no effort attribute (urdfdom requires it; "
+                          "it is physmbrl's actuation scale, 0 = passive)"),
+    ('effort="2.0"', 'effort="-1"', """joint 'link1_joint': <limit effort="-1"> is negative; use a """
+                                    "non-negative actuation scale (0 = passive)"),  # was Pinocchio's min/max_effort
+    ('velocity="1000.0"', 'velocity="fast"', """joint 'link1_joint': <limit velocity="fast">: 'fast' is not"""),
+    (' velocity="1000.0"', "", "joint 'link1_joint': <limit> has no velocity attribute"),
+    ('velocity="1000.0"', 'velocity="-1"', """joint 'link1_joint': <limit velocity="-1"> is negative"""),
+    ('lower="-3.141592653589793"', 'lower="-pi"', """<limit lower="-pi">: '-pi' is not a finite number"""),
+    (LIMIT, "", "joint 'link1_joint': the revolute joint has no <limit> element"),
+    ('<origin xyz="0 0 0.0" rpy="0 0 0"/>\n    <axis', '<origin xyz="0 0 zero" rpy="0 0 0"/>\n    <axis',
+     """joint 'link1_joint': <origin xyz="0 0 zero">: 'zero' is not a finite number"""),
+    ('<child link="link1"/>', "", """joint 'link1_joint' has no <child link="..."/>"""),
+], ids=["no-type", "effort-abc", "effort-nan", "no-effort", "negative-effort", "velocity-fast", "no-velocity",
+        "negative-velocity", "lower-pi", "no-limit", "origin-zero", "no-child"])
+def test_joint_urdfdom_would_refuse_is_named(tmp_path, capfd, old, new, named):
+    """Today urdfdom prints 'Error: ... at line 600 in .../joint.cpp' and the message is only
+    '... does not contain a valid URDF model' (or Pinocchio's, naming no joint)."""
+    msg = refused(tmp_path, capfd, old, new)
+    assert named in msg, msg
+
+
+def test_continuous_joint_without_limit_is_named(tmp_path, capfd):
+    """urdfdom accepts it, Pinocchio gives it an infinite effort (example-robot-data's TIAGo dual)."""
+    msg = refused(tmp_path, capfd, REVOLUTE, 'type="continuous"', LIMIT, "")
+    assert "joint 'link1_joint': the continuous joint has no <limit> element" in msg, msg
+
+
+@pytest.mark.parametrize("kind", ["revolute", "continuous"])
+@pytest.mark.parametrize("axis, named", [
+    ('<axis xyz="0 0 0"/>', '<axis xyz="0 0 0"> is the zero vector: a {kind} joint needs a non-zero axis'),
+    ("<axis/>", "<axis> has no xyz attribute (urdfdom would make the axis zero)"),
+    ('<axis xyz="0 nan 0"/>', """<axis xyz="0 nan 0">: 'nan' is not a finite number"""),
+    ('<axis xyz="0 1e-200 0"/>', '<axis xyz="0 1e-200 0"> cannot be normalised in double precision'),
+], ids=["zero", "no-xyz", "nan", "underflow"])
+def test_zero_or_non_finite_axis_is_named_not_blamed_on_the_mass(tmp_path, capfd, kind, axis, named):
+    """A zero axis used to be reported as the link's mass lying on the joint's axis."""
+    msg = refused(tmp_path, capfd, REVOLUTE, f'type="{kind}"', AXIS, axis)
+    assert f"joint 'link1_joint': {named.format(kind=kind)}" in msg and "inertia" not in msg, msg
+
+
+def test_prismatic_zero_axis_is_named(tmp_path, capfd):
+    msg = refused(tmp_path, capfd, REVOLUTE, 'type="prismatic"', AXIS, '<axis xyz="0 0 0"/>')
+    assert "joint 'link1_joint': <axis xyz=\"0 0 0\"> is the zero vector: a prismatic joint" in msg, msg
+
+
+def test_fixed_joint_limit_is_parsed_as_urdfdom_does(tmp_path, capfd):
+    """urdfdom parses <limit> on a fixed joint too (a non-number is refused); Pinocchio ignores
+    its values (a negative effort loads, as before)."""
+    weld = ('<link name="tip"/><joint name="weld" type="fixed"><parent link="link1"/><child link="tip"/>'
+            '<axis xyz="0 0 0"/><limit effort="{}" velocity="1"/></joint></robot>')
+    msg = refused(tmp_path, capfd, "</robot>", weld.format("abc"))
+    assert """joint 'weld': <limit effort="abc">: 'abc' is not a finite number""" in msg, msg
+    p = tmp_path / "weld.urdf"
+    p.write_text(PENDULUM.replace("</robot>", weld.format("-1")))
+    assert System(p).joint_names == ["link1_joint"]
+
+
+def test_robot_without_a_name_is_named(tmp_path, capfd):
+    """example-robot-data's ur3.urdf: urdfdom prints 'No name given for the robot.'"""
+    msg = refused(tmp_path, capfd, '<robot name="pendulum">', "<robot>")
+    assert "<robot> has no name attribute" in msg, msg
+
+
+# -- names and paths -------------------------------------------------------------------------
+def test_unknown_system_name_lists_the_bundled_systems():
+    with pytest.raises(URDFError) as err:
+        load_system("acroboot")
+    msg = str(err.value)
+    assert msg.startswith("URDF file not found: acroboot, and no bundled system has that name "
+                          "(did you mean 'acrobot'?); bundled systems: acro3bot, acrobot, "), msg
+    assert set(PAPER_SYSTEMS) <= set(bundled_systems()) and "pendulum_damped" in bundled_systems()
+    assert msg.endswith(", ".join(bundled_systems())) and "\n" not in msg
+    assert load_system("acrobot").name == "acrobot"  # every listed name resolves
+    for name in bundled_systems():
+        assert load_system(name).path == URDF_DIR / f"{name}.urdf"
+
+
+def test_missing_path_does_not_list_the_bundled_systems(tmp_path):
+    with pytest.raises(URDFError, match=r"^URDF file not found: \S*nope\.urdf$"):
+        load_system(tmp_path / "nope.urdf")
+
+
+def test_directory_is_named_as_a_directory(tmp_path):
+    for arg in (tmp_path, str(tmp_path)):
+        with pytest.raises(URDFError, match=rf"^{tmp_path} is a directory, not a URDF file$"):
+            load_system(arg)
 
 
 # -- what the URDF says and the simulator ignores ------------------------------------------------
