@@ -8,6 +8,7 @@ README.md, Systems).
 
 from __future__ import annotations
 
+import operator
 from pathlib import Path
 
 import gymnasium as gym
@@ -22,6 +23,7 @@ from .system import (PAPER_SYSTEMS, URDF_DIR, System, example_robot_data_dir,  #
 from .tasks import SwingUpTask
 
 BACKENDS = ("auto", "casadi", "pinocchio")
+RESET_OPTIONS = ("q", "v")  # PhysmbrlEnv.reset(options=...): start from q (and v, default 0)
 
 
 class PhysmbrlEnv(gym.Env):
@@ -48,13 +50,29 @@ class PhysmbrlEnv(gym.Env):
         return self._q.copy(), self._v.copy()
 
     def set_state(self, q, v) -> np.ndarray:
-        """Put the environment in state (q, v); returns the observation."""
-        self._q = self.system.wrap(self.system.check_q(q))
-        self._v = self.system.check_q(v, "v").copy()
+        """Put the environment in state (q, v), each of shape (n,) and finite; returns the observation."""
+        q, v = self._check_state(q, "q"), self._check_state(v, "v")
+        self._q = self.system.wrap(q)
+        self._v = v.copy()
         return self.task.observation(self._q, self._v)
+
+    def _check_state(self, x, what: str) -> np.ndarray:
+        s = self.system
+        x = s.check_q(x, what)  # ShapeError unless (..., n)
+        if x.ndim != 1:
+            raise ShapeError(f"{what} must have {s.n} entries ({', '.join(s.joint_names)}), got shape {x.shape}")
+        if not np.isfinite(x).all():
+            raise ValueError(f"{s.name}: {what} contains NaN or inf: {x}")
+        return x
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        unknown = sorted(set(options or ()) - set(RESET_OPTIONS), key=str)
+        if unknown:
+            raise ValueError(f"{self.system.name}: unknown reset option(s) {unknown}; "
+                             f"the options are {list(RESET_OPTIONS)}")
+        if options and "v" in options and "q" not in options:
+            raise ValueError(f"{self.system.name}: reset option 'v' needs 'q' (the state to start from)")
         if options and "q" in options:
             obs = self.set_state(options["q"], options.get("v", np.zeros(self.system.n)))
         else:
@@ -94,10 +112,10 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
 
     def __init__(self, system: System | str | Path, num_envs: int, task: SwingUpTask | None = None,
                  integrator: str = "rk4", threads: int | None = None, backend: str = "auto"):
+        self.num_envs = _check_num_envs(num_envs)  # before loading or compiling anything
         self.system = load_system(system)
         self.task = task or SwingUpTask(self.system)
         self.sim = Simulator(self.system, integrator=integrator, threads=threads)
-        self.num_envs = int(num_envs)
         s = self.system
         self.single_action_space = spaces.Box(-1.0, 1.0, (s.n_actuators,), dtype=np.float32)
         self.single_observation_space = spaces.Box(-np.inf, np.inf, (self.task.obs_dim,), dtype=np.float64)
@@ -140,6 +158,9 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
         return self.task.observation(self._q, self._v)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if options:
+            raise ValueError(f"{self.system.name}: PhysmbrlVectorEnv.reset takes no options, "
+                             f"got {sorted(options, key=str)}")
         if seed is not None:
             self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
         return self._reset_all(), {}
@@ -151,6 +172,10 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
         shape = (self.num_envs, self.system.n_actuators)
         if a.shape != shape:
             raise ShapeError(f"{self.system.name}: actions must have shape {shape}, got {a.shape}")
+        if not np.isfinite(a).all():  # as PhysmbrlEnv.step: not left to become a non-finite state
+            bad = np.flatnonzero(~np.isfinite(a).all(1))
+            raise ValueError(f"{self.system.name}: {len(bad)} action(s) of the batch contain NaN or inf "
+                             f"(first index {bad[0]}: {a[bad[0]]})")
         a = np.clip(a, -1.0, 1.0)
         res = self._step_states(a, a @ self.system.actuation_matrix.T)
         self._q, self._v = res.q, res.v
@@ -164,6 +189,17 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
             infos["final_obs"] = obs
             obs = self._reset_all()
         return obs, rewards, np.zeros(self.num_envs, bool), truncs, infos
+
+
+def _check_num_envs(num_envs) -> int:
+    """``num_envs`` as an int >= 1, else ValueError."""
+    try:
+        n = operator.index(num_envs)  # an integer (int, numpy integer), not a float or a string
+    except TypeError:
+        n = None
+    if n is None or n < 1:
+        raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+    return n
 
 
 def register_paper_envs() -> None:

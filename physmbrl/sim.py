@@ -56,6 +56,7 @@ class Simulator:
         self.threads = threads or _default_threads()
         self._model, self._data = system.model, system.data
         self._pool = None
+        self._shape = (system.n,)  # what step() takes, checked on every call
 
     # -- continuous dynamics ----------------------------------------------------------
     def _acc(self, q, v, tau):
@@ -93,14 +94,39 @@ class Simulator:
         return q_next, v_next, self.dt * sum(b * p for b, p in zip(weights, powers))
 
     def step(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> StepResult:
-        """Advance one state by one step with joint torques ``tau`` (n,)."""
+        """Advance one state by one step with joint torques ``tau`` (n,).
+
+        q, v, tau may be any array-likes of shape (n,), else :class:`ShapeError`.  Non-finite
+        inputs are not checked up front (this is the per-step path): they make the next state
+        non-finite, and the :class:`SimulationError` then names the non-finite input."""
+        q = np.asarray(q, float)  # a float array itself, no copy: with the shape check ~0.4 us a step
+        v = np.asarray(v, float)
+        tau = np.asarray(tau, float)
+        shape = self._shape
+        if q.shape != shape or v.shape != shape or tau.shape != shape:
+            raise self._shape_error(q=q, v=v, tau=tau)
         q_next, v_next, dissipated = self._integrate(q, v, tau, self._acc)
         if not (np.isfinite(q_next).all() and np.isfinite(v_next).all()):
-            raise SimulationError(f"{self.system.name}: state became non-finite "
-                                  f"(q={q}, v={v}, tau={tau})")
+            raise self._non_finite_error(q, v, tau)
         work = float(tau @ (q_next - q))
         self.system.wrap_in_place(q_next)
         return StepResult(q_next, v_next, work, float(dissipated))
+
+    def _shape_error(self, **arrays) -> ShapeError:
+        s = self.system
+        name, a = next((k, a) for k, a in arrays.items() if a.shape != self._shape)
+        return ShapeError(f"{s.name}: step expects {name} of shape {self._shape} "
+                          f"({', '.join(s.joint_names)}), got shape {a.shape}")
+
+    def _non_finite_error(self, q, v, tau) -> SimulationError:
+        """The step's non-finite result: an input already was (say which), or the state became so."""
+        bad = [k for k, a in (("q", q), ("v", v), ("tau", tau)) if not np.isfinite(a).all()]
+        if bad:
+            what = ("state is" if "tau" not in bad else "torque is" if len(bad) == 1
+                    else "state and torque are")
+            return SimulationError(f"{self.system.name}: the input {what} non-finite, in "
+                                   f"{', '.join(bad)} (q={q}, v={v}, tau={tau})")
+        return SimulationError(f"{self.system.name}: state became non-finite (q={q}, v={v}, tau={tau})")
 
     def step_batch(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray, check: bool = True) -> StepResult:
         """Advance a batch of states (B, n) by one step; returns arrays (B, n) and work (B,)."""

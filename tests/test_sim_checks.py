@@ -133,3 +133,63 @@ def test_batched_step_of_continuous_joints_equals_single_steps(erd_double_pendul
         one = sim.step(q[i], v[i], tau[i])
         np.testing.assert_allclose(res.q[i], one.q, rtol=0, atol=1e-12)
         np.testing.assert_allclose(res.v[i], one.v, rtol=0, atol=1e-12)
+
+
+# -- step's and System's own input checks (user-experience audit) ----------------------------
+@pytest.mark.parametrize("which", ["q", "v", "tau"])
+@pytest.mark.parametrize("bad", [np.zeros(1), np.zeros(3), np.zeros((1, 2)), 0.0])
+def test_step_shape_errors_name_the_argument_and_shapes(cartpole, which, bad):
+    """Not Pinocchio's 'From file: .../aba.hxx' (nor a Boost.Python ArgumentError)."""
+    sim = Simulator(cartpole)
+    arrays = {"q": np.zeros(2), "v": np.zeros(2), "tau": np.zeros(2), which: bad}
+    with pytest.raises(ShapeError) as err:
+        sim.step(arrays["q"], arrays["v"], arrays["tau"])
+    assert str(err.value) == (f"cartpole: step expects {which} of shape (2,) (cart_slider, pole1_joint), "
+                              f"got shape {np.shape(bad)}")
+
+
+def test_step_accepts_array_likes(cartpole):
+    sim = Simulator(cartpole)
+    ref = sim.step(np.array([0.0, 3.0]), np.array([1.0, 0.0]), np.array([2.0, 0.0]))
+    for q, v, tau in (([0, 3], [1, 0], [2, 0]), ((0.0, 3.0), [1.0, 0.0], np.array([2, 0])),
+                      (np.array([0, 3], np.float32), np.array([1, 0]), [2.0, 0.0])):
+        res = sim.step(q, v, tau)
+        np.testing.assert_array_equal(res.q, ref.q)
+        np.testing.assert_array_equal(res.v, ref.v)
+        assert res.work == ref.work
+
+
+@pytest.mark.parametrize("bad, expect", [("q", "the input state is non-finite, in q"),
+                                         ("v", "the input state is non-finite, in v"),
+                                         ("tau", "the input torque is non-finite, in tau"),
+                                         ("q+tau", "the input state and torque are non-finite, in q, tau")])
+def test_step_names_a_non_finite_input(cartpole, bad, expect):
+    """A NaN/inf given to step is reported as such, not as a state that 'became' non-finite."""
+    sim = Simulator(cartpole)
+    arrays = {"q": np.zeros(2), "v": np.zeros(2), "tau": np.zeros(2)}
+    for k, x in zip(bad.split("+"), (np.nan, np.inf)):
+        arrays[k][0] = x
+    with pytest.raises(SimulationError) as err:
+        sim.step(arrays["q"], arrays["v"], arrays["tau"])
+    assert str(err.value).startswith(f"cartpole: {expect} (q=")
+    assert "became" not in str(err.value)
+
+
+def test_mass_matrix_and_energy_check_shapes_and_take_lists(cartpole):
+    s = cartpole
+    np.testing.assert_array_equal(s.mass_matrix([0, 0.3]), s.mass_matrix(np.array([0.0, 0.3])))
+    assert s.energy([0, 0.3], [1, 0]) == s.energy(np.array([0.0, 0.3]), np.array([1.0, 0.0]))
+    for bad in (np.zeros(1), np.zeros((3, 2)), 0.0):
+        with pytest.raises(ShapeError) as err:
+            s.mass_matrix(bad)
+        assert str(err.value) == (f"cartpole: mass_matrix expects q of shape (2,) (cart_slider, pole1_joint), "
+                                  f"got shape {np.shape(bad)}")
+    for bad in (np.zeros(1), np.zeros((3, 3)), np.zeros((2, 3, 2)), 0.0):
+        with pytest.raises(ShapeError) as err:
+            s.energy(bad, bad)
+        assert str(err.value) == (f"cartpole: energy expects q of shape (2,) or (B, 2) (cart_slider, pole1_joint), "
+                                  f"got shape {np.shape(bad)}")
+    for q, v in ((np.zeros(2), np.zeros(3)), (np.zeros(2), np.zeros(1)), (np.zeros((3, 2)), np.zeros((2, 2)))):
+        with pytest.raises(ShapeError) as err:  # (3, 2) with (2, 2) was zipped into 2 energies
+            s.energy(q, v)
+        assert str(err.value) == f"cartpole: energy expects v of the shape of q {q.shape}, got shape {v.shape}"

@@ -1,6 +1,7 @@
 """Observations, rewards, initial states (README.md, Systems) on hand-computed states; the
 gymnasium environments."""
 
+import re
 import warnings
 
 import gymnasium as gym
@@ -216,3 +217,65 @@ def test_vector_env_non_finite_state_is_a_clear_error(backend):
     venv._v[1, 0] = np.nan
     with pytest.raises(SimulationError, match=r"1 state\(s\) of the batch became non-finite \(first index 1\)"):
         venv.step(np.zeros((3, 1)))
+
+
+# -- input checks of the environments (user-experience audit) ---------------------------------
+def test_set_state_refuses_non_finite_and_batched_states():
+    env = PhysmbrlEnv("acrobot")
+    env.reset(seed=0)
+    before = env.state
+    for q, v, what in (([np.nan, 0.0], [0.0, 0.0], "q"), ([0.0, 0.0], [np.inf, 0.0], "v"),
+                       ([0.0, -np.inf], [np.nan, 0.0], "q")):
+        with pytest.raises(ValueError, match=rf"^acrobot: {what} contains NaN or inf: \["):
+            env.set_state(np.array(q), np.array(v))
+    with pytest.raises(ShapeError, match=r"^q must have 2 entries \(link1_joint, link2_joint\), got shape \(3, 2\)$"):
+        env.set_state(np.zeros((3, 2)), np.zeros((3, 2)))
+    with pytest.raises(ShapeError, match=r"^v must have 2 entries .*got shape \(1, 2\)$"):
+        env.set_state(np.zeros(2), np.zeros((1, 2)))
+    for a, b in zip(env.state, before):  # a refused state leaves the old one
+        np.testing.assert_array_equal(a, b)
+    env.step(np.zeros(1))
+
+
+def test_reset_options_are_checked():
+    env = PhysmbrlEnv("acrobot")
+    with pytest.raises(ValueError,
+                       match=r"^acrobot: unknown reset option\(s\) \['q0'\]; the options are \['q', 'v'\]$"):
+        env.reset(options={"q0": [np.nan, 0.0]})
+    with pytest.raises(ValueError, match=r"unknown reset option\(s\) \['v0', 'x'\]"):
+        env.reset(options={"q": [0.0, 0.0], "x": 1, "v0": [0.0, 0.0]})
+    with pytest.raises(ValueError, match="reset option 'v' needs 'q'"):
+        env.reset(options={"v": [1.0, 0.0]})
+    with pytest.raises(ValueError, match="acrobot: q contains NaN or inf"):
+        env.reset(options={"q": [np.nan, 0.0]})
+    obs, _ = env.reset(options={"q": [0.0, 0.5], "v": [1.0, 0.0]})
+    np.testing.assert_allclose(obs, env.task.observation(np.array([0.0, 0.5]), np.array([1.0, 0.0])))
+    env.reset(options={})  # what gymnasium's env checker passes
+    venv = PhysmbrlVectorEnv("acrobot", 2, backend="pinocchio")
+    with pytest.raises(ValueError, match=r"PhysmbrlVectorEnv.reset takes no options, got \['q'\]"):
+        venv.reset(options={"q": np.zeros((2, 2))})
+    venv.reset(seed=0, options={})
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_vector_env_refuses_non_finite_actions_like_the_single_env(bad):
+    venv = PhysmbrlVectorEnv("acrobot", 4, backend="pinocchio")
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"^acrobot: 4 action\(s\) of the batch contain NaN or inf \(first index 0"):
+        venv.step(np.full((4, 1), bad))
+    a = np.zeros((4, 1))
+    a[2, 0] = bad
+    with pytest.raises(ValueError, match=r"1 action\(s\) of the batch contain NaN or inf \(first index 2"):
+        venv.step(a)
+    assert venv._t == 0 and np.isfinite(venv._q).all()  # nothing stepped
+    venv.step(np.zeros((4, 1)))
+
+
+@pytest.mark.parametrize("num_envs", [-3, 0, 2.5, "4", None])
+def test_vector_env_num_envs_must_be_a_positive_integer(num_envs):
+    with pytest.raises(ValueError, match=rf"^num_envs must be an integer >= 1, got {re.escape(repr(num_envs))}$"):
+        PhysmbrlVectorEnv("acrobot", num_envs, backend="pinocchio")
+
+
+def test_vector_env_num_envs_takes_numpy_integers():
+    assert PhysmbrlVectorEnv("acrobot", np.int64(2), backend="pinocchio").num_envs == 2
