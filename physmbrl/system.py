@@ -571,11 +571,12 @@ class System:
     def describe(self) -> str:
         """A short human-readable summary of the system."""
         rows = [f"{self.name}: {self.n} DoF, dt={self.dt}, g={self.gravity}"]
+        w = max([16] + [len(x.name) for x in self.joints])  # the columns stay aligned for long names
         for i, x in enumerate(self.joints):
             act = f"actuated x{x.scale:g}" if x.actuated else "passive"
             d, f = self.friction.damping[i], self.friction.coulomb[i]
             fr = f", damping {d:g}, Coulomb {f:g}" if d or f else ""
-            rows.append(f"  {x.name:<16} {x.kind:<9}{' (continuous)' if x.continuous else ''} {act}{fr}")
+            rows.append(f"  {x.name:<{w}} {x.kind:<9}{' (continuous)' if x.continuous else ''} {act}{fr}")
         return "\n".join(rows)
 
     # -- coordinates --------------------------------------------------------------------

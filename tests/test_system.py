@@ -14,7 +14,7 @@ from conftest import load
 from physmbrl.env import PAPER_SYSTEMS
 from physmbrl.errors import UnsupportedJointError, URDFError
 from physmbrl.sim import Simulator, rollout
-from physmbrl.system import System
+from physmbrl.system import URDF_DIR, System, load_system
 
 G = 9.8
 m, l, r = 0.1, 1.0, 0.5  # uniform rod (README.md, Systems)
@@ -385,3 +385,11 @@ def test_malformed_and_missing(tmp_path):
     p.write_text("<notarobot/>")
     with pytest.raises(URDFError, match="expected <robot>"):
         System(p)
+
+
+def test_describe_keeps_its_columns_aligned_for_long_joint_names(tmp_path):
+    text = (URDF_DIR / "acrobot.urdf").read_text().replace("link1_joint", "shoulder_lift_joint_long")
+    (tmp_path / "long.urdf").write_text(text)
+    rows = load_system(tmp_path / "long.urdf").describe().splitlines()[1:]
+    assert [r.split()[0] for r in rows] == ["shoulder_lift_joint_long", "link2_joint"]
+    assert len({r.index("revolute") for r in rows}) == 1, rows
