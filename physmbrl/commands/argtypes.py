@@ -6,26 +6,24 @@ from __future__ import annotations
 import argparse
 
 
-def positive_int(s: str) -> int:
-    """argparse type: an integer >= 1 (0 or a negative is a one-line usage error)."""
+def _int_at_least(s: str, low: int, what: str, refusal: str) -> int:
     try:
         v = int(s)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {s!r}") from None
+    if v < low:
+        raise argparse.ArgumentTypeError(f"{refusal}, got {v}")
     return v
+
+
+def positive_int(s: str) -> int:
+    """argparse type: an integer >= 1 (0 or a negative is a one-line usage error)."""
+    return _int_at_least(s, 1, "a positive integer", "must be at least 1")
 
 
 def seed_int(s: str) -> int:
     """argparse type: a seed, an integer >= 0 (numpy refuses negative seeds)."""
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {s!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"a seed must be non-negative, got {v}")
-    return v
+    return _int_at_least(s, 0, "a non-negative integer", "a seed must be non-negative")
 
 
 class Formatter(argparse.ArgumentDefaultsHelpFormatter):
