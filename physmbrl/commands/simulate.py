@@ -264,7 +264,7 @@ def run(args) -> int:
     print(system.describe())
     print(f"steps        {args.steps} (dt {traj['dt']} s, {traj['t'][-1]:.2f} s simulated, {args.integrator})")
     print(f"wall time    {wall:.3f} s ({args.steps / wall:,.0f} steps/s incl. energy and reward)")
-    print(f"return       {traj['reward'].sum():.3f}")
+    print(f"return       {traj['reward'].sum():.3f} (sum of the swing-up task's rewards)")
     if passive:
         print(f"energy drift {abs(traj['energy'][-1] - traj['energy'][0]):.3e} J "
               f"(relative {abs(traj['energy'][-1] - traj['energy'][0]) / scale:.3e}, passive run)")
