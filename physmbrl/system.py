@@ -623,40 +623,50 @@ class System:
         return q @ self.absolute_angle_matrix.T
 
     # -- dynamics quantities (single state) ---------------------------------------------
+    def _single(self, method: str, **arrays) -> list[np.ndarray]:
+        """The arrays as float arrays of shape (n,), else a ShapeError naming ``method``'s
+        argument (before Pinocchio could fail with a C++ message or a Boost.Python one)."""
+        out = []
+        for name, a in arrays.items():
+            a = np.asarray(a, float)
+            if a.shape != (self.n,):
+                raise ShapeError(f"{self.name}: {method} expects {name} of shape ({self.n},) "
+                                 f"({', '.join(self.joint_names)}), got shape {a.shape}")
+            out.append(a)
+        return out
+
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q), symmetric (Pinocchio's CRBA fills the upper triangle only)."""
-        q = np.asarray(q, float)
-        if q.shape != (self.n,):
-            raise ShapeError(f"{self.name}: mass_matrix expects q of shape ({self.n},) "
-                             f"({', '.join(self.joint_names)}), got shape {q.shape}")
+        q, = self._single("mass_matrix", q=q)
         M = pin.crba(self.model, self.data, self.to_pinocchio(q))
         return np.triu(M) + np.triu(M, 1).T
 
     def gravity_vector(self, q: np.ndarray) -> np.ndarray:
         """G(q) = dV/dq."""
-        return pin.computeGeneralizedGravity(self.model, self.data, self.to_pinocchio(np.asarray(q, float))).copy()
+        q, = self._single("gravity_vector", q=q)
+        return pin.computeGeneralizedGravity(self.model, self.data, self.to_pinocchio(q)).copy()
 
     def nonlinear_effects(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """C(q, v) v + G(q)."""
-        return pin.nonLinearEffects(self.model, self.data, self.to_pinocchio(np.asarray(q, float)),
-                                    np.asarray(v, float)).copy()
+        q, v = self._single("nonlinear_effects", q=q, v=v)
+        return pin.nonLinearEffects(self.model, self.data, self.to_pinocchio(q), v).copy()
 
     def acceleration(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray,
                      coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING) -> np.ndarray:
         """Forward dynamics qdd = M^-1 (tau + tau_friction(v) - C v - G) by Pinocchio's ABA."""
-        v = np.asarray(v, float)
-        tau = np.asarray(tau, float)
+        q, v, tau = self._single("acceleration", q=q, v=v, tau=tau)
         if self.has_friction:
             tau = tau + self.friction.torque(v, coulomb_smoothing)
-        return pin.aba(self.model, self.data, self.to_pinocchio(np.asarray(q, float)), v, tau).copy()
+        return pin.aba(self.model, self.data, self.to_pinocchio(q), v, tau).copy()
 
     def kinetic_energy(self, q, v) -> float:
-        return float(pin.computeKineticEnergy(self.model, self.data, self.to_pinocchio(np.asarray(q, float)),
-                                              np.asarray(v, float)))
+        q, v = self._single("kinetic_energy", q=q, v=v)
+        return float(pin.computeKineticEnergy(self.model, self.data, self.to_pinocchio(q), v))
 
     def potential_energy(self, q) -> float:
         """V(q) = -sum m_i g.c_i (zero with every centre of mass at the height of the origin)."""
-        return float(pin.computePotentialEnergy(self.model, self.data, self.to_pinocchio(np.asarray(q, float))))
+        q, = self._single("potential_energy", q=q)
+        return float(pin.computePotentialEnergy(self.model, self.data, self.to_pinocchio(q)))
 
     def energy(self, q, v) -> np.ndarray | float:
         """Total mechanical energy T + V, for one state (n,) or a batch (B, n)."""
@@ -677,8 +687,8 @@ class System:
         The tip is taken as the point reflected from the joint through the last link's
         centre of mass (exact for uniform rods; for a point mass, its position).
         """
-        qp = self.to_pinocchio(np.asarray(q, float))
-        pin.forwardKinematics(self.model, self.data, qp)
+        q, = self._single("link_positions", q=q)
+        pin.forwardKinematics(self.model, self.data, self.to_pinocchio(q))
         pts = [self.data.oMi[j + 1].translation.copy() for j in range(self.n)]
         last = self.data.oMi[self.n]
         com = last.act(self.model.inertias[self.n].lever)

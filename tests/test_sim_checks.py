@@ -193,3 +193,20 @@ def test_mass_matrix_and_energy_check_shapes_and_take_lists(cartpole):
         with pytest.raises(ShapeError) as err:  # (3, 2) with (2, 2) was zipped into 2 energies
             s.energy(q, v)
         assert str(err.value) == f"cartpole: energy expects v of the shape of q {q.shape}, got shape {v.shape}"
+
+
+@pytest.mark.parametrize("method, args", [
+    ("gravity_vector", ("q",)), ("nonlinear_effects", ("q", "v")), ("acceleration", ("q", "v", "tau")),
+    ("kinetic_energy", ("q", "v")), ("potential_energy", ("q",)), ("link_positions", ("q",)),
+])
+def test_every_single_state_quantity_checks_shapes_and_takes_lists(cartpole, method, args):
+    s, f = cartpole, getattr(cartpole, method)
+    good = {"q": [0.1, 0.3], "v": [1.0, -0.5], "tau": [2.0, 0.0]}
+    np.testing.assert_array_equal(f(*(good[a] for a in args)),
+                                  f(*(np.array(good[a]) for a in args)))
+    for wrong in args:  # each argument in turn with one entry too many
+        call = [np.zeros(3) if a == wrong else np.array(good[a]) for a in args]
+        with pytest.raises(ShapeError) as err:
+            f(*call)
+        assert str(err.value) == (f"cartpole: {method} expects {wrong} of shape (2,) (cart_slider, pole1_joint), "
+                                  "got shape (3,)")
