@@ -232,3 +232,30 @@ def test_the_whole_episode_mle_is_its_own_column(tmp_path, monkeypatch):
     monkeypatch.setattr(finite_time, "finite_time_mle", None)
     again, _ = report.build_table(tmp_path, episodes=2, n_starts=N_STARTS)
     assert again[0]["mle_whole_episode"] == pytest.approx(-1.5)
+
+
+def test_a_run_whose_analysis_failed_is_counted_apart(tmp_path, monkeypatch):
+    """Two seeds, the analysis of one fails: the row's MLE is the other's alone, and the seeds
+    cell says one analysis failed (the error is listed)."""
+    import types
+
+    import numpy as np
+
+    from physmbrl.analysis import finite_time, policies
+    for seed in (0, 1):
+        _run(tmp_path, "pendulum", seed, [T])
+        (tmp_path / "pendulum" / "sac" / f"seed{seed}" / "analysis" / "report_cache.json").unlink()
+    monkeypatch.setattr(policies, "load_policy", lambda path: types.SimpleNamespace(
+        system=str(path), policy=None, method="sac", loaded=None))
+
+    def mle(system, policy, episodes, seed):
+        if system.endswith("seed1"):
+            raise RuntimeError("policy diverged")
+        return types.SimpleNamespace(mle=np.array([0.4]), whole_episode=np.array([-1.0]), reached=np.array([True]))
+    monkeypatch.setattr(finite_time, "finite_time_mle", mle)
+    rows, errors = report.build_table(tmp_path, episodes=1, n_starts=N_STARTS)
+    assert len(errors) == 1 and "seed1" in errors[0] and "policy diverged" in errors[0]
+    r = rows[0]
+    assert (r["seeds"], r["seeds_failed"]) == (2, 1) and r["finite_time_mle"] == pytest.approx(0.4)
+    assert "| pendulum | sac | 2 (analysis of 1 failed) |" in report.to_markdown(rows)
+

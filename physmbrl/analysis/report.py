@@ -78,7 +78,7 @@ METHOD_ORDER = list(METHODS)  # Table 1's order
 EQUAL_STEPS = 150_000
 CACHE_VERSION = 3  # 2: the imagined energy error; 3: the whole-episode MLE (older caches are recomputed)
 CACHED = ("mle", "mle_whole_episode", "reached", "trajectory_error", "energy_error", "error")
-COLUMNS = ["system", "method", "seeds", "seeds_left_out", "steps", "dynamics_error", "reward_error", "average_return", "solved",
+COLUMNS = ["system", "method", "seeds", "seeds_left_out", "seeds_failed", "steps", "dynamics_error", "reward_error", "average_return", "solved",
            "goal_reached", "finite_time_mle", "finite_time_mle_std", "mle_whole_episode", "system_mle",
            "trajectory_error", "energy_error", "wall_hours",
            "paper_steps", "paper_dynamics_error", "paper_reward_error", "paper_average_return", "paper_solved",
@@ -92,7 +92,8 @@ def rules(episodes: int = 5, n_starts: int = 10_000) -> str:
 
 RULES = (
     "Seeds: a row's finished runs where any has finished (the unfinished runs it leaves out in parentheses), "
-    "else its runs so far. Average return: best value of the seed-mean eval-return curve after a trailing moving average over "
+    "else its runs so far; where the MLE and imagination analysis failed on some of them, how many (the MLE, "
+    "solved, trajectory and energy columns are over the others; the errors are printed). Average return: best value of the seed-mean eval-return curve after a trailing moving average over "
     f"{RETURN_WINDOW} evaluations. Solved: Y when the final policies reach the goal (the upright reward term "
     "stays >= 0.95 for 0.5 s) in at least half of the finite-time-MLE episodes pooled over seeds. Dynamics and "
     "reward errors: mean absolute error on held-out transitions (last logged value). Finite-time MLE [1/s]: "
@@ -320,6 +321,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
         reached = [x for v in vs for x in v["reached"]]
         rows.append({
             "system": system, "method": method, "seeds": len(vs), "seeds_left_out": left_out[(system, method)],
+            "seeds_failed": sum(bool(v["error"]) for v in vs),  # their MLE and imagination columns are missing
             "steps": nanmean([v["steps"] for v in vs]),
             "dynamics_error": nanmean([v["dynamics_error"] for v in vs]) if method != "sac" else float("nan"),
             "reward_error": nanmean([v["reward_error"] for v in vs]) if method != "sac" else float("nan"),
@@ -360,8 +362,9 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
 
 
 def _fmt_seeds(r: dict) -> str:
-    k = r.get("seeds_left_out") or 0
-    return f"{r['seeds']} (+{k} unfinished)" if k else str(r["seeds"])
+    k, failed = r.get("seeds_left_out") or 0, r.get("seeds_failed") or 0
+    notes = ([f"+{k} unfinished"] if k else []) + ([f"analysis of {failed} failed"] if failed else [])
+    return f"{r['seeds']} ({'; '.join(notes)})" if notes else str(r["seeds"])
 
 
 def _fmt_steps(x: float) -> str:
