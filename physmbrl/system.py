@@ -367,7 +367,7 @@ class System:
                  unphysical_inertia: str = "refuse"):
         if unphysical_inertia not in ("refuse", "warn"):
             raise ValueError(f"unphysical_inertia must be 'refuse' or 'warn', got {unphysical_inertia!r}")
-        self.path = Path(urdf)
+        self.path = resolve_urdf(urdf)  # a path, or a bundled system's name ("acrobot")
         root = _read_urdf_xml(self.path)
         meta = root.find("physmbrl")
         meta = {} if meta is None else meta.attrib

@@ -393,3 +393,10 @@ def test_describe_keeps_its_columns_aligned_for_long_joint_names(tmp_path):
     rows = load_system(tmp_path / "long.urdf").describe().splitlines()[1:]
     assert [r.split()[0] for r in rows] == ["shoulder_lift_joint_long", "link2_joint"]
     assert len({r.index("revolute") for r in rows}) == 1, rows
+
+
+def test_system_takes_a_bundled_name_as_load_system_does():
+    s = System("acrobot")
+    assert s.path == URDF_DIR / "acrobot.urdf" and s.n == 2
+    with pytest.raises(URDFError, match="did you mean 'acrobot'"):
+        System("acroboot")
