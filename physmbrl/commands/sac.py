@@ -137,7 +137,6 @@ def run(args) -> int:
         out = args.out or f"runs/sac_{Path(urdf).stem}_s{args.seed}"
         if (Path(out) / CHECKPOINT).exists() or (Path(out) / DONE).exists():  # looked at, not created
             raise PhysmbrlError(f"{out} already holds a run: continue it with --resume {out} or choose another --out")
-    cfg.validate()  # every option, before the run directory is made
     res = SACRun(urdf, out, cfg, resume=bool(args.resume), progress=not args.no_progress).run()
     rows = RunDir(out).read_metrics()
     if rows:
