@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Copy a campaign's small results into the repository (never checkpoints or replay buffers):
-# every run's config.json, metrics.csv and DONE marker, the campaign's COMMAND and sweep.json, and the
+# every run's config.json, metrics.csv, DONE marker and report cache (analysis/report_cache.json, where
+# `physmbrl report OUT` has written one), the campaign's COMMAND and sweep.json, and the
 # Table-1 report from the collected metrics.csv files alone (`physmbrl report --no-compute`; the MLE, solved and
 # trajectory-error columns need `physmbrl report OUT` on the checkpoints), and the Figure so far
 # (`physmbrl curves --paper`: curves.png, its table in curves.txt).
@@ -23,6 +24,11 @@ find "$OUT" -name metrics.csv | while read -r m; do
   fi
   mkdir -p "$DEST/$rel"
   cp "$m" "$d/config.json" "$DEST/$rel/" 2>/dev/null || true
+  # the report's cache of the run's MLE, goal and imagination columns (written by `physmbrl report OUT`):
+  # with it, a finished run restored on another machine (scripts/restore_runs.sh) keeps those columns
+  if [ -f "$d/analysis/report_cache.json" ]; then
+    mkdir -p "$DEST/$rel/analysis" && cp "$d/analysis/report_cache.json" "$DEST/$rel/analysis/"
+  fi
   if [ -f "$d/DONE" ]; then cp "$d/DONE" "$DEST/$rel/"; else rm -f "$DEST/$rel/DONE"; fi
 done
 # the table from the collected results (this machine's runs and those kept from earlier machines)

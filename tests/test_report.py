@@ -23,8 +23,8 @@ def _run(root, system, seed, reached):
     rd.close()
     ck = d / "checkpoint.pt"
     ck.write_bytes(b"placeholder: never loaded, the cache below answers")
-    key = {"mtime": ck.stat().st_mtime, "episodes": EPISODES, "n_starts": N_STARTS, "seed": 0,
-           "version": report.CACHE_VERSION}
+    key = {"mtime": ck.stat().st_mtime, "env_steps": 1000.0, "episodes": EPISODES, "n_starts": N_STARTS,
+           "seed": 0, "version": report.CACHE_VERSION}
     (d / "analysis").mkdir()
     (d / "analysis" / "report_cache.json").write_text(json.dumps(
         {"key": key, "mle": [0.1] * len(reached), "reached": list(reached), "trajectory_error": float("nan"),
@@ -259,3 +259,84 @@ def test_a_run_whose_analysis_failed_is_counted_apart(tmp_path, monkeypatch):
     assert (r["seeds"], r["seeds_failed"]) == (2, 1) and r["finite_time_mle"] == pytest.approx(0.4)
     assert "| pendulum | sac | 2 (analysis of 1 failed) |" in report.to_markdown(rows)
 
+
+
+# -- a finished run restored without its checkpoint (another machine) -----------------------------
+
+def test_a_run_without_its_checkpoint_takes_a_matching_cache(tmp_path, monkeypatch):
+    """A finished run's small results restored on a new machine: no checkpoint.pt, its committed
+    cache.  The cache answers when the steps and parameters match, with or without --no-compute,
+    and the checkpoint's modification time no longer matters."""
+    from physmbrl.analysis import finite_time
+    monkeypatch.setattr(finite_time, "finite_time_mle", None)  # nothing may be computed
+    _run(tmp_path, "pendulum", 0, [T, T, F])
+    (tmp_path / "pendulum" / "sac" / "seed0" / "checkpoint.pt").unlink()
+    for compute in (True, False):
+        rows, errors = report.build_table(tmp_path, episodes=EPISODES, n_starts=N_STARTS, compute=compute)
+        assert errors == []
+        assert (rows[0]["goal_reached"], rows[0]["finite_time_mle"]) == ("2/3", pytest.approx(0.1))
+
+
+@pytest.mark.parametrize("field, value", [("env_steps", 2000.0), ("episodes", EPISODES + 1),
+                                          ("n_starts", N_STARTS + 1), ("version", report.CACHE_VERSION - 1)])
+def test_a_cache_of_other_steps_or_parameters_is_not_used(tmp_path, field, value):
+    """The cache of another moment of the run (fewer steps) or of other report parameters is not
+    the run's: without a checkpoint those columns stay empty instead of taking it."""
+    _run(tmp_path, "pendulum", 0, [T, T])
+    d = tmp_path / "pendulum" / "sac" / "seed0"
+    (d / "checkpoint.pt").unlink()
+    cache_file = d / "analysis" / "report_cache.json"
+    cache = json.loads(cache_file.read_text())
+    cache["key"][field] = value
+    cache_file.write_text(json.dumps(cache))
+    rows, _ = report.build_table(tmp_path, episodes=EPISODES, n_starts=N_STARTS)
+    assert rows[0]["goal_reached"] == "--" and rows[0]["solved"] == "--"
+
+
+def test_a_cache_of_an_older_checkpoint_is_recomputed(tmp_path, monkeypatch):
+    """With the checkpoint at hand, a cache written for another file (mtime) is stale."""
+    import os
+    import types
+
+    import numpy as np
+
+    from physmbrl.analysis import finite_time, policies
+    _run(tmp_path, "pendulum", 0, [F])
+    ck = tmp_path / "pendulum" / "sac" / "seed0" / "checkpoint.pt"
+    os.utime(ck, (ck.stat().st_atime, ck.stat().st_mtime + 10))  # the run went on: a newer checkpoint
+    monkeypatch.setattr(policies, "load_policy", lambda path: types.SimpleNamespace(
+        system="pendulum", policy=None, method="sac", loaded=None))
+    monkeypatch.setattr(finite_time, "finite_time_mle", lambda system, policy, episodes, seed: types.SimpleNamespace(
+        mle=np.array([0.3]), whole_episode=np.array([0.2]), reached=np.array([True])))
+    rows, _ = report.build_table(tmp_path, episodes=EPISODES, n_starts=N_STARTS)
+    assert rows[0]["goal_reached"] == "1/1"  # computed; the cache said 0/1
+
+
+def test_restore_runs_puts_back_finished_runs_only(tmp_path):
+    """scripts/restore_runs.sh copies each committed finished run (DONE) with its cache into an
+    absent run directory, leaves unfinished runs out and never touches an existing directory."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "restore_runs.sh"
+    dest, out = tmp_path / "committed", tmp_path / "runs"
+    for seed, done in ((0, True), (1, False), (2, True)):
+        _run(dest, "pendulum", seed, [T])
+        d = dest / "pendulum" / "sac" / f"seed{seed}"
+        (d / "checkpoint.pt").unlink()
+        if done:
+            (d / "DONE").write_text("done\n")
+    (out / "pendulum" / "sac" / "seed2").mkdir(parents=True)  # already here: kept as it is
+    shutil.rmtree(dest / "pendulum" / "sac" / "seed0" / "tb", ignore_errors=True)
+    r = subprocess.run(["bash", str(script), str(dest), str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    s0 = out / "pendulum" / "sac" / "seed0"
+    assert sorted(p.name for p in s0.iterdir()) == ["DONE", "analysis", "config.json", "metrics.csv"]
+    assert (s0 / "analysis" / "report_cache.json").read_text() == \
+        (dest / "pendulum" / "sac" / "seed0" / "analysis" / "report_cache.json").read_text()
+    assert not (out / "pendulum" / "sac" / "seed1").exists()
+    assert list((out / "pendulum" / "sac" / "seed2").iterdir()) == []
+    assert "1 finished runs restored" in r.stdout
+    rows, errors = report.build_table(out, episodes=EPISODES, n_starts=N_STARTS)
+    assert errors == [] and rows[0]["goal_reached"] == "1/1"

@@ -55,7 +55,10 @@ says how many unfinished runs a row leaves out: ``1 (+1 unfinished)``), else all
   parentheses, and written to the CSV as ``paper_<column>``.
 
 Computed values are cached per run in ``RUN_DIR/analysis/report_cache.json``, keyed by the
-checkpoint's modification time and the parameters, so re-running the report is cheap.
+parameters, the steps the run reached and the checkpoint's modification time, so re-running the
+report is cheap.  A run directory without its checkpoint (a finished run's small results, with
+the cache, restored on another machine: ``scripts/restore_runs.sh``) takes those columns from
+the cache when the steps and parameters match; ``--no-compute`` uses valid caches too.
 """
 
 from __future__ import annotations
@@ -227,15 +230,24 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
            "mle": [], "mle_whole_episode": [], "reached": [], "trajectory_error": float("nan"),
            "energy_error": float("nan"), "error": ""}
     ck = info.path / "checkpoint.pt"
-    if not compute or not ck.is_file():
-        return out
     cache_file = info.path / "analysis" / "report_cache.json"
-    key = {"mtime": ck.stat().st_mtime, "episodes": episodes, "n_starts": n_starts, "seed": seed,
+    # The cache is of the run's final policy and models: the parameters and the steps reached name
+    # it; with the checkpoint at hand its modification time must match too.  Without the checkpoint
+    # (a finished run restored on a new machine from its committed small results) the cache is the
+    # only record of those columns, and it is used when the steps and parameters match.
+    key = {"env_steps": out["steps"], "episodes": episodes, "n_starts": n_starts, "seed": seed,
            "version": CACHE_VERSION}
+    if ck.is_file():
+        key["mtime"] = ck.stat().st_mtime
     cache = _read_json(cache_file) if cache_file.is_file() else {}
+    cached_key = dict(cache.get("key") or {})
+    if not ck.is_file():
+        cached_key.pop("mtime", None)
     # a cached failure is tried again (e.g. a SAC run given its policy.pt since)
-    if cache.get("key") == key and not cache.get("error"):
+    if cached_key == key and not cache.get("error"):
         out.update({k: cache[k] for k in CACHED if k in cache})
+        return out
+    if not compute or not ck.is_file():
         return out
     try:
         from .finite_time import finite_time_mle
