@@ -9,7 +9,10 @@ configuration) and ``OUT/summary.csv`` (one row per run, rewritten at the end).
 Idempotence, decided per run by the driver from the run directory:
 
 - ``DONE`` present: skipped (nothing is started), unless an MBRL run has fewer learning
-  episodes than the budget asked now: it is resumed to the larger budget;
+  episodes than the budget asked now: it is resumed to the larger budget from its checkpoint;
+  without one (a finished run's small results restored on a new machine) it cannot be
+  extended, so it is moved aside to ``seed<k>.done-<N>ep-<time>/`` and started afresh to the
+  larger budget (the report keeps the copy that got furthest);
 - ``checkpoint.pt`` present: resumed with the command's ``--resume DIR``;
 - otherwise: started afresh (the remains of a run killed before its first checkpoint, if
   any, are moved aside to ``seed<k>.incomplete-<time>/``).
@@ -177,23 +180,32 @@ def plan(out: str | os.PathLike, systems: list[str], methods: list[str], seeds: 
 def _finished(spec: RunSpec, episodes_done: int, done_marker: bool) -> bool:
     """A run is finished when it has its DONE marker, except an MBRL run given a larger budget
     than it ran to (e.g. phase 2 of a campaign extending phase 1's runs): ``train --resume
-    --episodes N`` continues it from its checkpoint."""
+    --episodes N`` continues it from its checkpoint, or, with none, it starts over."""
     if not done_marker:
         return False
-    return not (spec.method.startswith("mbrl-") and episodes_done < spec.episodes
-                and (Path(spec.path) / "checkpoint.pt").exists())
+    return not (spec.method.startswith("mbrl-") and episodes_done < spec.episodes)
 
 
 def run_state(spec: RunSpec) -> str:
-    """What the driver would do with a spec now: 'skip (done)', 'resume' or 'start'."""
+    """What the driver would do with a spec now: 'skip (done)', 'resume', 'start', or
+    'start over' (a finished run without its checkpoint, given a larger budget)."""
     from .runlog import RunDir
 
     p = Path(spec.path)
-    if (p / "DONE").exists():
-        n = len(RunDir(p, tensorboard=False).read_metrics())
-        if _finished(spec, n, True):
-            return "skip (done)"
-    return "resume" if (p / "checkpoint.pt").exists() else "start"
+    checkpoint = (p / "checkpoint.pt").exists()
+    if not (p / "DONE").exists():
+        return "resume" if checkpoint else "start"
+    n = len(RunDir(p, tensorboard=False).read_metrics())
+    if _finished(spec, n, True):
+        return "skip (done)"
+    return "resume" if checkpoint else f"start over (done at {n} episodes, no checkpoint to extend)"
+
+
+def _aside(spec: RunSpec, tag: str) -> Path:
+    """Move a run directory that cannot be resumed out of the way, keeping it."""
+    stale = Path(f"{spec.path}.{tag}-{time.strftime('%Y%m%dT%H%M%S')}")
+    os.replace(spec.path, stale)
+    return stale
 
 
 def describe_plan(specs: list[RunSpec]) -> list[str]:
@@ -209,6 +221,8 @@ def describe_plan(specs: list[RunSpec]) -> list[str]:
         lines.append(f"{s.key:40s} {budget:36s} {state:12s} {s.path}")
         if state != "skip (done)":
             lines.append("    $ " + shlex.join(["python", *METHODS[s.method](s, state == "resume")]))
+        if state.startswith("start over"):
+            lines.append(f"    (the finished run is moved aside to {Path(s.path).name}.done-<N>ep-<time>/)")
     return lines
 
 
@@ -361,10 +375,17 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None 
             rows[s.key] = {**base, **res, "status": "skipped (done)"}
         else:
             resume = (Path(s.path) / "checkpoint.pt").exists()
-            if not resume and any((Path(s.path) / f).exists() for f in ("metrics.csv", "config.json")):
+            if not resume and (Path(s.path) / "DONE").exists():
+                # finished, but restored without its checkpoint: it cannot be extended to the
+                # larger budget, so it starts over (the finished copy is kept beside it)
+                stale = _aside(s, f"done-{res['episodes']}ep")
+                print(f"sweep: {s.key} finished {res['episodes']} of {s.episodes} learning episodes and has no "
+                      f"checkpoint to extend: starting over (the finished run is kept in {stale.name})",
+                      file=sys.stderr)
+                res = run_result(s)
+            elif not resume and any((Path(s.path) / f).exists() for f in ("metrics.csv", "config.json")):
                 # killed before its first checkpoint: nothing to resume; keep the remains aside
-                stale = Path(f"{s.path}.incomplete-{time.strftime('%Y%m%dT%H%M%S')}")
-                os.replace(s.path, stale)
+                _aside(s, "incomplete")
                 res = run_result(s)
             todo.append((s, resume))
             rows[s.key] = {**base, **res, "status": "pending"}

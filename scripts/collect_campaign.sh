@@ -16,7 +16,8 @@ mkdir -p "$DEST"
 for f in COMMAND sweep.json; do [ -f "$OUT/$f" ] && cp "$OUT/$f" "$DEST/"; done
 # A run that started over on a new machine (its run directory gone) does not replace the results an
 # earlier machine committed until it has as many episodes: until then DEST keeps the earlier run's.
-find "$OUT" -name metrics.csv | while read -r m; do
+# Copies a sweep moved aside (seed<k>.incomplete-*, seed<k>.done-*) are left out: DEST keeps one run per place.
+find "$OUT" -name metrics.csv -not -path '*/seed*.incomplete-*' -not -path '*/seed*.done-*' | while read -r m; do
   d=$(dirname "$m"); rel=${d#"$OUT"/}
   if [ -f "$DEST/$rel/metrics.csv" ] && [ "$(wc -l < "$m")" -lt "$(wc -l < "$DEST/$rel/metrics.csv")" ]; then
     echo "$rel: keeping the committed metrics.csv ($(($(wc -l < "$DEST/$rel/metrics.csv") - 1)) episodes; this rerun has $(($(wc -l < "$m") - 1)))"

@@ -361,3 +361,39 @@ def test_train_args_reach_every_mbrl_method(tmp_path, capsys):
         assert c[-4:] == ["--model-batches", "7", "--horizon", "4"], c
     assert "--model-batches" not in by_method["sac"] and by_method["sac"][-2:] == ["--eval-episodes", "2"]
 
+
+
+def test_a_finished_run_without_its_checkpoint_starts_over_to_a_larger_budget(tmp_path):
+    """A finished MBRL run restored on a new machine (config, metrics and DONE; no checkpoint):
+    with its own budget it is skipped; given a larger one (phase 2) it cannot be extended, so the
+    driver moves it aside, keeping it, and starts it afresh instead of skipping it as done."""
+    small, = sw.plan(tmp_path, ["pendulum"], ["mbrl-lnn"], [0], episodes=3)
+    rd = RunDir(small.path, tensorboard=False)
+    for k in range(1, 4):
+        rd.log({"episode": k, "env_steps": 1000 * (10 + k), "eval_return": 1.0})
+    rd.mark_done()
+    assert sw.run_state(small) == "skip (done)" and sw.run_result(small)["done"]
+    big, = sw.plan(tmp_path, ["pendulum"], ["mbrl-lnn"], [0], episodes=8)
+    assert sw.run_state(big) == "start over (done at 3 episodes, no checkpoint to extend)"
+    assert not sw.run_result(big)["done"]
+    plan = "\n".join(sw.describe_plan([big]))
+    assert "--resume" not in plan and "--episodes 8" in plan and "seed0.done-<N>ep-<time>" in plan
+
+
+def test_the_driver_moves_a_finished_run_without_checkpoint_aside(ray_session, tmp_path, capsys):
+    """run_sweep on a restored finished MBRL run (no checkpoint) given a larger budget: the
+    finished copy is moved aside, unchanged, and the run trains afresh to the new budget."""
+    sw.register_method("mbrl-fake", sw.METHODS["fake"])  # an MBRL method by name: its budget can grow
+    try:
+        spec, = sw.plan(tmp_path, ["pendulum"], ["mbrl-fake"], [0], episodes=1)
+        _fake_run(Path(spec.path), {"method": "mbrl-fake"}, [7.0])
+        RunDir(spec.path, tensorboard=False).mark_done()
+        spec, = sw.plan(tmp_path, ["pendulum"], ["mbrl-fake"], [0], episodes=3)
+        rows = sw.run_sweep([spec], tmp_path, progress=False)
+    finally:
+        sw.METHODS.pop("mbrl-fake", None)
+    assert rows[0]["status"] == "finished" and rows[0]["episodes"] == 3
+    kept = list(tmp_path.glob("pendulum/mbrl-fake/seed0.done-1ep-*"))
+    assert len(kept) == 1 and (kept[0] / "DONE").exists()
+    assert [r["eval_return"] for r in RunDir(kept[0], tensorboard=False).read_metrics()] == [7.0]
+    assert "no checkpoint to extend: starting over" in capsys.readouterr().err
