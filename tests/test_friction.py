@@ -12,7 +12,7 @@ import pytest
 
 from physmbrl.derivatives import dynamics_jacobians, step_jacobians
 from physmbrl.errors import PhysicsError
-from physmbrl.friction import JointFriction
+from physmbrl.friction import DEFAULT_COULOMB_SMOOTHING, JointFriction
 from physmbrl.integrators import STEPS
 from physmbrl.sim import Simulator, rollout
 from physmbrl.system import URDF_DIR, load_system
@@ -131,10 +131,10 @@ def test_divergence_from_stiff_damping_names_the_joint_and_a_stable_dt(tmp_path,
     # smoothed Coulomb friction saturates (it chatters instead of diverging), but near v = 0 it is
     # the viscous law f/eps: the same bound, and the advice adds the smoothing
     f = load_system(with_dynamics(tmp_path, "pendulum", [0.0], [5.0], name="coulomb"))  # f/eps = 500
-    advice = divergence_advice(f, Simulator(f, dt=1.5 * limit, integrator=integrator), np.array([np.pi]))
+    advice = divergence_advice(f, np.array([np.pi]), 1.5 * limit, integrator, DEFAULT_COULOMB_SMOOTHING)
     assert f"dt below about {limit:.2g} s; use a smaller --dt or a larger --coulomb-smoothing" in advice
-    assert divergence_advice(f, Simulator(f, dt=0.9 * limit, integrator=integrator),
-                             np.array([np.pi])) == f"try a smaller --dt than {0.9 * limit}"
+    assert divergence_advice(f, np.array([np.pi]), 0.9 * limit, integrator,
+                             DEFAULT_COULOMB_SMOOTHING) == f"try a smaller --dt than {0.9 * limit}"
 
 
 def test_coulomb_pendulum_loses_4f_over_mgl_of_amplitude_per_swing(tmp_path):

@@ -89,7 +89,7 @@ def policy_actions(policy: str, steps: int, m: int, dt: float, rng: np.random.Ge
     return np.sin(2 * np.pi * 0.5 * t + np.arange(m)[None, :] * np.pi / 2)
 
 
-def divergence_advice(system, sim, q) -> str:
+def divergence_advice(system, q, dt: float, integrator: str, coulomb_smoothing: float) -> str:
     """What to change after a divergence: where joint friction is too stiff for the explicit step
     (see :meth:`~physmbrl.friction.JointFriction.rates`), the joint and a time step that would be
     stable, and the Coulomb smoothing where the Coulomb part dominates; else a smaller --dt."""
@@ -98,16 +98,16 @@ def divergence_advice(system, sim, q) -> str:
     fr = system.friction
     if fr.any:
         minv = np.diag(np.linalg.inv(system.mass_matrix(q)))
-        rates = fr.rates(minv, sim.coulomb_smoothing)
+        rates = fr.rates(minv, coulomb_smoothing)
         i = int(np.argmax(rates))
-        limit = REAL_AXIS_STABILITY[sim.integrator]
-        if rates[i] * sim.dt > limit:
-            coulomb_part = fr.coulomb[i] / sim.coulomb_smoothing > fr.damping[i]
-            return (f"the friction of joint {system.joint_names[i]!r} is too stiff for dt = {sim.dt:g} s: it damps "
+        limit = REAL_AXIS_STABILITY[integrator]
+        if rates[i] * dt > limit:
+            coulomb_part = fr.coulomb[i] / coulomb_smoothing > fr.damping[i]
+            return (f"the friction of joint {system.joint_names[i]!r} is too stiff for dt = {dt:g} s: it damps "
                     f"the joint at about {rates[i]:.3g} 1/s (its (d + f/eps) over its inertia), which "
-                    f"{sim.integrator.upper()} follows only for dt below about {limit / rates[i]:.2g} s; use a "
+                    f"{integrator.upper()} follows only for dt below about {limit / rates[i]:.2g} s; use a "
                     f"smaller --dt" + (" or a larger --coulomb-smoothing" if coulomb_part else ""))
-    return f"try a smaller --dt than {sim.dt}"
+    return f"try a smaller --dt than {dt}"
 
 
 def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v0=None,
@@ -147,7 +147,7 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
         q, v = res.q, res.v
         if np.abs(q).max() > DIVERGED or np.abs(v).max() > DIVERGED:
             raise SimulationError(f"the simulation diverged at step {k + 1} (|v| = {np.abs(v).max():.3g}); "
-                                  + divergence_advice(system, sim, Q[0]))
+                                  + divergence_advice(system, Q[0], sim.dt, sim.integrator, sim.coulomb_smoothing))
         Q[k + 1], V[k + 1], W[k], D[k] = q, v, res.work, res.dissipated
         R[k] = task.reward(q, v)
     E = np.array([system.energy(a, b) for a, b in zip(Q, V)])
@@ -248,7 +248,6 @@ def plot_trajectory(traj: dict, path: str) -> None:
 
 
 def run(args) -> int:
-    from ..sim import Simulator
     from ..system import load_system
 
     system = load_system(args.urdf, dt=args.dt)
@@ -288,7 +287,6 @@ def run(args) -> int:
         what = "energy drift" if passive else "energy balance error"
         print(f"physmbrl simulate: warning: the integration is unreliable at dt = {traj['dt']:g} s: "
               f"the {what} reaches {err:.0%} of the energy scale (threshold {UNRELIABLE_ENERGY:.0%}); "
-              + divergence_advice(system, Simulator(system, dt=traj["dt"], integrator=args.integrator,
-                                                    coulomb_smoothing=args.coulomb_smoothing), traj["q"][0]),
+              + divergence_advice(system, traj["q"][0], traj["dt"], args.integrator, args.coulomb_smoothing),
               file=sys.stderr)
     return 0
