@@ -109,6 +109,19 @@ def test_unreliable_integration_warns_in_one_line_and_exits_0():
     assert "energy drift" in p.stdout  # the summary is still printed
 
 
+def test_unreliable_integration_from_stiff_friction_names_the_joint_and_the_stable_dt(tmp_path):
+    """Coulomb friction f = 5 on the pendulum (I = 1), smoothed with eps = 0.01: near v = 0 it damps
+    at f/eps = 500 1/s, which RK4 follows only for dt < 2.785/500. At dt = 0.05 the smoothed law
+    chatters rather than diverges; the warning names the joint, that dt and the smoothing."""
+    from test_friction import with_dynamics
+    urdf = with_dynamics(tmp_path, "pendulum", [0.0], [5.0], name="coulomb")
+    p = run("simulate", urdf, "--dt", "0.05", "--steps", "500", "--q0", "3.64")
+    assert p.returncode == 0, p.stderr
+    line, = [x for x in p.stderr.splitlines() if x.strip()]
+    assert "unreliable at dt = 0.05 s" in line and "the friction of joint 'link1_joint' is too stiff" in line
+    assert f"dt below about {2.785 / 500:.2g} s; use a smaller --dt or a larger --coulomb-smoothing" in line
+
+
 @pytest.mark.parametrize("name", PAPER_SYSTEMS)
 def test_default_runs_give_no_energy_warning(name):
     p = run("simulate", name)
