@@ -22,9 +22,12 @@ PHASE=${1:-all}
 OUT=${2:-runs/campaign}
 DTYPE=${DTYPE:-float32}
 PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
-# The chaotic systems first: they carry the paper's claims (2) and (3), and on a new machine (run
-# directories gone) the runs start over, so the most informative ones run first.
-SIX=acrobot,cart2pole,cart3pole,pendulum,cartpole,reacher
+# Order: acrobot and cart-2-pole first (chaotic: claims (2) and (3)); then pendulum and cartpole, whose
+# runs are short enough (0.8-1.3 h) to finish within one session and which claim (3) needs as the
+# easy systems; then cart-3-pole (about 2 h per LNN run); reacher last. A run a session leaves
+# unfinished on a machine that is not lent again starts over, while finished ones are kept
+# (scripts/restore_runs.sh), so short runs before long ones lose the least.
+SIX=acrobot,cart2pole,pendulum,cartpole,cart3pole,reacher
 CPUS=${CPUS:-2}  # runs at a time (one core each); 1 leaves a core to another experiment
 sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus "$CPUS" --cpus-per-run 1 --no-progress --out "$OUT" "$@"; }
 
