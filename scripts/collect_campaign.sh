@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Copy a campaign's small results into the repository (never checkpoints or replay buffers):
-# every run's config.json, metrics.csv, DONE marker and report cache (analysis/report_cache.json, where
-# `physmbrl report OUT` has written one), the campaign's COMMAND and sweep.json, and the
-# Table-1 report from the collected metrics.csv files alone (`physmbrl report --no-compute`; the MLE, solved and
-# trajectory-error columns need `physmbrl report OUT` on the checkpoints), and the Figure so far
-# (`physmbrl curves --paper`: curves.png, its table in curves.txt).
+# every run's config.json, metrics.csv, DONE marker and report cache (analysis/report_cache.json: the finished
+# runs' MLE, goal, trajectory and energy error, computed first by `physmbrl report OUT --finished-only`), the
+# campaign's COMMAND and sweep.json, the Table-1 report from the collected files (`physmbrl report DEST
+# --no-compute`: metrics and caches; so it also holds runs finished on earlier machines), and the Figure so
+# far (`physmbrl curves --paper`: curves.png, its table in curves.txt).
 #
 #   bash scripts/collect_campaign.sh [OUT] [DEST]    # defaults: runs/campaign benchmarks/results/campaign
 #   TITLE='Friction experiment (in progress)' bash scripts/collect_campaign.sh runs/friction benchmarks/results/friction
@@ -13,6 +13,12 @@ cd "$(dirname "$0")/.."
 OUT=${1:-runs/campaign}
 DEST=${2:-benchmarks/results/campaign}
 mkdir -p "$DEST"
+# First the analysis of the finished runs (MLE, goal, trajectory and energy error), cached in each run's
+# analysis/report_cache.json and so copied below; runs still training are not analysed. Incremental:
+# a run analysed before is read from its cache. COMPUTE=0 skips it.
+if [ "${COMPUTE:-1}" != 0 ]; then
+  OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --finished-only --out "$(mktemp -d)" > /dev/null
+fi
 for f in COMMAND sweep.json; do [ -f "$OUT/$f" ] && cp "$OUT/$f" "$DEST/"; done
 # A run that started over on a new machine (its run directory gone) does not replace the results an
 # earlier machine committed until it has as many episodes: until then DEST keeps the earlier run's.

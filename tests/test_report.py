@@ -340,3 +340,29 @@ def test_restore_runs_puts_back_finished_runs_only(tmp_path):
     assert "1 finished runs restored" in r.stdout
     rows, errors = report.build_table(out, episodes=EPISODES, n_starts=N_STARTS)
     assert errors == [] and rows[0]["goal_reached"] == "1/1"
+
+
+def test_finished_only_analyses_the_finished_runs_alone(tmp_path, monkeypatch):
+    """--finished-only: a finished run (DONE) is analysed; a run still training is not (its
+    columns stay empty), though both have checkpoints and no cache."""
+    import types
+
+    import numpy as np
+
+    from physmbrl.analysis import finite_time, policies
+    from physmbrl.cli import main
+    for seed in (0, 1):
+        _run(tmp_path, "pendulum", seed, [T])
+        (tmp_path / "pendulum" / "sac" / f"seed{seed}" / "analysis" / "report_cache.json").unlink()
+    (tmp_path / "pendulum" / "sac" / "seed0" / "DONE").write_text("done\n")
+    analysed = []
+    monkeypatch.setattr(policies, "load_policy", lambda path: analysed.append(path.name) or types.SimpleNamespace(
+        system="pendulum", policy=None, method="sac", loaded=None))
+    monkeypatch.setattr(finite_time, "finite_time_mle", lambda system, policy, episodes, seed: types.SimpleNamespace(
+        mle=np.array([0.3]), whole_episode=np.array([0.2]), reached=np.array([True])))
+    assert main(["report", str(tmp_path), "--finished-only", "--episodes", "1", "--starts", "10"]) == 0
+    assert analysed == ["seed0"]
+    assert (tmp_path / "pendulum" / "sac" / "seed0" / "analysis" / "report_cache.json").is_file()
+    assert not (tmp_path / "pendulum" / "sac" / "seed1" / "analysis" / "report_cache.json").exists()
+    with pytest.raises(ValueError, match="compute must be"):
+        report.build_table(tmp_path, compute="some")

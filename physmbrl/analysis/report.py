@@ -299,18 +299,23 @@ def _at_steps(v: dict, limit: float) -> dict:
             "wall_time": float("nan")}
 
 
-def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool = True, progress: bool = False,
+def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool | str = True, progress: bool = False,
                 equal_steps: int | None = EQUAL_STEPS):
     """(rows, errors): one dict per (system, method) with the COLUMNS, plus an ``@ equal_steps``
     row where the runs went further (module docstring); errors lists runs that failed,
-    directories skipped as not runs and duplicate copies of a run (one line each)."""
+    directories skipped as not runs and duplicate copies of a run (one line each).  ``compute``:
+    True analyses every run's checkpoint (cached), False none (metrics and valid caches only),
+    ``"finished"`` only the runs with a DONE marker."""
     from tqdm import tqdm
     runs, skipped = discover_runs(sweep_dir)
     if not runs:
         raise FileNotFoundError(f"no run directories (with metrics.csv rows) under {sweep_dir}")
+    if compute not in (True, False, "finished"):
+        raise ValueError(f"compute must be True, False or 'finished', got {compute!r}")
     values = {}
     for info in tqdm(runs, desc="report", unit="run", disable=not progress, leave=False):
-        values[info.path] = (info, run_values(info, episodes, n_starts, compute))
+        analyse = compute is True or (compute == "finished" and info.done)
+        values[info.path] = (info, run_values(info, episodes, n_starts, analyse))
     groups: dict[tuple, list] = {}
     left_out: dict[tuple, int] = {}
     left_out_hours: dict[tuple, float] = {}

@@ -22,8 +22,14 @@ def register(sub) -> None:
     p.add_argument("--out", default=None, metavar="DIR", help="where table1.md and table1.csv go (default SWEEP_DIR)")
     p.add_argument("--episodes", type=int, default=5, help="finite-time-MLE (and goal) episodes per run")
     p.add_argument("--starts", type=int, default=10_000, help="imagination start states per MBRL run")
-    p.add_argument("--no-compute", action="store_true",
-                   help="only read metrics.csv (no MLE, solved, trajectory or energy error; fast)")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--no-compute", action="store_true",
+                      help="only read metrics.csv and valid caches (no new MLE, solved, trajectory or energy "
+                           "error; fast)")
+    what.add_argument("--finished-only", action="store_true",
+                      help="compute those columns for finished runs (DONE) only: runs still training are "
+                           "reported from metrics.csv and valid caches, so a report beside a running sweep "
+                           "neither analyses half-trained policies nor competes with them for long")
     p.set_defaults(func=run)
 
 
@@ -38,7 +44,7 @@ def run(args) -> int:
     if args.episodes < 1 or args.starts < 1:
         raise ValueError("--episodes and --starts must be at least 1")
     rows, errors = rp.build_table(args.sweep_dir, episodes=args.episodes, n_starts=args.starts,
-                                  compute=not args.no_compute, progress=True)
+                                  compute="finished" if args.finished_only else not args.no_compute, progress=True)
     md, cs = rp.write(rows, args.out or args.sweep_dir, args.episodes, args.starts)
     print(rp.to_markdown(rows, args.episodes, args.starts))
     print(f"markdown {md}\ncsv      {cs}")
