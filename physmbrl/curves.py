@@ -21,6 +21,7 @@ Aggregation, per (system, method):
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,6 +78,11 @@ def _identify(d: Path) -> tuple[str, str, int | str]:
     return str(system), str(method), seed
 
 
+# directories ``physmbrl sweep`` moves aside: a run killed before its first checkpoint, and a
+# finished run without its checkpoint started over to a larger budget (physmbrl.sweep)
+SET_ASIDE = re.compile(r"seed\d+\.(incomplete|done-\d+ep)-")
+
+
 def find_runs(paths: list[str | Path]) -> list[Run]:
     """Every run under the given sweep or run directories (a run: a directory with metrics.csv)."""
     dirs: list[Path] = []
@@ -86,8 +92,8 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
         if (p / METRICS).exists():
             dirs.append(p)
         else:
-            found = sorted(m.parent for m in p.rglob(METRICS)
-                           if ".incomplete-" not in str(m.relative_to(p)))  # remains set aside by sweep
+            found = sorted(m.parent for m in p.rglob(METRICS)  # not the copies a sweep set aside
+                           if not SET_ASIDE.search(str(m.relative_to(p))))
             if not found:
                 raise FileNotFoundError(f"{p}: no metrics.csv in it or below it (not a run or sweep directory)")
             dirs.extend(found)

@@ -182,6 +182,10 @@ class RunDir:
     def mark_done(self) -> None:
         atomic_write_text(self.path / DONE, time.strftime("%Y-%m-%dT%H:%M:%S") + "\n")
 
+    def clear_done(self) -> None:
+        """A finished run extended to a larger budget is unfinished again until it reaches it."""
+        (self.path / DONE).unlink(missing_ok=True)
+
     @property
     def done(self) -> bool:
         return (self.path / DONE).exists()

@@ -12,7 +12,8 @@ Idempotence, decided per run by the driver from the run directory:
   episodes than the budget asked now: it is resumed to the larger budget from its checkpoint;
   without one (a finished run's small results restored on a new machine) it cannot be
   extended, so it is moved aside to ``seed<k>.done-<N>ep-<time>/`` and started afresh to the
-  larger budget (the report keeps the copy that got furthest);
+  larger budget (``physmbrl report`` prefers the finished copy until the new run finishes;
+  ``physmbrl curves`` leaves set-aside copies out);
 - ``checkpoint.pt`` present: resumed with the command's ``--resume DIR``;
 - otherwise: started afresh (the remains of a run killed before its first checkpoint, if
   any, are moved aside to ``seed<k>.incomplete-<time>/``).
@@ -198,7 +199,7 @@ def run_state(spec: RunSpec) -> str:
     n = len(RunDir(p, tensorboard=False).read_metrics())
     if _finished(spec, n, True):
         return "skip (done)"
-    return "resume" if checkpoint else f"start over (done at {n} episodes, no checkpoint to extend)"
+    return "resume" if checkpoint else "start over"
 
 
 def _aside(spec: RunSpec, tag: str) -> Path:
@@ -221,8 +222,11 @@ def describe_plan(specs: list[RunSpec]) -> list[str]:
         lines.append(f"{s.key:40s} {budget:36s} {state:12s} {s.path}")
         if state != "skip (done)":
             lines.append("    $ " + shlex.join(["python", *METHODS[s.method](s, state == "resume")]))
-        if state.startswith("start over"):
-            lines.append(f"    (the finished run is moved aside to {Path(s.path).name}.done-<N>ep-<time>/)")
+        if state == "start over":
+            from .runlog import RunDir
+            n = len(RunDir(s.path, tensorboard=False).read_metrics())
+            lines.append(f"    (finished at {n} learning episodes, with no checkpoint to extend: moved aside to "
+                         f"{Path(s.path).name}.done-{n}ep-<time>/ and trained again from the start)")
     return lines
 
 

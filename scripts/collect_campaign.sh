@@ -12,16 +12,20 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/campaign}
 DEST=${2:-benchmarks/results/campaign}
+OUT=${OUT%/}; DEST=${DEST%/}
+[ -d "$OUT" ] || { echo "collect_campaign: no run directory $OUT" >&2; exit 2; }
 mkdir -p "$DEST"
+scratch=$(mktemp -d); trap 'rm -rf "$scratch"' EXIT
 # First the analysis of the finished runs (MLE, goal, trajectory and energy error), cached in each run's
 # analysis/report_cache.json and so copied below; runs still training are not analysed. Incremental:
 # a run analysed before is read from its cache. COMPUTE=0 skips it.
-if [ "${COMPUTE:-1}" != 0 ]; then
-  OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --finished-only --out "$(mktemp -d)" > /dev/null
+if [ "${COMPUTE:-1}" != 0 ] && [ -n "$(find "$OUT" -name DONE -print -quit)" ]; then
+  OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --finished-only --out "$scratch" > /dev/null
 fi
 for f in COMMAND sweep.json; do [ -f "$OUT/$f" ] && cp "$OUT/$f" "$DEST/"; done
-# A run that started over on a new machine (its run directory gone) does not replace the results an
-# earlier machine committed until it has as many episodes: until then DEST keeps the earlier run's.
+# A run that started over (a new machine, or a restored finished run trained again to a larger budget)
+# does not replace the results committed before while it has fewer episodes, nor a finished run's while
+# it is unfinished: until then DEST keeps the earlier run's.
 # Copies a sweep moved aside (seed<k>.incomplete-*, seed<k>.done-*) are left out: DEST keeps one run per place.
 find "$OUT" -name metrics.csv -not -path '*/seed*.incomplete-*' -not -path '*/seed*.done-*' | while read -r m; do
   d=$(dirname "$m"); rel=${d#"$OUT"/}
@@ -29,12 +33,19 @@ find "$OUT" -name metrics.csv -not -path '*/seed*.incomplete-*' -not -path '*/se
     echo "$rel: keeping the committed metrics.csv ($(($(wc -l < "$DEST/$rel/metrics.csv") - 1)) episodes; this rerun has $(($(wc -l < "$m") - 1)))"
     continue
   fi
+  if [ -f "$DEST/$rel/DONE" ] && [ ! -f "$d/DONE" ]; then
+    echo "$rel: keeping the committed finished run (this rerun is unfinished, at $(($(wc -l < "$m") - 1)) episodes)"
+    continue
+  fi
   mkdir -p "$DEST/$rel"
   cp "$m" "$d/config.json" "$DEST/$rel/" 2>/dev/null || true
   # the report's cache of the run's MLE, goal and imagination columns (written by `physmbrl report OUT`):
-  # with it, a finished run restored on another machine (scripts/restore_runs.sh) keeps those columns
+  # with it, a finished run restored on another machine (scripts/restore_runs.sh) keeps those columns;
+  # a cache committed for an earlier run at this place goes
   if [ -f "$d/analysis/report_cache.json" ]; then
     mkdir -p "$DEST/$rel/analysis" && cp "$d/analysis/report_cache.json" "$DEST/$rel/analysis/"
+  else
+    rm -f "$DEST/$rel/analysis/report_cache.json"
   fi
   if [ -f "$d/DONE" ]; then cp "$d/DONE" "$DEST/$rel/"; else rm -f "$DEST/$rel/DONE"; fi
 done

@@ -299,6 +299,17 @@ def test_resume_is_identical_to_uninterrupted_run(tmp_path):
     assert ck["counters"]["episode"] == 3 and ck["replay"]["size"] == len(load_run(tmp_path / "killed").replay["reward"])
 
 
+def test_a_finished_run_extended_to_a_larger_budget_is_not_done_until_it_reaches_it(tmp_path):
+    """train --resume --episodes N on a finished run (phase 2 of a campaign): its DONE marker goes
+    while it trains, so a report or sweep does not take it for finished, and returns at N."""
+    train(tiny(episodes=1), tmp_path / "run", progress=False)
+    assert RunDir(tmp_path / "run").done
+    train(None, tmp_path / "run", resume=True, progress=False, episodes=3, stop_after=1)
+    assert len(RunDir(tmp_path / "run").read_metrics()) == 2 and not RunDir(tmp_path / "run").done
+    train(None, tmp_path / "run", resume=True, progress=False, episodes=3)
+    assert len(RunDir(tmp_path / "run").read_metrics()) == 3 and RunDir(tmp_path / "run").done
+
+
 @pytest.mark.parametrize("model", ["dnn", "lnn"])
 def test_resume_after_sigkill_via_cli(tmp_path, model):
     """Kill the real CLI process for certain in the middle of a run (alive, at least two of eight

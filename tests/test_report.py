@@ -312,36 +312,6 @@ def test_a_cache_of_an_older_checkpoint_is_recomputed(tmp_path, monkeypatch):
     assert rows[0]["goal_reached"] == "1/1"  # computed; the cache said 0/1
 
 
-def test_restore_runs_puts_back_finished_runs_only(tmp_path):
-    """scripts/restore_runs.sh copies each committed finished run (DONE) with its cache into an
-    absent run directory, leaves unfinished runs out and never touches an existing directory."""
-    import shutil
-    import subprocess
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "scripts" / "restore_runs.sh"
-    dest, out = tmp_path / "committed", tmp_path / "runs"
-    for seed, done in ((0, True), (1, False), (2, True)):
-        _run(dest, "pendulum", seed, [T])
-        d = dest / "pendulum" / "sac" / f"seed{seed}"
-        (d / "checkpoint.pt").unlink()
-        if done:
-            (d / "DONE").write_text("done\n")
-    (out / "pendulum" / "sac" / "seed2").mkdir(parents=True)  # already here: kept as it is
-    shutil.rmtree(dest / "pendulum" / "sac" / "seed0" / "tb", ignore_errors=True)
-    r = subprocess.run(["bash", str(script), str(dest), str(out)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    s0 = out / "pendulum" / "sac" / "seed0"
-    assert sorted(p.name for p in s0.iterdir()) == ["DONE", "analysis", "config.json", "metrics.csv"]
-    assert (s0 / "analysis" / "report_cache.json").read_text() == \
-        (dest / "pendulum" / "sac" / "seed0" / "analysis" / "report_cache.json").read_text()
-    assert not (out / "pendulum" / "sac" / "seed1").exists()
-    assert list((out / "pendulum" / "sac" / "seed2").iterdir()) == []
-    assert "1 finished runs restored" in r.stdout
-    rows, errors = report.build_table(out, episodes=EPISODES, n_starts=N_STARTS)
-    assert errors == [] and rows[0]["goal_reached"] == "1/1"
-
-
 def test_finished_only_analyses_the_finished_runs_alone(tmp_path, monkeypatch):
     """--finished-only: a finished run (DONE) is analysed; a run still training is not (its
     columns stay empty), though both have checkpoints and no cache."""

@@ -374,10 +374,12 @@ def test_a_finished_run_without_its_checkpoint_starts_over_to_a_larger_budget(tm
     rd.mark_done()
     assert sw.run_state(small) == "skip (done)" and sw.run_result(small)["done"]
     big, = sw.plan(tmp_path, ["pendulum"], ["mbrl-lnn"], [0], episodes=8)
-    assert sw.run_state(big) == "start over (done at 3 episodes, no checkpoint to extend)"
-    assert not sw.run_result(big)["done"]
-    plan = "\n".join(sw.describe_plan([big]))
-    assert "--resume" not in plan and "--episodes 8" in plan and "seed0.done-<N>ep-<time>" in plan
+    assert sw.run_state(big) == "start over" and not sw.run_result(big)["done"]
+    plan = sw.describe_plan([big])
+    assert plan[0].split()[4:6] == ["start", "over"] and plan[0].endswith(big.path)
+    plan = "\n".join(plan)
+    assert "--resume" not in plan and "--episodes 8" in plan and "finished at 3 learning episodes" in plan
+    assert "seed0.done-3ep-<time>" in plan
 
 
 def test_the_driver_moves_a_finished_run_without_checkpoint_aside(ray_session, tmp_path, capsys):

@@ -235,7 +235,8 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
     # it; with the checkpoint at hand its modification time must match too.  Without the checkpoint
     # (a finished run restored on a new machine from its committed small results) the cache is the
     # only record of those columns, and it is used when the steps and parameters match.
-    key = {"env_steps": out["steps"], "episodes": episodes, "n_starts": n_starts, "seed": seed,
+    steps = out["steps"] if math.isfinite(out["steps"]) else None  # NaN never equals itself after JSON
+    key = {"env_steps": steps, "episodes": episodes, "n_starts": n_starts, "seed": seed,
            "version": CACHE_VERSION}
     if ck.is_file():
         key["mtime"] = ck.stat().st_mtime
@@ -310,11 +311,11 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
     runs, skipped = discover_runs(sweep_dir)
     if not runs:
         raise FileNotFoundError(f"no run directories (with metrics.csv rows) under {sweep_dir}")
-    if compute not in (True, False, "finished"):
+    if isinstance(compute, str) and compute != "finished":
         raise ValueError(f"compute must be True, False or 'finished', got {compute!r}")
     values = {}
     for info in tqdm(runs, desc="report", unit="run", disable=not progress, leave=False):
-        analyse = compute is True or (compute == "finished" and info.done)
+        analyse = info.done if compute == "finished" else bool(compute)
         values[info.path] = (info, run_values(info, episodes, n_starts, analyse))
     groups: dict[tuple, list] = {}
     left_out: dict[tuple, int] = {}

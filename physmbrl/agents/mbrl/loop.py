@@ -61,6 +61,8 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads) 
             agent.urdf_provenance = {k: ck[k] for k in ("urdf", "urdf_sha256", "urdf_text")}
         agent.load_state_dict(ck)
         run.truncate_metrics(agent.episode)
+        if agent.episode < config.episodes:  # extended beyond the budget it finished: not done while it trains
+            run.clear_done()
     else:
         torch.set_num_threads(int(config.threads))
         if run.checkpoint_path.exists() or (run.path / "metrics.csv").exists():

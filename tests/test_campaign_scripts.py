@@ -1,0 +1,122 @@
+"""The campaign's bookkeeping scripts on crafted run directories: ``scripts/restore_runs.sh`` (a
+new machine gets the committed finished runs back) and ``scripts/collect_campaign.sh`` (a
+session's results go into the repository without losing what earlier machines committed).
+
+Runs are crafted as a sweep lays them out (config.json, metrics.csv, DONE, a report cache);
+nothing is trained.  collect_campaign runs with COMPUTE=0 (no checkpoints to analyse).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from physmbrl.analysis import report
+from physmbrl.runlog import RunDir
+
+ROOT = Path(__file__).resolve().parents[1]
+EPISODES, N_STARTS = 5, 10_000  # the report's defaults, so that collect's table reads the caches
+
+
+def _run(root: Path, system: str, method: str, seed: int, episodes: int, done: bool, reached=None,
+         config: bool = True) -> Path:
+    d = root / system / method / f"seed{seed}"
+    rd = RunDir(d, tensorboard=False)
+    if config:
+        rd.write_config({"method": method, "system": system, "seed": seed})
+    for k in range(1, episodes + 1):
+        rd.log({"episode": k, "env_steps": 1000 * (10 + k), "eval_return": float(k), "episode_return": float(k),
+                "wall_time": float(k)})
+    rd.close()
+    if done:
+        rd.mark_done()
+    if reached is not None:
+        key = {"env_steps": 1000.0 * (10 + episodes), "episodes": EPISODES, "n_starts": N_STARTS, "seed": 0,
+               "version": report.CACHE_VERSION}
+        (d / "analysis").mkdir(exist_ok=True)
+        (d / "analysis" / "report_cache.json").write_text(json.dumps(
+            {"key": key, "mle": [0.1] * len(reached), "mle_whole_episode": [0.0] * len(reached),
+             "reached": list(reached), "trajectory_error": 1.0, "energy_error": 0.0, "error": ""}))
+    return d
+
+
+def _bash(script: str, *args, env=None):
+    import os
+    r = subprocess.run(["bash", str(ROOT / "scripts" / script), *map(str, args)], capture_output=True, text=True,
+                       env={**os.environ, **(env or {})}, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r
+
+
+def _rows(metrics: Path) -> int:
+    return len(metrics.read_text().splitlines()) - 1
+
+
+# -- restore_runs.sh --------------------------------------------------------------------------------
+
+def test_restore_puts_back_finished_runs_only(tmp_path):
+    """Each committed finished run (DONE) is copied with its cache into an absent (or empty) run
+    directory; unfinished runs are left out, and a directory that holds a run is not touched."""
+    dest, out = tmp_path / "com mitted", tmp_path / "runs"  # a space in the path, on purpose
+    _run(dest, "pendulum", "sac", 0, 3, done=True, reached=[True])
+    _run(dest, "pendulum", "sac", 1, 3, done=False)
+    _run(dest, "pendulum", "sac", 2, 3, done=True)
+    _run(dest, "acrobot", "sac", 0, 2, done=True, config=False)  # an old commit without config.json
+    _run(out, "pendulum", "sac", 2, 1, done=False)  # already here: kept as it is
+    (out / "pendulum" / "sac" / "seed3").mkdir(parents=True)  # an empty directory a sweep made
+    _run(dest, "pendulum", "sac", 3, 2, done=True)
+    r = _bash("restore_runs.sh", f"{dest}/", f"{out}/")  # trailing slashes, as tab completion gives
+    s0 = out / "pendulum" / "sac" / "seed0"
+    assert sorted(p.name for p in s0.iterdir()) == ["DONE", "analysis", "config.json", "metrics.csv"]
+    assert (s0 / "analysis" / "report_cache.json").read_text() == \
+        (dest / "pendulum" / "sac" / "seed0" / "analysis" / "report_cache.json").read_text()
+    assert not (out / "pendulum" / "sac" / "seed1").exists()
+    assert _rows(out / "pendulum" / "sac" / "seed2" / "metrics.csv") == 1
+    assert not (out / "pendulum" / "sac" / "seed2" / "DONE").exists()
+    assert (out / "pendulum" / "sac" / "seed3" / "DONE").exists()
+    assert sorted(p.name for p in (out / "acrobot" / "sac" / "seed0").iterdir()) == ["DONE", "metrics.csv"]
+    assert "3 finished runs restored" in r.stdout
+    assert not list(out.rglob("com mitted"))  # nothing landed under a path built from DEST
+    rows, errors = report.build_table(out / "pendulum", episodes=EPISODES, n_starts=N_STARTS)
+    assert rows[0]["goal_reached"] == "1/1"  # seed 0's cache, without its checkpoint
+
+
+# -- collect_campaign.sh ----------------------------------------------------------------------------
+
+def test_collect_keeps_committed_runs_a_rerun_has_not_caught_up_with(tmp_path):
+    """A rerun with fewer episodes, or an unfinished rerun of a committed finished run (phase 2
+    training a restored run again), does not replace the committed run; a finished or further
+    rerun does, with its own cache or none (never the earlier run's). Set-aside copies stay out."""
+    dest, out = tmp_path / "dest", tmp_path / "out"
+    # committed by earlier machines
+    _run(dest, "acrobot", "mbrl-lnn", 0, 5, done=True, reached=[True, True])   # finished
+    _run(dest, "acrobot", "mbrl-dnn", 0, 4, done=False)                        # was at episode 4
+    _run(dest, "pendulum", "mbrl-lnn", 0, 5, done=True, reached=[True])        # finished, cached
+    # this machine
+    _run(out, "acrobot", "mbrl-lnn", 0, 5, done=True).rename(out / "acrobot" / "mbrl-lnn" / "seed0.done-5ep-x")
+    _run(out, "acrobot", "mbrl-lnn", 0, 7, done=False)          # trained again to a larger budget
+    _run(out, "acrobot", "mbrl-dnn", 0, 2, done=False)          # started over, not caught up
+    _run(out, "pendulum", "mbrl-lnn", 0, 5, done=True)          # a rerun, finished, not analysed
+    _run(out, "cartpole", "mbrl-lnn", 0, 3, done=True, reached=[False])  # new
+    r = _bash("collect_campaign.sh", out, dest, env={"COMPUTE": "0", "TITLE": "test"})
+    lnn = dest / "acrobot" / "mbrl-lnn" / "seed0"
+    assert _rows(lnn / "metrics.csv") == 5 and (lnn / "DONE").exists() and (lnn / "analysis").exists()
+    assert "keeping the committed finished run" in r.stdout
+    assert _rows(dest / "acrobot" / "mbrl-dnn" / "seed0" / "metrics.csv") == 4
+    assert not (dest / "pendulum" / "mbrl-lnn" / "seed0" / "analysis" / "report_cache.json").exists()
+    assert (dest / "cartpole" / "mbrl-lnn" / "seed0" / "analysis" / "report_cache.json").exists()
+    assert not list(dest.rglob("seed0.done-*"))
+    table = (dest / "table1.md").read_text()
+    assert "| acrobot | mbrl-lnn | 1 | 15000 " in table and "Y (2/2)" in table  # the kept run's cached goal
+    assert (dest / "curves.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("aside", ["seed0.incomplete-20261223T140000", "seed0.done-5ep-20261223T140000"])
+def test_curves_leave_set_aside_copies_out(tmp_path, aside):
+    from physmbrl import curves
+    _run(tmp_path, "acrobot", "mbrl-lnn", 0, 5, done=True).rename(tmp_path / "acrobot" / "mbrl-lnn" / aside)
+    _run(tmp_path, "acrobot", "mbrl-lnn", 0, 7, done=False)
+    assert [r.path.name for r in curves.find_runs([tmp_path])] == ["seed0"]
