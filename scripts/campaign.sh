@@ -32,7 +32,8 @@ CPUS=${CPUS:-2}  # runs at a time (one core each); 1 leaves a core to another ex
 sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus "$CPUS" --cpus-per-run 1 --no-progress --out "$OUT" "$@"; }
 
 phase1() {
-  sweep --systems "$SIX" --methods mbrl-lnn,mbrl-dnn --seeds 0,1 --episodes 140 --train-args "--dtype $DTYPE"
+  # MBRL-DNN before MBRL-LNN within a system: its runs are the shorter (0.9 h against 1.2-1.8 h)
+  sweep --systems "$SIX" --methods mbrl-dnn,mbrl-lnn --seeds 0,1 --episodes 140 --train-args "--dtype $DTYPE"
   sweep --systems "$SIX" --methods sac --seeds 0 --steps 150000
 }
 phase2() {
