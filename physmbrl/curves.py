@@ -21,7 +21,6 @@ Aggregation, per (system, method):
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,11 +77,6 @@ def _identify(d: Path) -> tuple[str, str, int | str]:
     return str(system), str(method), seed
 
 
-# directories ``physmbrl sweep`` moves aside: a run killed before its first checkpoint, and a
-# finished run without its checkpoint started over to a larger budget (physmbrl.sweep)
-SET_ASIDE = re.compile(r"seed\d+\.(incomplete|done-\d+ep)-")
-
-
 def find_runs(paths: list[str | Path]) -> list[Run]:
     """Every run under the given sweep or run directories (a run: a directory with metrics.csv)."""
     dirs: list[Path] = []
@@ -92,6 +86,7 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
         if (p / METRICS).exists():
             dirs.append(p)
         else:
+            from .sweep import SET_ASIDE
             found = sorted(m.parent for m in p.rglob(METRICS)  # not the copies a sweep set aside
                            if not SET_ASIDE.search(str(m.relative_to(p))))
             if not found:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import signal
 import sys
 import time
@@ -202,8 +203,14 @@ def run_state(spec: RunSpec) -> str:
     return "resume" if checkpoint else "start over"
 
 
+# the names _aside gives: seed<k>.incomplete-<time> (killed before its first checkpoint) and
+# seed<k>.done-<N>ep-<time> (finished without a checkpoint, started over to a larger budget);
+# readers of a sweep directory (physmbrl.curves) leave them out
+SET_ASIDE = re.compile(r"seed\d+\.(incomplete|done-\d+ep)-")
+
+
 def _aside(spec: RunSpec, tag: str) -> Path:
-    """Move a run directory that cannot be resumed out of the way, keeping it."""
+    """Move a run directory that cannot be resumed out of the way, keeping it (``SET_ASIDE``)."""
     stale = Path(f"{spec.path}.{tag}-{time.strftime('%Y%m%dT%H%M%S')}")
     os.replace(spec.path, stale)
     return stale

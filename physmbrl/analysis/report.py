@@ -238,17 +238,18 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
     steps = out["steps"] if math.isfinite(out["steps"]) else None  # NaN never equals itself after JSON
     key = {"env_steps": steps, "episodes": episodes, "n_starts": n_starts, "seed": seed,
            "version": CACHE_VERSION}
-    if ck.is_file():
+    has_checkpoint = ck.is_file()
+    if has_checkpoint:
         key["mtime"] = ck.stat().st_mtime
     cache = _read_json(cache_file) if cache_file.is_file() else {}
     cached_key = dict(cache.get("key") or {})
-    if not ck.is_file():
+    if not has_checkpoint:
         cached_key.pop("mtime", None)
     # a cached failure is tried again (e.g. a SAC run given its policy.pt since)
     if cached_key == key and not cache.get("error"):
         out.update({k: cache[k] for k in CACHED if k in cache})
         return out
-    if not compute or not ck.is_file():
+    if not compute or not has_checkpoint:
         return out
     try:
         from .finite_time import finite_time_mle
