@@ -188,19 +188,25 @@ def _finished(spec: RunSpec, episodes_done: int, done_marker: bool) -> bool:
     return not (spec.method.startswith("mbrl-") and episodes_done < spec.episodes)
 
 
-def run_state(spec: RunSpec) -> str:
-    """What the driver would do with a spec now: 'skip (done)', 'resume', 'start', or
-    'start over' (a finished run without its checkpoint, given a larger budget)."""
+def _state(spec: RunSpec) -> tuple[str, int]:
+    """``run_state``'s answer and the learning episodes the run directory records."""
     from .runlog import RunDir
 
     p = Path(spec.path)
     checkpoint = (p / "checkpoint.pt").exists()
     if not (p / "DONE").exists():
-        return "resume" if checkpoint else "start"
+        return ("resume" if checkpoint else "start"), 0
     n = len(RunDir(p, tensorboard=False).read_metrics())
     if _finished(spec, n, True):
-        return "skip (done)"
-    return "resume" if checkpoint else "start over"
+        return "skip (done)", n
+    return ("resume" if checkpoint else "start over"), n
+
+
+def run_state(spec: RunSpec) -> str:
+    """What the driver does with a spec now: 'skip (done)', 'resume', 'start', or 'start over'
+    (a finished run without its checkpoint, given a larger budget). The dry run shows it and
+    ``run_sweep`` acts on it, so the two cannot disagree."""
+    return _state(spec)[0]
 
 
 # the names _aside gives: seed<k>.incomplete-<time> (killed before its first checkpoint) and
@@ -223,15 +229,13 @@ def describe_plan(specs: list[RunSpec]) -> list[str]:
 
     lines = []
     for s in specs:
-        state = run_state(s)
+        state, n = _state(s)
         budget = (f"{s.episodes} episodes = {s.episodes * EPISODE_STEPS} env steps" if s.method == "sac" else
                   f"{s.episodes} learning episodes" if s.method.startswith("mbrl-") else f"{s.episodes} episodes")
         lines.append(f"{s.key:40s} {budget:36s} {state:12s} {s.path}")
         if state != "skip (done)":
             lines.append("    $ " + shlex.join(["python", *METHODS[s.method](s, state == "resume")]))
         if state == "start over":
-            from .runlog import RunDir
-            n = len(RunDir(s.path, tensorboard=False).read_metrics())
             lines.append(f"    (finished at {n} learning episodes, with no checkpoint to extend: moved aside to "
                          f"{Path(s.path).name}.done-{n}ep-<time>/ and trained again from the start)")
     return lines
@@ -379,27 +383,24 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None 
     rows: dict[str, dict] = {}
     todo: list[tuple[RunSpec, bool]] = []
     for s in specs:
-        res = run_result(s)
+        state, n = _state(s)
         base = {"system": s.system, "method": s.method, "seed": s.seed, "budget_episodes": s.episodes,
                 "path": s.path, "error": ""}
-        if res["done"]:
-            rows[s.key] = {**base, **res, "status": "skipped (done)"}
-        else:
-            resume = (Path(s.path) / "checkpoint.pt").exists()
-            if not resume and (Path(s.path) / "DONE").exists():
-                # finished, but restored without its checkpoint: it cannot be extended to the
-                # larger budget, so it starts over (the finished copy is kept beside it)
-                stale = _aside(s, f"done-{res['episodes']}ep")
-                print(f"sweep: {s.key} finished {res['episodes']} of {s.episodes} learning episodes and has no "
-                      f"checkpoint to extend: starting over (the finished run is kept in {stale.name})",
-                      file=sys.stderr)
-                res = run_result(s)
-            elif not resume and any((Path(s.path) / f).exists() for f in ("metrics.csv", "config.json")):
-                # killed before its first checkpoint: nothing to resume; keep the remains aside
-                _aside(s, "incomplete")
-                res = run_result(s)
-            todo.append((s, resume))
-            rows[s.key] = {**base, **res, "status": "pending"}
+        if state == "skip (done)":
+            rows[s.key] = {**base, **run_result(s), "status": "skipped (done)"}
+            continue
+        if state == "start over":
+            # finished, but restored without its checkpoint: it cannot be extended to the
+            # larger budget, so it starts over (the finished copy is kept beside it)
+            stale = _aside(s, f"done-{n}ep")
+            print(f"sweep: {s.key} finished {n} of {s.episodes} learning episodes and has no "
+                  f"checkpoint to extend: starting over (the finished run is kept in {stale.name})",
+                  file=sys.stderr)
+        elif state == "start" and any((Path(s.path) / f).exists() for f in ("metrics.csv", "config.json")):
+            # killed before its first checkpoint: nothing to resume; keep the remains aside
+            _aside(s, "incomplete")
+        todo.append((s, state == "resume"))
+        rows[s.key] = {**base, **run_result(s), "status": "pending"}
 
     old = None
     started_ray = False
