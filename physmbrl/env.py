@@ -58,9 +58,7 @@ class PhysmbrlEnv(gym.Env):
 
     def _check_state(self, x, what: str) -> np.ndarray:
         s = self.system
-        x = s.check_q(x, what)  # ShapeError unless (..., n)
-        if x.ndim != 1:
-            raise ShapeError(f"{what} must have {s.n} entries ({', '.join(s.joint_names)}), got shape {x.shape}")
+        x = s.check_q(x, what, single=True)  # ShapeError unless (n,)
         if not np.isfinite(x).all():
             raise ValueError(f"{s.name}: {what} contains NaN or inf: {x}")
         return x

@@ -591,9 +591,10 @@ class System:
         out[..., self._q_cos + 1] = np.sin(q[..., self._v_cont])
         return out
 
-    def check_q(self, q, what: str = "q") -> np.ndarray:
+    def check_q(self, q, what: str = "q", single: bool = False) -> np.ndarray:
+        """q as a float array of shape (..., n), or (n,) alone when ``single``; ShapeError otherwise."""
         q = np.asarray(q, dtype=float)
-        if q.shape[-1:] != (self.n,):
+        if (q.shape != (self.n,)) if single else (q.shape[-1:] != (self.n,)):
             raise ShapeError(f"{what} must have {self.n} entries ({', '.join(self.joint_names)}), "
                              f"got shape {q.shape}")
         return q
