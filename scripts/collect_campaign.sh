@@ -29,12 +29,14 @@ for f in COMMAND sweep.json; do [ -f "$OUT/$f" ] && cp "$OUT/$f" "$DEST/"; done
 # Copies a sweep moved aside (seed<k>.incomplete-*, seed<k>.done-*) are left out: DEST keeps one run per place.
 find "$OUT" -name metrics.csv -not -path '*/seed*.incomplete-*' -not -path '*/seed*.done-*' | while read -r m; do
   d=$(dirname "$m"); rel=${d#"$OUT"/}
-  if [ -f "$DEST/$rel/metrics.csv" ] && [ "$(wc -l < "$m")" -lt "$(wc -l < "$DEST/$rel/metrics.csv")" ]; then
-    echo "$rel: keeping the committed metrics.csv ($(($(wc -l < "$DEST/$rel/metrics.csv") - 1)) episodes; this rerun has $(($(wc -l < "$m") - 1)))"
+  ours=$(($(wc -l < "$m") - 1))  # episodes (the header line aside)
+  theirs=-1; [ -f "$DEST/$rel/metrics.csv" ] && theirs=$(($(wc -l < "$DEST/$rel/metrics.csv") - 1))
+  if [ "$ours" -lt "$theirs" ]; then
+    echo "$rel: keeping the committed metrics.csv ($theirs episodes; this rerun has $ours)"
     continue
   fi
   if [ -f "$DEST/$rel/DONE" ] && [ ! -f "$d/DONE" ]; then
-    echo "$rel: keeping the committed finished run (this rerun is unfinished, at $(($(wc -l < "$m") - 1)) episodes)"
+    echo "$rel: keeping the committed finished run (this rerun is unfinished, at $ours episodes)"
     continue
   fi
   mkdir -p "$DEST/$rel"
