@@ -57,7 +57,8 @@ TRAJECTORY_ERROR = {
     "cart3pole": {"mbrl-dnn": 18.2503, "mbrl-lnn": 1.3601},
     "acro3bot": {"mbrl-dnn": 16.0338, "mbrl-lnn": 2.8153},
 }
-# Table 1: finite-time MLE [1/s] per system (the mean over the three methods' policies).
+# Table 1: finite-time MLE per system (the mean over the three methods' policies).  The paper
+# prints no unit; physmbrl's estimates are per second of simulated time.
 SYSTEM_MLE = {"reacher": -0.0051, "pendulum": -0.0811, "cartpole": -0.1617, "cart2pole": 0.3241,
               "acrobot": 0.4265, "cart3pole": 0.8099, "acro3bot": 0.6230}
 

@@ -41,7 +41,8 @@ def tolerance(x, margin: float):
 class SwingUpTask:
     """Rewards, initial states, observations and episode length for one System.
 
-    Parameters are the paper's defaults; all may be changed.
+    Parameters are those of the paper's published code (its text states only the 1000-step
+    episode and the [0, 1000] return range); all may be changed.
     """
 
     system: System

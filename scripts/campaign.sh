@@ -14,7 +14,7 @@
 # Phase 3, if time remains: a third seed (phase 1's grid, seed 2); acro-3-bot.
 #
 # CPUS (default 2) runs at a time. DTYPE (default float32, `physmbrl train`'s default since the float32 evidence of
-# scripts/float32_evidence.sh; float64 is the paper's arithmetic) goes to every `physmbrl train` run.
+# scripts/float32_evidence.sh; float64 is the arithmetic of the paper's code) goes to every `physmbrl train` run.
 # Afterwards: .venv/bin/physmbrl report OUT; .venv/bin/physmbrl curves OUT --paper.
 set -euo pipefail
 cd "$(dirname "$0")/.."

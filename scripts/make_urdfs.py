@@ -1,6 +1,7 @@
 """Write the seven systems of the paper, and damped variants of three, as URDF files under urdf/.
 
-The constants are those of the paper's experiments (README.md, "Systems").  Conventions:
+The constants are those of the paper's experiments as its published code sets them (the paper's
+text states none; README.md, "Systems").  Conventions:
 revolute joints rotate about +y, links extend along +z, so theta = 0 is upright and a
 point at distance r along a link sits at joint + r * (sin theta, 0, cos theta).
 The cart slides along +x.  ``<limit effort>`` is the actuation scale (0 = passive).
@@ -74,7 +75,7 @@ def rod_link(name: str, mass: float, length: float, color: str) -> str:
 
 
 def point_mass_link(name: str, mass: float, length: float, color: str) -> str:
-    """A massless rod with a point mass at its tip (the paper's pendulum)."""
+    """A massless rod with a point mass at its tip (the pendulum of the paper's code: M = m l^2)."""
     half = length / 2.0
     return f"""  <link name="{name}">
     <inertial>

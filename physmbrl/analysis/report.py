@@ -99,7 +99,7 @@ RULES = (
     "solved, trajectory and energy columns are over the others; the errors are printed). Average return: best value of the seed-mean eval-return curve after a trailing moving average over "
     f"{RETURN_WINDOW} evaluations. Solved: Y when the final policies reach the goal (the upright reward term "
     "stays >= 0.95 for 0.5 s) in at least half of the finite-time-MLE episodes pooled over seeds. Dynamics and "
-    "reward errors: mean absolute error on held-out transitions (last logged value). Finite-time MLE [1/s]: "
+    "reward errors: mean absolute error on held-out transitions (last logged value). Finite-time MLE [1/s] (the paper prints no unit): "
     "from the episode start to the goal (or the episode end), mean over {episodes} episodes per seed and over "
     "seeds; MLE, whole episode: the same episodes' estimate over the whole episode, ignoring the goal (the "
     "balancing phase included); system MLE: mean over methods (of the goal-cut estimate). Trajectory error: sum over 16 imagined steps of the L1 state error, "

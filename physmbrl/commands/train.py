@@ -44,7 +44,7 @@ def register(sub) -> None:
                    help="continue the run in DIR from its last checkpoint, with the system and hyperparameters "
                         "it was trained with; only --episodes and --threads may change (other options must "
                         "match the run or be left out)")
-    p.add_argument("--dtype", default=S, choices=("float64", "float32"), help="floating-point type (default: float32; float64 is the paper's arithmetic)")
+    p.add_argument("--dtype", default=S, choices=("float64", "float32"), help="floating-point type (default: float32; float64 is the arithmetic of the paper's code)")
     p.add_argument("--threads", type=int, default=S,
                    help="torch intra-op threads (default: 1; 2 splits each batch over both cores of an otherwise "
                         "idle machine, about 1.6x faster; keep 1 when other work holds a core)")

@@ -57,7 +57,7 @@ class MBRLConfig:
                                     "0: none.")
     heldout_size: int = option(1000, "Capacity of the held-out buffer (the newest held-out transitions are kept).")
     dtype: str = option("float32", "Floating-point type of networks and buffers: float32 (default: learns as well "
-                                   "and is 1.4-2x faster, benchmarks/RESULTS.md) or float64 (the paper's arithmetic).")
+                                   "and is 1.4-2x faster, benchmarks/RESULTS.md) or float64 (the arithmetic of the paper's code).")
     threads: int = option(1, "torch intra-op threads (2: each batch split over both cores of an idle "
                              "machine; 1 for sweeps).")
 
