@@ -408,12 +408,16 @@ def test_fit_pendulum_recovers_mass_and_gravity():
     assert time.process_time() - t0 < 60
 
 
-def test_a_killed_builds_stale_lock_does_not_hang_the_next_process(tmp_path):
+def test_a_killed_builds_stale_lock_does_not_hang_the_next_process():
     """torch's extension builder waits forever on the ``lock`` file a killed build leaves;
     physmbrl holds its own flock while building or loading, so such a file is stale and removed.
-    The built kernel is copied into a fresh cache (no compile) with a stale ``lock`` beside it."""
+
+    The stale ``lock`` goes into the built cache itself (written under physmbrl's flock, as a
+    killed build would have left it): a copy of the cache elsewhere would be recompiled, since
+    torch's build file names the directory.  Another test process loading the kernel for the
+    first time (pytest-xdist) may remove the file before the child does; it loads once, so a
+    later attempt is the child's own."""
     import os
-    import shutil
     import subprocess
     import sys
 
@@ -423,16 +427,20 @@ def test_a_killed_builds_stale_lock_does_not_hang_the_next_process(tmp_path):
     built = native.build_dir()
     if not any(built.glob("*.so")):
         pytest.skip("the native kernel is not built in this cache")
-    cache = tmp_path / "cache"
-    shutil.copytree(built, cache / "torch_ext" / built.name, ignore=shutil.ignore_patterns("lock", "physmbrl.lock"))
-    (cache / "torch_ext" / built.name / "lock").write_text("")  # what a SIGKILLed build leaves
-    env = {**os.environ, "PHYSMBRL_CACHE": str(cache), "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "default"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "default"}
     env.pop("PHYSMBRL_NATIVE", None)
     code = "from physmbrl.models.lnn.native import load_lnn_extension as f; print('LOADED', f(required=True) is not None)"
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "LOADED True" in r.stdout, r.stderr[-2000:]
-    assert "left by a killed kernel build" in r.stderr
-    assert not (cache / "torch_ext" / built.name / "lock").exists()
+    removed_by_child = 0
+    for _ in range(4):
+        with native._exclusive(built / "physmbrl.lock"):
+            (built / "lock").write_text("")  # what a SIGKILLed build leaves
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and "LOADED True" in r.stdout, r.stderr[-2000:]
+        assert not (built / "lock").exists()
+        removed_by_child += "left by a killed kernel build" in r.stderr
+        if removed_by_child:
+            break
+    assert removed_by_child, r.stderr[-2000:]
 
 
 def test_environments_with_torch_elsewhere_build_apart(monkeypatch, tmp_path):
