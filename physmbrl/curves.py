@@ -166,6 +166,13 @@ def legend_label(c: Curve) -> str:
     return label + (f", {c.unfinished} unfinished)" if c.unfinished else ")")
 
 
+def panel_grid(n: int) -> tuple[int, int]:
+    """(rows, columns) for n panels: rows of at most 4, as even as can be (6 systems: 2 x 3,
+    not 4 + 2 with two empty panels)."""
+    nrow = math.ceil(n / 4)
+    return nrow, math.ceil(n / nrow)
+
+
 def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = False,
          title: str | None = None) -> Path:
     import matplotlib
@@ -173,8 +180,7 @@ def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = F
     import matplotlib.pyplot as plt
 
     systems = list(dict.fromkeys(c.system for c in curves))
-    ncol = min(len(systems), 4)
-    nrow = math.ceil(len(systems) / ncol)
+    nrow, ncol = panel_grid(len(systems))
     # at least 6 inches wide: the title and the note below must fit over a single subplot too
     fig, axes = plt.subplots(nrow, ncol, figsize=(max(4.2 * ncol, 6.0), 3.4 * nrow), squeeze=False)
     from matplotlib.ticker import FuncFormatter

@@ -272,6 +272,13 @@ def test_curves_aggregate_and_plot(tmp_path):
     assert main(["curves", str(tmp_path / "nothing")]) == 2
 
 
+def test_curves_panels_fill_even_rows_of_at_most_four():
+    from physmbrl.curves import panel_grid
+
+    assert [panel_grid(n) for n in (1, 3, 4, 5, 6, 7, 8, 9)] == [
+        (1, 1), (1, 3), (1, 4), (2, 3), (2, 3), (2, 4), (2, 4), (3, 3)]
+
+
 @pytest.mark.slow
 def test_sweep_runs_the_real_train_command(tmp_path):
     """mbrl-lnn / mbrl-dnn through `physmbrl train` (tiny budget), then rerun: all skipped."""
