@@ -222,22 +222,116 @@ def _aside(spec: RunSpec, tag: str) -> Path:
     return stale
 
 
-def describe_plan(specs: list[RunSpec]) -> list[str]:
+def episode_seconds(path: str | os.PathLike) -> float | None:
+    """Median wall-clock seconds per episode over a run's last 20 (metrics.csv's ``wall_time``),
+    or None with fewer than two timed episodes.  The median ignores one long gap (a pause, a
+    machine that was busy for a while)."""
+    import math
+
+    from .runlog import RunDir
+
+    w = [r.get("wall_time") for r in RunDir(path, tensorboard=False).read_metrics()]
+    w = [x for x in w if isinstance(x, (int, float)) and math.isfinite(x)][-21:]
+    d = sorted(b - a for a, b in zip(w, w[1:]) if b > a)
+    return d[len(d) // 2] if d else None
+
+
+def _episodes_in_all(spec: RunSpec) -> int:
+    """Rows metrics.csv will hold when the run is done: an MBRL run adds its random episodes
+    (its config's, else a ``--random-episodes`` in its extra arguments, else the default)."""
+    if not spec.method.startswith("mbrl-"):
+        return spec.episodes
+    import json
+
+    k = MBRL_RANDOM_EPISODES
+    if "--random-episodes" in spec.extra[:-1]:
+        k = int(spec.extra[spec.extra.index("--random-episodes") + 1])
+    try:
+        k = int(json.loads((Path(spec.path) / "config.json").read_text()).get("random_episodes", k))
+    except (OSError, ValueError, TypeError):
+        pass
+    return spec.episodes + k
+
+
+def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None = None
+               ) -> dict[str, tuple[float | None, str]]:
+    """Per spec key, (the wall-clock hours its run still needs, how that was timed): the episodes
+    left times its ``"own"`` recent seconds per episode; for a run with no timing of its own, the
+    median of the plan's runs of the same system and method (``"same"``), else of the same method
+    on other systems (``"other systems"``: a rough guess, episode times grow with the system).
+    (0, "done") for a finished run, (None, "") where nothing in the plan times the method."""
+    states = states or {s.key: _state(s) for s in specs}
+    own = {s.key: episode_seconds(s.path) for s in specs if (Path(s.path) / "metrics.csv").exists()}
+    by_kind: dict[tuple[str, str], list[float]] = {}
+    by_method: dict[str, list[float]] = {}
+    for s in specs:
+        if own.get(s.key) is not None:
+            by_kind.setdefault((s.system, s.method), []).append(own[s.key])
+            by_method.setdefault(s.method, []).append(own[s.key])
+
+    def median(xs: list[float]) -> float:
+        return sorted(xs)[len(xs) // 2]
+
+    out: dict[str, tuple[float | None, str]] = {}
+    for s in specs:
+        state, _ = states[s.key]
+        if state == "skip (done)":
+            out[s.key] = (0.0, "done")
+            continue
+        if own.get(s.key) is not None:
+            sec, how = own[s.key], "own"
+        elif (s.system, s.method) in by_kind:
+            sec, how = median(by_kind[(s.system, s.method)]), "same"
+        elif s.method in by_method:
+            sec, how = median(by_method[s.method]), "other systems"
+        else:
+            out[s.key] = (None, "")
+            continue
+        done = 0
+        if state == "resume":
+            from .runlog import RunDir
+            done = len(RunDir(s.path, tensorboard=False).read_metrics())
+        out[s.key] = (max(0, _episodes_in_all(s) - done) * sec / 3600, how)
+    return out
+
+
+def describe_plan(specs: list[RunSpec], runs_at_once: int | None = None) -> list[str]:
     """The dry run's lines: per run its budget (episodes; SAC also in environment steps), what
-    the driver would do, and the command line it would run (nothing for a finished run)."""
+    the driver would do, the hours it still needs (:func:`hours_left`; ``*`` timed on other
+    systems, ``?`` where no run in the plan has timed its method), and the command line it would run (nothing for
+    a finished run); then the total, and at ``runs_at_once`` runs at a time a lower bound on the
+    wall-clock time."""
     import shlex
 
+    states = {s.key: _state(s) for s in specs}
+    left = hours_left(specs, states)
     lines = []
     for s in specs:
-        state, n = _state(s)
+        state, n = states[s.key]
         budget = (f"{s.episodes} episodes = {s.episodes * EPISODE_STEPS} env steps" if s.method == "sac" else
                   f"{s.episodes} learning episodes" if s.method.startswith("mbrl-") else f"{s.episodes} episodes")
-        lines.append(f"{s.key:40s} {budget:36s} {state:12s} {s.path}")
+        h, how = left[s.key]
+        eta = "" if state == "skip (done)" else ("?" if h is None else f"~{h:.2f} h" + "*" * (how == "other systems"))
+        lines.append(f"{s.key:40s} {budget:36s} {state:12s} {eta:>9s}  {s.path}")
         if state != "skip (done)":
             lines.append("    $ " + shlex.join(["python", *METHODS[s.method](s, state == "resume")]))
         if state == "start over":
             lines.append(f"    (finished at {n} learning episodes, with no checkpoint to extend: moved aside to "
                          f"{Path(s.path).name}.done-{n}ep-<time>/ and trained again from the start)")
+    todo = [k for k, (state, _) in states.items() if state != "skip (done)"]
+    known = [left[k][0] for k in todo if left[k][0] is not None]
+    total = f"left: {len(todo)} of {len(specs)} runs"
+    if todo and not known:
+        total += " (none timed yet: no estimate)"
+    elif todo:
+        total += f", ~{sum(known):.1f} run-hours"
+    if known and len(known) < len(todo):
+        total += f" (+ {len(todo) - len(known)} runs with no estimate, '?')"
+    if runs_at_once and known:
+        total += f"; at {runs_at_once} at a time, at least ~{sum(known) / min(runs_at_once, len(todo)):.1f} h"
+    lines.append(total)
+    if any(left[k][1] == "other systems" for k in todo):
+        lines.append("  * timed on other systems with the same method (episode times grow with the system)")
     return lines
 
 

@@ -70,7 +70,8 @@ def run(args) -> int:
     specs = sw.plan(args.out, systems, methods, seeds, episodes=args.episodes, steps=args.steps,
                     threads=threads, extra=extra)
     if args.dry_run:
-        for line in sw.describe_plan(specs):
+        slots = int((args.num_cpus or os.cpu_count() or 1) // args.cpus_per_run) if not args.address else None
+        for line in sw.describe_plan(specs, runs_at_once=max(1, slots) if slots is not None else None):
             print(line)
         return 0
     address = None if args.local else (args.address or os.environ.get("RAY_ADDRESS") or None)
