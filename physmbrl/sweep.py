@@ -236,23 +236,6 @@ def episode_seconds(path: str | os.PathLike) -> float | None:
     return d[len(d) // 2] if d else None
 
 
-def _episodes_in_all(spec: RunSpec) -> int:
-    """Rows metrics.csv will hold when the run is done: an MBRL run adds its random episodes
-    (its config's, else a ``--random-episodes`` in its extra arguments, else the default)."""
-    if not spec.method.startswith("mbrl-"):
-        return spec.episodes
-    import json
-
-    k = MBRL_RANDOM_EPISODES
-    if "--random-episodes" in spec.extra[:-1]:
-        k = int(spec.extra[spec.extra.index("--random-episodes") + 1])
-    try:
-        k = int(json.loads((Path(spec.path) / "config.json").read_text()).get("random_episodes", k))
-    except (OSError, ValueError, TypeError):
-        pass
-    return spec.episodes + k
-
-
 def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None = None
                ) -> dict[str, tuple[float | None, str]]:
     """Per spec key, (the wall-clock hours its run still needs, how that was timed): the episodes
@@ -291,7 +274,8 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
         if state == "resume":
             from .runlog import RunDir
             done = len(RunDir(s.path, tensorboard=False).read_metrics())
-        out[s.key] = (max(0, _episodes_in_all(s) - done) * sec / 3600, how)
+        # metrics.csv has one row per learning episode (an MBRL run's random episodes are in its first)
+        out[s.key] = (max(0, s.episodes - done) * sec / 3600, how)
     return out
 
 

@@ -15,6 +15,7 @@
 #
 # CPUS (default 2) runs at a time. DTYPE (default float32, `physmbrl train`'s default since the float32 evidence of
 # scripts/float32_evidence.sh; float64 is the arithmetic of the paper's code) goes to every `physmbrl train` run.
+# DRY=1 prints each sweep's plan instead (what each run would do, its hours left, the total).
 # Afterwards: .venv/bin/physmbrl report OUT; .venv/bin/physmbrl curves OUT --paper.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -29,7 +30,7 @@ PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
 # (scripts/restore_runs.sh), so short runs before long ones lose the least.
 SIX=acrobot,cart2pole,pendulum,cartpole,cart3pole,reacher
 CPUS=${CPUS:-2}  # runs at a time (one core each); 1 leaves a core to another experiment
-sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus "$CPUS" --cpus-per-run 1 --no-progress --out "$OUT" "$@"; }
+sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus "$CPUS" --cpus-per-run 1 --no-progress --out "$OUT" ${DRY:+--dry-run} "$@"; }
 
 phase1() {
   # MBRL-DNN before MBRL-LNN within a system: its runs are the shorter (0.9 h against 1.2-1.8 h)

@@ -326,7 +326,7 @@ def test_sweep_zero_or_negative_budget_is_a_one_line_error(tmp_path, capsys, opt
 
 def _timed_run(d: Path, walls, done=False, checkpoint=False):
     rd = RunDir(d, tensorboard=False)
-    rd.write_config({"method": "x", "random_episodes": 10})
+    rd.write_config({"method": "x"})
     for i, w in enumerate(walls, 1):
         rd.log({"episode": i, "env_steps": 1000 * i, "eval_return": 1.0, "wall_time": w})
     if done:
@@ -341,26 +341,26 @@ def test_dry_run_estimates_the_hours_left_from_the_runs_own_and_like_timings(tmp
     *) its method's on other systems; a method nobody timed is '?'."""
     specs = sw.plan(tmp_path, ["pendulum", "acrobot"], ["mbrl-dnn", "mbrl-lnn"], [0, 1], episodes=20)
     by = {s.key: s for s in specs}
-    # pendulum DNN seed 0: 12 of 30 rows (10 random + 20), 30 s per episode, one 2000 s pause
+    # pendulum DNN seed 0: 12 of 20 rows (one per learning episode), 30 s per episode, one 2000 s pause
     walls = [30.0 * i for i in range(1, 13)]
     walls[6:] = [w + 2000 for w in walls[6:]]
     _timed_run(Path(by["pendulum/mbrl-dnn/seed0"].path), walls, checkpoint=True)
     # pendulum DNN seed 1 finished: 50 s per episode
-    _timed_run(Path(by["pendulum/mbrl-dnn/seed1"].path), [50.0 * i for i in range(1, 31)], done=True)
+    _timed_run(Path(by["pendulum/mbrl-dnn/seed1"].path), [50.0 * i for i in range(1, 21)], done=True)
     left = sw.hours_left(specs)
-    assert left["pendulum/mbrl-dnn/seed0"] == (pytest.approx(18 * 30 / 3600), "own")
+    assert left["pendulum/mbrl-dnn/seed0"] == (pytest.approx(8 * 30 / 3600), "own")
     assert left["pendulum/mbrl-dnn/seed1"] == (0.0, "done")
     # acrobot DNN: no run of its own kind; the DNN's median over the others, 30 and 50 s -> 50 s
-    assert left["acrobot/mbrl-dnn/seed0"] == (pytest.approx(30 * 50 / 3600), "other systems")
+    assert left["acrobot/mbrl-dnn/seed0"] == (pytest.approx(20 * 50 / 3600), "other systems")
     assert left["pendulum/mbrl-lnn/seed0"] == (None, "")
     _timed_run(Path(by["pendulum/mbrl-lnn/seed1"].path), [40.0, 80.0], checkpoint=True)
     left = sw.hours_left(specs)
-    assert left["pendulum/mbrl-lnn/seed0"] == (pytest.approx(30 * 40 / 3600), "same")
-    assert left["pendulum/mbrl-lnn/seed1"] == (pytest.approx(28 * 40 / 3600), "own")
+    assert left["pendulum/mbrl-lnn/seed0"] == (pytest.approx(20 * 40 / 3600), "same")
+    assert left["pendulum/mbrl-lnn/seed1"] == (pytest.approx(18 * 40 / 3600), "own")
     lines = sw.describe_plan(specs, runs_at_once=2)
     row = next(ln for ln in lines if ln.startswith("acrobot/mbrl-dnn/seed0"))
-    assert f"~{30 * 50 / 3600:.2f} h*" in row
-    total = 18 * 30 + 2 * 30 * 50 + 2 * 30 * 40 + 28 * 40 + 30 * 40  # seconds: 7 runs left
+    assert f"~{20 * 50 / 3600:.2f} h*" in row
+    total = 8 * 30 + 2 * 20 * 50 + 2 * 20 * 40 + 18 * 40 + 20 * 40  # seconds: 7 runs left
     assert lines[-2] == (f"left: 7 of 8 runs, ~{total / 3600:.1f} run-hours; at 2 at a time, "
                          f"at least ~{total / 3600 / 2:.1f} h")
     assert lines[-1].startswith("  * timed on other systems")
