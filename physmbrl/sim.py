@@ -161,8 +161,8 @@ def rollout(sim: Simulator, q0, v0, torques) -> dict[str, np.ndarray]:
     energy (T+1,): E[t] - E[0] = sum(work[:t]) - sum(dissipated[:t]) up to the integrator's error.
     """
     s = sim.system
-    q = s.check_q(q0, "q0").copy()
-    v = s.check_q(v0, "v0").copy()
+    q = s.check_q(q0, "q0", single=True).copy()
+    v = s.check_q(v0, "v0", single=True).copy()
     torques = np.asarray(torques, float)
     T = len(torques)
     Q = np.empty((T + 1, s.n))

@@ -223,16 +223,23 @@ def _aside(spec: RunSpec, tag: str) -> Path:
 
 
 def episode_seconds(path: str | os.PathLike) -> float | None:
-    """Median wall-clock seconds per episode over a run's last 20 (metrics.csv's ``wall_time``),
-    or None with fewer than two timed episodes.  The median ignores one long gap (a pause, a
-    machine that was busy for a while)."""
+    """Median wall-clock seconds per episode over a run's last 20 learning episodes
+    (metrics.csv's ``wall_time``), or None with fewer than one timed.  A SAC run's warm-up
+    episodes (random actions, no gradient step: ``actor_loss`` not yet finite) take a fraction of
+    a learning episode and are left out.  The median ignores one long gap (a pause, a machine
+    that was busy for a while)."""
     import math
 
     from .runlog import RunDir
 
-    w = [r.get("wall_time") for r in RunDir(path, tensorboard=False).read_metrics()]
-    w = [x for x in w if isinstance(x, (int, float)) and math.isfinite(x)][-21:]
-    d = sorted(b - a for a, b in zip(w, w[1:]) if b > a)
+    def finite(x) -> bool:
+        return isinstance(x, (int, float)) and math.isfinite(x)
+
+    rows = RunDir(path, tensorboard=False).read_metrics()
+    d = [b["wall_time"] - a["wall_time"] for a, b in zip(rows, rows[1:])
+         if finite(a.get("wall_time")) and finite(b.get("wall_time")) and b["wall_time"] > a["wall_time"]
+         and ("actor_loss" not in b or finite(b["actor_loss"]))]
+    d = sorted(d[-20:])
     return d[len(d) // 2] if d else None
 
 
@@ -281,8 +288,8 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
 
 def describe_plan(specs: list[RunSpec], runs_at_once: int | None = None) -> list[str]:
     """The dry run's lines: per run its budget (episodes; SAC also in environment steps), what
-    the driver would do, the hours it still needs (:func:`hours_left`; ``*`` timed on other
-    systems, ``?`` where no run in the plan has timed its method), and the command line it would run (nothing for
+    the driver would do, the hours it still needs (:func:`hours_left`; ``*``: timed on other
+    systems; ``?``: no run in the plan has timed its method), and the command line it would run (nothing for
     a finished run); then the total, and at ``runs_at_once`` runs at a time a lower bound on the
     wall-clock time."""
     import shlex
@@ -311,8 +318,9 @@ def describe_plan(specs: list[RunSpec], runs_at_once: int | None = None) -> list
         total += f", ~{sum(known):.1f} run-hours"
     if known and len(known) < len(todo):
         total += f" (+ {len(todo) - len(known)} runs with no estimate, '?')"
-    if runs_at_once and known:
-        total += f"; at {runs_at_once} at a time, at least ~{sum(known) / min(runs_at_once, len(todo)):.1f} h"
+    if runs_at_once and known:  # the work spread over the slots, but never less than the longest run
+        bound = max(sum(known) / min(runs_at_once, len(todo)), max(known))
+        total += f"; at {runs_at_once} at a time, at least ~{bound:.1f} h"
     lines.append(total)
     if any(left[k][1] == "other systems" for k in todo):
         lines.append("  * timed on other systems with the same method (episode times grow with the system)")

@@ -408,6 +408,21 @@ def test_fit_pendulum_recovers_mass_and_gravity():
     assert time.process_time() - t0 < 60
 
 
+def test_a_stale_lock_goes_even_where_warnings_are_errors(tmp_path):
+    """The stale baton is removed before the warning about it: under ``-W error`` the warning
+    raises, and a baton left behind would make torch wait forever on the next load."""
+    import warnings
+
+    from physmbrl.models.lnn import native
+
+    (tmp_path / "lock").write_text("")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(RuntimeWarning, match="left by a killed kernel build"):
+            native._remove_stale_baton(tmp_path)
+    assert not (tmp_path / "lock").exists()
+
+
 def test_a_killed_builds_stale_lock_does_not_hang_the_next_process():
     """torch's extension builder waits forever on the ``lock`` file a killed build leaves;
     physmbrl holds its own flock while building or loading, so such a file is stale and removed.
@@ -436,7 +451,8 @@ def test_a_killed_builds_stale_lock_does_not_hang_the_next_process():
             (built / "lock").write_text("")  # what a SIGKILLed build leaves
         r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0 and "LOADED True" in r.stdout, r.stderr[-2000:]
-        assert not (built / "lock").exists()
+        with native._exclusive(built / "physmbrl.lock"):  # torch's own baton comes and goes with each load
+            assert not (built / "lock").exists()
         removed_by_child += "left by a killed kernel build" in r.stderr
         if removed_by_child:
             break

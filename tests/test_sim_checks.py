@@ -107,6 +107,8 @@ def test_rollout_arrays_and_errors(cartpole):
         rollout(sim, [0.0], [0.0, 0.0], tau)
     with pytest.raises(ShapeError, match="v0 must have 2 entries"):
         rollout(sim, [0.0, 0.0], [0.0], tau)
+    with pytest.raises(ShapeError, match=r"q0 must have 2 entries .*got shape \(3, 2\)"):
+        rollout(sim, np.zeros((3, 2)), [0.0, 0.0], tau)  # one start state, not a batch
 
 
 def test_unknown_integrator_names_the_choices(cartpole):

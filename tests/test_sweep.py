@@ -364,6 +364,21 @@ def test_dry_run_estimates_the_hours_left_from_the_runs_own_and_like_timings(tmp
     assert lines[-2] == (f"left: 7 of 8 runs, ~{total / 3600:.1f} run-hours; at 2 at a time, "
                          f"at least ~{total / 3600 / 2:.1f} h")
     assert lines[-1].startswith("  * timed on other systems")
+    # many slots: the bound is the longest run (acrobot DNN, 20 x 50 s), not the work spread thin
+    assert sw.describe_plan(specs, runs_at_once=10)[-2].endswith(f"at 10 at a time, at least ~{1000 / 3600:.1f} h")
+
+
+def test_sac_warm_up_episodes_do_not_time_a_run(tmp_path):
+    """SAC's first episodes (random actions, no gradient step, actor_loss NaN) take ~2 s against
+    a learning episode's minutes; they must not set the seconds per episode."""
+    rd = RunDir(tmp_path / "sac", tensorboard=False)
+    wall = 0.0
+    for i in range(1, 16):
+        learning = i > 10
+        wall += 100.0 if learning else 2.0
+        rd.log({"episode": i, "env_steps": 1000 * i, "eval_return": 1.0, "wall_time": wall,
+                "actor_loss": -1.0 if learning else float("nan")})
+    assert sw.episode_seconds(tmp_path / "sac") == pytest.approx(100.0)
 
 
 def test_sweep_dry_run_prints_the_budgets_and_commands_it_will_run(tmp_path, capsys):

@@ -70,7 +70,9 @@ def run(args) -> int:
     specs = sw.plan(args.out, systems, methods, seeds, episodes=args.episodes, steps=args.steps,
                     threads=threads, extra=extra)
     if args.dry_run:
-        slots = int((args.num_cpus or os.cpu_count() or 1) // args.cpus_per_run) if not args.address else None
+        # runs at a time on the local Ray instance (a cluster's capacity is not known here)
+        local = args.local or not (args.address or os.environ.get("RAY_ADDRESS"))
+        slots = int((args.num_cpus or os.cpu_count() or 1) // args.cpus_per_run) if local else None
         for line in sw.describe_plan(specs, runs_at_once=max(1, slots) if slots is not None else None):
             print(line)
         return 0

@@ -174,8 +174,8 @@ def _remove_stale_baton(build: Path) -> None:
     (torch would wait on it forever)."""
     baton = build / "lock"
     if baton.exists() and os.name != "nt":
-        warnings.warn(f"physmbrl: removing {baton}, left by a killed kernel build", RuntimeWarning, stacklevel=3)
-        baton.unlink(missing_ok=True)
+        baton.unlink(missing_ok=True)  # first: a warning turned into an error must not leave it
+        warnings.warn(f"physmbrl: removed {baton}, left by a killed kernel build", RuntimeWarning, stacklevel=3)
 
 
 def native_kernel(required: bool, n: int, prismatic_idx: list[int], revolute_idx: list[int], n_hidden: int,
