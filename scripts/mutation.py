@@ -39,6 +39,10 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
     "lyapunov": (["physmbrl/analysis/lyapunov.py", "physmbrl/analysis/finite_time.py"],
                  ["tests/test_lyapunov.py", "tests/test_lyapunov_mutants.py"]),
     "lnn": (["physmbrl/models/lnn/*"], ["tests/test_lnn.py", "tests/test_dynamics_interface.py"]),
+    # the joint-friction law (simulator, Jacobians, CasADi step) and the dissipative model's tests
+    "friction": (["physmbrl/friction.py"],
+                 ["tests/test_friction.py", "tests/test_cli_simulate.py", "tests/test_dlnn.py",
+                  "tests/test_symbolic.py", "tests/test_derivatives.py"]),
     # The agent's learning code; not its config, loop or the paper-style reference (the oracle).
     "agent": (["physmbrl/agents/mbrl/agent.py", "physmbrl/agents/mbrl/networks.py",
                "physmbrl/agents/mbrl/replay.py", "physmbrl/agents/mbrl/optim.py"],
