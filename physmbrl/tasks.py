@@ -28,6 +28,8 @@ import numpy as np
 from .observation import ObservationCodec
 from .system import System
 
+REWARD_MAX = 1.0  # every reward is a product of terms in [0, 1]: no return exceeds the episode length
+
 LOG_VALUE_AT_MARGIN = np.log(0.1)
 
 

@@ -404,3 +404,43 @@ def test_heldout_transitions_are_not_trained_on():
     ag0 = MBRLAgent(tiny(heldout_every=0))
     ag0.collect_random()
     assert len(ag0.heldout) == 0 and len(ag0.replay) == 30
+
+
+def test_imagined_returns_above_any_true_return_are_warned_about():
+    """-actor_loss / T estimates the mean imagined return; above 2 x REWARD_MAX / (1 - gamma) the
+    policy is exploiting model error.  Rows from real runs: an undamped acrobot MBRL-DNN episode
+    (actor loss -1.24e3 over T = 16: 78, below 100) and the damped acrobot's diverging one
+    (-1.98e4: 1.24e3)."""
+    from physmbrl.agents.mbrl.loop import imagined_value_warning
+    from physmbrl.tasks import REWARD_MAX
+
+    assert REWARD_MAX == 1.0
+    cfg = MBRLConfig(urdf="acrobot")  # gamma 0.99, T 16: bound 100
+    assert imagined_value_warning({"actor_loss": -1.24e3, "critic_loss": 3.6}, cfg, 140) is None
+    assert imagined_value_warning({"actor_loss": -16 * 199.0}, cfg, 5) is None  # within 2 x the bound
+    msg = imagined_value_warning({"actor_loss": -1.98e4, "critic_loss": 1.2e8, "heldout_dynamics_error": 0.25},
+                                 cfg, 9)
+    assert msg is not None and msg.startswith("physmbrl: episode 9: the imagined returns average 1.24e+03")
+    assert "above any true return (100" in msg and "critic loss 1.2e+08" in msg and "error 0.25" in msg
+    # the bound follows gamma and the average follows T
+    cfg2 = MBRLConfig(urdf="acrobot", gamma=0.9, horizon=8)
+    assert imagined_value_warning({"actor_loss": -8 * 19.0}, cfg2, 1) is None
+    assert "average 21" in imagined_value_warning({"actor_loss": -8 * 21.0}, cfg2, 1)
+    for bad in (float("nan"), None, "x"):
+        assert imagined_value_warning({"actor_loss": bad}, cfg, 1) is None
+    assert imagined_value_warning({"actor_loss": -1e9}, MBRLConfig(urdf="acrobot", gamma=1.0), 1) is None
+
+
+def test_training_says_the_imagined_value_warning_once(tmp_path, monkeypatch, capsys):
+    from physmbrl.agents.mbrl import loop
+
+    seen = []
+
+    def fake(row, config, episode):
+        seen.append(episode)
+        return f"WARNED at {episode}"
+
+    monkeypatch.setattr(loop, "imagined_value_warning", fake)
+    loop.train(tiny(episodes=2), tmp_path / "run", progress=False)
+    err = capsys.readouterr().err
+    assert seen == [1] and err.count("WARNED at") == 1 and "WARNED at 1" in err

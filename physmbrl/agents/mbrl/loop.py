@@ -7,6 +7,7 @@ atomic checkpoint; ``load_run`` rebuilds a trained run for evaluation and analys
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,30 @@ from ...runlog import CHECKPOINT
 from .agent import MBRLAgent, seed_for
 from .config import CHECKPOINT_FORMAT, MBRLConfig
 from .networks import Actor, Critic, DeterministicPolicy
+
+
+def imagined_value_warning(row: dict, config: MBRLConfig, episode: int) -> str | None:
+    """A warning when an episode's imagined returns exceed any true one, else None.
+
+    The actor loss is minus the λ-returns summed over the horizon T (plus a small entropy
+    term), so -actor_loss / T estimates the mean imagined return.  No true discounted return
+    exceeds REWARD_MAX / (1 - γ) (100 at γ = 0.99).  Well above that, the actor is climbing the
+    learned models' extrapolation, not the task: model exploitation.  It shows long before
+    anything turns NaN, so no batch is skipped for it.
+    """
+    from ...tasks import REWARD_MAX
+
+    loss = row.get("actor_loss")
+    if not isinstance(loss, (int, float)) or not math.isfinite(loss) or config.gamma >= 1:
+        return None
+    bound = REWARD_MAX / (1.0 - config.gamma)
+    imagined = -loss / config.horizon
+    if imagined <= 2.0 * bound:
+        return None
+    return (f"physmbrl: episode {episode}: the imagined returns average {imagined:.3g}, above any true "
+            f"return ({bound:g}: rewards <= {REWARD_MAX:g}, gamma {config.gamma:g}); the policy is exploiting "
+            f"the learned models' errors (critic loss {row.get('critic_loss', float('nan')):.3g}, held-out "
+            f"dynamics error {row.get('heldout_dynamics_error', float('nan')):.3g}). Said once per run process.")
 
 
 def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
@@ -89,6 +114,7 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads) 
                  leave=False, disable=not (progress and tty), dynamic_ncols=True)
     agent.on_batches = inner.update
     done_now = 0
+    warned = False
     try:
         while agent.episode < config.episodes:
             inner.reset()
@@ -102,6 +128,9 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads) 
                             skip=row["skipped_behaviour_batches"] + row["skipped_model_batches"])
             if not tty and progress:
                 tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+            if not warned and (msg := imagined_value_warning(row, config, agent.episode)):
+                tqdm.write(msg, file=sys.stderr)
+                warned = True
             done_now += 1
             if stop_after is not None and done_now >= stop_after:
                 break
