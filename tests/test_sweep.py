@@ -464,3 +464,24 @@ def test_the_driver_moves_a_finished_run_without_checkpoint_aside(ray_session, t
     assert len(kept) == 1 and (kept[0] / "DONE").exists()
     assert [r["eval_return"] for r in RunDir(kept[0], tensorboard=False).read_metrics()] == [7.0]
     assert "no checkpoint to extend: starting over" in capsys.readouterr().err
+
+
+def test_dry_run_counts_local_slots_only(tmp_path, capsys, monkeypatch):
+    """--num-cpus / --cpus-per-run runs at a time on the local Ray instance; a cluster's size
+    (--address or RAY_ADDRESS without --local) is not known here, so no wall-clock bound."""
+    from physmbrl.cli import main
+
+    out = tmp_path / "s"
+    _timed_run(out / "pendulum" / "mbrl-dnn" / "seed0", [1000.0, 2000.0, 3000.0], checkpoint=True)
+    argv = ["sweep", "--systems", "pendulum", "--methods", "mbrl-dnn", "--seeds", "0,1", "--episodes", "5",
+            "--out", str(out), "--num-cpus", "4", "--cpus-per-run", "2", "--dry-run"]
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    assert main(argv) == 0
+    last = capsys.readouterr().out.splitlines()[-1]
+    # 2 x 1000 s left for seed 0, 5 x 1000 s for seed 1; at 2 at a time the longer run bounds it
+    assert last == "left: 2 of 2 runs, ~1.9 run-hours; at 2 at a time, at least ~1.4 h"
+    monkeypatch.setenv("RAY_ADDRESS", "ray://head:10001")
+    assert main(argv) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "left: 2 of 2 runs, ~1.9 run-hours"
+    assert main(argv + ["--local"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].endswith("at 2 at a time, at least ~1.4 h")
