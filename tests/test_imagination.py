@@ -236,3 +236,51 @@ def test_load_policy_sac_run_is_sb3_deterministic_and_differentiable(tmp_path):
         fd = (policy_jacobian(policy, S + e, lambda St: observation_torch(system, St), need_jacobian=False)[0]
               - policy_jacobian(policy, S - e, lambda St: observation_torch(system, St), need_jacobian=False)[0]) / (2 * eps)
         np.testing.assert_allclose(dA[:, :, j], fd, atol=2e-3)
+
+
+def _rk2_reference(system, q0, v0, actions):
+    """(T+1, B, n) positions and velocities of the compiled RK2 step under actions (T, B, m)."""
+    from physmbrl.symbolic import compile_step
+
+    step = compile_step(system, "rk2", compile=False)
+    n = system.n
+    s = np.concatenate([q0, v0], axis=-1)
+    Q, V = [q0], [v0]
+    with np.errstate(all="ignore"):
+        for a in actions:
+            s = step(s, np.clip(a, -1, 1))
+            Q.append(s[:, :n]), V.append(s[:, n:])
+    return np.stack(Q), np.stack(V)
+
+
+def test_the_rk2_reference_is_trusted_at_the_papers_speeds_and_not_at_a_spin():
+    """A policy that spins the acrobot's second link at 150 rad/s (as the damped acrobot's
+    diverged MBRL-DNN run did) takes dt = 0.01 s outside RK2's stable range: the reference
+    grows without bound while the environment's RK4 step stays near the start speed.  Such a
+    start must be marked, the ordinary ones not."""
+    from physmbrl.analysis.imagination import reference_agrees
+    from physmbrl.sim import Simulator
+
+    from physmbrl.system import load_system
+
+    system = load_system("acrobot_damped")
+    rng = np.random.default_rng(0)
+    B, T = 64, 16
+    q0 = rng.uniform(-np.pi, np.pi, (B, 2))
+    v0 = rng.uniform(-5, 5, (B, 2))
+    v0[0] = (42.36, -149.64)  # the worst replay start of that run
+    q0[0] = (2.817, -0.489)
+    actions = rng.uniform(-1, 1, (T, B, 1))
+    Q, V = _rk2_reference(system, q0, v0, actions)
+    ok = reference_agrees(system, Q, V, actions)
+    assert ok[1:].all() and not ok[0]
+    assert not np.isfinite(V[-1, 0]).all() or np.abs(V[-1, 0]).max() > 1e3  # the reference blew up
+    sim, q, v = Simulator(system), q0[:1].copy(), v0[:1].copy()
+    for a in actions[:, :1]:
+        r = sim.step_batch(q, v, system.torques(a))
+        q, v = r.q, r.v
+    assert np.abs(v).max() < 300  # the environment's RK4 step did not
+    # a wrong reference at ordinary speeds is caught too: one velocity off by 10 % at one step
+    V2 = V.copy()
+    V2[5, 3, 1] = V2[5, 3, 1] * 1.1 + 1.0
+    assert not reference_agrees(system, Q, V2, actions)[3]

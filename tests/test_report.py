@@ -336,3 +336,21 @@ def test_finished_only_analyses_the_finished_runs_alone(tmp_path, monkeypatch):
     assert not (tmp_path / "pendulum" / "sac" / "seed1" / "analysis" / "report_cache.json").exists()
     with pytest.raises(ValueError, match="compute must be"):
         report.build_table(tmp_path, compute="some")
+
+
+def test_starts_with_a_failed_reference_are_counted_beside_the_table(tmp_path):
+    """A run whose imagination analysis left starts out (the RK2 reference failed there) says
+    how many under the table; old caches without the count read as none left out."""
+    _run(tmp_path, "acrobot", 0, [T])
+    _run(tmp_path, "acrobot", 1, [T])
+    _run(tmp_path, "pendulum", 0, [T])
+    for seed, n in ((0, 826), (1, 4)):
+        f = tmp_path / "acrobot" / "sac" / f"seed{seed}" / "analysis" / "report_cache.json"
+        c = json.loads(f.read_text())
+        f.write_text(json.dumps({**c, "unreliable_starts": n}))
+    rows, _ = report.build_table(tmp_path, episodes=EPISODES, n_starts=N_STARTS)
+    by = {r["system"]: r for r in rows}
+    assert by["acrobot"]["unreliable_starts"] == 830 and by["pendulum"]["unreliable_starts"] == 0
+    md = report.to_markdown(rows, EPISODES, N_STARTS)
+    assert "acrobot sac: the trajectory error leaves out 830 of the seeds' 200 starts" in md
+    assert "pendulum sac: the trajectory error" not in md

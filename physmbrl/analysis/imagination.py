@@ -11,6 +11,10 @@ For a trained MBRL run (:func:`analyze_run`):
 3. The true trajectory starts at the same state and is stepped with the *same* actions
    (clipped as the environment does) by the exact Ralston RK2 step compiled from the
    Pinocchio model (:mod:`physmbrl.symbolic`).
+   Where that reference cannot be trusted (:func:`reference_agrees`: its velocities leave
+   the environment's own RK4 step's by more than ``REFERENCE_RTOL``, or turn non-finite; a
+   policy that spins a link at 150 rad/s takes dt = 0.01 s outside RK2's stable range), the
+   start is left out of the state and trajectory errors, and counted (``n_unreliable``).
 4. Per time step t = 1..T, means over the starts of
    - the energy error |E(s_t) - E(s_{t-1}) - W_{t-1}| on the imagined trajectory (W the
      actuators' work over the step, zero-order hold), beside the same quantity on the true
@@ -38,12 +42,15 @@ import numpy as np
 
 N_STARTS = 10_000
 HORIZON = 16
+# the RK2 reference's velocities may differ from the environment's RK4 step's by this much
+# (relative to 1 + |v|) at every step; at the paper's speeds they agree to ~1e-4
+REFERENCE_RTOL = 0.05
 
 PER_STEP_FIELDS = ["run", "system", "method", "t", "time_s", "state_error", "state_error_std", "energy_error",
                    "energy_error_std", "energy_error_true", "energy_error_cumulative"]
 SUMMARY_FIELDS = ["run", "system", "method", "n_starts", "horizon", "trajectory_error", "trajectory_error_std",
                   "state_error_final", "energy_error_mean", "energy_error_true_mean", "dynamics_error",
-                  "reward_error", "n_heldout", "heldout_source", "env_steps"]
+                  "reward_error", "n_heldout", "heldout_source", "env_steps", "n_unreliable"]
 
 
 @dataclass
@@ -68,6 +75,7 @@ class ImaginationResult:
     n_heldout: int
     heldout_source: str
     env_steps: int | None = None
+    n_unreliable: int = 0  # starts left out: the RK2 reference failed there (reference_agrees)
     extra: dict = field(default_factory=dict)
 
     @property
@@ -89,7 +97,7 @@ class ImaginationResult:
                 "energy_error_true_mean": float(np.mean(self.energy_error_true)),
                 "dynamics_error": self.dynamics_error, "reward_error": self.reward_error,
                 "n_heldout": self.n_heldout, "heldout_source": self.heldout_source,
-                "env_steps": "" if self.env_steps is None else self.env_steps}
+                "env_steps": "" if self.env_steps is None else self.env_steps, "n_unreliable": self.n_unreliable}
 
 
 class Predictor:
@@ -111,6 +119,27 @@ class Predictor:
             return self.model(obs, action)
 
 
+def reference_agrees(system, q_true: np.ndarray, v_true: np.ndarray, actions: np.ndarray,
+                     rtol: float = REFERENCE_RTOL) -> np.ndarray:
+    """(B,) True where the RK2 reference trajectories (T+1, B, n) follow the environment's own
+    RK4 step under the same actions (T, B, m): every step's velocities within ``rtol`` of it
+    (relative to 1 + |v|), and finite.  False marks a start whose "truth" is the reference
+    integrator's own failure, not the system's motion."""
+    from ..sim import Simulator
+
+    sim = Simulator(system)  # the environment's integrator and friction law
+    q, v = np.array(q_true[0], dtype=float), np.array(v_true[0], dtype=float)
+    ok = np.isfinite(q).all(-1) & np.isfinite(v).all(-1)
+    with np.errstate(all="ignore"):
+        for t in range(actions.shape[0]):
+            r = sim.step_batch(np.nan_to_num(q), np.nan_to_num(v), system.torques(actions[t]), check=False)
+            q, v = r.q, r.v
+            ref = v_true[t + 1]
+            gap = np.abs(ref - v).max(-1)
+            ok &= np.isfinite(ref).all(-1) & np.isfinite(v).all(-1) & (gap <= rtol * (1.0 + np.abs(v).max(-1)))
+    return ok
+
+
 def imagined_vs_true(system, dynamics, policy, start_obs, horizon: int = HORIZON, *, task=None, true_step=None,
                      batch: int = 2500):
     """Imagine from ``start_obs`` (B, obs_dim) with (dynamics, policy); compare with the true RK2 step.
@@ -118,7 +147,7 @@ def imagined_vs_true(system, dynamics, policy, start_obs, horizon: int = HORIZON
     Returns the :class:`~physmbrl.analysis.trajectory_check.TrajectoryComparison` arrays
     concatenated over chunks of ``batch`` starts, as a dict: ``state_error`` (T, B),
     ``energy_error`` (T, B), ``energy_error_true`` (T, B), ``energy_error_cumulative`` (T,)
-    (batch mean), ``actions`` (T, B, m).
+    (batch mean), ``actions`` (T, B, m), ``reference_ok`` (B,) (:func:`reference_agrees`).
     """
     from ..symbolic import compile_step
     from .trajectory_check import compare_trajectories
@@ -136,7 +165,8 @@ def imagined_vs_true(system, dynamics, policy, start_obs, horizon: int = HORIZON
             "energy_error": np.concatenate([p.energy_error_per_trajectory for p in parts], axis=1),
             "energy_error_true": np.concatenate([p.energy_error_true_per_trajectory for p in parts], axis=1),
             "energy_error_cumulative": sum(wi * p.energy_error_cumulative for wi, p in zip(w, parts)) / w.sum(),
-            "actions": np.concatenate([p.actions for p in parts], axis=1)}
+            "actions": np.concatenate([p.actions for p in parts], axis=1),
+            "reference_ok": np.concatenate([reference_agrees(system, p.q_true, p.v_true, p.actions) for p in parts])}
 
 
 def heldout_errors(dynamics, reward_model, transitions: dict) -> tuple[float, float]:
@@ -174,18 +204,23 @@ def analyze_run(run_dir, n_starts: int = N_STARTS, horizon: int = HORIZON, seed:
         held = {key: v[-k:] for key, v in replay.items()}
         source = "replay-tail"
     dyn_err, rew_err = heldout_errors(run.dynamics, run.reward_model, held)
-    traj = res["state_error"].sum(axis=0)
+    ok = res["reference_ok"]
+    if not ok.any():
+        raise ValueError(f"{run_dir}: the RK2 reference diverges from the environment's step at every one of "
+                         f"the {len(ok)} replay starts; no trajectory error can be measured")
+    state_error = res["state_error"][:, ok]  # the model against a reference that holds
+    traj = state_error.sum(axis=0)
     model = getattr(run.config, "model", "lnn")
     env_steps = run.counters.get("env_steps") if getattr(run, "counters", None) else None
     return ImaginationResult(
         run=name or str(run_dir), system=system.name, method=f"mbrl-{model}", dt=system.dt,
-        state_error=res["state_error"].mean(axis=1), state_error_std=res["state_error"].std(axis=1),
+        state_error=state_error.mean(axis=1), state_error_std=state_error.std(axis=1),
         energy_error=res["energy_error"].mean(axis=1), energy_error_std=res["energy_error"].std(axis=1),
-        energy_error_true=res["energy_error_true"].mean(axis=1),
+        energy_error_true=res["energy_error_true"][:, ok].mean(axis=1),
         energy_error_cumulative=res["energy_error_cumulative"], trajectory_error=float(traj.mean()),
         trajectory_error_std=float(traj.std()), dynamics_error=dyn_err, reward_error=rew_err,
         n_starts=int(n_starts), n_heldout=int(len(held["obs"])), heldout_source=source,
-        env_steps=None if env_steps is None else int(env_steps))
+        env_steps=None if env_steps is None else int(env_steps), n_unreliable=int((~ok).sum()))
 
 
 def write_csv(results: list[ImaginationResult], out_dir) -> tuple[Path, Path]:

@@ -80,10 +80,10 @@ SOLVED_FRACTION = 0.5
 METHOD_ORDER = list(METHODS)  # Table 1's order
 EQUAL_STEPS = 150_000
 CACHE_VERSION = 3  # 2: the imagined energy error; 3: the whole-episode MLE (older caches are recomputed)
-CACHED = ("mle", "mle_whole_episode", "reached", "trajectory_error", "energy_error", "error")
+CACHED = ("mle", "mle_whole_episode", "reached", "trajectory_error", "energy_error", "error", "unreliable_starts")
 COLUMNS = ["system", "method", "seeds", "seeds_left_out", "seeds_failed", "steps", "dynamics_error", "reward_error", "average_return", "solved",
            "goal_reached", "finite_time_mle", "finite_time_mle_std", "mle_whole_episode", "system_mle",
-           "trajectory_error", "energy_error", "wall_hours",
+           "trajectory_error", "unreliable_starts", "energy_error", "wall_hours",
            "paper_steps", "paper_dynamics_error", "paper_reward_error", "paper_average_return", "paper_solved",
            "paper_system_mle", "paper_trajectory_error"]
 
@@ -103,7 +103,8 @@ RULES = (
     "from the episode start to the goal (or the episode end), mean over {episodes} episodes per seed and over "
     "seeds; MLE, whole episode: the same episodes' estimate over the whole episode, ignoring the goal (the "
     "balancing phase included); system MLE: mean over methods (of the goal-cut estimate). Trajectory error: sum over 16 imagined steps of the L1 state error, "
-    "{n_starts} replay starts. Energy error [J]: on the same imagined trajectories, the mean over steps and starts "
+    "{n_starts} replay starts (those where the RK2 reference does not follow the environment's RK4 step are left out, "
+    "counted under the table). Energy error [J]: on the same imagined trajectories, the mean over steps and starts "
     "of |E(s_t) - E(s_t-1) - W_t-1|, W the actuators' work minus the work joint friction dissipates (zero in a "
     "model that conserves energy exactly; the paper's section on imaginary trajectories).")
 
@@ -228,7 +229,7 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
            "dynamics_error": _num(last.get("heldout_dynamics_error")),
            "reward_error": _num(last.get("heldout_reward_error")),
            "mle": [], "mle_whole_episode": [], "reached": [], "trajectory_error": float("nan"),
-           "energy_error": float("nan"), "error": ""}
+           "energy_error": float("nan"), "error": "", "unreliable_starts": 0}
     ck = info.path / "checkpoint.pt"
     cache_file = info.path / "analysis" / "report_cache.json"
     # The cache is of the run's final policy and models: the parameters and the steps reached name
@@ -263,6 +264,7 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
             loaded = lp.loaded if lp.method.startswith("mbrl") else None  # the checkpoint is read once
             im = analyze_run(info.path, n_starts=n_starts, seed=seed, loaded=loaded)
             out["trajectory_error"], out["energy_error"] = im.trajectory_error, float(np.mean(im.energy_error))
+            out["unreliable_starts"] = im.n_unreliable  # left out: the RK2 reference failed there
     except Exception as err:  # noqa: BLE001 - one bad run must not stop the table
         out["error"] = f"{type(err).__name__}: {err}"
     try:
@@ -352,6 +354,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
             "finite_time_mle_std": float(np.std(mle)) if mle else float("nan"),
             "trajectory_error": nanmean([v["trajectory_error"] for v in vs]),
             "energy_error": nanmean([v["energy_error"] for v in vs]),
+            "unreliable_starts": sum(int(v.get("unreliable_starts") or 0) for v in vs),
             "wall_hours": nanmean([v["wall_time"] for v in vs]) / 3600,
             "wall_hours_left_out": left_out_hours[(system, method)],
             **_paper_values(system, method),
@@ -439,6 +442,12 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
     if totals:
         lines += ["", "Wall time of all runs per system (one core each): "
                   + ", ".join(_total(k, v) for k, v in totals.items()) + "."]
+    for r in rows:
+        if r.get("unreliable_starts") and "@" not in r["method"]:
+            lines += ["", f"{r['system']} {r['method']}: the trajectory error leaves out {r['unreliable_starts']} of the "
+                      f"seeds' {r['seeds'] * n_starts:,} starts, where the RK2 reference does not follow the "
+                      "environment's RK4 step (physmbrl.analysis.imagination.reference_agrees): its own failure, "
+                      "e.g. at the speeds of a policy spinning a link, not the system's motion."]
     return "\n".join(lines) + "\n\n" + rules(episodes, n_starts) + "\n"
 
 
