@@ -43,7 +43,8 @@ def imagined_value_warning(row: dict, config: MBRLConfig, episode: int) -> str |
     return (f"physmbrl: episode {episode}: the imagined returns average {imagined:.3g}, above any true "
             f"return ({bound:g}: rewards <= {REWARD_MAX:g}, gamma {config.gamma:g}); the policy is exploiting "
             f"the learned models' errors (critic loss {row.get('critic_loss', float('nan')):.3g}, held-out "
-            f"dynamics error {row.get('heldout_dynamics_error', float('nan')):.3g}). Said once per run process.")
+            f"dynamics error {row.get('heldout_dynamics_error', float('nan')):.3g}). Early in training this is often "
+            f"transient; a run in which it persists may not recover. Said once per run process.")
 
 
 def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
