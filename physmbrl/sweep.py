@@ -222,25 +222,29 @@ def _aside(spec: RunSpec, tag: str) -> Path:
     return stale
 
 
+def _seconds_per_episode(rows: list[dict]) -> float | None:
+    """:func:`episode_seconds` of metrics rows already read."""
+    import math
+    from statistics import median_high
+
+    def finite(x) -> bool:
+        return isinstance(x, (int, float)) and math.isfinite(x)
+
+    d = [b["wall_time"] - a["wall_time"] for a, b in zip(rows, rows[1:])
+         if finite(a.get("wall_time")) and finite(b.get("wall_time")) and b["wall_time"] > a["wall_time"]
+         and ("actor_loss" not in b or finite(b["actor_loss"]))]
+    return median_high(d[-20:]) if d else None
+
+
 def episode_seconds(path: str | os.PathLike) -> float | None:
     """Median wall-clock seconds per episode over a run's last 20 learning episodes
     (metrics.csv's ``wall_time``), or None with fewer than one timed.  A SAC run's warm-up
     episodes (random actions, no gradient step: ``actor_loss`` not yet finite) take a fraction of
     a learning episode and are left out.  The median ignores one long gap (a pause, a machine
     that was busy for a while)."""
-    import math
-
     from .runlog import RunDir
 
-    def finite(x) -> bool:
-        return isinstance(x, (int, float)) and math.isfinite(x)
-
-    rows = RunDir(path, tensorboard=False).read_metrics()
-    d = [b["wall_time"] - a["wall_time"] for a, b in zip(rows, rows[1:])
-         if finite(a.get("wall_time")) and finite(b.get("wall_time")) and b["wall_time"] > a["wall_time"]
-         and ("actor_loss" not in b or finite(b["actor_loss"]))]
-    d = sorted(d[-20:])
-    return d[len(d) // 2] if d else None
+    return _seconds_per_episode(RunDir(path, tensorboard=False).read_metrics())
 
 
 def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None = None
@@ -250,17 +254,20 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
     median of the plan's runs of the same system and method (``"same"``), else of the same method
     on other systems (``"other systems"``: a rough guess, episode times grow with the system).
     (0, "done") for a finished run, (None, "") where nothing in the plan times the method."""
+    from statistics import median_high
+
+    from .runlog import RunDir
+
     states = states or {s.key: _state(s) for s in specs}
-    own = {s.key: episode_seconds(s.path) for s in specs if (Path(s.path) / "metrics.csv").exists()}
+    rows = {s.key: RunDir(s.path, tensorboard=False).read_metrics() for s in specs
+            if (Path(s.path) / "metrics.csv").exists()}  # each run's metrics, read once
+    own = {k: _seconds_per_episode(r) for k, r in rows.items()}
     by_kind: dict[tuple[str, str], list[float]] = {}
     by_method: dict[str, list[float]] = {}
     for s in specs:
         if own.get(s.key) is not None:
             by_kind.setdefault((s.system, s.method), []).append(own[s.key])
             by_method.setdefault(s.method, []).append(own[s.key])
-
-    def median(xs: list[float]) -> float:
-        return sorted(xs)[len(xs) // 2]
 
     out: dict[str, tuple[float | None, str]] = {}
     for s in specs:
@@ -271,17 +278,14 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
         if own.get(s.key) is not None:
             sec, how = own[s.key], "own"
         elif (s.system, s.method) in by_kind:
-            sec, how = median(by_kind[(s.system, s.method)]), "same"
+            sec, how = median_high(by_kind[(s.system, s.method)]), "same"
         elif s.method in by_method:
-            sec, how = median(by_method[s.method]), "other systems"
+            sec, how = median_high(by_method[s.method]), "other systems"
         else:
             out[s.key] = (None, "")
             continue
-        done = 0
-        if state == "resume":
-            from .runlog import RunDir
-            done = len(RunDir(s.path, tensorboard=False).read_metrics())
         # metrics.csv has one row per learning episode (an MBRL run's random episodes are in its first)
+        done = len(rows.get(s.key, ())) if state == "resume" else 0
         out[s.key] = (max(0, s.episodes - done) * sec / 3600, how)
     return out
 

@@ -354,7 +354,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
             "finite_time_mle_std": float(np.std(mle)) if mle else float("nan"),
             "trajectory_error": nanmean([v["trajectory_error"] for v in vs]),
             "energy_error": nanmean([v["energy_error"] for v in vs]),
-            "unreliable_starts": sum(int(v.get("unreliable_starts") or 0) for v in vs),
+            "unreliable_starts": sum(v["unreliable_starts"] for v in vs),
             "wall_hours": nanmean([v["wall_time"] for v in vs]) / 3600,
             "wall_hours_left_out": left_out_hours[(system, method)],
             **_paper_values(system, method),

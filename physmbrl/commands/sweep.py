@@ -72,8 +72,8 @@ def run(args) -> int:
     if args.dry_run:
         # runs at a time on the local Ray instance (a cluster's capacity is not known here)
         local = args.local or not (args.address or os.environ.get("RAY_ADDRESS"))
-        slots = int((args.num_cpus or os.cpu_count() or 1) // args.cpus_per_run) if local else None
-        for line in sw.describe_plan(specs, runs_at_once=max(1, slots) if slots is not None else None):
+        slots = max(1, int((args.num_cpus or os.cpu_count() or 1) // args.cpus_per_run)) if local else None
+        for line in sw.describe_plan(specs, runs_at_once=slots):
             print(line)
         return 0
     address = None if args.local else (args.address or os.environ.get("RAY_ADDRESS") or None)
