@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from physmbrl.analysis.trajectory_check import compare_trajectories, energy_balance_error
+from physmbrl.analysis.trajectory_check import UnreliableReferenceWarning, compare_trajectories, energy_balance_error
 from physmbrl.env import URDF_DIR
 from physmbrl.errors import ShapeError
 from physmbrl.sim import Simulator
@@ -71,7 +71,11 @@ def test_exact_model_has_zero_error(steps, name):
     rng = np.random.default_rng(0)
     obs0 = start(s, 32, rng)
     acts = rng.uniform(-1.2, 1.2, (16, 32, s.n_actuators))  # some outside [-1, 1]: clipped by both
-    res = compare_trajectories(s, SimulatorModel(s), obs0, acts, true_step=steps[name])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnreliableReferenceWarning)  # ordinary speeds: the reference holds
+        res = compare_trajectories(s, SimulatorModel(s), obs0, acts, true_step=steps[name])
+    assert res.reference_ok.shape == (32,) and res.reference_ok.all()
+    assert res.summary()["unreliable_starts"] == 0
     assert res.state_error.shape == (16,) and res.obs_model.shape == (17, 32, SwingUpTask(s).obs_dim)
     assert res.state_error.max() <= 1e-10
     assert res.trajectory_error <= 1e-9
@@ -102,6 +106,30 @@ def test_cart_offset_gives_closed_form_errors(steps):
     dev = np.abs(res.energy_error_per_trajectory - np.abs(tau_x * delta))
     assert (dev <= res.energy_error_true_per_trajectory + 1e-9).all()
     assert res.energy_error.mean() > 0.1
+
+
+def test_a_spinning_start_is_marked_and_warned_about(steps):
+    """At ~150 rad/s the acrobot's RK2 reference at dt = 0.01 s is unstable: its "truth" is
+    the integrator's failure.  compare_trajectories must mark exactly that start, count it in
+    the summary and warn; with the check off it marks nothing."""
+    s = load("acrobot")
+    task = SwingUpTask(s)
+    rng = np.random.default_rng(4)
+    q0 = rng.uniform(-1, 1, (6, 2))
+    v0 = rng.uniform(-3, 3, (6, 2))
+    q0[2], v0[2] = (2.817, -0.489), (42.36, -149.64)
+    obs0 = task.observation(q0, v0)
+    acts = rng.uniform(-1, 1, (16, 6, 1))
+    with pytest.warns(UnreliableReferenceWarning, match="at 1 of 6 starts"):
+        res = compare_trajectories(s, lambda o, a: o.clone(), obs0, acts, true_step=steps["acrobot"])
+    np.testing.assert_array_equal(res.reference_ok, [True, True, False, True, True, True])
+    assert res.summary()["unreliable_starts"] == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnreliableReferenceWarning)
+        off = compare_trajectories(s, lambda o, a: o.clone(), obs0, acts, true_step=steps["acrobot"],
+                                   check_reference=False)
+    assert off.reference_ok is None and "unreliable_starts" not in off.summary()
+    np.testing.assert_array_equal(off.q_true, res.q_true)
 
 
 def test_identity_model(steps):

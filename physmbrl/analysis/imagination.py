@@ -35,16 +35,16 @@ or any other torch callable under ``torch.no_grad``.
 from __future__ import annotations
 
 import csv
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .trajectory_check import REFERENCE_RTOL, reference_agrees  # noqa: F401  (re-exported: step 3)
+
 N_STARTS = 10_000
 HORIZON = 16
-# the RK2 reference's velocities may differ from the environment's RK4 step's by this much
-# (relative to 1 + |v|) at every step; at the paper's speeds they agree to ~1e-4
-REFERENCE_RTOL = 0.05
 
 PER_STEP_FIELDS = ["run", "system", "method", "t", "time_s", "state_error", "state_error_std", "energy_error",
                    "energy_error_std", "energy_error_true", "energy_error_cumulative"]
@@ -119,27 +119,6 @@ class Predictor:
             return self.model(obs, action)
 
 
-def reference_agrees(system, q_true: np.ndarray, v_true: np.ndarray, actions: np.ndarray,
-                     rtol: float = REFERENCE_RTOL) -> np.ndarray:
-    """(B,) True where the RK2 reference trajectories (T+1, B, n) follow the environment's own
-    RK4 step under the same actions (T, B, m): every step's velocities within ``rtol`` of it
-    (relative to 1 + |v|), and finite.  False marks a start whose "truth" is the reference
-    integrator's own failure, not the system's motion."""
-    from ..sim import Simulator
-
-    sim = Simulator(system)  # the environment's integrator and friction law
-    q, v = np.array(q_true[0], dtype=float), np.array(v_true[0], dtype=float)
-    ok = np.isfinite(q).all(-1) & np.isfinite(v).all(-1)
-    with np.errstate(all="ignore"):
-        for t in range(actions.shape[0]):
-            r = sim.step_batch(np.nan_to_num(q), np.nan_to_num(v), system.torques(actions[t]), check=False)
-            q, v = r.q, r.v
-            ref = v_true[t + 1]
-            gap = np.abs(ref - v).max(-1)
-            ok &= np.isfinite(ref).all(-1) & np.isfinite(v).all(-1) & (gap <= rtol * (1.0 + np.abs(v).max(-1)))
-    return ok
-
-
 def imagined_vs_true(system, dynamics, policy, start_obs, horizon: int = HORIZON, *, task=None, true_step=None,
                      batch: int = 2500):
     """Imagine from ``start_obs`` (B, obs_dim) with (dynamics, policy); compare with the true RK2 step.
@@ -150,15 +129,17 @@ def imagined_vs_true(system, dynamics, policy, start_obs, horizon: int = HORIZON
     (batch mean), ``actions`` (T, B, m), ``reference_ok`` (B,) (:func:`reference_agrees`).
     """
     from ..symbolic import compile_step
-    from .trajectory_check import compare_trajectories
+    from .trajectory_check import UnreliableReferenceWarning, compare_trajectories
 
     start_obs = np.asarray(start_obs, dtype=float)
     true_step = true_step or compile_step(system, "rk2")
     model = Predictor(dynamics)
     parts = []
     for i in range(0, len(start_obs), batch):
-        c = compare_trajectories(system, model, start_obs[i:i + batch], policy=policy, horizon=horizon,
-                                 task=task, true_step=true_step, policy_input="model")
+        with warnings.catch_warnings():  # counted instead (n_unreliable) and left out by the caller
+            warnings.simplefilter("ignore", UnreliableReferenceWarning)
+            c = compare_trajectories(system, model, start_obs[i:i + batch], policy=policy, horizon=horizon,
+                                     task=task, true_step=true_step, policy_input="model")
         parts.append(c)
     w = np.array([p.actions.shape[1] for p in parts], dtype=float)
     return {"state_error": np.concatenate([p.state_error_per_trajectory for p in parts], axis=1),
@@ -166,7 +147,7 @@ def imagined_vs_true(system, dynamics, policy, start_obs, horizon: int = HORIZON
             "energy_error_true": np.concatenate([p.energy_error_true_per_trajectory for p in parts], axis=1),
             "energy_error_cumulative": sum(wi * p.energy_error_cumulative for wi, p in zip(w, parts)) / w.sum(),
             "actions": np.concatenate([p.actions for p in parts], axis=1),
-            "reference_ok": np.concatenate([reference_agrees(system, p.q_true, p.v_true, p.actions) for p in parts])}
+            "reference_ok": np.concatenate([p.reference_ok for p in parts])}
 
 
 def heldout_errors(dynamics, reward_model, transitions: dict) -> tuple[float, float]:

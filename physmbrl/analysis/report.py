@@ -446,7 +446,7 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
         if r.get("unreliable_starts") and "@" not in r["method"]:
             lines += ["", f"{r['system']} {r['method']}: the trajectory error leaves out {r['unreliable_starts']} of the "
                       f"seeds' {r['seeds'] * n_starts:,} starts, where the RK2 reference does not follow the "
-                      "environment's RK4 step (physmbrl.analysis.imagination.reference_agrees): its own failure, "
+                      "environment's RK4 step (physmbrl.analysis.trajectory_check.reference_agrees): its own failure, "
                       "e.g. at the speeds of a policy spinning a link, not the system's motion."]
     return "\n".join(lines) + "\n\n" + rules(episodes, n_starts) + "\n"
 

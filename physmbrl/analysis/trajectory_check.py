@@ -30,6 +30,12 @@ Definitions (t = 1..T, b over the batch, k over observation components):
   measured against.  ``energy_error_cumulative`` is |E_t - E_0 - sum_{s<t} W_s|.  With joint
   friction W_t also subtracts the work friction dissipates (trapezoid rule on its power).
 
+The reference itself is checked (:func:`reference_agrees`, ``reference_ok``): at dt = 0.01 s
+the RK2 step is only conditionally stable, and from a start spinning a link at ~150 rad/s its
+"truth" grows without bound while the environment's RK4 step does not.  Such starts are
+marked, counted in :meth:`TrajectoryComparison.summary` and warned about
+(:class:`UnreliableReferenceWarning`); their errors measure the reference, not the model.
+
 Inputs may be numpy arrays or torch tensors; outputs are numpy arrays.
 """
 
@@ -38,13 +44,25 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
+import warnings
+
 import numpy as np
 
 from ..errors import ShapeError
 from ..system import System
 from ..tasks import SwingUpTask
 
-__all__ = ["TrajectoryComparison", "compare_trajectories", "energy_balance_error"]
+__all__ = ["TrajectoryComparison", "UnreliableReferenceWarning", "compare_trajectories", "energy_balance_error",
+           "reference_agrees", "REFERENCE_RTOL"]
+
+# the RK2 reference's velocities may differ from the environment's RK4 step's by this much
+# (relative to 1 + |v|) at every step; at the paper's speeds they agree to ~1e-4
+REFERENCE_RTOL = 0.05
+
+
+class UnreliableReferenceWarning(RuntimeWarning):
+    """Some starts' RK2 reference left the environment's RK4 step (:func:`reference_agrees`):
+    their errors measure the reference integrator's failure, not the model."""
 
 
 @dataclass
@@ -69,6 +87,7 @@ class TrajectoryComparison:
     energy_error_per_trajectory: np.ndarray
     energy_error_true_per_trajectory: np.ndarray
     energy_error_cumulative: np.ndarray
+    reference_ok: np.ndarray | None = None  # (B,) the reference holds there; None: not checked
     extra: dict = field(default_factory=dict)
 
     @property
@@ -96,8 +115,9 @@ class TrajectoryComparison:
         return self.energy_error_true_per_trajectory.mean(axis=1)
 
     def summary(self) -> dict[str, float]:
-        """Scalars for logs and tables."""
-        return {
+        """Scalars for logs and tables (over all starts; ``unreliable_starts`` counts those
+        whose reference failed, when it was checked)."""
+        out = {
             "horizon": int(self.horizon),
             "batch": int(self.actions.shape[1]),
             "state_error_mean": float(self.state_error.mean()),
@@ -107,6 +127,9 @@ class TrajectoryComparison:
             "energy_error_true_mean": float(self.energy_error_true.mean()),
             "energy_error_cumulative_final": float(self.energy_error_cumulative[-1]),
         }
+        if self.reference_ok is not None:
+            out["unreliable_starts"] = int((~self.reference_ok).sum())
+        return out
 
 
 def _to_numpy(x) -> np.ndarray:
@@ -140,10 +163,31 @@ def energy_balance_error(system: System, q: np.ndarray, v: np.ndarray, tau: np.n
     return err, W, cum
 
 
+def reference_agrees(system: System, q_true: np.ndarray, v_true: np.ndarray, actions: np.ndarray,
+                     rtol: float = REFERENCE_RTOL) -> np.ndarray:
+    """(B,) True where the RK2 reference trajectories (T+1, B, n) follow the environment's own
+    RK4 step under the same actions (T, B, m): every step's velocities within ``rtol`` of it
+    (relative to 1 + |v|), and finite.  False marks a start whose "truth" is the reference
+    integrator's own failure, not the system's motion."""
+    from ..sim import Simulator
+
+    sim = Simulator(system)  # the environment's integrator and friction law
+    q, v = np.array(q_true[0], dtype=float), np.array(v_true[0], dtype=float)
+    ok = np.isfinite(q).all(-1) & np.isfinite(v).all(-1)
+    with np.errstate(all="ignore"):
+        for t in range(actions.shape[0]):
+            r = sim.step_batch(np.nan_to_num(q), np.nan_to_num(v), system.torques(actions[t]), check=False)
+            q, v = r.q, r.v
+            ref = v_true[t + 1]
+            gap = np.abs(ref - v).max(-1)
+            ok &= np.isfinite(ref).all(-1) & np.isfinite(v).all(-1) & (gap <= rtol * (1.0 + np.abs(v).max(-1)))
+    return ok
+
+
 def compare_trajectories(system: System, model, obs0, actions=None, policy: Callable | None = None,
                          horizon: int = 16, *, task: SwingUpTask | None = None, true_step=None,
                          policy_input: str = "model", dtype=None, device=None,
-                         compile: bool | str = "auto") -> TrajectoryComparison:
+                         compile: bool | str = "auto", check_reference: bool = True) -> TrajectoryComparison:
     """Roll ``model`` and the true RK2 step for ``horizon`` steps from ``obs0``; compare.
 
     Parameters
@@ -163,6 +207,8 @@ def compare_trajectories(system: System, model, obs0, actions=None, policy: Call
     policy_input : ``"model"`` (act on the imagined observation) or ``"true"``.
     dtype, device : for the model's inputs; default the model's first parameter's, else
         float64 on the CPU.
+    check_reference : roll the environment's RK4 step beside the RK2 reference and mark the
+        starts where they part (``reference_ok``; :class:`UnreliableReferenceWarning` if any).
     """
     import torch
 
@@ -227,9 +273,15 @@ def compare_trajectories(system: System, model, obs0, actions=None, policy: Call
     state_err = np.abs(obs_m[1:] - obs_t[1:]).sum(axis=-1)
     e_m, w_m, cum_m = energy_balance_error(system, q_m, v_m, tau)
     e_t, w_t, _ = energy_balance_error(system, q_t, v_t, tau, dq=dq_t)
+    ok = reference_agrees(system, q_t, v_t, acts) if check_reference else None
+    if ok is not None and not ok.all():
+        warnings.warn(f"{system.name}: at {int((~ok).sum())} of {nb} starts the RK2 reference leaves the "
+                      f"environment's RK4 step (by more than {REFERENCE_RTOL:g} of 1 + |v|, or non-finite): "
+                      "there the errors measure the reference, not the model (see reference_ok)",
+                      UnreliableReferenceWarning, stacklevel=2)
     return TrajectoryComparison(obs_model=obs_m, obs_true=obs_t, q_model=q_m, v_model=v_m,
                                 q_true=q_t, v_true=v_t, actions=acts, work_model=w_m, work_true=w_t,
                                 state_error_per_trajectory=state_err,
                                 energy_error_per_trajectory=e_m,
                                 energy_error_true_per_trajectory=e_t,
-                                energy_error_cumulative=cum_m.mean(axis=1))
+                                energy_error_cumulative=cum_m.mean(axis=1), reference_ok=ok)
