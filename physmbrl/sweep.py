@@ -247,6 +247,22 @@ def episode_seconds(path: str | os.PathLike) -> float | None:
     return _seconds_per_episode(RunDir(path, tensorboard=False).read_metrics())
 
 
+def _rows_kept_on_resume(spec: RunSpec, rows: list) -> int:
+    """The metrics rows a resume keeps.  An MBRL run checkpoints after every episode; a SAC run
+    every ``checkpoint_every`` episodes, and its resume drops the rows past the checkpoint's
+    ``metrics_rows``.  An unreadable checkpoint keeps the rows' count: the resume itself will
+    say what is wrong with it."""
+    if spec.method != "sac":
+        return len(rows)
+    from .runlog import RunDir
+
+    try:
+        ck = RunDir(spec.path, tensorboard=False).load_checkpoint()
+        return min(len(rows), int(ck["metrics_rows"]))
+    except (ValueError, TypeError, KeyError):
+        return len(rows)
+
+
 def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None = None
                ) -> dict[str, tuple[float | None, str]]:
     """Per spec key, (the wall-clock hours its run still needs, how that was timed): the episodes
@@ -285,7 +301,7 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
             out[s.key] = (None, "")
             continue
         # metrics.csv has one row per learning episode (an MBRL run's random episodes are in its first)
-        done = len(rows.get(s.key, ())) if state == "resume" else 0
+        done = _rows_kept_on_resume(s, rows.get(s.key, [])) if state == "resume" else 0
         out[s.key] = (max(0, s.episodes - done) * sec / 3600, how)
     return out
 

@@ -368,6 +368,23 @@ def test_dry_run_estimates_the_hours_left_from_the_runs_own_and_like_timings(tmp
     assert sw.describe_plan(specs, runs_at_once=10)[-2].endswith(f"at 10 at a time, at least ~{1000 / 3600:.1f} h")
 
 
+def test_a_resumed_sac_run_is_estimated_from_its_checkpoint_not_its_last_row(tmp_path):
+    """SAC checkpoints every few episodes and its resume drops the rows past the checkpoint:
+    those episodes are still to run.  (An MBRL run checkpoints every episode: its rows count.)"""
+    specs = sw.plan(tmp_path, ["pendulum"], ["sac", "mbrl-dnn"], [0], episodes=30, steps=30_000)
+    by = {s.key: s for s in specs}
+    for key in ("pendulum/sac/seed0", "pendulum/mbrl-dnn/seed0"):
+        d = Path(by[key].path)
+        _timed_run(d, [60.0 * i for i in range(1, 18)])  # 17 rows, 60 s apart
+        RunDir(d, tensorboard=False).save_checkpoint({"episode": 10, "env_steps": 10_000, "metrics_rows": 10,
+                                                      "dir": "sac_ckpt_10"})
+    left = sw.hours_left(specs)
+    assert left["pendulum/sac/seed0"] == (pytest.approx((30 - 10) * 60 / 3600), "own")
+    assert left["pendulum/mbrl-dnn/seed0"] == (pytest.approx((30 - 17) * 60 / 3600), "own")
+    (Path(by["pendulum/sac/seed0"].path) / "checkpoint.pt").write_bytes(b"garbage")  # unreadable: rows count
+    assert sw.hours_left(specs)["pendulum/sac/seed0"] == (pytest.approx(13 * 60 / 3600), "own")
+
+
 def test_sac_warm_up_episodes_do_not_time_a_run(tmp_path):
     """SAC's first episodes (random actions, no gradient step, actor_loss NaN) take ~2 s against
     a learning episode's minutes; they must not set the seconds per episode."""
