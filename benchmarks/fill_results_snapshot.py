@@ -1,5 +1,5 @@
 """Rewrite the issue-5 snapshot in benchmarks/RESULTS.md from benchmarks/refresh_results.sh (run from the repo root)."""
-import re, subprocess, sys, time
+import subprocess, time
 out = subprocess.run(["bash", "benchmarks/refresh_results.sh"], capture_output=True, text=True, check=True).stdout
 lines = out.splitlines()
 i = next(k for k, l in enumerate(lines) if l.startswith("system "))

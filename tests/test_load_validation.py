@@ -415,8 +415,6 @@ def test_single_env_step_and_state_before_reset_are_clear_errors():
 def test_unphysical_inertia_can_be_downgraded_to_a_warning(tmp_path):
     """The escape hatch for published URDFs with unphysical links: the same tensor that is
     refused by default loads with a warning naming the link under unphysical_inertia='warn'."""
-    import warnings as _w
-
     from physmbrl.errors import PhysicsError
     from physmbrl.system import System
     text = (Path(__file__).resolve().parent.parent / "urdf" / "pendulum.urdf").read_text()

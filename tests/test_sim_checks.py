@@ -202,7 +202,7 @@ def test_mass_matrix_and_energy_check_shapes_and_take_lists(cartpole):
     ("kinetic_energy", ("q", "v")), ("potential_energy", ("q",)), ("link_positions", ("q",)),
 ])
 def test_every_single_state_quantity_checks_shapes_and_takes_lists(cartpole, method, args):
-    s, f = cartpole, getattr(cartpole, method)
+    f = getattr(cartpole, method)
     good = {"q": [0.1, 0.3], "v": [1.0, -0.5], "tau": [2.0, 0.0]}
     np.testing.assert_array_equal(f(*(good[a] for a in args)),
                                   f(*(np.array(good[a]) for a in args)))

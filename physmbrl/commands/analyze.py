@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 
 from .argtypes import Formatter, seed_int
 
