@@ -44,7 +44,8 @@ def cart_only(tmp_path_factory):
         '<inertia ixx="0.1" ixy="0" ixz="0" iyy="0.1" iyz="0" izz="0.1"/></inertial></link>'
         '<joint name="x" type="prismatic"><parent link="base"/><child link="cart"/>'
         '<axis xyz="1 0 0"/><limit lower="-10" upper="10" effort="1" velocity="10"/></joint></robot>')
-    return System(path)
+    with pytest.warns(UserWarning, match="position limits .* ignored"):
+        return System(path)
 
 
 # -- the codec ------------------------------------------------------------------------------
