@@ -357,12 +357,21 @@ def _set_pdeathsig():  # runs in the child between fork and exec
         pass
 
 
-def execute(argv: list[str], path: str, threads: int) -> dict:
+def execute(argv: list[str], path: str, threads: int, resume_argv: list[str] | None = None) -> dict:
     """Run one command line (after the Python executable) with its output appended to
-    ``path/sweep.log``; returns {"rc", "error", "seconds"}. This is the body of the Ray task."""
+    ``path/sweep.log``; returns {"rc", "error", "seconds"}. This is the body of the Ray task.
+
+    ``resume_argv`` is run instead when the run directory holds a checkpoint by the time the
+    task starts: the plan said "start", but the run was begun after it (by hand, or by another
+    sweep of the same directory while this one's task waited for a CPU).  Starting it afresh
+    would be refused (the directory already holds a run), so it is continued instead."""
     import subprocess
 
+    from .runlog import CHECKPOINT
+
     Path(path).mkdir(parents=True, exist_ok=True)
+    if resume_argv is not None and (Path(path) / CHECKPOINT).exists():
+        argv = resume_argv
     env = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "PHYSMBRL_THREADS"):
         env[var] = str(threads)
@@ -527,7 +536,9 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None 
             pending = {}
             for s, resume in todo:
                 argv = METHODS[s.method](s, resume)
-                ref = task.options(num_cpus=cpus_per_run, max_retries=0, name=s.key).remote(argv, s.path, s.threads)
+                resume_argv = None if resume else METHODS[s.method](s, True)  # if begun before the task starts
+                ref = task.options(num_cpus=cpus_per_run, max_retries=0, name=s.key).remote(
+                    argv, s.path, s.threads, resume_argv)
                 pending[ref] = s
                 rows[s.key]["status"] = "resuming" if resume else "started"
             while pending:

@@ -111,6 +111,34 @@ def test_failed_run_is_reported_and_does_not_stop_others(ray_session, tmp_path):
     assert (Path(specs[1].path) / "sweep.log").read_text().count("=== exit code") == 1
 
 
+def test_a_run_begun_after_the_plan_is_resumed_not_started_again(ray_session, tmp_path, monkeypatch):
+    """The driver plans each run once, then its task may wait for a CPU for hours.  If the run
+    is begun meanwhile (by hand, or by a second sweep of the same directory: it happened in the
+    campaign), the task must continue it from the checkpoint it finds, not start it over."""
+    spec, = sw.plan(tmp_path, ["pendulum"], ["fake"], [0], episodes=5)
+    d = Path(spec.path)
+    d.mkdir(parents=True)
+    RunDir(d, tensorboard=False).save_checkpoint({"episode": 3})  # begun elsewhere: 3 episodes done
+    monkeypatch.setattr(sw, "_state", lambda s: ("start", 0))  # what the plan saw, before that
+    row, = sw.run_sweep([spec], tmp_path, progress=False)
+    assert row["status"] == "finished"
+    assert [r["episode"] for r in RunDir(d, tensorboard=False).read_metrics()] == [4, 5]  # continued at 4
+    log = (d / "sweep.log").read_text()
+    assert f"--resume {spec.path}" in log and "--out" not in log
+
+
+def test_execute_runs_the_resume_command_only_where_a_checkpoint_exists(tmp_path):
+    fresh, resumed = ["-c", "print('fresh')"], ["-c", "print('resumed')"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    b.mkdir()
+    (b / "checkpoint.pt").write_bytes(b"x")
+    assert sw.execute(fresh, str(a), 1, resumed)["rc"] == 0
+    assert sw.execute(fresh, str(b), 1, resumed)["rc"] == 0
+    assert sw.execute(fresh, str(b / "none"), 1)["rc"] == 0  # no alternative given: as planned
+    assert "fresh" in (a / "sweep.log").read_text() and "resumed" not in (a / "sweep.log").read_text()
+    assert "resumed" in (b / "sweep.log").read_text() and "fresh" not in (b / "sweep.log").read_text()
+
+
 def test_cli_cpus_per_run_sets_thread_counts_and_exit_code_reports_failures(ray_session, tmp_path):
     """README: `--cpus-per-run N` sets the runs' torch/OMP threads to N, and `physmbrl sweep`
     exits with 1 when a run failed, 0 when all succeeded. Through the CLI's main() in this
