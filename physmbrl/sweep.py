@@ -190,10 +190,10 @@ def _finished(spec: RunSpec, episodes_done: int, done_marker: bool) -> bool:
 
 def _state(spec: RunSpec) -> tuple[str, int]:
     """``run_state``'s answer and the learning episodes the run directory records."""
-    from .runlog import RunDir
+    from .runlog import CHECKPOINT, RunDir
 
     p = Path(spec.path)
-    checkpoint = (p / "checkpoint.pt").exists()
+    checkpoint = (p / CHECKPOINT).exists()
     if not (p / "DONE").exists():
         return ("resume" if checkpoint else "start"), 0
     n = len(RunDir(p, tensorboard=False).read_metrics())
@@ -478,6 +478,15 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def _resume_argv(spec: RunSpec) -> list[str] | None:
+    """The resume command of a run planned to start (None where the method's builder cannot
+    make one: the task then runs as planned)."""
+    try:
+        return METHODS[spec.method](spec, True)
+    except Exception:  # noqa: BLE001 - a registered builder's own failure must not stop the sweep
+        return None
+
+
 def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None = None,
               cpus_per_run: float = 1, num_cpus: int | None = None, progress: bool = True,
               config: dict | None = None, ray_init_kwargs: dict | None = None) -> list[dict]:
@@ -536,7 +545,7 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None 
             pending = {}
             for s, resume in todo:
                 argv = METHODS[s.method](s, resume)
-                resume_argv = None if resume else METHODS[s.method](s, True)  # if begun before the task starts
+                resume_argv = None if resume else _resume_argv(s)  # if begun before the task starts
                 ref = task.options(num_cpus=cpus_per_run, max_retries=0, name=s.key).remote(
                     argv, s.path, s.threads, resume_argv)
                 pending[ref] = s

@@ -284,3 +284,43 @@ def test_the_rk2_reference_is_trusted_at_the_papers_speeds_and_not_at_a_spin():
     V2 = V.copy()
     V2[5, 3, 1] = V2[5, 3, 1] * 1.1 + 1.0
     assert not reference_agrees(system, Q, V2, actions)[3]
+
+
+def test_the_analysis_leaves_out_and_counts_the_starts_whose_reference_failed():
+    """analyze_run on an acrobot "run" whose replay holds one start spinning at 150 rad/s among
+    ordinary ones: exactly the draws of that start are left out (n_unreliable), in their chunk
+    order, and no UnreliableReferenceWarning escapes (the analysis counts instead of warning)."""
+    import warnings
+    from types import SimpleNamespace
+
+    from physmbrl.analysis.trajectory_check import UnreliableReferenceWarning
+
+    system = System(resolve_urdf("acrobot"))
+    task = SwingUpTask(system)
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-1, 1, (5, 2))
+    v = rng.uniform(-3, 3, (5, 2))
+    q[3], v[3] = (2.817, -0.489), (42.36, -149.64)  # the spinning start
+    obs = task.observation(q, v)
+
+    class Still(torch.nn.Module):  # predicts no motion: finite everywhere, so only the reference fails
+        def forward(self, o, a):
+            return o.clone()
+
+    class ZeroReward(torch.nn.Module):
+        def forward(self, o):
+            return torch.zeros(len(o), dtype=o.dtype)
+
+    pol = torch.nn.Sequential(torch.nn.Linear(task.obs_dim, 1), torch.nn.Tanh()).double()
+    replay = {"obs": obs, "action": np.zeros((5, 1)), "reward": np.zeros(5), "next_obs": obs}
+    run = SimpleNamespace(system=system, task=task, replay=replay, heldout=replay, dynamics=Still(),
+                          reward_model=ZeroReward(), policy=pol, config=SimpleNamespace(model="dnn"), counters={})
+    drawn = np.random.default_rng(0).integers(0, 5, 40)  # analyze_run's draw of the starts (seed 0)
+    assert 0 < (drawn == 3).sum() < 40
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnreliableReferenceWarning)
+        res = im.analyze_run("spin", n_starts=40, horizon=16, loaded=run)
+        r = im.imagined_vs_true(system, Still(), pol, obs[drawn], 16, task=task, batch=7)  # 6 chunks
+    assert res.n_unreliable == (drawn == 3).sum()
+    np.testing.assert_array_equal(r["reference_ok"], drawn != 3)
+    assert np.isfinite(res.trajectory_error) and res.trajectory_error < 1e3  # the spin is left out

@@ -409,6 +409,9 @@ def test_a_resumed_sac_run_is_estimated_from_its_checkpoint_not_its_last_row(tmp
     left = sw.hours_left(specs)
     assert left["pendulum/sac/seed0"] == (pytest.approx((30 - 10) * 60 / 3600), "own")
     assert left["pendulum/mbrl-dnn/seed0"] == (pytest.approx((30 - 17) * 60 / 3600), "own")
+    RunDir(Path(by["pendulum/sac/seed0"].path), tensorboard=False).save_checkpoint(
+        {"episode": 50, "metrics_rows": 50, "dir": "sac_ckpt_50"})  # ahead of the rows: the rows bound it
+    assert sw.hours_left(specs)["pendulum/sac/seed0"] == (pytest.approx(13 * 60 / 3600), "own")
     (Path(by["pendulum/sac/seed0"].path) / "checkpoint.pt").write_bytes(b"garbage")  # unreadable: rows count
     assert sw.hours_left(specs)["pendulum/sac/seed0"] == (pytest.approx(13 * 60 / 3600), "own")
 

@@ -41,10 +41,9 @@ Inputs may be numpy arrays or torch tensors; outputs are numpy arrays.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable
-
-import warnings
 
 import numpy as np
 

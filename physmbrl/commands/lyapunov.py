@@ -12,7 +12,6 @@ Without ``--checkpoint`` the system is passive (zero action).
 
 from __future__ import annotations
 
-
 from .argtypes import Formatter, seed_int
 import sys
 

@@ -18,7 +18,6 @@ model's open-loop error after at most ``horizon`` steps (see :mod:`physmbrl.viz.
 
 from __future__ import annotations
 
-
 from .argtypes import Formatter, seed_int
 import sys
 import time

@@ -31,7 +31,6 @@ one-line warning on stderr says that the integration is unreliable at this dt (e
 
 from __future__ import annotations
 
-
 from .argtypes import Formatter, seed_int
 import sys
 import time
