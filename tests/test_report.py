@@ -353,4 +353,5 @@ def test_starts_with_a_failed_reference_are_counted_beside_the_table(tmp_path):
     assert by["acrobot"]["unreliable_starts"] == 830 and by["pendulum"]["unreliable_starts"] == 0
     md = report.to_markdown(rows, EPISODES, N_STARTS)
     assert "acrobot sac: the trajectory error leaves out 830 of the seeds' 200 starts" in md
+    assert "by more than 0.05 (1 + |v|)" in md  # the rule, from trajectory_check.REFERENCE_RTOL
     assert "pendulum sac: the trajectory error" not in md

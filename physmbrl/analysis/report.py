@@ -410,6 +410,8 @@ def _p(r: dict, key: str, spec: str) -> str:
 
 
 def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> str:
+    from .trajectory_check import REFERENCE_RTOL
+
     head = ("| system | method | seeds | steps | dynamics error | reward error | average return | solved (Y/N) "
             "| finite-time MLE | MLE, whole episode | system MLE | trajectory error | energy error | wall time h/run |")
     lines = ["Ours, with the paper's Table 1 value in parentheses.", "", head, "|" + "---|" * 14]
@@ -445,9 +447,10 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
     for r in rows:
         if r.get("unreliable_starts") and "@" not in r["method"]:
             lines += ["", f"{r['system']} {r['method']}: the trajectory error leaves out {r['unreliable_starts']} of the "
-                      f"seeds' {r['seeds'] * n_starts:,} starts, where the RK2 reference does not follow the "
-                      "environment's RK4 step (physmbrl.analysis.trajectory_check.reference_agrees): its own failure, "
-                      "e.g. at the speeds of a policy spinning a link, not the system's motion."]
+                      f"seeds' {r['seeds'] * n_starts:,} starts, where the RK2 reference leaves the environment's "
+                      f"RK4 step by more than {REFERENCE_RTOL:g} (1 + |v|) at some step "
+                      "(physmbrl.analysis.trajectory_check.reference_agrees): RK2 is unstable at a spinning "
+                      "link's speeds, and drifts from RK4 under a policy that chatters at low speed."]
     return "\n".join(lines) + "\n\n" + rules(episodes, n_starts) + "\n"
 
 
