@@ -248,7 +248,6 @@ def compare_trajectories(system: System, model, obs0, actions=None, policy: Call
     def tt(x):
         return torch.as_tensor(x, dtype=dtype, device=device)
 
-    B = system.actuation_matrix
     obs_m = np.empty((T + 1, nb, task.obs_dim))
     q_t = np.empty((T + 1, nb, n))
     v_t = np.empty((T + 1, nb, n))
@@ -267,7 +266,7 @@ def compare_trajectories(system: System, model, obs0, actions=None, policy: Call
             dq_t[t] = s_next[:, :n] - q_t[t]
             q_t[t + 1], v_t[t + 1] = system.wrap(s_next[:, :n]), s_next[:, n:]
     obs_t = task.observation(q_t, v_t)
-    tau = np.clip(acts, -1.0, 1.0) @ B.T
+    tau = system.torques(acts)  # clipped as the environment does
     q_m, v_m = task.state_from_observation(obs_m)
     state_err = np.abs(obs_m[1:] - obs_t[1:]).sum(axis=-1)
     e_m, w_m, cum_m = energy_balance_error(system, q_m, v_m, tau)
