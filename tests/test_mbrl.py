@@ -431,6 +431,48 @@ def test_imagined_returns_above_any_true_return_are_warned_about():
     assert imagined_value_warning({"actor_loss": -1e9}, MBRLConfig(urdf="acrobot", gamma=1.0), 1) is None
 
 
+def test_each_episode_logs_its_top_speed_and_the_share_rk2_cannot_follow():
+    """max_speed and rk2_miss_share of the exploration episode: on a hand-made acrobot episode
+    (one of 8 transitions a 150 rad/s spin, the next states from the environment's RK4 step)
+    and in a training row, against the transitions the episode stored."""
+    from physmbrl.sim import Simulator
+
+    ag = MBRLAgent(tiny(urdf="acrobot"))
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-np.pi, np.pi, (8, 2))
+    v = rng.uniform(-5, 5, (8, 2))
+    q[6], v[6] = (2.817, -0.489), (42.36, -149.64)
+    act = rng.uniform(-1, 1, (8, 1))
+    r = Simulator(ag.system).step_batch(q, v, ag.system.torques(act))
+    ep = {"obs": ag.task.observation(q, v), "action": act, "next_obs": ag.task.observation(r.q, r.v)}
+    got = ag.exploration_speeds(ep)
+    assert got["rk2_miss_share"] == 1 / 8
+    assert got["max_speed"] == pytest.approx(max(np.abs(v).max(), np.abs(r.v).max()), rel=1e-12)
+    assert got["max_speed"] > 140
+    # in training: the speeds of the transitions the exploration episode stored (replay and held-out)
+    ag = MBRLAgent(tiny())
+    ag.collect_random()
+    n0, h0 = len(ag.replay), len(ag.heldout)
+    row = ag.train_episode()
+    stored = np.concatenate([ag.replay.next_obs[n0:len(ag.replay)], ag.heldout.next_obs[h0:len(ag.heldout)],
+                             ag.replay.obs[n0:len(ag.replay)], ag.heldout.obs[h0:len(ag.heldout)]])
+    assert len(stored) == 2 * TINY["episode_length"]
+    assert row["max_speed"] == pytest.approx(float(np.abs(stored[:, -1]).max()), rel=1e-6)
+    assert row["rk2_miss_share"] == 0.0  # a pendulum at its ordinary speeds
+
+
+def test_a_spinning_exploration_episode_is_warned_about():
+    from physmbrl.agents.mbrl.loop import rk2_miss_warning
+
+    assert rk2_miss_warning({"rk2_miss_share": 0.0, "max_speed": 12.0}, 0.01, 3) is None
+    assert rk2_miss_warning({"rk2_miss_share": 0.01, "max_speed": 55.0}, 0.01, 3) is None  # 10 of 1000: at the bound
+    msg = rk2_miss_warning({"rk2_miss_share": 0.2, "max_speed": 161.6}, 0.01, 55)
+    assert msg.startswith("physmbrl: episode 55: 20 % of the exploration episode's transitions (speeds up to 162)")
+    assert "dt = 0.01 s" in msg and "held-out" in msg
+    for bad in (float("nan"), None, "x"):
+        assert rk2_miss_warning({"rk2_miss_share": bad}, 0.01, 1) is None
+
+
 def test_training_says_the_imagined_value_warning_once(tmp_path, monkeypatch, capsys):
     from physmbrl.agents.mbrl import loop
 
@@ -444,3 +486,22 @@ def test_training_says_the_imagined_value_warning_once(tmp_path, monkeypatch, ca
     loop.train(tiny(episodes=2), tmp_path / "run", progress=False)
     err = capsys.readouterr().err
     assert seen == [1] and err.count("WARNED at") == 1 and "WARNED at 1" in err
+
+
+def test_training_says_the_rk2_warning_once_with_the_rows_numbers(tmp_path, monkeypatch, capsys):
+    from physmbrl.agents.mbrl import loop
+
+    seen = []
+
+    def fake(row, dt, episode):
+        seen.append((episode, dt, row["rk2_miss_share"], row["max_speed"]))
+        return f"SPUN at {episode}"
+
+    monkeypatch.setattr(loop, "rk2_miss_warning", fake)
+    loop.train(tiny(episodes=2), tmp_path / "run", progress=False)
+    err = capsys.readouterr().err
+    from physmbrl.system import load_system
+
+    assert [s[:2] for s in seen] == [(1, load_system("pendulum").dt)] and err.count("SPUN at") == 1
+    logged = RunDir(tmp_path / "run").read_metrics()[0]
+    assert (logged["rk2_miss_share"], logged["max_speed"]) == seen[0][2:]

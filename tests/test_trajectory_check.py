@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from physmbrl.analysis.trajectory_check import UnreliableReferenceWarning, compare_trajectories, energy_balance_error
+from physmbrl.analysis.trajectory_check import (REFERENCE_RTOL, UnreliableReferenceWarning, compare_trajectories,
+                                                energy_balance_error, rk2_step_misses)
 from physmbrl.env import URDF_DIR
 from physmbrl.errors import ShapeError
 from physmbrl.sim import Simulator
@@ -130,6 +131,31 @@ def test_a_spinning_start_is_marked_and_warned_about(steps):
                                    check_reference=False)
     assert off.reference_ok is None and "unreliable_starts" not in off.summary()
     np.testing.assert_array_equal(off.q_true, res.q_true)
+
+
+def test_one_rk2_step_misses_the_rk4_transition_only_at_a_spin():
+    """The training run's check: one exact RK2 step at dt = 0.01 s follows the environment's
+    RK4 step at ordinary speeds and misses it at a 150 rad/s spin; the tolerance is
+    REFERENCE_RTOL (1 + |v_next|), and a non-finite step is a miss."""
+    s = load("acrobot")
+    rng = np.random.default_rng(5)
+    q = rng.uniform(-np.pi, np.pi, (8, 2))
+    v = rng.uniform(-8, 8, (8, 2))
+    q[3], v[3] = (2.817, -0.489), (42.36, -149.64)
+    tau = s.torques(rng.uniform(-1, 1, (8, 1)))
+    nxt = Simulator(s, integrator="rk4").step_batch(q, v, tau).v
+    np.testing.assert_array_equal(rk2_step_misses(s, q, v, tau, nxt), [False] * 3 + [True] + [False] * 4)
+    # a recorded velocity 0.9 (resp. 1.1) x the tolerance away from the RK2 step, on one joint
+    # (moving it changes the tolerance itself by at most REFERENCE_RTOL x 1.1 of it: 5.5 %)
+    rk2 = Simulator(s, integrator="rk2").step_batch(q[:1], v[:1], tau[:1]).v
+    tol = REFERENCE_RTOL * (1.0 + np.abs(rk2).max())
+    for factor, missed in ((0.9, False), (1.1, True)):
+        recorded = rk2.copy()
+        recorded[0, 1] += factor * tol
+        assert rk2_step_misses(s, q[:1], v[:1], tau[:1], recorded).tolist() == [missed]
+    nan_v = v.copy()
+    nan_v[5, 0] = np.nan
+    assert rk2_step_misses(s, q, nan_v, tau, nxt)[5]
 
 
 def test_identity_model(steps):

@@ -52,7 +52,7 @@ from ..system import System
 from ..tasks import SwingUpTask
 
 __all__ = ["TrajectoryComparison", "UnreliableReferenceWarning", "compare_trajectories", "energy_balance_error",
-           "reference_agrees", "REFERENCE_RTOL"]
+           "reference_agrees", "rk2_step_misses", "REFERENCE_RTOL"]
 
 # the RK2 reference's velocities may differ from the environment's RK4 step's by this much
 # (relative to 1 + |v|) at every step; at the paper's speeds they agree to ~1e-4
@@ -160,6 +160,25 @@ def energy_balance_error(system: System, q: np.ndarray, v: np.ndarray, tau: np.n
     err = np.abs(np.diff(E, axis=0) - W)
     cum = np.abs(E[1:] - E[0] - np.cumsum(W, axis=0))
     return err, W, cum
+
+
+def rk2_step_misses(system: System, q: np.ndarray, v: np.ndarray, tau: np.ndarray, v_next: np.ndarray,
+                    rtol: float = REFERENCE_RTOL) -> np.ndarray:
+    """(B,) True where one Ralston RK2 step of the exact dynamics at the system's dt, from
+    (q, v) (B, n) under the torques tau (B, n), ends with velocities farther than
+    ``rtol`` (1 + |v_next|) from ``v_next``, the velocities the environment's RK4 step reached
+    (or not finite).  There no model that integrates with RK2 at this dt (the LNN, the DLNN)
+    can represent the transition, whatever it learns: on the acrobot at dt = 0.01 s, a link
+    spinning at ~60 rad/s and faster.  At the paper's speeds the two steps agree to ~1e-4."""
+    from ..sim import Simulator
+
+    v_next = np.asarray(v_next, dtype=float)
+    with np.errstate(all="ignore"):
+        r = Simulator(system, integrator="rk2").step_batch(np.asarray(q, dtype=float), np.asarray(v, dtype=float),
+                                                           np.asarray(tau, dtype=float), check=False)
+        gap = np.abs(r.v - v_next).max(-1)
+        ok = np.isfinite(r.v).all(-1) & (gap <= rtol * (1.0 + np.abs(v_next).max(-1)))
+    return ~ok
 
 
 def reference_agrees(system: System, q_true: np.ndarray, v_true: np.ndarray, actions: np.ndarray,

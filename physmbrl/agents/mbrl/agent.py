@@ -452,7 +452,8 @@ class MBRLAgent:
         t1 = time.perf_counter()
         b = self.learn_behaviour()
         t2 = time.perf_counter()
-        ep_return, _ = self.run_episode("explore", seed_for(cfg.seed, 1, self.episode))
+        ep_return, explored = self.run_episode("explore", seed_for(cfg.seed, 1, self.episode))
+        speeds = self.exploration_speeds(explored)
         evals = [self.run_episode("eval", seed_for(cfg.seed, 2, self.episode * 1000 + k))[0]
                  for k in range(cfg.eval_episodes)]
         t3 = time.perf_counter()
@@ -461,10 +462,24 @@ class MBRLAgent:
         self.wall_time += time.perf_counter() - t0
         return {"episode": self.episode, "env_steps": self.env_steps,
                 "eval_return": float(np.mean(evals)) if evals else float("nan"),
-                "episode_return": ep_return, **m, **b, **held,
+                "episode_return": ep_return, **m, **b, **held, **speeds,
                 "critic_updates": self.critic_updates,
                 "model_time": t1 - t0, "behaviour_time": t2 - t1, "env_time": t3 - t2,
                 "wall_time": self.wall_time}
+
+    def exploration_speeds(self, episode: dict) -> dict:
+        """``max_speed``: the largest |joint velocity| of an episode's transitions;
+        ``rk2_miss_share``: the share of them that one RK2 step of the exact dynamics at the
+        system's dt cannot follow (:func:`physmbrl.analysis.trajectory_check.rk2_step_misses`).
+        A policy that spins the links puts such transitions in the replay and the held-out set;
+        no RK2 model (LNN, DLNN) can fit them, so its held-out error rises while they are there."""
+        from ...analysis.trajectory_check import rk2_step_misses
+
+        q, v = self.task.state_from_observation(episode["obs"])
+        _, v_next = self.task.state_from_observation(episode["next_obs"])
+        miss = rk2_step_misses(self.system, q, v, self.system.torques(episode["action"]), v_next)
+        return {"max_speed": float(max(np.abs(v).max(), np.abs(v_next).max())),
+                "rk2_miss_share": float(miss.mean())}
 
     # -- checkpoints -------------------------------------------------------------------
     def state_dict(self) -> dict:

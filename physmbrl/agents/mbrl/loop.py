@@ -47,6 +47,24 @@ def imagined_value_warning(row: dict, config: MBRLConfig, episode: int) -> str |
             f"transient; a run in which it persists may not recover. Said once per run process.")
 
 
+def rk2_miss_warning(row: dict, dt: float, episode: int, share: float = 0.01) -> str | None:
+    """A warning when more than ``share`` of an exploration episode's transitions lie where an
+    RK2 step at ``dt`` cannot follow the true dynamics (``rk2_miss_share``), else None.
+
+    On the acrobot at dt = 0.01 s that is a link spinning at ~60 rad/s and faster.  A Lagrangian model
+    integrates with RK2, so it cannot fit those transitions whatever it learns, and they raise
+    its held-out error while they are in the held-out set; imagined rollouts from them
+    diverge.  A DNN is not bound by RK2 but has little data there."""
+    miss, speed = row.get("rk2_miss_share"), row.get("max_speed")
+    if not isinstance(miss, (int, float)) or not math.isfinite(miss) or miss <= share:
+        return None
+    return (f"physmbrl: episode {episode}: {100 * miss:.0f} % of the exploration episode's transitions (speeds up "
+            f"to {speed:.3g}) lie where one RK2 step of the exact dynamics at dt = {dt:g} s cannot follow the "
+            f"environment's RK4 step: an RK2 model (lnn, dlnn) cannot fit them, and they raise the held-out "
+            f"dynamics error while they are in the held-out set. A policy that spins the links is the usual "
+            f"cause; see rk2_miss_share and max_speed in metrics.csv. Said once per run process.")
+
+
 def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
           stop_after: int | None = None, episodes: int | None = None, threads: int | None = None) -> "MBRLAgent":
     """Run (or continue, with ``resume``) a training run in the run directory ``out``.
@@ -115,7 +133,7 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads) 
                  leave=False, disable=not (progress and tty), dynamic_ncols=True)
     agent.on_batches = inner.update
     done_now = 0
-    warned = False
+    warned = warned_rk2 = False
     try:
         while agent.episode < config.episodes:
             inner.reset()
@@ -132,6 +150,9 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads) 
             if not warned and (msg := imagined_value_warning(row, config, agent.episode)):
                 tqdm.write(msg, file=sys.stderr)
                 warned = True
+            if not warned_rk2 and (msg := rk2_miss_warning(row, agent.system.dt, agent.episode)):
+                tqdm.write(msg, file=sys.stderr)
+                warned_rk2 = True
             done_now += 1
             if stop_after is not None and done_now >= stop_after:
                 break
