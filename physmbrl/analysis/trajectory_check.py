@@ -167,9 +167,9 @@ def rk2_step_misses(system: System, q: np.ndarray, v: np.ndarray, tau: np.ndarra
     """(B,) True where one Ralston RK2 step of the exact dynamics at the system's dt, from
     (q, v) (B, n) under the torques tau (B, n), ends with velocities farther than
     ``rtol`` (1 + |v_next|) from ``v_next``, the velocities the environment's RK4 step reached
-    (or not finite).  There no model that integrates with RK2 at this dt (the LNN, the DLNN)
-    can represent the transition, whatever it learns: on the acrobot at dt = 0.01 s, a link
-    spinning at ~60 rad/s and faster.  At the paper's speeds the two steps agree to ~1e-4."""
+    (or not finite).  There a model that integrates with RK2 at this dt (the LNN, the DLNN)
+    cannot fit the transition without learning wrong dynamics: on the acrobot at dt = 0.01 s,
+    a link spinning at ~60 rad/s and faster.  At the paper's speeds the two steps agree to ~1e-4."""
     from ..sim import Simulator
 
     v_next = np.asarray(v_next, dtype=float)

@@ -472,7 +472,8 @@ class MBRLAgent:
         ``rk2_miss_share``: the share of them that one RK2 step of the exact dynamics at the
         system's dt cannot follow (:func:`physmbrl.analysis.trajectory_check.rk2_step_misses`).
         A policy that spins the links puts such transitions in the replay and the held-out set;
-        no RK2 model (LNN, DLNN) can fit them, so its held-out error rises while they are there."""
+        an RK2 model (LNN, DLNN) cannot fit them without learning wrong dynamics, so its held-out
+        error rises while they are there."""
         from ...analysis.trajectory_check import rk2_step_misses
 
         q, v = self.task.state_from_observation(episode["obs"])

@@ -52,7 +52,7 @@ def rk2_miss_warning(row: dict, dt: float, episode: int, share: float = 0.01) ->
     RK2 step at ``dt`` cannot follow the true dynamics (``rk2_miss_share``), else None.
 
     On the acrobot at dt = 0.01 s that is a link spinning at ~60 rad/s and faster.  A Lagrangian model
-    integrates with RK2, so it cannot fit those transitions whatever it learns, and they raise
+    integrates with RK2, so it cannot fit those transitions without learning wrong dynamics; they raise
     its held-out error while they are in the held-out set; imagined rollouts from them
     diverge.  A DNN is not bound by RK2 but has little data there."""
     miss, speed = row.get("rk2_miss_share"), row.get("max_speed")
@@ -60,9 +60,10 @@ def rk2_miss_warning(row: dict, dt: float, episode: int, share: float = 0.01) ->
         return None
     return (f"physmbrl: episode {episode}: {100 * miss:.0f} % of the exploration episode's transitions (speeds up "
             f"to {speed:.3g}) lie where one RK2 step of the exact dynamics at dt = {dt:g} s cannot follow the "
-            f"environment's RK4 step: an RK2 model (lnn, dlnn) cannot fit them, and they raise the held-out "
-            f"dynamics error while they are in the held-out set. A policy that spins the links is the usual "
-            f"cause; see rk2_miss_share and max_speed in metrics.csv. Said once per run process.")
+            f"environment's RK4 step: an RK2 model (lnn, dlnn) cannot fit them without learning wrong dynamics, "
+            f"and they raise the held-out dynamics error while they are in the held-out set. A policy that spins "
+            f"the links is the usual cause; see rk2_miss_share and max_speed in metrics.csv. Said once per run "
+            f"process.")
 
 
 def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
