@@ -449,6 +449,12 @@ def test_each_episode_logs_its_top_speed_and_the_share_rk2_cannot_follow():
     assert got["rk2_miss_share"] == 1 / 8
     assert got["max_speed"] == pytest.approx(max(np.abs(v).max(), np.abs(r.v).max()), rel=1e-12)
     assert got["max_speed"] > 140
+    # one transition from rest: its top speed is the next state's
+    q1, v1 = np.zeros((1, 2)), np.zeros((1, 2))
+    r1 = Simulator(ag.system).step_batch(q1, v1, ag.system.torques(np.ones((1, 1))))
+    one = ag.exploration_speeds({"obs": ag.task.observation(q1, v1), "action": np.ones((1, 1)),
+                                 "next_obs": ag.task.observation(r1.q, r1.v)})
+    assert one["max_speed"] == pytest.approx(np.abs(r1.v).max(), rel=1e-12) and one["max_speed"] > 0
     # in training: the speeds of the transitions the exploration episode stored (replay and held-out)
     ag = MBRLAgent(tiny())
     ag.collect_random()
