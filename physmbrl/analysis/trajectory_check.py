@@ -162,6 +162,14 @@ def energy_balance_error(system: System, q: np.ndarray, v: np.ndarray, tau: np.n
     return err, W, cum
 
 
+def _follows_rk4(v: np.ndarray, v_rk4: np.ndarray, rtol: float) -> np.ndarray:
+    """(...) True where velocities ``v`` are finite and within ``rtol`` (1 + |v_rk4|) of the
+    environment's RK4 velocities ``v_rk4`` (max over joints): the one tolerance rule of
+    :func:`rk2_step_misses` and :func:`reference_agrees`."""
+    gap = np.abs(v - v_rk4).max(-1)
+    return np.isfinite(v).all(-1) & np.isfinite(v_rk4).all(-1) & (gap <= rtol * (1.0 + np.abs(v_rk4).max(-1)))
+
+
 def rk2_step_misses(system: System, q: np.ndarray, v: np.ndarray, tau: np.ndarray, v_next: np.ndarray,
                     rtol: float = REFERENCE_RTOL) -> np.ndarray:
     """(B,) True where one Ralston RK2 step of the exact dynamics at the system's dt, from
@@ -176,9 +184,7 @@ def rk2_step_misses(system: System, q: np.ndarray, v: np.ndarray, tau: np.ndarra
     with np.errstate(all="ignore"):
         r = Simulator(system, integrator="rk2").step_batch(np.asarray(q, dtype=float), np.asarray(v, dtype=float),
                                                            np.asarray(tau, dtype=float), check=False)
-        gap = np.abs(r.v - v_next).max(-1)
-        ok = np.isfinite(r.v).all(-1) & (gap <= rtol * (1.0 + np.abs(v_next).max(-1)))
-    return ~ok
+        return ~_follows_rk4(r.v, v_next, rtol)
 
 
 def reference_agrees(system: System, q_true: np.ndarray, v_true: np.ndarray, actions: np.ndarray,
@@ -196,9 +202,7 @@ def reference_agrees(system: System, q_true: np.ndarray, v_true: np.ndarray, act
         for t in range(actions.shape[0]):
             r = sim.step_batch(np.nan_to_num(q), np.nan_to_num(v), system.torques(actions[t]), check=False)
             q, v = r.q, r.v
-            ref = v_true[t + 1]
-            gap = np.abs(ref - v).max(-1)
-            ok &= np.isfinite(ref).all(-1) & np.isfinite(v).all(-1) & (gap <= rtol * (1.0 + np.abs(v).max(-1)))
+            ok &= _follows_rk4(v_true[t + 1], v, rtol)
     return ok
 
 
