@@ -10,7 +10,7 @@
 # Phase 1, the Figure at equal steps: six systems x {MBRL-LNN, MBRL-DNN} x seeds {0, 1} to
 #   150 k environment steps (10 random + 140 learning episodes), SAC (seed 0) to 150 k.
 # Phase 2, the headline at the paper's budget: MBRL-LNN on acrobot and cart-3-pole to 0.5 M
-#   steps (490 learning episodes, seed 0); MBRL-DNN on acrobot towards 2 M (1990).
+#   steps (490 learning episodes, seed 0); MBRL-DNN on acrobot towards 2 M (1990), beside them.
 # Phase 3, if time remains: a third seed (phase 1's grid, seed 2); acro-3-bot.
 #
 # CPUS (default 2) runs at a time. DTYPE (default float32, `physmbrl train`'s default since the float32 evidence of
@@ -30,7 +30,7 @@ PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
 # (scripts/restore_runs.sh), so short runs before long ones lose the least.
 SIX=acrobot,cart2pole,pendulum,cartpole,cart3pole,reacher
 CPUS=${CPUS:-2}  # runs at a time (one core each); 1 leaves a core to another experiment
-sweep() { OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus "$CPUS" --cpus-per-run 1 --no-progress --out "$OUT" ${DRY:+--dry-run} "$@"; }
+sweep() { OMP_NUM_THREADS=1 ${SWEEP_EXEC:+exec} "$PHYSMBRL" sweep --local --num-cpus "$CPUS" --cpus-per-run 1 --no-progress --out "$OUT" ${DRY:+--dry-run} "$@"; }
 
 phase1() {
   # MBRL-DNN before MBRL-LNN within a system: its runs are the shorter (0.9 h against 1.2-1.8 h)
@@ -38,8 +38,23 @@ phase1() {
   sweep --systems "$SIX" --methods sac --seeds 0 --steps 150000
 }
 phase2() {
-  sweep --systems acrobot,cart3pole --methods mbrl-lnn --seeds 0 --episodes 490 --train-args "--dtype $DTYPE"
-  sweep --systems acrobot --methods mbrl-dnn --seeds 0 --episodes 1990 --train-args "--dtype $DTYPE"
+  local lnn=(--systems acrobot,cart3pole --methods mbrl-lnn --seeds 0 --episodes 490 --train-args "--dtype $DTYPE")
+  local dnn=(--systems acrobot --methods mbrl-dnn --seeds 0 --episodes 1990 --train-args "--dtype $DTYPE")
+  if [ "$CPUS" -lt 2 ]; then sweep "${lnn[@]}"; sweep "${dnn[@]}"; return; fi
+  # Side by side, the DNN run (~11 h) on one core and the two LNN runs (~4.8 h each) on the rest:
+  # ~11 h of wall clock instead of ~16 h with the two sweeps in turn, whose second holds one run and
+  # would leave a core idle. Two local Ray instances coexist. A dry run prints the two plans in turn.
+  if [ -n "${DRY:-}" ]; then CPUS=$((CPUS - 1)) sweep "${lnn[@]}"; CPUS=1 sweep "${dnn[@]}"; return; fi
+  local rc=0 lnn_pid dnn_pid
+  # Background jobs of a script ignore Ctrl-C: pass it on as SIGTERM, on which a sweep stops its
+  # runs cleanly (each job execs the sweep, so its pid is the sweep's).
+  trap 'trap "" INT TERM; kill -TERM "$lnn_pid" "$dnn_pid" 2>/dev/null; wait; exit 130' INT TERM
+  CPUS=$((CPUS - 1)) SWEEP_EXEC=1 sweep "${lnn[@]}" & lnn_pid=$!
+  CPUS=1 SWEEP_EXEC=1 sweep "${dnn[@]}" & dnn_pid=$!
+  wait "$lnn_pid" || rc=$?
+  wait "$dnn_pid" || rc=$?
+  trap - INT TERM
+  return "$rc"
 }
 phase3() {
   sweep --systems "$SIX" --methods mbrl-lnn,mbrl-dnn --seeds 2 --episodes 140 --train-args "--dtype $DTYPE"

@@ -120,3 +120,66 @@ def test_curves_leave_set_aside_copies_out(tmp_path, aside):
     _run(tmp_path, "acrobot", "mbrl-lnn", 0, 5, done=True).rename(tmp_path / "acrobot" / "mbrl-lnn" / aside)
     _run(tmp_path, "acrobot", "mbrl-lnn", 0, 7, done=False)
     assert [r.path.name for r in curves.find_runs([tmp_path])] == ["seed0"]
+
+
+# -- campaign.sh phase 2 -----------------------------------------------------------------------------
+
+_FAKE_PHYSMBRL = r"""#!/usr/bin/env bash
+# records each sweep's start and end with its --methods and --num-cpus, and fails where told
+args="$*"; m=${args#*--methods }; m=${m%% *}; c=${args#*--num-cpus }; c=${c%% *}
+echo "start $m $c" >> "$LOG"; sleep "${SLEEP:-0.5}"; echo "end $m" >> "$LOG"
+[ "$m" = "${FAIL:-none}" ] && exit 3; exit 0
+"""
+
+
+def _fake_physmbrl(tmp_path) -> dict:
+    """The environment that points campaign.sh at the fake ``physmbrl`` and its log."""
+    import os
+    fake = tmp_path / "physmbrl"
+    fake.write_text(_FAKE_PHYSMBRL)
+    fake.chmod(0o755)
+    return {**os.environ, "PHYSMBRL": str(fake), "LOG": str(tmp_path / "log")}
+
+
+def _phase2(tmp_path, cpus: int, **env):
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "campaign.sh"), "phase2", str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=60,
+                       env={**_fake_physmbrl(tmp_path), "CPUS": str(cpus), **env})
+    return r.returncode, (tmp_path / "log").read_text().splitlines()
+
+
+def test_phase2_runs_the_dnn_sweep_beside_the_lnn_sweep(tmp_path):
+    """With two cores the long DNN sweep does not wait for the LNN sweep (both start before either
+    ends), each on one core; a failed sweep's exit status comes back."""
+    rc, log = _phase2(tmp_path, 2)
+    assert rc == 0
+    assert sorted(log[:2]) == ["start mbrl-dnn 1", "start mbrl-lnn 1"], log
+    (tmp_path / "failing").mkdir()
+    rc, _ = _phase2(tmp_path / "failing", 2, FAIL="mbrl-dnn")
+    assert rc == 3
+    (tmp_path / "three").mkdir()
+    rc, log = _phase2(tmp_path / "three", 3)  # the LNN sweep gets the cores the DNN run leaves
+    assert sorted(log[:2]) == ["start mbrl-dnn 1", "start mbrl-lnn 2"], log
+
+
+def test_phase2_on_one_core_runs_the_sweeps_in_turn(tmp_path):
+    rc, log = _phase2(tmp_path, 1)
+    assert rc == 0
+    assert log == ["start mbrl-lnn 1", "end mbrl-lnn", "start mbrl-dnn 1", "end mbrl-dnn"]
+
+
+def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
+    """Background jobs of a script ignore SIGINT; the script passes it on, so no sweep runs on."""
+    import signal
+    import time
+    log = tmp_path / "log"
+    p = subprocess.Popen(["bash", str(ROOT / "scripts" / "campaign.sh"), "phase2", str(tmp_path / "out")],
+                         env={**_fake_physmbrl(tmp_path), "CPUS": "2", "SLEEP": "3"}, start_new_session=True)
+    for _ in range(100):
+        if log.exists() and len(log.read_text().splitlines()) == 2:
+            break
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    assert p.wait(timeout=10) == 130
+    time.sleep(3.5)  # a sweep left running would write its "end" line by now
+    assert [x for x in log.read_text().splitlines() if x.startswith("end")] == []
