@@ -175,6 +175,20 @@ def panel_grid(n: int) -> tuple[int, int]:
 
 def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = False,
          title: str | None = None) -> Path:
+    """The Figure (`figure`) saved to ``out``."""
+    import matplotlib.pyplot as plt
+
+    fig = figure(curves, window=window, paper=paper, title=title)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
+def figure(curves: list[Curve], window: int = 10, paper: bool = False, title: str | None = None):
+    """One subplot per system: per method the seed mean, its min-max band and its best average
+    return (dashed, labelled), with the paper's return (dotted) under ``paper``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -188,15 +202,17 @@ def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = F
     for ax in axes.flat[len(systems):]:
         ax.set_visible(False)
     for ax, system in zip(axes.flat, systems):
-        for c in (c for c in curves if c.system == system):
+        for k, c in enumerate(c for c in curves if c.system == system):
             color = METHOD_COLOR.get(c.method)
             line, = ax.plot(c.steps, c.mean, color=color, lw=1.4, label=legend_label(c))
             color = line.get_color()
             if len(c.seeds) > 1:
                 ax.fill_between(c.steps, c.lo, c.hi, color=color, alpha=0.2, lw=0)
             ax.axhline(c.best_avg, color=color, ls="--", lw=1)
-            ax.annotate(f"{c.best_avg:.0f}", (c.steps[0], c.best_avg),
-                        color=color, fontsize=7, ha="left", va="bottom")
+            # side by side, one label width apart: methods that reach the same return (the
+            # reacher's 943 and 935) had their labels printed over each other
+            ax.annotate(f"{c.best_avg:.0f}", (c.steps[0], c.best_avg), xytext=(24 * k, 0),
+                        textcoords="offset points", color=color, fontsize=7, ha="left", va="bottom")
             if paper and (pv := PAPER_RETURNS.get(system, {}).get(c.method)) is not None:
                 ax.axhline(pv, color=color, ls=":", lw=1, alpha=0.7)
         ax.set_title(system)
@@ -214,8 +230,4 @@ def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = F
     note = "\n".join(textwrap.wrap(note, 40 + 45 * max(ncol, 1.5)))
     fig.text(0.5, 0.005, note, ha="center", va="bottom", fontsize=7)
     fig.tight_layout(rect=(0, 0.02 + 0.03 * note.count("\n") + 0.03 / nrow, 1, 0.97))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=130)
-    plt.close(fig)
-    return out
+    return fig

@@ -125,9 +125,15 @@ def test_curves_leave_set_aside_copies_out(tmp_path, aside):
 # -- campaign.sh phase 2 -----------------------------------------------------------------------------
 
 _FAKE_PHYSMBRL = r"""#!/usr/bin/env bash
-# records each sweep's start and end with its --methods and --num-cpus, and fails where told
+# logs each sweep's start (its --methods, --num-cpus and pid) and end, and fails where told;
+# under BARRIER it waits (at most 10 s) until two sweeps have started, so that sweeps run side by
+# side overlap however loaded the machine is, while sweeps in turn do not
 args="$*"; m=${args#*--methods }; m=${m%% *}; c=${args#*--num-cpus }; c=${c%% *}
-echo "start $m $c" >> "$LOG"; sleep "${SLEEP:-0.5}"; echo "end $m" >> "$LOG"
+echo "start $m $c $$" >> "$LOG"
+if [ -n "${BARRIER:-}" ]; then
+  for _ in $(seq 200); do [ "$(grep -c '^start' "$LOG")" -ge 2 ] && break; sleep 0.05; done
+fi
+sleep "${SLEEP:-0.2}"; echo "end $m" >> "$LOG"
 [ "$m" = "${FAIL:-none}" ] && exit 3; exit 0
 """
 
@@ -143,22 +149,22 @@ def _fake_physmbrl(tmp_path) -> dict:
 
 def _phase2(tmp_path, cpus: int, **env):
     r = subprocess.run(["bash", str(ROOT / "scripts" / "campaign.sh"), "phase2", str(tmp_path / "out")],
-                       capture_output=True, text=True, timeout=60,
+                       capture_output=True, text=True, timeout=120,
                        env={**_fake_physmbrl(tmp_path), "CPUS": str(cpus), **env})
-    return r.returncode, (tmp_path / "log").read_text().splitlines()
+    return r.returncode, [" ".join(x.split()[:3]) for x in (tmp_path / "log").read_text().splitlines()]
 
 
 def test_phase2_runs_the_dnn_sweep_beside_the_lnn_sweep(tmp_path):
     """With two cores the long DNN sweep does not wait for the LNN sweep (both start before either
     ends), each on one core; a failed sweep's exit status comes back."""
-    rc, log = _phase2(tmp_path, 2)
+    rc, log = _phase2(tmp_path, 2, BARRIER="1")
     assert rc == 0
     assert sorted(log[:2]) == ["start mbrl-dnn 1", "start mbrl-lnn 1"], log
     (tmp_path / "failing").mkdir()
-    rc, _ = _phase2(tmp_path / "failing", 2, FAIL="mbrl-dnn")
+    rc, _ = _phase2(tmp_path / "failing", 2, BARRIER="1", FAIL="mbrl-dnn")
     assert rc == 3
     (tmp_path / "three").mkdir()
-    rc, log = _phase2(tmp_path / "three", 3)  # the LNN sweep gets the cores the DNN run leaves
+    rc, log = _phase2(tmp_path / "three", 3, BARRIER="1")  # the LNN sweep gets the cores the DNN run leaves
     assert sorted(log[:2]) == ["start mbrl-dnn 1", "start mbrl-lnn 2"], log
 
 
@@ -170,16 +176,33 @@ def test_phase2_on_one_core_runs_the_sweeps_in_turn(tmp_path):
 
 def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
     """Background jobs of a script ignore SIGINT; the script passes it on, so no sweep runs on."""
+    import os
     import signal
     import time
     log = tmp_path / "log"
     p = subprocess.Popen(["bash", str(ROOT / "scripts" / "campaign.sh"), "phase2", str(tmp_path / "out")],
-                         env={**_fake_physmbrl(tmp_path), "CPUS": "2", "SLEEP": "3"}, start_new_session=True)
-    for _ in range(100):
-        if log.exists() and len(log.read_text().splitlines()) == 2:
-            break
+                         env={**_fake_physmbrl(tmp_path), "CPUS": "2", "SLEEP": "60"}, start_new_session=True)
+    deadline = time.time() + 60
+    while not (log.exists() and len(log.read_text().splitlines()) == 2) and time.time() < deadline:
         time.sleep(0.05)
+    pids = [int(x.split()[3]) for x in log.read_text().splitlines()]
+    assert len(pids) == 2
     p.send_signal(signal.SIGINT)
-    assert p.wait(timeout=10) == 130
-    time.sleep(3.5)  # a sweep left running would write its "end" line by now
-    assert [x for x in log.read_text().splitlines() if x.startswith("end")] == []
+    try:
+        assert p.wait(timeout=30) == 130
+    finally:
+        p.kill()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+    deadline = time.time() + 10
+    while any(map(alive, pids)) and time.time() < deadline:
+        time.sleep(0.05)
+    left = [pid for pid in pids if alive(pid)]
+    for pid in left:  # a mutant's leftovers
+        os.kill(pid, signal.SIGKILL)
+    assert not left, "sweeps still running after Ctrl-C"

@@ -300,6 +300,26 @@ def test_curves_aggregate_and_plot(tmp_path):
     assert main(["curves", str(tmp_path / "nothing")]) == 2
 
 
+def test_curves_labels_of_equal_returns_do_not_overlap():
+    """Two methods with the same best return (the reacher's 943 and 935) get labels side by side."""
+    import matplotlib.pyplot as plt
+
+    from physmbrl import curves as cv
+
+    steps = np.arange(1, 51) * 1000.0
+    mk = lambda method, v: cv.Curve(system="reacher", method=method, seeds=[0], steps=steps,  # noqa: E731
+                                    mean=np.full(50, v), lo=np.full(50, v), hi=np.full(50, v),
+                                    n=np.ones(50, int), best_avg=v, best_avg_step=1000.0)
+    fig = cv.figure([mk("mbrl-lnn", 943.0), mk("mbrl-dnn", 942.0)], window=10, paper=True)
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    labels = [t for t in ax.texts if t.get_text() in ("943", "942")]
+    assert len(labels) == 2
+    a, b = (t.get_window_extent(fig.canvas.get_renderer()) for t in labels)
+    assert not a.overlaps(b), (a, b)
+    plt.close(fig)
+
+
 def test_curves_panels_fill_even_rows_of_at_most_four():
     from physmbrl.curves import panel_grid
 
