@@ -180,16 +180,28 @@ def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
     import signal
     import time
     log = tmp_path / "log"
+    def as_from_a_terminal():
+        # SIGINT and SIGTERM neither ignored nor blocked, whatever this process inherited: a shell
+        # cannot trap a signal that was ignored when it started (a background job's SIGINT is)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
     p = subprocess.Popen(["bash", str(ROOT / "scripts" / "campaign.sh"), "phase2", str(tmp_path / "out")],
-                         env={**_fake_physmbrl(tmp_path), "CPUS": "2", "SLEEP": "60"}, start_new_session=True)
+                         env={**_fake_physmbrl(tmp_path), "CPUS": "2", "SLEEP": "60"}, start_new_session=True,
+                         preexec_fn=as_from_a_terminal)
     deadline = time.time() + 60
     while not (log.exists() and len(log.read_text().splitlines()) == 2) and time.time() < deadline:
         time.sleep(0.05)
     pids = [int(x.split()[3]) for x in log.read_text().splitlines()]
     assert len(pids) == 2
+    masks = [ln for pid in (p.pid, *pids) for ln in Path(f"/proc/{pid}/status").read_text().splitlines()
+             if ln.startswith(("SigBlk", "SigIgn", "SigCgt"))]  # to read if this fails
     p.send_signal(signal.SIGINT)
     try:
-        assert p.wait(timeout=30) == 130
+        assert p.wait(timeout=30) == 130, masks
+    except subprocess.TimeoutExpired:
+        raise AssertionError(f"campaign.sh still running 30 s after SIGINT; script, sweeps: {masks}")
     finally:
         p.kill()
 
