@@ -176,9 +176,9 @@ def panel_grid(n: int) -> tuple[int, int]:
 def plot(curves: list[Curve], out: str | Path, window: int = 10, paper: bool = False,
          title: str | None = None) -> Path:
     """The Figure (`figure`) saved to ``out``."""
+    fig = figure(curves, window=window, paper=paper, title=title)  # selects the Agg backend first
     import matplotlib.pyplot as plt
 
-    fig = figure(curves, window=window, paper=paper, title=title)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130)

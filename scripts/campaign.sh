@@ -40,17 +40,21 @@ phase1() {
 phase2() {
   local lnn=(--systems acrobot,cart3pole --methods mbrl-lnn --seeds 0 --episodes 490 --train-args "--dtype $DTYPE")
   local dnn=(--systems acrobot --methods mbrl-dnn --seeds 0 --episodes 1990 --train-args "--dtype $DTYPE")
-  if [ "$CPUS" -lt 2 ]; then sweep "${lnn[@]}"; sweep "${dnn[@]}"; return; fi
   # Side by side, the DNN run (~11 h) on one core and the two LNN runs (~4.8 h each) on the rest:
   # ~11 h of wall clock instead of ~16 h with the two sweeps in turn, whose second holds one run and
-  # would leave a core idle. Two local Ray instances coexist. A dry run prints the two plans in turn.
-  if [ -n "${DRY:-}" ]; then CPUS=$((CPUS - 1)) sweep "${lnn[@]}"; CPUS=1 sweep "${dnn[@]}"; return; fi
+  # would leave a core idle. Two local Ray instances coexist. On one core the sweeps run in turn;
+  # a dry run prints the two plans in turn, with the cores each gets.
+  local lnn_cpus=$CPUS dnn_cpus=$CPUS
+  if [ "$CPUS" -ge 2 ]; then lnn_cpus=$((CPUS - 1)) dnn_cpus=1; fi
+  if [ "$CPUS" -lt 2 ] || [ -n "${DRY:-}" ]; then
+    CPUS=$lnn_cpus sweep "${lnn[@]}"; CPUS=$dnn_cpus sweep "${dnn[@]}"; return
+  fi
   local rc=0 lnn_pid dnn_pid
   # Background jobs of a script ignore Ctrl-C: pass it on as SIGTERM, on which a sweep stops its
   # runs cleanly (each job execs the sweep, so its pid is the sweep's).
   trap 'trap "" INT TERM; kill -TERM "$lnn_pid" "$dnn_pid" 2>/dev/null; wait; exit 130' INT TERM
-  CPUS=$((CPUS - 1)) SWEEP_EXEC=1 sweep "${lnn[@]}" & lnn_pid=$!
-  CPUS=1 SWEEP_EXEC=1 sweep "${dnn[@]}" & dnn_pid=$!
+  CPUS=$lnn_cpus SWEEP_EXEC=1 sweep "${lnn[@]}" & lnn_pid=$!
+  CPUS=$dnn_cpus SWEEP_EXEC=1 sweep "${dnn[@]}" & dnn_pid=$!
   wait "$lnn_pid" || rc=$?
   wait "$dnn_pid" || rc=$?
   trap - INT TERM

@@ -147,9 +147,12 @@ def _fake_physmbrl(tmp_path) -> dict:
     return {**os.environ, "PHYSMBRL": str(fake), "LOG": str(tmp_path / "log")}
 
 
+def _phase2_argv(tmp_path) -> list[str]:
+    return ["bash", str(ROOT / "scripts" / "campaign.sh"), "phase2", str(tmp_path / "out")]
+
+
 def _phase2(tmp_path, cpus: int, **env):
-    r = subprocess.run(["bash", str(ROOT / "scripts" / "campaign.sh"), "phase2", str(tmp_path / "out")],
-                       capture_output=True, text=True, timeout=120,
+    r = subprocess.run(_phase2_argv(tmp_path), capture_output=True, text=True, timeout=120,
                        env={**_fake_physmbrl(tmp_path), "CPUS": str(cpus), **env})
     return r.returncode, [" ".join(x.split()[:3]) for x in (tmp_path / "log").read_text().splitlines()]
 
@@ -179,7 +182,10 @@ def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
     import os
     import signal
     import time
+
+    import psutil
     log = tmp_path / "log"
+
     def as_from_a_terminal():
         # SIGINT and SIGTERM neither ignored nor blocked, whatever this process inherited: a shell
         # cannot trap a signal that was ignored when it started (a background job's SIGINT is)
@@ -187,7 +193,7 @@ def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
             signal.signal(sig, signal.SIG_DFL)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
-    p = subprocess.Popen(["bash", str(ROOT / "scripts" / "campaign.sh"), "phase2", str(tmp_path / "out")],
+    p = subprocess.Popen(_phase2_argv(tmp_path),
                          env={**_fake_physmbrl(tmp_path), "CPUS": "2", "SLEEP": "60"}, start_new_session=True,
                          preexec_fn=as_from_a_terminal)
     deadline = time.time() + 60
@@ -205,16 +211,10 @@ def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
     finally:
         p.kill()
 
-    def alive(pid):
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return False
-        return True
     deadline = time.time() + 10
-    while any(map(alive, pids)) and time.time() < deadline:
+    while any(map(psutil.pid_exists, pids)) and time.time() < deadline:
         time.sleep(0.05)
-    left = [pid for pid in pids if alive(pid)]
+    left = [pid for pid in pids if psutil.pid_exists(pid)]
     for pid in left:  # a mutant's leftovers
         os.kill(pid, signal.SIGKILL)
     assert not left, "sweeps still running after Ctrl-C"
