@@ -173,6 +173,36 @@ def test_paper_values_equal_steps_row_and_wall_time(tmp_path):
     assert "Wall time of all runs per system (one core each): acrobot 5.0 h." in md
 
 
+def test_finished_seeds_at_different_budgets_row_at_the_largest(tmp_path):
+    """Phase 2 takes seed 0 to 300 k steps while seed 1 finished at 150 k: the row is seed 0's
+    alone (not a mean of the two budgets, nor seed 0's curve cut to seed 1's length); seed 1 is
+    counted in the seeds cell and enters the row at equal steps with seed 0 cut there; the
+    system's wall time counts both."""
+    seed0 = [_row(k, 50_000 * k, 100.0 * k, 0.1 / k, 0.01 / k, 1800.0 * k) for k in range(1, 7)]
+    seed1 = [_row(k, 50_000 * k, 10.0 * k, 0.5 / k, 0.05 / k, 900.0 * k) for k in range(1, 4)]
+    _mbrl_run(tmp_path, "cart3pole", "mbrl-lnn", 0, seed0)
+    _mbrl_run(tmp_path, "cart3pole", "mbrl-lnn", 1, seed1)
+    for seed in (0, 1):
+        (tmp_path / "cart3pole" / "mbrl-lnn" / f"seed{seed}" / "DONE").write_text("x\n")
+    rows, errors = report.build_table(tmp_path, compute=False)
+    assert errors == []
+    by = {r["method"]: r for r in rows}
+    full, cut = by["mbrl-lnn"], by["mbrl-lnn @ 150k"]
+    assert (full["seeds"], full["seeds_shorter"], full["shorter_steps"]) == (1, 1, 150_000)
+    assert full["steps"] == 300_000 and full["dynamics_error"] == pytest.approx(0.1 / 6)
+    assert full["reward_error"] == pytest.approx(0.01 / 6)
+    assert full["average_return"] == pytest.approx(350.0)  # seed 0's 100..600 alone, not cut to 3 points
+    assert full["wall_hours"] == pytest.approx(3.0)
+    # at 150 k: both seeds; seed 0's third row (0.1 / 3) and seed 1's last (0.5 / 3)
+    assert cut["seeds"] == 2 and cut["steps"] == 150_000
+    assert cut["dynamics_error"] == pytest.approx((0.1 / 3 + 0.5 / 3) / 2)
+    assert cut["average_return"] == pytest.approx((200.0 + 20.0) / 2)
+    md = report.to_markdown(rows)
+    assert "| cart3pole | mbrl-lnn | 1 (+1 at 0.15 M) | 0.3 M (0.5 M) |" in md
+    assert "| cart3pole | mbrl-lnn @ 150k | 2 | 0.15 M |" in md
+    assert "Wall time of all runs per system (one core each): cart3pole 3.8 h." in md  # 3 h + 0.75 h
+
+
 def test_a_row_uses_the_finished_seeds_where_any_has_finished(tmp_path):
     """A seed just started (3 evaluations) beside a finished one must not cut the finished one's
     curve short (the seed-mean curve is truncated to the shortest), nor enter its steps and

@@ -16,6 +16,9 @@ warning names the others.  Rows are in the paper's order (:mod:`physmbrl.paper`)
 One row per (system, method), over its seeds: its finished runs (``DONE``) where any has
 finished, so that a seed just started does not cut the others' curves short (the seeds cell
 says how many unfinished runs a row leaves out: ``1 (+1 unfinished)``), else all its runs so far.
+Where its finished runs reached different budgets (a campaign's phase 2 takes seed 0 to 0.5 M
+steps, seed 1 stays at 150 k), the row holds those at the largest, and the seeds cell counts the
+others, which enter only the row at equal steps: ``1 (+1 at 0.15 M)``.
 
 - **steps**: environment steps of the runs (the mean of each seed's last ``env_steps``).
 - **dynamics error / reward error**: mean absolute error per component of the learned
@@ -47,8 +50,8 @@ says how many unfinished runs a row leaves out: ``1 (+1 unfinished)``), else all
   so a reader knows what a reproduction costs on one core, and apart the hours so far of the
   unfinished runs a row leaves out.
 - **at equal steps**: for a (system, method) whose runs went beyond ``equal_steps`` (150 k by
-  default, the campaign's common budget), a second row ``<method> @ 150k`` with what metrics.csv
-  says at that point: steps, held-out errors (the last row at or before it) and the average
+  default, the campaign's common budget), a second row ``<method> @ 150k`` over all the seeds
+  (the shorter budgets' too) with what metrics.csv says at that point: steps, held-out errors (the last row at or before it) and the average
   return of the curves cut there; the MLE, solved and trajectory error need the checkpoint of
   that moment, which is not kept, so they are ``--``.
 - The paper's value of each column (:mod:`physmbrl.paper`) is printed beside ours, in
@@ -81,7 +84,7 @@ METHOD_ORDER = list(METHODS)  # Table 1's order
 EQUAL_STEPS = 150_000
 CACHE_VERSION = 3  # 2: the imagined energy error; 3: the whole-episode MLE (older caches are recomputed)
 CACHED = ("mle", "mle_whole_episode", "reached", "trajectory_error", "energy_error", "error", "unreliable_starts")
-COLUMNS = ["system", "method", "seeds", "seeds_left_out", "seeds_failed", "steps", "dynamics_error", "reward_error", "average_return", "solved",
+COLUMNS = ["system", "method", "seeds", "seeds_left_out", "seeds_failed", "seeds_shorter", "steps", "dynamics_error", "reward_error", "average_return", "solved",
            "goal_reached", "finite_time_mle", "finite_time_mle_std", "mle_whole_episode", "system_mle",
            "trajectory_error", "unreliable_starts", "energy_error", "wall_hours",
            "paper_steps", "paper_dynamics_error", "paper_reward_error", "paper_average_return", "paper_solved",
@@ -95,7 +98,8 @@ def rules(episodes: int = 5, n_starts: int = 10_000) -> str:
 
 RULES = (
     "Seeds: a row's finished runs where any has finished (the unfinished runs it leaves out in parentheses), "
-    "else its runs so far; where the MLE and imagination analysis failed on some of them, how many (the MLE, "
+    "else its runs so far; where the finished runs reached different budgets, those at the largest (the others, "
+    "counted as '+k at <steps>', enter only the row at equal steps); where the MLE and imagination analysis failed on some of them, how many (the MLE, "
     "solved, trajectory and energy columns are over the others; the errors are printed). Average return: best value of the seed-mean eval-return curve after a trailing moving average over "
     f"{RETURN_WINDOW} evaluations. Solved: Y when the final policies reach the goal (the upright reward term "
     "stays >= 0.95 for 0.5 s) in at least half of the finite-time-MLE episodes pooled over seeds. Dynamics and "
@@ -303,6 +307,20 @@ def _at_steps(v: dict, limit: float) -> dict:
             "wall_time": float("nan")}
 
 
+def _longest_budget(finished: list[dict]) -> tuple[list[dict], list[dict]]:
+    """(longest, shorter): finished runs of one (system, method) split by budget.  Phase 2 of a
+    campaign takes seed 0 to 0.5 M steps while seed 1 stays at 150 k: averaging the two would
+    give neither budget's numbers (and the seed-mean curve is cut to the shorter one), so the
+    row holds the runs within 1 % of the largest steps reached, and the others enter only the
+    ``@ equal_steps`` row."""
+    steps = [v["steps"] for v in finished]
+    if not all(math.isfinite(x) for x in steps):
+        return finished, []
+    top = max(steps)
+    longest = [v for v in finished if v["steps"] >= 0.99 * top]
+    return longest, [v for v in finished if v["steps"] < 0.99 * top]
+
+
 def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool | str = True, progress: bool = False,
                 equal_steps: int | None = EQUAL_STEPS):
     """(rows, errors): one dict per (system, method) with the COLUMNS, plus an ``@ equal_steps``
@@ -325,9 +343,12 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
     left_out_hours: dict[tuple, float] = {}
     for info, v in values.values():
         groups.setdefault((info.system, info.method), []).append((info, v))
+    every: dict[tuple, list] = {}  # the runs a row would hold before the budget split: its @ equal_steps row's
+    shorter: dict[tuple, list] = {}
     for key, members in groups.items():  # finished runs only, where any has finished
         finished = [v for info, v in members if info.done]
-        groups[key] = finished or [v for _, v in members]
+        every[key] = finished or [v for _, v in members]
+        groups[key], shorter[key] = _longest_budget(finished) if finished else (every[key], [])
         left_out[key] = len(members) - len(finished) if finished else 0
         unfinished = [v["wall_time"] for info, v in members if finished and not info.done]
         left_out_hours[key] = float(np.nansum(unfinished)) / 3600 if unfinished else 0.0
@@ -340,8 +361,11 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
         mle = [x for v in vs for x in v["mle"]]
         mle_whole = [x for v in vs for x in v["mle_whole_episode"]]
         reached = [x for v in vs for x in v["reached"]]
+        short = shorter[(system, method)]
         rows.append({
             "system": system, "method": method, "seeds": len(vs), "seeds_left_out": left_out[(system, method)],
+            "seeds_shorter": len(short), "shorter_steps": max((v["steps"] for v in short), default=float("nan")),
+            "wall_hours_shorter": float(np.nansum([v["wall_time"] for v in short])) / 3600 if short else 0.0,
             "seeds_failed": sum(bool(v["error"]) for v in vs),  # their MLE and imagination columns are missing
             "steps": nanmean([v["steps"] for v in vs]),
             "dynamics_error": nanmean([v["dynamics_error"] for v in vs]) if method != "sac" else float("nan"),
@@ -359,10 +383,11 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
             "wall_hours_left_out": left_out_hours[(system, method)],
             **_paper_values(system, method),
         })
-        if equal_steps and any(v["steps"] > equal_steps for v in vs):
-            cut = [_at_steps(v, equal_steps) for v in vs]
+        whole = every[(system, method)]
+        if equal_steps and any(v["steps"] > equal_steps for v in whole):
+            cut = [_at_steps(v, equal_steps) for v in whole]
             rows.append({
-                "system": system, "method": f"{method} @ {equal_steps // 1000}k", "seeds": len(vs),
+                "system": system, "method": f"{method} @ {equal_steps // 1000}k", "seeds": len(whole),
                 "seeds_left_out": left_out[(system, method)],
                 "steps": nanmean([c["steps"] for c in cut]),
                 "dynamics_error": nanmean([c["dynamics_error"] for c in cut]) if method != "sac" else float("nan"),
@@ -384,8 +409,9 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
 
 
 def _fmt_seeds(r: dict) -> str:
-    k, failed = r.get("seeds_left_out") or 0, r.get("seeds_failed") or 0
-    notes = ([f"+{k} unfinished"] if k else []) + ([f"analysis of {failed} failed"] if failed else [])
+    k, failed, short = r.get("seeds_left_out") or 0, r.get("seeds_failed") or 0, r.get("seeds_shorter") or 0
+    notes = (([f"+{short} at {_fmt_steps(r['shorter_steps'])}"] if short else []) + ([f"+{k} unfinished"] if k else [])
+             + ([f"analysis of {failed} failed"] if failed else []))
     return f"{r['seeds']} ({'; '.join(notes)})" if notes else str(r["seeds"])
 
 
@@ -431,7 +457,7 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
     for r in rows:
         h = r.get("wall_hours")
         if h is not None and math.isfinite(h):
-            totals[r["system"]] = totals.get(r["system"], 0.0) + h * r["seeds"]
+            totals[r["system"]] = totals.get(r["system"], 0.0) + h * r["seeds"] + r.get("wall_hours_shorter", 0.0)
         if r.get("seeds_left_out") and "@" not in r["method"]:
             n, hours = unfinished.get(r["system"], (0, 0.0))
             unfinished[r["system"]] = (n + r["seeds_left_out"], hours + r.get("wall_hours_left_out", 0.0))
