@@ -62,6 +62,7 @@ class Curve:
     best_avg: float = math.nan    # best average return after convergence
     best_avg_step: int = 0
     unfinished: int = 0           # seeds whose runs have not finished (no DONE marker)
+    finished_steps: list = field(default_factory=list)  # last env_steps of each finished run
 
 
 def _identify(d: Path) -> tuple[str, str, int | str]:
@@ -133,6 +134,7 @@ def aggregate(runs: list[Run], window: int = 10) -> list[Curve]:
         k = int(np.argmax(ma))
         c.best_avg, c.best_avg_step = float(ma[k]), int(steps[k])
         c.unfinished = sum(not r.done for r in rs)
+        c.finished_steps = sorted(float(r.steps[-1]) for r in rs if r.done)
         curves.append(c)
     return sorted(curves, key=lambda c: (_order(SYSTEM_ORDER, c.system), _order(METHOD_ORDER, c.method)))
 
@@ -161,8 +163,15 @@ def summary_rows(curves: list[Curve], window: int = 10) -> list[dict]:
 
 
 def legend_label(c: Curve) -> str:
-    """``MBRL-LNN (2 seeds)``, or ``MBRL-LNN (2 seeds, 1 unfinished)`` while some still run."""
+    """``MBRL-LNN (2 seeds)``, or ``MBRL-LNN (2 seeds, 1 unfinished)`` while some still run, and
+    ``MBRL-LNN (2 seeds, 1 to 0.5 M)`` where finished seeds reached different budgets (beyond
+    the shorter budget the mean and band are the longer runs' alone)."""
     label = f"{METHOD_LABEL.get(c.method, c.method)} ({len(c.seeds)} seed{'s' * (len(c.seeds) != 1)}"
+    done = c.finished_steps
+    if done and done[-1] > 1.01 * done[0]:
+        top = done[-1]
+        label += f", {sum(x >= top / 1.01 for x in done)} to {top / 1e6:g} M" if top >= 1e5 else \
+            f", {sum(x >= top / 1.01 for x in done)} to {top:g}"
     return label + (f", {c.unfinished} unfinished)" if c.unfinished else ")")
 
 

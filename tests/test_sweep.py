@@ -294,6 +294,13 @@ def test_curves_aggregate_and_plot(tmp_path):
     assert cv.legend_label(lnn) == "MBRL-LNN (1 seed, 1 unfinished)"
     lnn.unfinished = 0
     assert cv.legend_label(lnn) == "MBRL-LNN (1 seed)"
+    # finished seeds at different budgets (a campaign's phase 2 takes seed 0 further): how many
+    # reached the largest; the same budget (one episode's difference aside) says nothing more
+    lnn.seeds, lnn.finished_steps = [0, 1], [150_000.0, 500_000.0]
+    assert cv.legend_label(lnn) == "MBRL-LNN (2 seeds, 1 to 0.5 M)"
+    lnn.finished_steps = [149_000.0, 150_000.0]
+    assert cv.legend_label(lnn) == "MBRL-LNN (2 seeds)"
+    assert sac.finished_steps == [5000.0]  # seed 0's last step; seed 1 has not finished
     png = tmp_path / "c.png"
     assert main(["curves", str(sweep), str(tmp_path / "lnn_run"), "--out", str(png), "--window", "2", "--paper"]) == 0
     assert png.stat().st_size > 10_000
