@@ -2,7 +2,7 @@
 # Copy a campaign's small results into the repository (never checkpoints or replay buffers):
 # every run's config.json, metrics.csv, DONE marker and report cache (analysis/report_cache.json: the finished
 # runs' MLE, goal, trajectory and energy error, computed first by `physmbrl report OUT --finished-only`), the
-# campaign's COMMAND and sweep.json, the Table-1 report from the collected files (`physmbrl report DEST
+# campaign's COMMAND and sweep.json, the runs still training (unfinished.md), the Table-1 report from the collected files (`physmbrl report DEST
 # --no-compute`: metrics and caches; so it also holds runs finished on earlier machines), and the Figure so
 # far (`physmbrl curves --paper`: curves.png, its table in curves.txt).
 #
@@ -51,6 +51,9 @@ find "$OUT" -name metrics.csv -not -path '*/seed*.incomplete-*' -not -path '*/se
   fi
   if [ -f "$d/DONE" ]; then cp "$d/DONE" "$DEST/$rel/"; else rm -f "$DEST/$rel/DONE"; fi
 done
+# where the runs still training stand (a phase-2 run spans sessions, and DEST keeps the committed finished
+# run it extends until it finishes): unfinished.md, from OUT's metrics
+OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --unfinished --out "$DEST" > /dev/null
 # the table from the collected results (this machine's runs and those kept from earlier machines)
 OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$DEST" --no-compute --out "$DEST" > /dev/null
 # the Figure so far: mean and min-max band over seeds, the paper's returns dotted

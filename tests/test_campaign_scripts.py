@@ -112,6 +112,12 @@ def test_collect_keeps_committed_runs_a_rerun_has_not_caught_up_with(tmp_path):
     table = (dest / "table1.md").read_text()
     assert "| acrobot | mbrl-lnn | 1 | 15000 " in table and "Y (2/2)" in table  # the kept run's cached goal
     assert (dest / "curves.png").stat().st_size > 10_000
+    # where the runs still training stand: this machine's, the set-aside copy and finished runs left out
+    unfinished = (dest / "unfinished.md").read_text()
+    listed = [line.split(" | ")[0].lstrip("| ") for line in unfinished.splitlines() if line.startswith("| acrobot")]
+    assert listed == ["acrobot/mbrl-dnn/seed0", "acrobot/mbrl-lnn/seed0"]
+    assert "| acrobot/mbrl-lnn/seed0 | 7 | 17000 | 7.0 | 4.0 |" in unfinished  # best 10-mean of 1..7
+    assert "cartpole" not in unfinished and "pendulum" not in unfinished
 
 
 @pytest.mark.parametrize("aside", ["seed0.incomplete-20261223T140000", "seed0.done-5ep-20261223T140000"])

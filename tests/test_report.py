@@ -385,3 +385,26 @@ def test_starts_with_a_failed_reference_are_counted_beside_the_table(tmp_path):
     assert "acrobot sac: the trajectory error leaves out 830 of the seeds' 200 starts" in md
     assert "by more than 0.05 (1 + |v|)" in md  # the rule, from trajectory_check.REFERENCE_RTOL
     assert "pendulum sac: the trajectory error" not in md
+
+
+def test_unfinished_lists_runs_still_training_from_their_metrics(tmp_path):
+    """`physmbrl report --unfinished`: each run without DONE, with its last held-out error and
+    hours so far; finished runs and copies a sweep set aside are left out."""
+    from physmbrl.cli import main
+    _mbrl_run(tmp_path, "cart3pole", "mbrl-lnn", 0, [_row(k, 1000 * (10 + k), 100.0 * k, 0.1 / k, 0.01, 360.0 * k)
+                                                     for k in range(1, 4)])
+    _mbrl_run(tmp_path, "cart3pole", "mbrl-lnn", 1, [_row(1, 11_000, 5.0, 0.5, 0.05, 10.0)])
+    (tmp_path / "cart3pole" / "mbrl-lnn" / "seed1" / "DONE").write_text("x\n")
+    aside = tmp_path / "acrobot" / "mbrl-lnn" / "seed0.done-140ep-20261224T050000"
+    _mbrl_run(tmp_path, "acrobot", "mbrl-lnn", 0, [_row(1, 11_000, 5.0, 0.5, 0.05, 10.0)])
+    (tmp_path / "acrobot" / "mbrl-lnn" / "seed0").rename(aside)
+    rows = report.unfinished_rows(tmp_path)
+    assert [r["run"] for r in rows] == ["cart3pole/mbrl-lnn/seed0"]
+    r = rows[0]
+    assert (r["episodes"], r["steps"], r["last_eval"]) == (3, 13_000, 300.0)
+    assert r["best_average"] == pytest.approx(200.0) and r["dynamics_error"] == pytest.approx(0.1 / 3)
+    assert r["wall_hours"] == pytest.approx(0.3)
+    assert main(["report", str(tmp_path), "--unfinished", "--out", str(tmp_path / "o")]) == 0
+    assert "| cart3pole/mbrl-lnn/seed0 | 3 | 13000 | 300.0 | 200.0 | 3.333e-02 | 0.30 |" in \
+        (tmp_path / "o" / "unfinished.md").read_text()
+    assert "| (none) |" in report.unfinished_markdown([])

@@ -480,6 +480,46 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
     return "\n".join(lines) + "\n\n" + rules(episodes, n_starts) + "\n"
 
 
+def unfinished_rows(sweep_dir) -> list[dict]:
+    """One dict per run under ``sweep_dir`` without a DONE marker: where a run still training
+    stands, from its metrics.csv alone (a campaign's phase 2 runs span sessions, and Table 1
+    leaves unfinished runs out where a finished seed exists).  Named by their path below
+    ``sweep_dir``; copies a sweep set aside (``seed<k>.incomplete-*``, ``seed<k>.done-*``: not
+    training) are left out."""
+    from ..runlog import DONE
+    from ..sweep import SET_ASIDE
+    root = Path(sweep_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"sweep directory not found: {root}")
+    out = []
+    for d in sorted({p.parent for p in root.rglob("metrics.csv") if "analysis" not in p.relative_to(root).parts}):
+        rows = _metrics(d)
+        if not rows or (d / DONE).exists() or SET_ASIDE.search(d.relative_to(root).as_posix()):
+            continue
+        last = rows[-1]
+        curve = [_num(r.get("eval_return")) for r in rows]
+        curve = [x for x in curve if math.isfinite(x)]
+        out.append({"run": d.relative_to(root).as_posix() if d != root else d.name, "episodes": len(rows),
+                    "steps": _num(last.get("env_steps")), "last_eval": curve[-1] if curve else float("nan"),
+                    "best_average": float(smoothed(curve).max()) if curve else float("nan"),
+                    "dynamics_error": _num(last.get("heldout_dynamics_error")),
+                    "wall_hours": _num(last.get("wall_time")) / 3600})
+    return sorted(out, key=lambda r: r["run"])
+
+
+def unfinished_markdown(rows: list[dict]) -> str:
+    lines = ["Runs still training (no DONE marker), from their metrics.csv.", "",
+             "| run | episodes | steps | last evaluation | best average return | held-out dynamics error | hours so far |",
+             "|" + "---|" * 7]
+    for r in rows:
+        lines.append(f"| {r['run']} | {r['episodes']} | {_fmt_steps(r['steps'])} | {_f(r['last_eval'], '.1f')} | "
+                     f"{_f(r['best_average'], '.1f')} | {_f(r['dynamics_error'], '.3e')} | {_f(r['wall_hours'], '.2f')} |")
+    if not rows:
+        lines.append("| (none) | | | | | | |")
+    return "\n".join(lines) + (f"\n\nBest average return: the best {RETURN_WINDOW}-evaluation trailing mean so far; "
+                               "held-out error: the last logged value.\n")
+
+
 def write(rows: list[dict], out_dir, episodes: int = 5, n_starts: int = 10_000) -> tuple[Path, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -28,6 +28,10 @@ def register(sub) -> None:
                       help="compute those columns for finished runs (DONE) only: runs still training are "
                            "reported from metrics.csv and valid caches, so a report beside a running sweep "
                            "neither analyses half-trained policies nor competes with them for long")
+    what.add_argument("--unfinished", action="store_true",
+                      help="only list the runs still training (no DONE marker) with their episodes, steps, "
+                           "last and best average return, held-out error and hours so far, from metrics.csv; "
+                           "written to unfinished.md (Table 1 is not rebuilt)")
     p.set_defaults(func=run)
 
 
@@ -39,6 +43,14 @@ def run(args) -> int:
     from ..analysis import report as rp
 
     torch.set_num_threads(1)
+    if args.unfinished:
+        from pathlib import Path
+        text = rp.unfinished_markdown(rp.unfinished_rows(args.sweep_dir))
+        out = Path(args.out or args.sweep_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "unfinished.md").write_text(text)
+        print(text + f"\nmarkdown {out / 'unfinished.md'}")
+        return 0
     if args.episodes < 1 or args.starts < 1:
         raise ValueError("--episodes and --starts must be at least 1")
     rows, errors = rp.build_table(args.sweep_dir, episodes=args.episodes, n_starts=args.starts,
