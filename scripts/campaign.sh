@@ -9,7 +9,7 @@
 #
 # Phase 1, the Figure at equal steps: six systems x {MBRL-LNN, MBRL-DNN} x seeds {0, 1} to
 #   150 k environment steps (10 random + 140 learning episodes), SAC (seed 0) to 150 k.
-# Phase 2, the headline at the paper's budget: MBRL-LNN on acrobot and cart-3-pole to 0.5 M
+# Phase 2, the headline at the paper's budget: MBRL-LNN on cart-3-pole, then acrobot, to 0.5 M
 #   steps (490 learning episodes, seed 0); MBRL-DNN on acrobot towards 2 M (1990), beside them.
 # Phase 3, if time remains: a third seed (phase 1's grid, seed 2); acro-3-bot.
 #
@@ -38,7 +38,10 @@ phase1() {
   sweep --systems "$SIX" --methods sac --seeds 0 --steps 150000
 }
 phase2() {
-  local lnn=(--systems acrobot,cart3pole --methods mbrl-lnn --seeds 0 --episodes 490 --train-args "--dtype $DTYPE")
+  # The cart-3-pole first: it extends phase 1's run from its checkpoint, which a new machine would
+  # not have (the run would start over), while the acrobot's LNN run starts over anyway (its phase-1
+  # checkpoint stayed on an earlier machine).
+  local lnn=(--systems cart3pole,acrobot --methods mbrl-lnn --seeds 0 --episodes 490 --train-args "--dtype $DTYPE")
   local dnn=(--systems acrobot --methods mbrl-dnn --seeds 0 --episodes 1990 --train-args "--dtype $DTYPE")
   # Side by side, the DNN run (~11 h) on one core and the two LNN runs (~4.8 h each) on the rest:
   # ~11 h of wall clock instead of ~16 h with the two sweeps in turn, whose second holds one run and

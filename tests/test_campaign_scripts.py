@@ -131,11 +131,11 @@ def test_curves_leave_set_aside_copies_out(tmp_path, aside):
 # -- campaign.sh phase 2 -----------------------------------------------------------------------------
 
 _FAKE_PHYSMBRL = r"""#!/usr/bin/env bash
-# logs each sweep's start (its --methods, --num-cpus and pid) and end, and fails where told;
+# logs each sweep's start (its --methods, --num-cpus, pid and --systems) and end, and fails where told;
 # under BARRIER it waits (at most 10 s) until two sweeps have started, so that sweeps run side by
 # side overlap however loaded the machine is, while sweeps in turn do not
-args="$*"; m=${args#*--methods }; m=${m%% *}; c=${args#*--num-cpus }; c=${c%% *}
-echo "start $m $c $$" >> "$LOG"
+args="$*"; m=${args#*--methods }; m=${m%% *}; c=${args#*--num-cpus }; c=${c%% *}; s=${args#*--systems }; s=${s%% *}
+echo "start $m $c $$ $s" >> "$LOG"
 if [ -n "${BARRIER:-}" ]; then
   for _ in $(seq 200); do [ "$(grep -c '^start' "$LOG")" -ge 2 ] && break; sleep 0.05; done
 fi
@@ -181,6 +181,10 @@ def test_phase2_on_one_core_runs_the_sweeps_in_turn(tmp_path):
     rc, log = _phase2(tmp_path, 1)
     assert rc == 0
     assert log == ["start mbrl-lnn 1", "end mbrl-lnn", "start mbrl-dnn 1", "end mbrl-dnn"]
+    # the cart-3-pole first: it extends phase 1's run from a checkpoint only this machine has,
+    # while the acrobot's is trained again from the start anyway
+    systems = {x.split()[1]: x.split()[4] for x in (tmp_path / "log").read_text().splitlines() if x.startswith("start")}
+    assert systems == {"mbrl-lnn": "cart3pole,acrobot", "mbrl-dnn": "acrobot"}
 
 
 def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
