@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from . import paper
+from .analysis.report import EQUAL_STEPS  # the budget of the report's row "at equal steps"
 from .runlog import METRICS, RunDir
 from .runrecord import UNKNOWN, read_run_record
 
@@ -210,6 +211,7 @@ def figure(curves: list[Curve], window: int = 10, paper: bool = False, title: st
     steps_k = FuncFormatter(lambda x, _: f"{x / 1e6:g} M" if x >= 1e6 else f"{x / 1e3:g} k")
     for ax in axes.flat[len(systems):]:
         ax.set_visible(False)
+    beyond = False
     for ax, system in zip(axes.flat, systems):
         for k, c in enumerate(c for c in curves if c.system == system):
             color = METHOD_COLOR.get(c.method)
@@ -224,6 +226,10 @@ def figure(curves: list[Curve], window: int = 10, paper: bool = False, title: st
                         textcoords="offset points", color=color, fontsize=7, ha="left", va="bottom")
             if paper and (pv := PAPER_RETURNS.get(system, {}).get(c.method)) is not None:
                 ax.axhline(pv, color=color, ls=":", lw=1, alpha=0.7)
+        panel = [c for c in curves if c.system == system]
+        if max(c.steps[-1] for c in panel) > 1.01 * EQUAL_STEPS:  # some method ran beyond the common budget
+            ax.axvline(EQUAL_STEPS, color="grey", ls=":", lw=0.9)
+            beyond = True
         ax.set_title(system)
         ax.set_xlabel("environment steps")
         ax.xaxis.set_major_formatter(steps_k)  # 150 k, not 150000 (the labels ran together)
@@ -233,7 +239,8 @@ def figure(curves: list[Curve], window: int = 10, paper: bool = False, title: st
         ax.legend(fontsize=7, loc="lower right")
     note = (f"solid: mean over seeds; band: min-max over seeds; dashed: best average return after "
             f"convergence (max of the {window}-evaluation trailing mean)"
-            + ("; dotted: the paper's Table 1" if paper else ""))
+            + ("; dotted: the paper's Table 1" if paper else "")
+            + (f"; grey dotted: {EQUAL_STEPS / 1e3:g} k steps, the budget at which all methods compare" if beyond else ""))
     fig.suptitle(title or "Training curves", fontsize=11)
     import textwrap
     note = "\n".join(textwrap.wrap(note, 40 + 45 * max(ncol, 1.5)))

@@ -327,6 +327,31 @@ def test_curves_labels_of_equal_returns_do_not_overlap():
     plt.close(fig)
 
 
+def test_curves_mark_the_equal_steps_budget_where_a_method_ran_beyond_it():
+    """A panel whose runs go past 150 k steps (phase 2) gets a grey dotted line there, and the
+    note says what it is; a panel that stays within it gets none."""
+    import matplotlib.pyplot as plt
+
+    from physmbrl import curves as cv
+
+    def mk(system, last):
+        steps = np.linspace(11_000, last, 20)
+        return cv.Curve(system=system, method="mbrl-lnn", seeds=[0], steps=steps, mean=np.ones(20), lo=np.ones(20),
+                        hi=np.ones(20), n=np.ones(20, int), best_avg=1.0, best_avg_step=11_000)
+
+    def vlines(ax):
+        return [ln for ln in ax.lines if len(set(ln.get_xdata())) == 1]
+
+    fig = cv.figure([mk("acrobot", 500_000.0), mk("pendulum", 150_000.0)])
+    acro, pend = (ax for ax in fig.axes if ax.get_title() in ("acrobot", "pendulum"))
+    assert [ln.get_xdata()[0] for ln in vlines(acro)] == [150_000] and vlines(pend) == []
+    assert any("150 k steps" in t.get_text() for t in fig.texts)
+    plt.close(fig)
+    fig = cv.figure([mk("pendulum", 150_000.0)])
+    assert not any("150 k steps" in t.get_text() for t in fig.texts)
+    plt.close(fig)
+
+
 def test_curves_panels_fill_even_rows_of_at_most_four():
     from physmbrl.curves import panel_grid
 

@@ -81,7 +81,7 @@ from ..paper import METHODS, SYSTEMS
 RETURN_WINDOW = 10
 SOLVED_FRACTION = 0.5
 METHOD_ORDER = list(METHODS)  # Table 1's order
-EQUAL_STEPS = 150_000
+EQUAL_STEPS = 150_000  # the campaign's common budget; physmbrl curves marks it too
 CACHE_VERSION = 3  # 2: the imagined energy error; 3: the whole-episode MLE (older caches are recomputed)
 CACHED = ("mle", "mle_whole_episode", "reached", "trajectory_error", "energy_error", "error", "unreliable_starts")
 COLUMNS = ["system", "method", "seeds", "seeds_left_out", "seeds_failed", "seeds_shorter", "steps", "dynamics_error", "reward_error", "average_return", "solved",
