@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from . import paper
-from .analysis.report import EQUAL_STEPS  # the budget of the report's row "at equal steps"
+from .analysis.report import EQUAL_STEPS, at_largest_budget, fmt_steps  # as the report's table
 from .runlog import METRICS, RunDir
 from .runrecord import UNKNOWN, read_run_record
 
@@ -168,11 +168,9 @@ def legend_label(c: Curve) -> str:
     ``MBRL-LNN (2 seeds, 1 to 0.5 M)`` where finished seeds reached different budgets (beyond
     the shorter budget the mean and band are the longer runs' alone)."""
     label = f"{METHOD_LABEL.get(c.method, c.method)} ({len(c.seeds)} seed{'s' * (len(c.seeds) != 1)}"
-    done = c.finished_steps
-    if done and done[-1] > 1.01 * done[0]:
-        top = done[-1]
-        label += f", {sum(x >= top / 1.01 for x in done)} to {top / 1e6:g} M" if top >= 1e5 else \
-            f", {sum(x >= top / 1.01 for x in done)} to {top:g}"
+    top = at_largest_budget(c.finished_steps)
+    if not all(top):
+        label += f", {sum(top)} to {fmt_steps(max(c.finished_steps))}"
     return label + (f", {c.unfinished} unfinished)" if c.unfinished else ")")
 
 
@@ -213,7 +211,8 @@ def figure(curves: list[Curve], window: int = 10, paper: bool = False, title: st
         ax.set_visible(False)
     beyond = False
     for ax, system in zip(axes.flat, systems):
-        for k, c in enumerate(c for c in curves if c.system == system):
+        panel = [c for c in curves if c.system == system]
+        for k, c in enumerate(panel):
             color = METHOD_COLOR.get(c.method)
             line, = ax.plot(c.steps, c.mean, color=color, lw=1.4, label=legend_label(c))
             color = line.get_color()
@@ -226,7 +225,6 @@ def figure(curves: list[Curve], window: int = 10, paper: bool = False, title: st
                         textcoords="offset points", color=color, fontsize=7, ha="left", va="bottom")
             if paper and (pv := PAPER_RETURNS.get(system, {}).get(c.method)) is not None:
                 ax.axhline(pv, color=color, ls=":", lw=1, alpha=0.7)
-        panel = [c for c in curves if c.system == system]
         if max(c.steps[-1] for c in panel) > 1.01 * EQUAL_STEPS:  # some method ran beyond the common budget
             ax.axvline(EQUAL_STEPS, color="grey", ls=":", lw=0.9)
             beyond = True

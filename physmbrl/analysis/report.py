@@ -142,8 +142,7 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
     root = Path(sweep_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"sweep directory not found: {root}")
-    dirs = sorted({p.parent for pat in ("metrics.csv", "checkpoint.pt") for p in root.rglob(pat)
-                   if "analysis" not in p.relative_to(root).parts})
+    dirs = _run_dirs(root, ("metrics.csv", "checkpoint.pt"))
     warnings: list[str] = []
     found: dict[tuple, list] = {}
     for d in dirs:
@@ -181,6 +180,12 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
                             f"{copies[0][0].path}, ignoring " + ", ".join(str(c[0].path) for c in copies[1:]))
     runs.sort(key=lambda r: str(r.path))
     return runs, warnings
+
+
+def _run_dirs(root: Path, files: tuple[str, ...]) -> list[Path]:
+    """Directories below ``root`` holding any of ``files``, outside the report's own
+    ``RUN_DIR/analysis/`` folders."""
+    return sorted({p.parent for pat in files for p in root.rglob(pat) if "analysis" not in p.relative_to(root).parts})
 
 
 def _metrics(d: Path) -> list[dict]:
@@ -307,18 +312,23 @@ def _at_steps(v: dict, limit: float) -> dict:
             "wall_time": float("nan")}
 
 
-def _longest_budget(finished: list[dict]) -> tuple[list[dict], list[dict]]:
-    """(longest, shorter): finished runs of one (system, method) split by budget.  Phase 2 of a
-    campaign takes seed 0 to 0.5 M steps while seed 1 stays at 150 k: averaging the two would
-    give neither budget's numbers (and the seed-mean curve is cut to the shorter one), so the
-    row holds the runs within 1 % of the largest steps reached, and the others enter only the
-    ``@ equal_steps`` row."""
-    steps = [v["steps"] for v in finished]
+def at_largest_budget(steps: list[float]) -> list[bool]:
+    """Which of one (system, method)'s finished runs reached the largest budget: within 1 % of
+    the most steps (all of them where a count is missing).  Phase 2 of a campaign takes seed 0
+    to 0.5 M steps while seed 1 stays at 150 k; the table's row and the Figure's legend tell
+    the two apart with this rule."""
     if not all(math.isfinite(x) for x in steps):
-        return finished, []
-    top = max(steps)
-    longest = [v for v in finished if v["steps"] >= 0.99 * top]
-    return longest, [v for v in finished if v["steps"] < 0.99 * top]
+        return [True] * len(steps)
+    top = max(steps, default=0.0)
+    return [x >= 0.99 * top for x in steps]
+
+
+def _longest_budget(finished: list[dict]) -> tuple[list[dict], list[dict]]:
+    """(longest, shorter): finished runs split by :func:`at_largest_budget`.  Averaging two
+    budgets would give neither's numbers (and the seed-mean curve is cut to the shorter one), so
+    the row holds the longest, and the others enter only the ``@ equal_steps`` row."""
+    top = at_largest_budget([v["steps"] for v in finished])
+    return [v for v, t in zip(finished, top) if t], [v for v, t in zip(finished, top) if not t]
 
 
 def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool | str = True, progress: bool = False,
@@ -410,12 +420,12 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
 
 def _fmt_seeds(r: dict) -> str:
     k, failed, short = r.get("seeds_left_out") or 0, r.get("seeds_failed") or 0, r.get("seeds_shorter") or 0
-    notes = (([f"+{short} at {_fmt_steps(r['shorter_steps'])}"] if short else []) + ([f"+{k} unfinished"] if k else [])
+    notes = (([f"+{short} at {fmt_steps(r['shorter_steps'])}"] if short else []) + ([f"+{k} unfinished"] if k else [])
              + ([f"analysis of {failed} failed"] if failed else []))
     return f"{r['seeds']} ({'; '.join(notes)})" if notes else str(r["seeds"])
 
 
-def _fmt_steps(x: float) -> str:
+def fmt_steps(x: float) -> str:
     if not math.isfinite(x):
         return "--"
     return f"{x / 1e6:.3g} M" if x >= 1e5 else f"{x:.0f}"
@@ -431,7 +441,7 @@ def _p(r: dict, key: str, spec: str) -> str:
     if v is None:
         return ""
     if key == "steps":
-        return f" ({_fmt_steps(float(v))})"
+        return f" ({fmt_steps(float(v))})"
     return f" ({v})" if isinstance(v, str) else f" ({format(v, spec)})"
 
 
@@ -443,7 +453,7 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
     lines = ["Ours, with the paper's Table 1 value in parentheses.", "", head, "|" + "---|" * 14]
     for r in rows:
         lines.append(
-            f"| {r['system']} | {r['method']} | {_fmt_seeds(r)} | {_fmt_steps(r['steps'])}{_p(r, 'steps', '')} | "
+            f"| {r['system']} | {r['method']} | {_fmt_seeds(r)} | {fmt_steps(r['steps'])}{_p(r, 'steps', '')} | "
             f"{_f(r['dynamics_error'], '.4e')}{_p(r, 'dynamics_error', '.4e')} | "
             f"{_f(r['reward_error'], '.4e')}{_p(r, 'reward_error', '.4e')} | "
             f"{_f(r['average_return'], '.1f')}{_p(r, 'average_return', '.1f')} | "
@@ -492,7 +502,7 @@ def unfinished_rows(sweep_dir) -> list[dict]:
     if not root.is_dir():
         raise FileNotFoundError(f"sweep directory not found: {root}")
     out = []
-    for d in sorted({p.parent for p in root.rglob("metrics.csv") if "analysis" not in p.relative_to(root).parts}):
+    for d in _run_dirs(root, ("metrics.csv",)):
         rows = _metrics(d)
         if not rows or (d / DONE).exists() or SET_ASIDE.search(d.relative_to(root).as_posix()):
             continue
@@ -512,7 +522,7 @@ def unfinished_markdown(rows: list[dict]) -> str:
              "| run | episodes | steps | last evaluation | best average return | held-out dynamics error | hours so far |",
              "|" + "---|" * 7]
     for r in rows:
-        lines.append(f"| {r['run']} | {r['episodes']} | {_fmt_steps(r['steps'])} | {_f(r['last_eval'], '.1f')} | "
+        lines.append(f"| {r['run']} | {r['episodes']} | {fmt_steps(r['steps'])} | {_f(r['last_eval'], '.1f')} | "
                      f"{_f(r['best_average'], '.1f')} | {_f(r['dynamics_error'], '.3e')} | {_f(r['wall_hours'], '.2f')} |")
     if not rows:
         lines.append("| (none) | | | | | | |")
