@@ -34,7 +34,7 @@ import re
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -188,23 +188,46 @@ def _finished(spec: RunSpec, episodes_done: int, done_marker: bool) -> bool:
     return not (spec.method.startswith("mbrl-") and episodes_done < spec.episodes)
 
 
+SKIP_DONE = "skip (done)"
+SKIP_BEYOND = "skip (beyond budget)"
+
+
+def skipped(state: str) -> bool:
+    """Whether a :func:`run_state` leaves the run alone (nothing is started)."""
+    return state in (SKIP_DONE, SKIP_BEYOND)
+
+
 def _state(spec: RunSpec) -> tuple[str, int]:
-    """``run_state``'s answer and the learning episodes the run directory records."""
+    """``run_state``'s answer and the learning episodes the run directory records.
+
+    An unfinished MBRL run that a sweep with a larger budget trains is left alone by a sweep with a
+    smaller one (a campaign reruns its phase-1 sweep before phase 2's): resumed to the smaller
+    budget it would be marked done there and, at fewer episodes, trained in the wrong sweep's turn.
+    Such a run is past this budget (more learning episodes than it asks: ``skip (beyond
+    budget)``), or the place's finished run at this budget was moved aside when it started over
+    (``seed<k>.done-<N>ep-*`` with N at least this budget: ``skip (done)``)."""
     from .runlog import CHECKPOINT, RunDir
 
     p = Path(spec.path)
     checkpoint = (p / CHECKPOINT).exists()
     if not (p / "DONE").exists():
+        if spec.method.startswith("mbrl-"):
+            n = len(RunDir(p, tensorboard=False).read_metrics()) if (p / "metrics.csv").exists() else 0
+            if checkpoint and n > spec.episodes:
+                return SKIP_BEYOND, n
+            if (aside := finished_aside(spec)) is not None:
+                return SKIP_DONE, _aside_episodes(aside)
         return ("resume" if checkpoint else "start"), 0
     n = len(RunDir(p, tensorboard=False).read_metrics())
     if _finished(spec, n, True):
-        return "skip (done)", n
+        return SKIP_DONE, n
     return ("resume" if checkpoint else "start over"), n
 
 
 def run_state(spec: RunSpec) -> str:
-    """What the driver does with a spec now: 'skip (done)', 'resume', 'start', or 'start over'
-    (a finished run without its checkpoint, given a larger budget). The dry run shows it and
+    """What the driver does with a spec now: 'skip (done)', 'skip (beyond budget)' (an unfinished
+    MBRL run past this budget, trained on to a larger one), 'resume', 'start', or 'start over' (a
+    finished run without its checkpoint, given a larger budget). The dry run shows it and
     ``run_sweep`` acts on it, so the two cannot disagree."""
     return _state(spec)[0]
 
@@ -213,6 +236,20 @@ def run_state(spec: RunSpec) -> str:
 # seed<k>.done-<N>ep-<time> (finished without a checkpoint, started over to a larger budget);
 # readers of a sweep directory (physmbrl.curves) leave them out
 SET_ASIDE = re.compile(r"seed\d+\.(incomplete|done-\d+ep)-")
+
+
+def _aside_episodes(path: Path) -> int:
+    return int(re.search(r"\.done-(\d+)ep-", path.name).group(1))
+
+
+def finished_aside(spec: RunSpec) -> Path | None:
+    """The copy of the run finished at this spec's budget or more that a sweep moved aside when it
+    started the place over to a larger budget (``seed<k>.done-<N>ep-*``, N ≥ the budget; the
+    latest where several), or None."""
+    p = Path(spec.path)
+    copies = sorted(c for c in p.parent.glob(f"{p.name}.done-*ep-*")
+                    if SET_ASIDE.match(c.name) and (c / "DONE").exists() and _aside_episodes(c) >= spec.episodes)
+    return copies[-1] if copies else None
 
 
 def _aside(spec: RunSpec, tag: str) -> Path:
@@ -266,7 +303,8 @@ def _rows_kept_on_resume(spec: RunSpec, rows: list) -> int:
 def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None = None
                ) -> dict[str, tuple[float | None, str]]:
     """Per spec key, (the wall-clock hours its run still needs, how that was timed): the episodes
-    left times its ``"own"`` recent seconds per episode; for a run with no timing of its own, the
+    left times its ``"own"`` recent seconds per episode (a run started over to a larger budget: its
+    finished copy's, ``seed<k>.done-*``); for a run with no timing of its own, the
     median of the plan's runs of the same system and method (``"same"``), else of the same method
     on other systems (``"other systems"``: a rough guess, episode times grow with the system).
     (0, "done") for a finished run, (None, "") where nothing in the plan times the method."""
@@ -278,6 +316,9 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
     rows = {s.key: RunDir(s.path, tensorboard=False).read_metrics() for s in specs
             if (Path(s.path) / "metrics.csv").exists()}  # each run's metrics, read once
     own = {k: _seconds_per_episode(r) for k, r in rows.items()}
+    for s in specs:  # a place started over to a larger budget: timed by its finished copy set aside
+        if own.get(s.key) is None and (copies := sorted(Path(s.path).parent.glob(f"{Path(s.path).name}.done-*ep-*"))):
+            own[s.key] = _seconds_per_episode(RunDir(copies[-1], tensorboard=False).read_metrics())
     by_kind: dict[tuple[str, str], list[float]] = {}
     by_method: dict[str, list[float]] = {}
     for s in specs:
@@ -288,7 +329,7 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
     out: dict[str, tuple[float | None, str]] = {}
     for s in specs:
         state, _ = states[s.key]
-        if state == "skip (done)":
+        if skipped(state):
             out[s.key] = (0.0, "done")
             continue
         if own.get(s.key) is not None:
@@ -322,14 +363,14 @@ def describe_plan(specs: list[RunSpec], runs_at_once: int | None = None) -> list
         budget = (f"{s.episodes} episodes = {s.episodes * EPISODE_STEPS} env steps" if s.method == "sac" else
                   f"{s.episodes} learning episodes" if s.method.startswith("mbrl-") else f"{s.episodes} episodes")
         h, how = left[s.key]
-        eta = "" if state == "skip (done)" else ("?" if h is None else f"~{h:.2f} h" + "*" * (how == "other systems"))
+        eta = "" if skipped(state) else ("?" if h is None else f"~{h:.2f} h" + "*" * (how == "other systems"))
         lines.append(f"{s.key:40s} {budget:36s} {state:12s} {eta:>9s}  {s.path}")
-        if state != "skip (done)":
+        if not skipped(state):
             lines.append("    $ " + shlex.join(["python", *METHODS[s.method](s, state == "resume")]))
         if state == "start over":
             lines.append(f"    (finished at {n} learning episodes, with no checkpoint to extend: moved aside to "
                          f"{Path(s.path).name}.done-{n}ep-<time>/ and trained again from the start)")
-    todo = [k for k, (state, _) in states.items() if state != "skip (done)"]
+    todo = [k for k, (state, _) in states.items() if not skipped(state)]
     known = [left[k][0] for k in todo if left[k][0] is not None]
     total = f"left: {len(todo)} of {len(specs)} runs"
     if todo and not known:
@@ -510,8 +551,10 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike, address: str | None 
         state, n = _state(s)
         base = {"system": s.system, "method": s.method, "seed": s.seed, "budget_episodes": s.episodes,
                 "path": s.path, "error": ""}
-        if state == "skip (done)":
-            rows[s.key] = {**base, **run_result(s), "status": "skipped (done)"}
+        if skipped(state):
+            aside = finished_aside(s) if state == SKIP_DONE and not (Path(s.path) / "DONE").exists() else None
+            rows[s.key] = {**base, **run_result(replace(s, path=str(aside)) if aside else s),
+                           "status": state.replace("skip", "skipped"), **({"path": str(aside)} if aside else {})}
             continue
         if state == "start over":
             # finished, but restored without its checkpoint: it cannot be extended to the

@@ -11,7 +11,8 @@
 #   150 k environment steps (10 random + 140 learning episodes), SAC (seed 0) to 150 k.
 # Phase 2, the headline at the paper's budget: MBRL-LNN on cart-3-pole, then acrobot, to 0.5 M
 #   steps (490 learning episodes, seed 0); MBRL-DNN on acrobot towards 2 M (1990), beside them.
-# Phase 3, if time remains: a third seed (phase 1's grid, seed 2); acro-3-bot.
+# Phase 3, if time remains: a third seed (phase 1's grid, seed 2); acro-3-bot. In `all` it starts
+#   on the LNN runs' cores as soon as they are done, beside phase 2's DNN run.
 #
 # CPUS (default 2) runs at a time. DTYPE (default float32, `physmbrl train`'s default since the float32 evidence of
 # scripts/float32_evidence.sh; float64 is the arithmetic of the paper's code) goes to every `physmbrl train` run.
@@ -52,13 +53,20 @@ phase2() {
   if [ "$CPUS" -lt 2 ] || [ -n "${DRY:-}" ]; then
     CPUS=$lnn_cpus sweep "${lnn[@]}"; CPUS=$dnn_cpus sweep "${dnn[@]}"; return
   fi
-  local rc=0 lnn_pid dnn_pid
+  local rc=0 lnn_pid dnn_pid p3_pid=
   # Background jobs of a script ignore Ctrl-C: pass it on as SIGTERM, on which a sweep stops its
-  # runs cleanly (each job execs the sweep, so its pid is the sweep's).
-  trap 'trap "" INT TERM; kill -TERM "$lnn_pid" "$dnn_pid" 2>/dev/null; wait; exit 130' INT TERM
+  # runs cleanly (each job execs the sweep, so its pid is the sweep's; phase 3 beside runs in a
+  # subshell: it and its sweep both get the signal, so it starts no further sweep).
+  trap 'trap "" INT TERM; kill -TERM "$lnn_pid" "$dnn_pid" ${p3_pid:+"$p3_pid" $(pgrep -P "$p3_pid")} 2>/dev/null; wait; exit 130' INT TERM
   CPUS=$lnn_cpus SWEEP_EXEC=1 sweep "${lnn[@]}" & lnn_pid=$!
   CPUS=$dnn_cpus SWEEP_EXEC=1 sweep "${dnn[@]}" & dnn_pid=$!
   wait "$lnn_pid" || rc=$?
+  # In `all`, once the LNN runs are done, phase 3 takes their cores while the DNN run goes on (it
+  # is the longest: hours after the LNN runs), instead of leaving them idle until it ends.
+  if [ -n "${PHASE3_BESIDE:-}" ] && kill -0 "$dnn_pid" 2>/dev/null; then
+    (CPUS=$lnn_cpus phase3) & p3_pid=$!
+    wait "$p3_pid" || rc=$?
+  fi
   wait "$dnn_pid" || rc=$?
   trap - INT TERM
   return "$rc"
@@ -72,6 +80,6 @@ case "$PHASE" in
   phase1) phase1 ;;
   phase2) phase2 ;;
   phase3) phase3 ;;
-  all) phase1; phase2; phase3 ;;
+  all) phase1; PHASE3_BESIDE=1 phase2; phase3 ;;
   *) echo "usage: bash scripts/campaign.sh [phase1|phase2|phase3|all] [OUT]" >&2; exit 2 ;;
 esac

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -133,13 +134,20 @@ def test_curves_leave_set_aside_copies_out(tmp_path, aside):
 _FAKE_PHYSMBRL = r"""#!/usr/bin/env bash
 # logs each sweep's start (its --methods, --num-cpus, pid and --systems) and end, and fails where told;
 # under BARRIER it waits (at most 10 s) until two sweeps have started, so that sweeps run side by
-# side overlap however loaded the machine is, while sweeps in turn do not
+# side overlap however loaded the machine is, while sweeps in turn do not. Each sweep takes SLEEP
+# seconds; phase 2's DNN sweep DNN_SLEEP and phase 3's (seed 2, or acro-3-bot) P3_SLEEP where given.
 args="$*"; m=${args#*--methods }; m=${m%% *}; c=${args#*--num-cpus }; c=${c%% *}; s=${args#*--systems }; s=${s%% *}
+sd=${args#*--seeds }; sd=${sd%% *}
 echo "start $m $c $$ $s" >> "$LOG"
 if [ -n "${BARRIER:-}" ]; then
   for _ in $(seq 200); do [ "$(grep -c '^start' "$LOG")" -ge 2 ] && break; sleep 0.05; done
 fi
-sleep "${SLEEP:-0.2}"; echo "end $m" >> "$LOG"
+pause=${SLEEP:-0.2}
+[ "$m" = mbrl-dnn ] && pause=${DNN_SLEEP:-$pause}
+if [ "$sd" = 2 ] || [ "$s" = acro3bot ]; then pause=${P3_SLEEP:-$pause}; fi
+# SIGTERM ends it with TERM_RC (default 143; a sweep may well end 0 when stopped cleanly)
+trap 'kill "$nap" 2>/dev/null; exit "${TERM_RC:-143}"' TERM
+sleep "$pause" & nap=$!; wait "$nap"; echo "end $m $s" >> "$LOG"
 [ "$m" = "${FAIL:-none}" ] && exit 3; exit 0
 """
 
@@ -153,14 +161,23 @@ def _fake_physmbrl(tmp_path) -> dict:
     return {**os.environ, "PHYSMBRL": str(fake), "LOG": str(tmp_path / "log")}
 
 
-def _phase2_argv(tmp_path) -> list[str]:
-    return ["bash", str(ROOT / "scripts" / "campaign.sh"), "phase2", str(tmp_path / "out")]
+def _phase2_argv(tmp_path, phase: str = "phase2") -> list[str]:
+    return ["bash", str(ROOT / "scripts" / "campaign.sh"), phase, str(tmp_path / "out")]
 
 
-def _phase2(tmp_path, cpus: int, **env):
-    r = subprocess.run(_phase2_argv(tmp_path), capture_output=True, text=True, timeout=120,
+def _phase2(tmp_path, cpus: int, phase: str = "phase2", **env):
+    r = subprocess.run(_phase2_argv(tmp_path, phase), capture_output=True, text=True, timeout=120,
                        env={**_fake_physmbrl(tmp_path), "CPUS": str(cpus), **env})
     return r.returncode, [" ".join(x.split()[:3]) for x in (tmp_path / "log").read_text().splitlines()]
+
+
+def _sweeps(tmp_path) -> list[tuple[str, str, str]]:
+    """(start|end, methods, systems) per line of the fake's log, and the cores of each start."""
+    out = []
+    for x in (tmp_path / "log").read_text().splitlines():
+        f = x.split()
+        out.append((f[0], f[1], f[4], f[2]) if f[0] == "start" else (f[0], f[1], f[2], ""))
+    return out
 
 
 def test_phase2_runs_the_dnn_sweep_beside_the_lnn_sweep(tmp_path):
@@ -169,6 +186,7 @@ def test_phase2_runs_the_dnn_sweep_beside_the_lnn_sweep(tmp_path):
     rc, log = _phase2(tmp_path, 2, BARRIER="1")
     assert rc == 0
     assert sorted(log[:2]) == ["start mbrl-dnn 1", "start mbrl-lnn 1"], log
+    assert len(log) == 4, log  # `phase2` alone starts no phase-3 sweep beside the DNN run
     (tmp_path / "failing").mkdir()
     rc, _ = _phase2(tmp_path / "failing", 2, BARRIER="1", FAIL="mbrl-dnn")
     assert rc == 3
@@ -177,18 +195,44 @@ def test_phase2_runs_the_dnn_sweep_beside_the_lnn_sweep(tmp_path):
     assert sorted(log[:2]) == ["start mbrl-dnn 1", "start mbrl-lnn 2"], log
 
 
+def test_all_starts_phase3_on_the_lnn_cores_while_the_dnn_run_goes_on(tmp_path):
+    """In `all`, phase 3's two sweeps start once phase 2's LNN sweep ends and before its DNN sweep
+    does, on the LNN sweep's core; after phase 2, phase 3 is planned again on every core (each
+    sweep skips what finished), and the script ends only after the DNN sweep."""
+    rc, _ = _phase2(tmp_path, 2, phase="all", DNN_SLEEP="4")
+    assert rc == 0
+    log = _sweeps(tmp_path)
+    at = {line: i for i, line in enumerate(log)}
+    lnn_end = at[("end", "mbrl-lnn", "cart3pole,acrobot", "")]
+    dnn_end = at[("end", "mbrl-dnn", "acrobot", "")]
+    p3 = [i for i, x in enumerate(log) if x[0] == "start" and (x[2] == "acro3bot" or x[1] == "mbrl-lnn,mbrl-dnn")]
+    assert len(p3) == 4, log  # beside the DNN run, then again after phase 2
+    beside, after = p3[:2], p3[2:]
+    assert all(lnn_end < i < dnn_end for i in beside), log
+    assert [log[i][3] for i in beside] == ["1", "1"], log
+    assert all(i > dnn_end for i in after) and [log[i][3] for i in after] == ["2", "2"], log
+    assert [log[i][2] for i in beside] == [log[i][2] for i in after] == [
+        "acrobot,cart2pole,pendulum,cartpole,cart3pole,reacher", "acro3bot"], log
+    # a DNN sweep that ends first leaves phase 3 to its turn after phase 2, on every core
+    (tmp_path / "short").mkdir()
+    rc, _ = _phase2(tmp_path / "short", 2, phase="all", SLEEP="2", DNN_SLEEP="0.1", P3_SLEEP="0.1")
+    p3 = [x for x in _sweeps(tmp_path / "short") if x[0] == "start" and x[1] == "mbrl-lnn,mbrl-dnn"]
+    assert rc == 0 and [x[3] for x in p3] == ["2", "2"], p3
+
+
 def test_phase2_on_one_core_runs_the_sweeps_in_turn(tmp_path):
     rc, log = _phase2(tmp_path, 1)
     assert rc == 0
-    assert log == ["start mbrl-lnn 1", "end mbrl-lnn", "start mbrl-dnn 1", "end mbrl-dnn"]
+    assert log == ["start mbrl-lnn 1", "end mbrl-lnn cart3pole,acrobot", "start mbrl-dnn 1", "end mbrl-dnn acrobot"]
     # the cart-3-pole first: it extends phase 1's run from a checkpoint only this machine has,
     # while the acrobot's is trained again from the start anyway
     systems = {x.split()[1]: x.split()[4] for x in (tmp_path / "log").read_text().splitlines() if x.startswith("start")}
     assert systems == {"mbrl-lnn": "cart3pole,acrobot", "mbrl-dnn": "acrobot"}
 
 
-def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
-    """Background jobs of a script ignore SIGINT; the script passes it on, so no sweep runs on."""
+def _ctrl_c_when(tmp_path, phase: str, env: dict, ready) -> list[str]:
+    """Start campaign.sh as from a terminal, send SIGINT once ``ready(log lines)``, and check that it
+    exits with 130 and that no sweep it started runs on; returns the log."""
     import os
     import signal
     import time
@@ -203,15 +247,20 @@ def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
             signal.signal(sig, signal.SIG_DFL)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
-    p = subprocess.Popen(_phase2_argv(tmp_path),
-                         env={**_fake_physmbrl(tmp_path), "CPUS": "2", "SLEEP": "60"}, start_new_session=True,
-                         preexec_fn=as_from_a_terminal)
+    def lines():
+        return log.read_text().splitlines() if log.exists() else []
+
+    p = subprocess.Popen(_phase2_argv(tmp_path, phase), env={**_fake_physmbrl(tmp_path), "CPUS": "2", **env},
+                         start_new_session=True, preexec_fn=as_from_a_terminal)
     deadline = time.time() + 60
-    while not (log.exists() and len(log.read_text().splitlines()) == 2) and time.time() < deadline:
+    while not ready(lines()) and time.time() < deadline:
         time.sleep(0.05)
-    pids = [int(x.split()[3]) for x in log.read_text().splitlines()]
-    assert len(pids) == 2
-    masks = [ln for pid in (p.pid, *pids) for ln in Path(f"/proc/{pid}/status").read_text().splitlines()
+    assert ready(lines()), lines()
+    time.sleep(0.2)  # the sweeps that are to run now have started
+    running = [int(x.split()[3]) for x in lines() if x.startswith("start")]
+    running = [pid for pid in running if psutil.pid_exists(pid)]
+    assert len(running) == 2, lines()
+    masks = [ln for pid in (p.pid, *running) for ln in Path(f"/proc/{pid}/status").read_text().splitlines()
              if ln.startswith(("SigBlk", "SigIgn", "SigCgt"))]  # to read if this fails
     p.send_signal(signal.SIGINT)
     try:
@@ -222,9 +271,24 @@ def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
         p.kill()
 
     deadline = time.time() + 10
-    while any(map(psutil.pid_exists, pids)) and time.time() < deadline:
+    while any(map(psutil.pid_exists, running)) and time.time() < deadline:
         time.sleep(0.05)
-    left = [pid for pid in pids if psutil.pid_exists(pid)]
+    left = [pid for pid in running if psutil.pid_exists(pid)]
     for pid in left:  # a mutant's leftovers
         os.kill(pid, signal.SIGKILL)
     assert not left, "sweeps still running after Ctrl-C"
+    return lines()
+
+
+def test_phase2_stops_both_sweeps_on_ctrl_c(tmp_path):
+    """Background jobs of a script ignore SIGINT; the script passes it on, so no sweep runs on."""
+    _ctrl_c_when(tmp_path, "phase2", {"SLEEP": "60"}, lambda log: len(log) == 2)
+
+
+def test_all_stops_phase3_beside_the_dnn_run_on_ctrl_c(tmp_path):
+    """Ctrl-C while phase 3 runs beside phase 2's DNN run stops both sweeps, and phase 3 starts no
+    further sweep (its acro-3-bot sweep), even where a stopped sweep ends with status 0."""
+    log = _ctrl_c_when(tmp_path, "all", {"DNN_SLEEP": "60", "P3_SLEEP": "60", "TERM_RC": "0"},
+                       lambda log: any(x.startswith("start mbrl-lnn,mbrl-dnn") for x in log))
+    time.sleep(0.5)
+    assert not any("acro3bot" in x for x in log + (tmp_path / "log").read_text().splitlines()), log

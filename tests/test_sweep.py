@@ -585,3 +585,50 @@ def test_dry_run_counts_local_slots_only(tmp_path, capsys, monkeypatch):
     assert capsys.readouterr().out.splitlines()[-1] == "left: 2 of 2 runs, ~1.9 run-hours"
     assert main(argv + ["--local"]) == 0
     assert capsys.readouterr().out.splitlines()[-1].endswith("at 2 at a time, at least ~1.4 h")
+
+
+def test_a_smaller_budget_leaves_alone_the_runs_a_larger_budget_is_training(ray_session, tmp_path):
+    """A campaign reruns its phase-1 sweep (140 episodes) before phase 2's (490): phase 2's runs
+    in progress are left alone, not resumed to 140 and marked done there. A run extended past
+    the small budget is 'skip (beyond budget)'; a place started over to the large budget, whose
+    finished small-budget run was moved aside (seed0.done-<N>ep-*), is 'skip (done)', summarised
+    from that copy. An unfinished run short of the budget, with no such copy, is still resumed,
+    and a copy finished at fewer episodes than the budget does not count."""
+    sw.register_method("mbrl-fake", sw.METHODS["fake"])  # an MBRL method by name
+    try:
+        extended, started_over, short, short_aside, at_budget = sw.plan(
+            tmp_path, ["pendulum", "acrobot", "cartpole", "reacher", "cart2pole"], ["mbrl-fake"], [0], episodes=3)
+        # killed after its last episode's checkpoint, before its DONE: the resume marks it done
+        _timed_run(Path(at_budget.path), [10.0, 20.0, 30.0], checkpoint=True)
+        assert sw.run_state(at_budget) == "resume"
+        _timed_run(Path(extended.path), [10.0 * i for i in range(1, 6)], checkpoint=True)  # 5 > 3, training on
+        aside = Path(f"{started_over.path}.done-3ep-20261224T090102")
+        _timed_run(aside, [20.0 * i for i in range(1, 4)], done=True)
+        _timed_run(Path(started_over.path), [10.0], checkpoint=True)  # started over, at 1 of the large budget
+        _timed_run(Path(short.path), [10.0, 20.0], checkpoint=True)   # 2 < 3: a killed run of this budget
+        _timed_run(Path(f"{short_aside.path}.done-2ep-20261224T090102"), [10.0, 20.0], done=True)
+        _timed_run(Path(short_aside.path), [10.0], checkpoint=True)
+        specs = [extended, started_over, short, short_aside]
+        assert [sw.run_state(s) for s in specs] == ["skip (beyond budget)", "skip (done)", "resume", "resume"]
+        assert sw.finished_aside(started_over) == aside and sw.finished_aside(short_aside) is None
+        lines = sw.describe_plan(specs)
+        assert lines[-1].startswith("left: 2 of 4 runs")
+        assert not any("--resume " + s.path in ln for s in (extended, started_over) for ln in lines)
+        rows = {r["system"]: r for r in sw.run_sweep([extended, started_over], tmp_path, progress=False)}
+    finally:
+        sw.METHODS.pop("mbrl-fake", None)
+    assert rows["pendulum"]["status"] == "skipped (beyond budget)" and rows["pendulum"]["episodes"] == 5
+    assert rows["acrobot"]["status"] == "skipped (done)" and rows["acrobot"]["path"] == str(aside)
+    assert rows["acrobot"]["episodes"] == 3 and rows["acrobot"]["done"]
+    # untouched: no DONE written into the runs of the larger budget, their metrics as they were
+    for s, n in ((extended, 5), (started_over, 1)):
+        assert not (Path(s.path) / "DONE").exists() and len(RunDir(s.path, tensorboard=False).read_metrics()) == n
+
+
+def test_a_place_started_over_is_timed_by_its_finished_copy(tmp_path):
+    """The dry run's hours for a run started over to a larger budget (no metrics of its own yet)
+    come from its finished copy set aside, not from other runs."""
+    spec, other = sw.plan(tmp_path, ["acrobot", "pendulum"], ["mbrl-lnn"], [0], episodes=10)
+    _timed_run(Path(f"{spec.path}.done-4ep-20261224T090102"), [30.0 * i for i in range(1, 5)], done=True)
+    _timed_run(Path(other.path), [90.0 * i for i in range(1, 3)], checkpoint=True)
+    assert sw.hours_left([spec, other])[spec.key] == (pytest.approx(10 * 30 / 3600), "own")
