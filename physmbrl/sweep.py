@@ -242,13 +242,17 @@ def _aside_episodes(path: Path) -> int:
     return int(re.search(r"\.done-(\d+)ep-", path.name).group(1))
 
 
-def finished_aside(spec: RunSpec) -> Path | None:
-    """The copy of the run finished at this spec's budget or more that a sweep moved aside when it
-    started the place over to a larger budget (``seed<k>.done-<N>ep-*``, N ≥ the budget; the
-    latest where several), or None."""
+def _finished_copies(spec: RunSpec) -> list[Path]:
+    """The finished runs a sweep moved aside at this place when it started it over to a larger
+    budget (``seed<k>.done-<N>ep-<time>``), oldest first."""
     p = Path(spec.path)
-    copies = sorted(c for c in p.parent.glob(f"{p.name}.done-*ep-*")
-                    if SET_ASIDE.match(c.name) and (c / "DONE").exists() and _aside_episodes(c) >= spec.episodes)
+    return sorted(c for c in p.parent.glob(f"{p.name}.done-*ep-*")
+                  if SET_ASIDE.match(c.name) and (c / "DONE").exists())
+
+
+def finished_aside(spec: RunSpec) -> Path | None:
+    """The latest of :func:`_finished_copies` that reached this spec's budget (N ≥ it), or None."""
+    copies = [c for c in _finished_copies(spec) if _aside_episodes(c) >= spec.episodes]
     return copies[-1] if copies else None
 
 
@@ -317,7 +321,7 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
             if (Path(s.path) / "metrics.csv").exists()}  # each run's metrics, read once
     own = {k: _seconds_per_episode(r) for k, r in rows.items()}
     for s in specs:  # a place started over to a larger budget: timed by its finished copy set aside
-        if own.get(s.key) is None and (copies := sorted(Path(s.path).parent.glob(f"{Path(s.path).name}.done-*ep-*"))):
+        if own.get(s.key) is None and (copies := _finished_copies(s)):
             own[s.key] = _seconds_per_episode(RunDir(copies[-1], tensorboard=False).read_metrics())
     by_kind: dict[tuple[str, str], list[float]] = {}
     by_method: dict[str, list[float]] = {}
