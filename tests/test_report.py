@@ -408,3 +408,21 @@ def test_unfinished_lists_runs_still_training_from_their_metrics(tmp_path):
     assert "| cart3pole/mbrl-lnn/seed0 | 3 | 13000 | 300.0 | 200.0 | 3.333e-02 | 0.30 |" in \
         (tmp_path / "o" / "unfinished.md").read_text()
     assert "| (none) |" in report.unfinished_markdown([])
+
+
+def test_a_system_mle_over_some_methods_only_says_which(tmp_path):
+    """The system MLE averages the methods that have an MLE; where some of the system's methods
+    have none (an MBRL run restored without its checkpoint), a line under the table names both
+    sides, and the CSV's system_mle_over lists the methods averaged. A system whose methods all
+    have one gets no such line."""
+    _run(tmp_path, "acrobot", 0, [T])             # SAC, MLE 0.1 from its cache
+    _mbrl_run(tmp_path, "acrobot", "mbrl-lnn", 0, [_row(1, 150_000, 800.0, 0.01, 0.001, 3600.0)])
+    (tmp_path / "acrobot" / "mbrl-lnn" / "seed0" / "DONE").write_text("x\n")
+    _run(tmp_path, "pendulum", 0, [T])
+    rows, errors = report.build_table(tmp_path, episodes=EPISODES, n_starts=N_STARTS, compute=False)
+    by = {(r["system"], r["method"]): r for r in rows}
+    assert by[("acrobot", "mbrl-lnn")]["system_mle"] == pytest.approx(0.1)
+    assert by[("acrobot", "mbrl-lnn")]["system_mle_over"] == by[("acrobot", "sac")]["system_mle_over"] == "sac"
+    md = report.to_markdown(rows, episodes=EPISODES, n_starts=N_STARTS)
+    assert "acrobot: the system MLE is the mean over sac only; mbrl-lnn has no MLE here" in md
+    assert "pendulum: the system MLE" not in md

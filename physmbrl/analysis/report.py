@@ -86,7 +86,7 @@ CACHE_VERSION = 3  # 2: the imagined energy error; 3: the whole-episode MLE (old
 CACHED = ("mle", "mle_whole_episode", "reached", "trajectory_error", "energy_error", "error", "unreliable_starts")
 COLUMNS = ["system", "method", "seeds", "seeds_left_out", "seeds_failed", "seeds_shorter", "steps", "dynamics_error", "reward_error", "average_return", "solved",
            "goal_reached", "finite_time_mle", "finite_time_mle_std", "mle_whole_episode", "system_mle",
-           "trajectory_error", "unreliable_starts", "energy_error", "wall_hours",
+           "system_mle_over", "trajectory_error", "unreliable_starts", "energy_error", "wall_hours",
            "paper_steps", "paper_dynamics_error", "paper_reward_error", "paper_average_return", "paper_solved",
            "paper_system_mle", "paper_trajectory_error"]
 
@@ -408,13 +408,14 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
                 "wall_hours": float("nan"),
                 **{k: None for k in _paper_values(system, method)},
             })
-    by_system: dict[str, list] = {}
+    by_system: dict[str, dict[str, float]] = {}  # system -> method -> its MLE, where it has one
     for r in rows:
         if math.isfinite(r["finite_time_mle"]) and "@" not in r["method"]:
-            by_system.setdefault(r["system"], []).append(r["finite_time_mle"])
+            by_system.setdefault(r["system"], {})[r["method"]] = r["finite_time_mle"]
     for r in rows:
-        s = by_system.get(r["system"])
-        r["system_mle"] = float(np.mean(s)) if s and "@" not in r["method"] else float("nan")
+        s = by_system.get(r["system"]) if "@" not in r["method"] else None
+        r["system_mle"] = float(np.mean(list(s.values()))) if s else float("nan")
+        r["system_mle_over"] = "+".join(s) if s else ""  # the methods that system MLE averages
     return rows, errors
 
 
@@ -480,6 +481,17 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
     if totals:
         lines += ["", "Wall time of all runs per system (one core each): "
                   + ", ".join(_total(k, v) for k, v in totals.items()) + "."]
+    methods: dict[str, list[str]] = {}
+    for r in rows:
+        if "@" not in r["method"]:
+            methods.setdefault(r["system"], []).append(r["method"])
+    for system, ms in methods.items():  # a system MLE over some of the methods only says so
+        over = next((r.get("system_mle_over") for r in rows if r["system"] == system and r.get("system_mle_over")), "")
+        without = [m for m in ms if m not in over.split("+")]
+        if over and without:
+            lines += ["", f"{system}: the system MLE is the mean over {over.replace('+', ', ')} only; "
+                      f"{', '.join(without)} {'has' if len(without) == 1 else 'have'} no MLE here (no finished run "
+                      "with a checkpoint to analyse, or its analysis failed)."]
     for r in rows:
         if r.get("unreliable_starts") and "@" not in r["method"]:
             lines += ["", f"{r['system']} {r['method']}: the trajectory error leaves out {r['unreliable_starts']} of the "
