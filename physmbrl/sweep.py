@@ -235,11 +235,12 @@ def run_state(spec: RunSpec) -> str:
 # the names _aside gives: seed<k>.incomplete-<time> (killed before its first checkpoint) and
 # seed<k>.done-<N>ep-<time> (finished without a checkpoint, started over to a larger budget);
 # readers of a sweep directory (physmbrl.curves) leave them out
-SET_ASIDE = re.compile(r"seed\d+\.(incomplete|done-\d+ep)-")
+SET_ASIDE = re.compile(r"seed\d+\.(incomplete|done-(?P<episodes>\d+)ep)-")
 
 
 def _aside_episodes(path: Path) -> int:
-    return int(re.search(r"\.done-(\d+)ep-", path.name).group(1))
+    """N of a finished copy's name, ``seed<k>.done-<N>ep-<time>``."""
+    return int(SET_ASIDE.match(path.name).group("episodes"))
 
 
 def _finished_copies(spec: RunSpec) -> list[Path]:

@@ -482,14 +482,15 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
         lines += ["", "Wall time of all runs per system (one core each): "
                   + ", ".join(_total(k, v) for k, v in totals.items()) + "."]
     methods: dict[str, list[str]] = {}
+    over: dict[str, str] = {}  # system -> the methods its system MLE averages (the same on each of its rows)
     for r in rows:
         if "@" not in r["method"]:
             methods.setdefault(r["system"], []).append(r["method"])
+            over[r["system"]] = r.get("system_mle_over", "")
     for system, ms in methods.items():  # a system MLE over some of the methods only says so
-        over = next((r.get("system_mle_over") for r in rows if r["system"] == system and r.get("system_mle_over")), "")
-        without = [m for m in ms if m not in over.split("+")]
-        if over and without:
-            lines += ["", f"{system}: the system MLE is the mean over {over.replace('+', ', ')} only; "
+        without = [m for m in ms if m not in over[system].split("+")]
+        if over[system] and without:
+            lines += ["", f"{system}: the system MLE is the mean over {over[system].replace('+', ', ')} only; "
                       f"{', '.join(without)} {'has' if len(without) == 1 else 'have'} no MLE here (no finished run "
                       "with a checkpoint to analyse, or its analysis failed)."]
     for r in rows:
