@@ -2,7 +2,7 @@
 # Copy a campaign's small results into the repository (never checkpoints or replay buffers):
 # every run's config.json, metrics.csv, DONE marker and report cache (analysis/report_cache.json: the finished
 # runs' MLE, goal, trajectory and energy error, computed first by `physmbrl report OUT --finished-only`), the
-# campaign's COMMAND and sweep.json, the runs still training (unfinished.md), the Table-1 report from the collected files (`physmbrl report DEST
+# campaign's COMMAND and sweep.json, the runs still training (unfinished.md; their curves so far in DEST-progress), the Table-1 report from the collected files (`physmbrl report DEST
 # --no-compute`: metrics and caches; so it also holds runs finished on earlier machines), and the Figure so
 # far (`physmbrl curves --paper`: curves.png, its table in curves.txt).
 #
@@ -54,6 +54,26 @@ done
 # where the runs still training stand (a phase-2 run spans sessions, and DEST keeps the committed finished
 # run it extends until it finishes): unfinished.md, from OUT's metrics
 OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --unfinished --out "$DEST" > /dev/null
+# and their curves so far, in PROGRESS (default DEST-progress, beside DEST so that no report or restore of
+# DEST sees them): a run still training keeps its checkpoint only on this machine, so on a new one it
+# starts over and, without this copy, what it had learnt by then is known only from unfinished.md.
+# Each run's config.json and metrics.csv, replaced on every collect; a copy with more episodes than the
+# run now has (the run started over on a new machine) is kept, as <rel>.lost-<N>ep/, before it is replaced.
+# Never restored (no checkpoint): `physmbrl curves PROGRESS` plots them.
+PROGRESS=${PROGRESS:-$DEST-progress}
+find "$OUT" -name metrics.csv -not -path '*/seed*.incomplete-*' -not -path '*/seed*.done-*' | while read -r m; do
+  d=$(dirname "$m"); rel=${d#"$OUT"/}
+  [ -f "$d/DONE" ] && { rm -rf "${PROGRESS:?}/$rel"; continue; }  # finished: DEST holds it
+  ours=$(($(wc -l < "$m") - 1))
+  if [ -f "$PROGRESS/$rel/metrics.csv" ]; then
+    theirs=$(($(wc -l < "$PROGRESS/$rel/metrics.csv") - 1))
+    if [ "$ours" -lt "$theirs" ]; then
+      rm -rf "$PROGRESS/$rel.lost-${theirs}ep" && mv "$PROGRESS/$rel" "$PROGRESS/$rel.lost-${theirs}ep"
+      echo "$rel: restarted at $ours episodes; the $theirs-episode curve kept in $PROGRESS/$rel.lost-${theirs}ep"
+    fi
+  fi
+  mkdir -p "$PROGRESS/$rel" && cp "$m" "$d/config.json" "$PROGRESS/$rel/" 2>/dev/null || true
+done
 # the table from the collected results (this machine's runs and those kept from earlier machines)
 OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$DEST" --no-compute --out "$DEST" > /dev/null
 # the Figure so far: mean and min-max band over seeds, the paper's returns dotted
