@@ -121,6 +121,36 @@ def test_collect_keeps_committed_runs_a_rerun_has_not_caught_up_with(tmp_path):
     assert "cartpole" not in unfinished and "pendulum" not in unfinished
 
 
+def test_collect_keeps_the_curves_of_runs_still_training_beside_dest(tmp_path):
+    """Runs still training are copied (config, metrics) to DEST-progress, which no report of DEST
+    sees; a run that started over (a new machine) leaves the longer earlier curve as
+    <seed>.lost-<N>ep; a run that has finished leaves DEST-progress; set-aside copies stay out."""
+    dest, out = tmp_path / "dest", tmp_path / "out"
+    progress = tmp_path / "dest-progress"
+    _run(out, "acrobot", "mbrl-lnn", 0, 6, done=False)
+    _run(out, "acrobot", "mbrl-dnn", 0, 3, done=False)
+    _run(out, "pendulum", "mbrl-lnn", 0, 5, done=True)
+    _run(out, "acrobot", "sac", 0, 2, done=False).rename(out / "acrobot" / "sac" / "seed0.incomplete-x")
+    _bash("collect_campaign.sh", out, dest, env={"COMPUTE": "0", "TITLE": "test"})
+    lnn = progress / "acrobot" / "mbrl-lnn" / "seed0"
+    assert _rows(lnn / "metrics.csv") == 6 and (lnn / "config.json").exists() and not (lnn / "DONE").exists()
+    assert _rows(progress / "acrobot" / "mbrl-dnn" / "seed0" / "metrics.csv") == 3
+    assert not (progress / "pendulum").exists() and not (progress / "acrobot" / "sac").exists()
+    assert "dest-progress" not in (dest / "table1.md").read_text()
+    # a new machine: the LNN run starts over (2 episodes); the DNN run advanced and then finished
+    for m in ("mbrl-lnn", "mbrl-dnn"):
+        import shutil
+        shutil.rmtree(out / "acrobot" / m)
+    _run(out, "acrobot", "mbrl-lnn", 0, 2, done=False)
+    _run(out, "acrobot", "mbrl-dnn", 0, 8, done=True)
+    r = _bash("collect_campaign.sh", out, dest, env={"COMPUTE": "0", "TITLE": "test"})
+    assert "restarted at 2 episodes" in r.stdout
+    assert _rows(lnn / "metrics.csv") == 2
+    assert _rows(progress / "acrobot" / "mbrl-lnn" / "seed0.lost-6ep" / "metrics.csv") == 6
+    assert not (progress / "acrobot" / "mbrl-dnn" / "seed0").exists()  # finished: DEST holds it
+    assert _rows(dest / "acrobot" / "mbrl-dnn" / "seed0" / "metrics.csv") == 8
+
+
 @pytest.mark.parametrize("aside", ["seed0.incomplete-20261223T140000", "seed0.done-5ep-20261223T140000"])
 def test_curves_leave_set_aside_copies_out(tmp_path, aside):
     from physmbrl import curves
