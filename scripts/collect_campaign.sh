@@ -27,9 +27,29 @@ for f in COMMAND sweep.json; do [ -f "$OUT/$f" ] && cp "$OUT/$f" "$DEST/"; done
 # does not replace the results committed before while it has fewer episodes, nor a finished run's while
 # it is unfinished: until then DEST keeps the earlier run's.
 # Copies a sweep moved aside (seed<k>.incomplete-*, seed<k>.done-*) are left out: DEST keeps one run per place.
+# The runs still training are also copied (config.json, metrics.csv) to PROGRESS (default DEST-progress, beside
+# DEST so that no report or restore of DEST sees them): such a run keeps its checkpoint only on this machine,
+# so on a new one it starts over and, without this copy, what it had learnt by then is known only from
+# unfinished.md. Replaced on every collect; a copy with more episodes than the run now has (the run started
+# over) is kept, as <rel>.lost-<N>ep/, before it is replaced; a finished run leaves PROGRESS (DEST holds it).
+# Never restored (no checkpoint): `physmbrl curves PROGRESS` plots them.
+PROGRESS=${PROGRESS:-$DEST-progress}
+keep_progress() {  # rel, the run's directory, its episodes
+  local rel=$1 d=$2 ours=$3 theirs
+  if [ -f "$d/DONE" ]; then rm -rf "${PROGRESS:?}/$rel"; return; fi
+  if [ -f "$PROGRESS/$rel/metrics.csv" ]; then
+    theirs=$(($(wc -l < "$PROGRESS/$rel/metrics.csv") - 1))
+    if [ "$ours" -lt "$theirs" ]; then
+      rm -rf "$PROGRESS/$rel.lost-${theirs}ep" && mv "$PROGRESS/$rel" "$PROGRESS/$rel.lost-${theirs}ep"
+      echo "$rel: restarted at $ours episodes; the $theirs-episode curve kept in $PROGRESS/$rel.lost-${theirs}ep"
+    fi
+  fi
+  mkdir -p "$PROGRESS/$rel" && cp "$d/metrics.csv" "$d/config.json" "$PROGRESS/$rel/" 2>/dev/null || true
+}
 find "$OUT" -name metrics.csv -not -path '*/seed*.incomplete-*' -not -path '*/seed*.done-*' | while read -r m; do
   d=$(dirname "$m"); rel=${d#"$OUT"/}
   ours=$(($(wc -l < "$m") - 1))  # episodes (the header line aside)
+  keep_progress "$rel" "$d" "$ours"
   theirs=-1; [ -f "$DEST/$rel/metrics.csv" ] && theirs=$(($(wc -l < "$DEST/$rel/metrics.csv") - 1))
   if [ "$ours" -lt "$theirs" ]; then
     echo "$rel: keeping the committed metrics.csv ($theirs episodes; this rerun has $ours)"
@@ -54,26 +74,6 @@ done
 # where the runs still training stand (a phase-2 run spans sessions, and DEST keeps the committed finished
 # run it extends until it finishes): unfinished.md, from OUT's metrics
 OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$OUT" --unfinished --out "$DEST" > /dev/null
-# and their curves so far, in PROGRESS (default DEST-progress, beside DEST so that no report or restore of
-# DEST sees them): a run still training keeps its checkpoint only on this machine, so on a new one it
-# starts over and, without this copy, what it had learnt by then is known only from unfinished.md.
-# Each run's config.json and metrics.csv, replaced on every collect; a copy with more episodes than the
-# run now has (the run started over on a new machine) is kept, as <rel>.lost-<N>ep/, before it is replaced.
-# Never restored (no checkpoint): `physmbrl curves PROGRESS` plots them.
-PROGRESS=${PROGRESS:-$DEST-progress}
-find "$OUT" -name metrics.csv -not -path '*/seed*.incomplete-*' -not -path '*/seed*.done-*' | while read -r m; do
-  d=$(dirname "$m"); rel=${d#"$OUT"/}
-  [ -f "$d/DONE" ] && { rm -rf "${PROGRESS:?}/$rel"; continue; }  # finished: DEST holds it
-  ours=$(($(wc -l < "$m") - 1))
-  if [ -f "$PROGRESS/$rel/metrics.csv" ]; then
-    theirs=$(($(wc -l < "$PROGRESS/$rel/metrics.csv") - 1))
-    if [ "$ours" -lt "$theirs" ]; then
-      rm -rf "$PROGRESS/$rel.lost-${theirs}ep" && mv "$PROGRESS/$rel" "$PROGRESS/$rel.lost-${theirs}ep"
-      echo "$rel: restarted at $ours episodes; the $theirs-episode curve kept in $PROGRESS/$rel.lost-${theirs}ep"
-    fi
-  fi
-  mkdir -p "$PROGRESS/$rel" && cp "$m" "$d/config.json" "$PROGRESS/$rel/" 2>/dev/null || true
-done
 # the table from the collected results (this machine's runs and those kept from earlier machines)
 OMP_NUM_THREADS=1 .venv/bin/physmbrl report "$DEST" --no-compute --out "$DEST" > /dev/null
 # the Figure so far: mean and min-max band over seeds, the paper's returns dotted

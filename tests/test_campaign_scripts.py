@@ -9,6 +9,7 @@ nothing is trained.  collect_campaign runs with COMPUTE=0 (no checkpoints to ana
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -139,7 +140,6 @@ def test_collect_keeps_the_curves_of_runs_still_training_beside_dest(tmp_path):
     assert "dest-progress" not in (dest / "table1.md").read_text()
     # a new machine: the LNN run starts over (2 episodes); the DNN run advanced and then finished
     for m in ("mbrl-lnn", "mbrl-dnn"):
-        import shutil
         shutil.rmtree(out / "acrobot" / m)
     _run(out, "acrobot", "mbrl-lnn", 0, 2, done=False)
     _run(out, "acrobot", "mbrl-dnn", 0, 8, done=True)
