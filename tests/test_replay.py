@@ -55,6 +55,17 @@ def orange_pixels(img):  # the URDFs' first-link colour (0.85, 0.33, 0.10), shad
     return (r > 140) & (r - g > 60) & (g - b > 20)
 
 
+def blue_pixels(img):  # the URDFs' second-link colour (0.00, 0.45, 0.74), shaded
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return (b > 140) & (b - r > 80) & (g - r > 40)
+
+
+def robot_pixels(img):
+    """Either link's colour: at some frames of the animation (q2 near pi) the second link lies in
+    front of the first and hides it, and which frame the screenshot catches depends on the load."""
+    return orange_pixels(img) | blue_pixels(img)
+
+
 def violet_pixels(img):  # the ghosts' translucent violet over the light background
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     return (b - g > 50) & (r - g > 30)
@@ -120,11 +131,11 @@ def test_html_replay_renders_robot_and_ghosts_in_chromium(acrobot_scene):
     img = screenshot(acrobot_scene["html"], d / "acrobot.png")
     assert img.shape == solo.shape == empty.shape == (H, W, 3)
     # The empty scene is the bare page: none of the robot's or the ghosts' colours.
-    assert orange_pixels(empty).sum() == 0 and violet_pixels(empty).sum() == 0
+    assert robot_pixels(empty).sum() == 0 and violet_pixels(empty).sum() == 0
     for shot in (solo, img):
         changed = (np.abs(shot - empty).max(axis=2) > 40).mean()
         assert changed > 0.003, f"only {changed:.2%} of the pixels differ from the empty scene"
-    assert orange_pixels(solo).sum() > 100, "the robot (URDF orange first link) is not in the screenshot"
+    assert robot_pixels(solo).sum() > 100, "the robot (URDF orange and blue links) is not in the screenshot"
     assert violet_pixels(solo).sum() == 0
     assert violet_pixels(img).sum() > 100, "no translucent violet ghost in the screenshot"
 
@@ -159,7 +170,7 @@ def test_live_server_listens_on_loopback_only(acrobot_scene):
         assert "handle_command_bytearray" in vis.static_html()
         if os.path.exists(CHROMIUM):  # the live page (websocket on loopback) shows the robot too
             live = screenshot_url(server.web_url, acrobot_scene["dir"] / "live.png")
-            assert orange_pixels(live).sum() > 100
+            assert robot_pixels(live).sum() > 100
         addr = _non_loopback_ipv4()
         if addr is not None:
             # Control: this address is reachable here when something listens on all interfaces ...
