@@ -27,6 +27,8 @@ COMMAND_MODULES = [
     "lyapunov",
     "analyze",
     "report",
+    "export",
+    "pretrained",
 ]
 
 
