@@ -148,7 +148,8 @@ class MBRLAgent:
         hold = (pos % self.cfg.heldout_every == self.cfg.heldout_every - 1) if self.cfg.heldout_every else np.zeros(n, bool)
         self.heldout.add(obs[hold], act[hold], rew[hold], nxt[hold])
         keep = ~hold
-        self.replay.add(obs[keep], act[keep], rew[keep], nxt[keep])
+        follows = ~self._rk2_misses(obs, act, nxt) if self.cfg.followable_only else None
+        self.replay.add(obs[keep], act[keep], rew[keep], nxt[keep], None if follows is None else follows[keep])
         self.transitions_seen += n
 
     def run_episode(self, mode: str, episode_seed: int) -> tuple[float, dict]:
@@ -253,7 +254,7 @@ class MBRLAgent:
         retry = native is None  # once more after the first step (which creates the optimiser's state)
         for start in range(0, N, chunk):
             k = min(chunk, N - start)
-            idx = rb.sample_indices(k, cfg.model_batch_size, self.gen)
+            idx = rb.sample_indices(k, cfg.model_batch_size, self.gen, cfg.followable_only)
             O, A, R, O1 = rb.obs[idx], rb.action[idx], rb.reward[idx], rb.next_obs[idx]
             i = 0
             while i < k and native is None:  # per batch
@@ -401,7 +402,7 @@ class MBRLAgent:
             retry = native is None  # once more after the first step (which creates the optimiser's state)
             for start in range(0, N, chunk):
                 k = min(chunk, N - start)
-                idx = self.replay.sample_indices(k, B, self.gen)
+                idx = self.replay.sample_indices(k, B, self.gen, cfg.followable_only)
                 S0 = self.replay.obs[idx]
                 EPS = torch.randn(k, T, B, m, generator=self.gen, dtype=self.dtype)
                 i = 0
@@ -474,13 +475,21 @@ class MBRLAgent:
         A policy that spins the links puts such transitions in the replay and the held-out set;
         an RK2 model (LNN, DLNN) cannot fit them without learning wrong dynamics, so its held-out
         error rises while they are there."""
+        _, v = self.task.state_from_observation(episode["obs"])
+        _, v_next = self.task.state_from_observation(episode["next_obs"])
+        miss = self._rk2_misses(episode["obs"], episode["action"], episode["next_obs"])
+        row = {"max_speed": float(max(np.abs(v).max(), np.abs(v_next).max())), "rk2_miss_share": float(miss.mean())}
+        if self.cfg.followable_only:
+            row["replay_unfollowable"] = self.replay.unfollowable_count()
+        return row
+
+    def _rk2_misses(self, obs, action, next_obs) -> np.ndarray:
+        """(N,) True where one RK2 step of the exact dynamics cannot follow the transition."""
         from ...analysis.trajectory_check import rk2_step_misses
 
-        q, v = self.task.state_from_observation(episode["obs"])
-        _, v_next = self.task.state_from_observation(episode["next_obs"])
-        miss = rk2_step_misses(self.system, q, v, self.system.torques(episode["action"]), v_next)
-        return {"max_speed": float(max(np.abs(v).max(), np.abs(v_next).max())),
-                "rk2_miss_share": float(miss.mean())}
+        q, v = self.task.state_from_observation(obs)
+        _, v_next = self.task.state_from_observation(next_obs)
+        return rk2_step_misses(self.system, q, v, self.system.torques(action), v_next)
 
     # -- checkpoints -------------------------------------------------------------------
     def state_dict(self) -> dict:
