@@ -1,0 +1,53 @@
+"""The derail metrics against hand-counted cases and the acrobot run's own metrics."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from physmbrl.analysis.robustness import dips, robustness
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_dips_hand_counted():
+    # best 100; reaches 80 at index 2; after it, 40 (< 0.5 * 90) and 30 (< 0.5 * 100) dip, 60 does not
+    assert dips([10, 50, 90, 40, 100, 60, 30, 95]) == 2
+    assert dips([10, 20, 5, 30]) == 0  # never dips after first reaching 24 (0.8 * 30)
+    assert dips([]) == 0 and dips([float("nan")]) == 0
+    assert dips([0, 0, 0]) == 0
+
+
+def test_early_low_evaluations_are_not_dips():
+    assert dips([1, 0, 2, 1, 0, 100, 90, 95]) == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0, 1000), min_size=1, max_size=60))
+def test_dips_match_a_direct_count(r):
+    best = max(r)
+    if best <= 0:
+        assert dips(r) == 0
+        return
+    first = next(i for i, x in enumerate(r) if x >= 0.8 * best)
+    expect = sum(1 for i in range(first + 1, len(r)) if r[i] < 0.5 * max(r[: i + 1]))
+    assert dips(r) == expect
+
+
+def test_robustness_of_the_acrobot_campaign_run():
+    """The phase-2 acrobot MBRL-LNN run: 111 skipped behaviour batches, best average 907.7,
+    last-10 average 673.7 (as the campaign's report gives them)."""
+    f = ROOT / "benchmarks/results/campaign/acrobot/mbrl-lnn/seed0/metrics.csv"
+    rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(open(f))]
+    m = robustness(rows)
+    assert m["skipped_behaviour_batches"] == 111
+    assert round(m["best_average"], 1) == 907.7
+    assert round(m["last_average"], 1) == 673.7
+    ev = np.array([r["eval_return"] for r in rows])
+    assert m["evaluations"] == len(ev) and m["dips"] == dips(ev) > 0
+    assert math.isclose(m["wall_time_h"], rows[-1]["wall_time"] / 3600)
