@@ -54,7 +54,7 @@ from .urdf_xml import (SUPPORTED_JOINTS, check_inertials, check_joint_dynamics,
 
 DEFAULT_DT = 0.01
 DEFAULT_GRAVITY = 9.81
-URDF_DIR = Path(__file__).resolve().parent.parent / "urdf"
+URDF_DIR = Path(__file__).resolve().parent / "urdf"  # package data (pyproject.toml); ./urdf links here
 
 # Pinocchio joint models of one degree of freedom that physmbrl simulates.
 _REVOLUTE = {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned"}

@@ -1,4 +1,4 @@
-"""Write the seven systems of the paper, and damped variants of three, as URDF files under urdf/.
+"""Write the seven systems of the paper, and damped variants of three, as URDF files under physmbrl/urdf/
 
 The constants are those of the paper's experiments as its published code sets them (the paper's
 text states none; README.md, "Systems").  Conventions:
@@ -10,7 +10,7 @@ the time step and the gravity of the task.  The damped variants add
 ``<dynamics damping friction>`` to every joint (:data:`DAMPED`; see README.md, "Joint
 friction"), chosen so that friction visibly matters within one 1000-step episode.
 
-Run:  python scripts/make_urdfs.py   (rewrites urdf/*.urdf)
+Run:  python scripts/make_urdfs.py   (rewrites physmbrl/urdf/*.urdf; ./urdf links there)
 """
 
 from __future__ import annotations
@@ -181,7 +181,7 @@ def make_urdf(name: str) -> str:
 
 
 def main() -> None:
-    out = Path(__file__).resolve().parent.parent / "urdf"
+    out = Path(__file__).resolve().parent.parent / "physmbrl" / "urdf"
     out.mkdir(exist_ok=True)
     for name in [*SYSTEMS, *DAMPED]:
         (out / f"{name}.urdf").write_text(make_urdf(name))
