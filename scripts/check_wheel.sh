@@ -19,6 +19,8 @@ PY=${1:-}
 if [ -z "$PY" ]; then
   if [ -x "$ROOT/.venv/bin/python" ]; then PY=$ROOT/.venv/bin/python; else PY=python3; fi
 fi
+# The caller's PYTHONPATH (a worktree's, in a test run) would load physmbrl from there instead.
+unset PYTHONPATH PYTHONHOME
 TMP=$(mktemp -d "${TMPDIR:-/tmp}/physmbrl-wheel.XXXXXX")
 trap 'rm -rf "$TMP"' EXIT
 say() { echo "check_wheel: $*" >&2; }
@@ -93,6 +95,7 @@ say "physmbrl is $where"
 "$VPY" -m physmbrl simulate acrobot --steps 50 >"$TMP/main.out" 2>&1 \
   || { cat "$TMP/main.out" >&2; fail "'python -m physmbrl simulate acrobot' failed in $PWD"; }
 "$VPY" - <<'EOF' || fail "the gymnasium environments of the installed wheel (above)"
+import sys
 import gymnasium as gym
 import physmbrl.env
 from physmbrl.system import bundled_systems
@@ -104,6 +107,8 @@ for env_id in ids:
     frame = env.render()
     assert frame.dtype.name == "uint8" and frame.ndim == 3 and frame.shape[2] == 3, (env_id, frame.shape)
     env.close()
-print(f"check_wheel: {len(ids)} gymnasium ids make and render", flush=True)
+print(f"check_wheel: {len(ids)} gymnasium ids make and render", file=sys.stderr)
 EOF
+"$VPY" -c "import gymnasium as gym; gym.make('physmbrl.env:physmbrl/Acrobot-v0').reset(seed=0)" \
+  || fail "gymnasium.make('physmbrl.env:physmbrl/Acrobot-v0') failed with the wheel installed"
 say "OK ($(basename "$WHEEL"): package data present, CLI and python -m physmbrl run in $PWD)"

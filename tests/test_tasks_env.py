@@ -1,16 +1,24 @@
 """Observations, rewards, initial states (README.md, Systems) on hand-computed states; the
 gymnasium environments."""
 
+import os
 import re
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from conftest import load
-from physmbrl.env import PAPER_SYSTEMS, PhysmbrlEnv, PhysmbrlVectorEnv, register_paper_envs
+from physmbrl.env import (BACKGROUND, JOINT_COLOUR, LINK_COLOUR, PAPER_SYSTEMS, RAIL_COLOUR, FrameRenderer,
+                          PhysmbrlEnv, PhysmbrlVectorEnv, gym_ids, register_paper_envs)
+from physmbrl.system import bundled_systems
 from physmbrl.errors import ShapeError
 from physmbrl.tasks import SwingUpTask, tolerance
 
@@ -118,11 +126,18 @@ def test_initial_state_statistics(name):
 
 
 # -- environments -------------------------------------------------------------------------
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
-def test_check_env(name):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        check_env(PhysmbrlEnv(name), skip_render_check=True)
+@pytest.mark.parametrize("env_id", gym_ids())
+def test_check_env(env_id):
+    """gymnasium's checker, its render checks included (made through the registry, as it needs
+    the spec to remake the environment in each declared render mode)."""
+    env = gym.make(env_id, render_mode="rgb_array").unwrapped
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env)
+    # the only complaint: the observation bounds are infinite (velocities are unbounded)
+    assert {str(w.message) for w in caught if "infinity" not in str(w.message)} == set()
+    assert env.metadata["render_modes"] == ["rgb_array"]
+    assert env.metadata["render_fps"] == pytest.approx(1.0 / env.system.dt)
 
 
 def test_env_episode_and_reproducibility():
@@ -196,6 +211,143 @@ def test_registered_ids():
     register_paper_envs()
     env = gym.make("physmbrl/Acrobot-v0")
     assert env.observation_space.shape == (6,)
+
+
+def test_gym_ids_name_every_bundled_system():
+    """The ids kept from before (name.capitalize()) for the paper's seven; CamelCase for the
+    damped variants."""
+    ids = gym_ids()
+    assert list(ids)[:7] == [f"physmbrl/{n.capitalize()}-v0" for n in PAPER_SYSTEMS]
+    assert sorted(ids.values()) == bundled_systems()
+    assert ids["physmbrl/PendulumDamped-v0"] == "pendulum_damped"
+    assert ids["physmbrl/Cart3pole-v0"] == "cart3pole"
+
+
+def _python(code: str) -> subprocess.CompletedProcess:
+    root = Path(__file__).resolve().parent.parent
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"})
+
+
+def test_importing_physmbrl_env_registers_every_id():
+    """In a fresh interpreter: `import physmbrl.env` alone (was: NamespaceNotFound until
+    register_paper_envs() was called); gymnasium's `module:id` form with no import at all."""
+    p = _python("import gymnasium as gym, physmbrl.env\n"
+                "ids = [s for s in gym.registry if s.startswith('physmbrl/')]\n"
+                "print(sorted(ids))\n"
+                "gym.make('physmbrl/Acrobot-v0').reset(seed=0)\n"
+                "gym.make('physmbrl/PendulumDamped-v0').reset(seed=0)\n")
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == str(sorted(gym_ids()))
+    p = _python("import gymnasium as gym\n"
+                "env = gym.make('physmbrl.env:physmbrl/Cartpole-v0')\n"
+                "print(env.unwrapped.system.name, env.reset(seed=0)[0].shape)\n")
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["cartpole", "(5,)"]
+
+
+def test_registration_is_idempotent():
+    before = {k: v for k, v in gym.registry.items() if k.startswith("physmbrl/")}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # gymnasium warns when an id is overridden
+        register_paper_envs()
+        register_paper_envs()
+    assert {k: v for k, v in gym.registry.items() if k.startswith("physmbrl/")} == before
+
+
+# -- rendering ------------------------------------------------------------------------------
+def _at(frame, renderer, x, z):
+    """The colour of the pixel at world point (x, z)."""
+    col, row = renderer.to_pixels(np.array([x, z])).astype(int)
+    return tuple(int(c) for c in frame[row, col])
+
+
+@pytest.fixture(scope="module")
+def pendulum_env():
+    env = PhysmbrlEnv("pendulum", render_mode="rgb_array")
+    env.reset(seed=0)
+    return env
+
+
+def test_upright_pendulum_is_drawn_above_its_pivot(pendulum_env):
+    env = pendulum_env
+    env.set_state(np.zeros(1), np.zeros(1))
+    frame = env.render()
+    assert frame.shape == (360, 480, 3) and frame.dtype == np.uint8
+    r = env._renderer
+    assert _at(frame, r, 0.0, 0.0) == JOINT_COLOUR  # the pivot
+    for z in (0.3, 0.5, 0.9):  # the link, above the pivot
+        assert _at(frame, r, 0.0, z) == LINK_COLOUR
+        assert _at(frame, r, 0.0, -z) == BACKGROUND
+    env.set_state(np.array([np.pi - 1e-9]), np.zeros(1))  # hanging: the other way round
+    hanging = env.render()
+    assert _at(hanging, r, 0.0, -0.5) == LINK_COLOUR and _at(hanging, r, 0.0, 0.5) == BACKGROUND
+    assert (hanging != frame).any(axis=-1).sum() > 100
+
+
+@settings(max_examples=40, deadline=None)
+@given(theta=st.floats(-np.pi, np.pi))
+def test_pendulum_link_points_along_its_angle(pendulum_env, theta):
+    """theta = 0 upright, positive towards +x: the link's midpoint is link-coloured, the point
+    opposite it about the pivot is background."""
+    env = pendulum_env
+    env.set_state(np.array([theta]), np.zeros(1))
+    frame = env.render()
+    s, c = 0.6 * np.sin(theta), 0.6 * np.cos(theta)
+    assert _at(frame, env._renderer, s, c) == LINK_COLOUR
+    assert _at(frame, env._renderer, -s, -c) == BACKGROUND
+
+
+def test_cart_systems_show_the_cart_on_its_rail():
+    env = PhysmbrlEnv("cartpole", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.set_state(np.array([1.0, 0.0]), np.zeros(2))
+    frame = env.render()
+    r = env._renderer
+    assert _at(frame, r, 1.0, 0.0) == JOINT_COLOUR          # the cart, moved to x = 1
+    assert _at(frame, r, -1.0, 0.0) == RAIL_COLOUR          # the rail, where the cart is not
+    assert _at(frame, r, 1.0, 0.6) == LINK_COLOUR           # the pole, upright on the cart
+    assert _at(frame, r, 0.0, 0.6) == BACKGROUND
+    env.set_state(np.array([-1.0, 0.0]), np.zeros(2))
+    assert _at(env.render(), r, 1.0, 0.0) == RAIL_COLOUR   # the cart has left x = 1
+
+
+def test_acrobot_second_link_follows_its_joint():
+    env = PhysmbrlEnv("acrobot", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.set_state(np.array([0.0, np.pi / 2]), np.zeros(2))  # first link up, second towards +x
+    frame = env.render()
+    r = env._renderer
+    assert _at(frame, r, 0.0, 0.5) == LINK_COLOUR and _at(frame, r, 0.5, 1.0) == LINK_COLOUR
+    assert _at(frame, r, 0.0, 1.5) == BACKGROUND and _at(frame, r, 0.0, 1.0) == JOINT_COLOUR
+
+
+def test_render_modes_and_misuse():
+    with pytest.raises(ValueError, match=r"render_mode must be None or one of \['rgb_array'\], got 'human'"):
+        PhysmbrlEnv("pendulum", render_mode="human")
+    env = PhysmbrlEnv("pendulum", render_mode="rgb_array")
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.render()
+    plain = PhysmbrlEnv("pendulum")
+    plain.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert plain.render() is None
+
+
+def test_renderer_view_holds_the_whole_chain_and_rail():
+    """The fixed view: every link point of any pose, and the cart anywhere on its usable rail,
+    stays inside the frame."""
+    for name in ("acro3bot", "cart3pole"):
+        env = PhysmbrlEnv(name)
+        r = FrameRenderer(env.system, cart_limit=env.task.cart_limit)
+        rng = np.random.default_rng(0)
+        for _ in range(50):
+            q = rng.uniform(-np.pi, np.pi, env.system.n)
+            if r.has_cart:
+                q[0] = rng.uniform(-2.0, 2.0)
+            px = r.to_pixels(env.system.link_positions(q)[:, [0, 2]])
+            assert (px >= 0).all() and (px[:, 0] < r.width).all() and (px[:, 1] < r.height).all()
 
 
 @pytest.mark.parametrize("name", PAPER_SYSTEMS)
