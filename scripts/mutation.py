@@ -56,12 +56,25 @@ def scratch_copy(group: str, commit: str | None = None) -> Path:
     dest = Path(os.environ.get("PHYSMBRL_MUTATION_DIR", "/tmp/physmbrl-mutation")) / group
     git = lambda *a: subprocess.run(["git", *a], cwd=ROOT, capture_output=True, check=True).stdout  # noqa: E731
     if commit:
-        files = git("ls-tree", "-r", "--name-only", commit).decode().split()
+        tree = [line.split("\t", 1) for line in git("ls-tree", "-r", commit).decode().splitlines()]
+        files = [f for meta, f in tree]
+        links = {f: git("show", f"{commit}:{f}").decode() for meta, f in tree if meta.startswith("120000")}
         read = lambda f: git("show", f"{commit}:{f}")  # noqa: E731
     else:
         files = git("ls-files", "--cached", "--others", "--exclude-standard").decode().split()
+        links = {f: os.readlink(ROOT / f) for f in files if (ROOT / f).is_symlink()}
         read = lambda f: (ROOT / f).read_bytes() if (ROOT / f).is_file() else None  # noqa: E731
-    for f in files:
+    for f, target in links.items():  # e.g. urdf -> physmbrl/urdf: kept a link, not a copy
+        dst = dest / f
+        if dst.is_symlink() and os.readlink(dst) == target:
+            continue
+        if dst.is_dir() and not dst.is_symlink():
+            shutil.rmtree(dst)
+        elif dst.exists() or dst.is_symlink():
+            dst.unlink()
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.symlink_to(target)
+    for f in (f for f in files if f not in links):
         data, dst = read(f), dest / f
         if data is None or (dst.exists() and dst.read_bytes() == data):
             continue
@@ -78,7 +91,7 @@ def configure(copy: Path, modules: list[str], tests: list[str]) -> None:
     text += ("\n[tool.mutmut]\n"
              'source_paths = ["physmbrl/"]\n'
              f"only_mutate = {lst(modules)}\n"
-             'also_copy = ["urdf/", "scripts/", "notebooks/"]\n'
+             'also_copy = ["physmbrl/urdf/", "urdf/", "scripts/", "notebooks/"]\n'
              'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-m", "not slow"]\n'
              f"pytest_add_cli_args_test_selection = {lst(tests)}\n")
     py.write_text(text)
