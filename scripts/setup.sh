@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
 # Idempotent set-up: a virtual environment in .venv with physmbrl installed (editable).
+# An editable install reads the checkout's files; what a wheel carries (the bundled URDFs in
+# physmbrl/urdf/ included) is checked by scripts/check_wheel.sh, which .ci/run runs after the tests.
 # torch is installed first, pinned to the CPU wheel this kind of machine keeps on disk,
 # so that the project's "torch>=2.2" range does not pull a multi-GB CUDA build.
 # Elsewhere set PHYSMBRL_TORCH to the requirement you want (e.g. "torch" or "torch==2.5.1").
