@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The training-speed measurements of benchmarks/RESULTS.md ("Training speed against the paper's
+# The training-speed measurements of docs/results.md ("Training speed against the paper's
 # code"), in one block, with the commands echoed:
 #
 #   PAPER_CODE=/path/to/Physics_Informed_Model_Based_RL bash benchmarks/issue12_block.sh 2>&1 | tee LOG

@@ -12,7 +12,7 @@
        others 0, carts at 0) over --passive-time seconds.
 3. A hand-designed pendulum swing-up (energy pumping, then PD near the top; NOT trained), to
    show the finite-time MLE and the goal rule on an episode that does reach the goal.
-Prints Markdown tables (the ones in benchmarks/RESULTS.md).
+Prints Markdown tables (the ones in docs/results.md).
 """
 
 from __future__ import annotations

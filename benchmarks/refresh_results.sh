@@ -5,7 +5,7 @@
 #
 # Copies runs/<run>/metrics.csv and config.json to benchmarks/results/<run>/, redraws
 # benchmarks/results/curves_sac_pendulum_acrobot.png with `physmbrl curves`, and prints the
-# table (best average, first step at the paper's return) to paste into benchmarks/RESULTS.md.
+# table (best average, first step at the paper's return) to paste into docs/results.md.
 # Runs that do not exist are skipped. Safe to run while the runs are still training.
 set -euo pipefail
 cd "$(dirname "$0")/.."

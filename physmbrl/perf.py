@@ -2,7 +2,7 @@
 
 glibc's malloc serves the (1024, 256) float64 activations of a behaviour batch (2 MiB) with
 fresh ``mmap`` pages and returns them on free, so every such tensor pays page faults again,
-a large share of a behaviour batch (benchmarks/RESULTS.md).  Keeping large blocks on the heap
+a large share of a behaviour batch (docs/results.md).  Keeping large blocks on the heap
 (high mmap and trim thresholds) removes that cost; the math is unchanged.
 """
 

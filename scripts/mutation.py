@@ -10,7 +10,7 @@ scratch copy of the working tree (``$PHYSMBRL_MUTATION_DIR``, default
 is never touched and an interrupted group resumes where it stopped (mutmut keeps its results
 in the copy).  A report per group goes to ``benchmarks/results/mutation/<group>.md``: the
 counts and, for each surviving mutant, its diff.  What was done about the survivors is
-recorded in ``benchmarks/RESULTS.md``.
+recorded in ``docs/results.md``.
 
 Not part of CI: a group takes minutes (sim) to hours (agent) on one core.  Needs
 ``pip install -e .[dev]`` (mutmut).

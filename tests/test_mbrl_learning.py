@@ -109,7 +109,7 @@ def test_defaults_are_the_papers_tables_2_and_3():
     assert {k: getattr(c, k) for k in table2} == table2
     assert (c.episode_length, c.target_update_every, c.weight_decay) == (1000, 100, 0.01)
     # the paper computes in float64; physmbrl's default is float32, which learns as well
-    # (benchmarks/RESULTS.md, "float32 against float64"); --dtype float64 is the paper's arithmetic
+    # (docs/results.md, "float32 against float64"); --dtype float64 is the paper's arithmetic
     assert c.dtype == "float32"
     ag = MBRLAgent(MBRLConfig(urdf="cart3pole", model="lnn", random_episodes=1))
     m, n, obs = 2, 4, 11  # cart3pole: 2 actuators, 4 joints, 11 observations

@@ -57,7 +57,7 @@ class MBRLConfig:
                                     "0: none.")
     heldout_size: int = option(1000, "Capacity of the held-out buffer (the newest held-out transitions are kept).")
     dtype: str = option("float32", "Floating-point type of networks and buffers: float32 (default: learns as well "
-                                   "and is 1.4-2x faster, benchmarks/RESULTS.md) or float64 (the arithmetic of the paper's code).")
+                                   "and is 1.4-2x faster, docs/results.md) or float64 (the arithmetic of the paper's code).")
     followable_only: bool = option(False, "Model learning and imagination draw only transitions that one RK2 "
                                           "step of the exact dynamics at dt can follow (a spinning link's "
                                           "are kept in the replay but never sampled); off in the paper's "
