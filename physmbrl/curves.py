@@ -28,7 +28,7 @@ import numpy as np
 
 from . import paper
 from .analysis.report import EQUAL_STEPS, at_largest_budget, fmt_steps  # as the report's table
-from .runlog import METRICS, RunDir
+from .runlog import DONE, METRICS, MetricsError, read_metrics_table
 from .runrecord import UNKNOWN, read_run_record
 
 METHOD_ORDER = ["mbrl-lnn", "mbrl-dlnn", "mbrl-dnn", "sac"]  # legend order
@@ -79,8 +79,17 @@ def _identify(d: Path) -> tuple[str, str, int | str]:
     return str(system), str(method), seed
 
 
-def find_runs(paths: list[str | Path]) -> list[Run]:
-    """Every run under the given sweep or run directories (a run: a directory with metrics.csv)."""
+def find_runs(paths: list[str | Path], warn=None) -> list[Run]:
+    """Every run under the given sweep or run directories (a run: a directory with metrics.csv).
+
+    Metrics are read with :func:`physmbrl.runlog.read_metrics_table`: a run's truncated or
+    non-finite rows are left out, and a metrics.csv it cannot read leaves the run out; each
+    says so once through ``warn`` (one line; default :func:`warnings.warn`)."""
+    if warn is None:
+        import warnings
+
+        def warn(msg):
+            warnings.warn(msg, RuntimeWarning, stacklevel=3)
     dirs: list[Path] = []
     for p in map(Path, paths):
         if not p.exists():
@@ -96,15 +105,19 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
             dirs.extend(found)
     runs = []
     for d in dict.fromkeys(dirs):
-        rd = RunDir(d, tensorboard=False)
-        rows = rd.read_metrics()
-        rows = [r for r in rows if isinstance(r.get("eval_return"), (int, float)) and
-                isinstance(r.get("env_steps"), (int, float)) and math.isfinite(r["eval_return"])]
+        try:
+            table = read_metrics_table(d)
+        except MetricsError as err:
+            warn(f"{err}; the run is left out")
+            continue
+        if table.warning:
+            warn(table.warning)
+        rows = table.rows
         if not rows:
             continue
         system, method, seed = _identify(d)
         runs.append(Run(system, method, seed, d, np.array([r["env_steps"] for r in rows], dtype=float),
-                        np.array([r["eval_return"] for r in rows], dtype=float), rd.done))
+                        np.array([r["eval_return"] for r in rows], dtype=float), (d / DONE).exists()))
     return runs
 
 

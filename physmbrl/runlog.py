@@ -24,11 +24,13 @@ Metric names shared by all methods: ``episode``, ``env_steps``, ``eval_return``,
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from . import __version__
@@ -137,6 +139,9 @@ class RunDir:
             self._writer.flush()
 
     def read_metrics(self) -> list[dict]:
+        """Every row of metrics.csv as the writer sees it, unchecked: counting and rewriting the
+        file on resume need all of them.  Readers of results use :func:`read_metrics_table`,
+        which leaves out truncated and non-finite rows and says how many."""
         f = self.path / METRICS
         if not f.exists():
             return []
@@ -263,6 +268,111 @@ def atomic_write_text(path: Path, text: str) -> None:
     tmp = Path(str(path) + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+# -- reading metrics as results -------------------------------------------------------
+
+REQUIRED_METRICS = ("env_steps", "eval_return")  # what curves, report and sweep read off each row
+
+
+class MetricsError(PhysmbrlError, ValueError):
+    """A metrics.csv that cannot be read as a run's metrics (no header with the required
+    columns, not text, not CSV)."""
+
+
+@dataclass
+class MetricsTable:
+    """A run's metrics.csv as results: its intact rows, and how many it left out.
+
+    ``rows``: the rows with one field per header column, a number (or nothing) in every field,
+    finite :data:`REQUIRED_METRICS`, and, for the last, the line ending the writer puts after
+    every row (without it the row was cut short while being written).  Other columns may hold
+    NaN (a SAC run's losses before its first update).  ``bad``: the data rows left out."""
+
+    path: Path
+    fields: list[str]
+    rows: list[dict]
+    bad: int = 0
+
+    @property
+    def total(self) -> int:
+        """Data rows in the file, intact or not (the episodes the writer logged)."""
+        return len(self.rows) + self.bad
+
+    @property
+    def warning(self) -> str | None:
+        """One line for the rows left out, or None when there are none."""
+        if not self.bad:
+            return None
+        return (f"{self.path}: {self.bad} of {self.total} evaluations unreadable (truncated or non-finite "
+                f"rows), left out" + ("" if self.rows else "; none is left, so the run is not used"))
+
+
+def read_metrics_table(path: str | os.PathLike, required: tuple[str, ...] = REQUIRED_METRICS) -> MetricsTable:
+    """The metrics of a run directory (or of a metrics.csv file) as a :class:`MetricsTable`.
+
+    The one reader of metrics for results (``curves``, ``report``, ``sweep``): a row cut short
+    by a kill, or holding NaN/inf where a return or a step count belongs, is left out and
+    counted, never read as a value.  A missing file or an empty one has no rows.  Raises
+    :class:`MetricsError` (one line naming the file) when the header lacks a ``required``
+    column or the file is not CSV text."""
+    f = Path(path)
+    if f.is_dir():
+        f = f / METRICS
+    if not f.exists():
+        return MetricsTable(f, [], [])
+    try:
+        with open(f, newline="", encoding="utf-8") as fh:
+            text = fh.read()
+        lines = [r for r in csv.reader(io.StringIO(text)) if r]  # blank lines are no rows
+    except UnicodeDecodeError:
+        raise MetricsError(f"{f}: not a metrics file (not UTF-8 text)") from None
+    except csv.Error as err:
+        raise MetricsError(f"{f}: not a metrics file (unreadable CSV: {err})") from None
+    if not lines:
+        return MetricsTable(f, [], [])
+    fields, data = lines[0], lines[1:]
+    missing = [c for c in required if c not in fields]
+    if missing:
+        raise MetricsError(f"{f}: not a metrics file (its header has no {' or '.join(missing)} column)")
+    if data and not text.endswith(("\n", "\r")):
+        data, cut = data[:-1], 1  # the writer ends every row with a newline: this one was cut short
+    else:
+        cut = 0
+    rows = []
+    for values in data:
+        row = _intact_row(fields, values, required)
+        if row is None:
+            cut += 1
+        else:
+            rows.append(row)
+    return MetricsTable(f, fields, rows, cut)
+
+
+def why_none_usable(warnings: list[str]) -> str:
+    """The tail of the one error line when no run was usable: the reason the warnings give
+    (``": <the one warning>"`` or ``": 3 runs left out, e.g. <the first>"``), or nothing."""
+    if not warnings:
+        return ""
+    if len(warnings) == 1:
+        return f": {warnings[0]}"
+    return f": {len(warnings)} runs left out, e.g. {warnings[0]}"
+
+
+def _intact_row(fields: list[str], values: list[str], required: tuple[str, ...]) -> dict | None:
+    """The row as numbers, or None when it has another field count than the header, a field that
+    is not a number, or a non-finite required value."""
+    if len(values) != len(fields):
+        return None
+    row = {}
+    for k, v in zip(fields, values):
+        x = _num(v)
+        if isinstance(x, str) and x.strip():  # text where the writer only writes numbers
+            return None
+        if k in required and not (isinstance(x, (int, float)) and math.isfinite(x)):
+            return None
+        row[k] = x
+    return row
 
 
 def _header(f: Path) -> list[str]:

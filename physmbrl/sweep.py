@@ -206,19 +206,19 @@ def _state(spec: RunSpec) -> tuple[str, int]:
     Such a run is past this budget (more learning episodes than it asks: ``skip (beyond
     budget)``), or the place's finished run at this budget was moved aside when it started over
     (``seed<k>.done-<N>ep-*`` with N at least this budget: ``skip (done)``)."""
-    from .runlog import CHECKPOINT, RunDir
+    from .runlog import CHECKPOINT
 
     p = Path(spec.path)
     checkpoint = (p / CHECKPOINT).exists()
     if not (p / "DONE").exists():
         if spec.method.startswith("mbrl-"):
-            n = len(RunDir(p, tensorboard=False).read_metrics()) if (p / "metrics.csv").exists() else 0
+            n = metrics_table(p).total
             if checkpoint and n > spec.episodes:
                 return SKIP_BEYOND, n
             if (aside := finished_aside(spec)) is not None:
                 return SKIP_DONE, _aside_episodes(aside)
         return ("resume" if checkpoint else "start"), 0
-    n = len(RunDir(p, tensorboard=False).read_metrics())
+    n = metrics_table(p).total
     if _finished(spec, n, True):
         return SKIP_DONE, n
     return ("resume" if checkpoint else "start over"), n
@@ -264,6 +264,26 @@ def _aside(spec: RunSpec, tag: str) -> Path:
     return stale
 
 
+_WARNED: set[str] = set()  # metrics warnings already printed by this process
+
+
+def metrics_table(path: str | os.PathLike):
+    """A run's metrics (:func:`physmbrl.runlog.read_metrics_table`) for the driver's counts and
+    timings, saying once per run and process what it left out; an unreadable metrics.csv reads
+    as one with no rows (a warning says why).  Never creates the directory."""
+    from .runlog import MetricsTable, MetricsError, read_metrics_table
+
+    try:
+        table = read_metrics_table(path)
+        msg = table.warning
+    except (MetricsError, OSError) as err:
+        table, msg = MetricsTable(Path(path), [], []), f"{err}; read as no rows"
+    if msg and msg not in _WARNED:
+        _WARNED.add(msg)
+        print(f"sweep: warning: {msg}", file=sys.stderr)
+    return table
+
+
 def _seconds_per_episode(rows: list[dict]) -> float | None:
     """:func:`episode_seconds` of metrics rows already read."""
     import math
@@ -284,25 +304,23 @@ def episode_seconds(path: str | os.PathLike) -> float | None:
     episodes (random actions, no gradient step: ``actor_loss`` not yet finite) take a fraction of
     a learning episode and are left out.  The median ignores one long gap (a pause, a machine
     that was busy for a while)."""
-    from .runlog import RunDir
-
-    return _seconds_per_episode(RunDir(path, tensorboard=False).read_metrics())
+    return _seconds_per_episode(metrics_table(path).rows)
 
 
-def _rows_kept_on_resume(spec: RunSpec, rows: list) -> int:
+def _rows_kept_on_resume(spec: RunSpec, n_rows: int) -> int:
     """The metrics rows a resume keeps.  An MBRL run checkpoints after every episode; a SAC run
     every ``checkpoint_every`` episodes, and its resume drops the rows past the checkpoint's
     ``metrics_rows``.  An unreadable checkpoint keeps the rows' count: the resume itself will
     say what is wrong with it."""
     if spec.method != "sac":
-        return len(rows)
+        return n_rows
     from .runlog import RunDir
 
     try:
         ck = RunDir(spec.path, tensorboard=False).load_checkpoint()
-        return min(len(rows), int(ck["metrics_rows"]))
+        return min(n_rows, int(ck["metrics_rows"]))
     except (ValueError, TypeError, KeyError):
-        return len(rows)
+        return n_rows
 
 
 def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None = None
@@ -315,15 +333,13 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
     (0, "done") for a finished run, (None, "") where nothing in the plan times the method."""
     from statistics import median_high
 
-    from .runlog import RunDir
-
     states = states or {s.key: _state(s) for s in specs}
-    rows = {s.key: RunDir(s.path, tensorboard=False).read_metrics() for s in specs
-            if (Path(s.path) / "metrics.csv").exists()}  # each run's metrics, read once
-    own = {k: _seconds_per_episode(r) for k, r in rows.items()}
+    tables = {s.key: metrics_table(s.path) for s in specs
+              if (Path(s.path) / "metrics.csv").exists()}  # each run's metrics, read once
+    own = {k: _seconds_per_episode(t.rows) for k, t in tables.items()}
     for s in specs:  # a place started over to a larger budget: timed by its finished copy set aside
         if own.get(s.key) is None and (copies := _finished_copies(s)):
-            own[s.key] = _seconds_per_episode(RunDir(copies[-1], tensorboard=False).read_metrics())
+            own[s.key] = _seconds_per_episode(metrics_table(copies[-1]).rows)
     by_kind: dict[tuple[str, str], list[float]] = {}
     by_method: dict[str, list[float]] = {}
     for s in specs:
@@ -347,7 +363,7 @@ def hours_left(specs: list[RunSpec], states: dict[str, tuple[str, int]] | None =
             out[s.key] = (None, "")
             continue
         # metrics.csv has one row per learning episode (an MBRL run's random episodes are in its first)
-        done = _rows_kept_on_resume(s, rows.get(s.key, [])) if state == "resume" else 0
+        done = _rows_kept_on_resume(s, tables[s.key].total if s.key in tables else 0) if state == "resume" else 0
         out[s.key] = (max(0, s.episodes - done) * sec / 3600, how)
     return out
 
@@ -450,16 +466,16 @@ def _last_error_line(log: Path) -> str:
 
 def run_result(spec: RunSpec) -> dict:
     """Summary of a run directory: episodes, env steps, last and best eval return, wall time."""
-    from .runlog import RunDir
+    from .runlog import DONE
 
-    rd = RunDir(spec.path, tensorboard=False)
-    rows = rd.read_metrics()
-    evals = [r["eval_return"] for r in rows if isinstance(r.get("eval_return"), (int, float))]
-    return {"episodes": len(rows), "env_steps": rows[-1].get("env_steps", "") if rows else 0,
+    table = metrics_table(spec.path)
+    rows = table.rows  # the intact ones; the episodes count every row logged
+    evals = [r["eval_return"] for r in rows]
+    return {"episodes": table.total, "env_steps": rows[-1].get("env_steps", "") if rows else 0,
             "last_eval": evals[-1] if evals else float("nan"),
             "best_eval": max(evals) if evals else float("nan"),
             "wall_time": rows[-1].get("wall_time", float("nan")) if rows else float("nan"),
-            "done": _finished(spec, len(rows), rd.done)}
+            "done": _finished(spec, table.total, (Path(spec.path) / DONE).exists())}
 
 
 SUMMARY_FIELDS = ["system", "method", "seed", "status", "episodes", "budget_episodes", "env_steps",

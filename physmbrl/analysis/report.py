@@ -77,6 +77,7 @@ import numpy as np
 
 from .. import paper
 from ..paper import METHODS, SYSTEMS
+from ..runlog import MetricsError
 
 RETURN_WINDOW = 10
 SOLVED_FRACTION = 0.5
@@ -146,9 +147,17 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
     warnings: list[str] = []
     found: dict[tuple, list] = {}
     for d in dirs:
-        rows = _metrics(d)
+        try:
+            table = _metrics_table(d)
+        except MetricsError as err:
+            warnings.append(f"{err}; the run is left out")
+            continue
+        if table.warning:
+            warnings.append(table.warning)  # once per run: run_values reads the rows alone
+        rows = table.rows
         if not rows:
-            warnings.append(f"{d}: skipped, not a run (no metrics.csv rows)")
+            if not table.bad:
+                warnings.append(f"{d}: skipped, not a run (no metrics.csv rows)")
             continue
         rec = read_run_record(d, missing_ok=True)
         rel = d.relative_to(root).parts
@@ -188,11 +197,21 @@ def _run_dirs(root: Path, files: tuple[str, ...]) -> list[Path]:
     return sorted({p.parent for pat in files for p in root.rglob(pat) if "analysis" not in p.relative_to(root).parts})
 
 
-def _metrics(d: Path) -> list[dict]:
-    from ..runlog import RunDir
+def _metrics_table(d: Path):
+    """The run's metrics (:func:`physmbrl.runlog.read_metrics_table`); an unreadable file
+    (permissions) raises MetricsError too, so it is one warning like a garbled one."""
+    from ..runlog import read_metrics_table
     try:
-        return RunDir(d, tensorboard=False).read_metrics()
-    except (OSError, csv.Error):
+        return read_metrics_table(d)
+    except OSError as err:
+        raise MetricsError(f"{d / 'metrics.csv'}: unreadable ({err.strerror or err})") from None
+
+
+def _metrics(d: Path) -> list[dict]:
+    """The run's intact metrics rows ([] where none can be read; discover_runs warned)."""
+    try:
+        return _metrics_table(d).rows
+    except MetricsError:
         return []
 
 
@@ -339,9 +358,11 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
     True analyses every run's checkpoint (cached), False none (metrics and valid caches only),
     ``"finished"`` only the runs with a DONE marker."""
     from tqdm import tqdm
+    from ..runlog import why_none_usable
     runs, skipped = discover_runs(sweep_dir)
-    if not runs:
-        raise FileNotFoundError(f"no run directories (with metrics.csv rows) under {sweep_dir}")
+    if not runs:  # one line, with the reason
+        raise FileNotFoundError(f"no run directories (with metrics.csv rows) under {sweep_dir}"
+                                + why_none_usable(skipped))
     if isinstance(compute, str) and compute != "finished":
         raise ValueError(f"compute must be True, False or 'finished', got {compute!r}")
     values = {}
@@ -503,7 +524,7 @@ def to_markdown(rows: list[dict], episodes: int = 5, n_starts: int = 10_000) -> 
     return "\n".join(lines) + "\n\n" + rules(episodes, n_starts) + "\n"
 
 
-def unfinished_rows(sweep_dir) -> list[dict]:
+def unfinished_rows(sweep_dir, warnings: list[str] | None = None) -> list[dict]:
     """One dict per run under ``sweep_dir`` without a DONE marker: where a run still training
     stands, from its metrics.csv alone (a campaign's phase 2 runs span sessions, and Table 1
     leaves unfinished runs out where a finished seed exists).  Named by their path below
@@ -516,8 +537,18 @@ def unfinished_rows(sweep_dir) -> list[dict]:
         raise FileNotFoundError(f"sweep directory not found: {root}")
     out = []
     for d in _run_dirs(root, ("metrics.csv",)):
-        rows = _metrics(d)
-        if not rows or (d / DONE).exists() or SET_ASIDE.search(d.relative_to(root).as_posix()):
+        if (d / DONE).exists() or SET_ASIDE.search(d.relative_to(root).as_posix()):
+            continue
+        try:
+            table = _metrics_table(d)
+        except MetricsError as err:
+            table = None
+            if warnings is not None:
+                warnings.append(f"{err}; the run is left out")
+        if table is not None and table.warning and warnings is not None:
+            warnings.append(table.warning)
+        rows = table.rows if table is not None else []
+        if not rows:
             continue
         last = rows[-1]
         curve = [_num(r.get("eval_return")) for r in rows]

@@ -30,9 +30,17 @@ def run(args) -> int:
 
     if args.window < 1:
         raise PhysmbrlError("--window must be at least 1")
-    runs = cv.find_runs(args.dirs)
-    if not runs:
-        raise PhysmbrlError("no run with evaluation returns found in " + ", ".join(args.dirs))
+    import sys
+
+    from ..runlog import why_none_usable
+
+    warnings: list[str] = []
+    runs = cv.find_runs(args.dirs, warn=warnings.append)
+    if not runs:  # one line, the reason included
+        raise PhysmbrlError("no run with evaluation returns found in " + ", ".join(args.dirs)
+                            + why_none_usable(warnings))
+    for w in warnings:
+        print(f"physmbrl curves: warning: {w}", file=sys.stderr)
     curves = cv.aggregate(runs, args.window)
     out = cv.plot(curves, args.out, window=args.window, paper=args.paper, title=args.title)
     print(f"{'system':10s} {'method':9s} {'seeds':>5s} {'unfinished':>10s} {'env steps':>10s} {'last mean':>9s} {'max eval':>8s} "

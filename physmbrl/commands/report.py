@@ -45,7 +45,10 @@ def run(args) -> int:
     torch.set_num_threads(1)
     if args.unfinished:
         from pathlib import Path
-        text = rp.unfinished_markdown(rp.unfinished_rows(args.sweep_dir))
+        warnings: list[str] = []
+        text = rp.unfinished_markdown(rp.unfinished_rows(args.sweep_dir, warnings))
+        for w in warnings:
+            print(f"warning: {w}", file=sys.stderr)
         out = Path(args.out or args.sweep_dir)
         out.mkdir(parents=True, exist_ok=True)
         (out / "unfinished.md").write_text(text)

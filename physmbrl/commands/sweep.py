@@ -92,9 +92,25 @@ def run(args) -> int:
     return 1 if failed else 0
 
 
+# The options the sweep sets itself on each run's command line (dest: where they come from).
+# Given again in --train-args/--sac-args they would win (argparse keeps the last), so every seed
+# of a sweep trained with one seed, or in another directory than the sweep looks in.
+OWN_OPTIONS = {
+    "train": {"seed": "--seeds", "out": "--out", "resume": "the run directory's state",
+              "episodes": "--episodes", "model": "--methods", "threads": "--cpus-per-run"},
+    "sac": {"seed": "--seeds", "out": "--out", "resume": "the run directory's state", "steps": "--steps",
+            "threads": "--cpus-per-run", "export_policy": None},  # None: not a training option at all
+}
+
+
 def check_run_args(train_args: list[str], sac_args: list[str]) -> None:
     """Parse and validate --train-args and --sac-args as `physmbrl train` and `physmbrl sac`
-    would, so that a typo fails the sweep at once, in one line, instead of every run."""
+    would, so that a typo fails the sweep at once, in one line, instead of every run.
+
+    Options the sweep sets itself (:data:`OWN_OPTIONS`) are refused in any form the command's
+    own parser accepts (``--seed 9``, ``--seed=9``, an abbreviation such as ``--see 9``): the
+    extra options are parsed with that parser into a namespace whose own-option fields hold a
+    marker, and a field that lost its marker was given."""
     import argparse
 
     from ..agents.mbrl.config import MBRLConfig
@@ -109,9 +125,19 @@ def check_run_args(train_args: list[str], sac_args: list[str]) -> None:
     sub = root.add_subparsers()
     train.register(sub)
     sac.register(sub)
+    unset = object()
     for flag, command, extra in (("--train-args", "train", train_args), ("--sac-args", "sac", sac_args)):
         if not extra:
             continue
+        parser = sub.choices[command]
+        own = OWN_OPTIONS[command]
+        given = parser.parse_args(["pendulum", *extra], argparse.Namespace(**dict.fromkeys(own, unset)))
+        for dest, source in own.items():
+            if getattr(given, dest) is not unset:
+                option = next(a.option_strings[0] for a in parser._actions if a.dest == dest)
+                why = (f"is set by the sweep for each run (from {source})" if source else
+                       f"does not train (`physmbrl {command} {option}` is a command of its own)")
+                raise PhysmbrlError(f"{flag}: {option} {why}; leave it out of {flag}")
         ns = root.parse_args([command, "pendulum", *extra])
         try:
             if command == "train":
