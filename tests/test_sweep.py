@@ -135,8 +135,10 @@ def test_execute_runs_the_resume_command_only_where_a_checkpoint_exists(tmp_path
     assert sw.execute(fresh, str(a), 1, resumed)["rc"] == 0
     assert sw.execute(fresh, str(b), 1, resumed)["rc"] == 0
     assert sw.execute(fresh, str(b / "none"), 1)["rc"] == 0  # no alternative given: as planned
-    assert "fresh" in (a / "sweep.log").read_text() and "resumed" not in (a / "sweep.log").read_text()
-    assert "resumed" in (b / "sweep.log").read_text() and "fresh" not in (b / "sweep.log").read_text()
+    def printed(d):  # the command's output, without the === lines (they hold the interpreter's path)
+        return [ln for ln in (d / "sweep.log").read_text().splitlines() if ln and not ln.startswith("===")]
+    assert printed(a) == ["fresh"] and printed(b) == ["resumed"]
+    assert printed(b / "none") == ["fresh"]
 
 
 def test_cli_cpus_per_run_sets_thread_counts_and_exit_code_reports_failures(ray_session, tmp_path):
@@ -526,6 +528,80 @@ def test_train_args_reach_every_mbrl_method(tmp_path, capsys):
         assert c[-4:] == ["--model-batches", "7", "--horizon", "4"], c
     assert "--model-batches" not in by_method["sac"] and by_method["sac"][-2:] == ["--eval-episodes", "2"]
 
+
+
+@pytest.mark.parametrize("flag, extra, option", [
+    ("--train-args", "--random-episodes 1 --model-batches 20 --behaviour-batches 3 --seed 9", "--seed"),
+    ("--train-args", "--model-batches 20 --seed=9", "--seed"),
+    ("--train-args", "--model-batches 20 --see 9", "--seed"),  # an abbreviation argparse accepts
+    ("--train-args", "--out elsewhere --dtype float32", "--out"),
+    ("--train-args", "--dtype float32 --ou=elsewhere", "--out"),
+    ("--train-args", "--resume somewhere --dtype float32", "--resume"),
+    ("--train-args", "--episodes 5 --dtype float32", "--episodes"),
+    ("--train-args", "--model dnn --dtype float32", "--model"),
+    ("--train-args", "--threads 4 --dtype float32", "--threads"),
+    ("--sac-args", "--eval-episodes 2 --seed 9", "--seed"),
+    ("--sac-args", "--eval-episodes 2 --steps=5000", "--steps"),
+    ("--sac-args", "--eval-episodes 2 --out elsewhere", "--out"),
+    ("--sac-args", "--eval-episodes 2 --resume=x", "--resume"),
+])
+@pytest.mark.parametrize("dry", [True, False])
+def test_sweep_refuses_its_own_options_in_the_runs_extra_options(tmp_path, capsys, monkeypatch, flag, extra,
+                                                                 option, dry):
+    """Given in --train-args/--sac-args, an option the sweep sets per run won (argparse keeps the
+    last): every seed trained with --seed 9, or in a directory the sweep never looks in.  Refused
+    in one line, exit 2, before Ray starts and before anything is written."""
+    from physmbrl.cli import main
+
+    monkeypatch.setattr(sw, "start_ray", lambda *a, **k: pytest.fail("Ray was started"))
+    out = tmp_path / "sw"
+    argv = ["sweep", "--systems", "pendulum", "--methods", "mbrl-lnn,sac", "--seeds", "0,1", "--episodes", "1",
+            "--steps", "1000", "--out", str(out), "--num-cpus", "1", "--no-progress", f"{flag}={extra}"]
+    capsys.readouterr()
+    assert main(argv + (["--dry-run"] if dry else [])) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err == (f"physmbrl sweep: error: {flag}: {option} is set by the sweep for each run "
+                            f"(from {sw_source(option)}); leave it out of {flag}\n")
+    assert not out.exists() and not (tmp_path / "elsewhere").exists()
+
+
+def sw_source(option):
+    return {"--seed": "--seeds", "--out": "--out", "--resume": "the run directory's state", "--episodes": "--episodes",
+            "--steps": "--steps", "--model": "--methods", "--threads": "--cpus-per-run"}[option]
+
+
+def test_sweep_refuses_export_policy_in_the_sac_args(tmp_path, capsys):
+    from physmbrl.cli import main
+
+    assert main(["sweep", "--systems", "pendulum", "--methods", "sac", "--seeds", "0", "--steps", "1000",
+                 "--out", str(tmp_path / "sw"), "--sac-args=--export-policy x", "--dry-run"]) == 2
+    assert capsys.readouterr().err == ("physmbrl sweep: error: --sac-args: --export-policy does not train "
+                                       "(`physmbrl sac --export-policy` is a command of its own); leave it out "
+                                       "of --sac-args\n")
+
+
+def test_the_sweep_reads_metrics_with_the_checked_reader_and_warns_once(tmp_path, capsys):
+    """A row cut short by a kill ("3,3000,35" of "3,3000,35.988,...") was the run's best eval in
+    the summary; NaN timings are not timings.  One warning per run, however often it is read."""
+    spec, = sw.plan(tmp_path, ["pendulum"], ["fake"], [0], episodes=10)
+    rd = RunDir(spec.path, tensorboard=False)
+    for k, ret in enumerate([1.0, 2.0, 35.988], 1):
+        rd.log({"episode": k, "env_steps": 1000 * k, "eval_return": ret, "episode_return": ret,
+                "wall_time": 60.0 * k})
+    f = Path(spec.path) / "metrics.csv"
+    text = f.read_text()
+    f.write_text(text[: text.rindex("35.988") + 2])
+    (Path(spec.path) / "checkpoint.pt").write_bytes(b"")
+    sw._WARNED.clear()
+    capsys.readouterr()
+    res = sw.run_result(spec)
+    assert (res["episodes"], res["last_eval"], res["best_eval"], res["env_steps"]) == (3, 2.0, 2.0, 2000)
+    assert sw.episode_seconds(spec.path) == 60.0
+    sw.describe_plan([spec])
+    sw.run_result(spec)
+    assert capsys.readouterr().err == (f"sweep: warning: {f}: 1 of 3 evaluations unreadable (truncated or "
+                                       "non-finite rows), left out\n")
 
 
 def test_a_finished_run_without_its_checkpoint_starts_over_to_a_larger_budget(tmp_path):
