@@ -51,3 +51,23 @@ def test_robustness_of_the_acrobot_campaign_run():
     ev = np.array([r["eval_return"] for r in rows])
     assert m["evaluations"] == len(ev) and m["dips"] == dips(ev) > 0
     assert math.isclose(m["wall_time_h"], rows[-1]["wall_time"] / 3600)
+
+
+def test_report_writes_the_robustness_table(tmp_path, capsys):
+    """`report` lists each run's derail metrics beside Table 1 (CSV and Markdown)."""
+    import shutil
+    from physmbrl.cli import main
+
+    src = ROOT / "benchmarks/results/campaign/acrobot/mbrl-lnn/seed0"
+    dst = tmp_path / "sw" / "acrobot" / "mbrl-lnn" / "seed0"
+    dst.mkdir(parents=True)
+    for f in ("metrics.csv", "config.json", "DONE"):
+        shutil.copy(src / f, dst / f)
+    assert main(["report", str(tmp_path / "sw"), "--no-compute"]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "sw" / "robustness.csv")))
+    assert len(rows) == 1
+    r = rows[0]
+    assert (r["system"], r["method"], r["seed"], r["followable_only"]) == ("acrobot", "mbrl-lnn", "0", "False")
+    assert int(r["skipped_behaviour_batches"]) == 111 and int(r["evaluations"]) == 490
+    assert round(float(r["best_average"]), 1) == 907.7 and round(float(r["last_average"]), 1) == 673.7
+    assert "| acrobot | mbrl-lnn | 0 | N | 490 | 111 |" in capsys.readouterr().out

@@ -586,3 +586,53 @@ def write(rows: list[dict], out_dir, episodes: int = 5, n_starts: int = 10_000) 
             w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else ("" if v is None else v))
                         for k, v in r.items() if k in COLUMNS})
     return md, cs
+
+
+ROBUSTNESS_COLUMNS = ["system", "method", "seed", "followable_only", "evaluations", "skipped_behaviour_batches",
+                      "dips", "best_average", "last_average", "heldout_dynamics_error", "wall_time_h"]
+
+
+def robustness_rows(sweep_dir) -> list[dict]:
+    """One row per run: how much it derailed (:func:`physmbrl.analysis.robustness.robustness`),
+    beside Table 1; ``followable_only`` from the run's config (the option that acts on it)."""
+    from .robustness import robustness
+
+    runs, _ = discover_runs(sweep_dir)
+    rows = []
+    for info in sorted(runs, key=lambda i: (_system_order(i.system), _method_order(i.method), str(i.seed))):
+        cfg = _read_json(info.path / "config.json") if (info.path / "config.json").is_file() else {}
+        hp = cfg.get("hyperparameters", cfg) if isinstance(cfg, dict) else {}
+        rows.append({"system": info.system, "method": info.method, "seed": info.seed,
+                     "followable_only": bool(hp.get("followable_only", False)) if info.method != "sac" else None,
+                     **robustness(_metrics(info.path))})
+    return rows
+
+
+def robustness_markdown(rows: list[dict]) -> str:
+    head = ("| system | method | seed | followable only | evaluations | skipped behaviour batches | dips | "
+            "best average | last average | held-out dynamics error | wall time h |")
+    lines = ["Per run: how much training derailed.", "", head, "|" + "---|" * 11]
+    for r in rows:
+        fo = "--" if r["followable_only"] is None else ("Y" if r["followable_only"] else "N")
+        lines.append(f"| {r['system']} | {r['method']} | {r['seed']} | {fo} | {r['evaluations']} | "
+                     f"{r['skipped_behaviour_batches']} | {r['dips']} | {_f(r['best_average'], '.1f')} | "
+                     f"{_f(r['last_average'], '.1f')} | {_f(r['heldout_dynamics_error'], '.4e')} | "
+                     f"{_f(r['wall_time_h'], '.2f')} |")
+    lines += ["", "Dips: evaluations below 50 % of the running best, counted after the run first reached 80 % of "
+              "its best. Best average: the best trailing mean of 10 evaluations; last average: the mean of the last "
+              "10. Skipped behaviour batches: batches whose loss or gradient was not finite (not applied)."]
+    return "\n".join(lines) + "\n"
+
+
+def write_robustness(rows: list[dict], out_dir) -> tuple[Path, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    md, cs = out / "robustness.md", out / "robustness.csv"
+    md.write_text(robustness_markdown(rows))
+    with open(cs, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=ROBUSTNESS_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else ("" if r[k] is None else r[k]))
+                        for k in ROBUSTNESS_COLUMNS})
+    return md, cs

@@ -61,6 +61,10 @@ def run(args) -> int:
     md, cs = rp.write(rows, args.out or args.sweep_dir, args.episodes, args.starts)
     print(rp.to_markdown(rows, args.episodes, args.starts))
     print(f"markdown {md}\ncsv      {cs}")
+    rob = rp.robustness_rows(args.sweep_dir)
+    rmd, rcs = rp.write_robustness(rob, args.out or args.sweep_dir)
+    print("\n" + rp.robustness_markdown(rob))
+    print(f"markdown {rmd}\ncsv      {rcs}")
     for e in errors:
         print(f"warning: {e}", file=sys.stderr)
     return 0
