@@ -11,6 +11,12 @@ integrated with the same stages and weights (``h sum_i b_i P(v_i)``), so the bal
 
 Angles are wrapped to [-pi, pi) after each step.  A state that becomes non-finite raises
 :class:`~physmbrl.errors.SimulationError` rather than propagating NaNs silently.
+
+Divergence.  :func:`divergence_cause` says why a step diverged (a state beyond
+:data:`DIVERGED`, or non-finite): joint friction too stiff for the explicit step; else the step
+is redone from the same state in :data:`SUBSTEPS` sub-steps, and only if that stays bounded is
+the time step blamed (a smaller ``--dt`` would help); else the dynamics itself runs away within
+one step, and the actuated joint with the largest acceleration ``effort / M_ii`` is named.
 """
 
 from __future__ import annotations
@@ -32,6 +38,10 @@ class StepResult:
     v: np.ndarray
     work: np.ndarray | float  # work done by the actuators over the step
     dissipated: np.ndarray | float = 0.0  # work dissipated by joint friction over the step (>= 0)
+
+
+DIVERGED = 1e8  # |q| or |v| beyond this is reported as a diverging simulation
+SUBSTEPS = 64  # divergence_cause redoes a diverged step in this many sub-steps
 
 
 def _default_threads() -> int:
@@ -176,3 +186,79 @@ def rollout(sim: Simulator, q0, v0, torques) -> dict[str, np.ndarray]:
         Q[t + 1], V[t + 1], W[t], D[t] = q, v, res.work, res.dissipated
     E = np.array([s.energy(a, b) for a, b in zip(Q, V)])
     return {"q": Q, "v": V, "tau": torques, "work": W, "dissipated": D, "energy": E}
+
+
+def beyond(q, v, bound: float = DIVERGED) -> bool:
+    """True if the state is non-finite or some |q|, |v| exceeds ``bound`` (NaN compares false,
+    so the test is written as "not within")."""
+    return not (np.abs(q).max(initial=0.0) <= bound and np.abs(v).max(initial=0.0) <= bound)
+
+
+def friction_advice(system: System, q, dt: float, integrator: str, coulomb_smoothing: float) -> str | None:
+    """Where joint friction is too stiff for the explicit step at ``q`` (see
+    :meth:`~physmbrl.friction.JointFriction.rates`): the joint and a time step that would be
+    stable, and the Coulomb smoothing where the Coulomb part dominates; else None."""
+    from .friction import REAL_AXIS_STABILITY
+
+    fr = system.friction
+    if not fr.any:
+        return None
+    minv = np.diag(np.linalg.inv(system.mass_matrix(q)))
+    rates = fr.rates(minv, coulomb_smoothing)
+    i = int(np.argmax(rates))
+    limit = REAL_AXIS_STABILITY[integrator]
+    if not rates[i] * dt > limit:
+        return None
+    coulomb_part = fr.coulomb[i] / coulomb_smoothing > fr.damping[i]
+    return (f"the friction of joint {system.joint_names[i]!r} is too stiff for dt = {dt:g} s: it damps "
+            f"the joint at about {rates[i]:.3g} 1/s (its (d + f/eps) over its inertia), which "
+            f"{integrator.upper()} follows only for dt below about {limit / rates[i]:.2g} s; use a "
+            f"smaller --dt" + (" or a larger --coulomb-smoothing" if coulomb_part else ""))
+
+
+def divergence_cause(sim: Simulator, q, v, tau, duration: float | None = None) -> str:
+    """Why the step from (q, v) under ``tau`` diverged, as advice for the user; ``duration`` is
+    the simulated time of the whole run (default: one step).
+
+    Friction too stiff for the step (:func:`friction_advice`) first.  Else the step is redone in
+    :data:`SUBSTEPS` sub-steps: if that stays bounded, the time step is the cause.  Else, if an
+    actuated joint's ``<limit effort>`` over its diagonal mass-matrix entry accelerates it beyond
+    :data:`DIVERGED` within ``duration``, no time step helps: that joint and its effort are named.
+    Else the advice is a much smaller time step."""
+    s = sim.system
+    q, v, tau = (np.asarray(x, float) for x in (q, v, tau))
+    with np.errstate(all="ignore"):
+        if not beyond(q, v):
+            advice = friction_advice(s, q, sim.dt, sim.integrator, sim.coulomb_smoothing)
+            if advice:
+                return advice
+        fine = Simulator(s, dt=sim.dt / SUBSTEPS, integrator=sim.integrator, coulomb_smoothing=sim.coulomb_smoothing)
+        qs, vs, ok = q, v, not beyond(q, v)
+        for _ in range(SUBSTEPS if ok else 0):
+            try:
+                r = fine.step(qs, vs, tau)
+            except SimulationError:
+                ok = False
+                break
+            qs, vs = r.q, r.v
+            if beyond(qs, vs):
+                ok = False
+                break
+        if ok:
+            return f"try a smaller --dt than {sim.dt:g} (the same step in {SUBSTEPS} sub-steps stays bounded)"
+        if s.n_actuators:
+            try:
+                m = np.diag(s.mass_matrix(q if np.isfinite(q).all() else np.zeros(s.n)))[s.actuated_idx]
+            except Exception:  # noqa: BLE001 - a diagnosis must not hide the error it explains
+                m = np.full(s.n_actuators, np.nan)
+            acc = np.where(m > 0, s.scales / m, np.inf)
+            k = int(np.argmax(acc))
+            t = max(duration or 0.0, sim.dt)
+            if acc[k] * t > DIVERGED:
+                j = s.joints[s.actuated_idx[k]]
+                unit, per = ("N m", "rad/s") if j.kind == "revolute" else ("N", "m/s")
+                return (f"joint {j.name!r} has <limit effort=\"{j.scale:g}\"> {unit}, which accelerates "
+                        f"it at up to {acc[k]:.3g} {per}^2, beyond {DIVERGED:g} {per} within {t:g} s: a "
+                        "smaller --dt does not help; check the URDF's effort, mass and inertia values")
+        return (f"try a much smaller --dt than {sim.dt:g} (even {SUBSTEPS} sub-steps of the step "
+                "diverge), and check the URDF's mass, inertia and effort values and the initial state")

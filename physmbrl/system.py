@@ -19,7 +19,10 @@ paper's systems in ``urdf/`` (:data:`PAPER_SYSTEMS`, see README.md, Systems).
 Checked at load (:class:`~physmbrl.errors.PhysicsError`, naming the link, joint or attribute
 and the value; the XML checks are :mod:`physmbrl.urdf_xml`'s).  Every link's ``<inertial>`` is read from the XML itself, because urdfdom
 (Pinocchio's parser) prints "Could not parse inertial element" and then *zeroes* it: its mass,
-origin and inertia must be finite numbers, the mass non-negative, the inertia tensor positive
+origin and inertia must be finite numbers, the mass non-negative, the mass, the inertia's entries,
+every ``<origin xyz>`` and every moving joint's effort within the bounds of :mod:`physmbrl.urdf_xml`
+(:data:`~physmbrl.urdf_xml.MAX_MASS` ...: values no robot has, refused rather than overflowing
+into NaN energies), the inertia tensor positive
 semi-definite (zero is a point mass) with principal moments obeying the triangle inequality
 (``I1 + I2 >= I3``), both up to :data:`physmbrl.urdf_xml.INERTIA_RTOL`; what Pinocchio loaded is compared with
 it.  The mass matrix must be positive definite (:meth:`System._check_mass_matrix`): a moving
@@ -400,6 +403,20 @@ class System:
             raise ShapeError(f"{what} must have {self.n} entries ({', '.join(self.joint_names)}), "
                              f"got shape {q.shape}")
         return q
+
+    def check_initial(self, x, what: str = "q0", bound: float | None = None) -> np.ndarray:
+        """An initial q or v given by the user (``what`` names it, e.g. ``--q0``): a float array
+        of shape (n,) with finite entries (of magnitude at most ``bound`` if given), else a
+        :class:`ShapeError` naming the joint and the value.  The one check of simulate's and
+        lyapunov's --q0/--v0, so that a NaN is refused up front, not found at the first step."""
+        x = self.check_q(x, what, single=True)
+        for i in np.flatnonzero(~np.isfinite(x) | (np.abs(x) > (math.inf if bound is None else bound))):
+            val = "NaN" if np.isnan(x[i]) else f"{x[i]:g}"
+            why = ("NaN and inf cannot be simulated" if not np.isfinite(x[i])
+                   else f"beyond {bound:g}, where the simulation counts as diverged")
+            raise ShapeError(f"{what} has {val} for joint '{self.joints[i].name}' ({why}); "
+                             f"give {self.n} finite number(s)")
+        return x
 
     def wrap(self, q: np.ndarray) -> np.ndarray:
         """A copy of q (..., n) with the revolute coordinates wrapped to [-pi, pi); prismatic

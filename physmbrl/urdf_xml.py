@@ -28,6 +28,15 @@ MOVING_TYPES = ("revolute", "continuous", "prismatic")
 # A number as urdfdom reads one: optional leading whitespace, nothing after it, no nan/inf.
 _NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 INERTIA_RTOL = 1e-6  # of the largest principal moment: rounding in CAD exports, nothing more
+# Magnitudes refused at load as not physical for a robot (a typo or a unit error): the largest
+# values in example-robot-data's robots are a 116 kg link, 9.2 kg m^2 and an effort of 5e4, so
+# these bounds are 7 or more orders of magnitude away from any real robot, yet far below where
+# double precision breaks: energies m g l overflow near 1e308 (a 1e308 kg pendulum reported NaN
+# energies), and a mass ratio of 1e12 between links already costs 12 of the 16 digits.
+MAX_MASS = 1e12  # kg (about a mountain)
+MAX_INERTIA = 1e12  # kg m^2, any entry of the tensor
+MAX_EFFORT = 1e12  # N m or N, the actuation scale
+MAX_LENGTH = 1e6  # m, any component of an <origin xyz> (a thousand kilometres)
 
 
 def read_urdf_xml(path: Path) -> ET.Element:
@@ -87,6 +96,13 @@ def urdf_vector(element: ET.Element, attr: str, at: str,
     return np.array([float(p) for p in parts])
 
 
+def _check_length(origin: ET.Element, key: str, xyz: np.ndarray, at: str, error: type[URDFError]) -> None:
+    """An ``<origin xyz>`` within :data:`MAX_LENGTH` (``rpy`` is an angle: any finite value)."""
+    if key == "xyz" and np.abs(xyz).max() > MAX_LENGTH:
+        raise error(f'{at} <origin xyz="{origin.get(key)}">: {np.abs(xyz).max():g} m is not a robot\'s '
+                    f"dimension (physmbrl refuses more than {MAX_LENGTH:g} m; check the units)")
+
+
 def check_inertials(root: ET.Element, path: Path, unphysical: str = "refuse") -> dict[str, float]:
     """Every link's ``<inertial>``, read from the XML: refuses what urdfdom would zero or what is
     not physical (with ``unphysical="warn"``, a tensor that is not positive semi-definite or
@@ -109,17 +125,25 @@ def check_inertials(root: ET.Element, path: Path, unphysical: str = "refuse") ->
             if origin is not None:
                 for key in ("xyz", "rpy"):
                     if origin.get(key) is not None:
-                        urdf_vector(origin, key, at)
+                        _check_length(origin, key, urdf_vector(origin, key, at), at, PhysicsError)
             mass = inertial.find("mass")
             if mass is None:
                 raise PhysicsError(f"{at} has no <mass> element (urdfdom would zero the link's inertia)")
             m = urdf_number(mass, "value", at)
             if m < 0:
                 raise PhysicsError(f'{at} <mass value="{mass.get("value")}">: the mass is negative')
+            if m > MAX_MASS:
+                raise PhysicsError(f'{at} <mass value="{mass.get("value")}">: {m:g} kg is not a robot '
+                                   f"link's mass (physmbrl refuses more than {MAX_MASS:g} kg; check the units)")
             tensor = inertial.find("inertia")
             if tensor is None:
                 raise PhysicsError(f"{at} has no <inertia> element (urdfdom would zero the link's inertia)")
             v = {k: urdf_number(tensor, k, at) for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
+            for k, x in v.items():
+                if abs(x) > MAX_INERTIA:
+                    raise PhysicsError(f'{at} <inertia {k}="{tensor.get(k)}">: {x:g} kg m^2 is not a robot '
+                                       f"link's inertia (physmbrl refuses more than {MAX_INERTIA:g} kg m^2; "
+                                       "check the units)")
             I = np.array([[v["ixx"], v["ixy"], v["ixz"]],
                           [v["ixy"], v["iyy"], v["iyz"]],
                           [v["ixz"], v["iyz"], v["izz"]]])
@@ -165,7 +189,7 @@ def check_joints(root: ET.Element, path: Path) -> None:
         if origin is not None:
             for key in ("xyz", "rpy"):
                 if origin.get(key) is not None:
-                    urdf_vector(origin, key, at, URDFError)
+                    _check_length(origin, key, urdf_vector(origin, key, at, URDFError), at, URDFError)
         axis = j.find("axis")
         if kind in MOVING_TYPES and axis is not None:  # no <axis> at all is URDF's default, +x
             text = axis.get("xyz")
@@ -196,6 +220,10 @@ def check_joints(root: ET.Element, path: Path) -> None:
             if kind in MOVING_TYPES and attr == "effort" and x < 0:
                 raise URDFError(f'{at} <limit effort="{limit.get(attr)}"> is negative; use a '
                                 "non-negative actuation scale (0 = passive)")
+            if kind in MOVING_TYPES and attr == "effort" and x > MAX_EFFORT:
+                raise URDFError(f'{at} <limit effort="{limit.get(attr)}">: {x:g} is not a physical '
+                                f"actuation scale (physmbrl refuses more than {MAX_EFFORT:g} N m or N; "
+                                "0 = passive)")
             if kind in MOVING_TYPES and attr == "velocity" and x < 0:
                 raise URDFError(f'{at} <limit velocity="{limit.get(attr)}"> is negative; '
                                 "a velocity limit must be >= 0 (Pinocchio refuses it)")

@@ -89,6 +89,7 @@ def run(args) -> int:
     from ..analysis.finite_time import GoalRule, finite_time_mle
     from ..system import load_system
     from ..errors import ShapeError
+    from .simulate import output_path
 
     torch.set_num_threads(1)
     if args.episodes < 1:
@@ -99,6 +100,13 @@ def run(args) -> int:
     if not 1 <= args.spectrum <= 2 * system.n:  # before a checkpoint is loaded
         raise ValueError(f"--spectrum must be between 1 and the state dimension 2n = {2 * system.n} of "
                          f"{system.name}, got {args.spectrum}")
+    if args.v0 is not None and args.q0 is None:
+        raise ValueError("--v0 needs --q0 (without --q0 every episode starts in the task's initial state)")
+    if args.q0 is not None:  # the checks simulate makes, before a checkpoint is loaded
+        q0 = system.check_initial(args.q0, "--q0")
+        v0 = system.check_initial(args.v0 if args.v0 is not None else np.zeros(system.n), "--v0")
+    csv_path = output_path(args.csv, None, "--csv") if args.csv else None  # before the computation
+    plot_path = output_path(args.plot, ".png", "--plot") if args.plot else None
     policy, label = None, "passive (zero action)"
     if args.checkpoint:
         from ..analysis.policies import load_policy
@@ -112,8 +120,6 @@ def run(args) -> int:
         raise ValueError(f"{system.name} has no actuator")
     init = None
     if args.q0 is not None:
-        q0 = system.check_q(args.q0, "--q0")
-        v0 = system.check_q(args.v0 if args.v0 is not None else np.zeros(system.n), "--v0")
         init = (np.tile(system.wrap(q0), (args.episodes, 1)), np.tile(v0, (args.episodes, 1)))
     goal = GoalRule(args.upright, args.hold_time)
     res = finite_time_mle(system, policy, episodes=args.episodes, seed=args.seed, k=args.spectrum,
@@ -131,8 +137,8 @@ def run(args) -> int:
     print(f"finite-time MLE {res.mean:+.4f} ± {res.std:.4f} 1/s (mean ± std over {len(res.mle)} episodes; "
           f"goal reached in {int(res.reached.sum())}); over whole episodes {np.mean(res.whole_episode):+.4f} ± "
           f"{np.std(res.whole_episode):.4f}")
-    if args.csv:
-        with open(args.csv, "w", newline="") as fh:
+    if csv_path:
+        with open(csv_path, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(["episode", "mle", "reached", "goal_step", "goal_time_s", "return", "mle_whole_episode"]
                        + [f"exponent_{i}" for i in range(args.spectrum)])
@@ -141,9 +147,9 @@ def run(args) -> int:
                             f"{res.goal_step[e] * res.dt:.4g}", f"{res.returns[e]:.6g}",
                             f"{res.whole_episode[e]:.6g}"]
                            + [f"{x:.6g}" for x in res.exponents[e]])
-        print(f"csv          {args.csv}")
-    if args.plot:
-        plot_running(res, f"{system.name}: finite-time MLE, {label}", args.plot)
-        print(f"plot         {args.plot}")
+        print(f"csv          {csv_path}")
+    if plot_path:
+        plot_running(res, f"{system.name}: finite-time MLE, {label}", str(plot_path))
+        print(f"plot         {plot_path}")
     sys.stdout.flush()
     return 0

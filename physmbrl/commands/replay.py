@@ -19,6 +19,7 @@ model's open-loop error after at most ``horizon`` steps (see :mod:`physmbrl.viz.
 from __future__ import annotations
 
 from .argtypes import Formatter, seed_int
+import math
 import sys
 import time
 from pathlib import Path
@@ -67,30 +68,68 @@ def register(sub) -> None:
 
 
 # -- sources -------------------------------------------------------------------------------
+ACCEPTS = ("replay accepts a trajectory .npz written by `physmbrl simulate --out`, or a run "
+           "directory (or its checkpoint.pt) of `physmbrl train`")
+
+
+def _not_a_trajectory(path: Path, why: str):
+    from ..errors import PhysmbrlError
+    return PhysmbrlError(f"{path} is not a physmbrl trajectory file ({why}); {ACCEPTS}")
+
+
 def load_trajectory(path: str | Path, urdf: str | None = None) -> dict:
-    """A ``physmbrl simulate`` trajectory as a dict with ``system`` (a System) added."""
+    """A ``physmbrl simulate`` trajectory as a dict with ``system`` (a System) added.
+
+    Anything else (a URDF, random bytes, a ``.npy``, a ``.npz`` without the arrays or with
+    arrays of the wrong shape) is refused as "not a physmbrl trajectory file", naming the file
+    and what replay accepts.  The file is never unpickled, and numpy's own message (which
+    suggests ``allow_pickle=`` for any file that is not a zip or ``.npy``) is not passed on."""
+    import zipfile
+
     from ..system import load_system
     from ..errors import PhysmbrlError
 
     path = Path(path)
     try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except OSError as err:
+        raise PhysmbrlError(f"cannot read trajectory file {path}: {err.strerror or err}") from None
+    if head[:2] != b"PK":  # every zip (so every .npz) starts so; np.load would try to unpickle it
+        raise _not_a_trajectory(path, "it is not a .npz (zip) file")
+    try:
         z = np.load(path, allow_pickle=False)
-    except Exception as err:  # noqa: BLE001 - numpy raises many kinds for a bad file
-        raise PhysmbrlError(f"cannot read trajectory file {path}: {err}") from None
+        files = set(z.files)
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
+        raise _not_a_trajectory(path, f"a damaged or foreign zip: {err}") from None
     need = {"q", "v", "action", "dt", "urdf"}
-    missing = need - set(z.files)
+    missing = need - files
     if missing:
-        raise PhysmbrlError(f"{path} is not a `physmbrl simulate` trajectory: missing {sorted(missing)}")
-    src = urdf or str(z["urdf"])
+        raise _not_a_trajectory(path, f"a .npz missing the arrays {sorted(missing)}")
+    try:
+        q = np.asarray(z["q"], float)
+        v = np.asarray(z["v"], float)
+        act = np.asarray(z["action"], float)
+        dt = float(z["dt"])
+        src = urdf or str(z["urdf"][()])
+        name = str(z["system"][()]) if "system" in files else ""
+    except Exception as err:  # noqa: BLE001 - object arrays, non-numbers, a damaged member
+        why = ("it holds pickled object arrays, which replay never loads" if "allow_pickle" in str(err)
+               else f"its arrays cannot be read as numbers: {err}")
+        raise _not_a_trajectory(path, why) from None
+    if q.ndim != 2 or v.shape != q.shape or act.ndim != 2 or len(act) != len(q) - 1:
+        raise _not_a_trajectory(path, f"q {q.shape}, v {v.shape} and action {act.shape} do not have "
+                                      "the shapes (T+1, n), (T+1, n) and (T, m)")
+    if not (np.isfinite(q).all() and np.isfinite(v).all() and np.isfinite(act).all()):
+        raise PhysmbrlError(f"{path}: the trajectory contains NaN or inf; it cannot be replayed")
+    if not (math.isfinite(dt) and dt > 0):
+        raise _not_a_trajectory(path, f"its time step dt = {dt} is not a positive number")
     if urdf is None and not Path(src).is_file():
-        name = str(z["system"]) if "system" in z.files else ""
         src = name or src  # a paper system by name, if the recorded path moved
     system = load_system(src)
-    q = np.asarray(z["q"], float)
     if q.shape[1] != system.n:
         raise PhysmbrlError(f"{path}: q has {q.shape[1]} columns but {system.path} has {system.n} joints")
-    return {"system": system, "q": q, "v": np.asarray(z["v"], float), "action": np.asarray(z["action"], float),
-            "dt": float(z["dt"]), "label": path.name}
+    return {"system": system, "q": q, "v": v, "action": act, "dt": dt, "label": path.name}
 
 
 def policy_rollout(run, steps: int | None = None, seed: int = 0) -> dict:
@@ -164,6 +203,11 @@ def run(args) -> int:
         raise PhysmbrlError(f"--horizon must be at least 1, got {args.horizon}")
     if args.ghosts is not None and args.ghosts < 0:
         raise PhysmbrlError(f"--ghosts must be non-negative, got {args.ghosts}")
+    from .simulate import output_path  # the outputs are checked before anything is computed
+    if args.html:
+        args.html = str(output_path(args.html, None, "--html"))
+    if args.plot:
+        args.plot = str(output_path(args.plot, ".png", "--plot"))
     model_run = None
     if _is_run(src):
         if args.run:

@@ -19,14 +19,20 @@ dt, format     ()           the time step and the format version (1)
 =============  ===========  ===================================================
 
 Checks.  ``--steps`` is at most :data:`MAX_STEPS` (refused before anything is allocated, with
-the memory the run would need).  ``--out`` and ``--plot`` are checked before simulating: a
-directory or a missing parent directory is refused; a name without ``.npz`` (``--plot``:
+the memory the run would need).  ``--q0``/``--v0`` must be finite, one per joint
+(:meth:`physmbrl.system.System.check_initial`).  ``--out`` and ``--plot`` are checked before
+simulating (:func:`output_path`): a directory, a missing parent directory (not created) or a
+parent that is a file, or a file that cannot be written is refused; a name without ``.npz`` (``--plot``:
 without a suffix) gets it appended, as NumPy (Matplotlib) would, and the summary prints the
 path actually written.  An existing file at that path is overwritten, as before.  When the
 run's own energy check (the relative error of the energy balance
 ``E(t) - E(0) = W_actuators(t) - W_dissipated(t)``, maximum over the run; for a passive,
 frictionless run that is the energy drift) exceeds :data:`UNRELIABLE_ENERGY`, a
 one-line warning on stderr says that the integration is unreliable at this dt (exit code 0).
+A state that diverges (beyond :data:`DIVERGED`) or becomes non-finite, or an energy, work or
+reward that overflows, ends the run with one line naming the step and the likely cause
+(:func:`physmbrl.sim.divergence_cause`: a smaller --dt only where that would help) and exit
+code 2; nothing is written.
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ import numpy as np
 from ..friction import DEFAULT_COULOMB_SMOOTHING
 
 POLICIES = ("zero", "random", "sine")
-DIVERGED = 1e8  # |q| or |v| beyond this is reported as a diverging simulation
+DIVERGED = 1e8  # |q| or |v| beyond this is a divergence: physmbrl.sim.DIVERGED (not imported: --help stays fast)
 MAX_STEPS = 10_000_000  # 0.9 GB of trajectory for the acrobot, 3.2 GB for the 9-DoF Panda
 # Relative energy error (see energy_error) above which the integration is called unreliable.
 # Passive runs of every URDF in urdf/ at its default dt stay below 0.025 (1000 steps from the
@@ -89,23 +95,11 @@ def policy_actions(policy: str, steps: int, m: int, dt: float, rng: np.random.Ge
 
 def divergence_advice(system, q, dt: float, integrator: str, coulomb_smoothing: float) -> str:
     """What to change after a divergence: where joint friction is too stiff for the explicit step
-    (see :meth:`~physmbrl.friction.JointFriction.rates`), the joint and a time step that would be
-    stable, and the Coulomb smoothing where the Coulomb part dominates; else a smaller --dt."""
-    from ..friction import REAL_AXIS_STABILITY
+    (:func:`physmbrl.sim.friction_advice`), the joint and a time step that would be stable, and
+    the Coulomb smoothing where the Coulomb part dominates; else a smaller --dt."""
+    from ..sim import friction_advice
 
-    fr = system.friction
-    if fr.any:
-        minv = np.diag(np.linalg.inv(system.mass_matrix(q)))
-        rates = fr.rates(minv, coulomb_smoothing)
-        i = int(np.argmax(rates))
-        limit = REAL_AXIS_STABILITY[integrator]
-        if rates[i] * dt > limit:
-            coulomb_part = fr.coulomb[i] / coulomb_smoothing > fr.damping[i]
-            return (f"the friction of joint {system.joint_names[i]!r} is too stiff for dt = {dt:g} s: it damps "
-                    f"the joint at about {rates[i]:.3g} 1/s (its (d + f/eps) over its inertia), which "
-                    f"{integrator.upper()} follows only for dt below about {limit / rates[i]:.2g} s; use a "
-                    f"smaller --dt" + (" or a larger --coulomb-smoothing" if coulomb_part else ""))
-    return f"try a smaller --dt than {dt}"
+    return friction_advice(system, q, dt, integrator, coulomb_smoothing) or f"try a smaller --dt than {dt}"
 
 
 def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v0=None,
@@ -113,7 +107,7 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
              coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING) -> dict:
     """Simulate and return the trajectory dictionary described in the module docstring."""
     from ..errors import ShapeError, SimulationError
-    from ..sim import Simulator
+    from ..sim import Simulator, beyond, divergence_cause
     from ..tasks import SwingUpTask
 
     if steps < 1:
@@ -127,11 +121,9 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
     rng = np.random.default_rng(seed)
     q, v = task.initial_state(rng)
     if q0 is not None:
-        q = system.wrap(system.check_q(q0, "--q0"))
+        q = system.wrap(system.check_initial(q0, "--q0", bound=DIVERGED))
     if v0 is not None:
-        v = system.check_q(v0, "--v0").copy()
-    if not (np.isfinite(q).all() and np.isfinite(v).all()):
-        raise SimulationError("the initial state contains NaN or inf")
+        v = system.check_initial(v0, "--v0", bound=DIVERGED).copy()
     actions = policy_actions(policy, steps, system.n_actuators, sim.dt, rng)
     torques = system.torques(actions) if system.n_actuators else np.zeros((steps, system.n))
     Q = np.empty((steps + 1, system.n))
@@ -140,18 +132,40 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
     D = np.empty(steps)
     R = np.empty(steps)
     Q[0], V[0] = q, v
-    for k in range(steps):
-        res = sim.step(q, v, torques[k])
-        q, v = res.q, res.v
-        if np.abs(q).max() > DIVERGED or np.abs(v).max() > DIVERGED:
-            raise SimulationError(f"the simulation diverged at step {k + 1} (|v| = {np.abs(v).max():.3g}); "
-                                  + divergence_advice(system, Q[0], sim.dt, sim.integrator, sim.coulomb_smoothing))
-        Q[k + 1], V[k + 1], W[k], D[k] = q, v, res.work, res.dissipated
-        R[k] = task.reward(q, v)
-    E = np.array([system.energy(a, b) for a, b in zip(Q, V)])
+    with np.errstate(all="ignore"):  # non-finite results are reported below, not as numpy warnings
+        for k in range(steps):
+            try:
+                res = sim.step(q, v, torques[k])
+            except SimulationError:
+                res = None
+            if res is None or beyond(res.q, res.v):
+                big = "non-finite" if res is None or not np.isfinite([*res.q, *res.v]).all() else \
+                    f"|v| = {np.abs(res.v).max():.3g}"
+                raise SimulationError(f"the simulation diverged at step {k + 1} ({big}); "
+                                      + divergence_cause(sim, q, v, torques[k], steps * sim.dt))
+            q, v = res.q, res.v
+            Q[k + 1], V[k + 1], W[k], D[k] = q, v, res.work, res.dissipated
+            R[k] = task.reward(q, v)
+        E = np.array([system.energy(a, b) for a, b in zip(Q, V)])
+    _check_finite_results(system, E, W, D, R)
     return {"t": np.arange(steps + 1) * sim.dt, "q": Q, "v": V, "action": actions, "tau": torques,
             "work": W, "dissipated": D, "energy": E, "reward": R, "joint_names": np.array(system.joint_names),
             "urdf": str(system.path), "system": system.name, "dt": sim.dt, "format": 1}
+
+
+def _check_finite_results(system, E, W, D, R) -> None:
+    """The states stayed finite and bounded, yet the energy, work or reward may overflow (huge
+    masses, lengths or efforts that the load checks let through): refuse rather than report NaN."""
+    from ..errors import SimulationError
+
+    for name, a, first in (("energy", E, 0), ("actuator work", W, 1), ("dissipated work", D, 1),
+                           ("reward", R, 1)):
+        bad = np.flatnonzero(~np.isfinite(a))
+        if len(bad):
+            at = "of the initial state" if bad[0] + first == 0 else f"at step {bad[0] + first}"
+            raise SimulationError(f"{system.path}: the {name} {at} is not a finite number ({a[bad[0]]}) "
+                                  "although the state is: the URDF's masses, inertias, lengths or efforts "
+                                  "overflow double precision; check their values")
 
 
 def trajectory_bytes(steps: int, n: int, m: int) -> int:
@@ -186,19 +200,26 @@ def energy_error(traj) -> float:
     return float(np.abs(energy_balance(traj)).max() / energy_scale(traj))
 
 
-def output_path(path: str, suffix: str, option: str) -> Path:
-    """The file that ``--out``/``--plot`` will really write, checked before simulating.
+def output_path(path: str, suffix: str | None, option: str) -> Path:
+    """The file that ``--out``/``--plot`` (or lyapunov's ``--csv``) will really write, checked
+    before any computation so that a run never fails at its end.
 
     NumPy's ``savez`` appends ``.npz`` to a name without it, Matplotlib's ``savefig`` appends
     ``.png`` to a name without a suffix: the same is done here so that the printed path is
-    the written one.  A directory, or a parent directory that does not exist, is refused.
+    the written one (``suffix=None``: the name is kept as given).  A directory is refused, and
+    so is a parent directory that does not exist or is a file: it is not created, as cp or tar
+    would not.  Then the file is probed: an existing one is opened for appending (which
+    changes nothing), a new one is created and removed again; an error there (read-only file
+    system, permissions) is refused with its reason.
     """
     if path.endswith(("/", "\\")) or Path(path).is_dir():
-        raise IsADirectoryError(f"{option} {path} is a directory; give a file name, e.g. "
-                                f"{Path(path) / ('traj' + suffix)}")
+        example = Path(path) / ("traj" + suffix if suffix else "out." + option.lstrip("-"))  # out.csv, out.html
+        raise IsADirectoryError(f"{option} {path} is a directory; give a file name, e.g. {example}")
     if suffix == ".npz":
         if not path.endswith(".npz"):
             path += ".npz"
+    elif suffix is None:
+        pass
     elif Path(path).suffix == "":
         path += suffix
     else:
@@ -213,9 +234,30 @@ def output_path(path: str, suffix: str, option: str) -> Path:
     p = Path(path)
     if p.is_dir():
         raise IsADirectoryError(f"{option} {path} is a directory; give a file name")
+    if p.parent.exists() and not p.parent.is_dir():
+        raise NotADirectoryError(f"{option} {path}: {p.parent} is a file, not a directory")
     if not p.parent.is_dir():
-        raise FileNotFoundError(f"{option} {path}: the directory {p.parent} does not exist")
+        raise FileNotFoundError(f"{option} {path}: the directory {p.parent} does not exist "
+                                "(it is not created; make it first)")
+    _probe_writable(p, option)
     return p
+
+
+def _probe_writable(p: Path, option: str) -> None:
+    """Refuse a file that cannot be written, without changing an existing one or leaving a new one."""
+    import os
+
+    try:
+        if p.exists():
+            if not p.is_file():
+                raise ValueError(f"{option} {p} exists and is not a regular file")
+            with open(p, "ab"):  # appending nothing: neither truncated nor touched
+                pass
+        else:
+            os.close(os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            os.unlink(p)
+    except OSError as err:
+        raise PermissionError(f"{option} {p}: cannot write there ({err.strerror or err})") from None
 
 
 def plot_trajectory(traj: dict, path: str) -> None:
