@@ -39,6 +39,7 @@ joints.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import math
 import warnings
@@ -100,6 +101,38 @@ class Joint:
     @property
     def actuated(self) -> bool:
         return self.scale > 0.0
+
+
+@contextlib.contextmanager
+def _urdfdom_messages():
+    """Collect what urdfdom (C++, console_bridge) writes to file descriptor 2 while the block
+    runs, so that its multi-line "Error: ... at line N in .../pose.cpp" text becomes one line of
+    physmbrl's error or warning; yields a list whose one item is set to those errors, joined
+    by "; " ("" when it printed nothing)."""
+    import os
+    import sys
+    import tempfile
+
+    said = [""]
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable fd 2 (an embedding): leave it alone
+        yield said
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode("utf-8", "replace")
+            errors = [x.split(":", 1)[1].strip() for x in text.splitlines()
+                      if x.strip().startswith(("Error:", "Warning:"))]
+            rest = [x.strip() for x in text.splitlines() if x.strip() and not x.strip().startswith("at line")]
+            said[0] = "; ".join(errors or rest)
 
 
 def bundled_systems() -> list[str]:
@@ -182,10 +215,15 @@ class System:
         link_masses = check_inertials(root, self.path, unphysical_inertia)  # before urdfdom can zero a bad one
         check_joint_dynamics(root, self.path)
         check_joints(root, self.path)
-        try:
-            self.model = pin.buildModelFromUrdf(str(self.path))
-        except Exception as err:  # Pinocchio raises ValueError/RuntimeError with C++ text
-            raise URDFError(f"Pinocchio could not load {self.path}: {err}") from None
+        with _urdfdom_messages() as said:  # urdfdom's C++ errors, off the user's terminal
+            try:
+                self.model = pin.buildModelFromUrdf(str(self.path))
+                err = None
+            except Exception as e:  # Pinocchio raises ValueError/RuntimeError with C++ text
+                err = e
+        if err is not None:
+            why = f"urdfdom: {said[0]}" if said[0] else str(err)
+            raise URDFError(f"Pinocchio could not load {self.path}: {why}")
         self._check_loaded_masses(root, link_masses)
         self.model.gravity.linear = np.array([0.0, 0.0, -self.gravity])
         self.data = self.model.createData()
@@ -197,6 +235,9 @@ class System:
         self._warn_ignored_joint_elements(root)
         self._build_index_arrays()
         self._check_mass_matrix()
+        if said[0]:  # loaded and checked, but urdfdom left out what it could not parse (e.g. a <visual>)
+            warnings.warn(f"{self.path}: urdfdom could not parse part of the URDF and left it out: "
+                          f"{said[0]}", stacklevel=2)
 
     # -- checks at load -------------------------------------------------------------------
     def _setting(self, key: str, given, meta: dict, default: float) -> float:

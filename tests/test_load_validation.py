@@ -430,3 +430,47 @@ def test_unphysical_inertia_can_be_downgraded_to_a_warning(tmp_path):
     assert s.n == 1
     with pytest.raises(ValueError, match="unphysical_inertia"):
         System(f, unphysical_inertia="ignore")
+
+
+# -- magnitudes no robot has, and what urdfdom prints -------------------------------------------
+@pytest.mark.parametrize("old, new, match", [
+    (MASS, '<mass value="1e308"/>', r"link 'link1': <inertial> <mass value=\"1e308\">: 1e\+308 kg is not a "
+                                    r"robot link's mass \(physmbrl refuses more than 1e\+12 kg"),
+    (MASS, '<mass value="2e12"/>', r"2e\+12 kg is not a robot link's mass"),
+    (INERTIA, INERTIA.replace('ixx="0"', 'ixx="1e200"'), r"<inertia ixx=\"1e200\">: 1e\+200 kg m\^2 is not"),
+    (INERTIAL_ORIGIN, INERTIAL_ORIGIN.replace("0 0 1.0", "0 0 1e300"),
+     r"link 'link1': <inertial> <origin xyz=\"0 0 1e300\">: 1e\+300 m is not a robot's dimension"),
+    (LIMIT, LIMIT.replace('effort="2.0"', 'effort="1e300"'),
+     r"joint 'link1_joint': <limit effort=\"1e300\">: 1e\+300 is not a physical actuation scale"),
+])
+def test_extreme_values_are_refused_at_load_naming_link_or_joint(tmp_path, old, new, match):
+    """1e308 kg loaded the pendulum and gave NaN energies (exit 0); an effort of 1e300 was found
+    as a non-finite state at the first step; a huge length overflowed the mass matrix."""
+    with pytest.raises(URDFError, match=match):
+        System(edited(tmp_path, old, new))
+
+
+def test_values_at_the_bounds_still_load(tmp_path):
+    """The bounds refuse only what no robot has: 1e12 kg and an effort of 1e12 load."""
+    s = load_quietly(edited(tmp_path, MASS, '<mass value="1e12"/>'))
+    assert s.model.inertias[1].mass == 1e12
+    s = load_quietly(edited(tmp_path, LIMIT, LIMIT.replace('effort="2.0"', 'effort="1e12"'), name="e.urdf"))
+    assert s.scales[0] == 1e12
+
+
+def test_urdfdom_errors_become_one_line_not_cpp_text_on_fd2(tmp_path, capfd):
+    """urdfdom writes "Error: ... at line N in .../link.cpp" to file descriptor 2 and drops a
+    <visual> it cannot parse: that text is now one warning (loaded) or part of the error."""
+    text = PENDULUM.replace("<visual>\n      <origin xyz=\"0 0 0.5\"", "<visual>\n      <origin xyz=\"nan\"", 1)
+    assert text != PENDULUM
+    (tmp_path / "vis.urdf").write_text(text)
+    capfd.readouterr()
+    with pytest.warns(UserWarning, match=r"urdfdom could not parse part of the URDF and left it out: Unable to "
+                                         r"parse component \[nan\].*Could not parse visual element for Link \[link1\]"):
+        System(tmp_path / "vis.urdf")
+    assert capfd.readouterr().err == ""
+    (tmp_path / "tree.urdf").write_text(PENDULUM.replace('<child link="link1"/>', '<child link="nolink"/>'))
+    with pytest.raises(URDFError, match=r"Pinocchio could not load .*tree.urdf: urdfdom: Failed to build tree: "
+                                        r"child link \[nolink\] of joint \[link1_joint\] not found$"):
+        System(tmp_path / "tree.urdf")
+    assert capfd.readouterr().err == ""
