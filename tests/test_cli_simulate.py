@@ -165,3 +165,124 @@ def test_help_explains_every_option():
     assert p.returncode == 0
     for opt in ("--steps", "--dt", "--policy", "--seed", "--q0", "--v0", "--out", "--plot", "--integrator"):
         assert opt in p.stdout
+
+
+# -- runaway and non-finite runs: one line naming the cause, nothing written ----------------------
+ACROBOT = (ROOT / "urdf" / "acrobot.urdf").read_text()
+
+
+def _cli(capsys, *argv):
+    """physmbrl in-process: (exit code, stdout, the non-empty stderr lines), asserting that no
+    numpy RuntimeWarning was raised on the way."""
+    import warnings
+
+    from physmbrl.cli import main
+
+    capsys.readouterr()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    assert not [w for w in caught if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in caught]
+    return rc, out, [x for x in err.splitlines() if x.strip()]
+
+
+def test_nan_energy_with_a_finite_state_is_an_error_not_a_nan_summary(tmp_path, capsys, monkeypatch):
+    """Past the load checks (lifted here), a 1e308 kg pendulum keeps a finite state but its energy
+    overflows: this printed four numpy warnings, "energy drift nan J", exit 0, and wrote the file."""
+    import physmbrl.urdf_xml as ux
+
+    monkeypatch.setattr(ux, "MAX_MASS", float("inf"))
+    heavy = tmp_path / "heavy.urdf"
+    heavy.write_text(PENDULUM.replace('<mass value="1.0"/>', '<mass value="1e308"/>'))
+    rc, out, err = _cli(capsys, "simulate", heavy, "--steps", "20", "--out", tmp_path / "t.npz")
+    assert rc == 2 and len(err) == 1, err
+    assert err[0] == (f"physmbrl simulate: error: {heavy}: the energy of the initial state is not a finite "
+                      "number (-inf) although the state is: the URDF's masses, inertias, lengths or efforts "
+                      "overflow double precision; check their values")
+    assert "nan" not in out and not (tmp_path / "t.npz").exists()
+
+
+def test_huge_effort_is_named_not_blamed_on_dt(tmp_path, capsys):
+    """An effort of 1e10 on the acrobot's 0.1 kg links: "try a smaller --dt" was wrong, the torque
+    alone takes the joint beyond 1e8 rad/s; the joint and its effort are named."""
+    p = tmp_path / "strong.urdf"
+    p.write_text(ACROBOT.replace('effort="1.75"', 'effort="1e10"'))
+    rc, out, err = _cli(capsys, "simulate", p, "--steps", "100", "--policy", "random", "--out", tmp_path / "t.npz")
+    assert rc == 2 and len(err) == 1, err
+    assert err[0].startswith("physmbrl simulate: error: the simulation diverged at step 1 (|v| = ")
+    assert ("joint 'link2_joint' has <limit effort=\"1e+10\"> N m, which accelerates it at up to 3e+11 rad/s^2, "
+            "beyond 1e+08 rad/s within 1 s: a smaller --dt does not help") in err[0]
+    assert "smaller --dt than" not in err[0] and out == "" and not (tmp_path / "t.npz").exists()
+
+
+def test_dt_is_blamed_only_when_sub_steps_stay_bounded(tmp_path, capsys):
+    """An effort of 1e6 under the sine policy: RK4 at dt = 0.01 s explodes, 64 sub-steps do not."""
+    p = tmp_path / "strong.urdf"
+    p.write_text(ACROBOT.replace('effort="1.75"', 'effort="1e6"'))
+    rc, out, err = _cli(capsys, "simulate", p, "--steps", "100", "--policy", "sine")
+    assert rc == 2 and len(err) == 1, err
+    assert err[0].endswith("try a smaller --dt than 0.01 (the same step in 64 sub-steps stays bounded)"), err
+
+
+def test_nan_state_from_the_step_names_the_step_and_cause(capsys, monkeypatch):
+    """A step that returns NaN (here forced) is reported as a divergence at that step with a cause,
+    not as the simulator's bare "state became non-finite (q=..., v=..., tau=...)"."""
+    from physmbrl.sim import Simulator
+
+    real = Simulator._integrate
+    calls = {"n": 0}
+
+    def integrate(self, q, v, tau, acc):
+        calls["n"] += 1
+        qn, vn, d = real(self, q, v, tau, acc)
+        if calls["n"] == 3:
+            vn = vn * np.nan
+        return qn, vn, d
+
+    monkeypatch.setattr(Simulator, "_integrate", integrate)
+    rc, out, err = _cli(capsys, "simulate", "pendulum", "--steps", "10")
+    assert rc == 2 and len(err) == 1, err
+    assert err[0].startswith("physmbrl simulate: error: the simulation diverged at step 3 (non-finite); "), err
+
+
+def test_simulate_q0_v0_checked_up_front_naming_the_joint(capsys):
+    rc, out, err = _cli(capsys, "simulate", "acrobot", "--q0", "0", "inf")
+    assert rc == 2 and err == ["physmbrl simulate: error: --q0 has inf for joint 'link2_joint' (NaN and inf "
+                               "cannot be simulated); give 2 finite number(s)"]
+    rc, out, err = _cli(capsys, "simulate", "acrobot", "--v0", "0", "1e9")
+    assert rc == 2 and err == ["physmbrl simulate: error: --v0 has 1e+09 for joint 'link2_joint' (beyond 1e+08, "
+                               "where the simulation counts as diverged); give 2 finite number(s)"]
+
+
+@pytest.mark.parametrize("target, expect", [
+    ("/etc/hostname/x.npz", "--out /etc/hostname/x.npz: /etc/hostname is a file, not a directory"),
+    ("/proc/x.npz", "--out /proc/x.npz: cannot write there ("),
+])
+def test_unwritable_out_is_refused_before_simulating(capsys, target, expect):
+    """A parent that is a file was called a directory that "does not exist"; a directory that
+    cannot take a file (/proc, even for root) failed only after the whole run."""
+    if not Path(target).parent.exists():
+        pytest.skip(f"{Path(target).parent} does not exist here")
+    rc, out, err = _cli(capsys, "simulate", "pendulum", "--steps", "10", "--out", target)
+    assert rc == 2 and len(err) == 1 and expect in err[0], err
+    assert out == ""  # nothing was simulated
+
+
+def test_writability_probe_leaves_existing_and_new_files_alone(tmp_path):
+    from physmbrl.commands.simulate import output_path
+
+    old = tmp_path / "old.npz"
+    old.write_bytes(b"keep")
+    mtime = old.stat().st_mtime_ns
+    assert output_path(str(old), ".npz", "--out") == old
+    assert old.read_bytes() == b"keep" and old.stat().st_mtime_ns == mtime
+    assert output_path(str(tmp_path / "new"), ".npz", "--out") == tmp_path / "new.npz"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["old.npz"]  # the probe file is gone
+
+
+def test_diverged_bound_is_the_simulators():
+    from physmbrl.commands import simulate as cmd
+    from physmbrl import sim
+
+    assert cmd.DIVERGED == sim.DIVERGED

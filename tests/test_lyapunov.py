@@ -483,3 +483,47 @@ def test_whole_episode_mle_equals_never_reached_goal():
     assert a.reached.all() and (a.goal_step < 300).all() and not b.reached.any()
     np.testing.assert_allclose(a.whole_episode, b.mle, rtol=1e-12)
     np.testing.assert_allclose(b.whole_episode, b.mle, rtol=1e-12)
+
+
+# -- the command's input checks, before any computation ----------------------------------------
+def _cli(capsys, *argv):
+    from physmbrl.cli import main
+
+    capsys.readouterr()
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, [x for x in err.splitlines() if x.strip()]
+
+
+def test_cli_q0_nan_is_named_up_front_as_simulate_names_it(capsys, tmp_path):
+    """lyapunov said "the state became non-finite" after starting; now the same check as simulate
+    (System.check_initial), before the checkpoint (here a missing one) is even loaded."""
+    rc, out, err = _cli(capsys, "lyapunov", "acrobot", "--q0", "nan", "0", "--checkpoint", tmp_path / "none.pt",
+                        "--no-progress")
+    expect = "--q0 has NaN for joint 'link1_joint' (NaN and inf cannot be simulated); give 2 finite number(s)"
+    assert rc == 2 and err == [f"physmbrl lyapunov: error: {expect}"], err
+    rc2, _, err2 = _cli(capsys, "simulate", "acrobot", "--q0", "nan", "0")
+    assert rc2 == 2 and err2 == [f"physmbrl simulate: error: {expect}"]
+    rc, out, err = _cli(capsys, "lyapunov", "acrobot", "--q0", "0", "0", "--v0", "0", "inf", "--no-progress")
+    assert rc == 2 and err == ["physmbrl lyapunov: error: --v0 has inf for joint 'link2_joint' (NaN and inf "
+                               "cannot be simulated); give 2 finite number(s)"], err
+    rc, out, err = _cli(capsys, "lyapunov", "acrobot", "--v0", "0", "1", "--no-progress")
+    assert rc == 2 and err == ["physmbrl lyapunov: error: --v0 needs --q0 (without --q0 every episode starts "
+                               "in the task's initial state)"], err
+
+
+@pytest.mark.parametrize("option", ["--csv", "--plot"])
+def test_cli_unwritable_outputs_refused_before_computing(capsys, option):
+    """--csv under a regular file failed with NotADirectoryError after every episode was run."""
+    rc, out, err = _cli(capsys, "lyapunov", "pendulum", "--episodes", "1", "--episode-length", "20",
+                        "--no-progress", option, "/etc/hostname/x.csv" if option == "--csv" else "/etc/hostname/x.png")
+    assert rc == 2 and len(err) == 1 and out == "", (out, err)
+    assert f"{option} /etc/hostname/x." in err[0] and "/etc/hostname is a file, not a directory" in err[0]
+
+
+def test_cli_csv_written_where_asked(capsys, tmp_path):
+    rc, out, err = _cli(capsys, "lyapunov", "pendulum", "--episodes", "1", "--episode-length", "20",
+                        "--no-progress", "--csv", tmp_path / "r.csv")
+    assert rc == 0, err
+    assert f"csv          {tmp_path / 'r.csv'}" in out.splitlines()
+    assert (tmp_path / "r.csv").read_text().startswith("episode,mle,")

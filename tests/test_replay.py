@@ -383,3 +383,46 @@ def test_live_server_dies_with_its_parent_on_sigkill(tmp_path, how):
                 s.kill()
             except psutil.NoSuchProcess:
                 pass
+
+
+@pytest.mark.parametrize("kind", ["urdf", "random", "npy", "empty", "npz_without_arrays", "object_arrays",
+                                  "damaged_zip", "flat_arrays"])
+def test_cli_refuses_what_is_not_a_trajectory_without_mentioning_pickle(tmp_path, capsys, kind):
+    """A URDF or random bytes drew numpy's "contains pickled (object) data ... allow_pickle=", which
+    is wrong about the file and nudges towards unpickling; now: not a physmbrl trajectory file,
+    and what replay accepts."""
+    p = tmp_path / {"urdf": "robot.urdf", "random": "junk.bin", "npy": "a.npy"}.get(kind, f"{kind}.npz")
+    if kind == "urdf":
+        p.write_text((Path(__file__).resolve().parent.parent / "urdf" / "acrobot.urdf").read_text())
+    elif kind == "random":
+        p.write_bytes(np.random.default_rng(0).bytes(4096))
+    elif kind == "npy":
+        np.save(p, np.zeros(3))
+    elif kind == "empty":
+        p.write_bytes(b"")
+    elif kind == "npz_without_arrays":
+        np.savez(p, x=np.zeros(3))
+    elif kind == "object_arrays":
+        np.savez(p, q=np.array([{}], dtype=object), v=0, action=0, dt=0.01, urdf="pendulum")
+    elif kind == "damaged_zip":
+        p.write_bytes(b"PK\x03\x04" + b"x" * 200)
+    else:
+        np.savez(p, q=np.zeros(3), v=np.zeros(3), action=np.zeros(2), dt=0.01, urdf="pendulum")
+    capsys.readouterr()
+    assert main(["replay", str(p), "--html", str(tmp_path / "out.html")]) == 2
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.strip()]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"physmbrl replay: error: {p} is not a physmbrl trajectory file (")
+    assert lines[0].endswith("replay accepts a trajectory .npz written by `physmbrl simulate --out`, or a run "
+                             "directory (or its checkpoint.pt) of `physmbrl train`")
+    assert "allow_pickle" not in lines[0] and "pickle.load" not in lines[0]
+    assert not (tmp_path / "out.html").exists()
+
+
+def test_cli_unwritable_html_refused_before_building_the_scene(tmp_path, capsys):
+    traj = tmp_path / "pend.npz"
+    assert main(["simulate", "pendulum", "--steps", "5", "--out", str(traj)]) == 0
+    capsys.readouterr()
+    assert main(["replay", str(traj), "--html", "/etc/hostname/x.html"]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err == "physmbrl replay: error: --html /etc/hostname/x.html: /etc/hostname is a file, not a directory\n"

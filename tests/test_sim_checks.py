@@ -212,3 +212,34 @@ def test_every_single_state_quantity_checks_shapes_and_takes_lists(cartpole, met
             f(*call)
         assert str(err.value) == (f"cartpole: {method} expects {wrong} of shape (2,) (cart_slider, pole1_joint), "
                                   "got shape (3,)")
+
+
+def test_beyond_counts_nan_and_inf_as_diverged():
+    """The old divergence test |v|.max() > 1e8 is False for NaN: a NaN state passed it."""
+    from physmbrl.sim import DIVERGED, beyond
+
+    assert not beyond(np.zeros(2), np.array([0.0, DIVERGED]))
+    assert beyond(np.zeros(2), np.array([0.0, 1.01 * DIVERGED]))
+    assert beyond(np.array([np.nan, 0.0]), np.zeros(2)) and beyond(np.zeros(2), np.array([np.inf, 0.0]))
+
+
+def test_divergence_cause_blames_dt_only_when_sub_steps_help():
+    from physmbrl.sim import divergence_cause
+
+    s = load_system("pendulum")
+    sim = Simulator(s, dt=0.01)
+    # a plain pendulum step from a sane state: sub-steps stay bounded, so dt is the advice
+    assert divergence_cause(sim, [3.0], [0.0], [0.0]).startswith("try a smaller --dt than 0.01 (the same step")
+    # a state that is already NaN: no sub-step can help, and nothing actuated to name
+    msg = divergence_cause(sim, [np.nan], [0.0], [0.0])
+    assert msg.startswith("try a much smaller --dt than 0.01 (even 64 sub-steps of the step diverge)")
+
+
+def test_check_initial_is_finite_and_shaped(cartpole):
+    np.testing.assert_array_equal(cartpole.check_initial([0.5, 1.0], "--q0"), [0.5, 1.0])
+    with pytest.raises(ShapeError, match=r"^--q0 must have 2 entries \(cart_slider, pole1_joint\), got shape \(3,\)$"):
+        cartpole.check_initial([0, 0, 0], "--q0")
+    with pytest.raises(ShapeError, match=r"^--v0 has NaN for joint 'cart_slider'"):
+        cartpole.check_initial([np.nan, 0], "--v0")
+    with pytest.raises(ShapeError, match=r"--q0 has 2e\+08 for joint 'pole1_joint' \(beyond 1e\+08"):
+        cartpole.check_initial([0, 2e8], "--q0", bound=1e8)
