@@ -104,7 +104,7 @@ class Joint:
 
 
 @contextlib.contextmanager
-def _urdfdom_messages():
+def urdfdom_messages():
     """Collect what urdfdom (C++, console_bridge) writes to file descriptor 2 while the block
     runs, so that its multi-line "Error: ... at line N in .../pose.cpp" text becomes one line of
     physmbrl's error or warning; yields a list whose one item is set to those errors, joined
@@ -215,7 +215,7 @@ class System:
         link_masses = check_inertials(root, self.path, unphysical_inertia)  # before urdfdom can zero a bad one
         check_joint_dynamics(root, self.path)
         check_joints(root, self.path)
-        with _urdfdom_messages() as said:  # urdfdom's C++ errors, off the user's terminal
+        with urdfdom_messages() as said:  # urdfdom's C++ errors, off the user's terminal
             try:
                 self.model = pin.buildModelFromUrdf(str(self.path))
                 err = None

@@ -152,10 +152,15 @@ def load_visual_model(system):
     from ..errors import URDFError
     path = system.path.resolve()
     dirs = [str(d) for d in path.parents]
-    try:
-        return pin.buildGeomFromUrdf(system.model, str(path), pin.GeometryType.VISUAL, package_dirs=dirs)
-    except Exception as err:  # noqa: BLE001 - Pinocchio raises ValueError/RuntimeError with C++ text
-        raise URDFError(f"cannot load the visual geometry of {system.path} for the viewer: {err}") from None
+    from ..system import urdfdom_messages
+
+    with urdfdom_messages() as said:  # urdfdom's C++ text was reported (once, in one line) at load
+        try:
+            return pin.buildGeomFromUrdf(system.model, str(path), pin.GeometryType.VISUAL, package_dirs=dirs)
+        except Exception as err:  # noqa: BLE001 - Pinocchio raises ValueError/RuntimeError with C++ text
+            error = err
+    raise URDFError(f"cannot load the visual geometry of {system.path} for the viewer: "
+                    f"{said[0] or error}") from None
 
 
 @dataclass
