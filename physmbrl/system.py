@@ -19,7 +19,10 @@ paper's systems in ``urdf/`` (:data:`PAPER_SYSTEMS`, see README.md, Systems).
 Checked at load (:class:`~physmbrl.errors.PhysicsError`, naming the link, joint or attribute
 and the value; the XML checks are :mod:`physmbrl.urdf_xml`'s).  Every link's ``<inertial>`` is read from the XML itself, because urdfdom
 (Pinocchio's parser) prints "Could not parse inertial element" and then *zeroes* it: its mass,
-origin and inertia must be finite numbers, the mass non-negative, the inertia tensor positive
+origin and inertia must be finite numbers, the mass non-negative, the mass, the inertia's entries,
+every ``<origin xyz>`` and every moving joint's effort within the bounds of :mod:`physmbrl.urdf_xml`
+(:data:`~physmbrl.urdf_xml.MAX_MASS` ...: values no robot has, refused rather than overflowing
+into NaN energies), the inertia tensor positive
 semi-definite (zero is a point mass) with principal moments obeying the triangle inequality
 (``I1 + I2 >= I3``), both up to :data:`physmbrl.urdf_xml.INERTIA_RTOL`; what Pinocchio loaded is compared with
 it.  The mass matrix must be positive definite (:meth:`System._check_mass_matrix`): a moving
@@ -36,6 +39,7 @@ joints.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import math
 import warnings
@@ -97,6 +101,38 @@ class Joint:
     @property
     def actuated(self) -> bool:
         return self.scale > 0.0
+
+
+@contextlib.contextmanager
+def urdfdom_messages():
+    """Collect what urdfdom (C++, console_bridge) writes to file descriptor 2 while the block
+    runs, so that its multi-line "Error: ... at line N in .../pose.cpp" text becomes one line of
+    physmbrl's error or warning; yields a list whose one item is set to those errors, joined
+    by "; " ("" when it printed nothing)."""
+    import os
+    import sys
+    import tempfile
+
+    said = [""]
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable fd 2 (an embedding): leave it alone
+        yield said
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode("utf-8", "replace")
+            errors = [x.split(":", 1)[1].strip() for x in text.splitlines()
+                      if x.strip().startswith(("Error:", "Warning:"))]
+            rest = [x.strip() for x in text.splitlines() if x.strip() and not x.strip().startswith("at line")]
+            said[0] = "; ".join(errors or rest)
 
 
 def bundled_systems() -> list[str]:
@@ -179,10 +215,15 @@ class System:
         link_masses = check_inertials(root, self.path, unphysical_inertia)  # before urdfdom can zero a bad one
         check_joint_dynamics(root, self.path)
         check_joints(root, self.path)
-        try:
-            self.model = pin.buildModelFromUrdf(str(self.path))
-        except Exception as err:  # Pinocchio raises ValueError/RuntimeError with C++ text
-            raise URDFError(f"Pinocchio could not load {self.path}: {err}") from None
+        with urdfdom_messages() as said:  # urdfdom's C++ errors, off the user's terminal
+            try:
+                self.model = pin.buildModelFromUrdf(str(self.path))
+                err = None
+            except Exception as e:  # Pinocchio raises ValueError/RuntimeError with C++ text
+                err = e
+        if err is not None:
+            why = f"urdfdom: {said[0]}" if said[0] else str(err)
+            raise URDFError(f"Pinocchio could not load {self.path}: {why}")
         self._check_loaded_masses(root, link_masses)
         self.model.gravity.linear = np.array([0.0, 0.0, -self.gravity])
         self.data = self.model.createData()
@@ -194,6 +235,9 @@ class System:
         self._warn_ignored_joint_elements(root)
         self._build_index_arrays()
         self._check_mass_matrix()
+        if said[0]:  # loaded and checked, but urdfdom left out what it could not parse (e.g. a <visual>)
+            warnings.warn(f"{self.path}: urdfdom could not parse part of the URDF and left it out: "
+                          f"{said[0]}", stacklevel=2)
 
     # -- checks at load -------------------------------------------------------------------
     def _setting(self, key: str, given, meta: dict, default: float) -> float:
@@ -400,6 +444,20 @@ class System:
             raise ShapeError(f"{what} must have {self.n} entries ({', '.join(self.joint_names)}), "
                              f"got shape {q.shape}")
         return q
+
+    def check_initial(self, x, what: str = "q0", bound: float | None = None) -> np.ndarray:
+        """An initial q or v given by the user (``what`` names it, e.g. ``--q0``): a float array
+        of shape (n,) with finite entries (of magnitude at most ``bound`` if given), else a
+        :class:`ShapeError` naming the joint and the value.  The one check of simulate's and
+        lyapunov's --q0/--v0, so that a NaN is refused up front, not found at the first step."""
+        x = self.check_q(x, what, single=True)
+        for i in np.flatnonzero(~np.isfinite(x) | (np.abs(x) > (math.inf if bound is None else bound))):
+            val = "NaN" if np.isnan(x[i]) else f"{x[i]:g}"
+            why = ("NaN and inf cannot be simulated" if not np.isfinite(x[i])
+                   else f"beyond {bound:g}, where the simulation counts as diverged")
+            raise ShapeError(f"{what} has {val} for joint '{self.joints[i].name}' ({why}); "
+                             f"give {self.n} finite number(s)")
+        return x
 
     def wrap(self, q: np.ndarray) -> np.ndarray:
         """A copy of q (..., n) with the revolute coordinates wrapped to [-pi, pi); prismatic
