@@ -143,3 +143,16 @@ def test_flipped_weight_is_refused(exported, tmp_path):
     torch.save(raw, tmp_path / "x.pt")
     with pytest.raises(P.ArtifactError, match="weights do not match"):
         P.read_artifact(tmp_path / "x.pt")
+
+
+def test_every_run_command_takes_pretrained_names(installed, tmp_path, capsys, monkeypatch):
+    """replay, analyze and lyapunov read pretrained:NAME like a run directory."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["replay", "pretrained:tiny-acrobot", "--steps", "20", "--html", str(tmp_path / "r.html")]) == 0
+    assert (tmp_path / "r.html").stat().st_size > 1000
+    assert main(["analyze", "pretrained:tiny-acrobot", "--starts", "50", "--horizon", "4"]) == 0
+    assert (tmp_path / "analysis").is_dir()  # beside the user, not in the cache
+    assert main(["lyapunov", "acrobot", "--checkpoint", "pretrained:tiny-acrobot", "--episodes", "1",
+                 "--episode-length", "50"]) == 0
+    out = capsys.readouterr().out
+    assert "pretrained:tiny-acrobot" in out

@@ -17,7 +17,7 @@ def register(sub) -> None:
                     "energy_error_vs_time[_SYSTEM].png and state_error_vs_time[_SYSTEM].png (all runs of a "
                     "system in one plot, e.g. DNN and LNN side by side).",
         formatter_class=Formatter)
-    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories of `physmbrl train` (or checkpoints)")
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories of `physmbrl train` (or checkpoints), or pretrained:NAME")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output directory (default: RUN_DIR/analysis for one run, ./analysis for several)")
     p.add_argument("--starts", type=int, default=10_000, help="start states drawn from each replay buffer")
@@ -37,12 +37,13 @@ def run(args) -> int:
     torch.set_num_threads(1)
     if args.starts < 1 or args.horizon < 1:
         raise ValueError("--starts and --horizon must be at least 1")
-    runs = [Path(r) for r in args.runs]
+    from ..pretrained import is_reference, resolve_run
+    runs = [Path(resolve_run(r)) for r in args.runs]
     for r in runs:
         if not r.exists():
             raise FileNotFoundError(f"run directory not found: {r}")
-    out = Path(args.out) if args.out else (runs[0] / "analysis" if len(runs) == 1 and runs[0].is_dir()
-                                            else Path("analysis"))
+    here = len(runs) > 1 or not runs[0].is_dir() or any(is_reference(r) for r in args.runs)
+    out = Path(args.out) if args.out else (Path("analysis") if here else runs[0] / "analysis")
     results = []
     for r in tqdm(runs, desc="analyze", unit="run", leave=False, disable=len(runs) == 1):
         results.append(im.analyze_run(r, n_starts=args.starts, horizon=args.horizon, seed=args.seed))

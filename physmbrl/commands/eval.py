@@ -11,7 +11,7 @@ def register(sub) -> None:
         description="Run the deterministic policy (tanh of the actor's mean) of a checkpoint written by "
                     "`physmbrl train` for some episodes on the true system and report the returns.",
         formatter_class=Formatter)
-    p.add_argument("checkpoint", help="checkpoint.pt, or the run directory holding it")
+    p.add_argument("checkpoint", help="checkpoint.pt, the run directory holding it, or pretrained:NAME (see `physmbrl pretrained`)")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
     p.add_argument("--seed", type=seed_int, default=12345, help="seed of the initial-state noise")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -27,7 +27,8 @@ def run(args) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     torch.set_num_threads(max(1, args.threads))
-    run_ = load_run(args.checkpoint)
+    from ..pretrained import resolve_run
+    run_ = load_run(resolve_run(args.checkpoint))
     returns = evaluate(run_, args.episodes, args.seed)
     c = run_.counters
     print(f"{run_.system.name} mbrl-{run_.config.model}: checkpoint after {c['episode']} learning episodes "

@@ -29,7 +29,7 @@ def register(sub) -> None:
         formatter_class=Formatter)
     p.add_argument("urdf", help="URDF file, or the name of a paper system (e.g. pendulum)")
     p.add_argument("--checkpoint", default=None, metavar="CKPT",
-                   help="checkpoint.pt or run directory of a trained policy; omit for the passive system")
+                   help="checkpoint.pt or run directory of a trained policy, or pretrained:NAME; omit for the passive system")
     p.add_argument("--episodes", type=int, default=10, help="episodes (different initial-state noise)")
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the initial states and initial tangent vectors")
     p.add_argument("--episode-length", type=int, default=None,
@@ -110,7 +110,8 @@ def run(args) -> int:
     policy, label = None, "passive (zero action)"
     if args.checkpoint:
         from ..analysis.policies import load_policy
-        loaded = load_policy(args.checkpoint)
+        from ..pretrained import resolve_run
+        loaded = load_policy(resolve_run(args.checkpoint))
         psys, policy = loaded.system, loaded.policy
         if (psys.n, psys.n_actuators) != (system.n, system.n_actuators):
             raise ShapeError(f"the checkpoint's system {psys.name} ({psys.n} joints, {psys.n_actuators} actuators) "

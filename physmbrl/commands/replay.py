@@ -39,7 +39,7 @@ def register(sub) -> None:
                     "meshcat server is started on 127.0.0.1 (only) and its URL printed.",
         formatter_class=Formatter)
     p.add_argument("source", metavar="TRAJ.npz|RUN_DIR",
-                   help="a trajectory file from `physmbrl simulate`, or a run directory (or its checkpoint.pt)")
+                   help="a trajectory file from `physmbrl simulate`, a run directory (or its checkpoint.pt), or pretrained:NAME")
     p.add_argument("--html", default=None, metavar="OUT.html",
                    help="write one self-contained HTML file (opens without a server or network) instead of serving")
     p.add_argument("--ghosts", type=int, default=None, metavar="N",
@@ -196,6 +196,8 @@ def run(args) -> int:
     from ..viz import (ghost_starts, imagine_segments, replay_scene, rollout_errors, start_server,
                        torch_step_fn)
 
+    from ..pretrained import resolve_run
+    args.source, args.run = resolve_run(args.source), args.run and resolve_run(args.run)
     src = Path(args.source)
     if not src.exists():
         raise PhysmbrlError(f"{src}: no such trajectory file or run directory")
