@@ -10,6 +10,7 @@ import warnings
 
 import numpy as np
 import pytest
+import torch
 
 from physmbrl.agents.sac import SACConfig, SACRun, random_policy_return
 from physmbrl.env import PAPER_SYSTEMS, PhysmbrlEnv
@@ -91,12 +92,13 @@ def test_sac_killed_then_resumed_keeps_replay_buffer(tmp_path):
     rows = rd.read_metrics()
     assert [r["episode"] for r in rows] == [1, 2, 3] and [r["env_steps"] for r in rows] == [1000, 2000, 3000]
     assert rd.done and rd.read_config()["resumes"][-1]["episode"] == ck["episode"]
-    from stable_baselines3 import SAC
     d = out / rd.load_checkpoint()["dir"]
-    model = SAC.load(d / "model.zip")
-    model.load_replay_buffer(d / "replay_buffer.pkl")
-    assert model.num_timesteps == 3000
-    assert model.replay_buffer.size() == 3000  # the transitions from before the kill were restored
+    state = torch.load(d / "state.pt", weights_only=True)
+    assert state["counters"]["num_timesteps"] == 3000
+    with np.load(d / "replay_buffer.npz", allow_pickle=False) as z:
+        assert int(z["pos"]) == 3000 and not bool(z["full"])
+        assert z["observations"].shape == (3000, 1, 3)  # the transitions from before the kill were restored
+    assert not (d / "model.zip").exists() and not (d / "replay_buffer.pkl").exists()  # no SB3 pickles
     assert len(list(out.glob("sac_ckpt_*"))) == 1
 
 
@@ -181,6 +183,46 @@ def test_sac_resume_restores_networks_optimisers_and_entropy_coefficient(tmp_pat
     assert m.ent_coef_optimizer.param_groups[0]["params"][0] is m.log_ent_coef
     assert [id(p) for p in m.actor.optimizer.param_groups[0]["params"]] == [id(p) for p in m.actor.parameters()]
     assert [id(p) for p in m.critic.optimizer.param_groups[0]["params"]] == [id(p) for p in m.critic.parameters()]
+
+
+def test_sac_resumed_run_continues_bit_for_bit(tmp_path, monkeypatch):
+    """A run trained 1000 steps, then resumed to 2000 (a larger --steps, as the CLI does), ends
+    with exactly the state of a run trained 2000 steps straight: networks, targets, optimisers,
+    entropy coefficient, counters, replay buffer and every logged return.  (The previous format
+    re-seeded the generators on resume, so the continuation differed.)"""
+    finals = {}
+    real_save = SACRun._save
+
+    def spy(self, model, episode, env_steps, wall):
+        finals[(str(self.rundir.path), episode)] = (
+            _training_state(model),
+            {k: getattr(model.replay_buffer, k).copy() for k in ("observations", "next_observations", "actions",
+                                                                  "rewards", "dones", "timeouts")},
+            (model.replay_buffer.pos, model.replay_buffer.full))
+        real_save(self, model, episode, env_steps, wall)
+    monkeypatch.setattr(SACRun, "_save", spy)
+    a, b = tmp_path / "straight", tmp_path / "resumed"
+    SACRun("pendulum", a, _tiny_cfg(steps=2000, learning_starts=800, checkpoint_every=10), progress=False).run()
+    SACRun("pendulum", b, _tiny_cfg(steps=1000, learning_starts=800, checkpoint_every=10), progress=False).run()
+    RunDir(b).clear_done()
+    SACRun("pendulum", b, _tiny_cfg(steps=2000, learning_starts=800, checkpoint_every=10), resume=True,
+           progress=False).run()
+    sa, ba, pa = finals[(str(a), 2)]
+    sb, bb, pb = finals[(str(b), 2)]
+    assert sa["_n_updates"] == 1200 and sa["num_timesteps"] == 2000 and pa == pb == (2000, False)
+    for k in sa:
+        _assert_same(sa[k], sb[k], k)
+    for k in ba:
+        assert np.array_equal(ba[k], bb[k]), f"replay buffer {k} differs"
+    ra, rb = RunDir(a).read_metrics(), RunDir(b).read_metrics()
+    keys = ("episode", "env_steps", "eval_return", "episode_return", "actor_loss", "critic_loss", "ent_coef")
+    assert [[r[k] for k in keys] for r in ra] == [[r[k] for k in keys] for r in rb]
+    # and the files the resumed run wrote are the same tensors
+    fa = torch.load(a / "sac_ckpt_2" / "state.pt", weights_only=True)
+    fb = torch.load(b / "sac_ckpt_2" / "state.pt", weights_only=True)
+    for k in ("actor", "critic", "critic_target", "actor_optimizer", "critic_optimizer", "ent_coef_optimizer",
+              "log_ent_coef", "counters", "last_obs", "env", "rng"):
+        _assert_same(fa[k], fb[k], k)
 
 
 def test_sac_evaluates_deterministic_policy_on_separate_env(tmp_path, monkeypatch):

@@ -27,8 +27,8 @@ float32, the :class:`SACConfig` as hyperparameters, and ``dt``, ``episode_length
 
 Checkpoints (every ``checkpoint_every`` episodes and at the end), in the run directory::
 
-    sac_ckpt_<episode>/model.zip          SB3 ``SAC.save`` (policy, critics, optimisers, counters)
-    sac_ckpt_<episode>/replay_buffer.pkl  SB3 ``save_replay_buffer``
+    sac_ckpt_<episode>/state.pt           the training state (:func:`training_state`): tensors and plain types
+    sac_ckpt_<episode>/replay_buffer.npz  the replay buffer's filled rows (:func:`write_replay_buffer`)
     sac_ckpt_<episode>/policy.pt          the deterministic actor alone, weights only (below)
     checkpoint.pt                         {"episode", "env_steps", "wall_time", "metrics_rows",
                                            "dir"}: written last, atomically (RunDir.save_checkpoint)
@@ -36,12 +36,31 @@ Checkpoints (every ``checkpoint_every`` episodes and at the end), in the run dir
 A new checkpoint is written into a fresh ``sac_ckpt_<episode>`` directory, fsynced, and only
 then made current by atomically replacing ``checkpoint.pt``; older directories are deleted
 afterwards. A kill at any moment therefore leaves one complete, consistent checkpoint.
-SB3's ``.zip`` and the replay-buffer file contain **pickled** Python objects (SB3's own format
-for SAC): unpickling them runs whatever code the file says. Only ``physmbrl sac --resume`` (and
-the explicit ``physmbrl sac --export-policy``) open them: resume only runs you made.
-``checkpoint.pt`` and ``policy.pt`` load with ``torch.load(..., weights_only=True)``, and every
-analysis reader (report, lyapunov, :func:`physmbrl.analysis.policies.load_policy`) uses only
-those two files.
+Nothing physmbrl reads is a pickle of objects: ``.pt`` files load with
+``torch.load(..., weights_only=True)``, the ``.npz`` with ``np.load(..., allow_pickle=False)``.
+(SB3's own ``SAC.save``/``save_replay_buffer`` formats pickle Python objects, so unpickling
+them runs whatever code the file says; older physmbrl versions wrote them as
+``model.zip``/``replay_buffer.pkl``. Such a run is refused by ``--resume`` -- retrain it --
+and ``--export-policy`` reads only the tensors of its ``model.zip``'s ``policy.pth``, with
+weights_only.)
+
+``state.pt`` (:data:`STATE_FORMAT` 1)::
+
+    {"format": "physmbrl-sac-state", "format_version": 1,
+     "actor", "critic", "critic_target": state_dicts,
+     "actor_optimizer", "critic_optimizer": Adam state_dicts,
+     "ent_coef_optimizer": state_dict or None, "log_ent_coef": Tensor (1,) or None (fixed ent_coef),
+     "counters": {"num_timesteps", "_n_updates", "_episode_num": int},
+     "ep_info": {"r", "l", "t": Tensor},   # SB3's episode-info window (Monitor's returns)
+     "last_obs": Tensor (1, obs_dim) float64, "last_episode_starts": Tensor (1,) bool,
+     "env": {"q", "v": Tensor float64, "t": int, "np_random": PCG64 state (dict of ints),
+             "monitor_rewards": Tensor float64},   # the training env, mid-stream
+     "rng": {"python": {"version", "state": Tensor int64, "gauss"}, "numpy": {MT19937 state, key as
+             Tensor int64}, "torch": Tensor uint8, "action_space": PCG64 state}}
+
+SB3 still trains: a resume rebuilds the ``SAC`` object from ``config.json`` as a fresh run does
+and loads these states into it (in place, so the optimisers keep acting on the model's
+tensors), so a resumed run continues bit for bit as if it had not stopped.
 
 ``policy.pt`` (:data:`POLICY_FORMAT` 1, written by :func:`policy_payload`) is a dict of plain
 types and tensors, enough to rebuild the deterministic actor as a plain torch module
@@ -61,12 +80,6 @@ types and tensors, enough to rebuild the deterministic actor as a plain torch mo
 
 The module computes ``model.predict(obs, deterministic=True)`` bit for bit (same layers, same
 float32 operations in the same order).
-
-Resuming restores the networks, optimisers, entropy coefficient, step counters and the
-replay buffer; the environment restarts at an episode boundary (checkpoints are only taken
-there) and the random generators are re-seeded with ``seed + episode``, so a resumed run
-is a valid continuation but not bitwise identical to an uninterrupted one (SB3 does not save
-its RNG states).
 """
 
 from __future__ import annotations
@@ -237,37 +250,328 @@ def checkpoint_dir(run_dir: str | os.PathLike, ck: dict) -> Path:
     return Path(run_dir) / name
 
 
-def export_policy(run_dir: str | os.PathLike) -> tuple[Path, bool]:
-    """Write ``policy.pt`` next to the ``model.zip`` of a SAC run's current checkpoint.
+STATE_FILE = "state.pt"
+BUFFER_FILE = "replay_buffer.npz"
+STATE_KIND = "physmbrl-sac-state"
+STATE_FORMAT = 1
+OLD_SB3_FILES = ("model.zip", "replay_buffer.pkl")  # what physmbrl sac wrote before STATE_FORMAT 1
+BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
-    This **unpickles** the run's ``model.zip`` (``SAC.load``): call it only on runs you trust.
-    Returns (path, written); ``written`` is False when the checkpoint already had a policy.pt
-    (nothing is then unpickled).
-    """
-    from stable_baselines3 import SAC
+
+def older_run_message(run_dir) -> str:
+    return (f"{run_dir} was written by an older physmbrl (SB3 pickle files); it cannot be resumed safely; "
+            f"retrain it")
+
+
+def resume_files(run_dir: str | os.PathLike) -> tuple[dict, Path] | None:
+    """The current checkpoint of a SAC run and its directory, checked to be in this module's
+    format, or None if the run has no checkpoint.pt yet.  Raises PhysmbrlError (one line, nothing
+    read beyond checkpoint.pt, nothing unpickled) for a run of an older physmbrl (SB3's pickle
+    files) or a checkpoint whose files are missing."""
+    from ..errors import PhysmbrlError
+    from ..runlog import read_checkpoint
+
+    d = Path(run_dir)
+    if not (d / CHECKPOINT).is_file():
+        return None
+    ck = read_checkpoint(d / CHECKPOINT)
+    ckd = checkpoint_dir(d, ck)
+    if not (ckd / STATE_FILE).is_file() and any((ckd / f).exists() for f in OLD_SB3_FILES):
+        raise PhysmbrlError(older_run_message(run_dir))
+    for f in (STATE_FILE, BUFFER_FILE):
+        if not (ckd / f).is_file():
+            raise PhysmbrlError(f"{d / CHECKPOINT} names {ckd.name}, but {ckd / f} is missing; the run cannot "
+                                f"be resumed")
+    for k in ("episode", "wall_time", "metrics_rows"):
+        if not isinstance(ck.get(k), (int, float)) or isinstance(ck.get(k), bool):
+            raise PhysmbrlError(f"{d / CHECKPOINT}: not a SAC checkpoint (its {k!r} is {ck.get(k)!r})")
+    return ck, ckd
+
+
+def existing_run_message(out) -> str:
+    """Why ``physmbrl sac --out OUT`` refuses a directory that already holds a run, and what
+    to do instead: ``--resume`` only where that would work (a SAC run in this format)."""
+    from ..errors import PhysmbrlError
+
+    rec = read_run_record(out, missing_ok=True)
+    if rec.method.startswith("mbrl-"):
+        return (f"{out} already holds an MBRL run ({rec.method}, made by physmbrl train), not a sac run: "
+                f"choose another --out (continue that run with physmbrl train --resume {out})")
+    if rec.method != "sac":
+        return f"{out} already holds a run that is not a sac run (method {rec.method!r}): choose another --out"
+    try:
+        resume_files(out)
+    except (PhysmbrlError, ValueError) as err:
+        return f"{out} already holds a sac run that cannot be resumed ({err}): choose another --out"
+    return f"{out} already holds a run: continue it with --resume {out} or choose another --out"
+
+
+def _gen_state(gen) -> dict:
+    """A numpy Generator's bit-generator state (PCG64: a dict of str and int), as weights_only takes it."""
+    return dict(gen.bit_generator.state)
+
+
+def _rng_state(model, env) -> dict:
+    import random
+
+    import numpy as np
+    import torch
+
+    version, mt, gauss = random.getstate()
+    npst = np.random.get_state(legacy=False)
+    rng = {"python": {"version": int(version), "state": torch.tensor(mt, dtype=torch.int64), "gauss": gauss},
+           "numpy": {"bit_generator": str(npst["bit_generator"]),
+                     "key": torch.from_numpy(np.asarray(npst["state"]["key"], dtype=np.int64)),
+                     "pos": int(npst["state"]["pos"]), "has_gauss": int(npst["has_gauss"]),
+                     "gauss": float(npst["gauss"])},
+           "torch": torch.get_rng_state(),
+           "action_space": _gen_state(model.action_space.np_random)}
+    if torch.device(model.device).type == "cuda":
+        rng["torch_cuda"] = torch.cuda.get_rng_state_all()
+    return rng
+
+
+def _set_rng_state(model, rng: dict) -> None:
+    import random
+
+    import numpy as np
+    import torch
+
+    p = rng["python"]
+    random.setstate((int(p["version"]), tuple(int(x) for x in p["state"].tolist()),
+                     None if p["gauss"] is None else float(p["gauss"])))
+    n = rng["numpy"]
+    np.random.set_state({"bit_generator": str(n["bit_generator"]),
+                         "state": {"key": n["key"].numpy().astype(np.uint32), "pos": int(n["pos"])},
+                         "has_gauss": int(n["has_gauss"]), "gauss": float(n["gauss"])})
+    torch.set_rng_state(rng["torch"])
+    model.action_space.np_random.bit_generator.state = dict(rng["action_space"])
+    if "torch_cuda" in rng:
+        torch.cuda.set_rng_state_all(rng["torch_cuda"])
+
+
+def training_state(model) -> dict:
+    """The content of ``state.pt`` (module docstring) for an SB3 SAC ``model`` trained on a
+    ``DummyVecEnv([Monitor(PhysmbrlEnv)])``: only tensors and plain types."""
+    import numpy as np
+    import torch
+
+    def sd(x):
+        return {k: (v.detach().cpu().clone() if isinstance(v, torch.Tensor) else v)
+                for k, v in x.state_dict().items()}
+
+    def opt(o):
+        import copy
+        return None if o is None else copy.deepcopy(o.state_dict())
+
+    mon = model.env.envs[0]
+    penv = mon.unwrapped
+    q, v = penv.state
+    ep = list(model.ep_info_buffer or [])
+    return {"format": STATE_KIND, "format_version": STATE_FORMAT,
+            "actor": sd(model.actor), "critic": sd(model.critic), "critic_target": sd(model.critic_target),
+            "actor_optimizer": opt(model.actor.optimizer), "critic_optimizer": opt(model.critic.optimizer),
+            "ent_coef_optimizer": opt(model.ent_coef_optimizer),
+            "log_ent_coef": None if model.log_ent_coef is None else model.log_ent_coef.detach().cpu().clone(),
+            "counters": {"num_timesteps": int(model.num_timesteps), "_n_updates": int(model._n_updates),
+                         "_episode_num": int(model._episode_num)},
+            "ep_info": {"r": torch.tensor([float(e["r"]) for e in ep], dtype=torch.float64),
+                        "l": torch.tensor([int(e["l"]) for e in ep], dtype=torch.int64),
+                        "t": torch.tensor([float(e["t"]) for e in ep], dtype=torch.float64)},
+            "last_obs": torch.from_numpy(np.array(model._last_obs, dtype=np.float64)),
+            "last_episode_starts": torch.from_numpy(np.array(model._last_episode_starts, dtype=bool)),
+            "env": {"q": torch.from_numpy(q), "v": torch.from_numpy(v), "t": int(penv._t),
+                    "np_random": _gen_state(penv.np_random),
+                    "monitor_rewards": torch.tensor(mon.rewards, dtype=torch.float64)},
+            "rng": _rng_state(model, model.env)}
+
+
+def load_training_state(model, state, path) -> dict:
+    """Put ``state`` (read from ``path``, weights only) into a freshly built ``model`` (and its
+    training env) in place; returns the RNG states, to be set when the loop starts.  A state
+    that does not fit the model raises PhysmbrlError in one line."""
+    from collections import deque
+
+    import torch
 
     from ..errors import PhysmbrlError
 
+    if not (isinstance(state, dict) and state.get("format") == STATE_KIND):
+        raise PhysmbrlError(f"{path}: not a physmbrl SAC training state (format {state.get('format')!r})"
+                            if isinstance(state, dict) else f"{path}: not a physmbrl SAC training state")
+    if state.get("format_version") != STATE_FORMAT:
+        raise PhysmbrlError(f"{path}: SAC training state format_version {state.get('format_version')!r}; this "
+                            f"physmbrl reads {STATE_FORMAT}")
+    try:
+        model.actor.load_state_dict(state["actor"])
+        model.critic.load_state_dict(state["critic"])
+        model.critic_target.load_state_dict(state["critic_target"])
+        model.actor.optimizer.load_state_dict(state["actor_optimizer"])
+        model.critic.optimizer.load_state_dict(state["critic_optimizer"])
+        if (model.ent_coef_optimizer is None) != (state["ent_coef_optimizer"] is None):
+            raise ValueError("the entropy coefficient is learned in one and fixed in the other (--ent-coef)")
+        if model.ent_coef_optimizer is not None:
+            lec = state["log_ent_coef"]
+            if not (isinstance(lec, torch.Tensor) and lec.shape == model.log_ent_coef.shape):
+                raise ValueError(f"log_ent_coef must be a tensor of shape {tuple(model.log_ent_coef.shape)}")
+            with torch.no_grad():
+                model.log_ent_coef.copy_(lec)
+            model.ent_coef_optimizer.load_state_dict(state["ent_coef_optimizer"])
+        c = state["counters"]
+        model.num_timesteps, model._n_updates, model._episode_num = (
+            _int(c["num_timesteps"]), _int(c["_n_updates"]), _int(c["_episode_num"]))
+        e = state["ep_info"]
+        model.ep_info_buffer = deque(({"r": float(r), "l": int(n), "t": float(t)} for r, n, t in
+                                      zip(e["r"].tolist(), e["l"].tolist(), e["t"].tolist())),
+                                     maxlen=model._stats_window_size)
+        model.ep_success_buffer = deque(maxlen=model._stats_window_size)
+        env = model.env
+        obs = state["last_obs"].numpy()
+        starts = state["last_episode_starts"].numpy()
+        if obs.shape != (env.num_envs, *env.observation_space.shape) or starts.shape != (env.num_envs,):
+            raise ValueError(f"last_obs has shape {obs.shape}, the environment's is "
+                             f"{(env.num_envs, *env.observation_space.shape)}")
+        env.reset()  # Monitor wants a reset before a step; the state is then overwritten
+        mon, es = env.envs[0], state["env"]
+        penv = mon.unwrapped
+        penv.set_state(es["q"].numpy(), es["v"].numpy())
+        penv._t = _int(es["t"])  # PhysmbrlEnv's step counter within the episode
+        penv.np_random.bit_generator.state = dict(es["np_random"])
+        mon.rewards = [float(r) for r in es["monitor_rewards"].tolist()]
+        model._last_obs = obs.astype(env.observation_space.dtype).copy()
+        model._last_episode_starts = starts.astype(bool).copy()
+        rng = state["rng"]
+        if not isinstance(rng, dict) or not {"python", "numpy", "torch", "action_space"} <= set(rng):
+            raise ValueError("its rng entry lacks python, numpy, torch or action_space")
+    except PhysmbrlError:
+        raise
+    except Exception as err:  # noqa: BLE001 - a crafted or foreign state: wrong keys, shapes, types
+        msg = " ".join(str(err).split())[:300]
+        raise PhysmbrlError(f"{path}: not a usable physmbrl SAC training state ({type(err).__name__}: {msg})") from None
+    return rng
+
+
+def _int(x) -> int:
+    if isinstance(x, bool) or not isinstance(x, int) or x < 0:
+        raise ValueError(f"expected a non-negative int, got {x!r}")
+    return x
+
+
+def write_replay_buffer(rb, path: str | os.PathLike) -> None:
+    """The filled rows of an SB3 ``ReplayBuffer`` as an uncompressed .npz of plain arrays."""
+    import numpy as np
+
+    n = rb.buffer_size if rb.full else rb.pos
+    arrays = {k: getattr(rb, k)[:n] for k in BUFFER_ARRAYS}
+    with open(path, "wb") as fh:
+        np.savez(fh, pos=np.int64(rb.pos), full=np.bool_(rb.full), **arrays)
+
+
+def read_replay_buffer(rb, path: str | os.PathLike) -> None:
+    """Fill an SB3 ``ReplayBuffer`` (built by a fresh model) from :func:`write_replay_buffer`'s
+    file, read with ``allow_pickle=False``; PhysmbrlError (one line) if it does not fit."""
+    import numpy as np
+
+    from ..errors import PhysmbrlError
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = sorted({"pos", "full", *BUFFER_ARRAYS} - set(z.files))
+            if missing:
+                raise ValueError(f"missing arrays {missing}")
+            pos, full = z["pos"], z["full"]
+            if pos.shape or full.shape or pos.dtype.kind not in "iu" or full.dtype != np.bool_:
+                raise ValueError("pos and full must be an integer and a bool")
+            pos, full = int(pos), bool(full)
+            if not 0 <= pos < rb.buffer_size:
+                raise ValueError(f"pos {pos} outside the buffer of {rb.buffer_size}")
+            n = rb.buffer_size if full else pos
+            data = {}
+            for k in BUFFER_ARRAYS:
+                a, dest = z[k], getattr(rb, k)
+                if a.shape != (n, *dest.shape[1:]) or a.dtype != dest.dtype:
+                    raise ValueError(f"{k} is {a.dtype} {a.shape}, the run's buffer wants {dest.dtype} "
+                                     f"{(n, *dest.shape[1:])}")
+                data[k] = a
+    except Exception as err:  # noqa: BLE001 - pickled content refused, not a zip, wrong arrays
+        msg = " ".join(str(err).split())[:300]
+        raise PhysmbrlError(f"{path}: not a usable physmbrl SAC replay buffer ({type(err).__name__}: {msg}); "
+                            f"it was read with allow_pickle=False") from None
+    for k, a in data.items():
+        getattr(rb, k)[:n] = a
+    rb.pos, rb.full = pos, full
+
+
+def _policy_state_from_sb3_zip(zip_path: Path) -> dict:
+    """The actor's tensors from an SB3 ``model.zip``, reading only its ``policy.pth`` entry
+    (a torch.save of tensors) with weights_only: the pickled ``data`` entry is never touched."""
+    import io
+    import zipfile
+
+    import torch
+
+    with zipfile.ZipFile(zip_path) as z:
+        blob = z.read("policy.pth")
+    sd = torch.load(io.BytesIO(blob), weights_only=True, map_location="cpu")
+    if not isinstance(sd, dict):
+        raise ValueError("its policy.pth is not a state_dict")
+    return {k[len("actor."):]: v for k, v in sd.items() if isinstance(k, str) and k.startswith("actor.")}
+
+
+def export_policy(run_dir: str | os.PathLike) -> tuple[Path, bool]:
+    """Write ``policy.pt`` for a SAC run's current checkpoint, without unpickling anything.
+
+    The actor's tensors come from the checkpoint's ``state.pt`` (weights only) or, for a run of
+    an older physmbrl, from the ``policy.pth`` entry of its SB3 ``model.zip`` (a torch.save of
+    tensors, read with weights_only; the zip's pickled ``data`` entry is never read). They are
+    loaded into an actor rebuilt from the run's ``config.json``, which then writes policy.pt as
+    a training run does. Returns (path, written); ``written`` is False when the checkpoint
+    already had a policy.pt.
+    """
+    from ..errors import PhysmbrlError
+    from ..runlog import read_checkpoint
+
     d = Path(run_dir)
+    where = f"--export-policy {run_dir}"
     if not d.is_dir():
-        raise PhysmbrlError(f"--export-policy {run_dir}: no such run directory")
+        raise PhysmbrlError(f"{where}: no such run directory")
     rec = read_run_record(d, missing_ok=True)
     if rec.method not in ("sac", "unknown"):
-        raise PhysmbrlError(f"--export-policy {run_dir}: a {rec.method!r} run, not a sac run")
+        raise PhysmbrlError(f"{where}: a {rec.method!r} run, not a sac run")
+    if not (d / CHECKPOINT).is_file():
+        raise PhysmbrlError(f"{where}: no checkpoint.pt there (not a SAC run directory)")
     try:
-        ck = RunDir(d, tensorboard=False).load_checkpoint() if (d / CHECKPOINT).is_file() else None
-    except Exception as err:  # noqa: BLE001 - weights_only refused a pickle payload, or a corrupt file
-        raise PhysmbrlError(f"--export-policy {run_dir}: {d / CHECKPOINT} is not a readable checkpoint "
-                            f"({type(err).__name__})") from None
-    if not isinstance(ck, dict):
-        raise PhysmbrlError(f"--export-policy {run_dir}: no checkpoint.pt there (not a SAC run directory)")
+        ck = read_checkpoint(d / CHECKPOINT)
+    except ValueError:  # weights_only refused a pickle payload, or a corrupt file
+        raise PhysmbrlError(f"{where}: {d / CHECKPOINT} is not a readable checkpoint (it was not unpickled)") from None
     ckd = checkpoint_dir(d, ck)
     out = ckd / POLICY_FILE
     if out.is_file():
         return out, False
-    if not (ckd / "model.zip").is_file():
-        raise PhysmbrlError(f"--export-policy {run_dir}: {ckd / 'model.zip'} is missing")
-    model = SAC.load(ckd / "model.zip", device="cpu")  # unpickles: the user asked for it
+    if rec.method != "sac" or not rec.urdf:
+        raise PhysmbrlError(f"{where}: its config.json does not describe a sac run (method and URDF), which "
+                            f"policy.pt needs")
+    try:
+        if (ckd / STATE_FILE).is_file():
+            src = ckd / STATE_FILE
+            state = read_checkpoint(src)
+            actor = state.get("actor") if isinstance(state, dict) else None
+        elif (ckd / "model.zip").is_file():
+            src = ckd / "model.zip"
+            actor = _policy_state_from_sb3_zip(src)
+        else:
+            raise PhysmbrlError(f"{where}: {ckd} holds neither {STATE_FILE} nor model.zip")
+        cfg = SACConfig(**rec.hyperparameters)
+        runner = SACRun(rec.urdf, d, cfg, resume=True, progress=False)
+        env, _ = runner._make_envs()
+        model = runner._new_model(env)
+        model.actor.load_state_dict(actor)
+    except PhysmbrlError:
+        raise
+    except Exception as err:  # noqa: BLE001 - refused by weights_only, not a zip, tensors that do not fit
+        msg = " ".join(str(err).split())[:300]
+        raise PhysmbrlError(f"{where}: no policy in {src} that fits the run's config.json "
+                            f"({type(err).__name__}: {msg}); nothing was unpickled") from None
     write_policy(model, out, episode=ck.get("episode"), env_steps=ck.get("env_steps"))
     return out, True
 
@@ -322,12 +626,14 @@ class SACRun:
 
     # -- checkpoints ----------------------------------------------------------------
     def _save(self, model, episode: int, env_steps: int, wall: float) -> None:
+        import torch
+
         d = self.rundir.path / f"{CKPT_PREFIX}{episode}"
         if d.exists():
             shutil.rmtree(d)
         d.mkdir()
-        model.save(d / "model.zip")
-        model.save_replay_buffer(d / "replay_buffer.pkl")
+        torch.save(training_state(model), d / STATE_FILE)
+        write_replay_buffer(model.replay_buffer, d / BUFFER_FILE)
         write_policy(model, d / POLICY_FILE, episode=episode, env_steps=env_steps)
         _fsync_tree(d)
         self.rundir.save_checkpoint({"episode": episode, "env_steps": env_steps, "wall_time": wall,
@@ -340,18 +646,21 @@ class SACRun:
                 shutil.rmtree(old, ignore_errors=True)
 
     def _load(self, env):
-        from stable_baselines3 import SAC
+        """The model of the run's checkpoint, rebuilt from the config and filled from state.pt
+        and replay_buffer.npz (nothing unpickled), plus checkpoint.pt and the RNG states to set
+        when training starts; (None, None, None) if the run has no checkpoint yet."""
+        from ..runlog import read_checkpoint
 
-        ck = self.rundir.load_checkpoint()
-        if ck is None:
-            return None, None
-        d = checkpoint_dir(self.rundir.path, ck)
-        # unpickles model.zip and replay_buffer.pkl (SB3's formats): resume only runs you made
-        model = SAC.load(d / "model.zip", env=env, device=self.cfg.device)
-        model.load_replay_buffer(d / "replay_buffer.pkl")
+        found = resume_files(self.rundir.path)
+        if found is None:
+            return None, None, None
+        ck, d = found
+        model = self._new_model(env)
+        rng = load_training_state(model, read_checkpoint(d / STATE_FILE), d / STATE_FILE)
+        read_replay_buffer(model.replay_buffer, d / BUFFER_FILE)
         self._clean(keep=d.name)
         self.rundir.truncate_metrics(int(ck["metrics_rows"]))
-        return model, ck
+        return model, ck, rng
 
     # -- the loop -------------------------------------------------------------------
     def run(self) -> dict:
@@ -378,7 +687,7 @@ class SACRun:
         if c.steps % L:
             raise ValueError(f"--steps must be a multiple of the episode length {L}, got {c.steps}")
         n_episodes = c.steps // L
-        model, ck = self._load(env) if self.resume else (None, None)
+        model, ck, rng = self._load(env) if self.resume else (None, None, None)
         if model is None:
             if self.resume:
                 # nothing to resume: start afresh, dropping rows of a run killed before its first checkpoint
@@ -389,8 +698,6 @@ class SACRun:
             self.rundir.truncate_metrics(0)
         else:
             episode, wall0 = int(ck["episode"]), float(ck["wall_time"])
-            model._last_obs = None  # restart at an episode boundary on the new env
-            model.set_random_seed(c.seed + episode)
         if episode == 0 or not (self.rundir.path / CONFIG).exists():
             import stable_baselines3
             prov = self.rundir.store_urdf(self.system.path)
@@ -406,7 +713,15 @@ class SACRun:
                                                         "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
             self.rundir.write_record(old)
         model.set_logger(Logger(folder=None, output_formats=[]))
-        env.seed(c.seed + episode)
+        if rng is None:
+            env.seed(c.seed + episode)
+        else:  # last, so that nothing in building the run draws from them: the run goes on bit for bit
+            try:
+                _set_rng_state(model, rng)
+            except Exception as err:  # noqa: BLE001 - a crafted RNG entry
+                from ..errors import PhysmbrlError
+                raise PhysmbrlError(f"{self.rundir.path}: the RNG states of its checkpoint are unusable "
+                                    f"({type(err).__name__})") from None
 
         bar = tqdm(total=n_episodes, initial=episode, desc=f"sac {self.system.name} s{c.seed}",
                    unit="ep", disable=not self.progress, dynamic_ncols=True)

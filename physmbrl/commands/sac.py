@@ -1,9 +1,9 @@
 """``physmbrl sac``: the Soft Actor-Critic baseline (stable-baselines3) on a URDF system.
 
 Writes a run directory in the layout of :mod:`physmbrl.runlog` (config.json, metrics.csv,
-tb/, checkpoint.pt, DONE) plus SB3's model and replay buffer and the weights-only
-``policy.pt``; see :mod:`physmbrl.agents.sac` for the protocol and the checkpoint format.
-``--resume`` and ``--export-policy`` unpickle SB3's files: they are for runs you trust.
+tb/, checkpoint.pt, DONE) plus the training state (tensors), the replay buffer
+(.npz) and the weights-only ``policy.pt``; see :mod:`physmbrl.agents.sac` for the protocol and
+the checkpoint format. Nothing is unpickled, by ``--resume`` and ``--export-policy`` included.
 """
 
 from __future__ import annotations
@@ -62,10 +62,10 @@ def register(sub) -> None:
         description="Train Soft Actor-Critic (stable-baselines3) on the swing-up task of a URDF system. "
                     "After every episode (1000 steps) the deterministic policy is evaluated on a separate "
                     "environment; metrics.csv and TensorBoard (OUT/tb) get eval_return against env_steps, "
-                    "as for `physmbrl train`. Checkpoints hold SB3's model .zip and replay buffer "
-                    "(pickle-based SB3 formats, opened only by --resume and --export-policy: use those only "
-                    "on runs you made or trust) and policy.pt, the deterministic actor's weights alone "
-                    "(weights-only format), which every analysis command (report, lyapunov) reads instead.",
+                    "as for `physmbrl train`. Checkpoints hold the training state (networks, optimisers, counters, "
+                    "random generators: tensors, read with torch.load(weights_only=True)), the replay buffer "
+                    "(.npz, read with allow_pickle=False) and policy.pt, the deterministic actor's weights "
+                    "alone, which every analysis command (report, lyapunov) reads. No file is unpickled.",
         formatter_class=Formatter)
     p.add_argument("urdf", nargs="?", default=None,
                    help="URDF file, or the name of a paper system (e.g. pendulum); not needed with --resume "
@@ -76,18 +76,18 @@ def register(sub) -> None:
     p.add_argument("--seed", type=seed_int, default=0, help="seed of SB3, the environment and the evaluations")
     p.add_argument("--out", default=None, help="run directory (default: runs/sac_<system>_s<seed>)")
     p.add_argument("--resume", default=None, metavar="DIR",
-                   help="continue the run in DIR from its last checkpoint (its config.json gives URDF and options). "
-                        "TRUST: resuming unpickles DIR's model.zip and replay_buffer.pkl, which can run any code "
-                        "the files hold: only resume runs you made")
+                   help="continue the run in DIR from its last checkpoint (its config.json gives URDF and options), bit "
+                        "for bit as if it had not stopped. Runs of an older physmbrl (SB3's pickled model.zip "
+                        "and replay_buffer.pkl) are refused, never unpickled: retrain them")
     p.add_argument("--export-policy", default=None, metavar="RUN_DIR",
                    help="write policy.pt (the weights-only deterministic actor that report and lyapunov read) "
-                        "for a SAC run made before physmbrl sac wrote it, then exit. TRUST: this unpickles "
-                        "RUN_DIR's model.zip (SB3's format), which can run any code the file holds: only for "
-                        "runs you made or trust")
+                        "for a SAC run made before physmbrl sac wrote it, then exit. It reads only the tensors "
+                        "of the checkpoint (of an older run: the policy.pth tensors inside SB3's model.zip, "
+                        "with weights_only), never its pickled data")
     p.add_argument("--eval-episodes", type=positive_int, default=1,
                    help="deterministic evaluation episodes after each episode")
     p.add_argument("--checkpoint-every", type=positive_int, default=10,
-                   help="episodes between checkpoints (model + the whole replay buffer: about "
+                   help="episodes between checkpoints (training state + the whole replay buffer: about "
                         "(16 obs_dim + 4 act_dim + 12) bytes x --buffer-size, 64 MB for pendulum at 1e6)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -98,7 +98,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from ..agents.sac import SACConfig, SACRun
+    from ..agents.sac import SACConfig, SACRun, existing_run_message, resume_files
     from ..system import resolve_urdf
     from ..errors import PhysmbrlError
     from ..runlog import CHECKPOINT, DONE, RunDir
@@ -122,6 +122,7 @@ def run(args) -> int:
             raise PhysmbrlError(f"--resume {args.resume}: a {record.method!r} run, not a sac run")
         if not record.urdf:
             raise PhysmbrlError(f"--resume {args.resume}: its config.json does not name the URDF")
+        resume_files(rd.path)  # refuses a run of an older physmbrl (SB3 pickles) before anything changes
         cfg = SACConfig(**record.hyperparameters)
         if args.steps is not None and args.steps != cfg.steps:  # an explicit --steps changes the budget
             cfg.steps = args.steps
@@ -136,7 +137,7 @@ def run(args) -> int:
         cfg = sac_config_from_args(args, DEFAULT_STEPS if args.steps is None else args.steps, args.seed)
         out = args.out or f"runs/sac_{Path(urdf).stem}_s{args.seed}"
         if (Path(out) / CHECKPOINT).exists() or (Path(out) / DONE).exists():  # looked at, not created
-            raise PhysmbrlError(f"{out} already holds a run: continue it with --resume {out} or choose another --out")
+            raise PhysmbrlError(existing_run_message(out))
     res = SACRun(urdf, out, cfg, resume=bool(args.resume), progress=not args.no_progress).run()
     rows = RunDir(out).read_metrics()
     if rows:
