@@ -10,6 +10,11 @@ bit for bit.
 
 The report and lyapunov cases fail on the previous version (it called ``SAC.load`` on
 model.zip); eval, analyze and replay read MBRL checkpoints only and are here as guards.
+
+``physmbrl sac --resume`` and ``--export-policy`` get the same treatment for every file they
+read (checkpoint.pt, state.pt, replay_buffer.npz; of an older run: model.zip, replay_buffer.pkl):
+the previous version unpickled model.zip and replay_buffer.pkl (``SAC.load``,
+``load_replay_buffer``) in both.
 """
 
 from __future__ import annotations
@@ -25,7 +30,8 @@ import numpy as np
 import pytest
 import torch
 
-from physmbrl.agents.sac import (CKPT_PREFIX, POLICY_FILE, SACConfig, SACRun, export_policy, policy_payload,
+from physmbrl.agents.sac import (BUFFER_FILE, CKPT_PREFIX, POLICY_FILE, STATE_FILE, SACConfig, SACRun,
+                                 export_policy, load_training_state, policy_payload, read_replay_buffer,
                                  write_policy)
 from physmbrl.analysis.policies import LoadedPolicy, SACPolicy, SACPolicyFile, load_policy, read_sac_policy
 from physmbrl.cli import main
@@ -101,12 +107,37 @@ def sac_run(tmp_path_factory):
         SACRun("pendulum", d, cfg, progress=False).run()
     finally:
         mp.undo()
-    return d, saved
+    # the same run as an older physmbrl sac wrote it: SB3's model.zip and replay_buffer.pkl (made
+    # here, from the run's own state, with SB3's savers), no state.pt / replay_buffer.npz
+    old = d.parent / "old"
+    shutil.copytree(d, old)
+    ckd = old / RunDir(old).load_checkpoint()["dir"]
+    model = _model_of(old)
+    model.save(ckd / "model.zip")
+    model.save_replay_buffer(ckd / "replay_buffer.pkl")
+    (ckd / STATE_FILE).unlink()
+    (ckd / BUFFER_FILE).unlink()
+    return d, saved, old
+
+
+def _model_of(run: Path):
+    """The SB3 model of a run's checkpoint, rebuilt from its state.pt (weights only)."""
+    from physmbrl.runrecord import read_run_record
+
+    rec = read_run_record(run)
+    ckd = run / RunDir(run).load_checkpoint()["dir"]
+    runner = SACRun(rec.urdf, run, SACConfig(**rec.hyperparameters), resume=True, progress=False)
+    env, _ = runner._make_envs()
+    model = runner._new_model(env)
+    load_training_state(model, torch.load(ckd / STATE_FILE, weights_only=True), ckd / STATE_FILE)
+    read_replay_buffer(model.replay_buffer, ckd / BUFFER_FILE)
+    return model
 
 
 def _old_run(sac_run, dest: Path, model_zip: Path | None = None) -> Path:
-    """A copy of the run as an older physmbrl sac left it: model.zip (optionally crafted), no policy.pt."""
-    shutil.copytree(sac_run[0], dest)
+    """A copy of the run as an older physmbrl sac left it: model.zip (optionally crafted) and
+    replay_buffer.pkl, no policy.pt."""
+    shutil.copytree(sac_run[2], dest)
     ckd = dest / RunDir(dest).load_checkpoint()["dir"]
     (ckd / POLICY_FILE).unlink()
     if model_zip is not None:
@@ -117,7 +148,7 @@ def _old_run(sac_run, dest: Path, model_zip: Path | None = None) -> Path:
 # -- policy.pt -----------------------------------------------------------------------------------
 
 def test_sac_writes_policy_pt_at_every_checkpoint_and_the_end(sac_run):
-    d, saved = sac_run
+    d, saved = sac_run[:2]
     # (episode saved, checkpoint.pt's episode, policy.pt's episode, policy.pt's env_steps, env steps)
     assert saved == [(1, 1, 1, 1000, 1000), (2, 2, 2, 2000, 2000)]
     ck = RunDir(d).load_checkpoint()
@@ -135,14 +166,12 @@ def _plain(x) -> bool:
 
 
 def test_policy_pt_of_a_run_is_plain_and_reproduces_sb3_predict_exactly(sac_run):
-    from stable_baselines3 import SAC
-
     d = sac_run[0]
     ckd = d / RunDir(d).load_checkpoint()["dir"]
     raw = torch.load(ckd / POLICY_FILE, weights_only=True)
     assert _plain(raw) and raw["format"] == "physmbrl-sac-policy" and raw["format_version"] == 1
     assert (raw["obs_dim"], raw["action_dim"], raw["hidden"], raw["activation"]) == (3, 1, [16, 16], "ReLU")
-    model = SAC.load(ckd / "model.zip", device="cpu")  # the test's own run: trusted
+    model = _model_of(d)
     lp = load_policy(d)
     assert isinstance(lp, LoadedPolicy) and lp.method == "sac" and isinstance(lp.loaded, SACPolicyFile)
     assert isinstance(lp.policy, SACPolicy)
@@ -321,9 +350,137 @@ def test_report_computes_the_mle_of_a_new_sac_run(sac_run, tmp_path, capsys):
     assert len(row) == 1 and row[0].split("|")[9].strip() != "--"  # the finite-time MLE was computed
 
 
-def test_trust_warnings_in_sac_help(capsys):
+def test_sac_help_says_nothing_is_unpickled(capsys):
     with pytest.raises(SystemExit):
         main(["sac", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert "TRUST: resuming unpickles DIR's model.zip" in text and "only resume runs you made" in text
-    assert "--export-policy" in text and "TRUST: this unpickles RUN_DIR's model.zip" in text
+    assert "No file is unpickled" in text and "are refused, never unpickled: retrain them" in text
+    assert "never its pickled data" in text and "TRUST" not in text
+
+
+# -- physmbrl sac itself: --resume and --export-policy never unpickle ------------------------------
+
+def _craft_pickle(path: Path, marker: Path) -> Path:
+    path.write_bytes(pickle.dumps(_Payload(marker)))
+    return path
+
+
+def _craft_resume(place: str, run: Path, marker: Path, tmp: Path) -> str:
+    """Put a crafted file at ``place`` of ``run``; checks its payload is live; returns the
+    text the refusal must name."""
+    ckd = run / RunDir(run).load_checkpoint()["dir"]
+    if place == "checkpoint.pt":
+        f = _crafted_torch_file(run / "checkpoint.pt", marker, {"episode": 2, "env_steps": 2000, "dir": ckd.name})
+        _assert_live(lambda: torch.load(f, weights_only=False), marker)
+        return "checkpoint.pt"
+    if place == "state.pt":
+        f = _crafted_torch_file(ckd / STATE_FILE, marker, {"format": "physmbrl-sac-state", "format_version": 1})
+        _assert_live(lambda: torch.load(f, weights_only=False), marker)
+        return STATE_FILE
+    if place == "replay_buffer.npz (a pickle)":
+        f = _craft_pickle(ckd / BUFFER_FILE, marker)
+        _assert_live(lambda: np.load(f, allow_pickle=True), marker)
+        return BUFFER_FILE
+    if place == "replay_buffer.npz (an object array)":
+        with np.load(ckd / BUFFER_FILE) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["observations"] = np.array([_Payload(marker)], dtype=object)
+        with open(ckd / BUFFER_FILE, "wb") as fh:
+            np.savez(fh, **arrays)
+        _assert_live(lambda: np.load(ckd / BUFFER_FILE, allow_pickle=True)["observations"], marker)
+        return BUFFER_FILE
+    if place == "state.pt (tensors that do not fit)":
+        st = torch.load(ckd / STATE_FILE, weights_only=True)
+        st["actor"]["mu.weight"] = torch.zeros(5, 5)
+        torch.save(st, ckd / STATE_FILE)
+        return STATE_FILE
+    raise AssertionError(place)
+
+
+RESUME_PLACES = ["checkpoint.pt", "state.pt", "replay_buffer.npz (a pickle)", "replay_buffer.npz (an object array)",
+                 "state.pt (tensors that do not fit)"]
+
+
+@pytest.mark.parametrize("place", RESUME_PLACES)
+def test_sac_resume_never_unpickles_a_crafted_file(sac_run, tmp_path, capsys, place):
+    """``sac --resume RUN --steps 3000`` (extending the finished run, so everything is read)
+    refuses in one line, runs no payload, and changes nothing: DONE and metrics stay."""
+    marker = tmp_path / "UNPICKLED"
+    run = tmp_path / "run"
+    shutil.copytree(sac_run[0], run)
+    needle = _craft_resume(place, run, marker, tmp_path)
+    metrics = (run / "metrics.csv").read_bytes()
+    capsys.readouterr()
+    assert main(["sac", "--resume", str(run), "--steps", "3000", "--no-progress"]) == 2
+    _one_line_error(capsys.readouterr().err, "physmbrl sac: error:", needle)
+    assert not marker.exists(), f"physmbrl sac --resume unpickled the crafted {place}"
+    assert RunDir(run).done and (run / "metrics.csv").read_bytes() == metrics
+
+
+def test_sac_resume_refuses_a_run_of_an_older_physmbrl_without_unpickling(sac_run, tmp_path, capsys):
+    from stable_baselines3 import SAC
+
+    marker = tmp_path / "UNPICKLED"
+    zip_ = _crafted_model_zip(tmp_path / "crafted.zip", marker)
+    _assert_live(lambda: SAC.load(zip_, device="cpu"), marker)
+    run = _old_run(sac_run, tmp_path / "run", model_zip=zip_)
+    pkl = _craft_pickle(run / RunDir(run).load_checkpoint()["dir"] / "replay_buffer.pkl", marker)
+    _assert_live(lambda: pickle.loads(pkl.read_bytes()), marker)  # what SB3's load_replay_buffer does
+    for extra in ([], ["--steps", "3000"]):
+        capsys.readouterr()
+        assert main(["sac", "--resume", str(run), "--no-progress", *extra]) == 2
+        line = _one_line_error(capsys.readouterr().err)
+        assert line == (f"physmbrl sac: error: {run} was written by an older physmbrl (SB3 pickle files); "
+                        f"it cannot be resumed safely; retrain it")
+        assert not marker.exists() and RunDir(run).done
+    # a fresh `sac --out` into it does not suggest the --resume that would be refused
+    assert main(["sac", "pendulum", "--out", str(run), "--steps", "1000", "--no-progress"]) == 2
+    line = _one_line_error(capsys.readouterr().err, "choose another --out", "older physmbrl")
+    assert f"--resume {run}" not in line and not marker.exists()
+
+
+EXPORT_PLACES = ["checkpoint.pt", "state.pt", "model.zip (pickled data)", "model.zip (pickled policy.pth)"]
+
+
+@pytest.mark.parametrize("place", EXPORT_PLACES)
+def test_sac_export_policy_never_unpickles_a_crafted_file(sac_run, tmp_path, capsys, place):
+    from stable_baselines3 import SAC
+
+    marker = tmp_path / "UNPICKLED"
+    if place.startswith("model.zip"):
+        zip_ = tmp_path / "crafted.zip"
+        if place == "model.zip (pickled data)":
+            _crafted_model_zip(zip_, marker)
+            _assert_live(lambda: SAC.load(zip_, device="cpu"), marker)
+        else:  # SB3's real zip, its policy.pth replaced by a pickle payload
+            src = sac_run[2] / RunDir(sac_run[2]).load_checkpoint()["dir"] / "model.zip"
+            evil = _crafted_torch_file(tmp_path / "policy.pth", marker)
+            _assert_live(lambda: torch.load(evil, weights_only=False), marker)
+            with zipfile.ZipFile(src) as zin, zipfile.ZipFile(zip_, "w") as zout:
+                for name in zin.namelist():
+                    zout.writestr(name, evil.read_bytes() if name == "policy.pth" else zin.read(name))
+        run = _old_run(sac_run, tmp_path / "run", model_zip=zip_)
+        needle = "model.zip"
+    else:
+        run = tmp_path / "run"
+        shutil.copytree(sac_run[0], run)
+        (run / RunDir(run).load_checkpoint()["dir"] / POLICY_FILE).unlink()
+        needle = _craft_resume(place, run, marker, tmp_path)
+    capsys.readouterr()
+    assert main(["sac", "--export-policy", str(run)]) == 2
+    _one_line_error(capsys.readouterr().err, "physmbrl sac: error:", needle)
+    assert not marker.exists(), f"physmbrl sac --export-policy unpickled the crafted {place}"
+    assert not list(run.rglob(POLICY_FILE)) and not list(run.rglob("*.tmp"))
+
+
+def test_export_policy_of_a_new_run_rebuilds_policy_pt_from_state_pt(sac_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(sac_run[0], run)
+    ckd = run / RunDir(run).load_checkpoint()["dir"]
+    (ckd / POLICY_FILE).unlink()
+    assert main(["sac", "--export-policy", str(run)]) == 0
+    a = torch.load(ckd / POLICY_FILE, weights_only=True)
+    b = torch.load(sac_run[0] / ckd.name / POLICY_FILE, weights_only=True)
+    assert {k: v for k, v in a.items() if k not in ("state_dict", "action_low", "action_high")} == \
+        {k: v for k, v in b.items() if k not in ("state_dict", "action_low", "action_high")}
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in b["state_dict"])

@@ -662,6 +662,14 @@ class SACRun:
         self.rundir.truncate_metrics(int(ck["metrics_rows"]))
         return model, ck, rng
 
+    def _budget_extended(self) -> bool:
+        """A finished run whose checkpoint is short of ``cfg.steps`` (resumed with a larger --steps)."""
+        try:
+            ck = self.rundir.load_checkpoint()
+        except ValueError:
+            return True  # let _load refuse it, in one line
+        return isinstance(ck, dict) and isinstance(ck.get("env_steps"), int) and ck["env_steps"] < self.cfg.steps
+
     # -- the loop -------------------------------------------------------------------
     def run(self) -> dict:
         """Train (or continue) the run, as the run directory's only writer (see RunDir.acquire)."""
@@ -679,7 +687,7 @@ class SACRun:
 
         c = self.cfg
         torch.set_num_threads(max(1, int(c.threads)))
-        if self.rundir.done:
+        if self.rundir.done and not (self.resume and self._budget_extended()):
             rows = self.rundir.read_metrics()
             return {"status": "done", "episodes": len(rows), "rows": rows}
         env, eval_env = self._make_envs()
@@ -698,6 +706,7 @@ class SACRun:
             self.rundir.truncate_metrics(0)
         else:
             episode, wall0 = int(ck["episode"]), float(ck["wall_time"])
+            self.rundir.clear_done()  # a larger budget: unfinished again (only now that the state was read)
         if episode == 0 or not (self.rundir.path / CONFIG).exists():
             import stable_baselines3
             prov = self.rundir.store_urdf(self.system.path)

@@ -125,8 +125,7 @@ def run(args) -> int:
         resume_files(rd.path)  # refuses a run of an older physmbrl (SB3 pickles) before anything changes
         cfg = SACConfig(**record.hyperparameters)
         if args.steps is not None and args.steps != cfg.steps:  # an explicit --steps changes the budget
-            cfg.steps = args.steps
-            (rd.path / "DONE").unlink(missing_ok=True)
+            cfg.steps = args.steps  # DONE goes only once the run's state has been read (SACRun)
         urdf, out = record.urdf, args.resume
     else:
         if args.urdf is None:
