@@ -314,3 +314,31 @@ def test_sac_default_budget_is_explicit(tmp_path, monkeypatch, capsys):
         main(["sac", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "default 1000000" in text and "(default: None)" not in text
+
+
+# -- `sac --out DIR` into a directory that already holds a run --------------------------------------
+
+def _fake_run(d, method):
+    from physmbrl.runrecord import RunRecord
+
+    rd = RunDir(d, tensorboard=False)
+    rd.write_record(RunRecord(method, urdf="pendulum", seed=0, dtype="float64", hyperparameters={}))
+    rd.save_checkpoint({"episode": 3})
+    return d
+
+
+@pytest.mark.parametrize("method", ["mbrl-lnn", "mbrl-dnn"])
+def test_sac_out_into_an_mbrl_run_does_not_suggest_resume(tmp_path, monkeypatch, capsys, method):
+    """It used to suggest `--resume DIR`, which `sac --resume` then refuses (not a sac run)."""
+    from physmbrl.cli import main
+
+    started = _capture_sac_runs(monkeypatch)
+    run = _fake_run(tmp_path / "mbrl", method)
+    before = sorted(p.name for p in run.iterdir())
+    assert main(["sac", "pendulum", "--out", str(run), "--steps", "1000", "--no-progress"]) == 2
+    assert started == []
+    err = capsys.readouterr().err
+    (line,) = err.strip().splitlines()
+    assert line == (f"physmbrl sac: error: {run} already holds an MBRL run ({method}, made by physmbrl train), "
+                    f"not a sac run: choose another --out (continue that run with physmbrl train --resume {run})")
+    assert sorted(p.name for p in run.iterdir()) == before

@@ -258,6 +258,18 @@ OLD_SB3_FILES = ("model.zip", "replay_buffer.pkl")  # what physmbrl sac wrote be
 BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
+def _read_weights(path):
+    """runlog.read_checkpoint (weights only), without torch's warning about a raw pickle's
+    protocol: the one-line refusal says all there is."""
+    import warnings
+
+    from ..runlog import read_checkpoint
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*pickle protocol.*")
+        return read_checkpoint(path)
+
+
 def older_run_message(run_dir) -> str:
     return (f"{run_dir} was written by an older physmbrl (SB3 pickle files); it cannot be resumed safely; "
             f"retrain it")
@@ -269,12 +281,11 @@ def resume_files(run_dir: str | os.PathLike) -> tuple[dict, Path] | None:
     read beyond checkpoint.pt, nothing unpickled) for a run of an older physmbrl (SB3's pickle
     files) or a checkpoint whose files are missing."""
     from ..errors import PhysmbrlError
-    from ..runlog import read_checkpoint
 
     d = Path(run_dir)
     if not (d / CHECKPOINT).is_file():
         return None
-    ck = read_checkpoint(d / CHECKPOINT)
+    ck = _read_weights(d / CHECKPOINT)
     ckd = checkpoint_dir(d, ck)
     if not (ckd / STATE_FILE).is_file() and any((ckd / f).exists() for f in OLD_SB3_FILES):
         raise PhysmbrlError(older_run_message(run_dir))
@@ -529,7 +540,6 @@ def export_policy(run_dir: str | os.PathLike) -> tuple[Path, bool]:
     already had a policy.pt.
     """
     from ..errors import PhysmbrlError
-    from ..runlog import read_checkpoint
 
     d = Path(run_dir)
     where = f"--export-policy {run_dir}"
@@ -541,7 +551,7 @@ def export_policy(run_dir: str | os.PathLike) -> tuple[Path, bool]:
     if not (d / CHECKPOINT).is_file():
         raise PhysmbrlError(f"{where}: no checkpoint.pt there (not a SAC run directory)")
     try:
-        ck = read_checkpoint(d / CHECKPOINT)
+        ck = _read_weights(d / CHECKPOINT)
     except ValueError:  # weights_only refused a pickle payload, or a corrupt file
         raise PhysmbrlError(f"{where}: {d / CHECKPOINT} is not a readable checkpoint (it was not unpickled)") from None
     ckd = checkpoint_dir(d, ck)
@@ -554,7 +564,7 @@ def export_policy(run_dir: str | os.PathLike) -> tuple[Path, bool]:
     try:
         if (ckd / STATE_FILE).is_file():
             src = ckd / STATE_FILE
-            state = read_checkpoint(src)
+            state = _read_weights(src)
             actor = state.get("actor") if isinstance(state, dict) else None
         elif (ckd / "model.zip").is_file():
             src = ckd / "model.zip"
@@ -649,14 +659,13 @@ class SACRun:
         """The model of the run's checkpoint, rebuilt from the config and filled from state.pt
         and replay_buffer.npz (nothing unpickled), plus checkpoint.pt and the RNG states to set
         when training starts; (None, None, None) if the run has no checkpoint yet."""
-        from ..runlog import read_checkpoint
 
         found = resume_files(self.rundir.path)
         if found is None:
             return None, None, None
         ck, d = found
         model = self._new_model(env)
-        rng = load_training_state(model, read_checkpoint(d / STATE_FILE), d / STATE_FILE)
+        rng = load_training_state(model, _read_weights(d / STATE_FILE), d / STATE_FILE)
         read_replay_buffer(model.replay_buffer, d / BUFFER_FILE)
         self._clean(keep=d.name)
         self.rundir.truncate_metrics(int(ck["metrics_rows"]))
