@@ -16,8 +16,8 @@ loader of that method:
   ``LoadedPolicy.loaded`` is a :class:`SACPolicyFile`, whose ``predict(obs, deterministic=True)``
   answers like SB3's.  SB3's ``model.zip`` holds pickled objects and is **never** opened here;
   a run without policy.pt (made by an older physmbrl sac) is refused with how to
-  write it: ``physmbrl sac --export-policy RUN_DIR``, which unpickles model.zip once, on the
-  user's word that the run is trusted.
+  write it: ``physmbrl sac --export-policy RUN_DIR``, which reads only the actor's tensors
+  from model.zip's ``policy.pth`` entry (weights_only) and never its pickled ``data``.
 
 Both policies map observations (B, obs_dim) to actions (B, m) in [-1, 1] and are
 differentiable, as :func:`physmbrl.analysis.finite_time.finite_time_mle` needs.
@@ -233,8 +233,8 @@ def _load_sac(ck_path: Path, record: RunRecord, ck: dict | None = None) -> Loade
     if not pol.is_file():
         if (ckd / "model.zip").is_file():
             raise ValueError(f"{d}: this SAC run has no {ckd.name}/{POLICY_FILE} (runs of an older physmbrl sac "
-                             f"lack it) and its pickled model.zip is never loaded for analysis; if you trust the run, "
-                             f"write policy.pt with: physmbrl sac --export-policy {d}")
+                             f"lack it) and its pickled model.zip is never loaded; write policy.pt from its "
+                             f"weights with: physmbrl sac --export-policy {d}")
         raise ValueError(f"{ck_path}: a SAC checkpoint whose {ckd.name}/{POLICY_FILE} is missing")
     urdf = record.urdf or record.system
     if not urdf:
