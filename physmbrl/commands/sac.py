@@ -46,6 +46,7 @@ def add_sac_options(p: argparse.ArgumentParser) -> None:
 
 def sac_config_from_args(args, steps: int, seed: int):
     from ..agents.sac import SACConfig
+    from ..devices import resolve_device
 
     return SACConfig(steps=steps, seed=seed, eval_episodes=args.eval_episodes,
                      checkpoint_every=args.checkpoint_every, threads=args.threads,
@@ -53,7 +54,7 @@ def sac_config_from_args(args, steps: int, seed: int):
                      tau=args.tau, gamma=args.gamma, train_freq=args.train_freq,
                      gradient_steps=args.gradient_steps, learning_starts=args.learning_starts,
                      ent_coef=str(args.ent_coef), target_entropy=str(args.target_entropy),
-                     net_arch=list(args.net_arch))
+                     net_arch=list(args.net_arch), device=resolve_device(args.device or "cpu"))
 
 
 def register(sub) -> None:
@@ -90,6 +91,9 @@ def register(sub) -> None:
                    help="episodes between checkpoints (training state + the whole replay buffer: about "
                         "(16 obs_dim + 4 act_dim + 12) bytes x --buffer-size, 64 MB for pendulum at 1e6)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
+                   help="where SB3's networks run: cpu (default; batch 256 runs faster on a CPU core), cuda, or "
+                        "auto (cuda when torch sees a GPU); may change on --resume")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_sac_options(p)
     p.set_defaults(func=run)
@@ -124,6 +128,9 @@ def run(args) -> int:
             raise PhysmbrlError(f"--resume {args.resume}: its config.json does not name the URDF")
         resume_files(rd.path)  # refuses a run of an older physmbrl (SB3 pickles) before anything changes
         cfg = SACConfig(**record.hyperparameters)
+        if args.device is not None:  # where it runs is not what it is: it may change on resume
+            from ..devices import resolve_device
+            cfg.device = resolve_device(args.device)
         if args.steps is not None and args.steps != cfg.steps:  # an explicit --steps changes the budget
             cfg.steps = args.steps  # DONE goes only once the run's state has been read (SACRun)
         urdf, out = record.urdf, args.resume
