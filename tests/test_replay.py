@@ -71,6 +71,59 @@ def violet_pixels(img):  # the ghosts' translucent violet over the light backgro
     return (b - g > 50) & (r - g > 30)
 
 
+def unpacked(html: Path) -> list[dict]:
+    import umsgpack
+    return [umsgpack.unpackb(c) for c in scene_commands(html)]
+
+
+def node_commands(cmds: list[dict], path: str) -> dict:
+    """The last set_object / set_transform of node ``path`` (the 4x4 transform as an array)."""
+    out = {}
+    for c in cmds:
+        if c.get("path") == path and c["type"] in ("set_object", "set_transform"):
+            out[c["type"]] = c
+    if "set_transform" in out:
+        out["T"] = np.array(out["set_transform"]["matrix"], float).reshape(4, 4).T  # column-major
+    return out
+
+
+def project(cmds: list[dict], p) -> tuple[float, float]:
+    """Pixel (column, row) of world point ``p`` in the W x H screenshot, from the recorded camera
+    (position in the frame of meshcat's camera parent, rotated +90 deg about x; it looks at the
+    origin) and the shift of /meshcat, for the side view (x right, z up)."""
+    shift = node_commands(cmds, "/meshcat")["T"][:3, 3]
+    a, b, c = [x["value"] for x in cmds if x["type"] == "set_property" and x["path"].endswith("<object>")
+               and x["property"] == "position"][-1]
+    fov = [x["value"] for x in cmds if x["type"] == "set_property" and x["property"] == "fov"][-1]
+    cam = np.array([a, -c, b])
+    rel = np.asarray(p, float) + shift
+    depth = (cam - rel) @ cam / np.linalg.norm(cam)
+    scale = (H / 2) / (depth * np.tan(np.radians(fov) / 2))
+    return W / 2 + rel[0] * scale, H / 2 - rel[2] * scale
+
+
+def dump_dom(html: Path) -> str:
+    with tempfile.TemporaryDirectory() as profile:
+        cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+               "--disable-background-networking", "--disable-component-update", "--disable-sync",
+               f"--user-data-dir={profile}", f"--window-size={W},{H}", "--virtual-time-budget=1500",
+               "--dump-dom", html.resolve().as_uri()]
+        return subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, timeout=120).stdout.decode()
+
+
+def near(img, rgb, tol):
+    return (np.abs(img - np.array(rgb)).max(axis=2) <= tol)
+
+
+def grid_pixels(img):
+    """The grid's thin light-grey lines (antialiased over one or two pixels) on the page's background."""
+    dark = np.array([0xf4, 0xf5, 0xf7]) - img
+    return (dark.min(axis=2) >= 6) & (dark.max(axis=2) <= 40) & (np.ptp(img, axis=2) <= 12)
+
+
+SCENE_ROWS = slice(62, H - 62)  # the overlay's boxes (info line, legend) lie in the top and bottom eighths
+
+
 @pytest.fixture(scope="module")
 def acrobot_scene(tmp_path_factory):
     """An acrobot trajectory with two ghosts from a deliberately wrong model (RK2, dt x 1.5)."""
@@ -81,14 +134,16 @@ def acrobot_scene(tmp_path_factory):
     segs = ghost_starts(150, 2, 60)
     wrong = simulator_step_fn(s, task, dt=1.5 * s.dt, integrator="rk2")
     ghosts = imagine_segments(wrong, task, tr["q"], tr["v"], tr["action"], segs)
-    scene, info = replay_scene(s, tr["q"], tr["dt"], ghosts, 2)
+    rewards = task.reward(tr["q"][1:], tr["v"][1:])
+    scene, info = replay_scene(s, tr["q"], tr["dt"], ghosts, 2, rewards=rewards)
     html = d / "acrobot.html"
     scene.save_html(html)
     solo = d / "solo.html"  # the same trajectory without ghosts
     replay_scene(s, tr["q"], tr["dt"])[0].save_html(solo)
     empty = d / "empty.html"
     ReplayScene(s).save_html(empty)  # same viewer, camera and page, no robot
-    return {"dir": d, "html": html, "solo": solo, "empty": empty, "info": info, "ghosts": ghosts, "traj": tr, "system": s}
+    return {"dir": d, "html": html, "solo": solo, "empty": empty, "info": info, "ghosts": ghosts, "traj": tr,
+            "system": s, "scene": scene}
 
 
 def test_ghost_segments_cover_the_trajectory_staggered():
@@ -135,9 +190,152 @@ def test_html_replay_renders_robot_and_ghosts_in_chromium(acrobot_scene):
     for shot in (solo, img):
         changed = (np.abs(shot - empty).max(axis=2) > 40).mean()
         assert changed > 0.003, f"only {changed:.2%} of the pixels differ from the empty scene"
-    assert robot_pixels(solo).sum() > 100, "the robot (URDF orange and blue links) is not in the screenshot"
+    # counted between the overlay's boxes: the legend's swatches have the robot's and ghosts' colours
+    assert robot_pixels(solo[SCENE_ROWS]).sum() > 100, "the robot (URDF orange and blue links) is not in the screenshot"
     assert violet_pixels(solo).sum() == 0
-    assert violet_pixels(img).sum() > 100, "no translucent violet ghost in the screenshot"
+    assert violet_pixels(img[SCENE_ROWS]).sum() > 100, "no translucent violet ghost in the screenshot"
+    cmds = unpacked(acrobot_scene["html"])
+    for shot in (solo, img):
+        # The pivot: a dark disc (0.05 m) where the URDF puts the root joint (the world origin).
+        col, row = project(cmds, [0.0, 0.0, 0.0])
+        r0, c0 = int(round(row)), int(round(col))
+        patch = shot[r0 - 2:r0 + 3, c0 - 2:c0 + 3]
+        assert (patch.max(axis=2) < 70).mean() > 0.8, f"no dark pivot at pixel ({c0}, {r0}): {patch.tolist()}"
+        # The floor: rows of its grey across the picture, below every pixel of the robot.
+        floor_rows = np.flatnonzero(near(shot, (0x8e, 0x93, 0x9b), 14).mean(axis=1) > 0.5)
+        robot_rows = np.flatnonzero(robot_pixels(shot[SCENE_ROWS]).any(axis=1)) + SCENE_ROWS.start
+        assert len(floor_rows) >= 2, "no floor in the screenshot"
+        assert floor_rows.min() > robot_rows.max(), (floor_rows.min(), robot_rows.max())
+        # The grid: long light lines behind the robot.
+        grid = grid_pixels(shot[SCENE_ROWS])
+        assert (grid.mean(axis=0) > 0.5).sum() >= 3 and (grid.mean(axis=1) > 0.5).sum() >= 3
+        # The info box (top left): dark text on a light box.
+        box = shot[34:58, 12:300]
+        assert (box.max(axis=2) < 90).sum() > 150, "no overlay text in the top left corner"
+    assert grid_pixels(empty[SCENE_ROWS]).sum() == 0 and (empty[34:58, 12:300].max(axis=2) < 90).sum() == 0
+
+
+@pytest.mark.skipif(not os.path.exists(CHROMIUM), reason=f"{CHROMIUM} is absent")
+def test_html_overlay_shows_time_step_and_reward_as_the_animation_plays(acrobot_scene):
+    """After 1.5 s of (virtual) time the overlay shows a later step, and the reward there is the
+    task's reward of the true state reached at that step."""
+    import re
+
+    s, tr = acrobot_scene["system"], acrobot_scene["traj"]
+    task = SwingUpTask(s)
+    dom = dump_dom(acrobot_scene["html"])
+    info = re.search(r'<div id="physmbrl-info"[^>]*data-step="(\d+)"[^>]*>([^<]*)</div>', dom)
+    assert info, dom[-3000:]
+    k = int(info.group(1))
+    text = info.group(2)
+    assert k > 0 and k % 2 == 0, text  # it moved on; 100 Hz steps shown at 50 fps: every second step
+    m = re.fullmatch(r"t (\S+) s +step +(\d+) / 150 +reward (\S+) +return (\S+)", text)
+    assert m, text
+    assert int(m.group(2)) == k and float(m.group(1)) == pytest.approx(k * 0.01, abs=0.006)
+    r = [task.reward(tr["q"][j], tr["v"][j]) for j in range(1, k + 1)]
+    assert float(m.group(3)) == pytest.approx(r[-1], abs=6e-4)
+    assert float(m.group(4)) == pytest.approx(sum(r), abs=6e-3)
+    legend = re.search(r'<div id="physmbrl-legend"[^>]*>(.*?)</div>\s*</div>', dom, re.S).group(1)
+    assert "true (simulator)" in legend and "imagined (learned model)" in legend
+    assert "background:rgba(217,84,26,1.00)" in legend and "background:rgba(0,115,189,1.00)" in legend
+    solo = dump_dom(acrobot_scene["solo"])  # no ghosts, no rewards: no ghost entry, no reward
+    assert "imagined" not in solo.split('id="physmbrl-legend"')[1] and "reward" not in solo.split('id="physmbrl-info"')[1].split("</div>")[0]
+
+
+def _urdf_root_joint(path: Path) -> dict:
+    """The joint whose parent is the world link, read from the URDF's XML."""
+    import xml.etree.ElementTree as ET
+    root = ET.parse(path).getroot()
+    j = next(j for j in root.findall("joint") if j.find("parent").get("link") == "world" and j.get("type") != "fixed")
+    origin = j.find("origin")
+    lim = j.find("limit")
+    return {"type": j.get("type"), "xyz": np.array([float(x) for x in origin.get("xyz").split()]),
+            "axis": np.array([float(x) for x in j.find("axis").get("xyz").split()]),
+            "lower": float(lim.get("lower")), "upper": float(lim.get("upper"))}
+
+
+def test_pivot_marker_sits_on_the_root_joint_along_its_axis(acrobot_scene):
+    s = acrobot_scene["system"]
+    urdf = _urdf_root_joint(s.path)
+    assert urdf["type"] == "revolute"
+    cmds = unpacked(acrobot_scene["html"])
+    pivot = node_commands(cmds, "/meshcat/fixtures/pivot0")
+    geo = pivot["set_object"]["object"]["geometries"][0]
+    assert geo["type"] == "CylinderGeometry" and geo["radiusTop"] > 0.04 and geo["height"] > 0.04  # covers the links' ends
+    np.testing.assert_allclose(pivot["T"][:3, 3], urdf["xyz"], atol=1e-9)
+    np.testing.assert_allclose(pivot["T"][:3, 1], urdf["axis"], atol=1e-9)  # three.js cylinders run along local y
+    assert not node_commands(cmds, "/meshcat/fixtures/pivot1")  # the elbow moves: no fixed pivot there
+    assert not node_commands(cmds, "/meshcat/fixtures/rail0")
+
+
+def test_floor_lies_below_the_lowest_point_and_grid_is_behind(acrobot_scene):
+    tr = acrobot_scene["traj"]
+    q1, q2 = tr["q"][:, 0], tr["q"][:, 1]
+    # link tips of the acrobot (1 m links along +z at q = 0, turning about +y): z = cos
+    zs = np.concatenate([np.cos(q1), np.cos(q1) + np.cos(q1 + q2), [0.0]])
+    cmds = unpacked(acrobot_scene["html"])
+    floor = node_commands(cmds, "/meshcat/fixtures/floor")
+    box = floor["set_object"]["object"]["geometries"][0]
+    top = floor["T"][2, 3] + box["depth"] / 2  # the box's local z is world z
+    assert zs.min() - 0.25 < top < zs.min() - 0.02 - 0.01  # below the 0.04 m thick links' corners
+    assert box["width"] > 4.0  # wider than the picture (the swept square is 4 m wide)
+    grid = node_commands(cmds, "/meshcat/fixtures/grid")["set_object"]["object"]
+    assert grid["object"]["type"] == "LineSegments"
+    pos = np.frombuffer(grid["geometries"][0]["data"]["attributes"]["position"]["array"].data, np.float32).reshape(-1, 3)
+    assert (pos[:, 1] > 0.3).all() and np.ptp(pos[:, 1]) < 1e-6  # one plane, behind the robot (camera at -y)
+    assert pos[:, 2].min() == pytest.approx(top, abs=1e-5)  # standing on the floor
+
+
+RAIL_URDF = """<?xml version="1.0"?>
+<robot name="railcart">
+  <link name="world"/>
+  <link name="cart">
+    <inertial><origin xyz="0 0 0"/><mass value="1.0"/><inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>
+    <visual><geometry><box size="0.3 0.2 0.2"/></geometry></visual>
+  </link>
+  <joint name="slider" type="prismatic">
+    <parent link="world"/><child link="cart"/>
+    <origin xyz="0.1 0 0.3" rpy="0 0 0"/><axis xyz="1 0 0"/>
+    <limit lower="{lower}" upper="{upper}" effort="10.0" velocity="1000.0"/>
+  </joint>
+  <link name="pole">
+    <inertial><origin xyz="0 0 0.5"/><mass value="0.1"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0"/></inertial>
+    <visual><origin xyz="0 0 0.5"/><geometry><box size="0.04 0.04 1.0"/></geometry></visual>
+  </link>
+  <joint name="hinge" type="revolute">
+    <parent link="cart"/><child link="pole"/><origin xyz="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3.141592653589793" upper="3.141592653589793" effort="0" velocity="1000.0"/>
+  </joint>
+</robot>
+"""
+
+
+@pytest.mark.parametrize("lower,upper,x_max,expected", [
+    (-1.5, 0.7, 0.5, (-1.5, 0.7)),  # finite limits: the rail ends there
+    (-100.0, 100.0, 0.5, (-2.0, 2.0)),  # "unbounded" (the paper's carts): the task's +-2 m rail
+    (-100.0, 100.0, 3.0, (-2.0, 3.25)),  # ... or the trajectory's range plus 0.25 m
+])
+def test_rail_spans_the_prismatic_root_joints_limits(tmp_path, lower, upper, x_max, expected):
+    import warnings
+    urdf = tmp_path / "railcart.urdf"
+    urdf.write_text(RAIL_URDF.format(lower=lower, upper=upper))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the limits are not enforced (warned)
+        s = load_system(urdf)
+    j = _urdf_root_joint(urdf)
+    q = np.stack([np.linspace(0, x_max, 21), np.linspace(0, 1, 21)], axis=1)
+    scene, _ = replay_scene(s, q, 0.01)
+    cmds = [__import__("umsgpack").unpackb(c) for c in scene.recorder.commands()]
+    rail = node_commands(cmds, "/meshcat/fixtures/rail0")
+    box = rail["set_object"]["object"]["geometries"][0]
+    lo, hi = expected
+    assert box["width"] == pytest.approx(hi - lo)  # local x runs along the joint's axis
+    np.testing.assert_allclose(rail["T"][:3, 0], j["axis"], atol=1e-12)
+    np.testing.assert_allclose(rail["T"][:3, 3], j["xyz"] + (lo + hi) / 2 * j["axis"], atol=1e-12)
+    for end, x in (("lower", lo), ("upper", hi)):
+        np.testing.assert_allclose(node_commands(cmds, f"/meshcat/fixtures/rail0_{end}")["T"][:3, 3],
+                                   j["xyz"] + x * j["axis"], atol=1e-12)
+    assert not node_commands(cmds, "/meshcat/fixtures/pivot0")  # the hinge rides on the cart
 
 
 def _non_loopback_ipv4() -> str | None:

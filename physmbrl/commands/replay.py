@@ -243,6 +243,9 @@ def run(args) -> int:
         task = model_run.task if model_run is not None and hasattr(model_run, "task") else SwingUpTask(system)
         segs = ghost_starts(len(act), n_ghosts, args.horizon)
         ghosts = imagine_segments(torch_step_fn(model_run.dynamics), task, q, v, act, segs)
+    # the reward of the state reached at each step (the run's task, else the default swing-up)
+    reward_task = model_run.task if model_run is not None and hasattr(model_run, "task") else SwingUpTask(system)
+    rewards = np.asarray(reward_task.reward(q[1:], v[1:]), float).reshape(-1)
     caption = f"{system.name}: {traj['label']}"
     if n_ghosts:
         caption += f" | violet: learned model, restarted every {args.horizon} steps"
@@ -257,7 +260,7 @@ def run(args) -> int:
             plot_rollout_errors(err, args.plot, title=f"{system.name}: imagined vs true", dt=traj["dt"])
             print(f"plot         {args.plot}")
     if args.html:
-        scene, info = replay_scene(system, q, traj["dt"], ghosts, n_ghosts, caption=caption)
+        scene, info = replay_scene(system, q, traj["dt"], ghosts, n_ghosts, caption=caption, rewards=rewards)
         scene.save_html(args.html)
         print(f"animation    {info['frames']} frames at {info['fps']:.0f} fps ({info['duration']:.1f} s)")
         print(f"html         {args.html} ({Path(args.html).stat().st_size / 1e6:.1f} MB, self-contained)")
@@ -269,7 +272,8 @@ def run(args) -> int:
     server = start_server()
     try:
         vis = server.visualizer()
-        _, info = replay_scene(system, q, traj["dt"], ghosts, n_ghosts, visualizer=vis, caption=caption)
+        _, info = replay_scene(system, q, traj["dt"], ghosts, n_ghosts, visualizer=vis, caption=caption,
+                               rewards=rewards)
         print(f"animation    {info['frames']} frames at {info['fps']:.0f} fps ({info['duration']:.1f} s)")
         print(f"meshcat      {server.web_url} (listening on 127.0.0.1 only; Ctrl-C to stop)")
         sys.stdout.flush()
