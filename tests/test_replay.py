@@ -388,6 +388,9 @@ def test_cli_html_and_errors(tmp_path, capsys):
     out = tmp_path / "pend.html"
     assert main(["replay", str(traj), "--html", str(out)]) == 0
     assert out.stat().st_size > 500_000 and "MeshCat.Viewer" in out.read_text()
+    # one degree of freedom: the pivot is there too, and the overlay gets the task's rewards
+    assert node_commands(unpacked(out), "/meshcat/fixtures/pivot0")["set_object"]
+    assert '"rewards": [' in out.read_text()
     capsys.readouterr()
     assert main(["replay", str(traj), "--ghosts", "2", "--html", str(out)]) == 2
     assert "--ghosts needs a learned model" in capsys.readouterr().err

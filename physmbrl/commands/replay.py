@@ -41,7 +41,8 @@ def register(sub) -> None:
     p.add_argument("source", metavar="TRAJ.npz|RUN_DIR",
                    help="a trajectory file from `physmbrl simulate`, a run directory (or its checkpoint.pt), or pretrained:NAME")
     p.add_argument("--html", default=None, metavar="OUT.html",
-                   help="write one self-contained HTML file (opens without a server or network) instead of serving")
+                   help="write one self-contained HTML file (opens without a server or network) instead of serving; "
+                        "it shows time, step, reward and return as the animation plays, and a legend")
     p.add_argument("--ghosts", type=int, default=None, metavar="N",
                    help=f"number of ghost robots showing imagined rollouts; default {DEFAULT_RUN_GHOSTS} "
                         "when a learned model is available, else 0")

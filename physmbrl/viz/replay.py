@@ -452,7 +452,8 @@ class ReplayScene:
             if jt.parent != -1:
                 continue
             jid = i + 1  # one Pinocchio joint per degree of freedom, in order
-            J = pin.getJointJacobian(s.model, data, jid, pin.ReferenceFrame.LOCAL)[:, jt.idx_v]
+            J = np.asarray(pin.getJointJacobian(s.model, data, jid, pin.ReferenceFrame.LOCAL))
+            J = J.reshape(6, -1)[:, jt.idx_v]  # (6,) for a model with one degree of freedom
             local = J[3:] if jt.kind == "revolute" else J[:3]
             R = data.oMi[jid].rotation
             axis = R @ local / np.linalg.norm(local)
