@@ -41,7 +41,8 @@ def register(sub) -> None:
     p.add_argument("source", metavar="TRAJ.npz|RUN_DIR",
                    help="a trajectory file from `physmbrl simulate`, a run directory (or its checkpoint.pt), or pretrained:NAME")
     p.add_argument("--html", default=None, metavar="OUT.html",
-                   help="write one self-contained HTML file (opens without a server or network) instead of serving")
+                   help="write one self-contained HTML file (opens without a server or network) instead of serving; "
+                        "it shows time, step, reward and return as the animation plays, and a legend")
     p.add_argument("--ghosts", type=int, default=None, metavar="N",
                    help=f"number of ghost robots showing imagined rollouts; default {DEFAULT_RUN_GHOSTS} "
                         "when a learned model is available, else 0")
@@ -243,6 +244,9 @@ def run(args) -> int:
         task = model_run.task if model_run is not None and hasattr(model_run, "task") else SwingUpTask(system)
         segs = ghost_starts(len(act), n_ghosts, args.horizon)
         ghosts = imagine_segments(torch_step_fn(model_run.dynamics), task, q, v, act, segs)
+    # the reward of the state reached at each step (the run's task, else the default swing-up)
+    reward_task = model_run.task if model_run is not None and hasattr(model_run, "task") else SwingUpTask(system)
+    rewards = np.asarray(reward_task.reward(q[1:], v[1:]), float).reshape(-1)
     caption = f"{system.name}: {traj['label']}"
     if n_ghosts:
         caption += f" | violet: learned model, restarted every {args.horizon} steps"
@@ -257,7 +261,7 @@ def run(args) -> int:
             plot_rollout_errors(err, args.plot, title=f"{system.name}: imagined vs true", dt=traj["dt"])
             print(f"plot         {args.plot}")
     if args.html:
-        scene, info = replay_scene(system, q, traj["dt"], ghosts, n_ghosts, caption=caption)
+        scene, info = replay_scene(system, q, traj["dt"], ghosts, n_ghosts, caption=caption, rewards=rewards)
         scene.save_html(args.html)
         print(f"animation    {info['frames']} frames at {info['fps']:.0f} fps ({info['duration']:.1f} s)")
         print(f"html         {args.html} ({Path(args.html).stat().st_size / 1e6:.1f} MB, self-contained)")
@@ -269,7 +273,8 @@ def run(args) -> int:
     server = start_server()
     try:
         vis = server.visualizer()
-        _, info = replay_scene(system, q, traj["dt"], ghosts, n_ghosts, visualizer=vis, caption=caption)
+        _, info = replay_scene(system, q, traj["dt"], ghosts, n_ghosts, visualizer=vis, caption=caption,
+                               rewards=rewards)
         print(f"animation    {info['frames']} frames at {info['fps']:.0f} fps ({info['duration']:.1f} s)")
         print(f"meshcat      {server.web_url} (listening on 127.0.0.1 only; Ctrl-C to stop)")
         sys.stdout.flush()
