@@ -71,3 +71,24 @@ def test_report_writes_the_robustness_table(tmp_path, capsys):
     assert int(r["skipped_behaviour_batches"]) == 111 and int(r["evaluations"]) == 490
     assert round(float(r["best_average"]), 1) == 907.7 and round(float(r["last_average"]), 1) == 673.7
     assert "| acrobot | mbrl-lnn | 0 | N | 490 | 111 |" in capsys.readouterr().out
+
+
+def test_robustness_rows_measure_a_lagrangian_runs_physics(tmp_path):
+    """A Lagrangian run with a checkpoint gets its M(q) and dV/dq errors; --no-compute leaves them."""
+    import torch
+    from physmbrl.agents.mbrl import MBRLConfig, load_run
+    from physmbrl.agents.mbrl.loop import train
+    from physmbrl.analysis.physics_check import physics_errors
+    from physmbrl.analysis.report import robustness_rows
+
+    torch.set_num_threads(1)
+    d = tmp_path / "sw" / "acrobot" / "mbrl-lnn" / "seed0"
+    train(MBRLConfig(urdf="acrobot", model="lnn", episodes=1, random_episodes=1, model_batches=5,
+                     behaviour_batches=1, episode_length=20, model_hidden=(8, 8), actor_hidden=(8, 8),
+                     critic_hidden=(8, 8), reward_hidden=(8, 8), dtype="float64"), d, progress=False)
+    (r,) = robustness_rows(tmp_path / "sw")
+    want = physics_errors(load_run(d).dynamics, load_run(d).system)
+    assert r["mass_matrix_median"] == want["mass_matrix_median"] > 0
+    assert r["potential_grad_p90"] == want["potential_grad_p90"]
+    (r,) = robustness_rows(tmp_path / "sw", compute=False)
+    assert math.isnan(r["mass_matrix_median"])

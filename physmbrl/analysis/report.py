@@ -588,13 +588,31 @@ def write(rows: list[dict], out_dir, episodes: int = 5, n_starts: int = 10_000) 
     return md, cs
 
 
+PHYSICS_COLUMNS = ["mass_matrix_median", "mass_matrix_p90", "potential_grad_median", "potential_grad_p90"]
 ROBUSTNESS_COLUMNS = ["system", "method", "seed", "followable_only", "evaluations", "skipped_behaviour_batches",
-                      "dips", "best_average", "last_average", "heldout_dynamics_error", "wall_time_h"]
+                      "dips", "best_average", "last_average", "heldout_dynamics_error", "wall_time_h", *PHYSICS_COLUMNS]
 
 
-def robustness_rows(sweep_dir) -> list[dict]:
+def _physics(info: RunInfo) -> dict:
+    """The learned M(q) and dV/dq against Pinocchio (:mod:`.physics_check`) of a Lagrangian
+    run with a checkpoint; NaN otherwise."""
+    none = {k: float("nan") for k in PHYSICS_COLUMNS}
+    if info.method not in ("mbrl-lnn", "mbrl-dlnn") or not (info.path / "checkpoint.pt").is_file():
+        return none
+    from ..agents.mbrl import load_run
+    from .physics_check import physics_errors
+    try:
+        run = load_run(info.path)
+        e = physics_errors(run.dynamics, run.system)
+    except Exception:  # noqa: BLE001 - one unreadable run leaves its columns empty; Table 1 says why
+        return none
+    return {k: e[k] for k in PHYSICS_COLUMNS}
+
+
+def robustness_rows(sweep_dir, compute: bool = True) -> list[dict]:
     """One row per run: how much it derailed (:func:`physmbrl.analysis.robustness.robustness`),
-    beside Table 1; ``followable_only`` from the run's config (the option that acts on it)."""
+    beside Table 1; ``followable_only`` from the run's config (the option that acts on it); with
+    ``compute``, the physics of Lagrangian runs against the truth (:func:`_physics`)."""
     from .robustness import robustness
 
     runs, _ = discover_runs(sweep_dir)
@@ -604,23 +622,29 @@ def robustness_rows(sweep_dir) -> list[dict]:
         hp = cfg.get("hyperparameters", cfg) if isinstance(cfg, dict) else {}
         rows.append({"system": info.system, "method": info.method, "seed": info.seed,
                      "followable_only": bool(hp.get("followable_only", False)) if info.method != "sac" else None,
-                     **robustness(_metrics(info.path))})
+                     **robustness(_metrics(info.path)),
+                     **(_physics(info) if compute else {k: float("nan") for k in PHYSICS_COLUMNS})})
     return rows
 
 
 def robustness_markdown(rows: list[dict]) -> str:
     head = ("| system | method | seed | followable only | evaluations | skipped behaviour batches | dips | "
-            "best average | last average | held-out dynamics error | wall time h |")
-    lines = ["Per run: how much training derailed.", "", head, "|" + "---|" * 11]
+            "best average | last average | held-out dynamics error | wall time h | M(q) error median / p90 | "
+            "dV/dq error median / p90 |")
+    lines = ["Per run: how much training derailed.", "", head, "|" + "---|" * 13]
     for r in rows:
         fo = "--" if r["followable_only"] is None else ("Y" if r["followable_only"] else "N")
         lines.append(f"| {r['system']} | {r['method']} | {r['seed']} | {fo} | {r['evaluations']} | "
                      f"{r['skipped_behaviour_batches']} | {r['dips']} | {_f(r['best_average'], '.1f')} | "
                      f"{_f(r['last_average'], '.1f')} | {_f(r['heldout_dynamics_error'], '.4e')} | "
-                     f"{_f(r['wall_time_h'], '.2f')} |")
+                     f"{_f(r['wall_time_h'], '.2f')} | {_f(r['mass_matrix_median'], '.2%')} / "
+                     f"{_f(r['mass_matrix_p90'], '.2%')} | {_f(r['potential_grad_median'], '.2%')} / "
+                     f"{_f(r['potential_grad_p90'], '.2%')} |")
     lines += ["", "Dips: evaluations below 50 % of the running best, counted after the run first reached 80 % of "
               "its best. Best average: the best trailing mean of 10 evaluations; last average: the mean of the last "
-              "10. Skipped behaviour batches: batches whose loss or gradient was not finite (not applied)."]
+              "10. Skipped behaviour batches: batches whose loss or gradient was not finite (not applied). M(q) and dV/dq "
+              "errors (Lagrangian runs with a checkpoint): the learned model against Pinocchio at 1,000 configurations "
+              "drawn uniformly over the configuration space (physmbrl.analysis.physics_check)."]
     return "\n".join(lines) + "\n"
 
 

@@ -61,7 +61,7 @@ def run(args) -> int:
     md, cs = rp.write(rows, args.out or args.sweep_dir, args.episodes, args.starts)
     print(rp.to_markdown(rows, args.episodes, args.starts))
     print(f"markdown {md}\ncsv      {cs}")
-    rob = rp.robustness_rows(args.sweep_dir)
+    rob = rp.robustness_rows(args.sweep_dir, compute=not args.no_compute)
     rmd, rcs = rp.write_robustness(rob, args.out or args.sweep_dir)
     print("\n" + rp.robustness_markdown(rob))
     print(f"markdown {rmd}\ncsv      {rcs}")
