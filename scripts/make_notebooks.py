@@ -1,12 +1,24 @@
-"""Write notebooks/mass_matrix.ipynb, imagination.ipynb and dissipation.ipynb (without outputs).
+"""Write notebooks/mass_matrix.ipynb, imagination.ipynb and dissipation.ipynb; with
+``--execute``, also run them in place so that they are committed with their outputs.
 
-The notebooks are generated so that they stay reviewable as code; edit this file, then run
-``.venv/bin/python scripts/make_notebooks.py``.  tests/test_notebooks.py executes both with
-their small budget.
+The notebooks are generated so that they stay reviewable as code: edit this file, then run
+
+    .venv/bin/python scripts/make_notebooks.py --execute
+
+which takes a few minutes on one core (the first use of a pretrained artifact materialises its
+run directory in the cache, once).  The mass-matrix and imagination notebooks use the installed
+pretrained models (physmbrl/pretrained/*.pt; a missing one is skipped with a line saying so),
+the dissipation notebook fits its own small DLNN.  Execution is deterministic (fixed seeds, one
+thread), and each notebook ends with one ``HEADLINE {json}`` line that tests/test_notebooks.py
+compares with a fresh execution: a committed output that no longer matches the code fails CI.
 """
 
 from __future__ import annotations
 
+import argparse
+import os
+import sys
+import time
 from pathlib import Path
 
 import nbformat
@@ -29,221 +41,191 @@ def transitions(system, n, rng, v_scale=2.0, x_range=2.0):
     return [torch.as_tensor(x) for x in (task.observation(q, v), a, task.observation(nxt.q, nxt.v))]
 '''
 
-FIT_CODE = TRANSITIONS_CODE + '''
-
-def fit(model, data, steps, batch, lr, seed=0):
-    """L1 one-step loss on the next observation (the paper's model loss), AdamW."""
-    obs, act, nxt = data
-    gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.AdamW(model.parameters(), lr=lr)
-    losses = []
-    for k in range(steps):
-        i = torch.randint(len(obs), (batch,), generator=gen)
-        loss = (model(obs[i], act[i]) - nxt[i]).abs().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    return losses
-'''
-
-
-def mass_matrix_notebook():
-    cells = [
-        new_markdown_cell("""\
-# Learned vs true mass matrix and potential
-
-A Lagrangian network (LNN) learns the system through its Lagrangian: a mass matrix
-M(q) = L(q) L(q)ᵀ and a potential V(q), trained only on next-state prediction. Here we
-compare what it learned with the truth that Pinocchio computes from the URDF: M(q) by the
-composite rigid body algorithm (`System.mass_matrix`, CRBA), V(q) (`System.potential_energy`)
-and ∂V/∂q = G(q) (`System.gravity_vector`), over the configuration space of the pendulum,
-the cartpole and the acrobot.
-
-With no trained run given, the notebook fits a small LNN itself on random simulator
-transitions. The **small** budget runs in about a minute on a CPU and only shows the
-pipeline (the fit is rough); **full** takes a few minutes per system and gives the
-numbers worth reading. Every number printed below is from the budget that ran."""),
-        new_code_cell("""\
-# Parameters: the only cell to edit.
-BUDGET = "small"   # "small" (under a minute on a CPU) or "full" (about 10 minutes for the three systems)
-RUNS = {}          # optional trained runs, e.g. {"acrobot": "runs/acrobot-lnn"} (LNN runs of `physmbrl train`)
-SEED = 0
-SYSTEMS = ["pendulum", "cartpole", "acrobot"]"""),
-        new_code_cell("""\
-import math
+SETUP_CODE = '''\
+import hashlib
+import json
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from physmbrl.env import load_system
-from physmbrl.models import make_dynamics_model
-from physmbrl.sim import Simulator
-from physmbrl.tasks import SwingUpTask
+from physmbrl import pretrained
+from physmbrl.agents.mbrl import load_run
 
 torch.set_num_threads(1)
-B = {"small": dict(transitions=3000, steps=150, batch=128, lr=3e-3, grid=21),
-     "full": dict(transitions=50000, steps=6000, batch=256, lr=1e-3, grid=41)}[BUDGET]
-print(BUDGET, B)"""),
-        new_code_cell(FIT_CODE),
-        new_code_cell("""\
-def learned_model(name):
-    \"\"\"The LNN of a trained run if one is given, else a small one fitted here.\"\"\"
-    system = load_system(name)
-    if name in RUNS:
-        from physmbrl.agents.mbrl import load_run
-        run = load_run(RUNS[name])
-        if not hasattr(run.dynamics, "mass_matrix"):
-            raise ValueError(f"{RUNS[name]} is not an LNN run")
-        return system, run.dynamics, f"run {RUNS[name]}"
-    torch.manual_seed(SEED)
-    model = make_dynamics_model("lnn", system)
-    data = transitions(system, B["transitions"], np.random.default_rng(SEED))
-    losses = fit(model, data, B["steps"], B["batch"], B["lr"], SEED)
-    return system, model, f"fitted here: {B['steps']} steps, final L1 loss {np.mean(losses[-10:]):.2e}"
+plt.rcParams.update({"figure.dpi": 60, "savefig.dpi": 60})  # small PNGs: committed with the outputs
 
 
-models = {name: learned_model(name) for name in SYSTEMS}
-for name, (_, _, how) in models.items():
-    print(f"{name:9s} {how}")"""),
+def load(ref):
+    """(loaded run, sha256 of its artifact, 16 hex) for ``pretrained:NAME`` or a run directory
+    (digest None); None, with one line saying so, where the artifact is not installed."""
+    if pretrained.is_reference(ref):
+        name = ref[len(pretrained.PREFIX):]
+        path = pretrained.artifact_paths().get(name)
+        if path is None:
+            print(f"{ref}: not installed (no physmbrl/pretrained/{name}.pt), skipped")
+            return None
+        return load_run(pretrained.resolve_run(ref)), hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    return load_run(ref), None'''
+
+HEADLINE_CODE = '''\
+# The headline numbers, one JSON line: tests/test_notebooks.py compares them with a fresh run.
+print("HEADLINE " + json.dumps(headline, sort_keys=True))'''
+
+
+def mass_matrix_notebook():
+    cells = [
         new_markdown_cell("""\
-## Evaluation on a grid
+# Learned vs true mass matrix and potential gradient
 
-V is compared after removing its mean over the grid: an additive constant in V changes
-nothing in the dynamics, so it is never identifiable. Relative errors are RMS over the grid,
-normalised by the RMS of the true quantity (per entry of M, so that entries that cross zero
-are not divided by zero; the components of ∂V/∂q by the RMS of the whole true G(q), since
-gravity does no work on a cart and ∂V/∂x is identically zero). Because M and V can trade a common scale where the data do not fix it
-(see the last section), we also report the errors after the best common scale c* fitted to
-M and ∂V/∂q together (least squares in physical units, so the larger of the two dominates
-it: a scaled error can be worse than the raw one)."""),
+A Lagrangian network (LNN) learns the system through its Lagrangian: a mass matrix
+M(q) = L(q) L(q)ᵀ and a potential V(q), trained only on next-state prediction inside the
+model-based agent. Here we compare what the **pretrained** agents' LNNs learned with the
+truth that Pinocchio computes from the URDF: M(q) by the composite rigid body algorithm
+(`System.mass_matrix`, CRBA) and ∂V/∂q = G(q) (`System.gravity_vector`), for the acrobot
+and, when its artifact is installed, the cart with three poles.
+
+The models come from `physmbrl/pretrained/` (`physmbrl pretrained` lists them); a section
+whose artifact is not installed says so and is skipped. Any LNN run of `physmbrl train`
+can be put in `MODELS` instead. The outputs were computed by
+`python scripts/make_notebooks.py --execute`, and CI checks that they still are what the
+code computes."""),
         new_code_cell("""\
-def grid_for(system, k):
-    axes = []
-    for j in system.joints:
-        axes.append(np.linspace(-2.0, 2.0, k) if j.kind == "prismatic" else np.linspace(-np.pi, np.pi, k))
-    mesh = np.meshgrid(*axes, indexing="ij")
-    return axes, np.stack([m.ravel() for m in mesh], axis=1)
+# Parameters: the only cell to edit.
+MODELS = {"acrobot": "pretrained:acrobot-mbrl-lnn",       # label: pretrained:NAME or an LNN run directory
+          "cart3pole": "pretrained:cart3pole-mbrl-lnn"}
+N_CONFIGS = 1000   # configurations of the headline errors (uniform over the configuration space)
+SWEEP = 121        # points of each joint's sweep
+GRID = 61          # points per axis of the error maps
+SEED = 0"""),
+        new_code_cell(SETUP_CODE + """
 
 
-def evaluate(system, model, k):
-    axes, Q = grid_for(system, k)
-    qt = torch.as_tensor(Q, dtype=model.dtype)
+from physmbrl.analysis.physics_check import CART_RANGE, physics_errors
+
+loaded, headline = {}, {"artifacts": {}, "physics_errors": {}, "error_maps": {}, "skipped": []}
+for label, ref in MODELS.items():
+    got = load(ref)
+    if got is None:
+        headline["skipped"].append(ref)
+        continue
+    run, digest = got
+    if not hasattr(run.dynamics, "mass_matrix"):
+        raise ValueError(f"{ref} is a {run.config.model.upper()} run: only Lagrangian models have M(q)")
+    loaded[label], headline["artifacts"][label] = run, digest
+    print(f"{label}: {ref}, system {run.system.name}, {run.config.model.upper()}, "
+          f"{run.counters.get('env_steps')} env steps ({run.counters.get('episode')} episodes)")"""),
+        new_markdown_cell("""\
+## The headline: M(q) and ∂V/∂q over the configuration space
+
+`physmbrl.analysis.physics_check.physics_errors` draws `N_CONFIGS` configurations uniformly
+(revolute joints over [−π, π), the cart over ±2 m) and reports, per configuration,
+‖M̂ − M‖_F / ‖M‖_F and ‖ĝ − g‖ / rms‖g‖ (the gradient normalised by its RMS norm over the
+sample, since g vanishes at the upright and hanging poses): their median and 90th
+percentile. The same numbers are in `physmbrl report`'s robustness table."""),
+        new_code_cell("""\
+for label, run in loaded.items():
+    e = physics_errors(run.dynamics, run.system, N_CONFIGS, SEED)
+    headline["physics_errors"][label] = e
+    print(f"{label}: M(q) relative error median {100 * e['mass_matrix_median']:.3f} %, "
+          f"p90 {100 * e['mass_matrix_p90']:.3f} %; dV/dq median {100 * e['potential_grad_median']:.3f} %, "
+          f"p90 {100 * e['potential_grad_p90']:.3f} % ({e['configurations']} configurations)")"""),
+        new_markdown_cell("""\
+## M(q) and ∂V/∂q along a sweep of each joint
+
+Each panel sweeps one joint over its range with the others at 0; solid lines are Pinocchio,
+dashed lines the LNN, one colour per entry. The acrobot's M depends on the elbow angle q2
+only (M00 = a + 2b cos q2, M01 = c + b cos q2, M11 constant): along the shoulder's sweep
+the truth is flat, and so must the learned M be. For the cart-3-pole, M is independent of
+the cart position and depends on the pole angles."""),
+        new_code_cell("""\
+def sweep(system, j, k):
+    \"\"\"k configurations along joint j over its range, the other joints at 0.\"\"\"
+    lo, hi = (-CART_RANGE, CART_RANGE) if system.joints[j].kind == "prismatic" else (-np.pi, np.pi)
+    Q = np.zeros((k, system.n))
+    Q[:, j] = np.linspace(lo, hi, k)
+    return Q
+
+
+def learned_and_true(run, Q):
+    \"\"\"The LNN's M(q) and dV/dq at the configurations Q, and Pinocchio's.\"\"\"
+    model, system = run.dynamics, run.system
+    qt = torch.as_tensor(Q, dtype=next(model.parameters()).dtype)
     with torch.no_grad():
-        M_l = model.mass_matrix(qt).numpy()
-        V_l = model.potential(qt).numpy()
-    G_l = model.potential_grad(qt).detach().numpy()
-    M_t = np.array([system.mass_matrix(q) for q in Q])
-    V_t = np.array([system.potential_energy(q) for q in Q])
-    G_t = np.array([system.gravity_vector(q) for q in Q])
-    V_l, V_t = V_l - V_l.mean(), V_t - V_t.mean()
-    return dict(axes=axes, Q=Q, M_l=M_l, M_t=M_t, V_l=V_l, V_t=V_t, G_l=G_l, G_t=G_t)
+        M_l = model.mass_matrix(qt).double().numpy()
+    G_l = model.potential_grad(qt).detach().double().numpy()
+    M_t = np.stack([system.mass_matrix(q) for q in Q])
+    G_t = np.stack([system.gravity_vector(q) for q in Q])
+    return dict(Q=Q, M_l=M_l, M_t=M_t, G_l=G_l, G_t=G_t)
 
 
-def rel(a, b, ref=None):  # RMS(a - b) / RMS(ref), ref defaulting to b
-    ref = b if ref is None else ref
-    return float(np.sqrt(np.mean((a - b) ** 2)) / max(np.sqrt(np.mean(ref ** 2)), 1e-12))
-
-
-def errors(e):
-    n = e["M_t"].shape[1]
-    num = np.sum(e["M_l"] * e["M_t"]) + np.sum(e["G_l"] * e["G_t"])
-    den = np.sum(e["M_l"] ** 2) + np.sum(e["G_l"] ** 2)
-    c = num / den
-    out = {"c*": c}
-    for scale, tag in ((1.0, ""), (c, " (x c*)")):
-        out["M frob" + tag] = float(np.mean(np.linalg.norm(scale * e["M_l"] - e["M_t"], axis=(1, 2))
-                                            / np.linalg.norm(e["M_t"], axis=(1, 2))))
-        for i in range(n):
-            for j in range(i, n):
-                out[f"M{i}{j}" + tag] = rel(scale * e["M_l"][:, i, j], e["M_t"][:, i, j])
-        out["V" + tag] = rel(scale * e["V_l"], e["V_t"])
-        for i in range(n):  # normalised by the RMS of the whole G(q): dV/dx is 0 for a cart
-            out[f"dV/dq{i}" + tag] = rel(scale * e["G_l"][:, i], e["G_t"][:, i], e["G_t"])
-    return out
-
-
-results = {name: evaluate(s, m, B["grid"]) for name, (s, m, _) in models.items()}
-table = {name: errors(e) for name, e in results.items()}
-keys = sorted({k for t in table.values() for k in t}, key=lambda k: (k.endswith("c*)"), k))
-print(f"{'relative error':22s}" + "".join(f"{n:>11s}" for n in table))
-for k in keys:
-    print(f"{k:22s}" + "".join(f"{t[k]:11.3g}" if k in t else f"{'-':>11s}" for t in table.values()))"""),
-        new_markdown_cell("## Pendulum: slices over the angle"),
-        new_code_cell("""\
-def plot_1dof(name):
-    e, (s, _, how) = results[name], models[name]
-    q = e["Q"][:, 0]
-    fig, ax = plt.subplots(1, 3, figsize=(12, 3.2))
-    for a, (lab, l, t) in zip(ax, [("M(q) [kg m²]", e["M_l"][:, 0, 0], e["M_t"][:, 0, 0]),
-                                   ("V(q) - mean [J]", e["V_l"], e["V_t"]),
-                                   ("∂V/∂q [N m]", e["G_l"][:, 0], e["G_t"][:, 0])]):
-        a.plot(q, t, "k-", label="Pinocchio")
-        a.plot(q, l, "C1--", label="LNN")
-        a.set_xlabel(s.joints[0].name + " [rad]")
-        a.set_title(lab)
-        a.legend(fontsize=8)
-    fig.suptitle(f"{name} ({how})")
+def plot_sweeps(label, what):
+    run = loaded[label]
+    s, n = run.system, run.system.n
+    fig, axes = plt.subplots(1, n, figsize=(3.4 * n, 3.0), squeeze=False, sharey=True)
+    entries = [(i, k) for i in range(n) for k in range(i, n)] if what == "M" else [(i, None) for i in range(n)]
+    for j, (ax, e) in enumerate(zip(axes[0], sweeps[label])):
+        x = e["Q"][:, j]
+        for c, (i, k) in enumerate(entries):
+            t, l = (e["M_t"][:, i, k], e["M_l"][:, i, k]) if what == "M" else (e["G_t"][:, i], e["G_l"][:, i])
+            ax.plot(x, t, "-", color=f"C{c % 10}", lw=1.5, label=f"M{i}{k}" if what == "M" else f"∂V/∂q{i}")
+            ax.plot(x, l, "--", color=f"C{c % 10}", lw=1.5)
+        ax.set_xlabel(f"{s.joints[j].name} [{'m' if s.joints[j].kind == 'prismatic' else 'rad'}]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("M(q) [kg m², kg m, kg]" if what == "M" else "∂V/∂q [N m, N]")
+    axes[0, -1].legend(fontsize=6, ncol=2 if len(entries) > 4 else 1)
+    fig.suptitle(f"{label}: {'M(q)' if what == 'M' else '∂V/∂q'}, Pinocchio (solid) vs LNN (dashed)", fontsize=10)
     fig.tight_layout()
     plt.show()
 
 
-for name in SYSTEMS:
-    if models[name][0].n == 1:
-        plot_1dof(name)"""),
+sweeps = {label: [learned_and_true(run, sweep(run.system, j, SWEEP)) for j in range(run.system.n)]
+          for label, run in loaded.items()}
+for label in loaded:
+    plot_sweeps(label, "M")
+    plot_sweeps(label, "G")"""),
         new_markdown_cell("""\
-## Cartpole and acrobot: heatmaps over the configuration space
+## Relative error maps
 
-Rows: each entry of M, then V and ∂V/∂q. Columns: Pinocchio and the LNN on one common
-colour scale (the colour bar beside the LNN), and the error (learned − true) on its own
-symmetric scale."""),
+Over a grid of the last two joints (the acrobot's shoulder and elbow; the cart-3-pole's
+second and third pole, the cart and first pole at 0): ‖M̂ − M‖_F / ‖M‖_F and
+‖ĝ − g‖ / rms‖g‖ (rms over the grid), in percent."""),
         new_code_cell("""\
-def plot_2dof(name):
-    e, (s, _, how) = results[name], models[name]
-    (x0, x1), k = e["axes"], len(e["axes"][0])
-    rows = [(f"M{i}{j}", e["M_t"][:, i, j], e["M_l"][:, i, j]) for i in range(2) for j in range(i, 2)]
-    rows += [("V - mean", e["V_t"], e["V_l"])]
-    rows += [(f"∂V/∂q{i}", e["G_t"][:, i], e["G_l"][:, i]) for i in range(2)]
-    fig, ax = plt.subplots(len(rows), 3, figsize=(10, 2.4 * len(rows)), squeeze=False, layout="constrained")
-    ext = [x1[0], x1[-1], x0[0], x0[-1]]
-    for r, (lab, t, l) in enumerate(rows):
-        lo, hi = min(t.min(), l.min()), max(t.max(), l.max())
-        hi = max(hi, lo + 1e-9)
-        elim = max(np.abs(l - t).max(), 1e-9)
-        for c, (img, ttl) in enumerate([(t, "Pinocchio"), (l, "LNN"), (l - t, "LNN - true")]):
-            kw = dict(cmap="viridis", vmin=lo, vmax=hi) if c < 2 else dict(cmap="RdBu_r", vmin=-elim, vmax=elim)
-            im = ax[r, c].imshow(img.reshape(k, k), origin="lower", extent=ext, aspect="auto", **kw)
-            ax[r, c].set_title(f"{lab}: {ttl}", fontsize=9)
-            ax[r, c].set_xlabel(s.joints[1].name, fontsize=8)
-            ax[r, c].set_ylabel(s.joints[0].name, fontsize=8)
-            if c > 0:
-                fig.colorbar(im, ax=ax[r, c], shrink=0.9)
-    fig.suptitle(f"{name} ({how})")
-    plt.show()
+def error_map(run, k):
+    s = run.system
+    a, b = s.n - 2, s.n - 1
+    ax_ = [np.linspace(-CART_RANGE, CART_RANGE, k) if s.joints[j].kind == "prismatic" else np.linspace(-np.pi, np.pi, k)
+           for j in (a, b)]
+    A, Bm = np.meshgrid(*ax_, indexing="ij")
+    Q = np.zeros((k * k, s.n))
+    Q[:, a], Q[:, b] = A.ravel(), Bm.ravel()
+    e = learned_and_true(run, Q)
+    m = np.linalg.norm(e["M_l"] - e["M_t"], axis=(1, 2)) / np.linalg.norm(e["M_t"], axis=(1, 2))
+    g = np.linalg.norm(e["G_l"] - e["G_t"], axis=1) / np.sqrt(np.mean(np.sum(e["G_t"] ** 2, axis=1)))
+    return ax_, (a, b), m.reshape(k, k), g.reshape(k, k)
 
 
-def plot_slices(name):
-    \"\"\"M entries along the second coordinate, with the first at the middle of its range.\"\"\"
-    e, (s, _, _) = results[name], models[name]
-    k = len(e["axes"][0])
-    mid = slice((k // 2) * k, (k // 2 + 1) * k)
-    x = e["axes"][1]
-    fig, ax = plt.subplots(1, 3, figsize=(12, 3))
-    for a, (i, j) in zip(ax, [(0, 0), (0, 1), (1, 1)]):
-        a.plot(x, e["M_t"][mid, i, j], "k-", label="Pinocchio (CRBA)")
-        a.plot(x, e["M_l"][mid, i, j], "C1--", label="LNN")
-        a.set_title(f"M{i}{j} at {s.joints[0].name} = {e['axes'][0][k // 2]:.2f}", fontsize=9)
-        a.set_xlabel(s.joints[1].name)
-    ax[0].legend(fontsize=8)
+for label, run in loaded.items():
+    s = run.system
+    if s.n < 2:
+        print(f"{label}: one joint, no map")
+        continue
+    (xa, xb), (a, b), m, g = error_map(run, GRID)
+    headline["error_maps"][label] = {"M_mean": float(m.mean()), "M_max": float(m.max()),
+                                     "G_mean": float(g.mean()), "G_max": float(g.max())}
+    print(f"{label}: over the {s.joints[a].name} x {s.joints[b].name} grid ({GRID}x{GRID}), M(q) error mean "
+          f"{100 * m.mean():.3f} % (max {100 * m.max():.3f} %), dV/dq error mean {100 * g.mean():.3f} % "
+          f"(max {100 * g.max():.3f} %)")
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for ax, img, ttl in zip(axes, (m, g), ("‖M̂ − M‖_F / ‖M‖_F [%]", "‖ĝ − g‖ / rms‖g‖ [%]")):
+        im = ax.imshow(100 * img, origin="lower", extent=[xb[0], xb[-1], xa[0], xa[-1]], aspect="auto",
+                       cmap="magma")
+        fig.colorbar(im, ax=ax)
+        ax.set_title(f"{label}: {ttl}", fontsize=9)
+        ax.set_xlabel(s.joints[b].name)
+        ax.set_ylabel(s.joints[a].name)
     fig.tight_layout()
-    plt.show()
-
-
-for name in SYSTEMS:
-    if models[name][0].n == 2:
-        plot_2dof(name)
-        plot_slices(name)"""),
+    plt.show()"""),
         new_markdown_cell("""\
 ## What the data can identify
 
@@ -251,160 +233,151 @@ The model sees only transitions (q, q̇, a) → (q', q̇'), with the torque τ =
 through the known actuation matrix B (zero rows for unactuated joints). What the data pin
 down is therefore the acceleration q̈ = M⁻¹(Bτ − C q̇ − G), not M and V themselves:
 
-- **Additive constant in V.** Never identifiable; we compare V − mean(V).
+- **Additive constant in V.** Never identifiable; only ∂V/∂q is compared.
 - **Passive data only (a = 0, or no actuators).** M and V are identifiable at best **up to
   a common scale**: the Lagrangian c·(T − V) has the same equations of motion for every
-  c > 0, so cM and cV fit the data exactly as well. Only the torque's known scale breaks
-  this, and only where it excites the system.
+  c > 0. Only the torque's known scale breaks this, and only where it excites the system.
 - **Actuated directions.** Varying a identifies M⁻¹B at every visited q: the columns of the
-  *inverse* mass matrix belonging to actuated joints (pendulum: all of M; cartpole: the
-  cart's column of M⁻¹; acrobot: the elbow's column of M⁻¹).
-- **Unactuated joints.** The equation of a passive joint p (row p of
-  M q̈ + C q̇ + G = Bτ) has a zero right-hand side, so the data fix it only up to a factor
-  λ, and μ times it could be added to an actuated row a without changing any solution. The
-  transformed mass matrix must stay symmetric, which (for constant λ, μ) needs
-  (1 − λ)·M_ap(q) = ±μ·M_pp(q) at every q: unless λ = 1 and μ = 0, the coupling entry would
-  have to be a constant multiple of the passive diagonal entry. It is not, for the cartpole
-  (M01 ∝ cos θ, M11 constant) nor for the acrobot (M01 = c + b cos q2, M00 = a + 2b cos q2,
-  a ≠ 2c). So the passive links' inertia and gravity are identifiable, but only *through the
-  coupling*, and only as well as the data excite it: expect those entries (cartpole: M11 and
-  ∂V/∂θ; acrobot: M00 and ∂V/∂q0) to be learned last and worst. (Multipliers that vary with
-  q are not ruled out by this argument: it is a consistency check, not a proof.)
-  One full-budget run (seed 0, 50 000 transitions, 6000 steps) showed exactly this pattern:
-  pendulum and acrobot entries within about 4 %, the cart's M00 within 1 %, but the pole's
-  M01, M11, V and ∂V/∂θ 43–61 % off, M01 and M11 both about 1.5 times too large, close
-  to the scaled-passive-row direction that the weak coupling of a 0.1 kg pole to a 1 kg cart
-  only faintly penalises.
-- **Unvisited configurations.** Identifiability is local: outside the states the data
-  cover (here, cart positions beyond ±2 m), M and V are extrapolations of the networks."""),
+  *inverse* mass matrix belonging to actuated joints (the acrobot: the elbow's column).
+- **Unactuated joints.** The equation of a passive joint p has a zero right-hand side, so
+  the data fix it only up to a factor λ, and μ times it could be added to an actuated row
+  without changing any solution. The transformed mass matrix must stay symmetric, which
+  (for constant λ, μ) needs (1 − λ)·M_ap(q) = ±μ·M_pp(q) at every q: for the acrobot
+  (M01 = c + b cos q2, M00 = a + 2b cos q2, a ≠ 2c) only λ = 1, μ = 0 remain. So the passive
+  links' inertia and gravity are identifiable, but only *through the coupling*, and only as
+  well as the data excite it. (Multipliers that vary with q are not ruled out by this
+  argument: it is a consistency check, not a proof.)
+- **Unvisited configurations.** Identifiability is local: where the policy's data never
+  go, M and V are extrapolations of the networks; the errors above are over the whole
+  configuration space, not only where the agent went."""),
+        new_code_cell(HEADLINE_CODE),
     ]
-    nb = new_notebook(cells=cells)
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    return nb
+    return finish(cells)
 
 
 def imagination_notebook():
     cells = [
         new_markdown_cell("""\
-# Imagined vs true rollouts
+# Imagined vs true trajectories
 
 The agent learns its behaviour inside its dynamics model's *imagination*: T-step rollouts
-of the learned model under the actor's actions (the paper's T = 16). Here we roll a learned
-model and the true simulator from the same states under the same actions, and look at
-how they part: state and energy error over the horizon, the joint trajectories, and a
-meshcat replay with the imagined robots as translucent violet ghosts beside the true one.
+of the learned model under the actor's actions (the paper's T = 16). Here we take the
+**pretrained** agents, start from states of their own policy's episodes (the replay buffer
+of the run directory that `pretrained:NAME` materialises), imagine with the learned model
+and the actor, and step the true system with the same actions: state error and energy
+error per step (`physmbrl.analysis.imagination`, as `physmbrl analyze`), then imagined and
+true joint trajectories over a longer stretch. The acrobot LNN comes first; the pendulum
+LNN and DNN, when installed, compare the two models on one system.
 
-With no trained run given, the notebook fits a small LNN and a small DNN itself on random
-simulator transitions. The **small** budget runs in about a minute on a CPU (the fit is
-rough); **full** takes a few minutes."""),
+A run whose artifact is not installed says so and is skipped; any run directory of
+`physmbrl train` can be put in `RUNS` instead. The outputs were computed by
+`python scripts/make_notebooks.py --execute`, and CI checks that they still are what the
+code computes."""),
         new_code_cell("""\
 # Parameters: the only cell to edit.
-BUDGET = "small"   # "small" (about a minute on a CPU) or "full" (several minutes)
-RUN_DIR = None     # optional trained run of `physmbrl train` (its dynamics model is used)
-SYSTEM = "acrobot"
+RUNS = ["pretrained:acrobot-mbrl-lnn", "pretrained:pendulum-mbrl-lnn", "pretrained:pendulum-mbrl-dnn"]
+N_STARTS = 1000    # imagination starts, drawn from each run's replay buffer
 HORIZON = 16       # imagination horizon in steps (the paper's T)
-N_GHOSTS = 2       # imagined robots in the replay
+LONG = 100         # steps of the imagined-vs-true trajectory plots
+N_TRAJ = 3         # trajectories plotted per run
 SEED = 0"""),
-        new_code_cell("""\
-import matplotlib.pyplot as plt
-import numpy as np
-import torch
-from IPython.display import display
+        new_code_cell(SETUP_CODE + """
 
-from physmbrl.commands.simulate import simulate
-from physmbrl.env import load_system
-from physmbrl.models import make_dynamics_model
-from physmbrl.sim import Simulator
-from physmbrl.tasks import SwingUpTask
-from physmbrl.viz import ghost_starts, imagine_segments, replay_scene, rollout_errors, torch_step_fn
-from physmbrl.viz.plots import plot_rollout_errors
 
-torch.set_num_threads(1)
-B = {"small": dict(transitions=3000, steps=150, batch=128, lr=3e-3, rollout=300),
-     "full": dict(transitions=50000, steps=6000, batch=256, lr=1e-3, rollout=1000)}[BUDGET]
-print(BUDGET, B)"""),
-        new_code_cell(FIT_CODE),
-        new_code_cell("""\
-system = load_system(SYSTEM)
-task = SwingUpTask(system)
-models = {}
-if RUN_DIR is not None:
-    from physmbrl.agents.mbrl import load_run
-    run = load_run(RUN_DIR)
-    system, task = run.system, run.task
-    models[f"run {RUN_DIR}"] = run.dynamics
-else:
-    data = transitions(system, B["transitions"], np.random.default_rng(SEED))
-    for kind in ("lnn", "dnn"):
-        torch.manual_seed(SEED)
-        m = make_dynamics_model(kind, system)
-        losses = fit(m, data, B["steps"], B["batch"], B["lr"], SEED)
-        models[kind.upper()] = m
-        print(f"{kind}: {B['steps']} steps, final L1 loss {np.mean(losses[-10:]):.2e}")"""),
+import warnings
+
+from physmbrl.analysis.imagination import Predictor, analyze_run
+from physmbrl.analysis.trajectory_check import UnreliableReferenceWarning, compare_trajectories
+
+loaded, headline = {}, {"artifacts": {}, "imagination": {}, "trajectories": {}, "skipped": []}
+for ref in RUNS:
+    got = load(ref)
+    if got is None:
+        headline["skipped"].append(ref)
+        continue
+    label = ref[len(pretrained.PREFIX):] if pretrained.is_reference(ref) else str(ref)
+    (run, digest), dirs = got, pretrained.resolve_run(ref)
+    loaded[label], headline["artifacts"][label] = (run, dirs), digest
+    print(f"{label}: system {run.system.name}, {run.config.model.upper()}, {run.counters.get('env_steps')} env "
+          f"steps; {len(run.replay['obs'])} replay transitions from the policy's episodes")"""),
         new_markdown_cell("""\
-## The true rollout and the imagined segments
+## State and energy error over the imagination horizon
 
-A true trajectory from the task's hanging start under a sinusoidal excitation
-(`physmbrl simulate --policy sine`). Every ghost is re-anchored on the true state every
-HORIZON steps (ghosts staggered), and between anchors it follows the model under the true
-actions."""),
+From `N_STARTS` replay states: the mean L1 state error Σₖ|ô − o| (observation coordinates)
+after each step, and the energy error |E(sₜ) − E(sₜ₋₁) − Wₜ₋₁| of the imagined step (W the
+actuators' work over the step): a model that respects the physics neither creates nor
+destroys energy. The grey line is the same quantity on the true (RK2) trajectory, the
+integrator's own floor."""),
         new_code_cell("""\
-traj = simulate(system, B["rollout"], "sine", SEED)
-q, v, act, dt = traj["q"], traj["v"], traj["action"], traj["dt"]
-segments = ghost_starts(len(act), N_GHOSTS, HORIZON)
-imagined = {name: imagine_segments(torch_step_fn(m), task, q, v, act, segments) for name, m in models.items()}
-errs = {name: rollout_errors(system, q, v, g) for name, g in imagined.items()}
-for name, e in errs.items():
-    print(f"{name}: after {HORIZON} steps ({HORIZON * dt:.2f} s) mean state error {e['state_error'][-1]:.3g} "
-          f"(positions {e['position_error'][-1]:.3g} rad or m, velocities {e['velocity_error'][-1]:.3g}), "
-          f"mean |E_imagined - E_true| {e['energy_error'][-1]:.3g} J  ({int(e['count'][-1])} segments)")"""),
-        new_code_cell("""\
-fig, ax = plt.subplots(1, 2, figsize=(11, 3.4))
-for name, e in errs.items():
-    ax[0].plot(e["steps"] * dt, e["state_error"], "o-", ms=3, label=name)
-    ax[1].plot(e["steps"] * dt, e["energy_error"], "o-", ms=3, label=name)
-ax[0].set_title("state error ||(Δq, Δq̇)||")
-ax[1].set_title("energy error |E(imagined) − E(true)| [J]")
-for a in ax:
-    a.set_xlabel("imagination time [s]")
-    a.grid(alpha=0.3)
-    a.legend()
-fig.tight_layout()
-plt.show()"""),
-        new_code_cell("""\
-name0 = next(iter(imagined))
-t = np.arange(len(q)) * dt
-fig, ax = plt.subplots(system.n, 1, figsize=(11, 2.2 * system.n), sharex=True, squeeze=False)
-for i, j in enumerate(system.joints):
-    ax[i, 0].plot(t, q[:, i], "k-", lw=1.5, label="true")
-    for k, g in enumerate(imagined[name0]):
-        if g.ghost == 0:
-            tt = (g.start + np.arange(len(g.q))) * dt
-            ax[i, 0].plot(tt, g.q[:, i], "-", color="C4", lw=1, label=f"{name0}, imagined" if k == 0 else None)
-    ax[i, 0].set_ylabel(j.name)
-ax[0, 0].legend(loc="upper right", fontsize=8)
-ax[-1, 0].set_xlabel("time [s]")
-fig.tight_layout()
-plt.show()"""),
+results = {}
+for label, (run, run_dir) in loaded.items():
+    r = analyze_run(run_dir, N_STARTS, HORIZON, SEED, loaded=run, name=label)
+    results[label] = r
+    headline["imagination"][label] = {
+        "state_error": r.state_error.tolist(), "energy_error": r.energy_error.tolist(),
+        "energy_error_true": r.energy_error_true.tolist(), "trajectory_error": r.trajectory_error,
+        "dynamics_error": r.dynamics_error, "n_unreliable": r.n_unreliable}
+    print(f"{label}: after {HORIZON} steps ({HORIZON * r.dt:.2f} s) mean state error {r.state_error[-1]:.4g}, "
+          f"trajectory error {r.trajectory_error:.4g}; mean energy error {np.mean(r.energy_error):.4g} J per step "
+          f"(true RK2 {np.mean(r.energy_error_true):.3g} J); held-out one-step error {r.dynamics_error:.3g} "
+          f"({N_STARTS} starts, {r.n_unreliable} left out)")
+
+systems = sorted({r.system for r in results.values()}, key=lambda s: [r.system for r in results.values()].index(s))
+if systems:
+    fig, axes = plt.subplots(len(systems), 2, figsize=(10, 3.0 * len(systems)), squeeze=False)
+    for row, sname in zip(axes, systems):
+        for label, r in results.items():
+            if r.system != sname:
+                continue
+            t = np.arange(1, r.horizon + 1) * r.dt
+            row[0].plot(t, r.state_error, "o-", ms=3, label=label)
+            row[1].plot(t, r.energy_error, "o-", ms=3, label=label)
+        row[1].plot(t, r.energy_error_true, "-", color="0.6", label="true (RK2)")
+        row[0].set_title(f"{sname}: L1 state error", fontsize=10)
+        row[1].set_title(f"{sname}: energy error per step [J]", fontsize=10)
+        row[1].set_yscale("log")
+        for a in row:
+            a.set_xlabel("imagination time [s]")
+            a.grid(alpha=0.3)
+            a.legend(fontsize=8)
+    fig.tight_layout()
+    plt.show()"""),
         new_markdown_cell("""\
-## Replay in meshcat
+## Imagined vs true joint trajectories
 
-The true robot in its URDF colours; the ghosts (translucent violet) are the first model's
-imagination. Drag to orbit, scroll to zoom; the animation controls are under
-*Open Controls → Animations*. The same view comes from the command line with
-`physmbrl replay RUN_DIR --html replay.html`."""),
+`N_TRAJ` start states drawn from the replay (seed `SEED + 1`), `LONG` steps: the actor acts
+on the imagined state (as in training) and the true system is stepped with the same actions.
+Solid: true; dashed: imagined. An animation of the same comparison, with imagined ghosts
+beside the true robot, comes from `physmbrl replay pretrained:acrobot-mbrl-lnn --html
+replay.html` (not embedded: its viewer would weigh more than this notebook)."""),
         new_code_cell("""\
-scene, info = replay_scene(system, q, dt, imagined[name0], N_GHOSTS,
-                           caption=f"{system.name}: true vs {name0} imagination (violet), horizon {HORIZON}")
-print(info)
-display(scene.ipython_html(height=420))"""),
-        new_code_cell("""\
-plot_rollout_errors(errs[name0], title=f"{system.name}: {name0} imagined vs true", dt=dt)
-plt.show()"""),
+for label, (run, _) in loaded.items():
+    s = run.system
+    rng = np.random.default_rng(SEED + 1)
+    starts = run.replay["obs"][rng.integers(0, len(run.replay["obs"]), N_TRAJ)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnreliableReferenceWarning)
+        c = compare_trajectories(s, Predictor(run.dynamics), starts, policy=run.policy, horizon=LONG, task=run.task)
+    headline["trajectories"][label] = {"state_error": c.state_error.tolist()}
+    print(f"{label}: mean L1 state error after {LONG} steps ({LONG * s.dt:.2f} s) {c.state_error[-1]:.4g}, "
+          f"after {HORIZON} {c.state_error[HORIZON - 1]:.4g}")
+    t = np.arange(LONG + 1) * s.dt
+    fig, axes = plt.subplots(1, s.n, figsize=(4.2 * s.n, 2.8), squeeze=False)
+    for j, ax in enumerate(axes[0]):
+        unwrap = (lambda x: np.unwrap(x, axis=0)) if s.joints[j].kind == "revolute" else (lambda x: x)
+        for b in range(N_TRAJ):
+            ax.plot(t, unwrap(c.q_true[:, b, j]), "-", color=f"C{b}", lw=1.5)
+            ax.plot(t, unwrap(c.q_model[:, b, j]), "--", color=f"C{b}", lw=1.5)
+        ax.axvline(HORIZON * s.dt, color="0.6", lw=0.8)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(f"{s.joints[j].name} [{'m' if s.joints[j].kind == 'prismatic' else 'rad'}]")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{label}: true (solid) vs imagined (dashed); grey: the horizon T = {HORIZON}", fontsize=10)
+    fig.tight_layout()
+    plt.show()"""),
+        new_code_cell(HEADLINE_CODE),
     ]
-    nb = new_notebook(cells=cells)
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    return nb
+    return finish(cells)
 
 
 # the same transitions (the simulator applies the URDF's damping and Coulomb friction), another fit
@@ -456,6 +429,8 @@ RUNS = {}          # optional trained DLNN runs, e.g. {"acrobot_damped": "runs/a
 SEED = 0
 SYSTEMS = None     # None: the budget's systems"""),
         new_code_cell("""\
+import json
+
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
@@ -466,6 +441,7 @@ from physmbrl.sim import Simulator, rollout
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)
+plt.rcParams.update({"figure.dpi": 60, "savefig.dpi": 60})  # small PNGs: committed with the outputs
 B = {"small": dict(systems=["pendulum_damped"], transitions=4000, steps=800, batch=128, lr=1e-2, grid=41),
      "full": dict(systems=["pendulum_damped", "cartpole_damped", "acrobot_damped"], transitions=20000,
                   steps=3000, batch=256, lr=1e-2, grid=41)}[BUDGET]
@@ -589,23 +565,79 @@ for name, e in energies.items():
     ax.set_title(f"{name}: passive rollout, no action")
     ax.legend()
 plt.show()'''),
+        new_code_cell("""\
+headline = {"D_error": {k: r["D_error"] for k, r in results.items()},
+            "coulomb": {k: None if r["coulomb"] is None else r["coulomb"].tolist() for k, r in results.items()},
+            "energy_lost": {k: {m: float(E[0] - E[-1]) for m, E in e.items()} for k, e in energies.items()}}
+""" + HEADLINE_CODE),
     ]
+    return finish(cells)
+
+
+
+def finish(cells):
     nb = new_notebook(cells=cells)
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
     return nb
 
 
-def main() -> None:
+NOTEBOOKS = {"mass_matrix": mass_matrix_notebook, "imagination": imagination_notebook,
+             "dissipation": dissipation_notebook}
+
+
+def generate(name):
+    """The notebook ``name`` without outputs, with stable cell ids (regenerating changes nothing)."""
+    nb = NOTEBOOKS[name]()
+    for i, cell in enumerate(nb.cells):
+        cell.id = f"{name.replace('_', '-')}-{i:02d}"
+    nbformat.validate(nb)
+    return nb
+
+
+def kernel_env() -> None:
+    """The kernel inherits this environment: one thread, this checkout's physmbrl first on the
+    path, the inline backend (so the figures are kept as PNG outputs)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+    os.environ["PYTHONHASHSEED"] = "0"
+    os.environ.pop("MPLBACKEND", None)
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
+
+
+def execute(nb, timeout: int = 900):
+    """Run ``nb`` in place (cwd: the repository root) and return it."""
+    from nbclient import NotebookClient
+
+    kernel_env()
+    NotebookClient(nb, timeout=timeout, kernel_name="python3", record_timing=False,
+                   resources={"metadata": {"path": str(ROOT)}}).execute()
+    return nb
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--execute", action="store_true", help="run each notebook and write it with its outputs")
+    ap.add_argument("names", nargs="*", metavar="NAME",
+                    help=f"only these notebooks ({', '.join(NOTEBOOKS)}; default: all)")
+    args = ap.parse_args(argv)
+    unknown = [n for n in args.names if n not in NOTEBOOKS]
+    if unknown:
+        ap.error(f"unknown notebook {unknown[0]!r} (choose from {', '.join(NOTEBOOKS)})")
     OUT.mkdir(exist_ok=True)
-    for name, nb in (("mass_matrix", mass_matrix_notebook()), ("imagination", imagination_notebook()),
-                     ("dissipation", dissipation_notebook())):
-        for i, cell in enumerate(nb.cells):  # stable ids: regenerating changes nothing
-            cell.id = f"{name.replace('_', '-')}-{i:02d}"
-        nbformat.validate(nb)
+    for name in args.names or NOTEBOOKS:
+        nb = generate(name)
         path = OUT / f"{name}.ipynb"
-        nbformat.write(nb, str(path))
+        if args.execute:
+            t0 = time.monotonic()
+            execute(nb)
+            print(f"{path}: executed in {time.monotonic() - t0:.0f} s, "
+                  f"{len(nbformat.writes(nb).encode()) / 1e3:.0f} kB", file=sys.stderr)
+        tmp = path.with_name(path.name + ".tmp")
+        nbformat.write(nb, str(tmp))
+        os.replace(tmp, path)
         print(path)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
