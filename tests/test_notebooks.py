@@ -1,24 +1,25 @@
-"""The notebooks run top to bottom with their small budget, and their headline numbers hold.
+"""The notebooks: committed with their outputs, and those outputs are what the code computes.
 
-Each executed notebook gets one extra *probe* cell appended (here, never committed) that
-prints the notebook's variables as one JSON line (``PHYSMBRL_PROBE {...}``), after rerunning
-the notebook's own comparison cell with reference models in place of the learned ones:
+Each notebook ends by printing its headline numbers as one JSON line (``HEADLINE {...}``).
+Every test here re-executes a notebook and checks
 
-- an *oracle* that returns the truth (Pinocchio's CRBA, V and G; the true simulator step),
-  which must score 0, and for the mass matrix the truth scaled by 1.1, which must score
-  exactly 10 %: so a comparison against the wrong truth (wrong q, wrong actions, shifted
-  trajectory, wrong system) or a wrong error formula cannot pass;
-- for the rollouts, the *identity* model (the state never changes), a bar the fitted LNN
-  must clear by a wide margin.
+(a) its headline numbers against independent computations in this process: the pretrained
+    models' ``physics_errors`` and imagination analysis recomputed from the installed
+    artifacts, Pinocchio's M(q) and dV/dq on the notebook's sweeps against the textbook
+    acrobot, the learned curves against the model evaluated here, and, through an appended
+    *probe* cell (here, never committed) that reruns the notebook's own code with oracle
+    models, that the comparison scores the truth 0 and the truth x 1.1 exactly 10 %;
+(b) that the committed notebook's HEADLINE line equals the fresh one: a committed output
+    that no longer matches what the code computes (or the installed artifacts) fails, and
+    ``python scripts/make_notebooks.py --execute`` is the fix.
 
-The "truth" of the mass-matrix notebook is also checked against textbook formulas, the
-learned models' errors are bounded where an untrained model cannot reach (calibration
-below: the small budget, seed 0, against the same notebook with the fit cut to 30 and to
-0 steps), and the numbers the notebook *prints* are checked to be these same numbers.
+Sections whose pretrained artifact is not installed are skipped by the notebook, and their
+checks here with them; what is installed is always checked.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 from pathlib import Path
@@ -29,17 +30,27 @@ import pytest
 from nbclient import NotebookClient
 from nbformat.v4 import new_code_cell
 
+from physmbrl import pretrained
+
 ROOT = Path(__file__).resolve().parent.parent
-NOTEBOOKS = ["mass_matrix.ipynb", "imagination.ipynb", "dissipation.ipynb"]
+NOTEBOOKS = ["mass_matrix", "imagination", "dissipation"]
 PROBE = "PHYSMBRL_PROBE "
+HEADLINE = "HEADLINE "
+MAX_TOTAL_BYTES = 1_500_000
+PRETRAINED_REL = 1e-6  # committed vs fresh: no training in between, only rounding
+FIT_REL = 1e-4         # the dissipation notebook's own fit
+
+_spec = importlib.util.spec_from_file_location("make_notebooks", ROOT / "scripts" / "make_notebooks.py")
+make_notebooks = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(make_notebooks)
 
 
 def run_notebook(path: Path, tmp_path: Path, monkeypatch, probe=None, edits=()):
-    """Execute the notebook and return it with outputs.  ``probe(nb) -> source`` of a cell
-    to append; ``edits``: ``(old, new)`` source replacements in its code cells (calibration)."""
+    """Execute the notebook as ``make_notebooks.py --execute`` does and return it with outputs.
+    ``probe(nb) -> source`` of a cell to append; ``edits``: ``(old, new)`` source replacements
+    in its code cells."""
     nb = nbformat.read(str(path), as_version=4)
-    params = nb.cells[1].source
-    assert 'BUDGET = "small"' in params, "the first code cell is the parameter cell, small budget by default"
+    assert nb.cells[1].source.startswith("# Parameters"), "the first code cell is the parameter cell"
     for old, new in edits:
         hits = [c for c in nb.cells if c.cell_type == "code" and old in c.source]
         assert hits, f"edit target not found: {old!r}"
@@ -47,10 +58,12 @@ def run_notebook(path: Path, tmp_path: Path, monkeypatch, probe=None, edits=()):
             c.source = c.source.replace(old, new)
     if probe is not None:
         nb.cells.append(new_code_cell(probe(nb)))
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    monkeypatch.setenv("MKL_NUM_THREADS", "1")
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        monkeypatch.setenv(var, "1")
+    monkeypatch.setenv("PYTHONHASHSEED", "0")
     monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel's inline backend keeps the figures
-    client = NotebookClient(nb, timeout=300, kernel_name="python3",
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))
+    client = NotebookClient(nb, timeout=600, kernel_name="python3", record_timing=False,
                             resources={"metadata": {"path": str(tmp_path)}})
     client.execute()  # raises CellExecutionError if any cell raises
     return nb
@@ -76,70 +89,149 @@ def cell_source(nb, marker: str) -> str:
     return hits[0]
 
 
+def tagged_line(nb, tag: str) -> dict:
+    lines = [ln for ln in outputs_text(nb).splitlines() if ln.startswith(tag)]
+    assert len(lines) == 1, f"expected one {tag.strip()} line, got {len(lines)}"
+    return json.loads(lines[0][len(tag):])
+
+
 def probe_result(nb) -> dict:
-    lines = [ln for ln in outputs_text(nb).splitlines() if ln.startswith(PROBE)]
-    assert len(lines) == 1, f"expected one probe line, got {len(lines)}"
-    return json.loads(lines[0][len(PROBE):])
+    return tagged_line(nb, PROBE)
+
+
+def headline(nb) -> dict:
+    return tagged_line(nb, HEADLINE)
+
+
+def committed(name):
+    return nbformat.read(str(ROOT / "notebooks" / f"{name}.ipynb"), as_version=4)
+
+
+def committed_headline(name) -> dict:
+    return headline(committed(name))
 
 
 def text_without_probe(nb) -> str:
     return "\n".join(ln for ln in outputs_text(nb).splitlines() if not ln.startswith(PROBE))
 
 
+def assert_same_headline(old, new, rel, path="HEADLINE"):
+    """The committed headline ``old`` equals the fresh ``new``: same keys, same strings, and
+    numbers within ``rel``; the message names the first difference and the fix."""
+    fix = "; the committed outputs are stale: run `python scripts/make_notebooks.py --execute`"
+    if isinstance(new, dict):
+        assert isinstance(old, dict) and set(old) == set(new), \
+            f"{path}: committed keys {sorted(old) if isinstance(old, dict) else old!r}, fresh {sorted(new)}{fix}"
+        for k in new:
+            assert_same_headline(old[k], new[k], rel, f"{path}.{k}")
+    elif isinstance(new, list):
+        assert isinstance(old, list) and len(old) == len(new), f"{path}: committed {old!r}, fresh {new!r}{fix}"
+        for i, (a, b) in enumerate(zip(old, new)):
+            assert_same_headline(a, b, rel, f"{path}[{i}]")
+    elif isinstance(new, float) and isinstance(old, (int, float)):
+        assert old == pytest.approx(new, rel=rel, abs=1e-12), f"{path}: committed {old!r}, fresh {new!r}{fix}"
+    else:
+        assert old == new, f"{path}: committed {old!r}, fresh {new!r}{fix}"
+
+
+def installed(ref: str) -> bool:
+    return ref[len(pretrained.PREFIX):] in pretrained.artifact_paths()
+
+
+def parameters(name) -> dict:
+    """The committed notebook's parameters (its first code cell, executed here)."""
+    ns: dict = {}
+    exec(committed(name).cells[1].source, ns)
+    return ns
+
+
+# -- what is committed -------------------------------------------------------------------
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_committed_without_outputs(name):
-    nb = nbformat.read(str(ROOT / "notebooks" / name), as_version=4)
+def test_committed_with_outputs_from_the_generator(name):
+    nb = committed(name)
     nbformat.validate(nb)
-    assert all(not c.get("outputs") and c.get("execution_count") is None
-               for c in nb.cells if c.cell_type == "code")
-    assert sum(c.cell_type == "code" and "BUDGET =" in c.source for c in nb.cells) == 1
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(c.get("execution_count") is not None for c in code), "committed unexecuted"
+    assert not [o for c in code for o in c.outputs if o.output_type == "error"]
+    # The sources are the generator's: editing one and not the other is caught.
+    assert [(c.cell_type, c.source) for c in nb.cells] == \
+        [(c.cell_type, c.source) for c in make_notebooks.generate(name).cells]
+    assert [c.id for c in nb.cells] == [c.id for c in make_notebooks.generate(name).cells]
+    h = headline(nb)
+    assert isinstance(h, dict) and h
+    assert images(nb) >= (2 if name == "dissipation" else 0)
+
+
+def test_committed_notebooks_stay_small():
+    sizes = {n: (ROOT / "notebooks" / f"{n}.ipynb").stat().st_size for n in NOTEBOOKS}
+    assert sum(sizes.values()) < MAX_TOTAL_BYTES, sizes
+
+
+def test_make_notebooks_refuses_an_unknown_name(capsys):
+    with pytest.raises(SystemExit) as exc:
+        make_notebooks.main(["--execute", "mass-matrix"])
+    assert exc.value.code == 2
+    assert "unknown notebook 'mass-matrix' (choose from mass_matrix, imagination, dissipation)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, param, value", [
+    ("mass_matrix", "MODELS", '{"acrobot": "pretrained:no-such-model"}'),
+    ("imagination", "RUNS", '["pretrained:no-such-model"]'),
+])
+def test_a_missing_artifact_is_skipped_in_one_line(name, param, value, tmp_path, monkeypatch):
+    nb = committed(name)
+    line = next(ln for ln in nb.cells[1].source.splitlines() if ln.startswith(f"{param} ="))
+    start = nb.cells[1].source.index(line)
+    end = nb.cells[1].source.index("\nN_", start)  # the value may span lines; N_* follows it
+    old = nb.cells[1].source[start:end]
+    nb = run_notebook(ROOT / "notebooks" / f"{name}.ipynb", tmp_path, monkeypatch,
+                      edits=[(old, f"{param} = {value}")])
+    text = outputs_text(nb)
+    lines = [ln for ln in text.splitlines() if "no-such-model" in ln and not ln.startswith(HEADLINE)]
+    assert lines == ["pretrained:no-such-model: not installed (no physmbrl/pretrained/no-such-model.pt), skipped"]
+    h = headline(nb)
+    assert h["skipped"] == ["pretrained:no-such-model"] and h["artifacts"] == {}
+    assert all(v == {} for k, v in h.items() if k not in ("skipped", "artifacts")), h
+    assert images(nb) == 0
 
 
 # -- mass_matrix.ipynb ------------------------------------------------------------------
 MASS_PROBE = '''\
-import contextlib
-import io
 import json
 
 
 class _Truth(torch.nn.Module):
-    """An "LNN" that returns c times Pinocchio's M(q), V(q) and dV/dq: the oracle of the comparison."""
+    """An "LNN" that returns c times Pinocchio's M(q) and dV/dq: the oracle of the comparison."""
 
     def __init__(self, system, c=1.0):
         super().__init__()
         self.s, self.c = system, c
-        self.dtype = torch.float64
+        self.p = torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
 
     def mass_matrix(self, q):
         return self.c * torch.as_tensor(np.array([self.s.mass_matrix(x) for x in q.numpy()]))
-
-    def potential(self, q):
-        return self.c * torch.as_tensor(np.array([self.s.potential_energy(x) for x in q.numpy()]))
 
     def potential_grad(self, q):
         return self.c * torch.as_tensor(np.array([self.s.gravity_vector(x) for x in q.numpy()]))
 
 
-# Rerun the notebook's own evaluation cell with the oracles as the learned models.
-_saved = {k: globals()[k] for k in ("models", "results", "table", "keys")}
-_ref = {}
-for _tag, _c in (("oracle", 1.0), ("oracle_x1.1", 1.1)):
-    models = {name: (s, _Truth(s, _c), _tag) for name, (s, _, _) in _saved["models"].items()}
-    with contextlib.redirect_stdout(io.StringIO()):
-        exec(_CELL, globals())
-    _ref[_tag] = table
-globals().update(_saved)
+class _Run:
+    def __init__(self, system, dynamics):
+        self.system, self.dynamics = system, dynamics
+
+
+_maps = {}
+for _label, _run in loaded.items():
+    _maps[_label] = {}
+    for _c in (1.0, 1.1):
+        _, _, _m, _g = error_map(_Run(_run.system, _Truth(_run.system, _c)), 11)
+        _maps[_label][str(_c)] = {"M": _m.tolist(), "G": _g.tolist()}
 print("PHYSMBRL_PROBE " + json.dumps({
-    "table": table, **_ref,
-    "truth": {name: {k: np.asarray(e[k]).tolist() for k in ("Q", "M_t", "V_t", "G_t")}
-              for name, e in results.items()},
+    "sweeps": {label: [{k: np.asarray(e[k]).tolist() for k in ("Q", "M_l", "M_t", "G_l", "G_t")} for e in sw]
+               for label, sw in sweeps.items()},
+    "maps": _maps, "grid": GRID, "sweep": SWEEP,
 }))
 '''
-
-
-def mass_probe(nb) -> str:
-    return f"_CELL = {cell_source(nb, 'table = {name: errors(e)')!r}\n" + MASS_PROBE
-
 
 # Textbook rigid-body models of the URDFs (README.md, Systems: g = 9.8, pendulum a
 # point mass 1 kg at 1 m; cartpole cart 1 kg, pole and acrobot links uniform rods 0.1 kg,
@@ -172,203 +264,140 @@ def textbook(name, Q):
     raise KeyError(name)
 
 
-# Bounds on the small budget's learned-vs-true relative errors (RMS over the grid / RMS of
-# the truth; see the notebook).  Measured when written (seed 0, small budget = 150 fit
-# steps), with the fit cut to 30 steps, and sabotaged (0 steps: the initialised LNN):
-#                   150 steps   30 steps   untrained   bound
-#   pendulum M frob   0.020       0.36       0.81       0.1
-#            V        0.009       0.42       1.00       0.1
-#            dV/dq0   0.013       0.42       1.00       0.1
-#   cartpole M frob   0.19        0.24       1.48       0.4
-#   acrobot  M frob   0.38        4.4        5.6        1.0
-#            M00      0.25        3.4        3.9        0.6
-#            M01      0.32        1.9        3.8        0.6
-#            M11      0.32        0.59       3.9        0.6
-#            V        0.29        0.57       1.00       0.6
-#            dV/dq0   0.40        0.77       1.34       0.8
-# Only what the small budget identifies, and what separates from the untrained model, is
-# bounded: the cartpole's passive pole (M01, M11, V, dV/dtheta: 3.0, 3.2, 2.6, 3.7 after 150
-# steps) is learned last and worst (the notebook's last section says why), its constant
-# M00 = 1.1 is met about as well by the initial network (0.11 vs 0.06), the acrobot's
-# dV/dq1 separates too little (0.21 vs 0.45), and the errors after the best common scale c*
-# do not separate at all (acrobot M frob x c*: 0.83 fitted, 0.59 untrained).
-MASS_BOUNDS = {
-    "pendulum": {"M frob": 0.1, "M00": 0.1, "V": 0.1, "dV/dq0": 0.1},
-    "cartpole": {"M frob": 0.4},
-    "acrobot": {"M frob": 1.0, "M00": 0.6, "M01": 0.6, "M11": 0.6, "V": 0.6, "dV/dq0": 0.8},
-}
-
-
-def printed_table(text: str, systems) -> dict:
-    """The notebook's printed error table as {system: {row: value}}."""
-    lines = text.splitlines()
-    head = next(i for i, ln in enumerate(lines) if ln.startswith("relative error"))
-    assert lines[head].split()[2:] == list(systems), lines[head]
-    out = {s: {} for s in systems}
-    for ln in lines[head + 1:]:
-        m = re.match(r"^(.{22})((?:\s+\S+){%d})\s*$" % len(systems), ln)
-        if not m:
-            break
-        for s, v in zip(systems, m.group(2).split()):
-            if v != "-":
-                out[s][m.group(1).strip()] = float(v)
-    return out
+# The pretrained LNNs must have learned their physics: bounds far below an untrained LNN's
+# (whose M(q) and dV/dq errors are of order 1) and above what the trained ones reach (the
+# interim acrobot artifact, 29 k env steps: M median 0.8 %, p90 1.0 %; dV/dq 0.4 %, 0.9 %).
+PHYSICS_BOUNDS = {"mass_matrix_median": 0.05, "mass_matrix_p90": 0.10,
+                  "potential_grad_median": 0.05, "potential_grad_p90": 0.10}
 
 
 def test_mass_matrix_notebook(tmp_path, monkeypatch):
-    nb = run_notebook(ROOT / "notebooks" / "mass_matrix.ipynb", tmp_path, monkeypatch, probe=mass_probe)
-    nbformat.write(nb, str(tmp_path / "mass_matrix.out.ipynb"))
-    res = probe_result(nb)
-    table, systems = res["table"], ["pendulum", "cartpole", "acrobot"]
-    assert list(table) == systems
-    text = text_without_probe(nb)
-    assert "M frob" in text and "dV/dq0" in text and "c*" in text
-    assert images(nb) >= 5  # pendulum slices, 2 heatmap figures, 2 slice figures
+    from physmbrl.agents.mbrl import load_run
+    from physmbrl.analysis.physics_check import physics_errors
 
-    # The "truth" the notebook compares with is the textbook physics at the grid points.
-    for name in systems:
-        t = res["truth"][name]
-        Q = np.array(t["Q"])
-        M, V, dV = textbook(name, Q)
-        assert len(Q) == (21 if name == "pendulum" else 21 ** 2)  # the small budget's grid
-        np.testing.assert_allclose(np.array(t["M_t"]), M, atol=1e-10, rtol=0)
-        np.testing.assert_allclose(np.array(t["V_t"]), V - V.mean(), atol=1e-10, rtol=0)
-        np.testing.assert_allclose(np.array(t["G_t"]), dV, atol=1e-10, rtol=0)
-    # The comparison is right: the truth scored as the "learned" model has zero error and
-    # c* = 1; the truth scaled by 1.1 has exactly 10 % error in every entry of M, in V and in
-    # dV/dq (each component relative to the RMS of all of G), c* = 1/1.1 and, after c*, none.
-    for name in systems:
-        o, o11 = res["oracle"][name], res["oracle_x1.1"][name]
-        G_t = np.array(res["truth"][name]["G_t"])
-        assert o["c*"] == pytest.approx(1.0, abs=1e-12) and o11["c*"] == pytest.approx(1 / 1.1, abs=1e-12)
-        assert set(o) == set(o11) == set(table[name])
-        for key in o:
-            if key == "c*":
-                continue
-            expect = 0.1
-            if key.startswith("dV/dq"):
-                i = int(key[5])
-                expect = 0.1 * np.sqrt(np.mean(G_t[:, i] ** 2) / np.mean(G_t ** 2))
-            if key.endswith("(x c*)"):
-                expect = 0.0
-            assert o[key] == pytest.approx(0.0, abs=1e-9), (name, key, o[key])
-            assert o11[key] == pytest.approx(expect, abs=1e-9), (name, key, o11[key], expect)
-    # The fitted LNN's headline errors, below what an untrained one reaches.
-    for name, bounds in MASS_BOUNDS.items():
-        for key, bound in bounds.items():
-            assert table[name][key] <= bound, (name, key, table[name][key], bound)
-    # What is printed is these numbers (to the 3 digits printed).
-    printed = printed_table(text, systems)
-    for name in systems:
-        assert set(printed[name]) == set(table[name])
-        for key, value in table[name].items():
-            assert printed[name][key] == pytest.approx(value, rel=6e-3, abs=1e-12), (name, key)
+    nb = run_notebook(ROOT / "notebooks" / "mass_matrix.ipynb", tmp_path, monkeypatch, probe=lambda nb: MASS_PROBE)
+    nbformat.write(nb, str(tmp_path / "mass_matrix.out.ipynb"))
+    fresh, res, text = headline(nb), probe_result(nb), text_without_probe(nb)
+    # (b) What is committed is what the code computes.
+    assert_same_headline(committed_headline("mass_matrix"), fresh, rel=PRETRAINED_REL)
+
+    params = parameters("mass_matrix")
+    models = params["MODELS"]
+    present = {label: ref for label, ref in models.items() if installed(ref)}
+    assert fresh["skipped"] == [ref for ref in models.values() if not installed(ref)]
+    assert set(fresh["physics_errors"]) == set(fresh["artifacts"]) == set(res["sweeps"]) == set(present)
+    assert images(nb) == 3 * len(present)  # M sweeps, dV/dq sweeps, error maps
+    for label, ref in present.items():
+        # (a) The headline numbers, recomputed here from the installed artifact.
+        run = load_run(pretrained.resolve_run(ref))
+        expect = physics_errors(run.dynamics, run.system, params["N_CONFIGS"], params["SEED"])
+        got = fresh["physics_errors"][label]
+        assert got == pytest.approx(expect, rel=1e-9, abs=1e-15), label
+        for key, bound in PHYSICS_BOUNDS.items():
+            assert got[key] <= bound, (label, key, got[key], bound)
+        m = re.search(rf"^{label}: M\(q\) relative error median (\S+) %, p90 (\S+) %; dV/dq median (\S+) %, "
+                      rf"p90 (\S+) % \((\d+) configurations\)$", text, re.M)
+        assert m, label
+        for v, key in zip(m.groups(), ("mass_matrix_median", "mass_matrix_p90", "potential_grad_median",
+                                       "potential_grad_p90")):
+            assert float(v) == pytest.approx(100 * got[key], abs=6e-4), (label, key)
+        assert int(m.group(5)) == params["N_CONFIGS"]
+        # The curves plotted are the model's and Pinocchio's at the swept configurations.
+        import torch
+        for j, e in enumerate(res["sweeps"][label]):
+            Q = np.array(e["Q"])
+            assert Q.shape == (params["SWEEP"], run.system.n)
+            assert np.all(np.delete(Q, j, axis=1) == 0) and np.ptp(Q[:, j]) > 3.9
+            qt = torch.as_tensor(Q, dtype=next(run.dynamics.parameters()).dtype)
+            with torch.no_grad():
+                M_l = run.dynamics.mass_matrix(qt).double().numpy()
+            G_l = run.dynamics.potential_grad(qt).detach().double().numpy()
+            np.testing.assert_allclose(np.array(e["M_l"]), M_l, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(np.array(e["G_l"]), G_l, rtol=1e-12, atol=1e-14)
+            if run.system.name == "acrobot":  # the truth is the textbook acrobot
+                M, _, dV = textbook("acrobot", Q)
+                np.testing.assert_allclose(np.array(e["M_t"]), M, atol=1e-10, rtol=0)
+                np.testing.assert_allclose(np.array(e["G_t"]), dV, atol=1e-10, rtol=0)
+        # The error maps score the truth 0 and the truth x 1.1 exactly 10 % (M) and
+        # 0.1 ||g|| / rms ||g|| (dV/dq); the headline's map numbers are what was printed.
+        o, o11 = res["maps"][label]["1.0"], res["maps"][label]["1.1"]
+        assert np.max(o["M"]) < 1e-12 and np.max(o["G"]) < 1e-12
+        np.testing.assert_allclose(o11["M"], 0.1, atol=1e-12)
+        g11 = np.array(o11["G"])
+        assert g11.max() > 0.1 > g11.min() and np.sqrt(np.mean((g11 / 0.1) ** 2)) == pytest.approx(1.0, abs=1e-9)
+        em = fresh["error_maps"][label]
+        m = re.search(rf"^{label}: over the .* grid \((\d+)x\d+\), M\(q\) error mean (\S+) % \(max (\S+) %\), "
+                      rf"dV/dq error mean (\S+) % \(max (\S+) %\)$", text, re.M)
+        assert m and int(m.group(1)) == params["GRID"], label
+        for v, key in zip(m.groups()[1:], ("M_mean", "M_max", "G_mean", "G_max")):
+            assert float(v) == pytest.approx(100 * em[key], abs=6e-4), (label, key)
+        # A map over the whole grid cannot average below the sampled median by much.
+        assert em["M_mean"] <= 3 * got["mass_matrix_p90"] and em["M_max"] >= em["M_mean"]
 
 
 # -- imagination.ipynb ------------------------------------------------------------------
-IMAGINATION_PROBE = '''\
-import contextlib
-import io
-import json
-from physmbrl.viz.replay import simulator_step_fn
+def frozen_model(dtype):
+    """The state never changes: the bar any learned model must clear (a module of ``dtype``)."""
+    import torch
 
+    class Frozen(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.p = torch.nn.Parameter(torch.zeros(1, dtype=dtype))
 
-class _TrueStep(torch.nn.Module):
-    """The true simulator (RK4, as `simulate`) as a dynamics model: the oracle."""
+        def forward(self, obs, action):
+            return obs.clone()
 
-    def __init__(self):
-        super().__init__()
-        self.step = simulator_step_fn(system, task)
-
-    def forward(self, obs, action):
-        return torch.as_tensor(self.step(obs.numpy(), action.numpy()))
-
-
-class _Frozen(torch.nn.Module):
-    """The state never changes: the bar any fitted model must clear."""
-
-    def forward(self, obs, action):
-        return obs.clone()
-
-
-# Rerun the notebook's own rollout-comparison cell with the references as the models.
-_saved = {k: globals()[k] for k in ("models", "traj", "q", "v", "act", "dt", "segments", "imagined", "errs")}
-models = {"oracle": _TrueStep(), "identity": _Frozen()}
-with contextlib.redirect_stdout(io.StringIO()):
-    exec(_CELL, globals())
-_ref_errs = errs
-globals().update(_saved)
-_keys = ("state_error", "position_error", "velocity_error", "energy_error", "count")
-print("PHYSMBRL_PROBE " + json.dumps({
-    "horizon": HORIZON, "dt": float(dt), "T": len(act),
-    "errs": {k: {kk: np.asarray(e[kk]).tolist() for kk in _keys} for k, e in errs.items()},
-    "refs": {k: {kk: np.asarray(e[kk]).tolist() for kk in _keys} for k, e in _ref_errs.items()},
-}))
-'''
-
-
-def imagination_probe(nb) -> str:
-    return f"_CELL = {cell_source(nb, 'errs = {name: rollout_errors')!r}\n" + IMAGINATION_PROBE
-
-
-# Imagined-vs-true errors (mean over segments; the acrobot under the sine excitation, 300
-# steps, whose |v| reaches 75 rad/s, far outside the fit's v ~ N(0, 2): the small budget's
-# errors are large).  Measured when written (seed 0) for the small budget (150 fit steps),
-# 30 fit steps, 0 fit steps (untrained) and the identity model (state frozen):
-#                        150 steps   30 steps   untrained   identity   bound
-#   LNN state, step 1      1.30        1.66       3.06        3.12      2.0
-#       state, step 16     4.72        5.27      10.45       11.71      7.5
-#       position, step 16  0.35        0.49       1.24        1.61      0.8
-#       velocity, step 16  4.70        5.24      10.32       11.47      7.5
-#       energy, step 16    2.15        2.83       6.62        3.31      4.0   [J]
-#   DNN state, step 1      3.28        4.27      22.0         3.12      6.0
-#       state, step 16    14.6        18.7       22.5        11.71     18.5
-#       position, step 16  2.45        2.03       2.09        1.61      -
-#       velocity, step 16 14.3        18.5       22.3        11.47     18.5
-#       energy, step 16    5.03        5.81       9.43        3.31      7.5   [J]
-# (the small budget's DNN imagines worse than the identity model over 16 steps; the LNN
-# must beat it by a wide margin: 0.40 of it fitted, 0.89 untrained).
-IMAGINATION_BOUNDS = {  # model: {(quantity, step): bound}
-    "LNN": {("state_error", 1): 2.0, ("state_error", 16): 7.5, ("position_error", 16): 0.8,
-            ("velocity_error", 16): 7.5, ("energy_error", 16): 4.0},
-    "DNN": {("state_error", 1): 6.0, ("state_error", 16): 18.5, ("velocity_error", 16): 18.5,
-            ("energy_error", 16): 7.5},
-}
+    return Frozen()
 
 
 def test_imagination_notebook(tmp_path, monkeypatch):
-    nb = run_notebook(ROOT / "notebooks" / "imagination.ipynb", tmp_path, monkeypatch, probe=imagination_probe)
-    nbformat.write(nb, str(tmp_path / "imagination.out.ipynb"))
-    res = probe_result(nb)
-    text = text_without_probe(nb)
-    assert "LNN: after 16 steps" in text and "DNN: after 16 steps" in text
-    assert "MeshCat.Viewer" in text and "srcdoc" in text  # the embedded replay
-    assert images(nb) >= 3
-    H = res["horizon"]
-    assert H == 16 and res["T"] == 300 and set(res["errs"]) == {"LNN", "DNN"}
+    from physmbrl.agents.mbrl import load_run
+    from physmbrl.analysis.imagination import analyze_run, imagined_vs_true
 
-    # The comparison is right: the true simulator, imagined the notebook's way (same starts,
-    # same actions), has no error at any step, while the identity model's grows at once.
-    oracle, ident = res["refs"]["oracle"], res["refs"]["identity"]
-    assert len(oracle["state_error"]) == H + 1
-    assert max(oracle["state_error"]) < 1e-9 and max(oracle["energy_error"]) < 1e-9, oracle
-    assert ident["state_error"][0] == 0.0 and min(ident["state_error"][1:]) > 1.0, ident
-    for name, e in res["errs"].items():
-        assert e["count"] == oracle["count"] and min(e["count"]) >= res["T"] // H
-        assert e["state_error"][0] == 0.0 and e["energy_error"][0] == 0.0  # anchored on the truth
-        for (key, step), bound in IMAGINATION_BOUNDS[name].items():
-            assert e[key][step] <= bound, (name, key, step, e[key][step], bound)
-    lnn, dnn = res["errs"]["LNN"], res["errs"]["DNN"]
-    assert lnn["state_error"][H] <= 0.6 * ident["state_error"][H], (lnn["state_error"][H], ident["state_error"][H])
-    assert lnn["state_error"][H] < dnn["state_error"][H]
-    # What is printed is these numbers.
-    for name, e in res["errs"].items():
-        m = re.search(rf"^{name}: after {H} steps \(([\d.]+) s\) mean state error (\S+) \(positions (\S+) "
-                      rf"rad or m, velocities (\S+)\), mean \|E_imagined - E_true\| (\S+) J", text, re.M)
-        assert m, name
-        assert float(m.group(1)) == pytest.approx(H * res["dt"])
-        for got, key in zip(m.groups()[1:], ("state_error", "position_error", "velocity_error", "energy_error")):
-            assert float(got) == pytest.approx(e[key][H], rel=6e-3), (name, key)
+    nb = run_notebook(ROOT / "notebooks" / "imagination.ipynb", tmp_path, monkeypatch)
+    nbformat.write(nb, str(tmp_path / "imagination.out.ipynb"))
+    fresh, text = headline(nb), outputs_text(nb)
+    # (b) What is committed is what the code computes.
+    assert_same_headline(committed_headline("imagination"), fresh, rel=PRETRAINED_REL)
+
+    params = parameters("imagination")
+    H, n_starts, seed = params["HORIZON"], params["N_STARTS"], params["SEED"]
+    present = [ref for ref in params["RUNS"] if installed(ref)]
+    assert fresh["skipped"] == [ref for ref in params["RUNS"] if not installed(ref)]
+    labels = [ref[len(pretrained.PREFIX):] for ref in present]
+    assert list(fresh["imagination"]) == sorted(labels) and set(fresh["trajectories"]) == set(labels)
+    assert images(nb) == (1 + len(present) if present else 0)  # the error curves, one trajectory figure per run
+    for ref, label in zip(present, labels):
+        # (a) The per-step errors, recomputed here from the installed artifact.
+        run_dir = pretrained.resolve_run(ref)
+        run = load_run(run_dir)
+        r = analyze_run(run_dir, n_starts, H, seed, loaded=run)
+        got = fresh["imagination"][label]
+        assert len(got["state_error"]) == len(got["energy_error"]) == H
+        np.testing.assert_allclose(got["state_error"], r.state_error, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(got["energy_error"], r.energy_error, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(got["energy_error_true"], r.energy_error_true, rtol=1e-9, atol=1e-15)
+        assert got["trajectory_error"] == pytest.approx(r.trajectory_error, rel=1e-9)
+        assert got["trajectory_error"] == pytest.approx(sum(got["state_error"]), rel=1e-9) or got["n_unreliable"]
+        # The imagination is the learned model's: from the same starts, the frozen state is
+        # far worse over the horizon than the trained model.
+        rng = np.random.default_rng(seed)
+        starts = run.replay["obs"][rng.integers(0, len(run.replay["obs"]), n_starts)]
+        frozen = imagined_vs_true(run.system, frozen_model(next(run.dynamics.parameters()).dtype), run.policy, starts, H, task=run.task)
+        ok = frozen["reference_ok"]
+        frozen_error = frozen["state_error"][:, ok].mean(axis=1)
+        assert got["state_error"][-1] < 0.5 * frozen_error[-1], (label, got["state_error"][-1], frozen_error[-1])
+        m = re.search(rf"^{re.escape(label)}: after {H} steps \(([\d.]+) s\) mean state error (\S+), trajectory "
+                      rf"error (\S+); mean energy error (\S+) J per step", text, re.M)
+        assert m, label
+        assert float(m.group(1)) == pytest.approx(H * run.system.dt, abs=5e-3)
+        for v, want in zip(m.groups()[1:], (got["state_error"][-1], got["trajectory_error"],
+                                            np.mean(got["energy_error"]))):
+            assert float(v) == pytest.approx(want, rel=6e-4)
+        # The trajectory plots' rollout: LONG steps, its first HORIZON steps near the analysis's.
+        tr = fresh["trajectories"][label]["state_error"]
+        assert len(tr) == params["LONG"] and tr[0] < tr[-1]
 
 
 # -- dissipation.ipynb ------------------------------------------------------------------
@@ -436,6 +465,10 @@ def test_dissipation_notebook(tmp_path, monkeypatch):
     nb = run_notebook(ROOT / "notebooks" / "dissipation.ipynb", tmp_path, monkeypatch,
                       probe=lambda nb: DISSIPATION_PROBE)
     nbformat.write(nb, str(tmp_path / "dissipation.out.ipynb"))
+    # What is committed is what the code computes (a fit, not a pretrained model: a looser
+    # tolerance, for another machine's rounding through 800 Adam steps).
+    fresh = headline(nb)
+    assert_same_headline(committed_headline("dissipation"), fresh, rel=FIT_REL)
     res = probe_result(nb)
     text = text_without_probe(nb)
     assert res["systems"] == ["pendulum_damped"] and res["steps"] == 800
@@ -463,4 +496,5 @@ def test_dissipation_notebook(tmp_path, monkeypatch):
     assert m, text
     for got, key in zip(m.groups(), ("truth", "DLNN", "LNN")):
         assert float(got) == pytest.approx(lost[key], abs=6e-5)
+    assert fresh["D_error"][name] == res["D_error"][name] and fresh["energy_lost"][name] == pytest.approx(lost)
 
