@@ -322,17 +322,16 @@ for label, (run, run_dir) in loaded.items():
           f"(true RK2 {np.mean(r.energy_error_true):.3g} J); held-out one-step error {r.dynamics_error:.3g} "
           f"({N_STARTS} starts, {r.n_unreliable} left out)")
 
-systems = sorted({r.system for r in results.values()}, key=lambda s: [r.system for r in results.values()].index(s))
+systems = list(dict.fromkeys(r.system for r in results.values()))  # one row per system, LNN beside DNN
 if systems:
     fig, axes = plt.subplots(len(systems), 2, figsize=(10, 3.0 * len(systems)), squeeze=False)
     for row, sname in zip(axes, systems):
-        for label, r in results.items():
-            if r.system != sname:
-                continue
+        mine = [(label, r) for label, r in results.items() if r.system == sname]
+        for label, r in mine:
             t = np.arange(1, r.horizon + 1) * r.dt
             row[0].plot(t, r.state_error, "o-", ms=3, label=label)
             row[1].plot(t, r.energy_error, "o-", ms=3, label=label)
-        row[1].plot(t, r.energy_error_true, "-", color="0.6", label="true (RK2)")
+        row[1].plot(t, mine[0][1].energy_error_true, "-", color="0.6", label="true (RK2)")
         row[0].set_title(f"{sname}: L1 state error", fontsize=10)
         row[1].set_title(f"{sname}: energy error per step [J]", fontsize=10)
         row[1].set_yscale("log")
@@ -611,7 +610,26 @@ def execute(nb, timeout: int = 900):
     kernel_env()
     NotebookClient(nb, timeout=timeout, kernel_name="python3", record_timing=False,
                    resources={"metadata": {"path": str(ROOT)}}).execute()
+    drop_machine_lines(nb)
     return nb
+
+
+MACHINE_LINES = ("physmbrl: building the native",)  # once per cache, naming its path: not an output
+
+
+def drop_machine_lines(nb) -> None:
+    """Remove the stderr lines that depend on this machine's cache (a cold one prints where it
+    builds the native LNN kernel), so that a cold and a warm cache commit the same notebook."""
+    for cell in nb.cells:
+        outs = []
+        for o in cell.get("outputs", []):
+            if o.get("output_type") == "stream" and o.get("name") == "stderr":
+                o["text"] = "".join(ln for ln in o["text"].splitlines(keepends=True) if not ln.startswith(MACHINE_LINES))
+                if not o["text"]:
+                    continue
+            outs.append(o)
+        if cell.cell_type == "code":
+            cell.outputs = outs
 
 
 def main(argv=None) -> int:

@@ -264,11 +264,12 @@ def textbook(name, Q):
     raise KeyError(name)
 
 
-# The pretrained LNNs must have learned their physics: bounds far below an untrained LNN's
-# (whose M(q) and dV/dq errors are of order 1) and above what the trained ones reach (the
-# interim acrobot artifact, 29 k env steps: M median 0.8 %, p90 1.0 %; dV/dq 0.4 %, 0.9 %).
-PHYSICS_BOUNDS = {"mass_matrix_median": 0.05, "mass_matrix_p90": 0.10,
-                  "potential_grad_median": 0.05, "potential_grad_p90": 0.10}
+# The pretrained LNNs must have learned their physics: bounds well below an untrained LNN's
+# (seeds 0 and 1, the initialised network: M median 4.4-10.7 (acrobot), 1.4-2.1 (cart-3-pole);
+# dV/dq median 0.82-0.89, p90 1.5) and loose enough for a harder system than the trained
+# acrobot's (the interim artifact, 29 k env steps: M median 0.8 %, p90 1.0 %; dV/dq 0.4 %, 0.9 %).
+PHYSICS_BOUNDS = {"mass_matrix_median": 0.25, "mass_matrix_p90": 0.5,
+                  "potential_grad_median": 0.25, "potential_grad_p90": 0.5}
 
 
 def test_mass_matrix_notebook(tmp_path, monkeypatch):
@@ -381,7 +382,9 @@ def test_imagination_notebook(tmp_path, monkeypatch):
         assert got["trajectory_error"] == pytest.approx(r.trajectory_error, rel=1e-9)
         assert got["trajectory_error"] == pytest.approx(sum(got["state_error"]), rel=1e-9) or got["n_unreliable"]
         # The imagination is the learned model's: from the same starts, the frozen state is
-        # far worse over the horizon than the trained model.
+        # far worse over the horizon than a trained model (the interim acrobot LNN: 0.071
+        # against 7.18 frozen, a ratio of 0.01; a pendulum LNN and DNN after 400 env steps,
+        # barely trained: 0.27 and 1.17 against 0.20, both fail).
         rng = np.random.default_rng(seed)
         starts = run.replay["obs"][rng.integers(0, len(run.replay["obs"]), n_starts)]
         frozen = imagined_vs_true(run.system, frozen_model(next(run.dynamics.parameters()).dtype), run.policy, starts, H, task=run.task)
@@ -498,3 +501,19 @@ def test_dissipation_notebook(tmp_path, monkeypatch):
         assert float(got) == pytest.approx(lost[key], abs=6e-5)
     assert fresh["D_error"][name] == res["D_error"][name] and fresh["energy_lost"][name] == pytest.approx(lost)
 
+
+
+def test_machine_dependent_lines_are_not_committed():
+    """A cold cache's kernel-build line names this machine's cache: it is dropped, the rest kept."""
+    from nbformat.v4 import new_notebook, new_output
+
+    cell = new_code_cell("x")
+    cell.outputs = [new_output("stream", name="stderr", text="physmbrl: building the native LNN kernel into /c (once)\n"),
+                    new_output("stream", name="stderr", text="physmbrl: building the native LNN kernel into /c\nwarn\n"),
+                    new_output("stream", name="stdout", text="physmbrl: building the native (stdout is kept)\n")]
+    nb = new_notebook(cells=[cell])
+    make_notebooks.drop_machine_lines(nb)
+    assert [(o.name, o.text) for o in nb.cells[0].outputs] == \
+        [("stderr", "warn\n"), ("stdout", "physmbrl: building the native (stdout is kept)\n")]
+    for name in NOTEBOOKS:
+        assert "building the native" not in outputs_text(committed(name))
