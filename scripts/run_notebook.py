@@ -8,7 +8,7 @@ Each ``--set NAME=VALUE`` replaces the line ``NAME = ...`` of the notebook's par
 notebook runs from the repository root (so relative run paths resolve there) and writes
 ``OUT_DIR/figure_<k>.png`` for every figure, in order, and ``OUT_DIR/output.txt`` with the
 printed text and the parameters used, so that results can be committed without the
-notebook's outputs (the notebooks stay output-free in git).
+notebook's outputs (the notebooks are committed with their outputs (scripts/make_notebooks.py --execute)).
 """
 
 from __future__ import annotations
