@@ -30,18 +30,16 @@ __all__ = ["DNN", "DynamicsModel", "RewardModel", "make_dynamics_model", "make_r
 
 
 def make_dynamics_model(kind: str, system, hidden: Sequence[int] = (64, 64),
-                        dtype: torch.dtype = torch.float64, compile: bool = False) -> DynamicsModel:
-    """A dynamics model of the given kind (``"dnn"``, ``"lnn"`` or ``"dlnn"``) for ``system``.
-
-    ``compile`` is deprecated and ignored (``LNN(compile=True)`` warns; the DNN ignores it)."""
+                        dtype: torch.dtype = torch.float64) -> DynamicsModel:
+    """A dynamics model of the given kind (``"dnn"``, ``"lnn"`` or ``"dlnn"``) for ``system``."""
     if kind == "dnn":
         return DNN(system, hidden=tuple(hidden), dtype=dtype)
     if kind == "lnn":
         from .lnn import LNN
-        return LNN(system, hidden=tuple(hidden), dtype=dtype, compile=compile)
+        return LNN(system, hidden=tuple(hidden), dtype=dtype)
     if kind == "dlnn":
         from .lnn import DLNN
-        return DLNN(system, hidden=tuple(hidden), dtype=dtype, compile=compile)
+        return DLNN(system, hidden=tuple(hidden), dtype=dtype)
     raise ValueError(f"unknown dynamics model {kind!r}; choose one of {', '.join(DYNAMICS_MODELS)}")
 
 

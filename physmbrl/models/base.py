@@ -4,8 +4,8 @@ A dynamics model is a ``forward(obs, action) -> next_obs`` torch module.  What t
 does with one (predict held-out transitions, take a model-learning step, imagine rollouts
 for behaviour learning) goes through the three methods below, so the agent never needs to
 know which model it holds.  The defaults here are plain autograd; a model overrides one
-where it has a faster way to compute the same numbers (the DNN's closed-form ReLU-MLP
-gradient and native imagined rollout, the LNN's native kernel).
+where it has a faster torch way to compute the same numbers (the DNN's closed-form ReLU-MLP
+gradient).  Compiled fast paths of the learning steps live in :mod:`physmbrl.backends`.
 """
 
 from __future__ import annotations
@@ -50,30 +50,6 @@ class DynamicsModel(nn.Module):
                     p.grad.copy_(g)
         return loss.detach()
 
-    def native_learning_kernel(self):
-        """A native function that runs many model-learning batches end to end, or None.
-
-        Where a model offers one (the LNN's and the ReLU-MLP DNN's, on the native kernel), the
-        agent runs a whole chunk of model batches in one call instead of one
-        :meth:`l1_loss_backward` per batch: ``kernel(reward_params, reward_grads, O, A, R, O1,
-        dyn_opt, rew_opt, dyn_step, rew_step, hyper) -> (losses (k, 2), ok (k))`` with this
-        model's parameters and gradients already bound (see ``MBRLAgent.learn_model``).  The
-        same numbers as the per-batch path, which the tests compare it with.  None here: a
-        model without one takes the per-batch path.
-        """
-        return None
-
-    def native_behaviour_kernel(self, actor):
-        """A native function that runs many behaviour-learning batches end to end, or None.
-
-        Where a frozen model offers one (the LNN's, the DLNN's and the ReLU-MLP DNN's, on the
-        native kernel, with a ReLU-MLP ``actor.net``), the agent runs a whole chunk of behaviour
-        batches (rollout, heads, adjoint, clipping, AdamW, target copy) in one call, with this
-        model's parameters already bound (see ``MBRLAgent.native_behaviour_learning``).  None
-        here: a model without one takes the per-batch path.
-        """
-        return None
-
     def imagine(self, actor, s0: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
         """Roll ``actor`` and this model for T = len(eps) steps from ``s0`` (B, obs_dim).
 
@@ -91,9 +67,3 @@ class DynamicsModel(nn.Module):
             logps.append(logp)
         return torch.stack(states), torch.stack(logps)
 
-
-def bound_gradients(params: list[Tensor]) -> tuple[list[Tensor], list[Tensor]]:
-    """(params, their ``.grad`` tensors) for a native learning kernel; an empty tensor stands
-    for a parameter without a gradient (the kernel writes the gradients in place)."""
-    none = torch.empty(0, dtype=params[0].dtype) if params else None
-    return list(params), [none if p.grad is None else p.grad for p in params]

@@ -9,13 +9,12 @@ so the network sees the physical torques/forces of the actuated joints, as in th
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 
 import torch
 
 from ..observation import observation_dim  # noqa: F401 (re-exported: models.observation_dim)
-from .base import DynamicsModel, bound_gradients
+from .base import DynamicsModel
 from .mlp import is_relu_mlp, mlp, relu_mlp_l1_backward
 
 
@@ -28,10 +27,6 @@ class DNN(DynamicsModel):
     hidden : hidden layer sizes (paper: 64, 64).
     dtype : parameter dtype (paper: float64).
     activation : hidden activation (paper's code: ReLU).
-
-    ``direct_native`` (attribute, default True): :meth:`imagine` is one call of the native
-    kernel where it can (see :meth:`native_imagination_kernel`); False gives the step-by-step
-    autograd loop (the same numbers; the tests compare the two).
     """
 
     def __init__(self, system, hidden: Sequence[int] = (64, 64), dtype: torch.dtype = torch.float64,
@@ -43,7 +38,6 @@ class DNN(DynamicsModel):
         self.register_buffer("action_scale", torch.as_tensor(system.scales, dtype=dtype).reshape(-1))
         # Decided once: model learning calls l1_loss_backward ~1e4 times per episode.
         self.closed_form_l1 = is_relu_mlp(self.net)
-        self.direct_native = True
 
     def features(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The network's input: [obs, clip(action, -1, 1) * scales]."""
@@ -58,55 +52,3 @@ class DNN(DynamicsModel):
         if self.closed_form_l1:
             return relu_mlp_l1_backward(self.net, self.features(obs, action), next_obs)
         return super().l1_loss_backward(obs, action, next_obs)
-
-    def native_learning_kernel(self):
-        """As :meth:`DynamicsModel.native_learning_kernel`: the native kernel's
-        ``mlp_model_learning`` (the loss of :meth:`l1_loss_backward`), with this model's
-        parameters and gradients bound; it needs ``direct_native``, a ReLU MLP on the CPU and
-        the kernel."""
-        if not self.direct_native or not self.closed_form_l1 or not self.action_scale.is_cpu:
-            return None
-        from .lnn.native import load_lnn_extension  # the LNN package, imported only when needed
-        ext = load_lnn_extension()
-        if ext is None:
-            return None
-        return functools.partial(ext.mlp_model_learning, self.action_scale, *bound_gradients(list(self.net.parameters())))
-
-    def _native_rollout_kernel(self, actor):
-        """The native extension if this model and ``actor`` allow a rollout in the kernel, else
-        None: ``direct_native``, a frozen model (behaviour learning) that is a ReLU MLP on the
-        CPU, a ReLU-MLP actor (``actor.net``) and the kernel (built on first use, shared with the
-        LNN)."""
-        if (not self.direct_native or not self.closed_form_l1 or not self.action_scale.is_cpu
-                or not is_relu_mlp(getattr(actor, "net", None)) or any(p.requires_grad for p in self.parameters())):
-            return None
-        from .lnn.native import load_lnn_extension  # the LNN package, imported only when needed
-        return load_lnn_extension()
-
-    def native_imagination_kernel(self, actor, s0: torch.Tensor):
-        """The native extension if :meth:`imagine` may be one kernel call, else None: as
-        :meth:`LNN.native_imagination_kernel <physmbrl.models.lnn.LNN.native_imagination_kernel>`,
-        the conditions of :meth:`_native_rollout_kernel` and a CPU start state that needs no
-        gradient (replay data)."""
-        if s0.requires_grad or not s0.is_cpu:
-            return None
-        return self._native_rollout_kernel(actor)
-
-    def native_behaviour_kernel(self, actor):
-        """As :meth:`DynamicsModel.native_behaviour_kernel`: the native kernel's
-        ``mlp_behaviour_learning`` with this (frozen) model bound, under the conditions of
-        :meth:`_native_rollout_kernel` (its start states are replay data)."""
-        ext = self._native_rollout_kernel(actor)
-        if ext is None:
-            return None
-        return functools.partial(ext.mlp_behaviour_learning, self.action_scale, list(self.net.parameters()))
-
-    def imagine(self, actor, s0: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """As :meth:`DynamicsModel.imagine`; one kernel call where :meth:`native_imagination_kernel`
-        allows (the actor's sampling is then the kernel's copy of the agent's ``Actor.sample``)."""
-        ext = self.native_imagination_kernel(actor, s0)
-        if ext is None:
-            return super().imagine(actor, s0, eps)
-        from .lnn.native import NativeMLPImagination
-        return NativeMLPImagination.apply(ext, self.action_scale, list(self.net.parameters()), actor.log_std_min,
-                                          actor.log_std_max, s0, eps, *actor.net.parameters())

@@ -34,18 +34,14 @@ def is_relu_mlp(net: nn.Module) -> bool:
 
 
 @torch.no_grad()
-def relu_mlp_l1_backward(net: nn.Sequential, x: torch.Tensor, target: torch.Tensor,
-                         native: bool = True) -> torch.Tensor:
+def relu_mlp_l1_backward(net: nn.Sequential, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean L1 loss ``|net(x) - target|.mean()`` and its parameter gradients in closed form.
 
     The gradients are *written* (not accumulated) into each parameter's ``.grad`` in place
     (created where it is None).  The math is exactly that of autograd (``d|e|/de =
     sign(e)``, 0 at 0; ReLU passes the gradient where its output is positive), only without
     the graph: at the paper's batch of 64 the per-op overhead of autograd is most of the
-    cost of a model-learning batch.  With ``native`` (default) it is one call of the native
-    kernel (``mlp_l1_backward`` of :mod:`physmbrl.models.lnn.native`) where that applies (CPU
-    float tensors of one dtype, contiguous ``.grad`` tensors, the kernel built), else the
-    torch ops below; the same numbers either way (the tests compare the two).
+    cost of a model-learning batch.
     """
     layers = [m for m in net if isinstance(m, nn.Linear)]
     for lin in layers:
@@ -53,11 +49,6 @@ def relu_mlp_l1_backward(net: nn.Sequential, x: torch.Tensor, target: torch.Tens
             lin.weight.grad = torch.empty_like(lin.weight)
         if lin.bias.grad is None:
             lin.bias.grad = torch.empty_like(lin.bias)
-    if native:
-        ext = _native_l1_kernel(x, target, layers)
-        if ext is not None:
-            params = [p for lin in layers for p in (lin.weight, lin.bias)]
-            return ext.mlp_l1_backward(x, target, params, [p.grad for p in params])
     hs = [x]
     h = x
     for i, lin in enumerate(layers):
@@ -76,15 +67,3 @@ def relu_mlp_l1_backward(net: nn.Sequential, x: torch.Tensor, target: torch.Tens
             g = torch.mm(g, lin.weight).mul_(inp > 0)
     return loss
 
-
-def _native_l1_kernel(x: torch.Tensor, target: torch.Tensor, layers: list[nn.Linear]):
-    """The native extension if ``mlp_l1_backward`` applies to these tensors, else None."""
-    if not x.is_cpu or x.dtype not in (torch.float32, torch.float64) or target.dtype != x.dtype:
-        return None
-    for lin in layers:
-        for p in (lin.weight, lin.bias):
-            if (p.dtype != x.dtype or p.grad.dtype != x.dtype or not p.is_cpu or not p.is_contiguous()
-                    or not p.grad.is_contiguous()):
-                return None
-    from .lnn.native import load_lnn_extension  # the LNN package, imported on first use
-    return load_lnn_extension()

@@ -15,9 +15,12 @@ One module per concept, read in this order:
 - :mod:`.config`     every hyperparameter (:class:`MBRLConfig`, importable without torch)
 - :mod:`.replay`     the replay buffer
 - :mod:`.networks`   actor, critic, lambda-return
-- :mod:`.optim`      flat parameter buffers and the lean fused AdamW step
-- :mod:`.agent`      :class:`MBRLAgent`: environment interaction, model learning, behaviour
-  learning, held-out errors, checkpoint state
+- :mod:`.optim`      flat parameter buffers
+- :mod:`.agent`      :class:`MBRLAgent`: the algorithm in plain torch (model learning, imagination,
+  lambda-returns, actor and critic losses, target copy); its batches run on a backend
+  (:mod:`physmbrl.backends`: ``"torch"`` or ``"native"``, the same numbers)
+- :mod:`.interaction` episodes, buffer filling, held-out errors (the agent's base class)
+- :mod:`.checkpoint` the agent's checkpoint state
 - :mod:`.loop`       :func:`train` (run directories, resume), :func:`evaluate`, :func:`load_run`
 - :mod:`.reference`  a paper-style implementation of the same updates (the tests' oracle)
 
@@ -48,9 +51,10 @@ _EXPORTS = {
     "config": ["MBRLConfig", "DTYPE_NAMES", "CHECKPOINT_FORMAT"],
     "replay": ["ReplayBuffer"],
     "networks": ["Actor", "Critic", "DeterministicPolicy", "lambda_returns", "lambda_returns_recursive"],
-    "optim": ["FlatParams", "lean_adamw_applies", "lean_adamw_step"],
-    "agent": ["MBRLAgent", "seed_for"],
-    "loop": ["train", "evaluate", "load_run", "load_policy", "LoadedRun"],
+    "optim": ["FlatParams"],
+    "agent": ["MBRLAgent"],
+    "interaction": ["seed_for"],
+    "loop": ["train", "evaluate", "load_run", "LoadedRun"],
     "reference": ["ReferenceMBRL"],
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
@@ -60,9 +64,6 @@ __all__ = sorted(_WHERE)
 def __getattr__(name: str):
     if name in _WHERE:
         return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
-    if name == "DTYPES":  # deprecated: the torch dtypes by name (use getattr(torch, cfg.dtype))
-        import torch
-        return {n: getattr(torch, n) for n in ("float64", "float32")}
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

@@ -1,8 +1,8 @@
-"""Optimiser internals: one flat parameter buffer per network and a lean fused AdamW step.
+"""One flat parameter buffer per network.
 
 At batch 64 a learning step is dominated by per-tensor overhead, not arithmetic: with each
 network's parameters in one contiguous buffer, gradient clipping and AdamW are a handful of
-ops per network instead of a few per parameter tensor.  Both give the same update as the
+ops per network instead of a few per parameter tensor.  It gives the same update as the
 stock ``clip_grad_norm_`` and ``AdamW.step()`` over the separate tensors (tested bitwise).
 """
 
@@ -51,31 +51,3 @@ class FlatParams:
         g.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
         return norm
 
-
-def lean_adamw_applies(opt: torch.optim.Optimizer) -> bool:
-    """True if :func:`lean_adamw_step` may replace ``opt.step()``: a fused AdamW, one
-    parameter per group, every group with the same hyperparameters, no amsgrad/maximize."""
-    if not isinstance(opt, torch.optim.AdamW):
-        return False
-    keys = ("lr", "betas", "eps", "weight_decay", "amsgrad", "maximize", "fused")
-    g0 = opt.param_groups[0]
-    return (bool(g0.get("fused")) and not g0["amsgrad"] and not g0["maximize"]
-            and all(len(g["params"]) == 1 and all(g[k] == g0[k] for k in keys) for g in opt.param_groups))
-
-
-def lean_adamw_step(opt: torch.optim.AdamW) -> None:
-    """Exactly ``opt.step()`` (the same fused kernel on the same state tensors) without the
-    Python bookkeeping of ``Optimizer.step`` (hooks, grouping, state lookups), which is not
-    small beside a batch-64 model step.  Falls back
-    to ``opt.step()`` until the optimiser's state exists (its first step creates it)."""
-    ps = [g["params"][0] for g in opt.param_groups]
-    state = [opt.state.get(p) for p in ps]
-    if not all(state):
-        opt.step()
-        return
-    g0 = opt.param_groups[0]
-    steps = [s["step"] for s in state]
-    torch._foreach_add_(steps, 1)
-    torch._fused_adamw_(ps, [p.grad for p in ps], [s["exp_avg"] for s in state], [s["exp_avg_sq"] for s in state],
-                        [], steps, amsgrad=False, lr=g0["lr"], beta1=g0["betas"][0], beta2=g0["betas"][1],
-                        weight_decay=g0["weight_decay"], eps=g0["eps"], maximize=False)

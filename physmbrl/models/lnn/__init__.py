@@ -10,8 +10,8 @@ paths below are built around.  The acceleration has two implementations of its m
   one autograd node with a hand-derived adjoint.  It runs on one of two kernels with the same
   formulas in the same order:
 
-  - :mod:`.native` + ``lnn_native.cpp`` (its parts in ``native_kernel/*.h``): the C++ kernel
-    (default; CPU, n <= 16 joints);
+  - :mod:`physmbrl.backends.native` (``kernel.cpp``, the LNN's parts in ``csrc/lnn/*.h``): the
+    C++ kernel (default; CPU, n <= 16 joints), reached through :meth:`LNN.compiled_kernel`;
   - :mod:`.torch_kernel`: pure torch, the fallback where no C++ compiler exists, and the
     line-by-line reference of the C++ kernel in the tests;
 
@@ -24,7 +24,7 @@ analysis (G(q) plots), not a form of the acceleration.
 
 Modules: :mod:`.model` (the :class:`LNN` module and its :class:`~physmbrl.models.base.DynamicsModel`
 interface), :mod:`.dissipative` (:class:`DLNN`: the LNN plus learned joint friction),
-:mod:`.torch_kernel`, :mod:`.native`, :mod:`.generic`.
+:mod:`.torch_kernel`, :mod:`.generic`.
 """
 
 from .generic import acceleration_generic, directional_derivatives, mass_matrix_coriolis_generic

@@ -17,16 +17,16 @@
   per joint, smoothed as the simulator's law (:mod:`physmbrl.friction`) with the same
   ``coulomb_smoothing``.
 
-The dissipation enters as a torque, so the LNN's acceleration (native or pure torch, the fast
+The dissipation enters as a torque, so the LNN's acceleration (compiled or pure torch, the fast
 path's closed-form M, C and dV/dq) is reused unchanged with tau + tau_dissipation, and its
-adjoint carries the gradient back to the D-net through tau.  The native kernel computes the
-same dissipation torque and its adjoint inside its whole-step calls (the RK2 step as one
-autograd node, the whole-step L1 gradient, the chunked model learning, the whole imagined
-rollout; its Config's ``dissipation`` fields, the parameters of :meth:`dissipation_params`
-after the L-net's and V-net's), so a DLNN trains at about an LNN's speed.  Without the native
-kernel (``kernel="torch"``, no compiler), with a custom ``d_net``, or with
-``native_dissipation = False``, each RK2 step is composed of accelerations under autograd with
-the torch dissipation torque: the same numbers (the tests compare the two), several times
+adjoint carries the gradient back to the D-net through tau.  The compiled kernel
+(:mod:`physmbrl.backends.native`) computes the same dissipation torque and its adjoint inside
+its whole-step calls (the RK2 step as one autograd node, the whole-step L1 gradient, the chunked
+model learning, the whole imagined rollout; its Config's ``dissipation`` fields, the parameters
+of :meth:`dissipation_params` after the L-net's and V-net's), so a DLNN trains at about an
+LNN's speed.  Without it (``kernel="torch"``, no compiler), with a custom ``d_net``, or with
+``compiled_dissipation = False``, each RK2 step is composed of accelerations under autograd
+with the torch dissipation torque: the same numbers (the tests compare the two), several times
 slower.  The plain LNN is untouched: it is a different class, and its Config has no dissipation.
 """
 
@@ -79,17 +79,17 @@ class DLNN(LNN):
         else:
             self.d_raw = nn.Parameter(torch.full((n,), JOINT_SHIFT))
         self.coulomb_raw = nn.Parameter(torch.full((n,), DIAGONAL_SHIFT)) if coulomb else None
-        # The native whole-step calls compute the dissipation (the standard D-net or the joint
+        # The compiled whole-step calls compute the dissipation (the standard D-net or the joint
         # coefficients); False: every RK2 step composed under autograd (the reference path).
-        self.native_dissipation = True
+        self.compiled_dissipation = True
         self.to(dtype)
 
-    # -- the native kernel's whole-step calls, with the dissipation ------------------------------
+    # -- the compiled kernel's whole-step calls, with the dissipation ----------------------------
     def dissipation_params(self) -> list[Tensor]:
         """D's parameters (the D-net's, or d_raw), then the Coulomb coefficients' (if any): the
-        order the native kernel takes them in, after :meth:`lagrangian_params`."""
+        order the compiled kernel takes them in, after :meth:`lagrangian_params`."""
         if not self._standard_d_net:
-            raise ValueError("a custom d_net has no native kernel parameters")
+            raise ValueError("a custom d_net has no compiled kernel parameters")
         ps = list(self.d_net.parameters()) if self.dissipation == "full" else [self.d_raw]
         return ps + ([self.coulomb_raw] if self.coulomb_raw is not None else [])
 
@@ -98,21 +98,10 @@ class DLNN(LNN):
             return self.lagrangian_params()
         return [*self.lagrangian_params(), *self.dissipation_params()]
 
-    def _configure_native(self, config) -> None:
-        if self._standard_d_net:
-            config.dissipation = 1 if self.dissipation == "full" else 2
-            config.coulomb = self.coulomb_raw is not None
-            config.coulomb_eps = self.coulomb_smoothing
-            config.diagonal_shift = DIAGONAL_SHIFT
-
-    def _native_dissipation(self) -> bool:
-        return self._standard_d_net and self.native_dissipation
-
-    def native_step_kernel(self):
-        return super().native_step_kernel() if self._native_dissipation() else None
-
-    def direct_native_kernel(self):
-        return super().direct_native_kernel() if self._native_dissipation() else None
+    def compiled_step_kernel(self):
+        """The LNN's whole-step kernel, with this DLNN's dissipation inside (standard D-net and
+        ``compiled_dissipation``), else None."""
+        return super().compiled_step_kernel() if self._standard_d_net and self.compiled_dissipation else None
 
     # -- dissipation -----------------------------------------------------------------------
     def dissipation_factor(self, q: Tensor) -> Tensor:

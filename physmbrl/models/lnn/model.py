@@ -22,8 +22,6 @@ How q'' is computed: see the package docstring (:mod:`physmbrl.models.lnn`).
 
 from __future__ import annotations
 
-import functools
-import warnings
 from typing import Callable, Sequence
 
 import numpy as np
@@ -33,10 +31,8 @@ from torch import Tensor, nn
 
 from ...integrators import RALSTON_ALPHA, ralston_step  # noqa: F401 (RALSTON_ALPHA re-exported)
 from ...observation import ObservationCodec
-from ..base import DynamicsModel, bound_gradients
-from ..mlp import is_relu_mlp
+from ..base import DynamicsModel
 from .generic import acceleration_generic, directional_derivatives
-from .native import NativeAcceleration, NativeImagination, NativeStep, native_kernel, step_l1_loss_backward
 from .torch_kernel import TorchAcceleration, TorchKernelLayout
 
 DERIVATIVES = ("fast", "generic")
@@ -80,22 +76,17 @@ class LNN(DynamicsModel):
     derivatives : "fast" (default for the standard MLPs: closed-form derivatives, the whole
         acceleration or step one autograd node with a hand-written backward) or "generic"
         (``torch.func.jvp`` on the networks; forced when l_net or v_net is given).
-    kernel : how the fast path runs: "auto" (default: the native C++ kernel if it builds,
-        else pure torch), "native" (raise :class:`physmbrl.errors.CompilationError` if it
-        cannot be built) or "torch" (the pure-torch kernel).  Same math either way.
-    compile : deprecated, ignored (the torch.compile path was removed: the native kernel is
-        the fast path); ``True`` warns.
-
-    ``direct_native`` (attribute, default True): :meth:`l1_loss_backward` and :meth:`imagine`
-    call the native kernel directly where they can; False gives the step-by-step autograd
-    versions (the same numbers; the tests compare the two).
+    kernel : how the fast path runs: "auto" (default: the compiled kernel of
+        :mod:`physmbrl.backends.native` if it builds, else pure torch), "native" (raise
+        :class:`physmbrl.errors.CompilationError` if it cannot be built) or "torch" (the
+        pure-torch kernel, :mod:`.torch_kernel`).  Same math either way.
     """
 
     def __init__(self, system, hidden: Sequence[int] = (64, 64), dtype: torch.dtype = torch.float64,
                  dt: float | None = None, diag_eps: float = DEFAULT_DIAG_EPS,
                  l_net: Callable[[Tensor], Tensor] | None = None,
                  v_net: Callable[[Tensor], Tensor] | None = None,
-                 derivatives: str = "fast", compile: bool = False, kernel: str = "auto", **kw):
+                 derivatives: str = "fast", kernel: str = "auto", **kw):
         super().__init__()
         if kw:
             raise TypeError(f"LNN got unexpected options: {sorted(kw)}")
@@ -106,11 +97,7 @@ class LNN(DynamicsModel):
             raise ValueError(f"derivatives must be one of {DERIVATIVES}, got {derivatives!r}")
         if kernel not in KERNELS:
             raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-        if compile:
-            warnings.warn("LNN(compile=True) is deprecated and has no effect: the torch.compile path "
-                          "was removed; the native kernel is the fast path", FutureWarning, stacklevel=2)
         self.kernel = kernel
-        self.direct_native = True
         self.system = system
         self.codec = ObservationCodec(system)
         n = int(system.n)
@@ -169,10 +156,10 @@ class LNN(DynamicsModel):
                                                                  dtype=dtype), persistent=False)
         self.to(dtype)
 
-    def __getstate__(self):  # the native handle is a pybind object: rebuilt lazily after a copy
+    def __getstate__(self):  # the compiled kernel's handle is a pybind object: rebuilt lazily after a copy
         state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
         state = dict(state)
-        state.pop("_native", None)
+        state.pop("_compiled", None)
         return state
 
     @property
@@ -185,49 +172,28 @@ class LNN(DynamicsModel):
         return [*self.l_net.parameters(), *self.v_net.parameters()]
 
     def kernel_params(self) -> list[Tensor]:
-        """The parameters the native step, rollout and learning calls take: the L-net's and the
+        """The parameters the compiled step, rollout and learning calls take: the L-net's and the
         V-net's (:meth:`lagrangian_params`), and a subclass's after them (the DLNN's dissipation)."""
         return self.lagrangian_params()
 
-    def _configure_native(self, config) -> None:
-        """Set a subclass's fields of the kernel's Config (the LNN's: none)."""
-
-    def _native_handle(self):
-        """(extension module, its Config for this model) or None for the pure-torch kernel."""
+    def compiled_kernel(self):
+        """The compiled kernel of this layout (:class:`physmbrl.backends.native.nodes.LNNKernel`:
+        the extension and its Config), or None for the pure-torch kernel (``kernel="torch"``,
+        custom networks, more than 16 joints, not on the CPU, or no compiler)."""
         if (self.kernel == "torch" or not self._standard_l_net or not self._standard_v_net
                 or self.n > MAX_NATIVE_JOINTS or not self.action_to_torque.is_cpu):
             return None  # the kernel is CPU-only
-        handle = self.__dict__.get("_native")
+        handle = self.__dict__.get("_compiled")
         if handle is None:
-            handle = native_kernel(self.kernel == "native", self.n, self._prismatic_idx.tolist(),
-                                   self._revolute_idx.tolist(), len(self.hidden), self.diag_eps,
-                                   self._tril_rows, self._tril_cols)
-            if handle:
-                self._configure_native(handle[1])
-            self.__dict__["_native"] = handle = handle or False
+            from ...backends.native.nodes import lnn_kernel  # the extension, imported on first use
+            self.__dict__["_compiled"] = handle = lnn_kernel(self, required=self.kernel == "native") or False
         return handle or None
 
-    def native_step_kernel(self):
-        """The native handle that :meth:`forward` runs the whole RK2 step on (one autograd
+    def compiled_step_kernel(self):
+        """The compiled kernel that :meth:`forward` runs the whole RK2 step on (one autograd
         node), or None: then the step is composed of :meth:`acceleration` calls (which a
         subclass may extend, as the DLNN does with its dissipation)."""
-        return self._native_handle()
-
-    def direct_native_kernel(self):
-        """The native handle that :meth:`l1_loss_backward` and :meth:`imagine` call directly,
-        or None (``direct_native`` off, the generic path, or no native kernel)."""
-        if not self.direct_native or self.derivatives != "fast":
-            return None
-        return self._native_handle()
-
-    def native_imagination_kernel(self, actor, s0: Tensor):
-        """The native handle if :meth:`imagine` may be one kernel call, else None: it needs a
-        frozen LNN (behaviour learning), a ReLU-MLP actor (``actor.net``), a start state that
-        needs no gradient (replay data) and :meth:`direct_native_kernel`."""
-        if (s0.requires_grad or not is_relu_mlp(getattr(actor, "net", None))
-                or any(p.requires_grad for p in self.parameters())):
-            return None
-        return self.direct_native_kernel()
+        return self.compiled_kernel()
 
     def _torch_kernel_layout(self) -> TorchKernelLayout:
         return TorchKernelLayout(self.n, self.n_p, self.n_r, len(self.hidden), self.diag_eps,
@@ -321,9 +287,9 @@ class LNN(DynamicsModel):
             n = self.n
             out = self._acceleration_fast(q.reshape(-1, n), v.reshape(-1, n), tau.reshape(-1, n))
             return out.reshape(q.shape)
-        native = self._native_handle()
-        if native is not None:
-            return NativeAcceleration.apply(*native, q, v, tau, *self.lagrangian_params())
+        kernel = self.compiled_kernel()
+        if kernel is not None:
+            return kernel.acceleration(q, v, tau, self.lagrangian_params())
         return TorchAcceleration.apply(self._torch_kernel_layout(), q, v, tau, *self.lagrangian_params())
 
     def step(self, q: Tensor, v: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
@@ -340,54 +306,9 @@ class LNN(DynamicsModel):
         if obs.dim() != 2 and self.derivatives == "fast":  # any leading dimensions: one batch
             out = self.forward(obs.reshape(-1, obs.shape[-1]), action.reshape(-1, action.shape[-1]))
             return out.reshape(*obs.shape[:-1], out.shape[-1])
-        native = self.native_step_kernel() if self.derivatives == "fast" and obs.is_cpu else None
-        if native is not None:
-            return NativeStep.apply(*native, self.action_to_torque, self.dt, obs, action, *self.kernel_params())
+        kernel = self.compiled_step_kernel() if self.derivatives == "fast" and obs.is_cpu else None
+        if kernel is not None:
+            return kernel.step(self.action_to_torque, self.dt, obs, action, self.kernel_params())
         q, v = self.state_from_obs(obs)
         q1, v1 = self.step(q, v, self.torques(action))
         return self.obs_from_state(q1, v1)
-
-    # -- the DynamicsModel interface, with the native kernel called directly ----------------
-    def l1_loss_backward(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
-        """As :meth:`DynamicsModel.l1_loss_backward`.  On the native kernel (see
-        :meth:`direct_native_kernel`) the step's forward and adjoint are called directly,
-        without an autograd graph; every parameter but the V-net's output bias (which gets no
-        gradient) is written, whether or not it requires a gradient."""
-        native = self.direct_native_kernel()
-        if native is None:
-            return super().l1_loss_backward(obs, action, next_obs)
-        return step_l1_loss_backward(*native, self.action_to_torque, self.dt, self.kernel_params(), obs, action,
-                                next_obs)
-
-    def native_learning_kernel(self):
-        """As :meth:`DynamicsModel.native_learning_kernel`: the native kernel's
-        ``lnn_model_learning`` (the loss of :meth:`l1_loss_backward`), with this LNN's
-        parameters and gradients bound, where :meth:`direct_native_kernel` allows."""
-        native = self.direct_native_kernel()
-        if native is None:
-            return None
-        ext, config = native
-        return functools.partial(ext.lnn_model_learning, config, self.action_to_torque, self.dt,
-                                 *bound_gradients(self.kernel_params()))
-
-    def native_behaviour_kernel(self, actor):
-        """As :meth:`DynamicsModel.native_behaviour_kernel`: the native kernel's
-        ``lnn_behaviour_learning`` with this (frozen) model bound, where a rollout could be one
-        kernel call (:meth:`native_imagination_kernel`)."""
-        if not is_relu_mlp(getattr(actor, "net", None)) or any(p.requires_grad for p in self.parameters()):
-            return None
-        native = self.direct_native_kernel()
-        if native is None:
-            return None
-        ext, config = native
-        return functools.partial(ext.lnn_behaviour_learning, config, self.action_to_torque, self.dt,
-                                 self.kernel_params())
-
-    def imagine(self, actor, s0: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
-        """As :meth:`DynamicsModel.imagine`; one kernel call where :meth:`native_imagination_kernel`
-        allows (the actor's sampling is then the kernel's copy of the agent's ``Actor.sample``)."""
-        native = self.native_imagination_kernel(actor, s0)
-        if native is None:
-            return super().imagine(actor, s0, eps)
-        return NativeImagination.apply(*native, self.action_to_torque, self.dt, self.kernel_params(),
-                                       actor.log_std_min, actor.log_std_max, s0, eps, *actor.net.parameters())

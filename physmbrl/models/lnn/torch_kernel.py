@@ -1,7 +1,7 @@
 """The LNN's fast path in pure torch: the closed-form acceleration and its hand-derived adjoint.
 
-The fallback where the native kernel cannot be built (no C++ compiler), and the line-by-line
-reference of ``lnn_native.cpp``, which computes the same quantities in the same order.
+The fallback where the compiled kernel cannot be built (no C++ compiler), and the line-by-line
+reference of ``physmbrl/backends/native/kernel.cpp``, which computes the same quantities in the same order.
 
 The acceleration q'' = M^{-1}(tau + d(T - V)/dq - Mdot v), with T = 1/2 v^T M v, M = L L^T
 and Mdot = Ldot L^T + L Ldot^T, needs only three passes through the two softplus MLPs, each a

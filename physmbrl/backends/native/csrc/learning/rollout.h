@@ -1,7 +1,7 @@
-// Part of the native kernel's single extension module (../lnn_native.cpp): each header is
+// Part of the native kernel's single extension module (../../kernel.cpp): each header is
 // included once, in order, into that one translation unit (hence the unnamed namespace).
 #pragma once
-#include "mlp_step.h"
+#include "../networks/mlp_step.h"
 
 namespace {
 

@@ -1,4 +1,4 @@
-// Part of the native kernel's single extension module (../lnn_native.cpp): each header is
+// Part of the native kernel's single extension module (../../kernel.cpp): each header is
 // included once, in order, into that one translation unit (hence the unnamed namespace).
 #pragma once
 #include "workspace.h"

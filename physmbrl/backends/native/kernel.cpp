@@ -33,36 +33,36 @@
 // Parameters arrive in the order of LNN.kernel_params(): W_0, b_0, ..., W_K, b_K of the L-net,
 // then of the V-net; an actor's or a ReLU MLP's as W_0, b_0, ... of its Linear layers.
 //
-// One extension module, one translation unit; its parts live in native_kernel/, one concept per
+// One extension module, one translation unit; its parts live in csrc/<group>/, one concept per
 // header, included below in dependency order (each header also includes the one it builds on):
-//   infrastructure  blas.h (matrix products), workspace.h (one buffer per call), threads.h (row
+//   csrc/infra/     blas.h (matrix products), workspace.h (one buffer per call), threads.h (row
 //                   chunks), elementwise.h (scalar and SIMD activations), inputs.h (checked tensors,
 //                   dense layers);
-//   physics         config.h (the LNN's layout), acceleration.h (q'' and its adjoint), dissipation.h
+//   csrc/lnn/       config.h (the LNN's layout), acceleration.h (q'' and its adjoint), dissipation.h
 //                   (the DLNN's tau_D), lnn_step.h (the Ralston RK2 step in observation space);
-//   networks        mlp.h (ReLU MLP), actor.h (tanh-Gaussian actor), mlp_step.h (the DNN's step);
-//   learning        rollout.h (an imagined rollout and its adjoint), tensor_calls.h (the tensor-level
+//   csrc/networks/  mlp.h (ReLU MLP), actor.h (tanh-Gaussian actor), mlp_step.h (the DNN's step);
+//   csrc/learning/  rollout.h (an imagined rollout and its adjoint), tensor_calls.h (the tensor-level
 //                   functions), model_learning.h (chunks of model batches, AdamW), behaviour_heads.h
 //                   (lambda-returns and losses), behaviour_learning.h (chunks of behaviour batches).
 // This file binds them to Python.
 
-#include "native_kernel/blas.h"
-#include "native_kernel/workspace.h"
-#include "native_kernel/threads.h"
-#include "native_kernel/elementwise.h"
-#include "native_kernel/inputs.h"
-#include "native_kernel/config.h"
-#include "native_kernel/acceleration.h"
-#include "native_kernel/dissipation.h"
-#include "native_kernel/lnn_step.h"
-#include "native_kernel/mlp.h"
-#include "native_kernel/actor.h"
-#include "native_kernel/mlp_step.h"
-#include "native_kernel/rollout.h"
-#include "native_kernel/tensor_calls.h"
-#include "native_kernel/model_learning.h"
-#include "native_kernel/behaviour_heads.h"
-#include "native_kernel/behaviour_learning.h"
+#include "csrc/infra/blas.h"
+#include "csrc/infra/workspace.h"
+#include "csrc/infra/threads.h"
+#include "csrc/infra/elementwise.h"
+#include "csrc/infra/inputs.h"
+#include "csrc/lnn/config.h"
+#include "csrc/lnn/acceleration.h"
+#include "csrc/lnn/dissipation.h"
+#include "csrc/lnn/lnn_step.h"
+#include "csrc/networks/mlp.h"
+#include "csrc/networks/actor.h"
+#include "csrc/networks/mlp_step.h"
+#include "csrc/learning/rollout.h"
+#include "csrc/learning/tensor_calls.h"
+#include "csrc/learning/model_learning.h"
+#include "csrc/learning/behaviour_heads.h"
+#include "csrc/learning/behaviour_learning.h"
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "physmbrl: native LNN acceleration (closed form) and its adjoint, the LNN step, imagined rollouts, "

@@ -1,0 +1,50 @@
+"""How fast the agent learns, behind one object: the ``"torch"`` or the ``"native"`` backend.
+
+The agent (:class:`physmbrl.agents.mbrl.agent.MBRLAgent`) holds the paper's algorithm in plain
+torch and asks its backend, by name (``MBRLConfig.backend``), for the functions that run a chunk
+of model-learning or behaviour-learning batches::
+
+    backend = make_backend("native", agent)
+    run = backend.model_learning()           # once per learn_model call
+    losses, ok = run(O, A, R, O1)            # k batches: losses (k, 2), ok (k,)
+    run = backend.behaviour_learning()       # once per learn_behaviour call
+    losses, ok = run(S0, EPS)
+
+- :mod:`.torch` (:class:`~.torch.TorchBackend`): the reference, one ``agent.model_step`` /
+  ``agent.behaviour_step`` per batch, plain autograd, the LNN on its pure-torch kernel.
+- :mod:`.native` (:class:`~.native.NativeBackend`): the C++ kernel, the same numbers (the tests
+  compare the two to 1e-12 in float64): closed-form gradients, whole rollouts as one autograd
+  node, whole chunks of batches in one call.
+
+``"auto"`` (the config's default) resolves to ``"native"`` where the kernel builds, else to
+``"torch"`` with one warning (:func:`resolve`); the agent records the resolved name in its config.
+"""
+
+from __future__ import annotations
+
+BACKENDS = ("torch", "native")
+CHOICES = ("auto", *BACKENDS)
+
+
+def resolve(name: str) -> str:
+    """``"torch"`` or ``"native"``; ``"auto"``: native where the kernel builds, else torch (the
+    loader warns once why).  ``"native"`` where it cannot be built raises
+    :class:`~physmbrl.errors.CompilationError`."""
+    if name not in CHOICES:
+        raise ValueError(f"backend must be one of {', '.join(CHOICES)}, got {name!r}")
+    if name == "torch":
+        return name
+    from .native.build import load_extension
+
+    ok = load_extension(required=name == "native") is not None
+    return "native" if ok else "torch"
+
+
+def make_backend(name: str, agent):
+    """The backend ``name`` (``"torch"`` or ``"native"``, see :func:`resolve`) of ``agent``."""
+    name = resolve(name)
+    if name == "native":
+        from .native import NativeBackend
+        return NativeBackend(agent)
+    from .torch import TorchBackend
+    return TorchBackend(agent)
