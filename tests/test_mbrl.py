@@ -13,7 +13,9 @@ import pytest
 import torch
 
 from physmbrl.agents.mbrl import (MBRLAgent, MBRLConfig, ReplayBuffer, lambda_returns, lambda_returns_recursive,
-                                  lean_adamw_applies, lean_adamw_step, load_policy, load_run, train)
+                                  load_run, train)
+from physmbrl.analysis.policies import load_policy
+from physmbrl.backends.native.adamw import lean_adamw_applies, lean_adamw_step
 from physmbrl.agents.mbrl.reference import ReferenceMBRL
 from physmbrl.models.base import DynamicsModel
 from physmbrl.runlog import RunDir
@@ -25,6 +27,13 @@ TINY = dict(random_episodes=1, model_batches=20, behaviour_batches=3, episode_le
             model_hidden=(16, 16), reward_hidden=(16, 16), target_update_every=2,
             dtype="float64")  # these tests compare with float64 references (the default is float32)
 TIME_COLUMNS = {"wall_time", "model_time", "behaviour_time", "env_time"}
+
+
+def need_native():
+    from physmbrl.backends.native.build import build_error, load_extension
+
+    if load_extension() is None:
+        pytest.skip(f"no native kernel here: {build_error()}")
 
 
 def tiny(model="dnn", urdf="pendulum", **kw):
@@ -77,7 +86,7 @@ def test_actor_gradient_flows_through_imagined_trajectory(model):
     def actor_grad():
         for p in ag.actor.parameters():
             p.grad.zero_()
-        critic_loss, actor_loss = ag.behaviour_losses(s0, eps)
+        critic_loss, actor_loss = ag.behaviour_losses(*ag.imagine(s0, eps))
         actor_loss.backward()
         return torch.cat([p.grad.reshape(-1) for p in ag.actor.parameters()]).norm()
 
@@ -93,7 +102,7 @@ def test_gradient_routing():
     ag.dynamics.requires_grad_(False)
     ag.reward_model.requires_grad_(False)
     s0, eps = ag.replay.obs[:8], torch.randn(4, 8, 1, dtype=torch.float64)
-    critic_loss, actor_loss = ag.behaviour_losses(s0, eps)
+    critic_loss, actor_loss = ag.behaviour_losses(*ag.imagine(s0, eps))
     actor_p, critic_p = list(ag.actor.parameters()), list(ag.critic.parameters())
     g = torch.autograd.grad(critic_loss, actor_p + critic_p, allow_unused=True, retain_graph=True)
     assert all(x is None for x in g[:len(actor_p)]) and all(x is not None for x in g[len(actor_p):])
@@ -102,25 +111,30 @@ def test_gradient_routing():
     assert not any(p.requires_grad for p in ag.critic_target.parameters())
 
 
+@pytest.mark.parametrize("backend", ["torch", "native"])
 @pytest.mark.parametrize("model", ["dnn", "lnn"])
-def test_updates_equal_paper_style_reference(model):
-    """Model and behaviour updates (incl. target copies) equal the straightforward implementation."""
+def test_updates_equal_paper_style_reference(model, backend):
+    """Model and behaviour updates (incl. target copies) equal the straightforward implementation:
+    the agent's own steps (plain torch: the torch backend) and the native backend's per-batch steps."""
+    if backend == "native":
+        need_native()
     ag = MBRLAgent(tiny(model, urdf="acrobot", horizon=16, actor_hidden=(256, 256), critic_hidden=(256, 256),
-                        model_hidden=(64, 64), reward_hidden=(64, 64)))
+                        model_hidden=(64, 64), reward_hidden=(64, 64), backend=backend))
     ag.collect_random()
+    steps = ag.backend if backend == "native" else ag
     ref = ReferenceMBRL(ag)
     g = torch.Generator().manual_seed(1)
     for _ in range(3):
         idx = torch.randint(len(ag.replay), (64,), generator=g)
         batch = [ag.replay.obs[idx], ag.replay.action[idx], ag.replay.reward[idx], ag.replay.next_obs[idx]]
-        x, y = ag.model_step(*batch), ref.model_step(*batch)
+        x, y = steps.model_step(*batch), ref.model_step(*batch)
         assert float(x[0]) == pytest.approx(y[0], abs=1e-13) and float(x[1]) == pytest.approx(y[1], abs=1e-13)
     ag.dynamics.requires_grad_(False)
     ag.reward_model.requires_grad_(False)
     for _ in range(5):  # target_update_every = 2: two target copies
         idx = torch.randint(len(ag.replay), (64,), generator=g)
         eps = torch.randn(16, 64, 1, generator=g, dtype=torch.float64)
-        x, y = ag.behaviour_step(ag.replay.obs[idx], eps), ref.behaviour_step(ag.replay.obs[idx], eps)
+        x, y = steps.behaviour_step(ag.replay.obs[idx], eps), ref.behaviour_step(ag.replay.obs[idx], eps)
         assert x[2] and y[2]
         assert float(x[0]) == pytest.approx(y[0], rel=1e-11) and float(x[1]) == pytest.approx(y[1], rel=1e-11)
     for mine, theirs in [(ag.dynamics, ref.dynamics), (ag.reward_model, ref.reward_model), (ag.actor, ref.actor),
@@ -134,11 +148,8 @@ def test_updates_equal_paper_style_reference(model):
 def test_native_imagination_matches_step_by_step(system):
     """An imagined LNN rollout as one native node against the step-by-step autograd loop:
     states, log pi and the actor's gradients, with some log stds clamped at both bounds."""
-    from physmbrl.models.lnn.native import load_lnn_extension
-
-    if load_lnn_extension() is None:
-        pytest.skip("no native kernel here")
-    ag = MBRLAgent(MBRLConfig(urdf=system, model="lnn", random_episodes=1, seed=3, dtype="float64"))
+    need_native()
+    ag = MBRLAgent(MBRLConfig(urdf=system, model="lnn", random_episodes=1, seed=3, dtype="float64", backend="native"))
     ag.collect_random()
     m = ag.action_dim
     with torch.no_grad():  # spread log std over rows: some below -20, some above 2, most inside
@@ -151,12 +162,11 @@ def test_native_imagination_matches_step_by_step(system):
     assert bool((raw < -20).any()) and bool((raw > 2).any()) and 0.3 < float(inside) < 0.95
     eps = torch.randn(16, 64, ag.action_dim, generator=g, dtype=ag.dtype)
     ag.dynamics.requires_grad_(False)
-    assert ag.dynamics.native_imagination_kernel(ag.actor, s0) is not None
+    assert ag.backend._lnn() is not None
     out = {}
     for native in (True, False):
-        ag.dynamics.direct_native = native
         ag.flat["actor"].zero_grad()
-        S, logp = ag.imagine(s0, eps)
+        S, logp = ag.backend.imagine(s0, eps) if native else ag.imagine(s0, eps)
         w = torch.randn(S.shape, dtype=S.dtype, generator=torch.Generator().manual_seed(2))
         wl = torch.randn(logp.shape, dtype=S.dtype, generator=torch.Generator().manual_seed(3))
         ((S[1:] * w[1:]).sum() + (logp * wl).sum()).backward()
@@ -164,28 +174,28 @@ def test_native_imagination_matches_step_by_step(system):
     for a, b in zip(out[True], out[False]):
         assert float((a - b).abs().max()) <= 1e-10 * max(1.0, float(b.abs().max()))
     assert float(out[True][2].abs().max()) > 0
+    assert S.grad_fn.name() != "NativeImaginationBackward"  # the agent's own loop: step by step
     ag.dynamics.requires_grad_(True)  # model learning: the step-by-step path (LNN gradients)
-    assert ag.dynamics.native_imagination_kernel(ag.actor, s0) is None
+    S, _ = ag.backend.imagine(s0, eps)
+    assert "NativeImagination" not in S.grad_fn.name()
 
 
 def test_direct_native_lnn_model_batch_equals_autograd():
     """Model batches calling the LNN kernel directly (no autograd graph) give the same losses
     and parameters as ``(dynamics(o, a) - o1).abs().mean().backward()`` batches."""
-    from physmbrl.models.lnn.native import load_lnn_extension
-
-    if load_lnn_extension() is None:
-        pytest.skip("no native kernel here")
+    need_native()
     agents = []
     for direct in (True, False):
-        ag = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", random_episodes=1, seed=5, dtype="float64"))
+        ag = MBRLAgent(MBRLConfig(urdf="cartpole", model="lnn", random_episodes=1, seed=5, dtype="float64",
+                                  backend="native"))
         ag.collect_random()
-        ag.dynamics.direct_native = direct
+        ag.backend.direct = direct
         agents.append(ag)
-    assert agents[0].dynamics.direct_native_kernel() is not None and agents[1].dynamics.direct_native_kernel() is None
+    assert agents[0].backend._lnn() is not None and agents[1].backend._lnn() is None
     g = torch.Generator().manual_seed(0)
     for _ in range(5):
         idx = torch.randint(len(agents[0].replay), (64,), generator=g)
-        res = [ag.model_step(ag.replay.obs[idx], ag.replay.action[idx], ag.replay.reward[idx],
+        res = [ag.backend.model_step(ag.replay.obs[idx], ag.replay.action[idx], ag.replay.reward[idx],
                              ag.replay.next_obs[idx]) for ag in agents]
         assert float(res[0][0]) == pytest.approx(float(res[1][0]), rel=1e-13, abs=0)
     p0, p1 = agents[0].flat["dynamics"].param.detach(), agents[1].flat["dynamics"].param.detach()
@@ -256,12 +266,14 @@ def test_non_finite_batches_are_skipped_and_counted():
     assert np.isnan(b["actor_loss"])
 
 
-@pytest.mark.parametrize("native", [True, False])
-def test_a_skipped_model_batch_stays_out_of_the_logged_losses(native):
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_a_skipped_model_batch_stays_out_of_the_logged_losses(backend):
     """One non-finite transition spoils the few batches that draw it: they are skipped, and the
     episode's logged losses are the mean of the applied batches (finite), as in behaviour learning."""
-    ag = MBRLAgent(tiny(model_batch_size=4))
-    ag.native_model = native
+    if backend == "native":
+        need_native()
+    ag = MBRLAgent(tiny(model_batch_size=4, backend=backend))
+    native = backend == "native"
     ag.collect_random()
     ag.replay.reward[0] = float("nan")
     step, seen = ag.model_step, []
@@ -345,7 +357,8 @@ def test_resume_after_sigkill_via_cli(tmp_path, model):
 
 def test_load_policy_is_differentiable_and_eval_runs(tmp_path):
     train(tiny(episodes=1), tmp_path / "run", progress=False)
-    system, policy = load_policy(tmp_path / "run" / "checkpoint.pt")
+    system, policy, method = load_policy(tmp_path / "run")
+    assert method == "mbrl-dnn"
     obs = torch.tensor([[1.0, 0.0, 0.5], [-1.0, 0.1, 0.0]], dtype=torch.float64, requires_grad=True)
     a = policy(obs)
     assert a.shape == (2, 1) and system.name == "pendulum"
