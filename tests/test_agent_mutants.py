@@ -55,7 +55,7 @@ def test_learn_model_runs_the_batches_asked_and_reports_their_mean(model):
     """Kills learn_model mutants: chunk bound N+start, losses in float32 or in the wrong column
     or row, mean over the wrong axis, dynamics loss reported as the reward loss, progress None."""
     ag = _agent(model)
-    ag.native_model = False  # the per-batch path (the native chunks: test_native_model_learning.py)
+    ag.backend.model_chunks = False  # the per-batch path (the native chunks: test_native_model_learning.py)
     calls, seen = _record(ag, "model_step"), _progress(ag)
     m = ag.learn_model(5, chunk=2)
     assert len(calls) == 5 and seen == [2, 2, 1]
@@ -93,7 +93,7 @@ def test_learn_behaviour_reports_the_mean_of_its_good_batches_and_counts_the_res
     ok_mask index, a failed batch counted as good (ok = True) or its NaN losses replaced by
     None, the running total overwritten, critic_updates counted down, EPS in float32."""
     ag = _agent()
-    ag.native_behaviour = False  # the per-batch loop (the native chunks' bookkeeping: test_native_behaviour_learning)
+    ag.backend.behaviour_chunks = False  # the per-batch loop (the native chunks' bookkeeping: test_native_behaviour_learning)
     calls, seen = _record(ag, "behaviour_step", fail_on=(1,)), _progress(ag)
     b = ag.learn_behaviour(5, chunk=2)
     assert len(calls) == 5 and seen == [2, 2, 1]

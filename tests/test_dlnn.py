@@ -77,7 +77,7 @@ def test_frictionless_dlnn_is_the_lnn(rough_acrobot):
 
 @pytest.mark.parametrize("dissipation", ["full", "joint"])
 def test_native_and_torch_kernels_agree_with_gradients_and_finite_differences(rough_acrobot, dissipation):
-    from physmbrl.models.lnn.native import load_lnn_extension
+    from physmbrl.backends.native.build import load_extension
 
     s = rough_acrobot
     rng = np.random.default_rng(2)
@@ -90,7 +90,7 @@ def test_native_and_torch_kernels_agree_with_gradients_and_finite_differences(ro
         with torch.no_grad():  # a D that depends on q, not the constant it starts from
             for p in m.parameters():
                 p.add_(0.1 * torch.randn_like(p))
-    if load_lnn_extension() is None:
+    if load_extension() is None:
         models.pop("native")
     grads = {}
     for kernel, m in models.items():

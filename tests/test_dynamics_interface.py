@@ -13,7 +13,7 @@ from conftest import load
 from physmbrl.agents.mbrl import Actor
 from physmbrl.models import DNN, DynamicsModel
 from physmbrl.models.lnn import LNN
-from physmbrl.models.lnn.native import build_error, load_lnn_extension
+from physmbrl.models.lnn.native import build_error, load_extension
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)
@@ -51,7 +51,7 @@ def make(kind, s):
     if kind == "dnn":
         return DNN(s)
     if kind == "lnn-native":
-        if load_lnn_extension() is None:
+        if load_extension() is None:
             pytest.skip(f"no native kernel here: {build_error()}")
         return LNN(s, kernel="native")
     if kind == "lnn-torch":
@@ -194,7 +194,7 @@ def test_imagine_equals_the_step_by_step_loop(kind, frozen):
     model.requires_grad_(not frozen)
     if isinstance(model, (LNN, DNN)):
         native = model.native_imagination_kernel(actor, obs) is not None
-        kernel = kind == "lnn-native" or (kind == "dnn" and load_lnn_extension() is not None)
+        kernel = kind == "lnn-native" or (kind == "dnn" and load_extension() is not None)
         assert native == (kernel and frozen)
         assert model.native_imagination_kernel(actor, obs.clone().requires_grad_()) is None
     mine = rollout_and_grads(lambda s0, e: model.imagine(actor, s0, e), actor, obs, eps, w, wl)

@@ -23,7 +23,7 @@ import copy
 import shutil
 
 from physmbrl.models.lnn import LNN, acceleration_generic
-from physmbrl.models.lnn.native import build_error, load_lnn_extension, native_disabled
+from physmbrl.models.lnn.native import build_error, load_extension, native_disabled
 from physmbrl.sim import Simulator
 from physmbrl.tasks import SwingUpTask
 
@@ -117,7 +117,7 @@ def _odd_order_urdf(tmp_path):
 
 
 def _require_kernel(kernel):
-    if kernel == "native" and load_lnn_extension() is None:
+    if kernel == "native" and load_extension() is None:
         pytest.skip(f"no native kernel here: {build_error()}")
 
 
@@ -127,8 +127,8 @@ def test_native_kernel_builds_where_a_compiler_exists():
         pytest.skip("no C++ compiler on PATH")
     if native_disabled():
         pytest.skip("PHYSMBRL_NATIVE=0")
-    assert load_lnn_extension() is not None, build_error()
-    assert LNN(load("acrobot"))._native_handle() is not None
+    assert load_extension() is not None, build_error()
+    assert LNN(load("acrobot")).compiled_kernel() is not None
 
 
 NO_COMPILER_SCRIPT = r"""
@@ -170,7 +170,7 @@ with warnings.catch_warnings(record=True) as caught:
     ys.append(c(obs, act))
     ys[0].sum().backward()
     ys[2].sum().backward()
-out["handles"] = [m._native_handle() is None for m in (a, b, c)]
+out["handles"] = [m.compiled_kernel() is None for m in (a, b, c)]
 out["equal"] = [bool(torch.equal(y, ys[2])) for y in ys]
 out["grads_equal"] = all((pa.grad is None and pb.grad is None) or bool(torch.equal(pa.grad, pb.grad))
                          for pa, pb in zip(a.parameters(), b.parameters()))
@@ -227,7 +227,7 @@ def test_fast_path_matches_generic_jvp(name, kernel, rng, tmp_path):
     torch.manual_seed(0)
     model = LNN(s, kernel=kernel)
     assert model.derivatives == "fast"
-    assert (model._native_handle() is not None) == (kernel == "native")
+    assert (model.compiled_kernel() is not None) == (kernel == "native")
     B = 16
     q, v = (torch.as_tensor(x) for x in random_states(rng, s, B, vscale=4.0))
     tau = torch.as_tensor(rng.normal(size=(B, s.n)))
@@ -279,7 +279,7 @@ def test_native_kernel_matches_torch_kernel(dtype, hidden, tol, rng):
         y = model(obs, act)
         (y * w).sum().backward()
         out[key] = [y.detach(), obs.grad, act.grad] + [p.grad for p in model.parameters()]
-    assert cp._native_handle() is not None
+    assert cp.compiled_kernel() is not None
     for key in ("native", "copy"):
         for a, b in zip(out[key], out["torch"]):
             assert (a is None) == (b is None)
@@ -444,7 +444,7 @@ def test_a_killed_builds_stale_lock_does_not_hang_the_next_process():
         pytest.skip("the native kernel is not built in this cache")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "default"}
     env.pop("PHYSMBRL_NATIVE", None)
-    code = "from physmbrl.models.lnn.native import load_lnn_extension as f; print('LOADED', f(required=True) is not None)"
+    code = "from physmbrl.backends.native.build import load_extension as f; print('LOADED', f(required=True) is not None)"
     removed_by_child = 0
     for _ in range(4):
         with native._exclusive(built / "physmbrl.lock"):
@@ -492,7 +492,7 @@ def test_checkouts_at_different_paths_share_one_build(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(tmp_path / "checkout"), "OMP_NUM_THREADS": "1"}
     env.pop("PHYSMBRL_NATIVE", None)
     code = ("import physmbrl, sys; assert physmbrl.__file__.startswith(sys.argv[1]);"
-            "from physmbrl.models.lnn.native import load_lnn_extension as f; print('LOADED', f(required=True) is not None)")
+            "from physmbrl.backends.native.build import load_extension as f; print('LOADED', f(required=True) is not None)")
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, cwd=tmp_path, capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0 and "LOADED True" in r.stdout, r.stderr[-2000:]

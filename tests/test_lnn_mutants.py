@@ -27,7 +27,7 @@ from conftest import load
 from test_lnn import cartpole_M_V
 from physmbrl.errors import CompilationError
 from physmbrl.models.lnn import LNN, acceleration_generic, native
-from physmbrl.models.lnn.native import build_error, cache_root, load_lnn_extension, native_disabled
+from physmbrl.models.lnn.native import build_error, cache_root, load_extension, native_disabled
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)
@@ -47,7 +47,7 @@ def cartpole_V(q):
 
 
 def native_available():
-    return load_lnn_extension() is not None
+    return load_extension() is not None
 
 
 def need_native():
@@ -166,7 +166,7 @@ def test_each_kernel_choice_runs_its_kernel_and_generic_never_the_fast_path():
         nat = LNN(s, hidden=(8,), kernel="native")
         assert "NativeAcceleration" in _node(nat.acceleration(qt, vt, tt))
         assert "NativeStep" in _node(nat(obs, act))
-        h1, h2 = nat._native_handle(), nat._native_handle()
+        h1, h2 = nat.compiled_kernel(), nat.compiled_kernel()
         assert h1[1] is h2[1]  # the kernel's Config is built once per model
 
 
@@ -175,10 +175,10 @@ def test_native_kernel_joint_limit(tmp_path):
     need_native()
     s16, s17 = load(chain_urdf(tmp_path, 16)), load(chain_urdf(tmp_path, 17))
     assert s16.n == 16 and s17.n == 17
-    assert LNN(s16, hidden=(4,))._native_handle() is not None
+    assert LNN(s16, hidden=(4,)).compiled_kernel() is not None
     torch.manual_seed(0)
     big = LNN(s17, hidden=(4,))
-    assert big._native_handle() is None
+    assert big.compiled_kernel() is None
     q, v, _ = states(s17, 2)
     q, v = torch.as_tensor(q), torch.as_tensor(v)
     tau = torch.zeros_like(q)
@@ -311,12 +311,12 @@ def test_physmbrl_native_switch(monkeypatch, value, disabled):
 def test_physmbrl_native_0_forces_the_torch_kernel(monkeypatch):
     monkeypatch.setattr(native, "_STATE", {})
     monkeypatch.setenv("PHYSMBRL_NATIVE", "0")
-    assert load_lnn_extension() is None and build_error() is None
+    assert load_extension() is None and build_error() is None
     with pytest.raises(CompilationError, match=r"^the native LNN kernel is disabled by PHYSMBRL_NATIVE=0$"):
-        load_lnn_extension(required=True)
+        load_extension(required=True)
     s = load("acrobot")
     auto = LNN(s, hidden=(8,))
-    assert auto._native_handle() is None and auto.direct_native_kernel() is None
+    assert auto.compiled_kernel() is None and auto.direct_native_kernel() is None
     q = torch.zeros(2, 2, dtype=DT)
     assert "TorchAcceleration" in _node(auto.acceleration(q, q, q))
     with pytest.raises(CompilationError, match="disabled by PHYSMBRL_NATIVE=0"):
@@ -328,17 +328,17 @@ def test_a_failed_build_is_remembered(monkeypatch):
     monkeypatch.setattr(native, "_STATE", {"error": "native LNN kernel unavailable (X: boom)"})
     monkeypatch.delenv("PHYSMBRL_NATIVE", raising=False)
     monkeypatch.setattr(torch.utils.cpp_extension, "load", lambda **kw: pytest.fail("no second build"))
-    assert load_lnn_extension() is None
+    assert load_extension() is None
     assert build_error() == "native LNN kernel unavailable (X: boom)"
     with pytest.raises(CompilationError, match=r"^native LNN kernel unavailable \(X: boom\)$"):
-        load_lnn_extension(required=True)
+        load_extension(required=True)
     s = load("acrobot")
-    assert LNN(s, hidden=(8,))._native_handle() is None
+    assert LNN(s, hidden=(8,)).compiled_kernel() is None
     with pytest.raises(CompilationError, match="boom"):
-        LNN(s, hidden=(8,), kernel="native")._native_handle()
+        LNN(s, hidden=(8,), kernel="native").compiled_kernel()
     sentinel = object()
     monkeypatch.setattr(native, "_STATE", {"module": sentinel})
-    assert load_lnn_extension() is sentinel and build_error() is None  # a loaded module is reused
+    assert load_extension() is sentinel and build_error() is None  # a loaded module is reused
 
 
 class FakeLoad:
@@ -366,8 +366,8 @@ def _fresh_build_env(monkeypatch, tmp_path, result, bin_dir="/fake/ninja/bin"):
 def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch, tmp_path, capsys):
     sentinel = object()
     fake = _fresh_build_env(monkeypatch, tmp_path, sentinel)
-    assert load_lnn_extension() is sentinel
-    assert load_lnn_extension() is sentinel and len(fake.calls) == 1 and build_error() is None
+    assert load_extension() is sentinel
+    assert load_extension() is sentinel and len(fake.calls) == 1 and build_error() is None
     kw = fake.calls[0]
     src = native.SOURCE.read_bytes()
     headers = sorted((native.SOURCE.parent / "native_kernel").glob("*.h"))
@@ -393,7 +393,7 @@ def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch,
     # a second process (fresh state) finds the library: no build message, PATH not extended again
     (build / "x.so").write_bytes(b"")
     monkeypatch.setattr(native, "_STATE", {})
-    assert load_lnn_extension() is sentinel
+    assert load_extension() is sentinel
     assert "building" not in capsys.readouterr().err
     assert os.environ["PATH"].split(os.pathsep).count("/fake/ninja/bin") == 1
 
@@ -405,7 +405,7 @@ def test_key_changes_with_the_source(monkeypatch, tmp_path):
         src.write_text(text)
         fake = _fresh_build_env(monkeypatch, tmp_path, object())
         monkeypatch.setattr(native, "SOURCE", src)
-        load_lnn_extension()
+        load_extension()
         names.append(fake.calls[0]["name"])
         compiled = Path(fake.calls[0]["sources"][0])
         assert compiled.name == src.name and compiled.read_text() == text and compiled.parent.name == names[-1]
@@ -423,7 +423,7 @@ def test_key_changes_with_a_header_and_the_headers_are_copied(monkeypatch, tmp_p
         (tmp_path / "native_kernel" / "z.h").write_text("int z;")
         fake = _fresh_build_env(monkeypatch, tmp_path, object())
         monkeypatch.setattr(native, "SOURCE", src)
-        load_lnn_extension()
+        load_extension()
         names.append(fake.calls[0]["name"])
         build = Path(fake.calls[0]["build_directory"])
         assert (build / "native_kernel" / "a.h").read_text() == text
@@ -450,14 +450,14 @@ def test_failed_build_warns_once_with_its_first_error_line(monkeypatch, tmp_path
     fake = _fresh_build_env(monkeypatch, tmp_path, exc)
     msg = f"native LNN kernel unavailable ({type(exc).__name__}: {cause})"
     with pytest.warns(RuntimeWarning) as rec:
-        assert load_lnn_extension() is None
+        assert load_extension() is None
     ours = [w for w in rec if issubclass(w.category, RuntimeWarning)]
     assert len(ours) == 1 and ours[0].filename == __file__  # stacklevel=2: the caller
     assert str(ours[0].message) == (f"physmbrl: {msg}; using the pure-torch fast path (same results, slower). "
                                     "Set PHYSMBRL_NATIVE=0 to silence.")
     assert build_error() == msg
     with pytest.raises(CompilationError) as info:
-        load_lnn_extension(required=True)
+        load_extension(required=True)
     assert str(info.value) == msg and len(fake.calls) == 1
 
 
@@ -465,7 +465,7 @@ def test_failed_build_raises_when_required(monkeypatch, tmp_path):
     exc = RuntimeError("a\nb: error: c")
     _fresh_build_env(monkeypatch, tmp_path, exc)
     with pytest.raises(CompilationError) as info:
-        load_lnn_extension(required=True)
+        load_extension(required=True)
     assert str(info.value) == "native LNN kernel unavailable (RuntimeError: b: error: c)"
     assert info.value.__cause__ is exc
     assert build_error() == str(info.value)
@@ -474,9 +474,9 @@ def test_failed_build_raises_when_required(monkeypatch, tmp_path):
 def test_build_directory_reused_when_it_exists(monkeypatch, tmp_path):
     sentinel = object()
     fake = _fresh_build_env(monkeypatch, tmp_path, sentinel)
-    load_lnn_extension()
+    load_extension()
     monkeypatch.setattr(native, "_STATE", {})
-    assert load_lnn_extension() is sentinel and len(fake.calls) == 2  # mkdir(exist_ok=True)
+    assert load_extension() is sentinel and len(fake.calls) == 2  # mkdir(exist_ok=True)
 
 
 # -- the direct native calls of the DynamicsModel interface ---------------------------------

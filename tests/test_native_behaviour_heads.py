@@ -1,8 +1,8 @@
-"""The heads of behaviour learning in the native kernel (``MBRLAgent.native_behaviour_heads``).
+"""The heads of behaviour learning in the native kernel (``NativeBackend.heads_kernel``).
 
 After the imagined rollout: reward model, target critic and critic on the imagined states, the
 lambda-returns, both losses and their adjoint (critic gradients; the states' and log pi's
-gradients for the rollout's backward).  Checked against ``behaviour_losses`` + autograd (and,
+gradients for the rollout's backward).  Checked against the agent's ``behaviour_losses`` + autograd (and,
 through ``test_mbrl.test_updates_equal_paper_style_reference``, against the paper-style
 reference), in float64 and float32, on two threads, with a non-finite state, and bad input.
 """
@@ -22,7 +22,7 @@ def agent(model="lnn", dtype="float64", **kw):
     ag.collect_random()
     ag.dynamics.requires_grad_(False)
     ag.reward_model.requires_grad_(False)
-    if ag.native_behaviour_heads() is None:
+    if ag.backend.heads_kernel() is None:
         pytest.skip("no native kernel here")
     return ag
 
@@ -40,9 +40,9 @@ def losses_and_grads(ag, s0, eps, native):
     fa.zero_grad()
     fc.zero_grad()
     if native:
-        cl, al = ag._native_heads_backward(ag.native_behaviour_heads(), s0, eps)
+        cl, al = ag.backend.heads_backward(s0, eps)
     else:
-        cl, al = ag.behaviour_losses(s0, eps)
+        cl, al = ag.behaviour_losses(*ag.backend.imagine(s0, eps))
         (cl + al).backward()
     return [cl.detach().clone(), al.detach().clone(), fa.param.grad.clone(), fc.param.grad.clone()]
 
@@ -77,14 +77,14 @@ def test_native_heads_float32_agree_with_autograd_to_float32_precision():
 
 
 def test_two_threads_split_the_heads_and_agree_with_one():
-    from physmbrl.models.lnn.native import load_lnn_extension
+    from physmbrl.backends.native.build import load_extension
 
     ag = agent("dnn")
     s0, eps = batch(ag)
     one = losses_and_grads(ag, s0, eps, True)
     try:
         torch.set_num_threads(2)
-        if torch.get_num_threads() != 2 or load_lnn_extension().row_chunks(1024) != 2:
+        if torch.get_num_threads() != 2 or load_extension().row_chunks(1024) != 2:
             pytest.skip("no two-thread chunks here")
         two = losses_and_grads(ag, s0, eps, True)
         again = losses_and_grads(ag, s0, eps, True)
@@ -100,7 +100,7 @@ def test_a_non_finite_state_skips_the_batch():
     s0 = s0.clone()
     s0[5, 0] = float("nan")
     before = ag.flat["actor"].param.detach().clone(), ag.flat["critic"].param.detach().clone()
-    cl, al, ok = ag.behaviour_step(s0, eps)
+    cl, al, ok = ag.backend.behaviour_step(s0, eps)
     assert not ok and not (torch.isfinite(cl) and torch.isfinite(al))
     assert torch.equal(ag.flat["actor"].param.detach(), before[0])
     assert torch.equal(ag.flat["critic"].param.detach(), before[1])
@@ -108,21 +108,21 @@ def test_a_non_finite_state_skips_the_batch():
 
 def test_heads_fall_back_to_autograd_where_they_do_not_apply():
     ag = agent("dnn")
-    ag.native_heads = False
-    assert ag.native_behaviour_heads() is None
+    ag.backend.heads = False
+    assert ag.backend.heads_kernel() is None
     other = agent("dnn")
     other.critic.net[1] = nn.Tanh()  # not a ReLU MLP: the kernel's critic would be wrong
-    other._heads = None
-    assert other.native_behaviour_heads() is None
+    other.backend._heads = None
+    assert other.backend.heads_kernel() is None
     s0, eps = batch(other)
-    cl, al, ok = other.behaviour_step(s0, eps)
+    cl, al, ok = other.backend.behaviour_step(s0, eps)
     assert ok
 
 
 def test_heads_reject_bad_input_with_a_clear_message():
     ag = agent("dnn")
-    ext = ag.native_behaviour_heads()
-    _, r, c, t = ag._heads
+    ext = ag.backend.heads_kernel()
+    _, r, c, t = ag.backend._heads
     S = torch.randn(17, 64, 6, dtype=torch.float64)
     with pytest.raises(RuntimeError, match=r"log pi must be \[16, 64\]"):
         ext.behaviour_heads(S, torch.zeros(15, 64, dtype=torch.float64), r, c, [p.grad for p in c], t, 0.99, 0.95, 0.1)

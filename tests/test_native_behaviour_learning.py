@@ -1,10 +1,10 @@
-"""Behaviour learning end to end in the native kernel (``MBRLAgent.native_behaviour_learning``).
+"""Behaviour learning end to end in the native kernel (``NativeBackend.behaviour_kernel``).
 
 A chunk of behaviour batches runs as one call: per batch the imagined rollout, the heads, the
 adjoint, the per-network gradient clipping, the skip of a non-finite batch, the AdamW step and
-the target critic's copy.  Checked against the agent's per-batch path run the plain way (the
-heads by autograd, the rollout step by step: ``native_heads = False``, ``direct_native =
-False``; the DLNN's steps composed under autograd), for the LNN, the DNN and the DLNN, with
+the target critic's copy.  Checked against the torch backend (the agent's plain-torch steps:
+the heads by autograd, the rollout step by step on the LNN's pure-torch kernel; the DLNN's steps
+composed under autograd), for the LNN, the DNN and the DLNN, with
 clipping and the target copy active, a skipped batch, float32, two threads and bad input.
 """
 
@@ -22,24 +22,21 @@ URDF = {"lnn": "acrobot", "dnn": "acrobot", "dlnn": "acrobot_damped"}
 
 
 def agent(model, dtype="float64", plain=False, **kw):
+    """An agent on the native backend, or with ``plain`` on the torch backend."""
+    kw["backend"] = "torch" if plain else "auto"
     ag = MBRLAgent(MBRLConfig(urdf=URDF[model], model=model, dtype=dtype, seed=0, **{**SMALL, **kw}))
     ag.collect_random()
     ag.learn_model(3)  # models that are not at their initialisation (the D-net's output layer starts at 0)
     with torch.no_grad():
         for p in ag.dynamics.parameters():
             p.add_(0.05 * torch.randn_like(p, generator=torch.Generator().manual_seed(1)))
-    if plain:
-        ag.native_heads = False
-        ag.dynamics.direct_native = False
-        if model == "dlnn":
-            ag.dynamics.native_dissipation = False
     ag.dynamics.requires_grad_(False)
     ag.reward_model.requires_grad_(False)
     return ag
 
 
 def need_native(ag):
-    if ag.native_behaviour_heads() is None:
+    if ag.backend.name != "native" or ag.backend.heads_kernel() is None:
         pytest.skip("no native kernel here")
 
 
@@ -66,8 +63,11 @@ def state_of(ag):
 def first_step(*agents):
     s0, eps = (t[0] for t in batches(agents[0], 1, seed=99))
     for ag in agents:
-        assert ag.native_behaviour_learning() is None  # no optimiser state yet
-        ag.behaviour_step(s0, eps)
+        if ag.backend.name == "native":
+            assert ag.backend.behaviour_kernel() is None  # no optimiser state yet
+            ag.backend.behaviour_step(s0, eps)
+        else:
+            ag.behaviour_step(s0, eps)
 
 
 @pytest.mark.parametrize("model", ["lnn", "dnn", "dlnn"])
@@ -77,10 +77,10 @@ def test_native_behaviour_batches_equal_the_plain_per_batch_path(model):
     count, float64 to 1e-12."""
     a, b = agent(model, target_update_every=2), agent(model, plain=True, target_update_every=2)
     need_native(a)
-    assert b.native_behaviour_learning() is None or b.dynamics.native_behaviour_kernel(b.actor) is None
+    assert b.backend.name == "torch" and getattr(b.dynamics, "compiled_kernel", lambda: None)() is None
     first_step(a, b)
     S0, EPS = batches(a, 5)
-    run = a.native_behaviour_learning()
+    run = a.backend.behaviour_kernel()
     assert run is not None
     losses, ok = run(S0, EPS)
     assert losses.shape == (5, 2) and bool(ok.all())
@@ -106,7 +106,7 @@ def test_clipping_and_a_skipped_batch_as_the_per_batch_path(model):
     S0, EPS = batches(a, 4)
     S0 = S0.clone()
     S0[2, 5, 0] = float("nan")
-    losses, ok = a.native_behaviour_learning()(S0, EPS)
+    losses, ok = a.backend.behaviour_kernel()(S0, EPS)
     assert ok.tolist() == [True, True, False, True]
     for i in range(4):
         cl, al, good = b.behaviour_step(S0[i], EPS[i])
@@ -123,10 +123,9 @@ def test_clipping_and_a_skipped_batch_as_the_per_batch_path(model):
 
 @pytest.mark.parametrize("model", ["lnn", "dnn"])
 def test_learn_behaviour_runs_the_kernel_and_gives_the_per_batch_numbers(model):
-    a, b = agent(model), agent(model)
+    a, b = agent(model), agent(model, plain=True)
     need_native(a)
-    b.native_behaviour = False
-    calls = count_chunks(a, "native_behaviour_learning")
+    calls = count_chunks(a.backend, "behaviour_kernel")
     ma, mb = a.learn_behaviour(7, chunk=4), b.learn_behaviour(7, chunk=4)
     assert calls == [3, 3]  # chunk 1: one per-batch step (creates the state), then 3; chunk 2: 3
     assert ma["skipped_behaviour_batches"] == mb["skipped_behaviour_batches"] == 0
@@ -141,7 +140,7 @@ def test_learn_behaviour_counts_the_batches_the_kernel_skipped():
     skipped, averages the losses of the good ones only, and counts only applied updates."""
     ag = agent("dnn")
     need_native(ag)
-    real = ag.native_behaviour_learning
+    real = ag.backend.behaviour_kernel
 
     def poisoned():
         f = real()
@@ -153,7 +152,7 @@ def test_learn_behaviour_counts_the_batches_the_kernel_skipped():
             S0[1, 0, 0] = float("nan")
             return f(S0, EPS)
         return run
-    ag.native_behaviour_learning = poisoned
+    ag.backend.behaviour_kernel = poisoned
     b = ag.learn_behaviour(7, chunk=4)  # batches 0 (per batch), 1-3 and 4-6 (native: 2 and 5 poisoned)
     assert b["skipped_behaviour_batches"] == 2 and ag.skipped_behaviour_total == 2
     assert ag.critic_updates == 5
@@ -165,7 +164,7 @@ def test_float32_native_behaviour_batches_agree_with_the_per_batch_path():
     need_native(a)
     first_step(a, b)
     S0, EPS = batches(a, 3)
-    losses, ok = a.native_behaviour_learning()(S0, EPS)
+    losses, ok = a.backend.behaviour_kernel()(S0, EPS)
     assert bool(ok.all())
     for i in range(3):
         cl, al, _ = b.behaviour_step(S0[i], EPS[i])
@@ -174,18 +173,18 @@ def test_float32_native_behaviour_batches_agree_with_the_per_batch_path():
 
 
 def test_two_threads_agree_with_one():
-    from physmbrl.models.lnn.native import load_lnn_extension
+    from physmbrl.backends.native.build import load_extension
 
     a, b = agent("lnn"), agent("lnn")
     need_native(a)
     first_step(a, b)
     S0, EPS = batches(a, 3)
-    a.native_behaviour_learning()(S0, EPS)
+    a.backend.behaviour_kernel()(S0, EPS)
     try:
         torch.set_num_threads(2)
-        if torch.get_num_threads() != 2 or load_lnn_extension().row_chunks(32) != 2:
+        if torch.get_num_threads() != 2 or load_extension().row_chunks(32) != 2:
             pytest.skip("no two-thread chunks here")
-        b.native_behaviour_learning()(S0, EPS)
+        b.backend.behaviour_kernel()(S0, EPS)
     finally:
         torch.set_num_threads(1)
     assert_states_close(state_of(a), state_of(b), 1e-12)
@@ -195,21 +194,21 @@ def test_models_and_agents_without_the_kernel_take_the_per_batch_path():
     ag = agent("lnn")
     need_native(ag)
     first_step(ag)
-    assert ag.native_behaviour_learning() is not None
-    ag.native_behaviour = False
-    assert ag.native_behaviour_learning() is None
-    ag.native_behaviour, ag.native_heads, ag._heads = True, False, None
-    assert ag.native_behaviour_learning() is None
-    ag.native_heads = True
+    assert ag.backend.behaviour_kernel() is not None
+    ag.backend.behaviour_chunks = False
+    assert ag.backend.behaviour_kernel() is None
+    ag.backend.behaviour_chunks, ag.backend.heads, ag.backend._heads = True, False, None
+    assert ag.backend.behaviour_kernel() is None
+    ag.backend.heads = True
     ag.dynamics.requires_grad_(True)  # a model that trains has no behaviour kernel
-    assert ag.dynamics.native_behaviour_kernel(ag.actor) is None and ag.native_behaviour_learning() is None
+    assert ag.backend.dynamics_behaviour_kernel() is None and ag.backend.behaviour_kernel() is None
 
 
 def test_the_kernel_rejects_bad_input_with_a_clear_message():
     ag = agent("dnn")
     need_native(ag)
     first_step(ag)
-    run = ag.native_behaviour_learning()
+    run = ag.backend.behaviour_kernel()
     S0, EPS = batches(ag, 2)
     with pytest.raises(RuntimeError, match="noise must be"):
         run(S0, EPS[:, :, :5])

@@ -1,7 +1,7 @@
 """The DLNN's dissipation inside the native kernel's whole-step calls (the RK2 step node, the
 L1 gradient, chunked model learning, the imagined rollout), against the reference path: every
 RK2 step composed of accelerations under autograd with the torch dissipation torque
-(``native_dissipation = False``).  Float64 to 1e-12, all parameters' gradients, the full and
+(``compiled_dissipation = False``).  Float64 to 1e-12, all parameters' gradients, the full and
 the joint dissipation, with and without Coulomb terms, revolute and prismatic joints."""
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ VARIANTS = [("full", True), ("full", False), ("joint", True), ("joint", False)]
 
 @pytest.fixture(autouse=True)
 def need_native():
-    from physmbrl.models.lnn.native import load_lnn_extension
+    from physmbrl.backends.native.build import load_extension
 
-    if load_lnn_extension() is None:
+    if load_extension() is None:
         pytest.skip("no native kernel here")
 
 
@@ -37,8 +37,8 @@ def pair(urdf, dissipation, coulomb, dtype=torch.float64, seed=0):
             p.add_(0.3 * torch.randn_like(p))
     b = DLNN(s, hidden=(16, 16), dissipation=dissipation, coulomb=coulomb, dtype=dtype, coulomb_smoothing=0.2)
     b.load_state_dict(a.state_dict())
-    b.native_dissipation = False
-    assert a.native_step_kernel() is not None and b.native_step_kernel() is None
+    b.compiled_dissipation = False
+    assert a.compiled_step_kernel() is not None and b.compiled_step_kernel() is None
     return s, a, b
 
 
@@ -137,18 +137,18 @@ def test_the_lnn_kernel_is_untouched_by_the_dissipation_fields():
     s = load_system("acrobot_damped")
     torch.manual_seed(0)
     lnn = LNN(s, hidden=(16, 16))
-    _, cfg = lnn._native_handle()
+    _, cfg = lnn.compiled_kernel()
     assert cfg.dissipation == 0 and not cfg.coulomb
     dl = DLNN(s, hidden=(16, 16), dissipation="joint", coulomb=False)
     dl.load_state_dict({**dl.state_dict(), **lnn.state_dict(), "d_raw": torch.full((2,), -800.0, dtype=torch.float64)})
     obs, act = data(s, 16)
-    assert dl._native_handle()[1].dissipation == 2
+    assert dl.compiled_kernel()[1].dissipation == 2
     torch.testing.assert_close(dl(obs, act), lnn(obs, act), rtol=0, atol=0)
 
 
 def test_bad_dissipation_parameters_get_a_clear_error():
     s, nat, _ = pair("acrobot_damped", "joint", True)
-    ext, cfg = nat._native_handle()
+    ext, cfg = nat.compiled_kernel()
     obs, act = data(s, 4)
     prm = nat.kernel_params()
     with pytest.raises(RuntimeError, match="coulomb_raw"):

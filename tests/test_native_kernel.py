@@ -33,7 +33,7 @@ from physmbrl.agents.mbrl import Actor
 from physmbrl.models import DNN, mlp
 from physmbrl.models.lnn import LNN
 from physmbrl.models.lnn.native import (NativeImagination, NativeMLPImagination, build_error,
-                                        load_lnn_extension)
+                                        load_extension)
 from physmbrl.models.mlp import relu_mlp_l1_backward
 from physmbrl.tasks import SwingUpTask
 
@@ -42,7 +42,7 @@ DT = torch.float64
 
 
 def need_native():
-    ext = load_lnn_extension()
+    ext = load_extension()
     if ext is None:
         pytest.skip(f"no native kernel here: {build_error()}")
     return ext
@@ -69,7 +69,7 @@ class Calls:
         s = load("acrobot")
         torch.manual_seed(0)
         self.ext, self.lnn, self.dnn = ext, LNN(s, dtype=dtype, kernel="native"), DNN(s, dtype=dtype)
-        _, self.cfg = self.lnn._native_handle()
+        _, self.cfg = self.lnn.compiled_kernel()
         self.prm, self.dprm = self.lnn.kernel_params(), list(self.dnn.net.parameters())
         self.aprm = list(Actor(self.lnn.obs_dim, s.n_actuators, (256, 256), dtype).net.parameters())
         g = torch.Generator().manual_seed(1)
@@ -193,7 +193,7 @@ def test_imagination_actor_gradient_matches_finite_differences(model_kind):
     torch.manual_seed(0)
     if model_kind == "lnn":
         model = LNN(s, hidden=(8, 8), kernel="native")
-        _, cfg = model._native_handle()
+        _, cfg = model.compiled_kernel()
         head = (ext, cfg, model.action_to_torque, model.dt, model.kernel_params())
         node = NativeImagination
     else:

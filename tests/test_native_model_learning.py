@@ -1,11 +1,11 @@
-"""Model learning end to end in the native kernel (``MBRLAgent.native_model_learning``).
+"""Model learning end to end in the native kernel (``NativeBackend.model_kernel``).
 
 A chunk of model batches runs as one call: per batch the dynamics and reward L1 losses and
 gradients, the per-network gradient clipping, the skip of a non-finite batch and the AdamW step.
 Checked against the paper-style reference (``agents.mbrl.reference``, stock autograd,
-``clip_grad_norm_`` and ``torch.optim.AdamW``) and against the agent's per-batch Python path
-(ATen ops, torch's fused AdamW), with clipping active, a skipped batch, float32, two threads,
-and bad input.
+``clip_grad_norm_`` and ``torch.optim.AdamW``) and against the torch backend (the agent's
+plain-torch steps; in float32 the native backend's per-batch steps), with clipping active, a
+skipped batch, float32, two threads, and bad input.
 """
 
 import pytest
@@ -27,10 +27,13 @@ def agent(model, dtype="float64", urdf="acrobot", **kw):
 
 
 def need_native(ag):
-    from physmbrl.models.lnn.native import load_lnn_extension
-
-    if load_lnn_extension() is None:
+    if ag.backend.name != "native":
         pytest.skip("no native kernel here")
+
+
+def step(ag):
+    """The agent's per-batch model step on its backend (native: the fast parts; torch: plain autograd)."""
+    return ag.backend.model_step if ag.backend.name == "native" else ag.model_step
 
 
 def batches(ag, k, seed=1):
@@ -55,8 +58,8 @@ def first_step(*agents):
     """One per-batch step on each agent (it creates the optimiser's state, which the kernel needs)."""
     b = batches(agents[0], 1, seed=99)
     for ag in agents:
-        assert ag.native_model_learning() is None  # no optimiser state yet
-        ag.model_step(*(t[0] for t in b))
+        assert ag.backend.name == "torch" or ag.backend.model_kernel() is None  # no optimiser state yet
+        step(ag)(*(t[0] for t in b))
 
 
 @pytest.mark.parametrize("model", ["lnn", "dnn", "dlnn"])
@@ -68,13 +71,13 @@ def test_native_model_batches_equal_the_paper_style_reference(model):
     need_native(ag)
     ref = ReferenceMBRL(ag)
     if model == "dlnn":
-        ref.dynamics.native_dissipation = False
-        assert ref.dynamics.native_step_kernel() is None
+        ref.dynamics.compiled_dissipation = False
+        assert ref.dynamics.compiled_step_kernel() is None
     b = batches(ag, 1, seed=99)
-    ag.model_step(*(t[0] for t in b))
+    step(ag)(*(t[0] for t in b))
     ref.model_step(*(t[0] for t in b))
     O, A, R, O1 = batches(ag, 4)
-    native = ag.native_model_learning()
+    native = ag.backend.model_kernel()
     assert native is not None
     losses, ok = native(O, A, R, O1)
     assert losses.shape == (4, 2) and ok.dtype == torch.bool and bool(ok.all())
@@ -92,17 +95,17 @@ def test_native_model_batches_equal_the_paper_style_reference(model):
 def test_clipping_and_a_skipped_batch_as_the_per_batch_path(model):
     """Clipping active on every batch (max norm 1e-3), and a batch with a NaN observation in the
     middle: the kernel reports it not ok, leaves the parameters and the step count as they were,
-    and goes on; everything equals the per-batch Python path (fused AdamW) to 1e-12."""
-    a, b = agent(model, grad_clip=1e-3), agent(model, grad_clip=1e-3)
+    and goes on; everything equals the torch backend's plain steps to 1e-12."""
+    a, b = agent(model, grad_clip=1e-3), agent(model, grad_clip=1e-3, backend="torch")
     need_native(a)
     first_step(a, b)
     O, A, R, O1 = batches(a, 5)
     O = O.clone()
     O[2, 7, 0] = float("nan")
-    losses, ok = a.native_model_learning()(O, A, R, O1)
+    losses, ok = a.backend.model_kernel()(O, A, R, O1)
     assert ok.tolist() == [True, True, False, True, True]
     for i in range(5):
-        dl, rl, good = b.model_step(O[i], A[i], R[i], O1[i])
+        dl, rl, good = step(b)(O[i], A[i], R[i], O1[i])
         assert bool(good) == bool(ok[i])
         if good:
             assert float(losses[i, 0]) == pytest.approx(float(dl), abs=1e-13)
@@ -123,10 +126,10 @@ def test_float32_native_model_batches_agree_with_the_per_batch_path(model):
     need_native(a)
     first_step(a, b)
     O, A, R, O1 = batches(a, 3)
-    losses, ok = a.native_model_learning()(O, A, R, O1)
+    losses, ok = a.backend.model_kernel()(O, A, R, O1)
     assert bool(ok.all())
     for i in range(3):
-        dl, rl, _ = b.model_step(O[i], A[i], R[i], O1[i])
+        dl, rl, _ = step(b)(O[i], A[i], R[i], O1[i])
         assert float(losses[i, 0]) == pytest.approx(float(dl), rel=1e-5)
         assert float(losses[i, 1]) == pytest.approx(float(rl), rel=1e-5)
     assert_states_close(state_of(a), state_of(b), 2e-5)
@@ -137,16 +140,16 @@ def test_two_threads_split_the_lnn_batch_and_agree_with_one():
     thread, to rounding (float64, 1e-12)."""
     a, b = agent("lnn"), agent("lnn")
     need_native(a)
-    from physmbrl.models.lnn.native import load_lnn_extension
+    from physmbrl.backends.native.build import load_extension
 
     first_step(a, b)
     O, A, R, O1 = batches(a, 3)
-    a.native_model_learning()(O, A, R, O1)
+    a.backend.model_kernel()(O, A, R, O1)
     try:
         torch.set_num_threads(2)
-        if torch.get_num_threads() != 2 or load_lnn_extension().row_chunks(64) != 2:
+        if torch.get_num_threads() != 2 or load_extension().row_chunks(64) != 2:
             pytest.skip("no two-thread chunks here")
-        b.native_model_learning()(O, A, R, O1)
+        b.backend.model_kernel()(O, A, R, O1)
     finally:
         torch.set_num_threads(1)
     assert_states_close(state_of(a), state_of(b), 1e-12)
@@ -154,13 +157,12 @@ def test_two_threads_split_the_lnn_batch_and_agree_with_one():
 
 @pytest.mark.parametrize("model", ["lnn", "dnn"])
 def test_learn_model_runs_the_kernel_and_gives_the_per_batch_numbers(model):
-    """learn_model takes the native path after its first batch (native_model on) and gives the
-    per-batch path's losses, parameters and optimiser state (float64, over 6 batches: the L1
-    loss's sign makes longer runs drift apart from rounding alone)."""
-    a, b = agent(model), agent(model)
+    """learn_model takes the native kernel after its first batch and gives the torch backend's
+    losses, parameters and optimiser state (float64, over 6 batches: the L1 loss's sign makes
+    longer runs drift apart from rounding alone)."""
+    a, b = agent(model), agent(model, backend="torch")
     need_native(a)
-    b.native_model = False
-    calls = count_chunks(a, "native_model_learning")
+    calls = count_chunks(a.backend, "model_kernel")
     ma, mb = a.learn_model(6, chunk=4), b.learn_model(6, chunk=4)
     assert calls == [3, 2]  # chunk 1: one per-batch step (creates the state), then 3; chunk 2: 2
     assert ma["skipped_model_batches"] == mb["skipped_model_batches"] == 0
@@ -171,15 +173,15 @@ def test_learn_model_runs_the_kernel_and_gives_the_per_batch_numbers(model):
 
 def test_models_without_a_learning_kernel_take_the_per_batch_path():
     ag = agent("dlnn", urdf="pendulum_damped")
-    ag.dynamics.native_dissipation = False  # the DLNN's composed autograd path
+    ag.dynamics.compiled_dissipation = False  # the DLNN's composed autograd path
     first_step(ag)
-    assert ag.dynamics.native_learning_kernel() is None and ag.native_model_learning() is None
+    assert ag.backend.dynamics_learning_kernel() is None and ag.backend.model_kernel() is None
     m = ag.learn_model(2)
     assert m["skipped_model_batches"] == 0 and float(ag.model_opt.state[ag.flat["dynamics"].param]["step"]) == 3
     lnn = agent("lnn")
     first_step(lnn)
-    lnn.native_model = False
-    assert lnn.native_model_learning() is None
+    lnn.backend.model_chunks = False
+    assert lnn.backend.model_kernel() is None
 
 
 def test_the_kernel_rejects_bad_input_with_a_clear_message():
@@ -187,7 +189,7 @@ def test_the_kernel_rejects_bad_input_with_a_clear_message():
     need_native(ag)
     first_step(ag)
     O, A, R, O1 = batches(ag, 2)
-    native = ag.native_model_learning()
+    native = ag.backend.model_kernel()
     with pytest.raises(RuntimeError, match=r"action must be \[2, 64, 1\], got \[2, 64, 0\]"):
         native(O, A[:, :, :0], R, O1)
     with pytest.raises(RuntimeError, match="obs must be"):
@@ -195,7 +197,7 @@ def test_the_kernel_rejects_bad_input_with_a_clear_message():
     with pytest.raises(RuntimeError, match="dtype"):
         native(O, A, R.float(), O1)
     # a gradient that is not a view of the network's flat buffer would be skipped by the clipping
-    kernel = ag.dynamics.native_learning_kernel()
+    kernel = ag.backend.dynamics_learning_kernel()
     rparams = list(ag.reward_model.net.parameters())
     fd, fr = ag.flat["dynamics"], ag.flat["reward_model"]
     sd, sr = (ag.model_opt.state[f.param] for f in (fd, fr))
@@ -214,7 +216,7 @@ def test_learn_model_counts_the_batches_the_kernel_skipped():
     ag = agent("dnn")
     need_native(ag)
     first_step(ag)
-    real = ag.native_model_learning
+    real = ag.backend.model_kernel
     seen = []
 
     def flaky():
@@ -226,7 +228,7 @@ def test_learn_model_counts_the_batches_the_kernel_skipped():
             seen.append(L.clone())
             return L, ok
         return g
-    ag.native_model_learning = flaky
+    ag.backend.model_kernel = flaky
     before = ag.skipped_model_total
     m = ag.learn_model(7, chunk=3)  # chunks of 3, 3, 1: three kernel calls
     assert m["skipped_model_batches"] == 3 and ag.skipped_model_total == before + 3

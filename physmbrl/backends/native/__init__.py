@@ -135,6 +135,18 @@ class NativeBackend:
             lean_adamw_step(ag.model_opt) if self.lean else ag.model_opt.step()
         return dyn_loss, rew_loss, ok
 
+    def dynamics_learning_kernel(self):
+        """The kernel's model-learning call with the dynamics model's parameters and gradients
+        bound (``lnn_model_learning`` or ``mlp_model_learning``), or None for a model without one."""
+        dyn, lnn, dnn = self.agent.dynamics, self._lnn(), self._dnn()
+        if lnn is not None:
+            return functools.partial(lnn.ext.lnn_model_learning, lnn.config, dyn.action_to_torque, dyn.dt,
+                                     *bound_gradients(dyn.kernel_params()))
+        if dnn is not None:
+            return functools.partial(self.ext.mlp_model_learning, dnn.action_scale,
+                                     *bound_gradients(list(dnn.net.parameters())))
+        return None
+
     def model_kernel(self):
         """``f(O, A, R, O1) -> (losses (k, 2), ok (k))``: k model batches end to end in the kernel,
         what :meth:`model_step` does for each; or None (no optimiser state yet, a model without
@@ -146,14 +158,8 @@ class NativeBackend:
         state = [ag.model_opt.state.get(f.param) for f in (fd, fr)]
         if not all(state):
             return None
-        dyn, lnn, dnn = ag.dynamics, self._lnn(), self._dnn()
-        if lnn is not None:
-            kernel = functools.partial(lnn.ext.lnn_model_learning, lnn.config, dyn.action_to_torque, dyn.dt,
-                                       *bound_gradients(dyn.kernel_params()))
-        elif dnn is not None:
-            kernel = functools.partial(self.ext.mlp_model_learning, dnn.action_scale,
-                                       *bound_gradients(list(dnn.net.parameters())))
-        else:
+        kernel = self.dynamics_learning_kernel()
+        if kernel is None:
             return None
         g = ag.model_opt.param_groups[0]
         hyper = [g["lr"], *g["betas"], g["eps"], g["weight_decay"], ag.cfg.grad_clip]
@@ -216,6 +222,20 @@ class NativeBackend:
             ag.count_behaviour_update()
         return critic_loss.detach(), actor_loss.detach(), ok
 
+    def dynamics_behaviour_kernel(self):
+        """The kernel's behaviour-learning call with the frozen dynamics model bound
+        (``lnn_behaviour_learning`` or ``mlp_behaviour_learning``), or None: it needs a frozen
+        model with a rollout kernel and a ReLU-MLP actor."""
+        if not self._frozen_with_relu_actor():
+            return None
+        dyn, lnn, dnn = self.agent.dynamics, self._lnn(), self._dnn()
+        if lnn is not None:
+            return functools.partial(lnn.ext.lnn_behaviour_learning, lnn.config, dyn.action_to_torque, dyn.dt,
+                                     dyn.kernel_params())
+        if dnn is not None:
+            return functools.partial(self.ext.mlp_behaviour_learning, dnn.action_scale, list(dnn.net.parameters()))
+        return None
+
     def behaviour_kernel(self):
         """``f(S0 (k, B, obs), EPS (k, T, B, m)) -> (losses (k, 2), ok (k))``: k behaviour batches
         end to end in the kernel (rollout, heads, adjoint, clipping, skip check, AdamW, target
@@ -227,15 +247,10 @@ class NativeBackend:
             return None
         fa, fc = ag.flat["actor"], ag.flat["critic"]
         state = [ag.behaviour_opt.state.get(f.param) for f in (fa, fc)]
-        if not all(state) or not self._frozen_with_relu_actor():
+        if not all(state):
             return None
-        dyn, lnn, dnn = ag.dynamics, self._lnn(), self._dnn()
-        if lnn is not None:
-            kernel = functools.partial(lnn.ext.lnn_behaviour_learning, lnn.config, dyn.action_to_torque, dyn.dt,
-                                       dyn.kernel_params())
-        elif dnn is not None:
-            kernel = functools.partial(self.ext.mlp_behaviour_learning, dnn.action_scale, list(dnn.net.parameters()))
-        else:
+        kernel = self.dynamics_behaviour_kernel()
+        if kernel is None:
             return None
         cfg = ag.cfg
         g = ag.behaviour_opt.param_groups[0]
