@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from physmbrl.backends.native import dynamics
 from physmbrl.models.lnn import DLNN, LNN
 from physmbrl.system import load_system
 from physmbrl.tasks import SwingUpTask
@@ -78,7 +79,7 @@ def test_native_step_and_its_gradients_equal_the_composed_autograd_step(urdf, di
 
 @pytest.mark.parametrize("dissipation,coulomb", VARIANTS)
 def test_l1_gradient_and_chunked_model_learning_equal_the_reference(dissipation, coulomb):
-    """l1_loss_backward (direct kernel call) and the model-learning kernel's first batch: the
+    """The L1 gradient (the native backend's direct kernel call) and the model-learning kernel's first batch: the
     same loss and gradients as autograd on the composed step."""
     s, nat, ref = pair("acrobot_damped", dissipation, coulomb)
     obs, act = data(s, 32)
@@ -86,13 +87,13 @@ def test_l1_gradient_and_chunked_model_learning_equal_the_reference(dissipation,
     for m in (nat, ref):
         for p in m.parameters():
             p.grad = torch.zeros_like(p)
-    l_nat = nat.l1_loss_backward(obs, act, target)
+    l_nat = dynamics.l1_loss_backward(nat, obs, act, target)
     loss = (ref(obs, act) - target).abs().mean()
     loss.backward()
     assert float(l_nat) == pytest.approx(float(loss.detach()), abs=1e-14)
     for (name, p), q in zip(nat.named_parameters(), ref.parameters()):
         torch.testing.assert_close(p.grad, q.grad, rtol=0, atol=1e-12, msg=name)
-    assert nat.native_learning_kernel() is not None and ref.native_learning_kernel() is None
+    assert dynamics.learning_kernel(nat) is not None and dynamics.learning_kernel(ref) is None
 
 
 @pytest.mark.parametrize("dissipation,coulomb", [("full", True), ("joint", True)])
@@ -108,11 +109,10 @@ def test_native_rollout_equals_the_step_by_step_rollout(dissipation, coulomb):
     actor = Actor(nat.obs_dim, s.n_actuators, (32, 32), torch.float64, -5.0, 2.0)
     obs, _ = data(s, 16)
     eps = torch.randn(6, 16, s.n_actuators, dtype=torch.float64)
-    assert nat.native_imagination_kernel(actor, obs) is not None
-    assert ref.native_imagination_kernel(actor, obs) is None
     out = []
     for m in (nat, ref):
-        S, logp = m.imagine(actor, obs, eps)
+        S, logp = dynamics.imagine(m, actor, obs, eps)
+        assert ("NativeImagination" in S.grad_fn.name()) == (m is nat)
         loss = (S ** 2).sum() + logp.sum()
         out.append((S.detach(), logp.detach(), torch.autograd.grad(loss, list(actor.parameters()))))
     torch.testing.assert_close(out[0][0], out[1][0], rtol=0, atol=1e-12)

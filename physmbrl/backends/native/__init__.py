@@ -23,28 +23,21 @@ Layout.  The kernel is one extension module compiled from one translation unit,
 The LNN-specific headers stay here rather than beside :mod:`physmbrl.models.lnn` because the
 build compiles one tree into one module (the rollouts and learning loops call the LNN step
 inline); their folder says what they compute.  Python: :mod:`.build` (build and load),
-:mod:`.nodes` (autograd nodes, direct calls, the LNN's kernel handle), :mod:`.adamw`, and this
-module (the backend object: the glue that binds the agent's networks to the kernel's calls).
+:mod:`.nodes` (autograd nodes, direct calls, the LNN's kernel handle), :mod:`.dynamics` (the
+kernel's calls for each dynamics model), :mod:`.adamw`, and this module (the backend object:
+the glue that binds the agent's networks and optimisers to the kernel's calls).
 """
 
 from __future__ import annotations
-
-import functools
 
 import torch
 
 from ...models.mlp import is_relu_mlp
 from ..torch import BEHAVIOUR_ERRORS, empty_results, one_batch
+from . import dynamics
 from .adamw import lean_adamw_applies, lean_adamw_step
 from .build import load_extension
-from .nodes import NativeImagination, NativeMLPImagination, mlp_l1_backward, step_l1_loss_backward
-
-
-def bound_gradients(params: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-    """(params, their ``.grad`` tensors) for a learning kernel; an empty tensor stands for a
-    parameter without a gradient (the kernel writes the gradients in place)."""
-    none = torch.empty(0, dtype=params[0].dtype) if params else None
-    return list(params), [none if p.grad is None else p.grad for p in params]
+from .nodes import mlp_l1_backward
 
 
 def _finite(norm: torch.Tensor) -> bool:
@@ -70,50 +63,23 @@ class NativeBackend:
         self.lean = lean_adamw_applies(agent.model_opt) and lean_adamw_applies(agent.behaviour_opt)
         self._heads = None  # (kernel or None, reward, critic, target parameters), decided on first use
 
-    # -- the dynamics model's kernels ----------------------------------------------------
+    # -- the dynamics model's kernels (.dynamics) ----------------------------------------
     def _lnn(self):
-        """The LNN's (or DLNN's) kernel handle if its gradient and rollout may be called directly."""
-        dyn = self.agent.dynamics
-        if not self.direct or not hasattr(dyn, "compiled_step_kernel") or dyn.derivatives != "fast":
-            return None
-        return dyn.compiled_step_kernel()
-
-    def _dnn(self):
-        """The DNN if it is a ReLU MLP on the CPU whose step may be called directly, else None."""
-        from ...models.dnn import DNN
-
-        dyn = self.agent.dynamics
-        ok = isinstance(dyn, DNN) and self.direct and dyn.closed_form_l1 and dyn.action_scale.is_cpu
-        return dyn if ok else None
-
-    def _frozen_with_relu_actor(self) -> bool:
-        """Behaviour learning: a frozen dynamics model and a ReLU-MLP actor, as the rollout kernels need."""
-        ag = self.agent
-        return is_relu_mlp(getattr(ag.actor, "net", None)) and not any(p.requires_grad for p in ag.dynamics.parameters())
+        return dynamics.lnn_kernel(self.agent.dynamics, self.direct)
 
     def dynamics_l1(self, o, a, o1):
         """The dynamics model's mean L1 loss, its gradients written into ``.grad``."""
-        dyn, lnn = self.agent.dynamics, self._lnn()
-        if lnn is not None:
-            return step_l1_loss_backward(*lnn, dyn.action_to_torque, dyn.dt, dyn.kernel_params(), o, a, o1)
-        if getattr(dyn, "closed_form_l1", False):
-            return mlp_l1_backward(dyn.net, dyn.features(o, a), o1)
-        return dyn.l1_loss_backward(o, a, o1)
+        return dynamics.l1_loss_backward(self.agent.dynamics, o, a, o1, self.direct)
 
     def imagine(self, s0, eps):
         """The agent's imagined rollout (states, log pi), as one kernel node where it applies."""
-        ag = self.agent
-        actor, dyn = ag.actor, ag.dynamics
-        if not s0.requires_grad and self._frozen_with_relu_actor():
-            lnn = self._lnn()
-            if lnn is not None:
-                return NativeImagination.apply(*lnn, dyn.action_to_torque, dyn.dt, dyn.kernel_params(),
-                                               actor.log_std_min, actor.log_std_max, s0, eps, *actor.net.parameters())
-            if s0.is_cpu and self._dnn() is not None:
-                return NativeMLPImagination.apply(self.ext, dyn.action_scale, list(dyn.net.parameters()),
-                                                  actor.log_std_min, actor.log_std_max, s0, eps,
-                                                  *actor.net.parameters())
-        return ag.imagine(s0, eps)
+        return dynamics.imagine(self.agent.dynamics, self.agent.actor, s0, eps, self.direct)
+
+    def dynamics_learning_kernel(self):
+        return dynamics.learning_kernel(self.agent.dynamics, self.direct)
+
+    def dynamics_behaviour_kernel(self):
+        return dynamics.behaviour_kernel(self.agent.dynamics, self.agent.actor, self.direct)
 
     # -- model learning ------------------------------------------------------------------
     def model_step(self, o, a, r, o1):
@@ -134,18 +100,6 @@ class NativeBackend:
         if ok:
             lean_adamw_step(ag.model_opt) if self.lean else ag.model_opt.step()
         return dyn_loss, rew_loss, ok
-
-    def dynamics_learning_kernel(self):
-        """The kernel's model-learning call with the dynamics model's parameters and gradients
-        bound (``lnn_model_learning`` or ``mlp_model_learning``), or None for a model without one."""
-        dyn, lnn, dnn = self.agent.dynamics, self._lnn(), self._dnn()
-        if lnn is not None:
-            return functools.partial(lnn.ext.lnn_model_learning, lnn.config, dyn.action_to_torque, dyn.dt,
-                                     *bound_gradients(dyn.kernel_params()))
-        if dnn is not None:
-            return functools.partial(self.ext.mlp_model_learning, dnn.action_scale,
-                                     *bound_gradients(list(dnn.net.parameters())))
-        return None
 
     def model_kernel(self):
         """``f(O, A, R, O1) -> (losses (k, 2), ok (k))``: k model batches end to end in the kernel,
@@ -221,20 +175,6 @@ class NativeBackend:
             lean_adamw_step(ag.behaviour_opt) if self.lean else ag.behaviour_opt.step()
             ag.count_behaviour_update()
         return critic_loss.detach(), actor_loss.detach(), ok
-
-    def dynamics_behaviour_kernel(self):
-        """The kernel's behaviour-learning call with the frozen dynamics model bound
-        (``lnn_behaviour_learning`` or ``mlp_behaviour_learning``), or None: it needs a frozen
-        model with a rollout kernel and a ReLU-MLP actor."""
-        if not self._frozen_with_relu_actor():
-            return None
-        dyn, lnn, dnn = self.agent.dynamics, self._lnn(), self._dnn()
-        if lnn is not None:
-            return functools.partial(lnn.ext.lnn_behaviour_learning, lnn.config, dyn.action_to_torque, dyn.dt,
-                                     dyn.kernel_params())
-        if dnn is not None:
-            return functools.partial(self.ext.mlp_behaviour_learning, dnn.action_scale, list(dnn.net.parameters()))
-        return None
 
     def behaviour_kernel(self):
         """``f(S0 (k, B, obs), EPS (k, T, B, m)) -> (losses (k, 2), ok (k))``: k behaviour batches
