@@ -1,4 +1,4 @@
-"""The native kernel (lnn_native.cpp) beyond the numbers its callers check elsewhere
+"""The native kernel (physmbrl/backends/native/kernel.cpp) beyond the numbers its callers check elsewhere
 (test_lnn.py: against the pure-torch kernel and the generic jvp path; test_dynamics_interface.py
 and test_mbrl.py: its direct calls against the step-by-step autograd versions):
 
@@ -32,8 +32,9 @@ from conftest import load
 from physmbrl.agents.mbrl import Actor
 from physmbrl.models import DNN, mlp
 from physmbrl.models.lnn import LNN
-from physmbrl.models.lnn.native import (NativeImagination, NativeMLPImagination, build_error,
-                                        load_extension)
+from physmbrl.backends.native import dynamics
+from physmbrl.backends.native.build import build_error, load_extension
+from physmbrl.backends.native.nodes import NativeImagination, NativeMLPImagination, mlp_l1_backward
 from physmbrl.models.mlp import relu_mlp_l1_backward
 from physmbrl.tasks import SwingUpTask
 
@@ -244,9 +245,8 @@ def spread_actor(obs_dim, m, dtype):
 
 
 def rollout_and_grads(model, actor, s0, eps, w, wl, direct):
-    model.direct_native = direct
     actor.zero_grad(set_to_none=True)
-    S, logp = model.imagine(actor, s0, eps)
+    S, logp = dynamics.imagine(model, actor, s0, eps, direct)
     assert ("NativeMLPImagination" in type(S.grad_fn).__name__) == direct
     ((S * w).sum() + (logp * wl).sum()).backward()
     return [S.detach(), logp.detach()] + [p.grad.clone() for p in actor.parameters()]
@@ -273,7 +273,6 @@ def dnn_case(dtype):
 def test_dnn_native_imagination_equals_the_autograd_loop_float64():
     need_native()
     model, actor, s0, eps, w, wl = dnn_case(DT)
-    assert model.native_imagination_kernel(actor, s0) is not None
     mine = rollout_and_grads(model, actor, s0, eps, w, wl, True)
     ref = rollout_and_grads(model, actor, s0, eps, w, wl, False)
     for a, b in zip(mine, ref):
@@ -306,18 +305,20 @@ def test_dnn_imagination_uses_the_kernel_only_where_it_applies():
     model = DNN(s)
     s0 = observations(s, 8)
     actor = Actor(s0.shape[1], s.n_actuators, (16, 16), DT)
-    assert model.native_imagination_kernel(actor, s0) is None  # the model trains (model learning)
+    eps = torch.zeros(2, 8, s.n_actuators, dtype=DT)
+
+    def native(actor, s0, direct=True):
+        S, _ = dynamics.imagine(model, actor, s0, eps, direct)
+        assert S.shape == (3, 8, s0.shape[1])
+        return "NativeMLPImagination" in type(S.grad_fn).__name__
+    assert not native(actor, s0)  # the model trains (model learning)
     model.requires_grad_(False)
-    assert model.native_imagination_kernel(actor, s0) is not None
-    assert model.native_imagination_kernel(actor, s0.clone().requires_grad_()) is None
-    model.direct_native = False
-    assert model.native_imagination_kernel(actor, s0) is None
-    model.direct_native = True
+    assert native(actor, s0)
+    assert not native(actor, s0.clone().requires_grad_())
+    assert not native(actor, s0, direct=False)
     tanh_actor = copy.deepcopy(actor)
     tanh_actor.net[1] = torch.nn.Tanh()
-    assert model.native_imagination_kernel(tanh_actor, s0) is None
-    S, logp = model.imagine(tanh_actor, s0, torch.zeros(2, 8, s.n_actuators, dtype=DT))
-    assert "NativeMLPImagination" not in type(S.grad_fn).__name__ and S.shape == (3, 8, s0.shape[1])
+    assert not native(tanh_actor, s0)
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-14), (torch.float32, 1e-6)])
@@ -338,7 +339,7 @@ def test_relu_mlp_l1_backward_native_equals_the_torch_ops(dtype, tol):
         o += p.numel()
     out = {}
     for native in (False, True):
-        loss = relu_mlp_l1_backward(net, x, y, native=native)
+        loss = (mlp_l1_backward if native else relu_mlp_l1_backward)(net, x, y)
         assert all(p.grad is v for p, v in zip(params, views))
         out[native] = [loss] + [p.grad.clone() for p in params]
         flat.fill_(7.0)
@@ -346,10 +347,10 @@ def test_relu_mlp_l1_backward_native_equals_the_torch_ops(dtype, tol):
         assert float((a - b).abs().max()) <= tol * max(1.0, float(b.abs().max()))
     assert all(float(g.abs().max()) > 0 for g in out[True][1:])
     if ext.direct_blas():
-        ops = aten_ops(lambda: relu_mlp_l1_backward(net, x, y))
+        ops = aten_ops(lambda: mlp_l1_backward(net, x, y))
         assert ops == Counter({"aten::empty": 1}), ops
     net.zero_grad(set_to_none=True)  # missing .grad tensors are created
-    relu_mlp_l1_backward(net, x, y)
+    mlp_l1_backward(net, x, y)
     for p, g in zip(params, out[False][1:]):
         assert float((p.grad - g).abs().max()) <= tol * max(1.0, float(g.abs().max()))
 
