@@ -1,8 +1,9 @@
 """The DynamicsModel interface (predict, l1_loss_backward, imagine) of every dynamics model.
 
 Each model's methods against the plain autograd computation they stand for: the DNN (its
-closed-form ReLU-MLP gradient), the LNN on the native kernel (direct kernel calls), on the
-pure-torch kernel, and with user-supplied L(q), V(q) networks (the generic jvp path).
+closed-form ReLU-MLP gradient), the LNN on the native kernel, on the pure-torch kernel, and
+with user-supplied L(q), V(q) networks (the generic jvp path); and the native backend's direct
+kernel calls for each model (:mod:`physmbrl.backends.native.dynamics`) against them.
 """
 
 import numpy as np
@@ -13,7 +14,8 @@ from conftest import load
 from physmbrl.agents.mbrl import Actor
 from physmbrl.models import DNN, DynamicsModel
 from physmbrl.models.lnn import LNN
-from physmbrl.models.lnn.native import build_error, load_extension
+from physmbrl.backends.native import dynamics
+from physmbrl.backends.native.build import build_error, load_extension
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)
@@ -133,19 +135,20 @@ def test_l1_loss_backward_creates_missing_grads(kind):
 
 @pytest.mark.parametrize("kind", ["lnn-native", "lnn-torch"])
 def test_lnn_direct_native_switch(kind):
-    """direct_native = False gives the autograd versions; on the native kernel both agree."""
+    """The native backend's direct L1 gradient of an LNN (direct=False: the model's autograd
+    version); on the native kernel both agree."""
+    if load_extension() is None:
+        pytest.skip(f"no native kernel here: {build_error()}")
     s = load("cartpole")
     model = make(kind, s)
-    assert (model.direct_native_kernel() is not None) == (kind == "lnn-native")
-    model.direct_native = False
-    assert model.direct_native_kernel() is None
+    assert (dynamics.lnn_kernel(model) is not None) == (kind == "lnn-native")
+    assert dynamics.lnn_kernel(model, direct=False) is None
     obs, act, target = batch(s, 3)
     for p in model.parameters():
         p.grad = torch.zeros_like(p)
     out = {}
     for direct in (False, True):
-        model.direct_native = direct
-        loss = model.l1_loss_backward(obs, act, target)
+        loss = dynamics.l1_loss_backward(model, obs, act, target, direct)
         out[direct] = [loss] + [p.grad.clone() for p in model.parameters()]
     for a, b in zip(out[True], out[False]):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
@@ -177,11 +180,15 @@ def rollout_and_grads(fn, actor, s0, eps, w, wl):
     return [S.detach(), logp.detach()] + [p.grad.clone() for p in actor.parameters()]
 
 
+@pytest.mark.parametrize("backend", ["torch", "native"])
 @pytest.mark.parametrize("frozen", [True, False])
 @pytest.mark.parametrize("kind", KINDS)
-def test_imagine_equals_the_step_by_step_loop(kind, frozen):
-    """States, log pi and the actor's gradients; a frozen LNN on the native kernel and a frozen
-    DNN roll out in one kernel call, every other case is the loop itself."""
+def test_imagine_equals_the_step_by_step_loop(kind, frozen, backend):
+    """States, log pi and the actor's gradients of the model's ``imagine`` and of the native
+    backend's: there a frozen LNN on the native kernel and a frozen DNN roll out in one kernel
+    call, every other case is the loop itself."""
+    if backend == "native" and load_extension() is None:
+        pytest.skip(f"no native kernel here: {build_error()}")
     s = load("cart3pole")
     model = make(kind, s)
     obs, _, _ = batch(s, 4)
@@ -192,12 +199,13 @@ def test_imagine_equals_the_step_by_step_loop(kind, frozen):
     w = torch.randn(T + 1, B, obs_dim, generator=g, dtype=DT)
     wl = torch.randn(T, B, generator=g, dtype=DT)
     model.requires_grad_(not frozen)
-    if isinstance(model, (LNN, DNN)):
-        native = model.native_imagination_kernel(actor, obs) is not None
-        kernel = kind == "lnn-native" or (kind == "dnn" and load_extension() is not None)
-        assert native == (kernel and frozen)
-        assert model.native_imagination_kernel(actor, obs.clone().requires_grad_()) is None
-    mine = rollout_and_grads(lambda s0, e: model.imagine(actor, s0, e), actor, obs, eps, w, wl)
+    imagine = model.imagine if backend == "torch" else lambda a, s0, e: dynamics.imagine(model, a, s0, e)
+    node = type(imagine(actor, obs, eps)[0].grad_fn).__name__
+    assert ("NativeImagination" in node or "NativeMLPImagination" in node) == (
+        backend == "native" and frozen and kind in ("lnn-native", "dnn"))
+    node = type(imagine(actor, obs.clone().requires_grad_(), eps)[0].grad_fn).__name__
+    assert "Native" not in node or "Step" in node  # start states that need a gradient: the loop
+    mine = rollout_and_grads(lambda s0, e: imagine(actor, s0, e), actor, obs, eps, w, wl)
     ref = rollout_and_grads(lambda s0, e: step_by_step(model, actor, s0, e), actor, obs, eps, w, wl)
     assert mine[0].shape == (T + 1, B, obs_dim) and mine[1].shape == (T, B)
     for a, b in zip(mine, ref):

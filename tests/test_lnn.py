@@ -23,7 +23,7 @@ import copy
 import shutil
 
 from physmbrl.models.lnn import LNN, acceleration_generic
-from physmbrl.models.lnn.native import build_error, load_extension, native_disabled
+from physmbrl.backends.native.build import build_error, load_extension, native_disabled
 from physmbrl.sim import Simulator
 from physmbrl.tasks import SwingUpTask
 
@@ -413,7 +413,7 @@ def test_a_stale_lock_goes_even_where_warnings_are_errors(tmp_path):
     raises, and a baton left behind would make torch wait forever on the next load."""
     import warnings
 
-    from physmbrl.models.lnn import native
+    from physmbrl.backends.native import build as native
 
     (tmp_path / "lock").write_text("")
     with warnings.catch_warnings():
@@ -436,7 +436,7 @@ def test_a_killed_builds_stale_lock_does_not_hang_the_next_process():
     import subprocess
     import sys
 
-    from physmbrl.models.lnn import native
+    from physmbrl.backends.native import build as native
 
     _require_kernel("native")
     built = native.build_dir()
@@ -463,7 +463,7 @@ def test_environments_with_torch_elsewhere_build_apart(monkeypatch, tmp_path):
     """Two environments (torch installed at two paths) get two build directories: torch's build
     file names its headers' and libraries' paths, so one shared directory would rebuild each time
     the other environment loads the kernel."""
-    from physmbrl.models.lnn import native
+    from physmbrl.backends.native import build as native
 
     here = native.build_dir()
     assert native.build_dir() == here  # stable
@@ -479,7 +479,7 @@ def test_checkouts_at_different_paths_share_one_build(tmp_path):
     import subprocess
     import sys
 
-    from physmbrl.models.lnn import native
+    from physmbrl.backends.native import build as native
 
     _require_kernel("native")
     built = native.build_dir()

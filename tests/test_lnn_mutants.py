@@ -26,8 +26,10 @@ import torch.utils.cpp_extension
 from conftest import load
 from test_lnn import cartpole_M_V
 from physmbrl.errors import CompilationError
-from physmbrl.models.lnn import LNN, acceleration_generic, native
-from physmbrl.models.lnn.native import build_error, cache_root, load_extension, native_disabled
+from physmbrl.backends.native import build as native
+from physmbrl.backends.native import dynamics
+from physmbrl.backends.native.build import build_error, cache_root, load_extension, native_disabled
+from physmbrl.models.lnn import LNN, acceleration_generic
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)
@@ -99,16 +101,15 @@ def test_constructor_rejects_bad_options_with_clear_messages():
         model.acceleration(q, q, q)
 
 
-def test_compile_flag_is_deprecated_and_warns_at_the_caller():
+def test_the_removed_compile_flag_is_an_unknown_option():
+    """``compile=`` (deprecated and ignored for a release) is gone: an unknown option, named."""
+    from physmbrl.models import make_dynamics_model
+
     s = load("cartpole")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        LNN(s, hidden=(8,))
-    assert not [w for w in caught if issubclass(w.category, FutureWarning)]  # default: no warning
-    with pytest.warns(FutureWarning, match=r"LNN\(compile=True\) is deprecated and has no effect: the "
-                                           r"torch.compile path was removed; the native kernel is the fast path") as rec:
+    with pytest.raises(TypeError, match=r"^LNN got unexpected options: \['compile'\]$"):
         LNN(s, hidden=(8,), compile=True)
-    assert [w.filename for w in rec if issubclass(w.category, FutureWarning)] == [__file__]  # stacklevel=2
+    with pytest.raises(TypeError, match="compile"):
+        make_dynamics_model("lnn", s, hidden=(8,), compile=True)
 
 
 def test_dt_option_gives_the_ralston_step_of_the_true_dynamics():
@@ -316,7 +317,7 @@ def test_physmbrl_native_0_forces_the_torch_kernel(monkeypatch):
         load_extension(required=True)
     s = load("acrobot")
     auto = LNN(s, hidden=(8,))
-    assert auto.compiled_kernel() is None and auto.direct_native_kernel() is None
+    assert auto.compiled_kernel() is None and dynamics.lnn_kernel(auto) is None
     q = torch.zeros(2, 2, dtype=DT)
     assert "TorchAcceleration" in _node(auto.acceleration(q, q, q))
     with pytest.raises(CompilationError, match="disabled by PHYSMBRL_NATIVE=0"):
@@ -370,11 +371,13 @@ def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch,
     assert load_extension() is sentinel and len(fake.calls) == 1 and build_error() is None
     kw = fake.calls[0]
     src = native.SOURCE.read_bytes()
-    headers = sorted((native.SOURCE.parent / "native_kernel").glob("*.h"))
-    assert len(headers) >= 10 and all(f'#include "native_kernel/{h.name}"'.encode() in src for h in headers)
+    root = native.SOURCE.parent
+    headers = sorted((root / "csrc").glob("*/*.h"))
+    rel = [h.relative_to(root).as_posix() for h in headers]
+    assert len(headers) >= 10 and all(f'#include "{r}"'.encode() in src for r in rel)
     where = str(Path(torch.__file__).resolve().parent).encode()  # torch's location: one build per environment
     digest = b"".join(f"{len(r)}:{r}:{len(d)}:".encode() + d for r, d in
-                      [(native.SOURCE.name, src)] + [(f"native_kernel/{h.name}", h.read_bytes()) for h in headers])
+                      [(native.SOURCE.name, src)] + [(r, h.read_bytes()) for r, h in zip(rel, headers)])
     key = hashlib.sha256(digest + torch.__version__.encode() + sys.version.encode() + where
                          + b"src-in-build-dir").hexdigest()[:12]
     assert kw["name"] == f"physmbrl_lnn_{key}"
@@ -383,8 +386,8 @@ def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch,
     # compiled from a copy of the source and of its headers inside the build directory (the same
     # paths for every checkout)
     assert kw["sources"] == [str(build / native.SOURCE.name)] and (build / native.SOURCE.name).read_bytes() == src
-    for h in headers:
-        assert (build / "native_kernel" / h.name).read_bytes() == h.read_bytes()
+    for r, h in zip(rel, headers):
+        assert (build / r).read_bytes() == h.read_bytes()
     assert kw["extra_cflags"] == ["-O3"] and not kw["verbose"]
     err = capsys.readouterr().err
     assert f"physmbrl: building the native LNN kernel into {build} (once, ~30 s)" in err
@@ -415,19 +418,19 @@ def test_key_changes_with_the_source(monkeypatch, tmp_path):
 def test_key_changes_with_a_header_and_the_headers_are_copied(monkeypatch, tmp_path):
     """A change in one header (not in the .cpp) builds anew, from copies of the new headers."""
     src = tmp_path / "k.cpp"
-    src.write_text('#include "native_kernel/a.h"\n')
-    (tmp_path / "native_kernel").mkdir()
+    src.write_text('#include "csrc/g/a.h"\n')
+    (tmp_path / "csrc" / "g").mkdir(parents=True)
     names = []
     for text in ("int a;", "int b;", "int b;"):
-        (tmp_path / "native_kernel" / "a.h").write_text(text)
-        (tmp_path / "native_kernel" / "z.h").write_text("int z;")
+        (tmp_path / "csrc" / "g" / "a.h").write_text(text)
+        (tmp_path / "csrc" / "g" / "z.h").write_text("int z;")
         fake = _fresh_build_env(monkeypatch, tmp_path, object())
         monkeypatch.setattr(native, "SOURCE", src)
         load_extension()
         names.append(fake.calls[0]["name"])
         build = Path(fake.calls[0]["build_directory"])
-        assert (build / "native_kernel" / "a.h").read_text() == text
-        assert (build / "native_kernel" / "z.h").read_text() == "int z;"
+        assert (build / "csrc" / "g" / "a.h").read_text() == text
+        assert (build / "csrc" / "g" / "z.h").read_text() == "int z;"
     assert names[0] != names[1] and names[1] == names[2]
     # moving bytes from one file into another is another kernel
     assert native._files_digest({"a": b"xy", "b": b""}) != native._files_digest({"a": b"x", "b": b"y"})
@@ -479,9 +482,9 @@ def test_build_directory_reused_when_it_exists(monkeypatch, tmp_path):
     assert load_extension() is sentinel and len(fake.calls) == 2  # mkdir(exist_ok=True)
 
 
-# -- the direct native calls of the DynamicsModel interface ---------------------------------
+# -- the native backend's direct calls of a dynamics model -----------------------------------
 def test_direct_native_calls_are_the_kernel_not_the_autograd_fallback():
-    """On the native kernel l1_loss_backward writes every parameter's gradient but the V-net
+    """On the native kernel the L1 gradient (backends.native.dynamics) writes every parameter's gradient but the V-net
     output bias, also of a parameter that does not require one (its documented difference
     from the autograd default), and a frozen model's imagine is one NativeImagination node."""
     need_native()
@@ -497,9 +500,9 @@ def test_direct_native_calls_are_the_kernel_not_the_autograd_fallback():
     ref = torch.autograd.grad((model(obs, act) - target).abs().mean(), w)[0]
     w.requires_grad_(False)
     w.grad = torch.zeros_like(w)
-    model.l1_loss_backward(obs, act, target)
+    dynamics.l1_loss_backward(model, obs, act, target)
     torch.testing.assert_close(w.grad, ref, rtol=0, atol=1e-12)
     model.requires_grad_(False)
     actor = Actor(model.obs_dim, s.n_actuators, (8,), DT)
-    S, logp = model.imagine(actor, obs, torch.zeros(2, 6, s.n_actuators, dtype=DT))
+    S, logp = dynamics.imagine(model, actor, obs, torch.zeros(2, 6, s.n_actuators, dtype=DT))
     assert "NativeImagination" in _node(S) and S.shape == (3, 6, model.obs_dim)
