@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from physmbrl.agents.mbrl import CHECKPOINT_FORMAT, MBRLAgent, MBRLConfig, ReplayBuffer, load_run, seed_for, train
-from physmbrl.agents.mbrl.agent import _numpy_global_state, _set_numpy_global_state
+from physmbrl.agents.mbrl.checkpoint import _numpy_global_state, _set_numpy_global_state
 from physmbrl.agents.mbrl.networks import Actor
 
 torch.set_num_threads(1)
@@ -43,6 +43,11 @@ def _record(agent, name, fail_on=()):
     return calls
 
 
+def _steps(agent):
+    """Where the agent's per-batch steps run: its backend's (native) or its own (torch)."""
+    return agent.backend if agent.backend.name == "native" else agent
+
+
 def _progress(agent):
     seen = []
     agent.on_batches = seen.append
@@ -50,13 +55,15 @@ def _progress(agent):
 
 
 # -- model learning ------------------------------------------------------------------------
+@pytest.mark.parametrize("backend", ["auto", "torch"])
 @pytest.mark.parametrize("model", ["dnn", "lnn"])
-def test_learn_model_runs_the_batches_asked_and_reports_their_mean(model):
+def test_learn_model_runs_the_batches_asked_and_reports_their_mean(model, backend):
     """Kills learn_model mutants: chunk bound N+start, losses in float32 or in the wrong column
     or row, mean over the wrong axis, dynamics loss reported as the reward loss, progress None."""
-    ag = _agent(model)
-    ag.backend.model_chunks = False  # the per-batch path (the native chunks: test_native_model_learning.py)
-    calls, seen = _record(ag, "model_step"), _progress(ag)
+    ag = _agent(model, backend=backend)
+    if ag.backend.name == "native":
+        ag.backend.model_chunks = False  # the per-batch path (the native chunks: test_native_model_learning.py)
+    calls, seen = _record(_steps(ag), "model_step"), _progress(ag)
     m = ag.learn_model(5, chunk=2)
     assert len(calls) == 5 and seen == [2, 2, 1]
     dl = torch.stack([c["out"][0] for c in calls]).to(torch.float64)
@@ -88,13 +95,15 @@ def test_learn_model_makes_frozen_models_trainable_and_behaviour_leaves_them_so(
 
 
 # -- behaviour learning ----------------------------------------------------------------------
-def test_learn_behaviour_reports_the_mean_of_its_good_batches_and_counts_the_rest():
+@pytest.mark.parametrize("backend", ["auto", "torch"])
+def test_learn_behaviour_reports_the_mean_of_its_good_batches_and_counts_the_rest(backend):
     """Kills learn_behaviour mutants: chunk bound, losses in float32 or in the wrong slot,
     ok_mask index, a failed batch counted as good (ok = True) or its NaN losses replaced by
     None, the running total overwritten, critic_updates counted down, EPS in float32."""
-    ag = _agent()
-    ag.backend.behaviour_chunks = False  # the per-batch loop (the native chunks' bookkeeping: test_native_behaviour_learning)
-    calls, seen = _record(ag, "behaviour_step", fail_on=(1,)), _progress(ag)
+    ag = _agent(backend=backend)
+    if ag.backend.name == "native":  # the per-batch loop (the native chunks' bookkeeping: test_native_behaviour_learning)
+        ag.backend.behaviour_chunks = False
+    calls, seen = _record(_steps(ag), "behaviour_step", fail_on=(1,)), _progress(ag)
     b = ag.learn_behaviour(5, chunk=2)
     assert len(calls) == 5 and seen == [2, 2, 1]
     assert b["skipped_behaviour_batches"] == 1 and ag.skipped_behaviour_total == 1
@@ -109,7 +118,7 @@ def test_learn_behaviour_reports_the_mean_of_its_good_batches_and_counts_the_res
     cfg = ag.cfg
     assert s0.shape == (cfg.behaviour_batch_size, ag.obs_dim) and s0.dtype == ag.dtype
     assert eps.shape == (cfg.horizon, cfg.behaviour_batch_size, ag.action_dim) and eps.dtype == ag.dtype
-    calls2 = _record(ag, "behaviour_step", fail_on=(0, 2))
+    calls2 = _record(_steps(ag), "behaviour_step", fail_on=(0, 2))
     b2 = ag.learn_behaviour(3)
     assert len(calls2) == 3 and b2["skipped_behaviour_batches"] == 2
     assert ag.skipped_behaviour_total == 3 and ag.critic_updates == 5  # totals accumulate
@@ -117,7 +126,7 @@ def test_learn_behaviour_reports_the_mean_of_its_good_batches_and_counts_the_res
 
 def test_learn_behaviour_with_every_batch_failing_reports_nan():
     ag = _agent()
-    _record(ag, "behaviour_step", fail_on=range(4))
+    _record(_steps(ag), "behaviour_step", fail_on=range(4))
     b = ag.learn_behaviour(4)
     assert b["skipped_behaviour_batches"] == 4 and np.isnan(b["critic_loss"]) and np.isnan(b["actor_loss"])
 
@@ -246,7 +255,7 @@ def test_replay_takes_a_single_transition():
 
 
 def test_lean_adamw_applies_only_to_a_fused_plain_adamw_with_one_parameter_per_group():
-    from physmbrl.agents.mbrl import lean_adamw_applies
+    from physmbrl.backends.native.adamw import lean_adamw_applies
     p = [torch.nn.Parameter(torch.zeros(3, dtype=torch.float64)) for _ in range(3)]
     ok = dict(lr=1e-3, weight_decay=0.01, fused=True)
     assert lean_adamw_applies(torch.optim.AdamW([{"params": [p[0]]}, {"params": [p[1]]}], **ok))
@@ -261,7 +270,7 @@ def test_lean_adamw_applies_only_to_a_fused_plain_adamw_with_one_parameter_per_g
 def test_lean_adamw_step_bypasses_optimizer_step_once_the_state_exists():
     """Its point is to skip Optimizer.step's bookkeeping: after the first step (which creates the
     state through opt.step) it must not call opt.step again."""
-    from physmbrl.agents.mbrl import lean_adamw_step
+    from physmbrl.backends.native.adamw import lean_adamw_step
     p = torch.nn.Parameter(torch.ones(3, dtype=torch.float64))
     p.grad = torch.ones(3, dtype=torch.float64)
     opt = torch.optim.AdamW([p], lr=1e-3, fused=True)
@@ -318,7 +327,7 @@ def test_agent_is_built_as_configured():
     assert ag.actor.log_std_max == 1.5
     for opt in (ag.model_opt, ag.behaviour_opt):
         assert all(g["weight_decay"] == 0.123 and g["lr"] == cfg.lr and g["fused"] for g in opt.param_groups)
-    assert ag._lean_opt is True and ag.fast_reward is True
+    assert ag.backend.name == "torch" or (ag.backend.lean is True and ag.backend.fast_reward is True)
     assert ag.env_steps == 0 and ag.wall_time == 0.0 and ag.on_batches is None
 
 
@@ -359,18 +368,20 @@ def test_episodes_store_what_they_should_and_explore_with_the_agents_noise():
 
 
 def test_autograd_reward_path_equals_the_closed_form():
-    """The reward model's autograd fallback (used when the reward net is not a plain ReLU MLP)
-    gives the closed form's loss and gradient; kills its mutants."""
+    """The native backend's autograd reward fallback (used when the reward net is not a plain
+    ReLU MLP) gives the closed form's loss and gradient; kills its mutants."""
     ag = _agent()
+    if ag.backend.name != "native":
+        pytest.skip("no native kernel here")
     o, a, r, o1 = (x[:64] for x in (ag.replay.obs, ag.replay.action, ag.replay.reward, ag.replay.next_obs))
     fr = ag.flat["reward_model"]
     out = {}
     for fast in (True, False):
-        ag.fast_reward = fast
+        ag.backend.fast_reward = fast
         with torch.no_grad():
             saved = [f.param.detach().clone() for f in ag.flat.values()]
             opt_state = copy_state(ag.model_opt)
-        dl, rl, ok = ag.model_step(o, a, r, o1)
+        dl, rl, ok = ag.backend.model_step(o, a, r, o1)
         out[fast] = (float(rl), fr.param.grad.clone())
         with torch.no_grad():
             for f, s in zip(ag.flat.values(), saved):
