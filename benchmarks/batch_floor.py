@@ -54,7 +54,7 @@ def record_products(fn) -> tuple[list[tuple[str, list]], int, int]:
     and the number of host synchronisations."""
     from torch.profiler import ProfilerActivity, profile
 
-    from physmbrl.models.lnn.native import load_lnn_extension
+    from physmbrl.backends.native.build import load_extension as load_lnn_extension
 
     ext = load_lnn_extension()  # its products are BLAS calls, not ATen ops: it records them itself
     fn()
@@ -129,7 +129,7 @@ def hot_floor(prods, dtype, repeats: int) -> float:
 
 def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
     from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig, lambda_returns
-    from physmbrl.agents.mbrl.optim import lean_adamw_step
+    from physmbrl.backends.native.adamw import lean_adamw_step
     from physmbrl.models.mlp import relu_mlp_l1_backward
 
     ag = MBRLAgent(MBRLConfig(urdf=system, model=model, random_episodes=1, dtype=dtype))

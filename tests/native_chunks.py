@@ -1,4 +1,4 @@
-"""Helpers shared by the tests of the agent's native learning chunks (model and behaviour)."""
+"""Helpers shared by the tests of the native backend's learning chunks (model and behaviour)."""
 
 
 def assert_states_close(a, b, rtol):
@@ -10,9 +10,9 @@ def assert_states_close(a, b, rtol):
 
 
 def count_chunks(agent, factory):
-    """Wrap the agent's native-chunk factory (``"native_model_learning"`` or
-    ``"native_behaviour_learning"``) so that every chunk it runs appends its batch count to the
-    returned list; the chunks still run the real kernel."""
+    """Wrap the native backend's chunk-kernel factory (``"model_kernel"`` or
+    ``"behaviour_kernel"``) so that every chunk it runs appends its batch count to the returned
+    list; the chunks still run the real kernel."""
     calls, real = [], getattr(agent, factory)
 
     def spy():

@@ -239,7 +239,7 @@ def _write_run(art: dict, d: Path, final: Path) -> None:
     import torch
 
     from ..agents.mbrl import MBRLAgent, MBRLConfig
-    from ..agents.mbrl.agent import CHECKPOINT_FORMAT
+    from ..agents.mbrl.config import CHECKPOINT_FORMAT
     from ..runlog import CONFIG, DONE, METRICS, URDF_COPY, RunDir, atomic_write_text
     from ..system import load_system
     from ..agents.mbrl.agent import seed_for
