@@ -1,0 +1,95 @@
+"""The agent's backend (physmbrl.backends): chosen by name, recorded in the config, the same
+numbers either way (the native backend against the torch backend, whole learning calls)."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from native_chunks import assert_states_close
+from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
+from physmbrl.backends import make_backend, resolve
+from physmbrl.backends.native.build import build_error, load_extension
+from physmbrl.errors import CompilationError
+
+torch.set_num_threads(1)
+SMALL = dict(random_episodes=1, episode_length=200, heldout_every=0, model_hidden=(32, 32), reward_hidden=(32, 32),
+             actor_hidden=(32, 32), critic_hidden=(32, 32), horizon=6, behaviour_batch_size=32, dtype="float64",
+             target_update_every=3)
+URDF = {"lnn": "acrobot", "dnn": "acrobot", "dlnn": "acrobot_damped"}
+
+
+def need_native():
+    if load_extension() is None:
+        pytest.skip(f"no native kernel here: {build_error()}")
+
+
+def state(ag):
+    """Every network's parameters and both optimisers' state."""
+    out = [f.param.detach().clone() for f in ag.flat.values()]
+    out += [p.detach().clone() for p in ag.critic_target.parameters()]
+    for opt in (ag.model_opt, ag.behaviour_opt):
+        out += [v.clone() for s in opt.state.values() for v in s.values()]
+    return out
+
+
+@pytest.mark.parametrize("model", ["lnn", "dlnn", "dnn"])
+def test_native_backend_equals_torch_backend_float64(model):
+    """learn_model and learn_behaviour, twice each (the second calls run whole chunks in the
+    kernel from their first batch), on both backends from the same seed: losses, parameters and
+    optimiser state to 1e-12 of their scale, the same update count."""
+    need_native()
+    agents = [MBRLAgent(MBRLConfig(urdf=URDF[model], model=model, seed=2, backend=b, **SMALL))
+              for b in ("native", "torch")]
+    logs = []
+    for ag in agents:
+        ag.collect_random()
+        logs.append([ag.learn_model(4), ag.learn_behaviour(4), ag.learn_model(3), ag.learn_behaviour(4)])
+    nat, ref = agents
+    assert nat.backend.name == "native" and ref.backend.name == "torch"
+    for a, b in zip(*logs):
+        for k in a:
+            assert a[k] == pytest.approx(b[k], rel=1e-12, abs=1e-13), k
+    assert nat.critic_updates == ref.critic_updates == 8
+    assert_states_close(state(nat), state(ref), 1e-12)
+    assert float((nat.flat["actor"].param - MBRLAgent(nat.cfg).flat["actor"].param).detach().abs().max()) > 1e-6
+
+
+def test_the_config_records_the_backend_it_resolved_to():
+    """``auto`` (the default) is native where the kernel builds; the checkpoint's config says so."""
+    cfg = MBRLConfig(urdf="pendulum", model="lnn", **SMALL)
+    assert cfg.backend == "auto"
+    ag = MBRLAgent(cfg)
+    expected = "native" if load_extension() is not None else "torch"
+    assert ag.cfg.backend == ag.backend.name == expected
+    assert ag.state_dict()["config"]["backend"] == expected
+    torch_ag = MBRLAgent(MBRLConfig(urdf="pendulum", model="lnn", backend="torch", **SMALL))
+    assert torch_ag.backend.name == "torch" and torch_ag.dynamics.compiled_kernel() is None  # no compiled code
+    assert type(make_backend("torch", torch_ag)).__name__ == "TorchBackend"
+
+
+def test_an_unknown_backend_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"^--backend must be one of auto, torch, native, got 'cuda'$"):
+        MBRLConfig(urdf="pendulum", backend="cuda").validate()
+    with pytest.raises(ValueError, match=r"^backend must be one of auto, torch, native, got 'cuda'$"):
+        resolve("cuda")
+
+
+def test_without_the_kernel_auto_is_torch_and_native_is_an_error(monkeypatch):
+    from physmbrl.backends.native import build
+
+    monkeypatch.setattr(build, "_STATE", {})
+    monkeypatch.setenv("PHYSMBRL_NATIVE", "0")
+    assert resolve("auto") == "torch" and resolve("torch") == "torch"
+    with pytest.raises(CompilationError, match="disabled by PHYSMBRL_NATIVE=0"):
+        MBRLAgent(MBRLConfig(urdf="pendulum", backend="native", **SMALL))
+
+
+def test_train_cli_refuses_an_unknown_backend_in_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "physmbrl.cli", "train", "pendulum", "--backend", "cuda",
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1] == (
+        "physmbrl train: error: --backend must be one of auto, torch, native, got 'cuda'")
+    assert not (tmp_path / "run").exists()
