@@ -3,7 +3,8 @@
 At the paper's hyperparameters (batch 64, T = 16, networks 64/256 wide), float64, one
 thread, for acrobot and cart3pole with both dynamics models.  Times are CPU times
 (``time.process_time``) of this single-threaded process.  Each batch is timed for the
-fast agent (physmbrl.agents.mbrl) and for a straightforward paper-style implementation of
+agent's per-batch step on its backend (the native backend's where the kernel builds: the fast
+path; else the agent's own plain-torch step) and for a straightforward paper-style implementation of
 the same math (physmbrl.agents.mbrl.reference) *in the same run, interleaved*, so that
 the ratio is meaningful on a shared, noisy machine; the best of several repeats is kept.
 
@@ -50,16 +51,17 @@ def bench(system: str, model: str, n_model: int, n_beh: int, repeats: int, refer
     batch = (ag.replay.obs[idx], ag.replay.action[idx], ag.replay.reward[idx], ag.replay.next_obs[idx])
     s0 = ag.replay.obs[idx]
     eps = torch.randn(16, 64, ag.action_dim, generator=g, dtype=ag.dtype)
+    steps = ag.backend if ag.backend.name == "native" else ag  # the backend's per-batch steps
     out = {}
     for _ in range(2):  # interleave ours / reference twice, keep the best of each
         ag.dynamics.requires_grad_(True)
         ag.reward_model.requires_grad_(True)
-        out["model"] = min(out.get("model", 1e9), best_time(lambda: ag.model_step(*batch), n_model, repeats))
+        out["model"] = min(out.get("model", 1e9), best_time(lambda: steps.model_step(*batch), n_model, repeats))
         if ref:
             out["model_ref"] = min(out.get("model_ref", 1e9), best_time(lambda: ref.model_step(*batch), n_model, repeats))
         ag.dynamics.requires_grad_(False)
         ag.reward_model.requires_grad_(False)
-        out["beh"] = min(out.get("beh", 1e9), best_time(lambda: ag.behaviour_step(s0, eps), n_beh, repeats))
+        out["beh"] = min(out.get("beh", 1e9), best_time(lambda: steps.behaviour_step(s0, eps), n_beh, repeats))
         if ref:
             out["beh_ref"] = min(out.get("beh_ref", 1e9), best_time(lambda: ref.behaviour_step(s0, eps), n_beh, repeats))
     ag.dynamics.requires_grad_(True)

@@ -55,7 +55,7 @@ def _progress(agent):
 
 
 # -- model learning ------------------------------------------------------------------------
-@pytest.mark.parametrize("backend", ["auto", "torch"])
+@pytest.mark.parametrize("backend", ["native", "torch"])
 @pytest.mark.parametrize("model", ["dnn", "lnn"])
 def test_learn_model_runs_the_batches_asked_and_reports_their_mean(model, backend):
     """Kills learn_model mutants: chunk bound N+start, losses in float32 or in the wrong column
@@ -95,7 +95,7 @@ def test_learn_model_makes_frozen_models_trainable_and_behaviour_leaves_them_so(
 
 
 # -- behaviour learning ----------------------------------------------------------------------
-@pytest.mark.parametrize("backend", ["auto", "torch"])
+@pytest.mark.parametrize("backend", ["native", "torch"])
 def test_learn_behaviour_reports_the_mean_of_its_good_batches_and_counts_the_rest(backend):
     """Kills learn_behaviour mutants: chunk bound, losses in float32 or in the wrong slot,
     ok_mask index, a failed batch counted as good (ok = True) or its NaN losses replaced by

@@ -57,9 +57,9 @@ def test_native_backend_equals_torch_backend_float64(model):
 
 
 def test_the_config_records_the_backend_it_resolved_to():
-    """``auto`` (the default) is native where the kernel builds; the checkpoint's config says so."""
+    """``native`` (the default) where the kernel builds; the checkpoint's config says so."""
     cfg = MBRLConfig(urdf="pendulum", model="lnn", **SMALL)
-    assert cfg.backend == "auto"
+    assert cfg.backend == "native"
     ag = MBRLAgent(cfg)
     expected = "native" if load_extension() is not None else "torch"
     assert ag.cfg.backend == ag.backend.name == expected
@@ -70,20 +70,24 @@ def test_the_config_records_the_backend_it_resolved_to():
 
 
 def test_an_unknown_backend_is_refused_by_name():
-    with pytest.raises(ValueError, match=r"^--backend must be one of auto, torch, native, got 'cuda'$"):
+    with pytest.raises(ValueError, match=r"^--backend must be one of native, torch, got 'cuda'$"):
         MBRLConfig(urdf="pendulum", backend="cuda").validate()
-    with pytest.raises(ValueError, match=r"^backend must be one of auto, torch, native, got 'cuda'$"):
+    with pytest.raises(ValueError, match=r"^backend must be one of native, torch, got 'cuda'$"):
         resolve("cuda")
 
 
-def test_without_the_kernel_auto_is_torch_and_native_is_an_error(monkeypatch):
+def test_without_the_kernel_native_runs_and_records_torch(monkeypatch):
+    """Where the kernel cannot be built (here: disabled) the default takes the torch backend and
+    the config records it, so a run trained on the kernel loads and resumes anywhere."""
     from physmbrl.backends.native import build
 
     monkeypatch.setattr(build, "_STATE", {})
     monkeypatch.setenv("PHYSMBRL_NATIVE", "0")
-    assert resolve("auto") == "torch" and resolve("torch") == "torch"
+    assert resolve("native") == "torch" and resolve("torch") == "torch"
+    ag = MBRLAgent(MBRLConfig(urdf="pendulum", model="lnn", backend="native", **SMALL))
+    assert ag.backend.name == ag.cfg.backend == "torch"
     with pytest.raises(CompilationError, match="disabled by PHYSMBRL_NATIVE=0"):
-        MBRLAgent(MBRLConfig(urdf="pendulum", backend="native", **SMALL))
+        build.load_extension(required=True)
 
 
 def test_train_cli_refuses_an_unknown_backend_in_one_line(tmp_path):
@@ -91,5 +95,5 @@ def test_train_cli_refuses_an_unknown_backend_in_one_line(tmp_path):
                         "--out", str(tmp_path / "run")], capture_output=True, text=True)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines()[-1] == (
-        "physmbrl train: error: --backend must be one of auto, torch, native, got 'cuda'")
+        "physmbrl train: error: --backend must be one of native, torch, got 'cuda'")
     assert not (tmp_path / "run").exists()

@@ -15,7 +15,6 @@ import hashlib
 import os
 import sys
 import types
-import warnings
 from pathlib import Path
 
 import numpy as np

@@ -23,7 +23,7 @@ URDF = {"lnn": "acrobot", "dnn": "acrobot", "dlnn": "acrobot_damped"}
 
 def agent(model, dtype="float64", plain=False, **kw):
     """An agent on the native backend, or with ``plain`` on the torch backend."""
-    kw["backend"] = "torch" if plain else "auto"
+    kw["backend"] = "torch" if plain else "native"
     ag = MBRLAgent(MBRLConfig(urdf=URDF[model], model=model, dtype=dtype, seed=0, **{**SMALL, **kw}))
     ag.collect_random()
     ag.learn_model(3)  # models that are not at their initialisation (the D-net's output layer starts at 0)

@@ -16,28 +16,26 @@ of model-learning or behaviour-learning batches::
   compare the two to 1e-12 in float64): closed-form gradients, whole rollouts as one autograd
   node, whole chunks of batches in one call.
 
-``"auto"`` (the config's default) resolves to ``"native"`` where the kernel builds, else to
-``"torch"`` with one warning (:func:`resolve`); the agent records the resolved name in its config.
+``"native"`` (the config's default) is the native backend where the kernel builds, else the torch
+backend with one warning (:func:`resolve`); the agent records the one it uses in its config.  So
+a run trained on the kernel loads and resumes where none builds (the same numbers, to rounding).
 """
 
 from __future__ import annotations
 
-BACKENDS = ("torch", "native")
-CHOICES = ("auto", *BACKENDS)
+BACKENDS = ("native", "torch")
 
 
 def resolve(name: str) -> str:
-    """``"torch"`` or ``"native"``; ``"auto"``: native where the kernel builds, else torch (the
-    loader warns once why).  ``"native"`` where it cannot be built raises
-    :class:`~physmbrl.errors.CompilationError`."""
-    if name not in CHOICES:
-        raise ValueError(f"backend must be one of {', '.join(CHOICES)}, got {name!r}")
+    """The backend that runs for the name asked: ``"torch"``, or ``"native"`` where the kernel
+    builds, else ``"torch"`` (the loader warns once why; ``PHYSMBRL_NATIVE=0`` silences it)."""
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {name!r}")
     if name == "torch":
         return name
     from .native.build import load_extension
 
-    ok = load_extension(required=name == "native") is not None
-    return "native" if ok else "torch"
+    return "native" if load_extension() is not None else "torch"
 
 
 def make_backend(name: str, agent):

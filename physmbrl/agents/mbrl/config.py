@@ -64,9 +64,9 @@ class MBRLConfig:
                                           "algorithm. See docs/robustness.md.")
     threads: int = option(1, "torch intra-op threads (2: each batch split over both cores of an idle "
                              "machine; 1 for sweeps).")
-    backend: str = option("auto", "How the learning steps run: native (the C++ kernel), torch (plain torch, the "
-                                  "reference) or auto (native where the kernel builds, else torch); the same "
-                                  "numbers either way. The run's config records the one used.")
+    backend: str = option("native", "How the learning steps run: native (the C++ kernel; where it cannot be "
+                                    "built, torch with a warning) or torch (plain torch, the reference); the same "
+                                    "numbers either way. The run's config records the one used.")
 
 
     def validate(self) -> None:
@@ -75,9 +75,9 @@ class MBRLConfig:
             raise ValueError(f"--model must be one of {', '.join(DYNAMICS_MODELS)}, got {self.model!r}")
         if self.dtype not in DTYPE_NAMES:
             raise ValueError(f"--dtype must be one of {', '.join(DTYPE_NAMES)}, got {self.dtype!r}")
-        from ...backends import CHOICES
-        if self.backend not in CHOICES:
-            raise ValueError(f"--backend must be one of {', '.join(CHOICES)}, got {self.backend!r}")
+        from ...backends import BACKENDS
+        if self.backend not in BACKENDS:
+            raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         positive = ["replay_size", "model_batch_size", "behaviour_batch_size", "horizon", "episode_length",
                     "target_update_every", "threads", "heldout_size"]
         for name in positive:
