@@ -37,7 +37,7 @@ from ...backends import make_backend, resolve
 from ...models import make_dynamics_model, make_reward_model, observation_dim
 from . import checkpoint
 from .config import MBRLConfig
-from .interaction import EPISODE_MODES, AgentEnvironment, seed_for  # noqa: F401 (re-exported)
+from .interaction import AgentEnvironment, seed_for
 from .networks import Actor, Critic, lambda_returns
 from .optim import FlatParams
 from .replay import ReplayBuffer

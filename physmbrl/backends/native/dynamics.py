@@ -13,6 +13,7 @@ import functools
 
 import torch
 
+from ...models.dnn import DNN
 from ...models.mlp import is_relu_mlp
 from .build import load_extension
 from .nodes import NativeImagination, NativeMLPImagination, mlp_l1_backward, step_l1_loss_backward
@@ -35,8 +36,6 @@ def lnn_kernel(model, direct: bool = True):
 
 def relu_dnn(model, direct: bool = True):
     """The DNN if it is a ReLU MLP on the CPU whose step may be called directly, else None."""
-    from ...models.dnn import DNN
-
     ok = isinstance(model, DNN) and direct and model.closed_form_l1 and model.action_scale.is_cpu
     return model if ok else None
 

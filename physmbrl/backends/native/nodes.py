@@ -15,7 +15,9 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+from torch import nn
 
+from ...models.mlp import relu_mlp_l1_backward
 from .build import load_extension
 
 
@@ -189,10 +191,6 @@ def mlp_l1_backward(net, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     ``.grad``) as one call of the kernel where it applies (CPU float tensors of one dtype,
     contiguous parameters and ``.grad`` tensors, the kernel built), else those torch ops: the
     same numbers either way (the tests compare the two)."""
-    from torch import nn
-
-    from ...models.mlp import relu_mlp_l1_backward
-
     layers = [m for m in net if isinstance(m, nn.Linear)]
     params = [p for lin in layers for p in (lin.weight, lin.bias)]
     for p in params:

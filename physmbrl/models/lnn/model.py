@@ -38,7 +38,7 @@ from .torch_kernel import TorchAcceleration, TorchKernelLayout
 DERIVATIVES = ("fast", "generic")
 KERNELS = ("auto", "native", "torch")
 DEFAULT_DIAG_EPS = 1e-3
-MAX_NATIVE_JOINTS = 16  # the kernel's per-sample n x n work arrays are sized for this
+MAX_COMPILED_JOINTS = 16  # the kernel's per-sample n x n work arrays are sized for this
 
 
 class SoftplusMLP(nn.Module):
@@ -181,7 +181,7 @@ class LNN(DynamicsModel):
         the extension and its Config), or None for the pure-torch kernel (``kernel="torch"``,
         custom networks, more than 16 joints, not on the CPU, or no compiler)."""
         if (self.kernel == "torch" or not self._standard_l_net or not self._standard_v_net
-                or self.n > MAX_NATIVE_JOINTS or not self.action_to_torque.is_cpu):
+                or self.n > MAX_COMPILED_JOINTS or not self.action_to_torque.is_cpu):
             return None  # the kernel is CPU-only
         handle = self.__dict__.get("_compiled")
         if handle is None:
