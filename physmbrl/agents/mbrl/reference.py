@@ -4,8 +4,11 @@ Written the way the paper's published code is (one network call per imagined ste
 loop for the lambda-return, ``torch.distributions.Normal``, two backward passes restricted
 with ``inputs=``, ``torch.nn.utils.clip_grad_norm_``, one AdamW per network), on separate
 copies of an :class:`~physmbrl.agents.mbrl.MBRLAgent`'s networks.  It exists for two
-reasons only: the tests check that the fast agent's updates equal these, and
-``benchmarks/bench_mbrl.py`` times it beside the fast agent on the same machine.
+reasons only: the tests check that the agent's updates on either backend (its own plain-torch
+steps with flat parameter buffers, fused AdamW and the matrix lambda-return; the native
+kernel's) equal these, and ``benchmarks/bench_mbrl.py`` times it beside the agent on the same
+machine.  The torch backend does not make it redundant: it shares the agent's flat buffers,
+optimiser and lambda-return, which this implementation checks independently.
 """
 
 from __future__ import annotations
