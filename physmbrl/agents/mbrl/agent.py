@@ -136,12 +136,10 @@ class MBRLAgent(AgentEnvironment):
         N = cfg.model_batches if n_batches is None else n_batches
         self.dynamics.requires_grad_(True)
         self.reward_model.requires_grad_(True)
-        run = self.backend.model_learning()
-        results = []
+        run, rb, results = self.backend.model_learning(), self.replay, []
         for start in range(0, N, chunk):
             k = min(chunk, N - start)
-            idx = self.replay.sample_indices(k, cfg.model_batch_size, self.gen, cfg.followable_only)
-            rb = self.replay
+            idx = rb.sample_indices(k, cfg.model_batch_size, self.gen, cfg.followable_only)
             results.append(run(rb.obs[idx], rb.action[idx], rb.reward[idx], rb.next_obs[idx]))
             if self.on_batches:
                 self.on_batches(k)
