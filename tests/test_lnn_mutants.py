@@ -15,7 +15,6 @@ import hashlib
 import os
 import sys
 import types
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +25,10 @@ import torch.utils.cpp_extension
 from conftest import load
 from test_lnn import cartpole_M_V
 from physmbrl.errors import CompilationError
-from physmbrl.models.lnn import LNN, acceleration_generic, native
-from physmbrl.models.lnn.native import build_error, cache_root, load_lnn_extension, native_disabled
+from physmbrl.backends.native import build as native
+from physmbrl.backends.native import dynamics
+from physmbrl.backends.native.build import build_error, cache_root, load_extension, native_disabled
+from physmbrl.models.lnn import LNN, acceleration_generic
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)
@@ -47,7 +48,7 @@ def cartpole_V(q):
 
 
 def native_available():
-    return load_lnn_extension() is not None
+    return load_extension() is not None
 
 
 def need_native():
@@ -99,16 +100,15 @@ def test_constructor_rejects_bad_options_with_clear_messages():
         model.acceleration(q, q, q)
 
 
-def test_compile_flag_is_deprecated_and_warns_at_the_caller():
+def test_the_removed_compile_flag_is_an_unknown_option():
+    """``compile=`` (deprecated and ignored for a release) is gone: an unknown option, named."""
+    from physmbrl.models import make_dynamics_model
+
     s = load("cartpole")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        LNN(s, hidden=(8,))
-    assert not [w for w in caught if issubclass(w.category, FutureWarning)]  # default: no warning
-    with pytest.warns(FutureWarning, match=r"LNN\(compile=True\) is deprecated and has no effect: the "
-                                           r"torch.compile path was removed; the native kernel is the fast path") as rec:
+    with pytest.raises(TypeError, match=r"^LNN got unexpected options: \['compile'\]$"):
         LNN(s, hidden=(8,), compile=True)
-    assert [w.filename for w in rec if issubclass(w.category, FutureWarning)] == [__file__]  # stacklevel=2
+    with pytest.raises(TypeError, match="compile"):
+        make_dynamics_model("lnn", s, hidden=(8,), compile=True)
 
 
 def test_dt_option_gives_the_ralston_step_of_the_true_dynamics():
@@ -166,7 +166,7 @@ def test_each_kernel_choice_runs_its_kernel_and_generic_never_the_fast_path():
         nat = LNN(s, hidden=(8,), kernel="native")
         assert "NativeAcceleration" in _node(nat.acceleration(qt, vt, tt))
         assert "NativeStep" in _node(nat(obs, act))
-        h1, h2 = nat._native_handle(), nat._native_handle()
+        h1, h2 = nat.compiled_kernel(), nat.compiled_kernel()
         assert h1[1] is h2[1]  # the kernel's Config is built once per model
 
 
@@ -175,10 +175,10 @@ def test_native_kernel_joint_limit(tmp_path):
     need_native()
     s16, s17 = load(chain_urdf(tmp_path, 16)), load(chain_urdf(tmp_path, 17))
     assert s16.n == 16 and s17.n == 17
-    assert LNN(s16, hidden=(4,))._native_handle() is not None
+    assert LNN(s16, hidden=(4,)).compiled_kernel() is not None
     torch.manual_seed(0)
     big = LNN(s17, hidden=(4,))
-    assert big._native_handle() is None
+    assert big.compiled_kernel() is None
     q, v, _ = states(s17, 2)
     q, v = torch.as_tensor(q), torch.as_tensor(v)
     tau = torch.zeros_like(q)
@@ -311,12 +311,12 @@ def test_physmbrl_native_switch(monkeypatch, value, disabled):
 def test_physmbrl_native_0_forces_the_torch_kernel(monkeypatch):
     monkeypatch.setattr(native, "_STATE", {})
     monkeypatch.setenv("PHYSMBRL_NATIVE", "0")
-    assert load_lnn_extension() is None and build_error() is None
+    assert load_extension() is None and build_error() is None
     with pytest.raises(CompilationError, match=r"^the native LNN kernel is disabled by PHYSMBRL_NATIVE=0$"):
-        load_lnn_extension(required=True)
+        load_extension(required=True)
     s = load("acrobot")
     auto = LNN(s, hidden=(8,))
-    assert auto._native_handle() is None and auto.direct_native_kernel() is None
+    assert auto.compiled_kernel() is None and dynamics.lnn_kernel(auto) is None
     q = torch.zeros(2, 2, dtype=DT)
     assert "TorchAcceleration" in _node(auto.acceleration(q, q, q))
     with pytest.raises(CompilationError, match="disabled by PHYSMBRL_NATIVE=0"):
@@ -328,17 +328,17 @@ def test_a_failed_build_is_remembered(monkeypatch):
     monkeypatch.setattr(native, "_STATE", {"error": "native LNN kernel unavailable (X: boom)"})
     monkeypatch.delenv("PHYSMBRL_NATIVE", raising=False)
     monkeypatch.setattr(torch.utils.cpp_extension, "load", lambda **kw: pytest.fail("no second build"))
-    assert load_lnn_extension() is None
+    assert load_extension() is None
     assert build_error() == "native LNN kernel unavailable (X: boom)"
     with pytest.raises(CompilationError, match=r"^native LNN kernel unavailable \(X: boom\)$"):
-        load_lnn_extension(required=True)
+        load_extension(required=True)
     s = load("acrobot")
-    assert LNN(s, hidden=(8,))._native_handle() is None
+    assert LNN(s, hidden=(8,)).compiled_kernel() is None
     with pytest.raises(CompilationError, match="boom"):
-        LNN(s, hidden=(8,), kernel="native")._native_handle()
+        LNN(s, hidden=(8,), kernel="native").compiled_kernel()
     sentinel = object()
     monkeypatch.setattr(native, "_STATE", {"module": sentinel})
-    assert load_lnn_extension() is sentinel and build_error() is None  # a loaded module is reused
+    assert load_extension() is sentinel and build_error() is None  # a loaded module is reused
 
 
 class FakeLoad:
@@ -366,15 +366,17 @@ def _fresh_build_env(monkeypatch, tmp_path, result, bin_dir="/fake/ninja/bin"):
 def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch, tmp_path, capsys):
     sentinel = object()
     fake = _fresh_build_env(monkeypatch, tmp_path, sentinel)
-    assert load_lnn_extension() is sentinel
-    assert load_lnn_extension() is sentinel and len(fake.calls) == 1 and build_error() is None
+    assert load_extension() is sentinel
+    assert load_extension() is sentinel and len(fake.calls) == 1 and build_error() is None
     kw = fake.calls[0]
     src = native.SOURCE.read_bytes()
-    headers = sorted((native.SOURCE.parent / "native_kernel").glob("*.h"))
-    assert len(headers) >= 10 and all(f'#include "native_kernel/{h.name}"'.encode() in src for h in headers)
+    root = native.SOURCE.parent
+    headers = sorted((root / "csrc").glob("*/*.h"))
+    rel = [h.relative_to(root).as_posix() for h in headers]
+    assert len(headers) >= 10 and all(f'#include "{r}"'.encode() in src for r in rel)
     where = str(Path(torch.__file__).resolve().parent).encode()  # torch's location: one build per environment
     digest = b"".join(f"{len(r)}:{r}:{len(d)}:".encode() + d for r, d in
-                      [(native.SOURCE.name, src)] + [(f"native_kernel/{h.name}", h.read_bytes()) for h in headers])
+                      [(native.SOURCE.name, src)] + [(r, h.read_bytes()) for r, h in zip(rel, headers)])
     key = hashlib.sha256(digest + torch.__version__.encode() + sys.version.encode() + where
                          + b"src-in-build-dir").hexdigest()[:12]
     assert kw["name"] == f"physmbrl_lnn_{key}"
@@ -383,8 +385,8 @@ def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch,
     # compiled from a copy of the source and of its headers inside the build directory (the same
     # paths for every checkout)
     assert kw["sources"] == [str(build / native.SOURCE.name)] and (build / native.SOURCE.name).read_bytes() == src
-    for h in headers:
-        assert (build / "native_kernel" / h.name).read_bytes() == h.read_bytes()
+    for r, h in zip(rel, headers):
+        assert (build / r).read_bytes() == h.read_bytes()
     assert kw["extra_cflags"] == ["-O3"] and not kw["verbose"]
     err = capsys.readouterr().err
     assert f"physmbrl: building the native LNN kernel into {build} (once, ~30 s)" in err
@@ -393,7 +395,7 @@ def test_build_goes_to_the_keyed_cache_directory_and_is_loaded_once(monkeypatch,
     # a second process (fresh state) finds the library: no build message, PATH not extended again
     (build / "x.so").write_bytes(b"")
     monkeypatch.setattr(native, "_STATE", {})
-    assert load_lnn_extension() is sentinel
+    assert load_extension() is sentinel
     assert "building" not in capsys.readouterr().err
     assert os.environ["PATH"].split(os.pathsep).count("/fake/ninja/bin") == 1
 
@@ -405,7 +407,7 @@ def test_key_changes_with_the_source(monkeypatch, tmp_path):
         src.write_text(text)
         fake = _fresh_build_env(monkeypatch, tmp_path, object())
         monkeypatch.setattr(native, "SOURCE", src)
-        load_lnn_extension()
+        load_extension()
         names.append(fake.calls[0]["name"])
         compiled = Path(fake.calls[0]["sources"][0])
         assert compiled.name == src.name and compiled.read_text() == text and compiled.parent.name == names[-1]
@@ -415,19 +417,19 @@ def test_key_changes_with_the_source(monkeypatch, tmp_path):
 def test_key_changes_with_a_header_and_the_headers_are_copied(monkeypatch, tmp_path):
     """A change in one header (not in the .cpp) builds anew, from copies of the new headers."""
     src = tmp_path / "k.cpp"
-    src.write_text('#include "native_kernel/a.h"\n')
-    (tmp_path / "native_kernel").mkdir()
+    src.write_text('#include "csrc/g/a.h"\n')
+    (tmp_path / "csrc" / "g").mkdir(parents=True)
     names = []
     for text in ("int a;", "int b;", "int b;"):
-        (tmp_path / "native_kernel" / "a.h").write_text(text)
-        (tmp_path / "native_kernel" / "z.h").write_text("int z;")
+        (tmp_path / "csrc" / "g" / "a.h").write_text(text)
+        (tmp_path / "csrc" / "g" / "z.h").write_text("int z;")
         fake = _fresh_build_env(monkeypatch, tmp_path, object())
         monkeypatch.setattr(native, "SOURCE", src)
-        load_lnn_extension()
+        load_extension()
         names.append(fake.calls[0]["name"])
         build = Path(fake.calls[0]["build_directory"])
-        assert (build / "native_kernel" / "a.h").read_text() == text
-        assert (build / "native_kernel" / "z.h").read_text() == "int z;"
+        assert (build / "csrc" / "g" / "a.h").read_text() == text
+        assert (build / "csrc" / "g" / "z.h").read_text() == "int z;"
     assert names[0] != names[1] and names[1] == names[2]
     # moving bytes from one file into another is another kernel
     assert native._files_digest({"a": b"xy", "b": b""}) != native._files_digest({"a": b"x", "b": b"y"})
@@ -450,14 +452,14 @@ def test_failed_build_warns_once_with_its_first_error_line(monkeypatch, tmp_path
     fake = _fresh_build_env(monkeypatch, tmp_path, exc)
     msg = f"native LNN kernel unavailable ({type(exc).__name__}: {cause})"
     with pytest.warns(RuntimeWarning) as rec:
-        assert load_lnn_extension() is None
+        assert load_extension() is None
     ours = [w for w in rec if issubclass(w.category, RuntimeWarning)]
     assert len(ours) == 1 and ours[0].filename == __file__  # stacklevel=2: the caller
     assert str(ours[0].message) == (f"physmbrl: {msg}; using the pure-torch fast path (same results, slower). "
                                     "Set PHYSMBRL_NATIVE=0 to silence.")
     assert build_error() == msg
     with pytest.raises(CompilationError) as info:
-        load_lnn_extension(required=True)
+        load_extension(required=True)
     assert str(info.value) == msg and len(fake.calls) == 1
 
 
@@ -465,7 +467,7 @@ def test_failed_build_raises_when_required(monkeypatch, tmp_path):
     exc = RuntimeError("a\nb: error: c")
     _fresh_build_env(monkeypatch, tmp_path, exc)
     with pytest.raises(CompilationError) as info:
-        load_lnn_extension(required=True)
+        load_extension(required=True)
     assert str(info.value) == "native LNN kernel unavailable (RuntimeError: b: error: c)"
     assert info.value.__cause__ is exc
     assert build_error() == str(info.value)
@@ -474,14 +476,14 @@ def test_failed_build_raises_when_required(monkeypatch, tmp_path):
 def test_build_directory_reused_when_it_exists(monkeypatch, tmp_path):
     sentinel = object()
     fake = _fresh_build_env(monkeypatch, tmp_path, sentinel)
-    load_lnn_extension()
+    load_extension()
     monkeypatch.setattr(native, "_STATE", {})
-    assert load_lnn_extension() is sentinel and len(fake.calls) == 2  # mkdir(exist_ok=True)
+    assert load_extension() is sentinel and len(fake.calls) == 2  # mkdir(exist_ok=True)
 
 
-# -- the direct native calls of the DynamicsModel interface ---------------------------------
+# -- the native backend's direct calls of a dynamics model -----------------------------------
 def test_direct_native_calls_are_the_kernel_not_the_autograd_fallback():
-    """On the native kernel l1_loss_backward writes every parameter's gradient but the V-net
+    """On the native kernel the L1 gradient (backends.native.dynamics) writes every parameter's gradient but the V-net
     output bias, also of a parameter that does not require one (its documented difference
     from the autograd default), and a frozen model's imagine is one NativeImagination node."""
     need_native()
@@ -497,9 +499,9 @@ def test_direct_native_calls_are_the_kernel_not_the_autograd_fallback():
     ref = torch.autograd.grad((model(obs, act) - target).abs().mean(), w)[0]
     w.requires_grad_(False)
     w.grad = torch.zeros_like(w)
-    model.l1_loss_backward(obs, act, target)
+    dynamics.l1_loss_backward(model, obs, act, target)
     torch.testing.assert_close(w.grad, ref, rtol=0, atol=1e-12)
     model.requires_grad_(False)
     actor = Actor(model.obs_dim, s.n_actuators, (8,), DT)
-    S, logp = model.imagine(actor, obs, torch.zeros(2, 6, s.n_actuators, dtype=DT))
+    S, logp = dynamics.imagine(model, actor, obs, torch.zeros(2, 6, s.n_actuators, dtype=DT))
     assert "NativeImagination" in _node(S) and S.shape == (3, 6, model.obs_dim)

@@ -1,7 +1,7 @@
 """The DLNN's dissipation inside the native kernel's whole-step calls (the RK2 step node, the
 L1 gradient, chunked model learning, the imagined rollout), against the reference path: every
 RK2 step composed of accelerations under autograd with the torch dissipation torque
-(``native_dissipation = False``).  Float64 to 1e-12, all parameters' gradients, the full and
+(``compiled_dissipation = False``).  Float64 to 1e-12, all parameters' gradients, the full and
 the joint dissipation, with and without Coulomb terms, revolute and prismatic joints."""
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from physmbrl.backends.native import dynamics
 from physmbrl.models.lnn import DLNN, LNN
 from physmbrl.system import load_system
 from physmbrl.tasks import SwingUpTask
@@ -20,9 +21,9 @@ VARIANTS = [("full", True), ("full", False), ("joint", True), ("joint", False)]
 
 @pytest.fixture(autouse=True)
 def need_native():
-    from physmbrl.models.lnn.native import load_lnn_extension
+    from physmbrl.backends.native.build import load_extension
 
-    if load_lnn_extension() is None:
+    if load_extension() is None:
         pytest.skip("no native kernel here")
 
 
@@ -37,8 +38,8 @@ def pair(urdf, dissipation, coulomb, dtype=torch.float64, seed=0):
             p.add_(0.3 * torch.randn_like(p))
     b = DLNN(s, hidden=(16, 16), dissipation=dissipation, coulomb=coulomb, dtype=dtype, coulomb_smoothing=0.2)
     b.load_state_dict(a.state_dict())
-    b.native_dissipation = False
-    assert a.native_step_kernel() is not None and b.native_step_kernel() is None
+    b.compiled_dissipation = False
+    assert a.compiled_step_kernel() is not None and b.compiled_step_kernel() is None
     return s, a, b
 
 
@@ -78,7 +79,7 @@ def test_native_step_and_its_gradients_equal_the_composed_autograd_step(urdf, di
 
 @pytest.mark.parametrize("dissipation,coulomb", VARIANTS)
 def test_l1_gradient_and_chunked_model_learning_equal_the_reference(dissipation, coulomb):
-    """l1_loss_backward (direct kernel call) and the model-learning kernel's first batch: the
+    """The L1 gradient (the native backend's direct kernel call) and the model-learning kernel's first batch: the
     same loss and gradients as autograd on the composed step."""
     s, nat, ref = pair("acrobot_damped", dissipation, coulomb)
     obs, act = data(s, 32)
@@ -86,13 +87,13 @@ def test_l1_gradient_and_chunked_model_learning_equal_the_reference(dissipation,
     for m in (nat, ref):
         for p in m.parameters():
             p.grad = torch.zeros_like(p)
-    l_nat = nat.l1_loss_backward(obs, act, target)
+    l_nat = dynamics.l1_loss_backward(nat, obs, act, target)
     loss = (ref(obs, act) - target).abs().mean()
     loss.backward()
     assert float(l_nat) == pytest.approx(float(loss.detach()), abs=1e-14)
     for (name, p), q in zip(nat.named_parameters(), ref.parameters()):
         torch.testing.assert_close(p.grad, q.grad, rtol=0, atol=1e-12, msg=name)
-    assert nat.native_learning_kernel() is not None and ref.native_learning_kernel() is None
+    assert dynamics.learning_kernel(nat) is not None and dynamics.learning_kernel(ref) is None
 
 
 @pytest.mark.parametrize("dissipation,coulomb", [("full", True), ("joint", True)])
@@ -108,11 +109,10 @@ def test_native_rollout_equals_the_step_by_step_rollout(dissipation, coulomb):
     actor = Actor(nat.obs_dim, s.n_actuators, (32, 32), torch.float64, -5.0, 2.0)
     obs, _ = data(s, 16)
     eps = torch.randn(6, 16, s.n_actuators, dtype=torch.float64)
-    assert nat.native_imagination_kernel(actor, obs) is not None
-    assert ref.native_imagination_kernel(actor, obs) is None
     out = []
     for m in (nat, ref):
-        S, logp = m.imagine(actor, obs, eps)
+        S, logp = dynamics.imagine(m, actor, obs, eps)
+        assert ("NativeImagination" in S.grad_fn.name()) == (m is nat)
         loss = (S ** 2).sum() + logp.sum()
         out.append((S.detach(), logp.detach(), torch.autograd.grad(loss, list(actor.parameters()))))
     torch.testing.assert_close(out[0][0], out[1][0], rtol=0, atol=1e-12)
@@ -137,18 +137,18 @@ def test_the_lnn_kernel_is_untouched_by_the_dissipation_fields():
     s = load_system("acrobot_damped")
     torch.manual_seed(0)
     lnn = LNN(s, hidden=(16, 16))
-    _, cfg = lnn._native_handle()
+    _, cfg = lnn.compiled_kernel()
     assert cfg.dissipation == 0 and not cfg.coulomb
     dl = DLNN(s, hidden=(16, 16), dissipation="joint", coulomb=False)
     dl.load_state_dict({**dl.state_dict(), **lnn.state_dict(), "d_raw": torch.full((2,), -800.0, dtype=torch.float64)})
     obs, act = data(s, 16)
-    assert dl._native_handle()[1].dissipation == 2
+    assert dl.compiled_kernel()[1].dissipation == 2
     torch.testing.assert_close(dl(obs, act), lnn(obs, act), rtol=0, atol=0)
 
 
 def test_bad_dissipation_parameters_get_a_clear_error():
     s, nat, _ = pair("acrobot_damped", "joint", True)
-    ext, cfg = nat._native_handle()
+    ext, cfg = nat.compiled_kernel()
     obs, act = data(s, 4)
     prm = nat.kernel_params()
     with pytest.raises(RuntimeError, match="coulomb_raw"):

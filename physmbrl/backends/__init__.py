@@ -1,0 +1,48 @@
+"""How fast the agent learns, behind one object: the ``"torch"`` or the ``"native"`` backend.
+
+The agent (:class:`physmbrl.agents.mbrl.agent.MBRLAgent`) holds the paper's algorithm in plain
+torch and asks its backend, by name (``MBRLConfig.backend``), for the functions that run a chunk
+of model-learning or behaviour-learning batches::
+
+    backend = make_backend("native", agent)
+    run = backend.model_learning()           # once per learn_model call
+    losses, ok = run(O, A, R, O1)            # k batches: losses (k, 2), ok (k,)
+    run = backend.behaviour_learning()       # once per learn_behaviour call
+    losses, ok = run(S0, EPS)
+
+- :mod:`.torch` (:class:`~.torch.TorchBackend`): the reference, one ``agent.model_step`` /
+  ``agent.behaviour_step`` per batch, plain autograd, the LNN on its pure-torch kernel.
+- :mod:`.native` (:class:`~.native.NativeBackend`): the C++ kernel, the same numbers (the tests
+  compare the two to 1e-12 in float64): closed-form gradients, whole rollouts as one autograd
+  node, whole chunks of batches in one call.
+
+``"native"`` (the config's default) is the native backend where the kernel builds, else the torch
+backend with one warning (:func:`resolve`); the agent records the one it uses in its config.  So
+a run trained on the kernel loads and resumes where none builds (the same numbers, to rounding).
+"""
+
+from __future__ import annotations
+
+BACKENDS = ("native", "torch")
+
+
+def resolve(name: str) -> str:
+    """The backend that runs for the name asked: ``"torch"``, or ``"native"`` where the kernel
+    builds, else ``"torch"`` (the loader warns once why; ``PHYSMBRL_NATIVE=0`` silences it)."""
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {name!r}")
+    if name == "torch":
+        return name
+    from .native.build import load_extension
+
+    return "native" if load_extension() is not None else "torch"
+
+
+def make_backend(name: str, agent):
+    """The backend ``name`` (``"torch"`` or ``"native"``, see :func:`resolve`) of ``agent``."""
+    name = resolve(name)
+    if name == "native":
+        from .native import NativeBackend
+        return NativeBackend(agent)
+    from .torch import TorchBackend
+    return TorchBackend(agent)
