@@ -55,7 +55,7 @@ SDIST=$(ls "$TMP"/sdist/physmbrl-*.tar.gz)
 import collections, pathlib, sys, tarfile, zipfile
 wheel, sdist, root = sys.argv[1], sys.argv[2], pathlib.Path(sys.argv[3])
 needed = sorted(str(p.relative_to(root)) for pattern in
-                ("physmbrl/urdf/*.urdf", "physmbrl/models/lnn/*.cpp", "physmbrl/models/lnn/native_kernel/*.h")
+                ("physmbrl/urdf/*.urdf", "physmbrl/backends/native/*.cpp", "physmbrl/backends/native/csrc/*/*.h")
                 for p in root.glob(pattern)) + ["physmbrl/py.typed"]
 assert len([n for n in needed if n.endswith(".urdf")]) >= 7, needed
 w = collections.Counter(zipfile.ZipFile(wheel).namelist())
