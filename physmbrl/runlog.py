@@ -12,9 +12,9 @@ Every training command (``train``, ``sac``) writes the same layout, so ``sweep``
       system.urdf        a copy of the URDF the run was trained on (its sha256 is in
                          config.json and the checkpoint); readers use it when the original
                          file changed or moved
-      LOCK               holds the PID of the process writing the run; locked (flock) for
-                         the run's life, so a second writer is refused and a killed
-                         writer's lock vanishes with it
+      LOCK               present while a process writes the run, holding its PID; locked
+                         (flock) for the writer's life, so a second writer is refused and a
+                         killed writer's lock vanishes with it; removed on release
       DONE               present once the run finished its budget
 
 Metric names shared by all methods: ``episode``, ``env_steps``, ``eval_return``,
@@ -62,17 +62,27 @@ class RunDir:
 
         An advisory ``flock`` on ``LOCK``: the kernel drops it when the holder dies, so a
         run killed with SIGKILL never leaves a lock that blocks ``--resume``.  A second
-        writer is refused with the holder's PID.
+        writer is refused with the holder's PID.  :meth:`release` removes ``LOCK``; a writer
+        that locked a ``LOCK`` file just unlinked by its releasing holder sees that the
+        file at the path is no longer the one it locked, and tries again on the new one.
         """
         if self._lock_fh is not None:
             return self
-        fh = open(self.path / LOCK, "a+")
-        if not _try_lock(fh):
-            fh.seek(0)
-            holder = fh.read().strip() or "unknown"
-            fh.close()
-            raise RunInUseError(f"{self.path} is in use by another physmbrl process (PID {holder}); "
-                                f"wait for it to finish or stop it")
+        lock = self.path / LOCK
+        for _ in range(100):
+            fh = open(lock, "a+")
+            if not _try_lock(fh):
+                fh.seek(0)
+                holder = fh.read().strip() or "unknown"
+                fh.close()
+                raise RunInUseError(f"{self.path} is in use by another physmbrl process (PID {holder}); "
+                                    f"wait for it to finish or stop it")
+            if _same_file(fh, lock):
+                break
+            fh.close()  # locked a LOCK its holder removed on release: lock the current one
+        else:
+            raise RunInUseError(f"{self.path}: could not lock {LOCK} (it is being removed and re-created "
+                                f"repeatedly by other processes)")
         fh.seek(0)
         fh.truncate()
         fh.write(f"{os.getpid()}\n")
@@ -81,7 +91,15 @@ class RunDir:
         return self
 
     def release(self) -> None:
+        """Stop being the writer: remove ``LOCK`` (while still holding it, so no other process
+        locks it in between) and drop the lock.  Nothing is left behind by a finished or a
+        failed run."""
         if self._lock_fh is not None:
+            try:
+                if _same_file(self._lock_fh, self.path / LOCK):
+                    (self.path / LOCK).unlink()
+            except OSError:
+                pass  # the directory went away or is read-only: the lock is dropped all the same
             self._lock_fh.close()  # closing the file drops the flock
             self._lock_fh = None
 
@@ -196,6 +214,32 @@ class RunDir:
             self._writer = None
 
 
+# The files a run directory's writer creates; a new run refuses a directory holding any of them.
+RUN_FILES = (CHECKPOINT, CONFIG, METRICS, URDF_COPY, DONE, "tb", CHECKPOINT + ".tmp")
+
+
+def check_new_run_dir(path: str | os.PathLike, option: str = "--out") -> None:
+    """Refuse, before anything is written, a directory a new run must not write into: a file, a
+    directory that holds a run (``--resume`` continues it), or one that holds a run's file names
+    without a run (a user's ``metrics.csv``...), which a new run would append to or replace.
+    Other files (and a ``LOCK`` left by an older physmbrl) are fine and stay untouched."""
+    p = Path(path)
+    if not p.exists():
+        return
+    if not p.is_dir():
+        raise FileExistsError(f"{option} {p} is a file, not a run directory; choose an empty or new {option}")
+    if (p / CHECKPOINT).exists():
+        raise FileExistsError(f"{p} already holds a run; continue it with --resume {p} or choose another {option}")
+    if (p / CONFIG).exists():
+        raise FileExistsError(f"{p} holds a run's {CONFIG} but no {CHECKPOINT} (a run stopped before its first "
+                              f"checkpoint, or not a physmbrl train run): there is nothing to resume; remove it "
+                              f"or choose an empty or new {option}")
+    found = [name for name in RUN_FILES if (p / name).exists()]
+    if found:
+        raise FileExistsError(f"{p} holds files but no physmbrl run ({', '.join(found)} without a checkpoint or "
+                              f"{CONFIG}); choose an empty or new {option}")
+
+
 def read_checkpoint(path: str | os.PathLike):
     """``torch.load(path, weights_only=True)`` (no pickled code runs), or one ValueError line
     when the file is truncated, garbage, or holds objects beyond tensors and plain data."""
@@ -227,18 +271,53 @@ def run_urdf(run_dir: str | os.PathLike | None, urdf: str, sha256: str | None = 
         if text is None or sha256_text(text) != sha256:
             raise PhysmbrlError(f"{urdf}: changed or missing since the run was trained, and the run holds "
                                 f"no intact copy of the URDF it was trained on")
-        import tempfile
-        copy = Path(tempfile.mkdtemp(prefix="physmbrl_urdf_")) / URDF_COPY
-        copy.write_text(text)
+        why = "differs from" if orig.is_file() else "is missing; it held"
+        own = (f"the run's copy {copy} was edited too" if copy is not None and copy.is_file()
+               else f"the run's copy {copy} is missing too" if copy is not None else "there is no run directory")
+        warnings.warn(f"{urdf} {why} the URDF this run was trained on, and {own}; using the URDF text "
+                      f"stored in the run's checkpoint", RuntimeWarning, stacklevel=2)
+        return _temporary_urdf(text)
     why = "differs from" if orig.is_file() else "is missing; it held"
     warnings.warn(f"{urdf} {why} the URDF this run was trained on; using the run's copy {copy}",
                   RuntimeWarning, stacklevel=2)
     return copy
 
 
+_TEMP_DIRS: list[str] = []
+
+
+def _temporary_urdf(text: str) -> Path:
+    """``text`` as a URDF file for the loaders (which read files), in a temporary folder that
+    is removed when the process exits (the loaded system keeps its path, so not sooner)."""
+    import atexit
+    import tempfile
+    if not _TEMP_DIRS:
+        atexit.register(_remove_temporary_urdfs)
+    folder = tempfile.mkdtemp(prefix="physmbrl_urdf_")
+    _TEMP_DIRS.append(folder)
+    path = Path(folder) / URDF_COPY
+    path.write_text(text)
+    return path
+
+
+def _remove_temporary_urdfs() -> None:
+    import shutil
+    while _TEMP_DIRS:
+        shutil.rmtree(_TEMP_DIRS.pop(), ignore_errors=True)
+
+
 def sha256_text(text: str) -> str:
     import hashlib
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _same_file(fh, path: Path) -> bool:
+    """Whether the open file ``fh`` is (still) the file at ``path``."""
+    try:
+        a, b = os.fstat(fh.fileno()), os.stat(path)
+    except OSError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
 
 
 def _try_lock(fh) -> bool:

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import argparse
 
-from .argtypes import seed_int
+from .argtypes import bounded_int, non_negative_int, positive_float, seed_int, threads_int
 
 # Options that are not written as --name-with-dashes of the config field, or need care.
-_SKIP = {"urdf", "model", "episodes", "seed", "dtype", "threads"}
+_SKIP = {"urdf", "model", "episodes", "seed", "dtype", "threads", "dt"}
 # What --resume may change; every other option must match the run (or be left out).
 _RESUMABLE = {"episodes", "threads"}
 
@@ -33,7 +33,7 @@ def register(sub) -> None:
                    help="URDF file, or the name of a paper system (e.g. pendulum); not needed with --resume")
     p.add_argument("--model", default=S, metavar="{lnn,dnn,dlnn}", help="dynamics model: lnn (Lagrangian network), dnn (MLP) or dlnn (Lagrangian network with learned "
                         "joint friction D(q) and Coulomb terms) (default: lnn)")
-    p.add_argument("--episodes", type=int, default=S,
+    p.add_argument("--episodes", type=non_negative_int, default=S,
                    help="learning episodes after the random ones (default: 500); with --resume: a new total "
                         "(default there: the run's own)")
     p.add_argument("--seed", type=seed_int, default=S,
@@ -45,9 +45,13 @@ def register(sub) -> None:
                         "it was trained with; only --episodes and --threads may change (other options must "
                         "match the run or be left out)")
     p.add_argument("--dtype", default=S, choices=("float64", "float32"), help="floating-point type (default: float32; float64 is the arithmetic of the paper's code)")
-    p.add_argument("--threads", type=int, default=S,
+    p.add_argument("--threads", type=threads_int, default=S,
                    help="torch intra-op threads (default: 1; 2 splits each batch over both cores of an otherwise "
                         "idle machine, about 1.6x faster; keep 1 when other work holds a core)")
+    p.add_argument("--dt", type=positive_float, default=S, metavar="SECONDS",
+                   help="control time step of the environment and of the models (default: the system's, its "
+                        "URDF's <physmbrl dt> else 0.01); a smaller one where the simulation diverges. Recorded "
+                        "in the run; --resume keeps it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = p.add_argument_group("hyperparameters (defaults: the paper's)")
     from ..agents.mbrl.config import MBRLConfig  # torch-free: --help stays fast
@@ -61,9 +65,9 @@ def register(sub) -> None:
         if isinstance(default, bool):
             g.add_argument(flag, action="store_true", default=S, help=doc)
         elif isinstance(default, tuple):
-            g.add_argument(flag, type=int, nargs="+", default=S, metavar="N", help=doc)
-        else:
-            g.add_argument(flag, type=type(default), default=S, help=doc)
+            g.add_argument(flag, type=bounded_int, nargs="+", default=S, metavar="N", help=doc)
+        else:  # integers: at most 2**31 - 1 here; their lower bounds are MBRLConfig.validate's
+            g.add_argument(flag, type=bounded_int if type(default) is int else type(default), default=S, help=doc)
     p.set_defaults(func=run)
 
 
@@ -88,7 +92,8 @@ def _check_resume_options(args, given: dict) -> None:
     ck = _read_checkpoint(Path(args.resume) / CHECKPOINT, resume=True)
     stored = ck["config"]
     flag = lambda k: "--" + k.replace("_", "-")  # noqa: E731
-    show = lambda v: " ".join(map(str, v)) if isinstance(v, (list, tuple)) else str(v)  # noqa: E731
+    show = lambda v: (" ".join(map(str, v)) if isinstance(v, (list, tuple))  # noqa: E731
+                      else "not recorded: the system's default" if v is None else str(v))
     bad = [f"{flag(k)} {show(v)} (the run's: {show(stored.get(k))})" for k, v in given.items()
            if k not in _RESUMABLE and (tuple(stored.get(k)) if isinstance(stored.get(k), list) else stored.get(k)) != v]
     if args.urdf is not None:
@@ -125,9 +130,10 @@ def run(args) -> int:
     if args.urdf is None:
         raise URDFError("give a URDF file (or a paper system name), or --resume DIR")
     path = resolve_urdf(args.urdf)
-    system = load_system(path)  # fails early, with one line, on a missing or bad URDF
     cfg = MBRLConfig(**{**given, "urdf": str(path)})
     cfg.validate()
+    # Loaded once (its warnings once), early: a missing or bad URDF is one line before any run exists.
+    system = load_system(path, dt=cfg.dt)
     out = args.out or f"runs/{system.name}_{cfg.model}_s{cfg.seed}"
-    train(cfg, out, resume=False, progress=not args.no_progress)
+    train(cfg, out, resume=False, progress=not args.no_progress, system=system)
     return 0

@@ -73,7 +73,7 @@ class MBRLAgent:
         tune_malloc()  # large activations stay on the heap: no page faults per batch (physmbrl.perf)
         self.cfg = cfg = config
         self.dtype = getattr(torch, cfg.dtype)
-        self.system = system if system is not None else load_system(cfg.urdf)
+        self.system = system if system is not None else load_system(cfg.urdf, dt=cfg.dt)
         self.task = SwingUpTask(self.system, episode_length=cfg.episode_length)
         self.env = PhysmbrlEnv(self.system, task=self.task)
         self.obs_dim = observation_dim(self.system)

@@ -8,6 +8,7 @@ paper's published code).  Each field carries its ``--help`` text, so that ``phys
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 DTYPE_NAMES = ("float64", "float32")
@@ -52,6 +53,9 @@ class MBRLConfig:
     log_std_min: float = option(-20.0, "Lower clamp of the actor's log std (paper's code).")
     log_std_max: float = option(2.0, "Upper clamp of the actor's log std (paper's code).")
     episode_length: int = option(1000, "Environment steps per episode.")
+    dt: float | None = option(None, "Control time step [s] of the environment (and of the models' integration); "
+                                    "None: the system's, its URDF's <physmbrl dt> else 0.01. A run records the "
+                                    "step it used.")
     eval_episodes: int = option(1, "Deterministic-policy evaluation episodes after each learning episode (0: none).")
     heldout_every: int = option(50, "Every this-many-th environment transition is held out (not trained on); "
                                     "0: none.")
@@ -82,6 +86,8 @@ class MBRLConfig:
                              "use 0 (hold out none) or at least 2")
         if self.random_episodes == 0:
             raise ValueError("--random-episodes must be at least 1 (the replay buffer must not be empty)")
+        if self.dt is not None and not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"--dt must be a positive finite number of seconds, got {self.dt}")
         if not (0 <= self.gamma <= 1 and 0 <= self.lam <= 1):
             raise ValueError(f"--gamma and --lam must lie in [0, 1], got {self.gamma}, {self.lam}")
         if not (self.lr > 0 and self.grad_clip > 0):

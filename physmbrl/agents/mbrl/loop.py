@@ -67,25 +67,83 @@ def rk2_miss_warning(row: dict, dt: float, episode: int, share: float = 0.01) ->
 
 
 def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
-          stop_after: int | None = None, episodes: int | None = None, threads: int | None = None) -> "MBRLAgent":
+          stop_after: int | None = None, episodes: int | None = None, threads: int | None = None,
+          system=None) -> "MBRLAgent":
     """Run (or continue, with ``resume``) a training run in the run directory ``out``.
 
     With ``resume`` the configuration stored in the checkpoint is used (``config`` is ignored),
     except ``episodes`` and ``threads`` when given.  ``stop_after`` ends this call after that
-    many learning episodes (tests use it as a 'kill').
-    """
-    from ...runlog import RunDir
+    many learning episodes (tests use it as a 'kill').  ``system``: the system of a new run,
+    already loaded from ``config.urdf`` at ``config.dt`` (else it is loaded here; loading it
+    once warns once about what its URDF says that the simulator ignores).
 
+    A new run refuses a directory that holds a run or a run's file names
+    (:func:`~physmbrl.runlog.check_new_run_dir`) before writing anything.  Whatever happens,
+    the lock is released and ``LOCK`` removed; a new run that fails (or is interrupted) before
+    its first checkpoint removes what it wrote, so that it can simply be started again.
+    """
+    from ...runlog import RunDir, check_new_run_dir
+
+    out = Path(out)
+    if not resume:
+        check_new_run_dir(out)
+    created = not out.exists()
     run = RunDir(out).acquire()  # the only writer, until this call returns
+    if not resume:
+        try:
+            check_new_run_dir(out)  # again, as the only writer: nothing appeared in between
+        except BaseException:
+            run.release()
+            raise
     try:
-        return _train_locked(run, config, resume, progress, stop_after, episodes, threads)
+        return _train_locked(run, config, resume, progress, stop_after, episodes, threads, system)
+    except BaseException:
+        if not resume and not run.checkpoint_path.exists():
+            _remove_unstarted(run, created)
+        raise
     finally:
         run.release()
+        if not resume and created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
 
 
-def _train_locked(run, config, resume, progress, stop_after, episodes, threads) -> "MBRLAgent":
+def _remove_unstarted(run, created: bool) -> None:
+    """Remove the files a new run wrote before it failed ahead of its first checkpoint (it
+    checked at the start that the directory held none of them)."""
+    import shutil
+
+    from ...runlog import RUN_FILES
+    run.close()
+    for name in RUN_FILES:
+        f = run.path / name
+        if f.is_dir():
+            shutil.rmtree(f, ignore_errors=True)
+        else:
+            f.unlink(missing_ok=True)
+
+
+def _diverged(agent, err, where: str):
+    """The one-line error of a simulation of the true system that became non-finite: the step,
+    the episode and what to change (a smaller --dt), instead of the state arrays."""
+    from ...commands.simulate import divergence_advice
+    from ...errors import SimulationError
+
+    env, dt = agent.env, agent.system.dt
+    step = getattr(env, "_t", -1) + 1
+    q = getattr(env, "_q", None)
+    try:
+        advice = divergence_advice(agent.system, q, dt, env.sim.integrator, env.sim.coulomb_smoothing)
+    except Exception:  # noqa: BLE001 - advice from a state that is itself bad: the plain one
+        advice = f"try a smaller --dt than {dt:g}"
+    return SimulationError(f"{agent.system.name}: the simulation diverged (became non-finite) at step {step} of "
+                           f"{where} at dt = {dt:g} s; {advice} (e.g. --dt {dt / 4:g}) or check the URDF's "
+                           f"masses and inertias")
+
+
+def _train_locked(run, config, resume, progress, stop_after, episodes, threads, system=None) -> "MBRLAgent":
     from tqdm import tqdm
 
+    from ...errors import SimulationError
     from ...runlog import run_urdf
     from ...runrecord import RunRecord
     from ...system import load_system
@@ -100,7 +158,8 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads) 
             config.threads = int(threads)
         torch.set_num_threads(int(config.threads))
         # the system the run was trained on, even if its URDF file changed since
-        system = load_system(run_urdf(out, ck.get("urdf", config.urdf), ck.get("urdf_sha256"), ck.get("urdf_text")))
+        system = load_system(run_urdf(out, ck.get("urdf", config.urdf), ck.get("urdf_sha256"), ck.get("urdf_text")),
+                             dt=config.dt)
         agent = MBRLAgent(config, system=system)
         if "urdf_sha256" in ck:
             agent.urdf_provenance = {k: ck[k] for k in ("urdf", "urdf_sha256", "urdf_text")}
@@ -110,16 +169,19 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads) 
             run.clear_done()
     else:
         torch.set_num_threads(int(config.threads))
-        if run.checkpoint_path.exists() or (run.path / "metrics.csv").exists():
-            raise FileExistsError(f"{out} already holds a run; continue it with --resume {out} "
-                                  f"or choose another --out")
-        agent = MBRLAgent(config)
+        agent = MBRLAgent(config, system=system)
+        if config.dt is None:  # the run records the time step it uses (the system's default)
+            config.dt = float(agent.system.dt)
         prov = run.store_urdf(agent.system.path)
         run.write_record(RunRecord(f"mbrl-{config.model}", urdf=config.urdf, seed=config.seed,
                                    dtype=config.dtype, hyperparameters=config.to_dict(),
                                    extra={"urdf_sha256": prov["urdf_sha256"]}))
         t0 = time.perf_counter()
-        returns = agent.collect_random()
+        try:
+            returns = agent.collect_random()
+        except SimulationError as err:
+            k = agent.env_steps // config.episode_length + 1  # the random episodes stored so far, + 1
+            raise _diverged(agent, err, f"random episode {k} of {config.random_episodes}") from None
         agent.wall_time += time.perf_counter() - t0
         run.save_checkpoint(agent.state_dict())
         if progress:
@@ -138,7 +200,10 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads) 
     try:
         while agent.episode < config.episodes:
             inner.reset()
-            row = agent.train_episode()
+            try:
+                row = agent.train_episode()
+            except SimulationError as err:
+                raise _diverged(agent, err, f"learning episode {agent.episode + 1}") from None
             run.log(row)
             run.save_checkpoint(agent.state_dict())
             bar.update(1)
@@ -239,7 +304,7 @@ def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
         urdf = ck.get("urdf", cfg.urdf)
         if "urdf_sha256" not in ck and not Path(urdf).is_file():  # runs from before provenance
             urdf = cfg.urdf
-        system = load_system(run_urdf(run_dir, urdf, ck.get("urdf_sha256"), ck.get("urdf_text")))
+        system = load_system(run_urdf(run_dir, urdf, ck.get("urdf_sha256"), ck.get("urdf_text")), dt=cfg.dt)
     with torch.random.fork_rng(devices=[]):  # building the agent seeds torch; keep the caller's RNG
         agent = MBRLAgent(cfg, system=system)
     agent.load_state_dict(ck, networks_only=True)
@@ -265,5 +330,13 @@ def load_policy(checkpoint_path: str | Path):
 
 def evaluate(run: LoadedRun, episodes: int = 10, seed: int = 12345) -> list[float]:
     """Returns of the deterministic policy over ``episodes`` episodes (env seeds from ``seed``)."""
+    from ...errors import SimulationError
+
     agent = run.agent
-    return [agent.run_episode("eval", seed_for(seed, 3, k))[0] for k in range(episodes)]
+    returns = []
+    for k in range(episodes):
+        try:
+            returns.append(agent.run_episode("eval", seed_for(seed, 3, k))[0])
+        except SimulationError as err:
+            raise _diverged(agent, err, f"evaluation episode {k + 1} of {episodes}") from None
+    return returns
