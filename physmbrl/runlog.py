@@ -218,16 +218,20 @@ class RunDir:
 RUN_FILES = (CHECKPOINT, CONFIG, METRICS, URDF_COPY, DONE, "tb", CHECKPOINT + ".tmp")
 
 
-def check_new_run_dir(path: str | os.PathLike, option: str = "--out") -> None:
+def check_new_run_dir(path: str | os.PathLike, option: str = "--out", writer: bool = False) -> None:
     """Refuse, before anything is written, a directory a new run must not write into: a file, a
     directory that holds a run (``--resume`` continues it), or one that holds a run's file names
     without a run (a user's ``metrics.csv``...), which a new run would append to or replace.
-    Other files (and a ``LOCK`` left by an older physmbrl) are fine and stay untouched."""
+    Other files (and a ``LOCK`` left by an older physmbrl) are fine and stay untouched.
+    ``writer``: the caller holds the directory's lock (the check of whether another process
+    does is skipped)."""
     p = Path(path)
     if not p.exists():
         return
     if not p.is_dir():
         raise FileExistsError(f"{option} {p} is a file, not a run directory; choose an empty or new {option}")
+    if not writer:
+        _refuse_if_in_use(p)  # a run being written is named as such, with its writer's PID
     if (p / CHECKPOINT).exists():
         raise FileExistsError(f"{p} already holds a run; continue it with --resume {p} or choose another {option}")
     if (p / CONFIG).exists():
@@ -238,6 +242,22 @@ def check_new_run_dir(path: str | os.PathLike, option: str = "--out") -> None:
     if found:
         raise FileExistsError(f"{p} holds files but no physmbrl run ({', '.join(found)} without a checkpoint or "
                               f"{CONFIG}); choose an empty or new {option}")
+
+
+def _refuse_if_in_use(p: Path) -> None:
+    """RunInUseError if a live process holds ``p/LOCK``; creates and changes nothing."""
+    try:
+        fh = open(p / LOCK)
+    except OSError:
+        return  # no LOCK (or unreadable): no writer to name
+    with fh:
+        if not _same_file(fh, p / LOCK):
+            return
+        if not _try_lock(fh):
+            holder = fh.read().strip() or "unknown"
+            raise RunInUseError(f"{p} is in use by another physmbrl process (PID {holder}); "
+                                f"wait for it to finish or stop it")
+    # closing the file dropped the lock just taken
 
 
 def read_checkpoint(path: str | os.PathLike):

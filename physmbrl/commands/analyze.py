@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .argtypes import Formatter, seed_int
+from .argtypes import Formatter, positive_int, seed_int
 
 
 def register(sub) -> None:
@@ -20,8 +20,8 @@ def register(sub) -> None:
     p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories of `physmbrl train` (or checkpoints)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output directory (default: RUN_DIR/analysis for one run, ./analysis for several)")
-    p.add_argument("--starts", type=int, default=10_000, help="start states drawn from each replay buffer")
-    p.add_argument("--horizon", type=int, default=16, help="imagination horizon (steps)")
+    p.add_argument("--starts", type=positive_int, default=10_000, help="start states drawn from each replay buffer")
+    p.add_argument("--horizon", type=positive_int, default=16, help="imagination horizon (steps)")
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the start-state draw")
     p.set_defaults(func=run)
 

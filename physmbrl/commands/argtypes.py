@@ -53,7 +53,7 @@ def seed_int(s: str) -> int:
     """argparse type: a seed, an integer in [0, 2**32 - 1] (numpy refuses negative seeds and
     its legacy seeding, used by SB3, larger ones)."""
     return _int_in(s, 0, SEED_MAX, "a non-negative integer", "a seed must be non-negative",
-                   "a seed must be at most (numpy's limit, 2**32 - 1)")
+                   "a seed must be at most")
 
 
 def positive_float(s: str) -> float:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .argtypes import Formatter, seed_int
+from .argtypes import Formatter, positive_int, seed_int, threads_int
 
 
 def register(sub) -> None:
@@ -12,9 +12,9 @@ def register(sub) -> None:
                     "`physmbrl train` for some episodes on the true system and report the returns.",
         formatter_class=Formatter)
     p.add_argument("checkpoint", help="checkpoint.pt, or the run directory holding it")
-    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
+    p.add_argument("--episodes", type=positive_int, default=10, help="evaluation episodes")
     p.add_argument("--seed", type=seed_int, default=12345, help="seed of the initial-state noise")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--threads", type=threads_int, default=1, help="torch intra-op threads")
     p.set_defaults(func=run)
 
 

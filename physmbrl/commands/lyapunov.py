@@ -12,7 +12,7 @@ Without ``--checkpoint`` the system is passive (zero action).
 
 from __future__ import annotations
 
-from .argtypes import Formatter, seed_int
+from .argtypes import Formatter, positive_int, seed_int
 import sys
 
 
@@ -30,9 +30,9 @@ def register(sub) -> None:
     p.add_argument("urdf", help="URDF file, or the name of a paper system (e.g. pendulum)")
     p.add_argument("--checkpoint", default=None, metavar="CKPT",
                    help="checkpoint.pt or run directory of a trained policy; omit for the passive system")
-    p.add_argument("--episodes", type=int, default=10, help="episodes (different initial-state noise)")
+    p.add_argument("--episodes", type=positive_int, default=10, help="episodes (different initial-state noise)")
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the initial states and initial tangent vectors")
-    p.add_argument("--episode-length", type=int, default=None,
+    p.add_argument("--episode-length", type=positive_int, default=None,
                    help="steps per episode (default: the task's, 1000)")
     p.add_argument("--integrator", choices=("rk4", "rk2"), default="rk4",
                    help="the simulator's integration scheme (the tangent map is its exact derivative)")

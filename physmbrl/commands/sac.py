@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from .argtypes import Formatter, positive_int, seed_int
+from .argtypes import Formatter, positive_int, seed_int, threads_int
 
 DEFAULT_STEPS = 1_000_000  # SACConfig.steps; kept here so that --help imports no torch
 
@@ -89,7 +89,7 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=positive_int, default=10,
                    help="episodes between checkpoints (model + the whole replay buffer: about "
                         "(16 obs_dim + 4 act_dim + 12) bytes x --buffer-size, 64 MB for pendulum at 1e6)")
-    p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
+    p.add_argument("--threads", type=threads_int, default=1, help="torch threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_sac_options(p)
     p.set_defaults(func=run)

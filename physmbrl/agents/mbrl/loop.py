@@ -91,7 +91,7 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
     run = RunDir(out).acquire()  # the only writer, until this call returns
     if not resume:
         try:
-            check_new_run_dir(out)  # again, as the only writer: nothing appeared in between
+            check_new_run_dir(out, writer=True)  # again, as the only writer: nothing appeared in between
         except BaseException:
             run.release()
             raise
