@@ -295,7 +295,10 @@ def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
     replay buffer as numpy arrays (oldest first; keys obs, action, reward, next_obs).
     """
     ck = _load_checkpoint_file(run_dir_or_checkpoint)
-    cfg = MBRLConfig.from_dict(ck["config"])
+    where = _checkpoint_path(run_dir_or_checkpoint)
+    with _contents_checked(where):
+        cfg = MBRLConfig.from_dict(ck["config"])
+        cfg.validate()
     if system is None:
         from ...runlog import run_urdf
         from ...system import load_system
@@ -305,15 +308,50 @@ def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
         if "urdf_sha256" not in ck and not Path(urdf).is_file():  # runs from before provenance
             urdf = cfg.urdf
         system = load_system(run_urdf(run_dir, urdf, ck.get("urdf_sha256"), ck.get("urdf_text")), dt=cfg.dt)
-    with torch.random.fork_rng(devices=[]):  # building the agent seeds torch; keep the caller's RNG
-        agent = MBRLAgent(cfg, system=system)
-    agent.load_state_dict(ck, networks_only=True)
+    with _contents_checked(where):
+        with torch.random.fork_rng(devices=[]):  # building the agent seeds torch; keep the caller's RNG
+            agent = MBRLAgent(cfg, system=system)
+        agent.load_state_dict(ck, networks_only=True)
+        counters = {k: int(ck["counters"][k]) for k in ("episode", "env_steps")}
+        counters = {**dict(ck["counters"]), **counters}
+        for name in ("dynamics", "reward_model", "actor", "critic"):
+            if not all(bool(torch.isfinite(t).all()) for t in getattr(agent, name).state_dict().values()):
+                raise ValueError(f"its {name} holds non-finite weights")
     for mod in (agent.dynamics, agent.reward_model, agent.actor, agent.critic):
         mod.eval()
     to_np = lambda rb: {k: v.numpy() for k, v in rb.in_order().items()}  # noqa: E731
     return LoadedRun(cfg, agent.system, agent.task, agent.dynamics, agent.reward_model, agent.actor,
                      agent.critic, DeterministicPolicy(agent.actor), to_np(agent.replay), to_np(agent.heldout),
-                     dict(ck["counters"]), agent)
+                     counters, agent)
+
+
+def _checkpoint_path(run_dir_or_checkpoint) -> Path:
+    p = Path(run_dir_or_checkpoint)
+    return p / CHECKPOINT if p.is_dir() else p
+
+
+class _contents_checked:
+    """Turn what a checkpoint whose contents do not fit (a damaged or hand-edited file that
+    torch still reads: a missing key, a wrong type or shape, an impossible value) raises while a
+    run is rebuilt from it into one ValueError line naming the file.  Errors of the system
+    (PhysmbrlError: the URDF) pass unchanged."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, err, tb):
+        from ...errors import PhysmbrlError
+        if err is None or isinstance(err, PhysmbrlError) or not isinstance(
+                err, (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, OverflowError)):
+            return False
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        if isinstance(err, KeyError):
+            first = f"no {err} entry"
+        raise ValueError(f"{self.path}: the checkpoint's contents are not those of a `physmbrl train` run "
+                         f"({first}); it cannot be used") from None
 
 
 def load_policy(checkpoint_path: str | Path):
@@ -339,4 +377,6 @@ def evaluate(run: LoadedRun, episodes: int = 10, seed: int = 12345) -> list[floa
             returns.append(agent.run_episode("eval", seed_for(seed, 3, k))[0])
         except SimulationError as err:
             raise _diverged(agent, err, f"evaluation episode {k + 1} of {episodes}") from None
+        except FloatingPointError as err:  # finite weights whose outputs overflow
+            raise ValueError(f"the policy cannot be evaluated: {err} of evaluation episode {k + 1}") from None
     return returns
