@@ -399,3 +399,64 @@ def test_damaged_checkpoint_property(tiny_run, tmp_path_factory):
         assert not (run / LOCK).exists()
 
     check()
+
+
+JUNK = st.one_of(st.none(), st.text(max_size=5), st.integers(-5, 50), st.floats(allow_nan=True),
+                 st.lists(st.integers(-2, 3), max_size=3), st.just(torch.zeros(2, 3)), st.just({}))
+
+
+@st.composite
+def garbled_contents(draw, ck: dict):
+    """A checkpoint as torch still reads it, with one entry removed or replaced: at the top, in
+    the config, the counters, or a network's state dict (integers stay small: no 10**12-row
+    replay buffer is allocated)."""
+    where = draw(st.sampled_from(["top", "config", "counters", "actor", "critic", "dynamics", "replay"]))
+    ck = {k: (dict(v) if isinstance(v, dict) else v) for k, v in ck.items()}
+    table = ck if where == "top" else ck[where]
+    key = draw(st.sampled_from(sorted(k for k in table if where != "top" or k not in ("kind", "format"))))
+    if draw(st.booleans()):
+        del table[key]
+    else:
+        table[key] = draw(JUNK)
+    return f"{where}[{key!r}]", ck
+
+
+def test_checkpoint_with_garbled_contents_property(tiny_run, tmp_path_factory):
+    """A checkpoint torch reads but whose contents are wrong (a key missing, a value of the
+    wrong type, shape or range) gives one line naming the file, or, where the change does not
+    matter to an evaluation (an optimiser state, a counter), the evaluation."""
+    ck = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
+    base = tmp_path_factory.mktemp("garbled")
+
+    @settings(max_examples=60, deadline=None)
+    @given(case=garbled_contents(ck))
+    def check(case):
+        what, bad = case
+        run = base / "run"
+        run.mkdir(exist_ok=True)
+        torch.save(bad, run / "checkpoint.pt")
+        err, out = io.StringIO(), io.StringIO()
+        import contextlib
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+            code = main(["eval", str(run), "--episodes", "1"])
+        torch.set_num_threads(1)
+        err = err.getvalue()
+        assert "Traceback" not in err, (what, err)
+        assert code in (0, 2), (what, code, err)
+        if code == 2:
+            lines = _error_lines(err)
+            assert len(lines) == 1 and str(run) in lines[0], (what, err)
+        else:
+            assert "average return" in out.getvalue(), what
+
+    check()
+
+
+def test_a_checkpoint_without_an_actor_weight_is_one_line(tiny_run, tmp_path, capsys):
+    ck = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
+    del ck["actor"][next(iter(ck["actor"]))]
+    (tmp_path / "run").mkdir()
+    torch.save(ck, tmp_path / "run" / "checkpoint.pt")
+    code, err = _cli(capsys, "eval", tmp_path / "run")
+    _one_line_error(code, err, f"{tmp_path / 'run' / 'checkpoint.pt'}: the checkpoint's contents are not those "
+                               f"of a `physmbrl train` run", "Actor")

@@ -99,7 +99,7 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
         return _train_locked(run, config, resume, progress, stop_after, episodes, threads, system)
     except BaseException:
         if not resume and not run.checkpoint_path.exists():
-            _remove_unstarted(run, created)
+            _remove_unstarted(run)
         raise
     finally:
         run.release()
@@ -107,7 +107,7 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
             out.rmdir()
 
 
-def _remove_unstarted(run, created: bool) -> None:
+def _remove_unstarted(run) -> None:
     """Remove the files a new run wrote before it failed ahead of its first checkpoint (it
     checked at the start that the directory held none of them)."""
     import shutil
@@ -122,9 +122,10 @@ def _remove_unstarted(run, created: bool) -> None:
             f.unlink(missing_ok=True)
 
 
-def _diverged(agent, err, where: str):
+def _diverged(agent, err, where: str, training: bool = True):
     """The one-line error of a simulation of the true system that became non-finite: the step,
-    the episode and what to change (a smaller --dt), instead of the state arrays."""
+    the episode and what to change (a smaller --dt), instead of the state arrays.  Not
+    ``training`` (evaluating a trained run): its dt is the run's, so the advice is a new run."""
     from ...commands.simulate import divergence_advice
     from ...errors import SimulationError
 
@@ -135,6 +136,11 @@ def _diverged(agent, err, where: str):
         advice = divergence_advice(agent.system, q, dt, env.sim.integrator, env.sim.coulomb_smoothing)
     except Exception:  # noqa: BLE001 - advice from a state that is itself bad: the plain one
         advice = f"try a smaller --dt than {dt:g}"
+    if not training:
+        return SimulationError(f"{agent.system.name}: the simulation diverged (became non-finite) at step {step} "
+                               f"of {where} at the run's dt = {dt:g} s: the policy drives the system where the "
+                               f"integrator cannot follow it at this step; a run trained with a smaller "
+                               f"`physmbrl train --dt` (e.g. {dt / 4:g}) avoids it")
     return SimulationError(f"{agent.system.name}: the simulation diverged (became non-finite) at step {step} of "
                            f"{where} at dt = {dt:g} s; {advice} (e.g. --dt {dt / 4:g}) or check the URDF's "
                            f"masses and inertias")
@@ -376,7 +382,7 @@ def evaluate(run: LoadedRun, episodes: int = 10, seed: int = 12345) -> list[floa
         try:
             returns.append(agent.run_episode("eval", seed_for(seed, 3, k))[0])
         except SimulationError as err:
-            raise _diverged(agent, err, f"evaluation episode {k + 1} of {episodes}") from None
+            raise _diverged(agent, err, f"evaluation episode {k + 1} of {episodes}", training=False) from None
         except FloatingPointError as err:  # finite weights whose outputs overflow
             raise ValueError(f"the policy cannot be evaluated: {err} of evaluation episode {k + 1}") from None
     return returns
