@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from .argtypes import Formatter, positive_int, seed_int
+from .argtypes import Formatter, positive_int, seed_int, threads_int
 
 DEFAULT_STEPS = 1_000_000  # SACConfig.steps; kept here so that --help imports no torch
 
@@ -90,7 +90,7 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=positive_int, default=10,
                    help="episodes between checkpoints (training state + the whole replay buffer: about "
                         "(16 obs_dim + 4 act_dim + 12) bytes x --buffer-size, 64 MB for pendulum at 1e6)")
-    p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
+    p.add_argument("--threads", type=threads_int, default=1, help="torch threads")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
                    help="where SB3's networks run: cpu (default; batch 256 runs faster on a CPU core), cuda, or "
                         "auto (cuda when torch sees a GPU); may change on --resume")

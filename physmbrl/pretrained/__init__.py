@@ -251,7 +251,7 @@ def _write_run(art: dict, d: Path, final: Path) -> None:
     atomic_write_text(d / CONFIG, json.dumps(record, indent=2, sort_keys=True))
     (d / METRICS).write_text(art["metrics_csv"])
     cfg = MBRLConfig.from_dict({**art["config"], "urdf": str(d / URDF_COPY)})
-    system = load_system(d / URDF_COPY)
+    system = load_system(d / URDF_COPY, dt=cfg.dt)
     with torch.random.fork_rng(devices=[]):
         agent = MBRLAgent(cfg, system=system)
         nets = art["networks"]

@@ -66,7 +66,7 @@ class MBRLAgent(AgentEnvironment):
         self.cfg = cfg = config
         cfg.backend = resolve(cfg.backend)  # recorded: "native" or "torch"
         self.dtype = dt = getattr(torch, cfg.dtype)
-        self.system = system if system is not None else load_system(cfg.urdf)
+        self.system = system if system is not None else load_system(cfg.urdf, dt=cfg.dt)
         self.task = SwingUpTask(self.system, episode_length=cfg.episode_length)
         self.env = PhysmbrlEnv(self.system, task=self.task)
         self.obs_dim = observation_dim(self.system)
