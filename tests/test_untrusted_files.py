@@ -346,7 +346,8 @@ def test_report_computes_the_mle_of_a_new_sac_run(sac_run, tmp_path, capsys):
     assert main(["report", str(sweep), "--episodes", "1", "--starts", "10"]) == 0
     out = capsys.readouterr()
     assert "warning" not in out.err, out.err
-    row = [ln for ln in out.out.splitlines() if ln.startswith("| pendulum | sac |")]
+    table1 = out.out.split("Per run: how much training derailed.")[0]  # not the robustness table after it
+    row = [ln for ln in table1.splitlines() if ln.startswith("| pendulum | sac |")]
     assert len(row) == 1 and row[0].split("|")[9].strip() != "--"  # the finite-time MLE was computed
 
 
