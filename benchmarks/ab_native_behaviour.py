@@ -1,7 +1,8 @@
 """Behaviour learning end to end in the native kernel against the per-batch path, same process.
 
-Two agents of the same seed, one with ``native_behaviour`` on (a chunk of batches per kernel
-call) and one with it off (one ``behaviour_step`` per batch from Python, its heads native),
+Two agents of the same seed on the native backend, one with ``agent.backend.behaviour_chunks``
+on (a chunk of batches per kernel call) and one with it off (one ``behaviour_step`` per batch
+from Python, its heads native),
 alternating ``learn_behaviour(n)`` (sampling included) in rounds; CPU time per batch, the
 median over rounds, one torch thread.
 
@@ -35,8 +36,11 @@ def main() -> None:
         for dtype in args.dtypes:
             ags = []
             for native in (True, False):
-                ag = MBRLAgent(MBRLConfig(urdf=args.system, model=model, dtype=dtype, random_episodes=1, seed=0))
-                ag.native_behaviour = native
+                ag = MBRLAgent(MBRLConfig(urdf=args.system, model=model, dtype=dtype, random_episodes=1, seed=0,
+                                          backend="native"))
+                if ag.backend.name != "native":
+                    raise SystemExit("ab_native_behaviour: the native kernel does not build here; nothing to compare")
+                ag.backend.behaviour_chunks = native
                 ag.collect_random()
                 ag.learn_behaviour(3)
                 ags.append(ag)
@@ -45,7 +49,7 @@ def main() -> None:
                 for ag in ags:
                     c = time.process_time()
                     ag.learn_behaviour(args.batches)
-                    t[ag.native_behaviour].append((time.process_time() - c) / args.batches)
+                    t[ag.backend.behaviour_chunks].append((time.process_time() - c) / args.batches)
             ratios = [b / a for a, b in zip(t[True], t[False])]
             print(f"| {model} | {dtype} | {1e3 * statistics.median(t[True]):.2f} | {1e3 * statistics.median(t[False]):.2f} "
                   f"| {statistics.median(ratios):.3f} [{min(ratios):.3f}–{max(ratios):.3f}] |", flush=True)

@@ -5,19 +5,19 @@ paper's hyperparameters, in float32 and float64, one torch thread, CPU time (bes
 parts timed in the same process right after the whole):
 
 * total: what training runs, per batch, on a fixed batch: for model batches a chunk of 200
-  end to end in the native kernel (``MBRLAgent.native_model_learning``) where it applies, else
-  ``MBRLAgent.model_step``; for behaviour batches a chunk of 10 end to end in the native kernel
-  (``MBRLAgent.native_behaviour_learning``) where it applies, else ``behaviour_step``;
-* native heads path (behaviour batches): ``behaviour_step``, one batch at a time from Python,
-  its heads in the native kernel (``MBRLAgent.native_behaviour_heads``);
-* per-batch path (model batches): ``MBRLAgent.model_step``, one batch at a time from Python;
+  end to end in the native kernel (``agent.backend.model_kernel()``) where it applies, else
+  the backend's ``model_step``; for behaviour batches a chunk of 10 end to end in the native
+  kernel (``agent.backend.behaviour_kernel()``) where it applies, else ``behaviour_step``;
+* native heads path (behaviour batches): the backend's ``behaviour_step``, one batch at a time
+  from Python, its heads in the native kernel (``agent.backend.heads``);
+* per-batch path (model batches): the backend's ``model_step``, one batch at a time from Python;
   autograd heads path (behaviour batches): ``behaviour_step`` with the heads (reward, critics,
-  lambda-returns, losses) in torch ops and autograd (``agent.native_heads = False``);
+  lambda-returns, losses) in torch ops and autograd (``agent.backend.heads = False``);
 * parts, each timed alone on the same inputs:
-  - model batch: the dynamics loss and its gradient (``l1_loss_backward``: the LNN's native
+  - model batch: the dynamics loss and its gradient (``backend.dynamics_l1``: the LNN's native
     kernel, the DNN's closed form), the reward loss and gradient (closed form), the gradient
     clipping and finiteness check, the AdamW step;
-  - behaviour batch: the imagined rollout with its graph (``dynamics.imagine``: for the LNN its
+  - behaviour batch: the imagined rollout with its graph (``backend.imagine``: for the LNN its
     native kernel), rewards, values, lambda-returns and losses on it, the backward pass, the
     clipping and check, the AdamW step;
 * floor: every matrix product the batch dispatches (``aten::mm``/``addmm``/``bmm``/``addmv``/
@@ -128,13 +128,17 @@ def hot_floor(prods, dtype, repeats: int) -> float:
 
 
 def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
-    from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig, lambda_returns
+    from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
     from physmbrl.backends.native.adamw import lean_adamw_step
-    from physmbrl.models.mlp import relu_mlp_l1_backward
+    from physmbrl.backends.native.nodes import mlp_l1_backward
 
     ag = MBRLAgent(MBRLConfig(urdf=system, model=model, random_episodes=1, dtype=dtype))
+    # The per-batch steps training runs: the native backend's where the kernel builds, else the
+    # agent's plain-torch ones (then there is no chunk kernel and no native heads).
+    native_backend = ag.backend.name == "native"
+    steps = ag.backend if native_backend else ag
+    dynamics_l1 = ag.backend.dynamics_l1 if native_backend else ag.dynamics.l1_loss_backward
     ag.collect_random()
-    cfg = ag.cfg
     g = torch.Generator().manual_seed(0)
     idx = torch.randint(len(ag.replay), (64,), generator=g)
     o, a, r, o1 = ag.replay.obs[idx], ag.replay.action[idx], ag.replay.reward[idx], ag.replay.next_obs[idx]
@@ -145,20 +149,20 @@ def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
     # -- model batch ---------------------------------------------------------------------
     ag.dynamics.requires_grad_(True)
     ag.reward_model.requires_grad_(True)
-    step = lambda: ag.model_step(o, a, r, o1)  # noqa: E731
+    step = lambda: steps.model_step(o, a, r, o1)  # noqa: E731
     for _ in range(3):  # the optimiser state exists, the kernel is loaded
         step()
     n = 200
     m = {"per-batch path": best_time(step, n, repeats),
-         "dynamics loss+grad": best_time(lambda: ag.dynamics.l1_loss_backward(o, a, o1), n, repeats),
-         "reward loss+grad": best_time(lambda: relu_mlp_l1_backward(ag.reward_model.net, o1, r.unsqueeze(-1)),
+         "dynamics loss+grad": best_time(lambda: dynamics_l1(o, a, o1), n, repeats),
+         "reward loss+grad": best_time(lambda: mlp_l1_backward(ag.reward_model.net, o1, r.unsqueeze(-1)),
                                        n, repeats),
          "clip + check": best_time(lambda: bool(torch.isfinite(fd.clip_grad_norm_(1e9) + fr.clip_grad_norm_(1e9))),
                                    n, repeats),
          "AdamW": best_time(lambda: lean_adamw_step(ag.model_opt), n, repeats)}
     # What training runs: a chunk of batches end to end in the native kernel where it applies
-    # (MBRLAgent.native_model_learning), else the per-batch path; per batch.
-    native = ag.native_model_learning()
+    # (the backend's model_kernel), else the per-batch path; per batch.
+    native = ag.backend.model_kernel() if native_backend else None
     m["total"] = m["per-batch path"]
     if native is not None:
         rep = [t.unsqueeze(0).expand(n, *t.shape).contiguous() for t in (o, a, r, o1)]
@@ -173,30 +177,24 @@ def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
     # -- behaviour batch -----------------------------------------------------------------
     ag.dynamics.requires_grad_(False)
     ag.reward_model.requires_grad_(False)
-    step = lambda: ag.behaviour_step(o, eps)  # noqa: E731
+    step = lambda: steps.behaviour_step(o, eps)  # noqa: E731
     for _ in range(3):
         step()
 
     def heads(S, logp):
-        T, B = logp.shape
-        flat_next = S[1:].reshape(T * B, -1)
-        rewards = ag.reward_model(flat_next).reshape(T, B)
-        next_values = ag.critic_target(flat_next).reshape(T, B)
-        v_lambda = lambda_returns(rewards, next_values, cfg.gamma, cfg.lam)
-        values = ag.critic(S[:-1].detach().reshape(T * B, -1)).reshape(T, B)
-        return (0.5 * (values - v_lambda.detach()).square().sum(0).mean()
-                - (v_lambda - cfg.entropy_weight * logp).sum(0).mean())
+        critic_loss, actor_loss = ag.behaviour_losses(S, logp)  # the paper's losses, in torch
+        return critic_loss + actor_loss
 
-    S, logp = ag.imagine(o, eps)
+    S, logp = steps.imagine(o, eps)
 
     def backward_only():
-        loss = heads(*ag.imagine(o, eps))
+        loss = heads(*steps.imagine(o, eps))
         loss.backward()
 
     n = 10
-    ag.native_heads = False  # the parts below are those of the autograd path
+    ag.backend.heads = False  # the parts below are those of the autograd path
     b = {"autograd heads path": best_time(step, n, repeats),
-         "imagination (fwd)": best_time(lambda: ag.imagine(o, eps), n, repeats),
+         "imagination (fwd)": best_time(lambda: steps.imagine(o, eps), n, repeats),
          "heads + losses (fwd)": best_time(lambda: heads(S.detach().requires_grad_(), logp.detach().requires_grad_()),
                                            n, repeats)}
     fwd_bwd = best_time(backward_only, n, repeats)
@@ -204,11 +202,11 @@ def bench(system: str, model: str, dtype: str, repeats: int) -> dict:
     b["clip + check"] = best_time(lambda: bool(torch.isfinite(fa.clip_grad_norm_(1e9) + fc.clip_grad_norm_(1e9))),
                                   n, repeats)
     b["AdamW"] = best_time(lambda: lean_adamw_step(ag.behaviour_opt), n, repeats)
-    ag.native_heads = True  # the per-batch path with the heads in the native kernel
+    ag.backend.heads = True  # the per-batch path with the heads in the native kernel
     b["native heads path"] = best_time(step, n, repeats)
     # What training runs: a chunk of batches end to end in the native kernel where it applies
-    # (MBRLAgent.native_behaviour_learning), else the per-batch path; per batch.
-    native = ag.native_behaviour_learning()
+    # (the backend's behaviour_kernel), else the per-batch path; per batch.
+    native = ag.backend.behaviour_kernel() if native_backend else None
     b["total"] = b["native heads path"]
     if native is not None:
         S0, E = (t.unsqueeze(0).expand(n, *t.shape).contiguous() for t in (o, eps))

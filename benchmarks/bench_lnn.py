@@ -1,8 +1,9 @@
 """Time the LNN dynamics model at the paper's hyperparameters (batch 64, float64, 1 thread).
 
-Two workloads, each for the native kernel (the fast path in C++, ``lnn_native.cpp``, the
-default), the fast path in pure torch (closed-form forward-mode derivatives, hand-written
-backward; ``kernel="torch"``), a paper-style path (reverse-mode ``jacrev`` Jacobians, as the
+Two workloads, each for the native kernel (the fast path in C++,
+``physmbrl/backends/native/kernel.cpp``, the default), the fast path in pure torch
+(closed-form forward-mode derivatives, hand-written backward; ``kernel="torch"``), a
+paper-style path (reverse-mode ``jacrev`` Jacobians, as the
 paper's published code) and the generic path (``torch.func.jvp`` on the same networks),
 measured in the same run:
 

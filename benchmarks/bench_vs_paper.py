@@ -191,8 +191,7 @@ def physmbrl_child(a) -> dict:
 
     torch.set_num_threads(1)
     sys.path.insert(0, str(ROOT))
-    from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
-    from physmbrl.agents.mbrl.agent import seed_for
+    from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig, seed_for
 
     cfg = MBRLConfig(urdf=a.system, model=a.model, dtype=a.dtype, seed=a.seed, random_episodes=a.random_episodes)
     ag = MBRLAgent(cfg)

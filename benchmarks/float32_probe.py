@@ -44,12 +44,15 @@ def sync():
                 p64.copy_(p32)
 for ag in (ag32, ag64):
     ag.dynamics.requires_grad_(False); ag.reward_model.requires_grad_(False)
+def steps(ag):
+    """The per-batch steps the run takes: its native backend's where the kernel builds, else the agent's."""
+    return ag.backend if ag.backend.name == "native" else ag
 gen = torch.Generator().manual_seed(1234)
 B, T, mdim = cfg.behaviour_batch_size, cfg.horizon, ag32.action_dim
 rows = []
 def stats(ag, s0, eps):
     with torch.no_grad():
-        S, logp = ag.imagine(s0, eps)
+        S, logp = steps(ag).imagine(s0, eps)
     return float(S.abs().max()), float(logp.abs().max()), bool(torch.isfinite(S).all())
 for i in range(a.batches):
     idx = torch.randint(len(ag32.replay), (B,), generator=gen)
@@ -58,7 +61,7 @@ for i in range(a.batches):
     sync()
     try:
         with torch.no_grad():
-            c64, l64 = ag64.behaviour_losses(s0_64, eps64)
+            c64, l64 = ag64.behaviour_losses(*steps(ag64).imagine(s0_64, eps64))
         c64, l64 = float(c64), float(l64)
     except (RuntimeError, FloatingPointError):
         c64 = l64 = float("nan")
@@ -66,7 +69,7 @@ for i in range(a.batches):
     s0_32, eps32 = s0_64.float(), eps64.float()
     smax32, lpmax32, fin32 = stats(ag32, s0_32, eps32)
     try:
-        c32, l32, ok = ag32.behaviour_step(s0_32, eps32)
+        c32, l32, ok = steps(ag32).behaviour_step(s0_32, eps32)
         c32, l32 = float(c32), float(l32)
     except (RuntimeError, FloatingPointError):
         c32 = l32 = float("nan"); ok = False

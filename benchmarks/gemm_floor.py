@@ -11,7 +11,8 @@ A behaviour batch at the paper's hyperparameters (batch 64, T = 16, actor and cr
 
 The input and output layers (obs -> 256, 256 -> 2m or 1) and the dynamics and reward models
 are left out, so this is a floor, not an estimate.  Printed with the same-run time of a real
-DNN behaviour batch (``MBRLAgent.behaviour_step``) for comparison.
+DNN behaviour batch (the backend's per-batch ``behaviour_step``: the native backend's where the
+kernel builds, else ``MBRLAgent.behaviour_step``) for comparison.
 
     .venv/bin/python benchmarks/gemm_floor.py [--system acrobot] [--repeats 10]
 """
@@ -61,7 +62,8 @@ def main() -> None:
     eps = torch.randn(T, B, ag.action_dim, generator=g, dtype=ag.dtype)
     ag.dynamics.requires_grad_(False)
     ag.reward_model.requires_grad_(False)
-    t_beh = best_time(lambda: ag.behaviour_step(s0, eps), 3, args.repeats)
+    steps = ag.backend if ag.backend.name == "native" else ag  # the backend's per-batch step
+    t_beh = best_time(lambda: steps.behaviour_step(s0, eps), 3, args.repeats)
     print(f"torch {torch.__version__}, 1 thread, float64")
     print(f"256-wide products of one behaviour batch: {flops / 1e9:.2f} GFLOP in {1e3 * t_gemm:.1f} ms "
           f"({flops / t_gemm / 1e9:.1f} GFLOP/s)")
