@@ -55,7 +55,7 @@ def main() -> None:
 
     from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
 
-    ag = MBRLAgent(MBRLConfig(urdf=args.system, model="dnn", random_episodes=1))
+    ag = MBRLAgent(MBRLConfig(urdf=args.system, model="dnn", random_episodes=1, dtype="float64"))  # as the floor
     ag.collect_random()
     idx = torch.randint(len(ag.replay), (B,), generator=g)
     s0 = ag.replay.obs[idx]

@@ -180,7 +180,11 @@ def make_urdf(name: str) -> str:
     return "".join(parts)
 
 
-def main() -> None:
+def main(argv=None) -> None:
+    import argparse
+
+    # No options; parsing still answers --help (and refuses stray arguments) before any file is rewritten.
+    argparse.ArgumentParser(description=__doc__.split("\n\n")[0]).parse_args(argv)
     out = Path(__file__).resolve().parent.parent / "physmbrl" / "urdf"
     out.mkdir(exist_ok=True)
     for name in [*SYSTEMS, *DAMPED]:
