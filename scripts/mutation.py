@@ -45,8 +45,12 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
                   "tests/test_symbolic.py", "tests/test_derivatives.py"]),
     # The agent's learning code; not its config, loop or the paper-style reference (the oracle).
     "agent": (["physmbrl/agents/mbrl/agent.py", "physmbrl/agents/mbrl/networks.py",
-               "physmbrl/agents/mbrl/replay.py", "physmbrl/agents/mbrl/optim.py"],
-              ["tests/test_mbrl.py", "tests/test_mbrl_learning.py", "tests/test_dynamics_interface.py"]),
+               "physmbrl/agents/mbrl/replay.py", "physmbrl/agents/mbrl/optim.py",
+               "physmbrl/agents/mbrl/interaction.py", "physmbrl/agents/mbrl/checkpoint.py"],
+              ["tests/test_mbrl.py", "tests/test_mbrl_learning.py", "tests/test_dynamics_interface.py",
+               "tests/test_followable.py"]),
+    "backends": (["physmbrl/backends/__init__.py", "physmbrl/backends/torch.py"],
+                 ["tests/test_backends.py", "tests/test_mbrl.py"]),
 }
 
 
