@@ -294,8 +294,9 @@ def run_urdf(run_dir: str | os.PathLike | None, urdf: str, sha256: str | None = 
     copy = Path(run_dir) / URDF_COPY if run_dir is not None else None
     if copy is None or not copy.is_file() or sha256_text(copy.read_text()) != sha256:
         if text is None or sha256_text(text) != sha256:
-            raise PhysmbrlError(f"{urdf}: changed or missing since the run was trained, and the run holds "
-                                f"no intact copy of the URDF it was trained on")
+            where = f"{run_dir}: " if run_dir is not None else ""
+            raise PhysmbrlError(f"{where}no URDF matches the sha256 the run records: {urdf} changed or is missing "
+                                f"since the run was trained, and the run holds no intact copy of it")
         why = "differs from" if orig.is_file() else "is missing; it held"
         own = (f"the run's copy {copy} was edited too" if copy is not None and copy.is_file()
                else f"the run's copy {copy} is missing too" if copy is not None else "there is no run directory")
