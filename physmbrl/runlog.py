@@ -238,6 +238,14 @@ def check_new_run_dir(path: str | os.PathLike, option: str = "--out", writer: bo
     if not writer:
         _refuse_if_in_use(p)  # a run being written is named as such, with its writer's PID
     if (p / CHECKPOINT).exists():
+        from .runrecord import read_run_record
+        try:
+            method = read_run_record(p, missing_ok=True).method
+        except Exception:  # noqa: BLE001 - an unreadable record: say what is certain
+            method = "unknown"
+        if method == "sac":
+            raise FileExistsError(f"{p} already holds a SAC run (physmbrl sac): choose another {option} "
+                                  f"(continue that run with physmbrl sac --resume {p})")
         raise FileExistsError(f"{p} already holds a run; continue it with --resume {p} or choose another {option}")
     if (p / CONFIG).exists():
         raise FileExistsError(f"{p} holds a run's {CONFIG} but no {CHECKPOINT} (a run stopped before its first "

@@ -460,3 +460,21 @@ def test_a_checkpoint_without_an_actor_weight_is_one_line(tiny_run, tmp_path, ca
     code, err = _cli(capsys, "eval", tmp_path / "run")
     _one_line_error(code, err, f"{tmp_path / 'run' / 'checkpoint.pt'}: the checkpoint's contents are not those "
                                f"of a `physmbrl train` run", "Actor")
+
+
+def test_train_out_into_a_sac_run_does_not_suggest_resume(tmp_path, capsys):
+    """`train --out SAC_RUN` names the SAC run and how to continue it (was: "continue it with
+    --resume", which `train --resume` then refused as a sac run)."""
+    from physmbrl.cli import main
+    from physmbrl.runlog import RunDir
+    from physmbrl.runrecord import RunRecord
+
+    d = tmp_path / "sacrun"
+    RunDir(d, tensorboard=False).write_record(RunRecord("sac", system="pendulum", urdf="pendulum", seed=0))
+    (d / "checkpoint.pt").write_bytes(b"x")
+    before = sorted(p.name for p in d.iterdir())
+    assert main(["train", "pendulum", "--out", str(d), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "SAC run" in err[0] and "physmbrl sac --resume" in err[0]
+    assert "--resume " + str(d) + " or" not in err[0]
+    assert sorted(p.name for p in d.iterdir()) == before  # nothing written, no LOCK
