@@ -136,7 +136,3 @@ class SwingUpTask:
             reward *= (1.0 + math.exp(self._cart_coef * x * x)) * 0.5 if abs(x) <= self.cart_limit \
                 else self.off_rail_value
         return np.array(obs), reward
-
-    def reward_terms(self, q, v) -> dict[str, np.ndarray]:
-        return {"upright": self.upright(q), "small_velocity": self.small_velocity(v),
-                "centered": self.centered(q)}

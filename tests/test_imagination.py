@@ -207,7 +207,8 @@ def test_load_policy_sac_run_is_sb3_deterministic_and_differentiable(tmp_path):
 
     from stable_baselines3 import SAC
 
-    from physmbrl.analysis.lyapunov import observation_torch, policy_jacobian
+    from physmbrl.analysis.finite_time import observation_torch
+    from physmbrl.analysis.lyapunov import policy_jacobian
     from physmbrl.analysis.policies import load_policy
     from physmbrl.env import PhysmbrlEnv
 

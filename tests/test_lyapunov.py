@@ -10,6 +10,7 @@ import pytest
 import scipy.linalg as sl
 import torch
 
+from physmbrl.analysis import finite_time as F
 from physmbrl.analysis import lyapunov as L
 from physmbrl.env import load_system
 from physmbrl.sim import Simulator
@@ -114,7 +115,7 @@ def test_passive_acrobot_from_horizontal_is_chaotic_and_spectrum_pairs():
     sysm = load_system("acrobot")
     s0 = np.array([np.pi / 2, 0.0, 0.0, 0.0])  # both links horizontal, at rest
     t = 40.0
-    lam = L.system_lyapunov(sysm, s0, t, k=4).exponents  # the README's exact call
+    lam = F.system_lyapunov(sysm, s0, t, k=4).exponents  # the README's exact call
     assert 0.75 < lam[0] < 1.7, lam
     # Hamiltonian: exponents in +- pairs; the middle two vanish as t -> inf (flow direction and
     # its symplectic conjugate, the energy gradient).  Along the flow the tangent is f(s_t) (up to
@@ -126,11 +127,11 @@ def test_passive_acrobot_from_horizontal_is_chaotic_and_spectrum_pairs():
     assert np.all(np.abs(lam[1:3]) < 12.0 / t), lam
     # one tangent vector on the same trajectory: the same MLE up to the O(1/t) alignment transient
     # of the other starting vector (measured 2.5 - 3.2% over 24 of the trajectories above)
-    mle = L.system_lyapunov(sysm, s0, t, k=1, seed=1).mle
+    mle = F.system_lyapunov(sysm, s0, t, k=1, seed=1).mle
     assert abs(mle - lam[0]) < 0.05 * lam[0], (mle, lam)
     # the mean over 16 independent chaotic trajectories near s0 (here 1.148)
     S = s0 + 1e-2 * np.random.default_rng(0).standard_normal((16, 4))
-    ens = L.system_lyapunov(sysm, S, t, k=4).exponents
+    ens = F.system_lyapunov(sysm, S, t, k=4).exponents
     assert abs(ens[0] - 1.18) < 0.15, ens
     # six ensembles: |lam0 + lam3| <= 0.037, |lam1 + lam2| <= 0.022, |lam_mid| <= 0.099 (the mean of
     # the upper middle exponent is biased up by the same O(1/t), the lower one down)
@@ -146,7 +147,7 @@ def test_system_tangent_is_derivative_of_simulator_closed_loop():
     torch.manual_seed(0)
     pol = torch.nn.Sequential(torch.nn.Linear(task.obs_dim, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1),
                               torch.nn.Tanh()).double()
-    step = L._system_step(sysm, "rk4", sysm.dt, pol)
+    step = F._system_step(sysm, "rk4", sysm.dt, pol)
     s = np.array([0.3, 2.0, 0.5, -1.0])
     n = sysm.n
 
@@ -162,7 +163,7 @@ def test_system_tangent_is_derivative_of_simulator_closed_loop():
     fd = np.stack([(closed(s + eps * e) - closed(s - eps * e)) / (2 * eps) for e in np.eye(4)], axis=1)
     np.testing.assert_allclose(J[0], fd, rtol=1e-5, atol=1e-6)
     # and without the policy term it would differ
-    step0 = L._system_step(sysm, "rk4", sysm.dt, None, action=None)
+    step0 = F._system_step(sysm, "rk4", sysm.dt, None, action=None)
     assert np.abs(step0(s[None], np.eye(4)[None])[1][0] - fd).max() > 1e-3
 
 
@@ -215,7 +216,7 @@ def test_system_tangent_with_saturating_policy_matches_simulator_fd():
     assert 0.3 < sat.mean() < 0.8, sat.mean()  # both regimes, the clipped one a large part
     # central differences of width 1e-6 never straddle the kink (|da/ds| eps << the margin)
     assert np.abs(np.abs(acts) - 1.0).min() > 1e-3
-    _, J = L._system_step(sysm, "rk4", sysm.dt, pol)(states, np.broadcast_to(np.eye(4), (len(states), 4, 4)))
+    _, J = F._system_step(sysm, "rk4", sysm.dt, pol)(states, np.broadcast_to(np.eye(4), (len(states), 4, 4)))
     eps = 1e-6
 
     def fd(s, clip=True):
@@ -249,7 +250,7 @@ def test_finite_time_mle_with_saturating_policy_matches_two_trajectory_separatio
     u0 /= np.linalg.norm(u0)
     eps = 1e-7
     ref = np.log(np.linalg.norm(_wrap_diff(sysm, roll(s0 + eps * u0) - roll(s0))) / eps) / t
-    r = L.finite_time_mle(sysm, pol, episodes=1, goal=L.GoalRule(upright=1.01), episode_length=N,
+    r = F.finite_time_mle(sysm, pol, episodes=1, goal=F.GoalRule(upright=1.01), episode_length=N,
                           initial_states=(s0[None, :n], s0[None, n:]), tangent0=u0[None, :, None])
     # measured: 0.41317 both (difference 1e-7); treating the clipped steps as unclipped gives 2.50
     assert abs(r.mle[0] - ref) < 1e-4, (r.mle, ref)
@@ -260,7 +261,7 @@ def test_finite_time_mle_with_saturating_policy_matches_two_trajectory_separatio
     M = np.stack([_wrap_diff(sysm, roll(s0 + de * e) - roll(s0 - de * e)) / (2 * de) for e in np.eye(4)],
                  axis=1)
     ref_sum = np.log(abs(np.linalg.det(M))) / t
-    lam = L.system_lyapunov(sysm, s0, t, k=4, policy=pol).exponents
+    lam = F.system_lyapunov(sysm, s0, t, k=4, policy=pol).exponents
     assert abs(lam.sum() - ref_sum) < 1e-4, (lam, ref_sum)
 
 
@@ -327,7 +328,7 @@ def test_observation_torch_matches_task():
         sysm = load_system(name)
         task = SwingUpTask(sysm)
         S = np.random.default_rng(0).standard_normal((5, 2 * sysm.n))
-        o = L.observation_torch(sysm, torch.tensor(S)).numpy()
+        o = F.observation_torch(sysm, torch.tensor(S)).numpy()
         np.testing.assert_allclose(o, task.observation(S[:, :sysm.n], S[:, sysm.n:]), atol=1e-12)
 
 
@@ -351,15 +352,15 @@ def test_finite_time_mle_pendulum_upright_feedback():
     M[:2, :2], M[:2, 2:] = A, B
     E = sl.expm(M * h)
     phi = E[:2, :2] + E[:2, 2:] @ K
-    never = L.GoalRule(upright=1.01)
+    never = F.GoalRule(upright=1.01)
     N = 1000
     rest = (np.zeros((1, 1)), np.zeros((1, 1)))
-    r = L.finite_time_mle(sysm, pol, episodes=1, k=2, goal=never, episode_length=300, initial_states=rest)
+    r = F.finite_time_mle(sysm, pol, episodes=1, k=2, goal=never, episode_length=300, initial_states=rest)
     assert not r.reached.any() and (r.goal_step == 300).all()
     np.testing.assert_allclose(r.exponents.sum(axis=1), np.log(abs(np.linalg.det(phi))) / h, atol=1e-6)
     # with a given initial tangent u0 the finite-time MLE is log|Phi_d^N u0| / (N h) exactly
     u0 = np.array([0.6, 0.8])
-    r1 = L.finite_time_mle(sysm, pol, episodes=1, goal=never, episode_length=N, initial_states=rest,
+    r1 = F.finite_time_mle(sysm, pol, episodes=1, goal=never, episode_length=N, initial_states=rest,
                            tangent0=u0[None, :, None])
     expect = np.log(np.linalg.norm(np.linalg.matrix_power(phi, N) @ u0)) / (N * h)
     assert abs(r1.mle[0] - expect) < 1e-5, (r1.mle, expect)
@@ -370,7 +371,7 @@ def test_finite_time_mle_pendulum_upright_feedback():
 
 
 def test_goal_rule():
-    g = L.GoalRule(upright=0.95, hold_time=0.05)  # K = 5 steps at dt = 0.01
+    g = F.GoalRule(upright=0.95, hold_time=0.05)  # K = 5 steps at dt = 0.01
     assert g.hold_steps(0.01) == 5
     u = np.zeros(101)
     u[10:13] = 1.0  # swings through: not held
@@ -386,7 +387,7 @@ def test_finite_time_mle_cut_at_goal_and_passive():
     sysm = load_system("pendulum")
     pol = _pendulum_feedback()
     # start upright: reached at t* = 1, estimate over that one step
-    r = L.finite_time_mle(sysm, pol, episodes=3, seed=0, episode_length=200,
+    r = F.finite_time_mle(sysm, pol, episodes=3, seed=0, episode_length=200,
                           initial_states=(np.full((3, 1), 0.01), np.zeros((3, 1))))
     assert r.reached.all() and (r.goal_step == 1).all()
     assert np.isnan(r.running[:, 1:]).all() and np.allclose(r.running[:, 0], r.mle)
@@ -398,7 +399,7 @@ def test_finite_time_mle_cut_at_goal_and_passive():
     # T = 20 s this is 0.057 /s (measured |MLE| <= 0.016 over 15 episodes); an Euler-like tangent
     # would give ln(1 + (omega h)^2) / (2h) ~ 0.098 /s, a damped one -c/2.
     T = 1000
-    p = L.finite_time_mle(sysm, None, episodes=3, seed=0, episode_length=T)
+    p = F.finite_time_mle(sysm, None, episodes=3, seed=0, episode_length=T)
     assert not p.reached.any() and (p.goal_step == T).all()
     omega = np.sqrt(sysm.gravity)
     assert np.all(np.abs(p.mle) <= 1.05 * np.log(omega) / (T * sysm.dt)), p.mle
@@ -439,7 +440,7 @@ def test_finite_time_mle_matches_two_trajectory_separation(name, with_policy):
     d = roll(s0 + eps * u0) - roll(s0)
     d[sysm.revolute_idx] = np.mod(d[sysm.revolute_idx] + np.pi, 2 * np.pi) - np.pi
     ref = np.log(np.linalg.norm(d) / eps) / (N * sysm.dt)
-    r = L.finite_time_mle(sysm, pol, episodes=1, goal=L.GoalRule(upright=1.01), episode_length=N,
+    r = F.finite_time_mle(sysm, pol, episodes=1, goal=F.GoalRule(upright=1.01), episode_length=N,
                           initial_states=(q0[None], np.zeros((1, n))), tangent0=u0[None, :, None])
     assert abs(r.mle[0] - ref) < 1e-4, (r.mle, ref)
     assert abs(ref) > 0.05  # a non-trivial growth rate
@@ -458,7 +459,7 @@ def test_erd_double_pendulum_chaotic_and_continuous_joints_agree(erd_double_pend
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sysm = System(urdf, dt=0.002)
-        out.append(L.system_lyapunov(sysm, np.array([1.0, 0.0, 0.0, 0.0]), 20.0, k=4).exponents)
+        out.append(F.system_lyapunov(sysm, np.array([1.0, 0.0, 0.0, 0.0]), 20.0, k=4).exponents)
     lam = out[0]
     assert lam[0] > 1.0
     assert abs(lam[0] + lam[3]) < 0.02 * lam[0] and abs(lam[1] + lam[2]) < 0.02 * lam[0]
@@ -477,9 +478,9 @@ def test_whole_episode_mle_equals_never_reached_goal():
     sysm = load_system("pendulum")
     pol = _pendulum_feedback()
     init = (np.full((2, 1), 0.3), np.zeros((2, 1)))
-    a = L.finite_time_mle(sysm, pol, episodes=2, seed=3, episode_length=300, initial_states=init)
-    b = L.finite_time_mle(sysm, pol, episodes=2, seed=3, episode_length=300, initial_states=init,
-                          goal=L.GoalRule(upright=1.01))
+    a = F.finite_time_mle(sysm, pol, episodes=2, seed=3, episode_length=300, initial_states=init)
+    b = F.finite_time_mle(sysm, pol, episodes=2, seed=3, episode_length=300, initial_states=init,
+                          goal=F.GoalRule(upright=1.01))
     assert a.reached.all() and (a.goal_step < 300).all() and not b.reached.any()
     np.testing.assert_allclose(a.whole_episode, b.mle, rtol=1e-12)
     np.testing.assert_allclose(b.whole_episode, b.mle, rtol=1e-12)

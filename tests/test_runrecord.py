@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from physmbrl import paper
-from physmbrl.analysis.policies import LoadedPolicy, load_policy, run_method
+from physmbrl.analysis.policies import LoadedPolicy, load_policy
 from physmbrl.runlog import RunDir
 from physmbrl.runrecord import RunRecord, read_run_record
 
@@ -109,7 +109,7 @@ def test_previous_formats_fields(tmp_path):
     f = read_run_record(_write_raw(tmp_path / "f", {"method": "fake", "system": "pendulum", "seed": 2, "episodes": 3}))
     assert (f.method, f.system, f.seed, f.extra) == ("fake", "pendulum", 2, {"episodes": 3})
     lnn = read_run_record(_write_raw(tmp_path / "l", {"model": "lnn", "urdf": "urdf/pendulum.urdf", "seed": 0}))
-    assert lnn.method == "mbrl-lnn" and run_method(tmp_path / "l") == "mbrl-lnn" and run_method(tmp_path / "f") == "unknown"
+    assert lnn.method == "mbrl-lnn" and read_run_record(tmp_path / "l").method == "mbrl-lnn"
 
 
 @pytest.mark.parametrize("d", sorted(p.parent for p in (ROOT / "benchmarks" / "results").glob("*/config.json")))

@@ -124,10 +124,6 @@ class FiniteTimeMLE:
     def std(self) -> float:
         return float(np.std(self.mle))
 
-    @property
-    def solved_fraction(self) -> float:
-        return float(np.mean(self.reached))
-
     def summary(self) -> str:
         return (f"finite-time MLE {self.mean:+.4f} +- {self.std:.4f} 1/s over {len(self.mle)} episodes; "
                 f"goal reached in {int(self.reached.sum())}/{len(self.reached)} "

@@ -29,11 +29,8 @@ and its tangent map is ``dPhi/ds + dPhi/da . da/ds`` (:func:`zoh_tangent_step`).
 ``da/ds`` comes from torch autodiff through the policy (:func:`policy_jacobian`), which is
 why that function lives here and not with the Systems.
 
-Old import path: the System-level names moved to :mod:`physmbrl.analysis.finite_time`
-(``GoalRule``, ``FiniteTimeMLE``, ``finite_time_mle``, ``system_lyapunov``,
-``observation_torch``, ``_system_step``) are still reachable as attributes of this module,
-loaded on first access by the module ``__getattr__`` at the bottom (lazily, so that importing
-this module never imports that one: no import cycle).  Kept for one release.
+The System-level estimators (``GoalRule``, ``FiniteTimeMLE``, ``finite_time_mle``,
+``system_lyapunov``) live in :mod:`physmbrl.analysis.finite_time`, which builds on this module.
 """
 
 from __future__ import annotations
@@ -354,21 +351,3 @@ def damped_pendulum(g_over_l: float = 9.8, damping: float = 0.5):
         return J
     return f, jac
 
-
-# ---------------------------------------------------------------------------------------
-# the old import path of the names that moved to physmbrl.analysis.finite_time
-# ---------------------------------------------------------------------------------------
-_MOVED = ("GoalRule", "FiniteTimeMLE", "finite_time_mle", "system_lyapunov", "observation_torch",
-          "_system_step")
-
-
-def __getattr__(name: str):
-    # imported here, not at the top: finite_time imports this module at its top
-    if name in _MOVED:
-        from . import finite_time
-        return getattr(finite_time, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_MOVED))

@@ -38,19 +38,6 @@ from ..runlog import CHECKPOINT, read_checkpoint
 from ..runrecord import RunRecord, read_run_record
 
 
-class SB3DeterministicPolicy(nn.Module):
-    """obs -> SB3 SAC actor's deterministic action (float32 inside, returned as given dtype).
-
-    For a caller that already holds an SB3 model it trusts; :func:`load_policy` never builds one."""
-
-    def __init__(self, actor: nn.Module):
-        super().__init__()
-        self.actor = actor
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.actor(obs.float(), deterministic=True).to(obs.dtype)
-
-
 class SACPolicy(nn.Module):
     """The deterministic SAC actor of a ``policy.pt`` as a plain torch module (no SB3 objects).
 
@@ -178,13 +165,6 @@ class LoadedPolicy:
 def _run_dir(path: str | Path) -> Path:
     p = Path(path)
     return p.parent if p.is_file() else p
-
-
-def run_method(path: str | Path) -> str:
-    """'mbrl-lnn', 'mbrl-dnn', 'sac' or 'unknown', from the run's record (kept for one
-    release; use :func:`physmbrl.runrecord.read_run_record`)."""
-    method = read_run_record(path, missing_ok=True).method
-    return method if method == "sac" or method.startswith("mbrl-") else "unknown"
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:

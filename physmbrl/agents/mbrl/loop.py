@@ -360,18 +360,6 @@ class _contents_checked:
                          f"({first}); it cannot be used") from None
 
 
-def load_policy(checkpoint_path: str | Path):
-    """Deprecated: use :func:`physmbrl.analysis.policies.load_policy` (any run, one shape).
-
-    (system, policy): policy maps obs (B, obs_dim) -> deterministic action (B, m), differentiably."""
-    import warnings
-
-    warnings.warn("physmbrl.agents.mbrl.load_policy is deprecated; use physmbrl.analysis.policies.load_policy",
-                  DeprecationWarning, stacklevel=2)
-    run = load_run(checkpoint_path)
-    return run.system, run.policy
-
-
 def evaluate(run: LoadedRun, episodes: int = 10, seed: int = 12345) -> list[float]:
     """Returns of the deterministic policy over ``episodes`` episodes (env seeds from ``seed``)."""
     from ...errors import SimulationError
