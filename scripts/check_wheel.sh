@@ -55,7 +55,8 @@ SDIST=$(ls "$TMP"/sdist/physmbrl-*.tar.gz)
 import collections, pathlib, sys, tarfile, zipfile
 wheel, sdist, root = sys.argv[1], sys.argv[2], pathlib.Path(sys.argv[3])
 needed = sorted(str(p.relative_to(root)) for pattern in
-                ("physmbrl/urdf/*.urdf", "physmbrl/backends/native/*.cpp", "physmbrl/backends/native/csrc/*/*.h")
+                ("physmbrl/urdf/*.urdf", "physmbrl/backends/native/*.cpp", "physmbrl/backends/native/csrc/*/*.h",
+                 "physmbrl/pretrained/*.pt")
                 for p in root.glob(pattern)) + ["physmbrl/py.typed"]
 assert len([n for n in needed if n.endswith(".urdf")]) >= 7, needed
 w = collections.Counter(zipfile.ZipFile(wheel).namelist())
@@ -94,6 +95,12 @@ say "physmbrl is $where"
   || { cat "$TMP/cli.out" >&2; fail "'physmbrl simulate acrobot' failed in $PWD"; }
 "$VPY" -m physmbrl simulate acrobot --steps 50 >"$TMP/main.out" 2>&1 \
   || { cat "$TMP/main.out" >&2; fail "'python -m physmbrl simulate acrobot' failed in $PWD"; }
+"$TMP/venv/bin/physmbrl" pretrained >"$TMP/pre.out" 2>&1 \
+  || { cat "$TMP/pre.out" >&2; fail "'physmbrl pretrained' failed in $PWD"; }
+for f in "$ROOT"/physmbrl/pretrained/*.pt; do
+  [ -e "$f" ] || continue
+  grep -q "^$(basename "$f" .pt) " "$TMP/pre.out" || { cat "$TMP/pre.out" >&2; fail "the installed wheel does not list $(basename "$f")"; }
+done
 "$VPY" - <<'EOF' || fail "the gymnasium environments of the installed wheel (above)"
 import sys
 import gymnasium as gym
