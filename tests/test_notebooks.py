@@ -408,7 +408,7 @@ DISSIPATION_PROBE = '''\
 import contextlib
 import io
 import json
-from physmbrl.viz.replay import simulator_step_fn
+from physmbrl.viz.ghosts import simulator_step_fn
 
 
 class _TrueFriction:

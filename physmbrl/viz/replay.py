@@ -33,8 +33,7 @@ fixtures, with the animation time in meshcat's "Animations" control panel, but n
 Ghosts: the imagined segments, their schedule (ghost ``j`` of ``N`` re-anchored on the true
 state every ``horizon`` steps, staggered) and their errors come from
 :mod:`physmbrl.viz.ghosts`; this module only plays them (a diverged ghost stays at its last
-finite state).  Those names are still importable from here, the old import path, kept for
-one release.
+finite state).
 """
 
 from __future__ import annotations
@@ -46,9 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-# the old import path of the ghost rollouts (moved to physmbrl.viz.ghosts); GhostRollout is used below
-from .ghosts import (GhostRollout, ghost_starts, imagine_segments, rollout_errors,  # noqa: F401
-                     simulator_step_fn, torch_step_fn)
+from .ghosts import GhostRollout
 
 # Ghost colours: translucent violets (a hue absent from the URDFs' orange/blue/green/grey).
 GHOST_RGBA = ((0.55, 0.25, 0.95, 0.35), (0.80, 0.30, 0.85, 0.35), (0.40, 0.35, 0.75, 0.35),
