@@ -17,9 +17,7 @@ carrying training data.
 
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import json
 import os
 import shutil
@@ -151,18 +149,16 @@ def read_artifact(path: str | os.PathLike) -> dict:
 
 def networks_digest(networks: dict) -> str:
     """sha256 over every tensor's name, dtype, shape and bytes: a flipped bit in a weight is caught."""
+    import torch
+
     h = hashlib.sha256()
     for net in sorted(networks):
         for key, t in sorted(networks[net].items()):
             t = t.detach().cpu().contiguous()
             h.update(f"{net}.{key}:{t.dtype}:{tuple(t.shape)};".encode())
-            h.update(t.view(-1).view(torch_uint8()).numpy().tobytes() if t.numel() else b"")
+            h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
 
-
-def torch_uint8():
-    import torch
-    return torch.uint8
 
 
 def artifact_paths() -> dict[str, Path]:
@@ -273,7 +269,3 @@ def _write_run(art: dict, d: Path, final: Path) -> None:
     RunDir(d, tensorboard=False).save_checkpoint(ck)
     atomic_write_text(d / DONE, "pretrained\n")
 
-
-def metrics_rows(art: dict) -> list[dict]:
-    """The run's metrics.csv rows as dicts of strings."""
-    return list(csv.DictReader(io.StringIO(art["metrics_csv"])))
