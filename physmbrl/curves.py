@@ -28,6 +28,7 @@ import numpy as np
 
 from . import paper
 from .analysis.report import EQUAL_STEPS, at_largest_budget, fmt_steps  # as the report's table
+from .analysis.robustness import trailing_average
 from .runlog import DONE, METRICS, MetricsError, read_metrics_table
 from .runrecord import UNKNOWN, read_run_record
 
@@ -119,14 +120,6 @@ def find_runs(paths: list[str | Path], warn=None) -> list[Run]:
         runs.append(Run(system, method, seed, d, np.array([r["env_steps"] for r in rows], dtype=float),
                         np.array([r["eval_return"] for r in rows], dtype=float), (d / DONE).exists()))
     return runs
-
-
-def trailing_average(x: np.ndarray, w: int) -> np.ndarray:
-    """y[t] = mean(x[max(0, t-w+1) : t+1])."""
-    c = np.concatenate([[0.0], np.cumsum(x)])
-    idx = np.arange(1, len(x) + 1)
-    start = np.maximum(idx - w, 0)
-    return (c[idx] - c[start]) / (idx - start)
 
 
 def aggregate(runs: list[Run], window: int = 10) -> list[Curve]:

@@ -75,6 +75,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .robustness import trailing_average
+
 from .. import paper
 from ..paper import METHODS, SYSTEMS
 from ..runlog import MetricsError
@@ -225,13 +227,7 @@ def _num(x) -> float:
 
 def smoothed(values, window: int = RETURN_WINDOW) -> np.ndarray:
     """Trailing moving average (the first points average what exists so far)."""
-    v = np.asarray(values, float)
-    if len(v) == 0:
-        return v
-    c = np.concatenate([[0.0], np.cumsum(v)])
-    idx = np.arange(1, len(v) + 1)
-    lo = np.maximum(0, idx - window)
-    return (c[idx] - c[lo]) / (idx - lo)
+    return trailing_average(np.asarray(values, float), window)
 
 
 def average_return(curves: list) -> float:

@@ -17,6 +17,14 @@ REACHED_FRACTION = 0.8  # ... once the run has reached this fraction of its over
 WINDOW = 10  # evaluations in the best and last averages
 
 
+def trailing_average(x: np.ndarray, w: int) -> np.ndarray:
+    """y[t] = mean(x[max(0, t-w+1) : t+1]) (the first points average what exists so far)."""
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    idx = np.arange(1, len(x) + 1)
+    start = np.maximum(idx - w, 0)
+    return (c[idx] - c[start]) / (idx - start)
+
+
 def dips(returns, dip: float = DIP_FRACTION, reached: float = REACHED_FRACTION) -> int:
     """Evaluations below ``dip`` x the running best, counted after the first evaluation that
     reached ``reached`` x the run's overall best."""
@@ -38,7 +46,7 @@ def robustness(rows: list[dict], window: int = WINDOW) -> dict:
         return [float(r[name]) for r in rows if isinstance(r.get(name), (int, float)) and math.isfinite(r[name])]
 
     ev = col("eval_return")
-    avg = np.convolve(ev, np.ones(window) / window, mode="valid") if len(ev) >= window else np.array([])
+    avg = trailing_average(np.asarray(ev, float), window)[window - 1:]  # full windows only
     held = col("heldout_dynamics_error")
     wall = col("wall_time")
     return {
