@@ -32,14 +32,17 @@ class AgentEnvironment:
         return obs, act
 
     # -- environment -------------------------------------------------------------------
-    def _store(self, obs, act, rew, nxt) -> None:
+    def _store(self, obs, act, rew, nxt, miss=None) -> None:
+        """Add an episode's transitions to the replay and the held-out set; ``miss``: its
+        :meth:`_rk2_misses`, where already computed (needed only with ``followable_only``)."""
         n = len(rew)
         pos = self.transitions_seen + np.arange(n)
         hold = (pos % self.cfg.heldout_every == self.cfg.heldout_every - 1) if self.cfg.heldout_every else np.zeros(n, bool)
         self.heldout.add(obs[hold], act[hold], rew[hold], nxt[hold])
         keep = ~hold
-        follows = ~self._rk2_misses(obs, act, nxt) if self.cfg.followable_only else None
-        self.replay.add(obs[keep], act[keep], rew[keep], nxt[keep], None if follows is None else follows[keep])
+        if self.cfg.followable_only and miss is None:
+            miss = self._rk2_misses(obs, act, nxt)
+        self.replay.add(obs[keep], act[keep], rew[keep], nxt[keep], None if miss is None else ~miss[keep])
         self.transitions_seen += n
 
     def run_episode(self, mode: str, episode_seed: int) -> tuple[float, dict]:
@@ -74,10 +77,13 @@ class AgentEnvironment:
                 nobs, r, _, _, _ = env.step(a.astype(np.float64))
                 O[t], A[t], R[t], N[t] = obs, a, r, nobs
                 obs = nobs
+        episode = {"obs": O, "action": A, "reward": R, "next_obs": N}
         if mode != "eval":
-            self._store(O, A, R, N)
+            if self.cfg.followable_only:  # once: the replay's mask and exploration_speeds use it
+                episode["rk2_miss"] = self._rk2_misses(O, A, N)
+            self._store(O, A, R, N, episode.get("rk2_miss"))
             self.env_steps += L
-        return float(R.sum()), {"obs": O, "action": A, "reward": R, "next_obs": N}
+        return float(R.sum()), episode
 
     def collect_random(self) -> list[float]:
         return [self.run_episode("random", seed_for(self.cfg.seed, 0, k))[0]
@@ -104,7 +110,9 @@ class AgentEnvironment:
         error rises while they are there."""
         _, v = self.task.state_from_observation(episode["obs"])
         _, v_next = self.task.state_from_observation(episode["next_obs"])
-        miss = self._rk2_misses(episode["obs"], episode["action"], episode["next_obs"])
+        miss = episode.get("rk2_miss")
+        if miss is None:
+            miss = self._rk2_misses(episode["obs"], episode["action"], episode["next_obs"])
         row = {"max_speed": float(max(np.abs(v).max(), np.abs(v_next).max())), "rk2_miss_share": float(miss.mean())}
         if self.cfg.followable_only:
             row["replay_unfollowable"] = self.replay.unfollowable_count()
