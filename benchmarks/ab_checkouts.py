@@ -34,11 +34,16 @@ def run_once(checkout: Path, system: str, model: str, args) -> dict:
     code = CHILD.format(bench_dir=str(checkout / "benchmarks"), system=system, model=model,
                         n_model=args.model_batches, n_beh=args.behaviour_batches, repeats=args.repeats,
                         dtype=args.dtype)
+    return run_child(checkout, [code], f"{system} {model}")
+
+
+def run_child(checkout: Path, argv: list[str], what: str) -> dict:
+    """``python -c argv...`` with this checkout first on the path, one thread; its ``RESULT {json}`` line."""
     env = {**os.environ, "PYTHONPATH": str(checkout), "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-c", code], cwd=checkout, env=env, capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-c", *argv], cwd=checkout, env=env, capture_output=True, text=True)
     line = next((ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")), None)
     if r.returncode or line is None:
-        raise RuntimeError(f"{checkout}: {system} {model} failed:\n{r.stderr[-2000:]}")
+        raise RuntimeError(f"{checkout}: {what} failed:\n{r.stderr[-3000:]}")
     return json.loads(line[len("RESULT "):])
 
 

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
+
+from ab_checkouts import run_child  # the same child runner (benchmarks/ is on the path when run)
 
 CHILD = r'''
 import hashlib, json, sys
@@ -64,13 +64,10 @@ print("RESULT " + json.dumps(out))
 
 
 def run_side(checkout: Path, cases: list) -> dict:
-    env = {**os.environ, "PYTHONPATH": str(checkout), "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cases)], cwd=checkout, env=env,
-                       capture_output=True, text=True)
-    line = next((ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")), None)
-    if r.returncode or line is None:
-        raise SystemExit(f"{checkout}: failed:\n{r.stderr[-3000:]}")
-    return json.loads(line[len("RESULT "):])
+    try:
+        return run_child(checkout, [CHILD, json.dumps(cases)], "the A/B child")
+    except RuntimeError as err:
+        raise SystemExit(str(err)) from None
 
 
 def main() -> int:
