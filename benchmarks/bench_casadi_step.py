@@ -59,8 +59,8 @@ def main():
     args = ap.parse_args()
 
     from physmbrl.env import PAPER_SYSTEMS, load_system
-    from physmbrl.sim import Simulator
-    from physmbrl.symbolic import compile_step
+    from physmbrl.physics.sim import Simulator
+    from physmbrl.physics.symbolic import compile_step
 
     rng = np.random.default_rng(0)
     print(f"batch {args.batch}; states/s, best of {args.rounds} alternating rounds; compiled step "

@@ -12,7 +12,7 @@ import warnings
 import numpy as np
 
 from physmbrl.env import PAPER_SYSTEMS, load_system
-from physmbrl.sim import Simulator, rollout
+from physmbrl.physics.sim import Simulator, rollout
 
 
 def starts(s):

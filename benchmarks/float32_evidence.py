@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from physmbrl.runlog import RunDir  # noqa: E402
+from physmbrl.runs.directory import RunDir  # noqa: E402
 
 NAME = re.compile(r"(?P<system>\w+?)_(?P<model>lnn|dnn)_s(?P<seed>\d+)$")
 

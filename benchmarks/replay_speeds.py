@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from physmbrl.agents.mbrl import load_run
-from physmbrl.sim import Simulator
+from physmbrl.physics.sim import Simulator
 
 
 def _speed(obs: np.ndarray, n: int) -> np.ndarray:

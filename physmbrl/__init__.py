@@ -7,7 +7,7 @@ analysis (``analysis``) and I/O (``env``, ``viz``, ``cli``) live in separate mod
 __version__ = "0.1.0"
 
 from .errors import PhysmbrlError, ShapeError, SimulationError, UnsupportedJointError, URDFError
-from .system import System
+from .physics.system import System
 
 __all__ = ["System", "PhysmbrlError", "URDFError", "UnsupportedJointError", "SimulationError",
            "ShapeError", "__version__"]

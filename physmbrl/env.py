@@ -22,9 +22,9 @@ import numpy as np
 from gymnasium import spaces
 
 from .errors import ShapeError
-from .sim import Simulator
+from .physics.sim import Simulator
 # Loading lives in .system; re-exported so that physmbrl.env.load_system etc. keep working.
-from .system import (PAPER_SYSTEMS, URDF_DIR, System, bundled_systems,  # noqa: F401
+from .physics.system import (PAPER_SYSTEMS, URDF_DIR, System, bundled_systems,  # noqa: F401
                      example_robot_data_dir, load_system, resolve_urdf)
 from .tasks import SwingUpTask
 
@@ -159,7 +159,7 @@ class PhysmbrlVectorEnv(gym.vector.VectorEnv):
         if backend == "pinocchio":
             return backend
         from .errors import CompilerNotFoundError
-        from .symbolic import compile_step
+        from .physics.symbolic import compile_step
         try:
             self._compiled = compile_step(self.system, integrator, compile=True)
         except CompilerNotFoundError:

@@ -25,8 +25,8 @@ import math
 
 import numpy as np
 
-from .observation import ObservationCodec
-from .system import System
+from .physics.observation import ObservationCodec
+from .physics.system import System
 
 REWARD_MAX = 1.0  # every reward is a product of terms in [0, 1]: no return exceeds the episode length
 
@@ -82,7 +82,7 @@ class SwingUpTask:
             q[self._first_rev] += np.pi
         return self.system.wrap(q), np.zeros(n)
 
-    # -- observation (physmbrl.observation) ----------------------------------------------
+    # -- observation (physmbrl.physics.observation) ----------------------------------------------
     def observation(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """[prismatic positions, (cos q_i, sin q_i) per revolute joint, all velocities]."""
         return self.codec.encode(q, v)

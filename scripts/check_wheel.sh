@@ -105,7 +105,7 @@ done
 import sys
 import gymnasium as gym
 import physmbrl.env
-from physmbrl.system import bundled_systems
+from physmbrl.physics.system import bundled_systems
 ids = physmbrl.env.gym_ids()
 assert set(ids.values()) == set(bundled_systems()), (ids, bundled_systems())
 for env_id in ids:

@@ -9,7 +9,7 @@ which takes a few minutes on one core (the first use of a pretrained artifact ma
 run directory in the cache, once).  The mass-matrix and imagination notebooks use the installed
 pretrained models (physmbrl/pretrained/*.pt; a missing one is skipped with a line saying so),
 the dissipation notebook fits its own small DLNN.  Execution is deterministic (fixed seeds, one
-thread), and each notebook ends with one ``HEADLINE {json}`` line that tests/test_notebooks.py
+thread), and each notebook ends with one ``HEADLINE {json}`` line that tests/release/test_notebooks.py
 compares with a fresh execution: a committed output that no longer matches the code fails CI.
 """
 
@@ -69,7 +69,7 @@ def load(ref):
     return load_run(ref), None'''
 
 HEADLINE_CODE = '''\
-# The headline numbers, one JSON line: tests/test_notebooks.py compares them with a fresh run.
+# The headline numbers, one JSON line: tests/release/test_notebooks.py compares them with a fresh run.
 print("HEADLINE " + json.dumps(headline, sort_keys=True))'''
 
 
@@ -436,7 +436,7 @@ import torch
 
 from physmbrl.env import load_system
 from physmbrl.models import make_dynamics_model
-from physmbrl.sim import Simulator, rollout
+from physmbrl.physics.sim import Simulator, rollout
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)

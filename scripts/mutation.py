@@ -30,27 +30,27 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # group -> (modules to mutate, tests that guard them)
 GROUPS: dict[str, tuple[list[str], list[str]]] = {
-    "sim": (["physmbrl/sim.py"],
-            ["tests/test_system.py", "tests/test_tasks_env.py", "tests/test_derivatives.py",
-             "tests/test_cli_simulate.py", "tests/test_sim_checks.py"]),
-    "derivatives": (["physmbrl/derivatives.py", "physmbrl/integrators.py"],
-                    ["tests/test_derivatives.py", "tests/test_lyapunov.py", "tests/test_derivative_guards.py",
-                     "tests/test_observation.py"]),
-    "lyapunov": (["physmbrl/analysis/lyapunov.py", "physmbrl/analysis/finite_time.py"],
-                 ["tests/test_lyapunov.py", "tests/test_lyapunov_mutants.py"]),
-    "lnn": (["physmbrl/models/lnn/*"], ["tests/test_lnn.py", "tests/test_dynamics_interface.py"]),
+    "sim": (["physmbrl/physics/sim.py"],
+            ["tests/physics/test_system.py", "tests/tasks/test_tasks_env.py", "tests/physics/test_derivatives.py",
+             "tests/cli/test_cli_simulate.py", "tests/physics/test_sim_checks.py"]),
+    "derivatives": (["physmbrl/physics/derivatives.py", "physmbrl/physics/integrators.py"],
+                    ["tests/physics/test_derivatives.py", "tests/analysis/test_lyapunov.py", "tests/physics/test_derivative_guards.py",
+                     "tests/physics/test_observation.py"]),
+    "lyapunov": (["physmbrl/analysis/variational.py", "physmbrl/analysis/finite_time.py"],
+                 ["tests/analysis/test_lyapunov.py", "tests/analysis/test_lyapunov_mutants.py"]),
+    "lnn": (["physmbrl/models/lnn/*"], ["tests/models/test_lnn.py", "tests/physics/test_dynamics_interface.py"]),
     # the joint-friction law (simulator, Jacobians, CasADi step) and the dissipative model's tests
-    "friction": (["physmbrl/friction.py"],
-                 ["tests/test_friction.py", "tests/test_cli_simulate.py", "tests/test_dlnn.py",
-                  "tests/test_symbolic.py", "tests/test_derivatives.py"]),
+    "friction": (["physmbrl/physics/friction.py"],
+                 ["tests/physics/test_friction.py", "tests/cli/test_cli_simulate.py", "tests/models/test_dlnn.py",
+                  "tests/physics/test_symbolic.py", "tests/physics/test_derivatives.py"]),
     # The agent's learning code; not its config, loop or the paper-style reference (the oracle).
     "agent": (["physmbrl/agents/mbrl/agent.py", "physmbrl/agents/mbrl/networks.py",
-               "physmbrl/agents/mbrl/replay.py", "physmbrl/agents/mbrl/optim.py",
+               "physmbrl/agents/mbrl/buffer.py", "physmbrl/agents/mbrl/optim.py",
                "physmbrl/agents/mbrl/interaction.py", "physmbrl/agents/mbrl/checkpoint.py"],
-              ["tests/test_mbrl.py", "tests/test_mbrl_learning.py", "tests/test_dynamics_interface.py",
-               "tests/test_followable.py"]),
+              ["tests/agents/test_mbrl.py", "tests/agents/test_mbrl_learning.py", "tests/physics/test_dynamics_interface.py",
+               "tests/agents/test_followable.py"]),
     "backends": (["physmbrl/backends/__init__.py", "physmbrl/backends/torch.py"],
-                 ["tests/test_backends.py", "tests/test_mbrl.py"]),
+                 ["tests/backends/test_backends.py", "tests/agents/test_mbrl.py"]),
 }
 
 

@@ -9,7 +9,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${PHYSMBRL_VENV:-.venv}
 TORCH_REQ=${PHYSMBRL_TORCH:-torch==2.13.0}
-# Headless Chromium for the browser check of `physmbrl replay --html` (tests/test_replay.py).
+# Headless Chromium for the browser check of `physmbrl replay --html` (tests/viz/test_replay.py).
 # Checked on every run, before the stamp below: it is cheap, and set-up never fails on it
 # (without it the test is skipped with the reason).  PHYSMBRL_NO_CHROMIUM=1 skips this step.
 if [ -z "${PHYSMBRL_NO_CHROMIUM:-}" ] && [ ! -x /usr/bin/chromium ] && [ "$(id -u)" = 0 ] \

@@ -7,7 +7,7 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from physmbrl.env import PAPER_SYSTEMS, URDF_DIR, example_robot_data_dir  # noqa: E402
-from physmbrl.system import System  # noqa: E402
+from physmbrl.physics.system import System  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -16,12 +16,12 @@ experimental protocol around it, so that SAC runs line up with ``physmbrl train`
   tanh of the Gaussian's mean) is run for ``eval_episodes`` episodes on a separate
   environment (seeded with ``seed + 10**6 + episode``) with SB3's ``evaluate_policy``; the
   mean return is ``eval_return``.
-- Metrics go through :class:`physmbrl.runlog.RunDir` (metrics.csv + TensorBoard, step =
+- Metrics go through :class:`physmbrl.runs.directory.RunDir` (metrics.csv + TensorBoard, step =
   env_steps): ``episode, env_steps, eval_return, eval_return_std, episode_return, wall_time``
   plus ``actor_loss, critic_loss, ent_coef`` (of the episode's last gradient step) and
   ``steps_per_s``.
 
-``config.json`` is the run record (:mod:`physmbrl.runrecord`): method ``sac``, dtype
+``config.json`` is the run record (:mod:`physmbrl.runs.record`): method ``sac``, dtype
 float32, the :class:`SACConfig` as hyperparameters, and ``dt``, ``episode_length``,
 ``episodes``, ``stable_baselines3_version`` and (after a resume) ``resumes``.
 
@@ -92,8 +92,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..runlog import CHECKPOINT, CONFIG, RunDir
-from ..runrecord import SB3_DTYPE, RunRecord, read_run_record
+from ..runs.directory import CHECKPOINT, CONFIG, RunDir
+from ..runs.record import SB3_DTYPE, RunRecord, read_run_record
 
 CKPT_PREFIX = "sac_ckpt_"
 POLICY_FILE = "policy.pt"
@@ -259,11 +259,11 @@ BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "don
 
 
 def _read_weights(path):
-    """runlog.read_checkpoint (weights only), without torch's warning about a raw pickle's
+    """runs.directory.read_checkpoint (weights only), without torch's warning about a raw pickle's
     protocol: the one-line refusal says all there is."""
     import warnings
 
-    from ..runlog import read_checkpoint
+    from ..runs.directory import read_checkpoint
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*pickle protocol.*")
@@ -611,7 +611,7 @@ class SACRun:
         from stable_baselines3.common.vec_env import DummyVecEnv
 
         from ..env import PhysmbrlEnv, load_system
-        from ..runlog import run_urdf
+        from ..runs.directory import run_urdf
 
         urdf = self.urdf
         if self.resume and (self.rundir.path / CONFIG).exists():  # the system the run was trained on

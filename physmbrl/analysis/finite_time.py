@@ -1,8 +1,8 @@
 """Lyapunov exponents of physmbrl Systems under a policy: the finite-time MLE and the goal rule.
 
 The method (variational equation, renormalisation, running estimate) and the generic
-closed-loop tangent maps are in :mod:`physmbrl.analysis.lyapunov`; this module applies it
-to a :class:`physmbrl.system.System` stepped exactly as :class:`physmbrl.sim.Simulator`
+closed-loop tangent maps are in :mod:`physmbrl.analysis.variational`; this module applies it
+to a :class:`physmbrl.physics.system.System` stepped exactly as :class:`physmbrl.physics.sim.Simulator`
 steps it, with the task's initial states, observation and reward.  It is separate because
 it needs the System, the task and Pinocchio's derivatives, which the method does not.
 
@@ -13,9 +13,9 @@ a control step (zero-order hold), so the closed loop is the map
     dPhi/ds + dPhi/da . da/ds,
 
 with ``dPhi/ds``, ``dPhi/da`` the exact Jacobians of the simulator's RK4 (or RK2) step
-(:func:`physmbrl.derivatives.step_jacobians`, from Pinocchio's analytic ABA derivatives) and
+(:func:`physmbrl.physics.derivatives.step_jacobians`, from Pinocchio's analytic ABA derivatives) and
 ``da/ds = da/dobs . dobs/ds`` by torch autodiff through the deterministic actor
-(:func:`physmbrl.analysis.lyapunov.policy_jacobian`) and the observation map
+(:func:`physmbrl.analysis.variational.policy_jacobian`) and the observation map
 ``s -> [x, cos q, sin q, v]`` (:func:`observation_torch`).  The simulator clips actions to
 [-1, 1]; the clip is part of the map, so ``da/ds = 0`` for a clipped component.  The
 continuous-time form of the same closed loop, ``du/dt = (df/ds + df/da . da/ds) u``, is the
@@ -46,7 +46,7 @@ import numpy as np
 
 from ..errors import ShapeError
 # the method's private helpers are shared on purpose: one tangent loop for both modules
-from .lyapunov import (LyapunovResult, _check_batch, _orthonormal_start, _progress, _renormalise, map_lyapunov,
+from .variational import (LyapunovResult, _check_batch, _orthonormal_start, _progress, _renormalise, map_lyapunov,
                        policy_jacobian)
 
 Array = np.ndarray
@@ -137,11 +137,11 @@ class FiniteTimeMLE:
 def observation_torch(system, S, codec=None):
     """The task observation [x, (cos q_i, sin q_i) per revolute joint, v] of states S (B, 2n), in torch.
 
-    :class:`physmbrl.observation.ObservationCodec` (``codec``, default built from ``system``)
+    :class:`physmbrl.physics.observation.ObservationCodec` (``codec``, default built from ``system``)
     on ``(q, v) = (S[:, :n], S[:, n:])``: the map of
     :meth:`physmbrl.tasks.SwingUpTask.observation`, differentiable.
     """
-    from ..observation import ObservationCodec
+    from ..physics.observation import ObservationCodec
     n = system.n
     codec = codec if codec is not None else ObservationCodec(system)
     return codec.encode(S[:, :n], S[:, n:])
@@ -152,8 +152,8 @@ def observation_torch(system, S, codec=None):
 # ---------------------------------------------------------------------------------------
 def _system_step(system, integrator: str, dt: float, policy=None, action=None):
     """Closed-loop (or passive / constant-action) simulator step with its exact tangent map."""
-    from ..derivatives import step_jacobians
-    from ..observation import ObservationCodec
+    from ..physics.derivatives import step_jacobians
+    from ..physics.observation import ObservationCodec
     m = system.n_actuators
     codec = ObservationCodec(system)
     obs = (lambda St: observation_torch(system, St, codec))
@@ -191,9 +191,9 @@ def system_lyapunov(system, s0, t_max: float, *, k: int = 1, integrator: str = "
     s0 is ``concat(q, v)`` (2n,) or a batch (B, 2n).  Passive by default; ``action`` holds a
     constant action; ``policy`` (torch, obs -> action) closes the loop as in
     :func:`finite_time_mle`.  The tangent map is the derivative of the RK4 (or RK2) step of
-    :class:`physmbrl.sim.Simulator`, from :func:`physmbrl.derivatives.step_jacobians`.
+    :class:`physmbrl.physics.sim.Simulator`, from :func:`physmbrl.physics.derivatives.step_jacobians`.
     """
-    from ..system import load_system
+    from ..physics.system import load_system
     system = load_system(system)
     h = float(dt if dt is not None else system.dt)
     S, _ = _check_batch(s0)
@@ -220,7 +220,7 @@ def finite_time_mle(system, policy=None, *, task=None, episodes: int = 10, seed:
     ``policy=None`` gives the passive (zero-action) finite-time MLE.  ``tangent0`` (E, 2n, k)
     sets the initial tangent vectors (default: random orthonormal, from the same rng).
     """
-    from ..system import load_system
+    from ..physics.system import load_system
     from ..tasks import SwingUpTask
     system = load_system(system)
     task = task or SwingUpTask(system)

@@ -10,7 +10,7 @@ For a trained MBRL run (:func:`analyze_run`):
    measurement is repeatable).
 3. The true trajectory starts at the same state and is stepped with the *same* actions
    (clipped as the environment does) by the exact Ralston RK2 step compiled from the
-   Pinocchio model (:mod:`physmbrl.symbolic`).
+   Pinocchio model (:mod:`physmbrl.physics.symbolic`).
    Where that reference cannot be trusted (:func:`reference_agrees`: its velocities leave
    the environment's own RK4 step's by more than ``REFERENCE_RTOL``, or turn non-finite; a
    policy that spins a link at 150 rad/s takes dt = 0.01 s outside RK2's stable range), the
@@ -128,7 +128,7 @@ def imagined_vs_true(system, dynamics, policy, start_obs, horizon: int = HORIZON
     ``energy_error`` (T, B), ``energy_error_true`` (T, B), ``energy_error_cumulative`` (T,)
     (batch mean), ``actions`` (T, B, m), ``reference_ok`` (B,) (:func:`reference_agrees`).
     """
-    from ..symbolic import compile_step
+    from ..physics.symbolic import compile_step
     from .trajectory_check import UnreliableReferenceWarning, compare_trajectories
 
     start_obs = np.asarray(start_obs, dtype=float)

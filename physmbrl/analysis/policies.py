@@ -2,7 +2,7 @@
 
 It takes a run directory or its ``checkpoint.pt`` and returns a :class:`LoadedPolicy`, the
 same shape for every method.  What the run is comes from its run record (config.json, read
-by :func:`physmbrl.runrecord.read_run_record`), so the checkpoint is opened once, by the
+by :func:`physmbrl.runs.record.read_run_record`), so the checkpoint is opened once, by the
 loader of that method:
 
 - MBRL runs (``physmbrl train``): the actor's tanh(mean), from
@@ -34,8 +34,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..runlog import CHECKPOINT, read_checkpoint
-from ..runrecord import RunRecord, read_run_record
+from ..runs.directory import CHECKPOINT, read_checkpoint
+from ..runs.record import RunRecord, read_run_record
 
 
 class SACPolicy(nn.Module):
@@ -149,7 +149,7 @@ class LoadedPolicy:
     returned, so existing callers keep working.
     """
 
-    system: object                 # physmbrl.system.System
+    system: object                 # physmbrl.physics.system.System
     policy: nn.Module              # obs (B, obs_dim) -> action (B, m), differentiable
     record: RunRecord
     loaded: object = None          # MBRL: the LoadedRun; SAC: the SACPolicyFile (policy.pt)
@@ -201,7 +201,7 @@ def _load_mbrl(ck_path: Path, record: RunRecord) -> LoadedPolicy:
 
 def _load_sac(ck_path: Path, record: RunRecord, ck: dict | None = None) -> LoadedPolicy:
     from ..agents.sac import POLICY_FILE, checkpoint_dir
-    from ..system import load_system
+    from ..physics.system import load_system
 
     d = ck_path.parent
     if ck is None:
@@ -220,7 +220,7 @@ def _load_sac(ck_path: Path, record: RunRecord, ck: dict | None = None) -> Loade
     if not urdf:
         raise ValueError(f"{d}: config.json does not name the URDF of this SAC run")
     pf = read_sac_policy(pol)
-    from ..runlog import run_urdf
+    from ..runs.directory import run_urdf
     system = load_system(run_urdf(d, urdf, record.extra.get("urdf_sha256")), dt=record.extra.get("dt"))
     from ..tasks import SwingUpTask
     obs_dim = SwingUpTask(system).obs_dim

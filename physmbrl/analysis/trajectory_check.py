@@ -4,7 +4,7 @@ Why.  A learned dynamics model is used by the agent to *imagine* T-step trajecto
 (the paper's Algorithm 1, T = 16).  Its one-step loss says little about how far those
 imagined trajectories drift from what the real system would do, nor whether they respect
 the energy balance.  This module answers both, against the exact step (the CasADi-compiled
-Ralston RK2 step of :mod:`physmbrl.symbolic`, the same integrator the LNN uses).
+Ralston RK2 step of :mod:`physmbrl.physics.symbolic`, the same integrator the LNN uses).
 
 Protocol (:func:`compare_trajectories`).  From start observations ``obs0`` (B, obs_dim):
 
@@ -23,7 +23,7 @@ Definitions (t = 1..T, b over the batch, k over observation components):
 - energy error         (1/B) sum_b |E(x_{t}) - E(x_{t-1}) - W_{t-1}| on the model's trajectory,
   with x = (q, v) recovered from the predicted observation (angles by atan2 of the
   predicted (cos, sin), which need not be normalised), E = T + V from
-  :meth:`physmbrl.system.System.energy` and W_{t-1} = tau_{t-1} . dq_{t-1} the actuators'
+  :meth:`physmbrl.physics.system.System.energy` and W_{t-1} = tau_{t-1} . dq_{t-1} the actuators'
   work under a zero-order hold, dq the unwrapped position change (revolute differences
   wrapped to [-pi, pi)).  The same quantity on the true trajectory,
   ``energy_error_true``, is the RK2 integrator's own residual: the floor any model is
@@ -48,7 +48,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import ShapeError
-from ..system import System
+from ..physics.system import System
 from ..tasks import SwingUpTask
 
 __all__ = ["TrajectoryComparison", "UnreliableReferenceWarning", "compare_trajectories", "energy_balance_error",
@@ -178,7 +178,7 @@ def rk2_step_misses(system: System, q: np.ndarray, v: np.ndarray, tau: np.ndarra
     (or not finite).  There a model that integrates with RK2 at this dt (the LNN, the DLNN)
     cannot fit the transition without learning wrong dynamics: on the acrobot at dt = 0.01 s,
     a link spinning at ~60 rad/s and faster.  At the paper's speeds the two steps agree to ~1e-4."""
-    from ..sim import Simulator
+    from ..physics.sim import Simulator
 
     v_next = np.asarray(v_next, dtype=float)
     with np.errstate(all="ignore"):
@@ -193,7 +193,7 @@ def reference_agrees(system: System, q_true: np.ndarray, v_true: np.ndarray, act
     RK4 step under the same actions (T, B, m): every step's velocities within ``rtol`` of it
     (relative to 1 + |v|), and finite.  False marks a start whose "truth" is the reference
     integrator's own failure, not the system's motion."""
-    from ..sim import Simulator
+    from ..physics.sim import Simulator
 
     sim = Simulator(system)  # the environment's integrator and friction law
     q, v = np.array(q_true[0], dtype=float), np.array(v_true[0], dtype=float)
@@ -224,7 +224,7 @@ def compare_trajectories(system: System, model, obs0, actions=None, policy: Call
     policy : ``policy(obs tensor (B, obs_dim)) -> actions (B, m)`` (tensor or array).
     horizon : T when ``policy`` is used (with ``actions`` it is their length).
     task : observation layout; default ``SwingUpTask(system)``.
-    true_step : a :class:`physmbrl.symbolic.CompiledStep` (RK2) to reuse; default compiled
+    true_step : a :class:`physmbrl.physics.symbolic.CompiledStep` (RK2) to reuse; default compiled
         (or loaded from the cache) with ``compile``.
     policy_input : ``"model"`` (act on the imagined observation) or ``"true"``.
     dtype, device : for the model's inputs; default the model's first parameter's, else
@@ -234,7 +234,7 @@ def compare_trajectories(system: System, model, obs0, actions=None, policy: Call
     """
     import torch
 
-    from ..symbolic import compile_step
+    from ..physics.symbolic import compile_step
 
     task = task or SwingUpTask(system)
     if (actions is None) == (policy is None):

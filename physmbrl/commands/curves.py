@@ -1,4 +1,4 @@
-"""``physmbrl curves``: the paper's Figure from sweep or run directories; see :mod:`physmbrl.curves`."""
+"""``physmbrl curves``: the paper's Figure from sweep or run directories; see :mod:`physmbrl.experiments.learning_curves`."""
 
 from __future__ import annotations
 
@@ -25,14 +25,14 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from .. import curves as cv
+    from ..experiments import learning_curves as cv
     from ..errors import PhysmbrlError
 
     if args.window < 1:
         raise PhysmbrlError("--window must be at least 1")
     import sys
 
-    from ..runlog import why_none_usable
+    from ..runs.directory import why_none_usable
 
     warnings: list[str] = []
     runs = cv.find_runs(args.dirs, warn=warnings.append)

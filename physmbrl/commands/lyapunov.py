@@ -87,7 +87,7 @@ def run(args) -> int:
     import torch
 
     from ..analysis.finite_time import GoalRule, finite_time_mle
-    from ..system import load_system
+    from ..physics.system import load_system
     from ..errors import ShapeError
     from .simulate import output_path
 

@@ -87,7 +87,7 @@ def load_trajectory(path: str | Path, urdf: str | None = None) -> dict:
     suggests ``allow_pickle=`` for any file that is not a zip or ``.npy``) is not passed on."""
     import zipfile
 
-    from ..system import load_system
+    from ..physics.system import load_system
     from ..errors import PhysmbrlError
 
     path = Path(path)

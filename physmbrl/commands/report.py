@@ -14,7 +14,7 @@ def register(sub) -> None:
                     "trajectories' energy error, one row per (system, method) over its seeds. The MLE, the goal "
                     "(solved) and the trajectory and energy errors "
                     "are computed from each run's checkpoint and cached in RUN_DIR/analysis/. The rules are "
-                    "printed under the table; see physmbrl/analysis/report.py.",
+                    "printed under the table; see physmbrl/experiments/table1.py.",
         formatter_class=Formatter)
     p.add_argument("sweep_dir", metavar="SWEEP_DIR", help="sweep directory")
     p.add_argument("--out", default=None, metavar="DIR", help="where table1.md and table1.csv go (default SWEEP_DIR)")
@@ -40,7 +40,7 @@ def run(args) -> int:
 
     import torch
 
-    from ..analysis import report as rp
+    from ..experiments import table1 as rp
 
     torch.set_num_threads(1)
     if args.unfinished:

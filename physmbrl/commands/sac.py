@@ -1,6 +1,6 @@
 """``physmbrl sac``: the Soft Actor-Critic baseline (stable-baselines3) on a URDF system.
 
-Writes a run directory in the layout of :mod:`physmbrl.runlog` (config.json, metrics.csv,
+Writes a run directory in the layout of :mod:`physmbrl.runs.directory` (config.json, metrics.csv,
 tb/, checkpoint.pt, DONE) plus the training state (tensors), the replay buffer
 (.npz) and the weights-only ``policy.pt``; see :mod:`physmbrl.agents.sac` for the protocol and
 the checkpoint format. Nothing is unpickled, by ``--resume`` and ``--export-policy`` included.
@@ -103,10 +103,10 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..agents.sac import SACConfig, SACRun, existing_run_message, resume_files
-    from ..system import resolve_urdf
+    from ..physics.system import resolve_urdf
     from ..errors import PhysmbrlError
-    from ..runlog import CHECKPOINT, DONE, RunDir
-    from ..runrecord import read_run_record
+    from ..runs.directory import CHECKPOINT, DONE, RunDir
+    from ..runs.record import read_run_record
 
     if args.export_policy:
         if args.resume or args.urdf:

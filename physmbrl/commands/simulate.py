@@ -20,7 +20,7 @@ dt, format     ()           the time step and the format version (1)
 
 Checks.  ``--steps`` is at most :data:`MAX_STEPS` (refused before anything is allocated, with
 the memory the run would need).  ``--q0``/``--v0`` must be finite, one per joint
-(:meth:`physmbrl.system.System.check_initial`).  ``--out`` and ``--plot`` are checked before
+(:meth:`physmbrl.physics.system.System.check_initial`).  ``--out`` and ``--plot`` are checked before
 simulating (:func:`output_path`): a directory, a missing parent directory (not created) or a
 parent that is a file, or a file that cannot be written is refused; a name without ``.npz`` (``--plot``:
 without a suffix) gets it appended, as NumPy (Matplotlib) would, and the summary prints the
@@ -31,7 +31,7 @@ frictionless run that is the energy drift) exceeds :data:`UNRELIABLE_ENERGY`, a
 one-line warning on stderr says that the integration is unreliable at this dt (exit code 0).
 A state that diverges (beyond :data:`DIVERGED`) or becomes non-finite, or an energy, work or
 reward that overflows, ends the run with one line naming the step and the likely cause
-(:func:`physmbrl.sim.divergence_cause`: a smaller --dt only where that would help) and exit
+(:func:`physmbrl.physics.sim.divergence_cause`: a smaller --dt only where that would help) and exit
 code 2; nothing is written.
 """
 
@@ -44,10 +44,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..friction import DEFAULT_COULOMB_SMOOTHING
+from ..physics.friction import DEFAULT_COULOMB_SMOOTHING
 
 POLICIES = ("zero", "random", "sine")
-DIVERGED = 1e8  # |q| or |v| beyond this is a divergence: physmbrl.sim.DIVERGED (not imported: --help stays fast)
+DIVERGED = 1e8  # |q| or |v| beyond this is a divergence: physmbrl.physics.sim.DIVERGED (not imported: --help stays fast)
 MAX_STEPS = 10_000_000  # 0.9 GB of trajectory for the acrobot, 3.2 GB for the 9-DoF Panda
 # Relative energy error (see energy_error) above which the integration is called unreliable.
 # Passive runs of every URDF in urdf/ at its default dt stay below 0.025 (1000 steps from the
@@ -95,9 +95,9 @@ def policy_actions(policy: str, steps: int, m: int, dt: float, rng: np.random.Ge
 
 def divergence_advice(system, q, dt: float, integrator: str, coulomb_smoothing: float) -> str:
     """What to change after a divergence: where joint friction is too stiff for the explicit step
-    (:func:`physmbrl.sim.friction_advice`), the joint and a time step that would be stable, and
+    (:func:`physmbrl.physics.sim.friction_advice`), the joint and a time step that would be stable, and
     the Coulomb smoothing where the Coulomb part dominates; else a smaller --dt."""
-    from ..sim import friction_advice
+    from ..physics.sim import friction_advice
 
     return friction_advice(system, q, dt, integrator, coulomb_smoothing) or f"try a smaller --dt than {dt}"
 
@@ -107,7 +107,7 @@ def simulate(system, steps: int, policy: str = "zero", seed: int = 0, q0=None, v
              coulomb_smoothing: float = DEFAULT_COULOMB_SMOOTHING) -> dict:
     """Simulate and return the trajectory dictionary described in the module docstring."""
     from ..errors import ShapeError, SimulationError
-    from ..sim import Simulator, beyond, divergence_cause
+    from ..physics.sim import Simulator, beyond, divergence_cause
     from ..tasks import SwingUpTask
 
     if steps < 1:
@@ -288,7 +288,7 @@ def plot_trajectory(traj: dict, path: str) -> None:
 
 
 def run(args) -> int:
-    from ..system import load_system
+    from ..physics.system import load_system
 
     system = load_system(args.urdf, dt=args.dt)
     out = output_path(args.out, ".npz", "--out") if args.out else None

@@ -1,4 +1,4 @@
-"""``physmbrl sweep``: a grid of (system, method, seed) runs as Ray tasks; see :mod:`physmbrl.sweep`."""
+"""``physmbrl sweep``: a grid of (system, method, seed) runs as Ray tasks; see :mod:`physmbrl.experiments.grid`."""
 
 from __future__ import annotations
 
@@ -54,7 +54,7 @@ def run(args) -> int:
     import shlex
     from pathlib import Path
 
-    from .. import sweep as sw
+    from ..experiments import grid as sw
     from ..errors import PhysmbrlError
 
     if args.cpus_per_run <= 0:

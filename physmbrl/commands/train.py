@@ -1,6 +1,6 @@
 """``physmbrl train``: model-based RL (the paper's Algorithm 1) with a DNN, LNN or DLNN dynamics model.
 
-Writes a run directory (see :mod:`physmbrl.runlog`): config.json, metrics.csv (one row per
+Writes a run directory (see :mod:`physmbrl.runs.directory`): config.json, metrics.csv (one row per
 learning episode), tb/ (TensorBoard), checkpoint.pt (after every episode, atomically) and
 DONE when the budget is spent.  ``--resume DIR`` continues a killed run exactly where its
 last checkpoint left it; the resumed run is identical to an uninterrupted one.
@@ -86,8 +86,8 @@ def _check_resume_options(args, given: dict) -> None:
     from pathlib import Path
 
     from ..agents.mbrl.loop import _read_checkpoint
-    from ..runlog import CHECKPOINT, sha256_text
-    from ..system import resolve_urdf
+    from ..runs.directory import CHECKPOINT, sha256_text
+    from ..physics.system import resolve_urdf
 
     ck = _read_checkpoint(Path(args.resume) / CHECKPOINT, resume=True)
     stored = ck["config"]
@@ -116,7 +116,7 @@ def run(args) -> int:
 
     from ..agents.mbrl import MBRLConfig, train
     from ..errors import URDFError
-    from ..system import load_system, resolve_urdf
+    from ..physics.system import load_system, resolve_urdf
 
     given = _given(args)
     torch.set_num_threads(max(1, given.get("threads", 1)))

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ..observation import observation_dim  # noqa: F401 (re-exported: models.observation_dim)
+from ..physics.observation import observation_dim  # noqa: F401 (re-exported: models.observation_dim)
 from .base import DynamicsModel
 from .mlp import is_relu_mlp, mlp, relu_mlp_l1_backward
 
@@ -23,7 +23,7 @@ class DNN(DynamicsModel):
 
     Parameters
     ----------
-    system : the :class:`~physmbrl.system.System` (gives obs_dim, m and the action scales).
+    system : the :class:`~physmbrl.physics.system.System` (gives obs_dim, m and the action scales).
     hidden : hidden layer sizes (paper: 64, 64).
     dtype : parameter dtype (paper: float64).
     activation : hidden activation (paper's code: ReLU).

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from ..observation import observation_dim
+from ..physics.observation import observation_dim
 from .mlp import mlp
 
 

@@ -65,7 +65,7 @@ def export(run_dir: str | os.PathLike, out: str | os.PathLike, name: str | None 
     import torch
 
     from ..agents.mbrl import evaluate, load_run
-    from ..runlog import CONFIG, METRICS, read_checkpoint
+    from ..runs.directory import CONFIG, METRICS, read_checkpoint
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -114,7 +114,7 @@ def read_artifact(path: str | os.PathLike) -> dict:
     """An artifact, checked; one :class:`ArtifactError` line naming the problem otherwise."""
     import torch
 
-    from ..runlog import sha256_text
+    from ..runs.directory import sha256_text
 
     p = Path(path)
     if not p.is_file():
@@ -236,8 +236,8 @@ def _write_run(art: dict, d: Path, final: Path) -> None:
 
     from ..agents.mbrl import MBRLAgent, MBRLConfig
     from ..agents.mbrl.config import CHECKPOINT_FORMAT
-    from ..runlog import CONFIG, DONE, METRICS, URDF_COPY, RunDir, atomic_write_text
-    from ..system import load_system
+    from ..runs.directory import CONFIG, DONE, METRICS, URDF_COPY, RunDir, atomic_write_text
+    from ..physics.system import load_system
     from ..agents.mbrl.agent import seed_for
 
     (d / URDF_COPY).write_text(art["urdf_text"])

@@ -1,6 +1,6 @@
 """Visualisation: meshcat replays of true and imagined rollouts, and matplotlib plots.
 
-- :mod:`physmbrl.viz.replay`: :class:`ReplayScene` (Pinocchio's MeshcatVisualizer over the
+- :mod:`physmbrl.viz.scene`: :class:`ReplayScene` (Pinocchio's MeshcatVisualizer over the
   URDF geometry, translucent ghosts, one meshcat animation, self-contained HTML export).
 - :mod:`physmbrl.viz.ghosts`: the ghosts' imagined segments, their schedule and their errors
   against the truth (no meshcat).
@@ -9,7 +9,7 @@
 """
 
 from .ghosts import GhostRollout, ghost_starts, imagine_segments, rollout_errors, simulator_step_fn, torch_step_fn
-from .replay import ReplayScene, replay_scene
+from .scene import ReplayScene, replay_scene
 from .server import MeshcatServer, start_server
 
 __all__ = ["ReplayScene", "GhostRollout", "ghost_starts", "imagine_segments", "replay_scene",

@@ -3,7 +3,7 @@
 A replay shows, beside the true robot, *ghosts*: the learned model's predictions from true
 states under the true actions.  This module computes them (which segments, the imagined
 states, the errors against the truth) with numpy and the task's observation map only;
-:mod:`physmbrl.viz.replay` plays them in a meshcat scene.  They are apart because the
+:mod:`physmbrl.viz.scene` plays them in a meshcat scene.  They are apart because the
 computation is used without a scene too: ``physmbrl replay --plot`` and its error table,
 :func:`physmbrl.viz.plots.plot_rollout_errors`, the notebooks and the tests.
 
@@ -88,7 +88,7 @@ def torch_step_fn(dynamics):
 
 def simulator_step_fn(system, task, dt: float | None = None, integrator: str = "rk4"):
     """The true simulator as a step on observations (for tests and as a reference)."""
-    from ..sim import Simulator
+    from ..physics.sim import Simulator
     sim = Simulator(system, dt=dt, integrator=integrator, threads=1)
 
     def step(obs, action):

@@ -49,7 +49,7 @@ import importlib
 
 _EXPORTS = {
     "config": ["MBRLConfig", "DTYPE_NAMES", "CHECKPOINT_FORMAT"],
-    "replay": ["ReplayBuffer"],
+    "buffer": ["ReplayBuffer"],
     "networks": ["Actor", "Critic", "DeterministicPolicy", "lambda_returns", "lambda_returns_recursive"],
     "optim": ["FlatParams"],
     "agent": ["MBRLAgent"],

@@ -40,7 +40,7 @@ from .config import MBRLConfig
 from .interaction import AgentEnvironment, seed_for
 from .networks import Actor, Critic, lambda_returns
 from .optim import FlatParams
-from .replay import ReplayBuffer
+from .buffer import ReplayBuffer
 
 
 def _unused_parameters(module: nn.Module, inputs) -> set[str]:
@@ -57,8 +57,8 @@ class MBRLAgent(AgentEnvironment):
     def __init__(self, config: MBRLConfig, system=None):
         from ...env import PhysmbrlEnv
         from ...perf import tune_malloc
-        from ...runlog import sha256_text
-        from ...system import load_system
+        from ...runs.directory import sha256_text
+        from ...physics.system import load_system
         from ...tasks import SwingUpTask
 
         config.validate()

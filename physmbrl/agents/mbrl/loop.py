@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...runlog import CHECKPOINT
+from ...runs.directory import CHECKPOINT
 from .agent import MBRLAgent, seed_for
 from .config import CHECKPOINT_FORMAT, MBRLConfig
 from .networks import Actor, Critic, DeterministicPolicy
@@ -78,11 +78,11 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
     once warns once about what its URDF says that the simulator ignores).
 
     A new run refuses a directory that holds a run or a run's file names
-    (:func:`~physmbrl.runlog.check_new_run_dir`) before writing anything.  Whatever happens,
+    (:func:`~physmbrl.runs.directory.check_new_run_dir`) before writing anything.  Whatever happens,
     the lock is released and ``LOCK`` removed; a new run that fails (or is interrupted) before
     its first checkpoint removes what it wrote, so that it can simply be started again.
     """
-    from ...runlog import RunDir, check_new_run_dir
+    from ...runs.directory import RunDir, check_new_run_dir
 
     out = Path(out)
     if not resume:
@@ -112,7 +112,7 @@ def _remove_unstarted(run) -> None:
     checked at the start that the directory held none of them)."""
     import shutil
 
-    from ...runlog import RUN_FILES
+    from ...runs.directory import RUN_FILES
     run.close()
     for name in RUN_FILES:
         f = run.path / name
@@ -150,9 +150,9 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads, 
     from tqdm import tqdm
 
     from ...errors import SimulationError
-    from ...runlog import run_urdf
-    from ...runrecord import RunRecord
-    from ...system import load_system
+    from ...runs.directory import run_urdf
+    from ...runs.record import RunRecord
+    from ...physics.system import load_system
 
     out = run.path
     if resume:
@@ -264,7 +264,7 @@ def _read_checkpoint(p: Path, resume: bool = False) -> dict:
             first = "it holds objects other than tensors and plain data"
         raise ValueError(f"{prefix}{p} is not a readable physmbrl checkpoint ({first})") from None
     if not isinstance(ck, dict) or ck.get("kind") != "mbrl":
-        from ...runrecord import read_run_record
+        from ...runs.record import read_run_record
         method = read_run_record(p.parent, missing_ok=True).method
         hint = f" (it is a {method} run" + ("; continue it with `physmbrl sac --resume`)" if method == "sac" else ")")
         hint = hint if method != "unknown" else ""
@@ -306,8 +306,8 @@ def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
         cfg = MBRLConfig.from_dict(ck["config"])
         cfg.validate()
     if system is None:
-        from ...runlog import run_urdf
-        from ...system import load_system
+        from ...runs.directory import run_urdf
+        from ...physics.system import load_system
         p = Path(run_dir_or_checkpoint)
         run_dir = p if p.is_dir() else p.parent
         urdf = ck.get("urdf", cfg.urdf)

@@ -14,7 +14,7 @@
   initialisation the q-dependent initial D was driven to ~1e-7 within 50 Adam steps of a
   pendulum fit and never recovered; zero-initialised, the same fit recovers d = 0.3 to 0.03 %.)
 - Optional Coulomb terms (``coulomb=True``, the default): f_i = softplus(c_i + shift) >= 0
-  per joint, smoothed as the simulator's law (:mod:`physmbrl.friction`) with the same
+  per joint, smoothed as the simulator's law (:mod:`physmbrl.physics.friction`) with the same
   ``coulomb_smoothing``.
 
 The dissipation enters as a torque, so the LNN's acceleration (compiled or pure torch, the fast
@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ...friction import DEFAULT_COULOMB_SMOOTHING, check_smoothing
+from ...physics.friction import DEFAULT_COULOMB_SMOOTHING, check_smoothing
 from .model import LNN, SoftplusMLP
 
 DIAGONAL_SHIFT = -3.0  # D_ii = softplus(-3) = 0.049 at initialisation

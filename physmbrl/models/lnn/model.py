@@ -29,8 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ...integrators import RALSTON_ALPHA, ralston_step  # noqa: F401 (RALSTON_ALPHA re-exported)
-from ...observation import ObservationCodec
+from ...physics.integrators import RALSTON_ALPHA, ralston_step  # noqa: F401 (RALSTON_ALPHA re-exported)
+from ...physics.observation import ObservationCodec
 from ..base import DynamicsModel
 from .generic import acceleration_generic, directional_derivatives
 from .torch_kernel import TorchAcceleration, TorchKernelLayout
@@ -64,7 +64,7 @@ class LNN(DynamicsModel):
 
     Parameters
     ----------
-    system : :class:`physmbrl.system.System` (joint kinds, actuation matrix, dt).
+    system : :class:`physmbrl.physics.system.System` (joint kinds, actuation matrix, dt).
     hidden : hidden widths of both the L-net and the V-net (paper: (64, 64)).
     dtype : torch.float64 (paper, default) or torch.float32.
     dt : integration step; default ``system.dt``.
@@ -294,7 +294,7 @@ class LNN(DynamicsModel):
 
     def step(self, q: Tensor, v: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
         """One Ralston RK2 step over dt with torque held constant (the simulator's RK2, from
-        :mod:`physmbrl.integrators`); angles not wrapped."""
+        :mod:`physmbrl.physics.integrators`); angles not wrapped."""
         return ralston_step(self.acceleration, q, v, tau, self.dt)
 
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
