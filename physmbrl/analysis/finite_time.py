@@ -130,6 +130,22 @@ class FiniteTimeMLE:
                 f"(mean t* = {np.mean(self.goal_step) * self.dt:.2f} s); "
                 f"mean return {np.mean(self.returns):.1f}")
 
+    def write_csv(self, path) -> None:
+        """The per-episode results as CSV (``physmbrl lyapunov --csv``): one row per episode with
+        its MLE, goal, return, whole-episode MLE and its k leading exponents."""
+        import csv
+
+        k = self.exponents.shape[1]
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["episode", "mle", "reached", "goal_step", "goal_time_s", "return", "mle_whole_episode"]
+                       + [f"exponent_{i}" for i in range(k)])
+            for e in range(len(self.mle)):
+                w.writerow([e, f"{self.mle[e]:.6g}", int(self.reached[e]), int(self.goal_step[e]),
+                            f"{self.goal_step[e] * self.dt:.4g}", f"{self.returns[e]:.6g}",
+                            f"{self.whole_episode[e]:.6g}"]
+                           + [f"{x:.6g}" for x in self.exponents[e]])
+
 
 # ---------------------------------------------------------------------------------------
 # the task observation, differentiable

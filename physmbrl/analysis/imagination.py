@@ -254,3 +254,19 @@ def plot(results: list[ImaginationResult], energy_path, state_path) -> None:
         fig.tight_layout()
         fig.savefig(path, dpi=120)
         plt.close(fig)
+
+
+def plot_by_system(results: list[ImaginationResult], out_dir) -> list[Path]:
+    """:func:`plot` for each system's runs (all runs of a system in one pair of plots), into
+    ``out_dir`` as ``energy_error_vs_time[_SYSTEM].png`` and ``state_error_vs_time[_SYSTEM].png``
+    (the suffix only when there are several systems); returns the paths written, in order."""
+    out = Path(out_dir)
+    systems = sorted({r.system for r in results})
+    paths = []
+    for name in systems:
+        group = [r for r in results if r.system == name]
+        suffix = "" if len(systems) == 1 else f"_{name}"
+        e_png, s_png = out / f"energy_error_vs_time{suffix}.png", out / f"state_error_vs_time{suffix}.png"
+        plot(group, e_png, s_png)
+        paths += [e_png, s_png]
+    return paths

@@ -192,6 +192,19 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     raise ValueError(f"{ck_path} is neither an MBRL checkpoint (physmbrl train) nor a SAC one (physmbrl sac)")
 
 
+def load_policy_for(path: str | Path, system) -> LoadedPolicy:
+    """:func:`load_policy`, refused unless the run's system has the joints and actuators of
+    ``system`` (the policy is to act on it): a :class:`~physmbrl.errors.ShapeError` naming both."""
+    from ..errors import ShapeError
+
+    loaded = load_policy(path)
+    psys = loaded.system
+    if (psys.n, psys.n_actuators) != (system.n, system.n_actuators):
+        raise ShapeError(f"the checkpoint's system {psys.name} ({psys.n} joints, {psys.n_actuators} actuators) "
+                         f"does not match {system.name} ({system.n}, {system.n_actuators})")
+    return loaded
+
+
 def _load_mbrl(ck_path: Path, record: RunRecord) -> LoadedPolicy:
     from ..agents.mbrl import load_run
 

@@ -55,14 +55,7 @@ def run(args) -> int:
         print(f"{str(res.run)[-40:]:<40} {res.system:<10} {res.method:<9} {s['trajectory_error']:>9.4g} "
               f"{s['energy_error_mean']:>11.3e} {s['energy_error_true_mean']:>9.1e} {s['dynamics_error']:>9.3e} "
               f"{s['reward_error']:>9.3e} {res.n_heldout} ({res.heldout_source})")
-    systems = sorted({r.system for r in results})
-    plots = []
-    for name in systems:
-        group = [r for r in results if r.system == name]
-        suffix = "" if len(systems) == 1 else f"_{name}"
-        e_png, s_png = out / f"energy_error_vs_time{suffix}.png", out / f"state_error_vs_time{suffix}.png"
-        im.plot(group, e_png, s_png)
-        plots += [e_png, s_png]
+    plots = im.plot_by_system(results, out)
     print(f"csv    {per}\n       {summ}")
     print("plots  " + "\n       ".join(str(p) for p in plots))
     return 0

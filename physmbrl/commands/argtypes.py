@@ -1,5 +1,5 @@
-"""argparse value types and the help formatter the commands share: a wrong value is a
-one-line usage error naming its option, before any work starts.
+"""argparse value types, the output-file check and the help formatter the commands share: a
+wrong value is a one-line usage error naming its option, before any work starts.
 
 Every numeric type has an upper bound as well as a lower one: an integer beyond what numpy,
 torch or a C ``int`` take would otherwise fail deep inside them ("Overflow when unpacking long
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 SEED_MAX = 2**32 - 1  # numpy's legacy seeding (SB3's set_random_seed) takes [0, 2**32 - 1]
 INT_MAX = 2**31 - 1  # counts and sizes: torch.set_num_threads and tensor shapes take a C int
@@ -76,3 +77,63 @@ class Formatter(argparse.ArgumentDefaultsHelpFormatter):
                 or "default" in (action.help or "")):
             return action.help
         return super()._get_help_string(action)
+
+
+def output_path(path: str, suffix: str | None, option: str) -> Path:
+    """The file that ``--out``/``--plot`` (or lyapunov's ``--csv``) will really write, checked
+    before any computation so that a run never fails at its end.
+
+    NumPy's ``savez`` appends ``.npz`` to a name without it, Matplotlib's ``savefig`` appends
+    ``.png`` to a name without a suffix: the same is done here so that the printed path is
+    the written one (``suffix=None``: the name is kept as given).  A directory is refused, and
+    so is a parent directory that does not exist or is a file: it is not created, as cp or tar
+    would not.  Then the file is probed: an existing one is opened for appending (which
+    changes nothing), a new one is created and removed again; an error there (read-only file
+    system, permissions) is refused with its reason.
+    """
+    if path.endswith(("/", "\\")) or Path(path).is_dir():
+        example = Path(path) / ("traj" + suffix if suffix else "out." + option.lstrip("-"))  # out.csv, out.html
+        raise IsADirectoryError(f"{option} {path} is a directory; give a file name, e.g. {example}")
+    if suffix == ".npz":
+        if not path.endswith(".npz"):
+            path += ".npz"
+    elif suffix is None:
+        pass
+    elif Path(path).suffix == "":
+        path += suffix
+    else:
+        fmt = Path(path).suffix[1:].lower()
+        import matplotlib
+        matplotlib.use("Agg")
+        from matplotlib.backend_bases import FigureCanvasBase
+        formats = FigureCanvasBase.get_supported_filetypes()
+        if fmt not in formats:
+            raise ValueError(f"{option} {path}: Matplotlib cannot write '.{fmt}' files "
+                             f"(supported: {', '.join('.' + x for x in sorted(formats))})")
+    p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(f"{option} {path} is a directory; give a file name")
+    if p.parent.exists() and not p.parent.is_dir():
+        raise NotADirectoryError(f"{option} {path}: {p.parent} is a file, not a directory")
+    if not p.parent.is_dir():
+        raise FileNotFoundError(f"{option} {path}: the directory {p.parent} does not exist "
+                                "(it is not created; make it first)")
+    _probe_writable(p, option)
+    return p
+
+
+def _probe_writable(p: Path, option: str) -> None:
+    """Refuse a file that cannot be written, without changing an existing one or leaving a new one."""
+    import os
+
+    try:
+        if p.exists():
+            if not p.is_file():
+                raise ValueError(f"{option} {p} exists and is not a regular file")
+            with open(p, "ab"):  # appending nothing: neither truncated nor touched
+                pass
+        else:
+            os.close(os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            os.unlink(p)
+    except OSError as err:
+        raise PermissionError(f"{option} {p}: cannot write there ({err.strerror or err})") from None

@@ -12,8 +12,9 @@ Without ``--checkpoint`` the system is passive (zero action).
 
 from __future__ import annotations
 
-from .argtypes import Formatter, positive_int, seed_int
 import sys
+
+from .argtypes import Formatter, output_path, positive_int, seed_int
 
 
 def register(sub) -> None:
@@ -50,46 +51,12 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def plot_running(res, title: str, path: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    T = res.running.shape[1]
-    t = np.arange(1, T + 1) * res.dt
-    for e in range(len(res.mle)):
-        (line,) = ax.plot(t, res.running[e], lw=1)
-        k = res.goal_step[e] - 1
-        ax.plot(t[k], res.running[e, k], "o" if res.reached[e] else "x", color=line.get_color())
-    ax.axhline(res.mean, color="k", ls="--", lw=1, label=f"mean {res.mean:+.4f} 1/s")
-    ax.axhline(0.0, color="grey", lw=0.5)
-    lo = np.nanpercentile(res.running[:, min(T - 1, int(0.5 / res.dt)):], 1)
-    hi = np.nanpercentile(res.running[:, min(T - 1, int(0.5 / res.dt)):], 99)
-    if np.isfinite(lo) and np.isfinite(hi) and hi > lo:
-        pad = 0.2 * (hi - lo)
-        ax.set_ylim(lo - pad, hi + pad)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("running MLE estimate [1/s]")
-    ax.set_title(f"{title}\n(o: goal reached, x: episode end without reaching it)", fontsize=10)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def run(args) -> int:
-    import csv
-
     import numpy as np
     import torch
 
     from ..analysis.finite_time import GoalRule, finite_time_mle
     from ..physics.system import load_system
-    from ..errors import ShapeError
-    from .simulate import output_path
 
     torch.set_num_threads(1)
     if args.episodes < 1:
@@ -109,13 +76,10 @@ def run(args) -> int:
     plot_path = output_path(args.plot, ".png", "--plot") if args.plot else None
     policy, label = None, "passive (zero action)"
     if args.checkpoint:
-        from ..analysis.policies import load_policy
+        from ..analysis.policies import load_policy_for
         from ..pretrained import resolve_run
-        loaded = load_policy(resolve_run(args.checkpoint))
-        psys, policy = loaded.system, loaded.policy
-        if (psys.n, psys.n_actuators) != (system.n, system.n_actuators):
-            raise ShapeError(f"the checkpoint's system {psys.name} ({psys.n} joints, {psys.n_actuators} actuators) "
-                             f"does not match {system.name} ({system.n}, {system.n_actuators})")
+        loaded = load_policy_for(resolve_run(args.checkpoint), system)
+        policy = loaded.policy
         label = f"{loaded.method} policy from {args.checkpoint}"
     if system.n_actuators == 0 and policy is not None:
         raise ValueError(f"{system.name} has no actuator")
@@ -139,18 +103,11 @@ def run(args) -> int:
           f"goal reached in {int(res.reached.sum())}); over whole episodes {np.mean(res.whole_episode):+.4f} ± "
           f"{np.std(res.whole_episode):.4f}")
     if csv_path:
-        with open(csv_path, "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(["episode", "mle", "reached", "goal_step", "goal_time_s", "return", "mle_whole_episode"]
-                       + [f"exponent_{i}" for i in range(args.spectrum)])
-            for e in range(len(res.mle)):
-                w.writerow([e, f"{res.mle[e]:.6g}", int(res.reached[e]), int(res.goal_step[e]),
-                            f"{res.goal_step[e] * res.dt:.4g}", f"{res.returns[e]:.6g}",
-                            f"{res.whole_episode[e]:.6g}"]
-                           + [f"{x:.6g}" for x in res.exponents[e]])
+        res.write_csv(csv_path)
         print(f"csv          {csv_path}")
     if plot_path:
-        plot_running(res, f"{system.name}: finite-time MLE, {label}", str(plot_path))
+        from ..viz.plots import plot_running_mle
+        plot_running_mle(res, f"{system.name}: finite-time MLE, {label}", str(plot_path))
         print(f"plot         {plot_path}")
     sys.stdout.flush()
     return 0

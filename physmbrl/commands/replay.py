@@ -14,17 +14,21 @@ Sources:
 Ghost ``j`` of ``N`` restarts from the true state every ``--horizon`` steps (staggered by
 ``j * horizon / N`` steps), so the distance between a ghost and the solid robot is the
 model's open-loop error after at most ``horizon`` steps (see :mod:`physmbrl.viz.ghosts`).
+
+The sources are read by :func:`physmbrl.physics.trajectory.load_trajectory` and
+:mod:`physmbrl.analysis.episodes` (policy rollout, replay-buffer stretch); the ghosts are
+:func:`physmbrl.viz.ghosts.imagine_ghosts`; this module parses, checks options and prints.
 """
 
 from __future__ import annotations
 
-from .argtypes import Formatter, seed_int
-import math
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .argtypes import Formatter, output_path, seed_int
 
 DEFAULT_HORIZON = 16  # the paper's imagination horizon T
 DEFAULT_RUN_GHOSTS = 3
@@ -68,115 +72,6 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-# -- sources -------------------------------------------------------------------------------
-ACCEPTS = ("replay accepts a trajectory .npz written by `physmbrl simulate --out`, or a run "
-           "directory (or its checkpoint.pt) of `physmbrl train`")
-
-
-def _not_a_trajectory(path: Path, why: str):
-    from ..errors import PhysmbrlError
-    return PhysmbrlError(f"{path} is not a physmbrl trajectory file ({why}); {ACCEPTS}")
-
-
-def load_trajectory(path: str | Path, urdf: str | None = None) -> dict:
-    """A ``physmbrl simulate`` trajectory as a dict with ``system`` (a System) added.
-
-    Anything else (a URDF, random bytes, a ``.npy``, a ``.npz`` without the arrays or with
-    arrays of the wrong shape) is refused as "not a physmbrl trajectory file", naming the file
-    and what replay accepts.  The file is never unpickled, and numpy's own message (which
-    suggests ``allow_pickle=`` for any file that is not a zip or ``.npy``) is not passed on."""
-    import zipfile
-
-    from ..physics.system import load_system
-    from ..errors import PhysmbrlError
-
-    path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(4)
-    except OSError as err:
-        raise PhysmbrlError(f"cannot read trajectory file {path}: {err.strerror or err}") from None
-    if head[:2] != b"PK":  # every zip (so every .npz) starts so; np.load would try to unpickle it
-        raise _not_a_trajectory(path, "it is not a .npz (zip) file")
-    try:
-        z = np.load(path, allow_pickle=False)
-        files = set(z.files)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
-        raise _not_a_trajectory(path, f"a damaged or foreign zip: {err}") from None
-    need = {"q", "v", "action", "dt", "urdf"}
-    missing = need - files
-    if missing:
-        raise _not_a_trajectory(path, f"a .npz missing the arrays {sorted(missing)}")
-    try:
-        q = np.asarray(z["q"], float)
-        v = np.asarray(z["v"], float)
-        act = np.asarray(z["action"], float)
-        dt = float(z["dt"])
-        src = urdf or str(z["urdf"][()])
-        name = str(z["system"][()]) if "system" in files else ""
-    except Exception as err:  # noqa: BLE001 - object arrays, non-numbers, a damaged member
-        why = ("it holds pickled object arrays, which replay never loads" if "allow_pickle" in str(err)
-               else f"its arrays cannot be read as numbers: {err}")
-        raise _not_a_trajectory(path, why) from None
-    if q.ndim != 2 or v.shape != q.shape or act.ndim != 2 or len(act) != len(q) - 1:
-        raise _not_a_trajectory(path, f"q {q.shape}, v {v.shape} and action {act.shape} do not have "
-                                      "the shapes (T+1, n), (T+1, n) and (T, m)")
-    if not (np.isfinite(q).all() and np.isfinite(v).all() and np.isfinite(act).all()):
-        raise PhysmbrlError(f"{path}: the trajectory contains NaN or inf; it cannot be replayed")
-    if not (math.isfinite(dt) and dt > 0):
-        raise _not_a_trajectory(path, f"its time step dt = {dt} is not a positive number")
-    if urdf is None and not Path(src).is_file():
-        src = name or src  # a paper system by name, if the recorded path moved
-    system = load_system(src)
-    if q.shape[1] != system.n:
-        raise PhysmbrlError(f"{path}: q has {q.shape[1]} columns but {system.path} has {system.n} joints")
-    return {"system": system, "q": q, "v": v, "action": act, "dt": dt, "label": path.name}
-
-
-def policy_rollout(run, steps: int | None = None, seed: int = 0) -> dict:
-    """One episode of a run's deterministic policy in the true simulator (trajectory dict)."""
-    import torch
-
-    from ..env import PhysmbrlEnv
-
-    env = PhysmbrlEnv(run.system, task=run.task)
-    steps = int(steps or run.task.episode_length)
-    obs, _ = env.reset(seed=seed)
-    q, v = env.state
-    Q, V, A = [q], [v], []
-    p = next(iter(run.policy.parameters()))
-    for _ in range(steps):
-        with torch.no_grad():
-            a = run.policy(torch.as_tensor(obs[None], dtype=p.dtype))[0].cpu().numpy().astype(float)
-        obs, *_ = env.step(a)
-        q, v = env.state
-        Q.append(q), V.append(v), A.append(a)
-    return {"system": run.system, "q": np.array(Q), "v": np.array(V), "action": np.array(A),
-            "dt": float(env.sim.dt), "label": f"deterministic policy, seed {seed}"}
-
-
-def episode_from_replay(run, episode: int = -1) -> dict:
-    """The ``episode``-th contiguous stretch of a run's replay buffer, as a trajectory dict."""
-    from ..errors import PhysmbrlError
-
-    rep = {k: np.asarray(v) for k, v in run.replay.items()}
-    if len(rep.get("obs", ())) == 0:
-        raise PhysmbrlError("the run's replay buffer is empty")
-    obs, nxt = rep["obs"].astype(float), rep["next_obs"].astype(float)
-    # Episodes are contiguous: a transition whose next_obs is not the following obs ends one.
-    cont = np.all(np.isclose(nxt[:-1], obs[1:], rtol=0, atol=1e-9), axis=1)
-    ends = np.flatnonzero(~cont) + 1
-    bounds = list(zip([0, *ends], [*ends, len(obs)]))
-    if not -len(bounds) <= episode < len(bounds):
-        raise PhysmbrlError(f"--episode {episode}: the replay buffer holds {len(bounds)} contiguous stretch(es)")
-    a, b = bounds[episode]
-    task = run.task
-    q, v = task.state_from_observation(np.vstack([obs[a:b], nxt[b - 1:b]]))
-    k = episode % len(bounds)
-    return {"system": run.system, "q": q, "v": v, "action": rep["action"][a:b].astype(float),
-            "dt": float(run.system.dt), "label": f"stretch {k} of {len(bounds)} in the replay buffer"}
-
-
 def _load_run(path):
     try:
         from ..agents.mbrl import load_run
@@ -192,12 +87,13 @@ def _is_run(path: Path) -> bool:
 
 # -- command -------------------------------------------------------------------------------
 def run(args) -> int:
+    from ..analysis.episodes import policy_rollout, replay_stretch
     from ..errors import PhysmbrlError
-    from ..tasks import SwingUpTask
-    from ..viz import (ghost_starts, imagine_segments, replay_scene, rollout_errors, start_server,
-                       torch_step_fn)
-
+    from ..physics.trajectory import load_trajectory
     from ..pretrained import resolve_run
+    from ..tasks import SwingUpTask
+    from ..viz import imagine_ghosts, replay_scene, rollout_errors, start_server
+
     args.source, args.run = resolve_run(args.source), args.run and resolve_run(args.run)
     src = Path(args.source)
     if not src.exists():
@@ -206,8 +102,7 @@ def run(args) -> int:
         raise PhysmbrlError(f"--horizon must be at least 1, got {args.horizon}")
     if args.ghosts is not None and args.ghosts < 0:
         raise PhysmbrlError(f"--ghosts must be non-negative, got {args.ghosts}")
-    from .simulate import output_path  # the outputs are checked before anything is computed
-    if args.html:
+    if args.html:  # the outputs are checked before anything is computed
         args.html = str(output_path(args.html, None, "--html"))
     if args.plot:
         args.plot = str(output_path(args.plot, ".png", "--plot"))
@@ -219,7 +114,7 @@ def run(args) -> int:
         if args.episode is None:
             traj = policy_rollout(model_run, args.steps, args.seed)
         else:
-            traj = episode_from_replay(model_run, args.episode)
+            traj = replay_stretch(model_run, args.episode)
         traj["label"] = f"{src}: {traj['label']}"
     else:
         traj = load_trajectory(src, args.urdf)
@@ -242,8 +137,7 @@ def run(args) -> int:
     ghosts = []
     if n_ghosts:
         task = model_run.task if model_run is not None and hasattr(model_run, "task") else SwingUpTask(system)
-        segs = ghost_starts(len(act), n_ghosts, args.horizon)
-        ghosts = imagine_segments(torch_step_fn(model_run.dynamics), task, q, v, act, segs)
+        ghosts = imagine_ghosts(model_run.dynamics, task, q, v, act, n_ghosts, args.horizon)
     # the reward of the state reached at each step (the run's task, else the default swing-up)
     reward_task = model_run.task if model_run is not None and hasattr(model_run, "task") else SwingUpTask(system)
     rewards = np.asarray(reward_task.reward(q[1:], v[1:]), float).reshape(-1)

@@ -216,6 +216,13 @@ def friction_advice(system: System, q, dt: float, integrator: str, coulomb_smoot
             f"smaller --dt" + (" or a larger --coulomb-smoothing" if coulomb_part else ""))
 
 
+def divergence_advice(system: System, q, dt: float, integrator: str, coulomb_smoothing: float) -> str:
+    """What to change after a divergence: where joint friction is too stiff for the explicit step
+    (:func:`friction_advice`), the joint and a time step that would be stable, and the Coulomb
+    smoothing where the Coulomb part dominates; else a smaller --dt."""
+    return friction_advice(system, q, dt, integrator, coulomb_smoothing) or f"try a smaller --dt than {dt}"
+
+
 def divergence_cause(sim: Simulator, q, v, tau, duration: float | None = None) -> str:
     """Why the step from (q, v) under ``tau`` diverged, as advice for the user; ``duration`` is
     the simulated time of the whole run (default: one step).

@@ -70,6 +70,14 @@ def imagine_segments(step_fn, task, q, v, actions, segments) -> list[GhostRollou
             for i, (j, s, L) in enumerate(segments)]
 
 
+def imagine_ghosts(dynamics, task, q, v, actions, n_ghosts: int, horizon: int) -> list[GhostRollout]:
+    """The ghosts of a replay: ``n_ghosts`` robots imagining with a learned torch ``dynamics``
+    along the true trajectory (q, v, actions), each restarted on the truth every ``horizon``
+    steps (:func:`ghost_starts`, :func:`imagine_segments`)."""
+    segments = ghost_starts(len(actions), n_ghosts, horizon)
+    return imagine_segments(torch_step_fn(dynamics), task, q, v, actions, segments)
+
+
 def torch_step_fn(dynamics):
     """Wrap a torch dynamics model ``forward(obs, action) -> next_obs`` as a NumPy step."""
     import torch

@@ -1,5 +1,6 @@
 """`physmbrl simulate` end to end, as a user runs it (a subprocess of the console script)."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -270,7 +271,7 @@ def test_unwritable_out_is_refused_before_simulating(capsys, target, expect):
 
 
 def test_writability_probe_leaves_existing_and_new_files_alone(tmp_path):
-    from physmbrl.commands.simulate import output_path
+    from physmbrl.commands.argtypes import output_path
 
     old = tmp_path / "old.npz"
     old.write_bytes(b"keep")
@@ -281,8 +282,65 @@ def test_writability_probe_leaves_existing_and_new_files_alone(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["old.npz"]  # the probe file is gone
 
 
-def test_diverged_bound_is_the_simulators():
-    from physmbrl.commands import simulate as cmd
-    from physmbrl.physics import sim
+# -- golden summaries: the text and key numbers of the CLI, pinned across refactors --------------
+def _summary(capsys, *argv):
+    """stdout with the wall-time line (machine-dependent) blanked, and the stderr lines."""
+    rc, out, err = _cli(capsys, "simulate", *argv)
+    assert rc == 0, err
+    lines = ["wall time    X" if x.startswith("wall time ") else x for x in out.splitlines()]
+    return lines, err
 
-    assert cmd.DIVERGED == sim.DIVERGED
+
+ACROBOT_HEAD = ["acrobot: 2 DoF, dt=0.01, g=9.8",
+                "  link1_joint      revolute  passive",
+                "  link2_joint      revolute  actuated x1.75"]
+
+
+def test_golden_passive_acrobot_summary(capsys):
+    """`physmbrl simulate acrobot --steps 50`: the summary physmbrl printed before simulate() and
+    the energy checks moved out of the command (physmbrl.physics.trajectory / .energy)."""
+    lines, err = _summary(capsys, "acrobot", "--steps", "50")
+    assert lines[:6] == ACROBOT_HEAD + ["steps        50 (dt 0.01 s, 0.50 s simulated, rk4)", "wall time    X",
+                                        "return       0.000 (sum of the swing-up task's rewards)"]
+    assert len(lines) == 7 and err == []
+    m = re.fullmatch(r"energy drift (\S+) J \(relative (\S+), passive run\)", lines[6])
+    assert m and float(m[1]) < 1e-12 and float(m[2]) < 1e-12  # round-off only (4.9e-14 J here)
+
+
+def test_golden_driven_acrobot_summary(capsys):
+    lines, err = _summary(capsys, "acrobot", "--steps", "50", "--policy", "random", "--seed", "3")
+    assert lines == ACROBOT_HEAD + [
+        "steps        50 (dt 0.01 s, 0.50 s simulated, rk4)", "wall time    X",
+        "return       0.158 (sum of the swing-up task's rewards)",
+        "energy balance max |E(t) - E(0) - W(t)| = 4.134e-06 J (relative 2.110e-06)"]
+    assert err == []
+
+
+def test_golden_damped_acrobot_summary(capsys):
+    lines, err = _summary(capsys, "acrobot_damped", "--steps", "50", "--policy", "random")
+    assert lines[-3:] == ["return       0.544 (sum of the swing-up task's rewards)",
+                          "dissipated   0.01811 J by joint friction, actuator work 0.1244 J",
+                          "energy balance max |E(t) - E(0) - W(t) + W_diss(t)| = 2.234e-06 J (relative 1.140e-06)"]
+    assert err == []
+
+
+def test_golden_unreliable_warning(capsys):
+    lines, err = _summary(capsys, "pendulum", "--steps", "1000", "--dt", "1", "--q0", "2")
+    assert lines[-2:] == ["return       59.770 (sum of the swing-up task's rewards)",
+                          "energy drift 1.580e+00 J (relative 3.555e-01, passive run)"]
+    assert err == ["physmbrl simulate: warning: the integration is unreliable at dt = 1 s: the energy drift "
+                   "reaches 100% of the energy scale (threshold 10%); try a smaller --dt than 1.0"]
+
+
+def test_golden_trajectory_file(tmp_path, capsys):
+    """The .npz the command writes: the keys, the format and the last state of a sine run."""
+    lines, _ = _summary(capsys, "acrobot", "--steps", "30", "--policy", "sine", "--out", tmp_path / "a")
+    assert lines[-1] == f"trajectory   {tmp_path / 'a.npz'}"
+    d = np.load(tmp_path / "a.npz")
+    assert sorted(d.files) == sorted(["t", "q", "v", "action", "tau", "work", "dissipated", "energy", "reward",
+                                      "joint_names", "urdf", "system", "dt", "format"])
+    np.testing.assert_allclose(d["q"][-1], [2.70180282, 1.61610441], rtol=1e-8)
+    np.testing.assert_allclose(d["v"][-1], [-1.6713173, 9.28420069], rtol=1e-8)
+    assert d["reward"].sum() == pytest.approx(1.0562222322857273, rel=1e-10)
+    assert d["work"].sum() == pytest.approx(1.6225286575783615, rel=1e-10)
+    assert d["energy"][-1] == pytest.approx(-0.33747067045598644, rel=1e-10)

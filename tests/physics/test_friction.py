@@ -100,7 +100,8 @@ def test_divergence_from_stiff_damping_names_the_joint_and_a_stable_dt(tmp_path,
     """d = 500 on the pendulum (I = 1): the stiff eigenvalue is -(d - g/d) ~ -500, so the explicit
     step is stable below dt = 2.785/500 (RK4) or 2/500 (RK2): a bit below it the simulation
     decays, a bit above it diverges, and the message names the joint and that bound."""
-    from physmbrl.commands.simulate import divergence_advice, simulate
+    from physmbrl.physics.sim import divergence_advice
+    from physmbrl.physics.trajectory import simulate
     from physmbrl.errors import SimulationError
     s = load_system(with_dynamics(tmp_path, "pendulum", [500.0], [0.0]))
     limit = {"rk4": 2.785, "rk2": 2.0}[integrator] / 500.0

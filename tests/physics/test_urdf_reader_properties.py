@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from physmbrl.cli import main
-from physmbrl.commands.simulate import simulate
+from physmbrl.physics.trajectory import simulate
 from physmbrl.errors import PhysmbrlError
 from physmbrl.physics.system import URDF_DIR, System
 

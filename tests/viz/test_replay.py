@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from physmbrl.cli import main
-from physmbrl.commands.simulate import simulate
+from physmbrl.physics.trajectory import simulate
 from physmbrl.env import load_system
 from physmbrl.tasks import SwingUpTask
 from physmbrl.viz import (ReplayScene, ghost_starts, imagine_segments, replay_scene, rollout_errors,

@@ -126,7 +126,7 @@ def _diverged(agent, err, where: str, training: bool = True):
     """The one-line error of a simulation of the true system that became non-finite: the step,
     the episode and what to change (a smaller --dt), instead of the state arrays.  Not
     ``training`` (evaluating a trained run): its dt is the run's, so the advice is a new run."""
-    from ...commands.simulate import divergence_advice
+    from ...physics.sim import divergence_advice
     from ...errors import SimulationError
 
     env, dt = agent.env, agent.system.dt
