@@ -16,21 +16,31 @@ of model-learning or behaviour-learning batches::
   compare the two to 1e-12 in float64): closed-form gradients, whole rollouts as one autograd
   node, whole chunks of batches in one call.
 
-``"native"`` (the config's default) is the native backend where the kernel builds, else the torch
-backend with one warning (:func:`resolve`); the agent records the one it uses in its config.  So
-a run trained on the kernel loads and resumes where none builds (the same numbers, to rounding).
+``"native"`` is the native backend where the kernel builds, else the torch backend with one
+warning (:func:`resolve`); the agent records the one it uses in its config.  So a run trained on
+the kernel loads and resumes where none builds (the same numbers, to rounding).  The kernel is
+CPU-only: ``"auto"`` (the config's default) is ``"native"`` on the CPU and ``"torch"`` on a GPU,
+and ``"native"`` on a GPU is refused (:mod:`physmbrl.devices`).
 """
 
 from __future__ import annotations
 
-BACKENDS = ("native", "torch")
+BACKENDS = ("auto", "native", "torch")
 
 
-def resolve(name: str) -> str:
-    """The backend that runs for the name asked: ``"torch"``, or ``"native"`` where the kernel
-    builds, else ``"torch"`` (the loader warns once why; ``PHYSMBRL_NATIVE=0`` silences it)."""
+def resolve(name: str, device: str = "cpu") -> str:
+    """The backend that runs for the name asked on ``device`` (``"cpu"`` or ``"cuda"``):
+    ``"torch"``, or ``"native"`` where the kernel builds, else ``"torch"`` (the loader warns once
+    why; ``PHYSMBRL_NATIVE=0`` silences it).  ``"auto"``: ``"native"`` on the CPU, ``"torch"``
+    elsewhere; ``"native"`` off the CPU is refused (the kernel is CPU-only)."""
     if name not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {name!r}")
+    if device != "cpu":
+        if name == "native":
+            from ..errors import PhysmbrlError
+            raise PhysmbrlError(f"--backend native runs on the CPU only (the C++ kernel); with --device {device} "
+                                f"use --backend torch or auto, or train with --device cpu")
+        return "torch"
     if name == "torch":
         return name
     from .native.build import load_extension
@@ -39,8 +49,8 @@ def resolve(name: str) -> str:
 
 
 def make_backend(name: str, agent):
-    """The backend ``name`` (``"torch"`` or ``"native"``, see :func:`resolve`) of ``agent``."""
-    name = resolve(name)
+    """The backend ``name`` (see :func:`resolve`) of ``agent``, on the agent's device."""
+    name = resolve(name, agent.device.type)
     if name == "native":
         from .native import NativeBackend
         return NativeBackend(agent)

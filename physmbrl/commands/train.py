@@ -15,7 +15,7 @@ from .argtypes import bounded_int, non_negative_int, positive_float, seed_int, t
 # Options that are not written as --name-with-dashes of the config field, or need care.
 _SKIP = {"urdf", "model", "episodes", "seed", "dtype", "threads", "dt"}
 # What --resume may change; every other option must match the run (or be left out).
-_RESUMABLE = {"episodes", "threads"}
+_RESUMABLE = {"episodes", "threads", "device"}
 
 
 def register(sub) -> None:
@@ -42,8 +42,8 @@ def register(sub) -> None:
                    help="run directory (default: runs/<system>_<model>_s<seed>)")
     p.add_argument("--resume", default=None, metavar="DIR",
                    help="continue the run in DIR from its last checkpoint, with the system and hyperparameters "
-                        "it was trained with; only --episodes and --threads may change (other options must "
-                        "match the run or be left out)")
+                        "it was trained with; only --episodes, --threads and --device may change (other options "
+                        "must match the run or be left out)")
     p.add_argument("--dtype", default=S, choices=("float64", "float32"), help="floating-point type (default: float32; float64 is the arithmetic of the paper's code)")
     p.add_argument("--threads", type=threads_int, default=S,
                    help="torch intra-op threads (default: 1; 2 splits each batch over both cores of an otherwise "
@@ -105,7 +105,7 @@ def _check_resume_options(args, given: dict) -> None:
         bad.append(f"--out {args.out} (the run's directory is {args.resume})")
     if bad:
         raise ValueError(f"--resume {args.resume} continues the run as it was configured; these differ from it: "
-                         f"{'; '.join(bad)}. Only --episodes and --threads may change; start a new run "
+                         f"{'; '.join(bad)}. Only --episodes, --threads and --device may change; start a new run "
                          f"(another --out) to change the others")
 
 
@@ -124,14 +124,17 @@ def run(args) -> int:
         if not Path(args.resume).is_dir():
             raise FileNotFoundError(f"--resume {args.resume}: no such run directory")
         _check_resume_options(args, given)
+        from ..devices import resolve_device
+        device = resolve_device(given["device"]) if "device" in given else None  # else the run's own
         train(None, args.resume, resume=True, progress=not args.no_progress,
-              episodes=given.get("episodes"), threads=given.get("threads"))
+              episodes=given.get("episodes"), threads=given.get("threads"), device=device)
         return 0
     if args.urdf is None:
         raise URDFError("give a URDF file (or a paper system name), or --resume DIR")
     path = resolve_urdf(args.urdf)
     cfg = MBRLConfig(**{**given, "urdf": str(path)})
     cfg.validate()
+    cfg.resolve_placement()  # --device cuda without a GPU, --backend native on one: one line, no run yet
     # Loaded once (its warnings once), early: a missing or bad URDF is one line before any run exists.
     system = load_system(path, dt=cfg.dt)
     out = args.out or f"runs/{system.name}_{cfg.model}_s{cfg.seed}"

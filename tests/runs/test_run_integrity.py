@@ -127,7 +127,7 @@ def tiny_run(tmp_path_factory):
 def test_resume_refuses_options_that_would_change_the_run(tiny_run, capsys):
     code, err = _cli(capsys, "train", "--resume", tiny_run, "--lr", "0.5", "--horizon", "3", "--model", "xyz")
     line = _one_line_error(code, err, "--lr 0.5 (the run's: 0.0003)", "--horizon 3 (the run's: 4)",
-                           "--model xyz (the run's: dnn)", "Only --episodes and --threads may change")
+                           "--model xyz (the run's: dnn)", "Only --episodes, --threads and --device may change")
     code, err = _cli(capsys, "train", "acrobot", "--resume", tiny_run)
     _one_line_error(code, err, "URDF acrobot")
     code, err = _cli(capsys, "train", "--resume", tiny_run, "--out", tiny_run.parent / "elsewhere")

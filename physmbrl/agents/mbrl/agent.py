@@ -11,6 +11,11 @@
                         one backward, clip per network, AdamW;
                         every target_update_every updates: V' <- V
 
+Where they run is ``MBRLConfig.device``: networks, optimiser state and the batches of a learning
+step live on it; the replay buffer, the random generator that samples it and the environment stay
+on the CPU, and each chunk of batches is moved to the device at once (a no-op on the CPU, so a
+CPU run does the same ops in the same order as before devices existed).
+
 How fast the batches run is the backend's business (:mod:`physmbrl.backends`, chosen by
 ``MBRLConfig.backend``): the ``"torch"`` backend calls :meth:`MBRLAgent.model_step` and
 :meth:`MBRLAgent.behaviour_step` below once per batch; the ``"native"`` one computes the same
@@ -33,7 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...backends import make_backend, resolve
+from ...backends import make_backend
 from ...models import make_dynamics_model, make_reward_model, observation_dim
 from . import checkpoint
 from .config import MBRLConfig
@@ -64,7 +69,8 @@ class MBRLAgent(AgentEnvironment):
         config.validate()
         tune_malloc()  # large activations stay on the heap: no page faults per batch (physmbrl.perf)
         self.cfg = cfg = config
-        cfg.backend = resolve(cfg.backend)  # recorded: "native" or "torch"
+        cfg.resolve_placement()  # recorded: device "cpu" or "cuda", backend "native" or "torch"
+        self.device = dev = torch.device(cfg.device)
         self.dtype = dt = getattr(torch, cfg.dtype)
         self.system = system if system is not None else load_system(cfg.urdf, dt=cfg.dt)
         self.task = SwingUpTask(self.system, episode_length=cfg.episode_length)
@@ -75,11 +81,13 @@ class MBRLAgent(AgentEnvironment):
             raise ValueError(f"{self.system.name}: the system has no actuated joint; nothing to learn")
 
         torch.manual_seed(cfg.seed)
-        self.gen = torch.Generator().manual_seed(cfg.seed)
-        self.dynamics = make_dynamics_model(cfg.model, self.system, hidden=cfg.model_hidden, dtype=dt)
-        self.reward_model = make_reward_model(self.system, hidden=cfg.reward_hidden, dtype=dt)
-        self.actor = Actor(self.obs_dim, self.action_dim, cfg.actor_hidden, dt, cfg.log_std_min, cfg.log_std_max)
-        self.critic = Critic(self.obs_dim, cfg.critic_hidden, dt)
+        self.gen = torch.Generator().manual_seed(cfg.seed)  # on the CPU: the same draws on every device
+        # Built (initialised) on the CPU, then moved: the same initial weights on every device.
+        self.dynamics = make_dynamics_model(cfg.model, self.system, hidden=cfg.model_hidden, dtype=dt).to(dev)
+        self.reward_model = make_reward_model(self.system, hidden=cfg.reward_hidden, dtype=dt).to(dev)
+        self.actor = Actor(self.obs_dim, self.action_dim, cfg.actor_hidden, dt, cfg.log_std_min,
+                           cfg.log_std_max).to(dev)
+        self.critic = Critic(self.obs_dim, cfg.critic_hidden, dt).to(dev)
         self.critic_target = copy.deepcopy(self.critic)
         self.critic_target.requires_grad_(False)
 
@@ -140,7 +148,7 @@ class MBRLAgent(AgentEnvironment):
         for start in range(0, N, chunk):
             k = min(chunk, N - start)
             idx = rb.sample_indices(k, cfg.model_batch_size, self.gen, cfg.followable_only)
-            results.append(run(rb.obs[idx], rb.action[idx], rb.reward[idx], rb.next_obs[idx]))
+            results.append(run(*(x[idx].to(self.device) for x in (rb.obs, rb.action, rb.reward, rb.next_obs))))
             if self.on_batches:
                 self.on_batches(k)
         mean, skipped = _mean_of_applied(results, self.dtype)
@@ -207,7 +215,7 @@ class MBRLAgent(AgentEnvironment):
                 k = min(chunk, N - start)
                 S0 = self.replay.obs[self.replay.sample_indices(k, B, self.gen, cfg.followable_only)]
                 EPS = torch.randn(k, T, B, m, generator=self.gen, dtype=self.dtype)
-                results.append(run(S0, EPS))
+                results.append(run(S0.to(self.device), EPS.to(self.device)))
                 if self.on_batches:
                     self.on_batches(k)
         finally:

@@ -11,6 +11,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from ...devices import DEVICES
+
 DTYPE_NAMES = ("float64", "float32")
 CHECKPOINT_FORMAT = 1
 
@@ -68,9 +70,15 @@ class MBRLConfig:
                                           "algorithm. See docs/robustness.md.")
     threads: int = option(1, "torch intra-op threads (2: each batch split over both cores of an idle "
                              "machine; 1 for sweeps).")
-    backend: str = option("native", "How the learning steps run: native (the C++ kernel; where it cannot be "
-                                    "built, torch with a warning) or torch (plain torch, the reference); the same "
-                                    "numbers either way. The run's config records the one used.")
+    backend: str = option("auto", "How the learning steps run: native (the C++ kernel, CPU only; where it "
+                                  "cannot be built, torch with a warning), torch (plain torch, the reference) or "
+                                  "auto (native on the CPU, torch on a GPU); the same numbers either way, to "
+                                  "rounding. The run's config records the one used.")
+    device: str = option("cpu", "Where the networks and the learning steps run: cpu (the native kernel; at batch "
+                                "64 a CPU core beats a GPU), cuda (the torch backend on a GPU; refused where torch "
+                                "sees none) or auto (cuda when torch sees a GPU). The environment steps on the CPU "
+                                "either way. The run's config records the one used; --resume keeps it unless "
+                                "given, and a changed device chooses the backend again as auto does.")
 
 
     def validate(self) -> None:
@@ -82,6 +90,8 @@ class MBRLConfig:
         from ...backends import BACKENDS
         if self.backend not in BACKENDS:
             raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if self.device not in DEVICES:
+            raise ValueError(f"--device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         positive = ["replay_size", "model_batch_size", "behaviour_batch_size", "horizon", "episode_length",
                     "target_update_every", "threads", "heldout_size"]
         for name in positive:
@@ -130,3 +140,14 @@ class MBRLConfig:
     def from_dict(cls, d: dict) -> "MBRLConfig":
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in d.items() if k in names})
+
+    def resolve_placement(self) -> None:
+        """Resolve ``device`` (auto: cuda where torch sees a GPU) and then ``backend`` for it (auto:
+        native on the CPU, torch on a GPU), in place: what the run records.  Refuses, in one line,
+        ``cuda`` without a GPU and ``native`` on a GPU (:func:`physmbrl.devices.resolve_device`,
+        :func:`physmbrl.backends.resolve`).  Idempotent: resolved values stay as they are."""
+        from ...backends import resolve
+        from ...devices import resolve_device
+
+        self.device = resolve_device(self.device)
+        self.backend = resolve(self.backend, self.device)

@@ -3,7 +3,9 @@ and the diagnostics of the models and of exploration.
 
 :class:`AgentEnvironment` is the base of :class:`~physmbrl.agents.mbrl.agent.MBRLAgent`, which
 adds the learning algorithm; its methods use the agent's ``env``, ``task``, ``actor``,
-``dynamics``, ``reward_model``, ``replay`` and ``heldout``.
+``dynamics``, ``reward_model``, ``replay`` and ``heldout``.  The environment steps in numpy on
+the CPU, and the buffers live there; observations go to the agent's ``device`` and actions come
+back at this boundary (no-ops on the CPU).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ class AgentEnvironment:
         v = rng.uniform(-3, 3, (8, self.system.n))
         obs = torch.as_tensor(self.task.observation(q, v), dtype=self.dtype)
         act = torch.as_tensor(rng.uniform(-1, 1, (8, self.action_dim)), dtype=self.dtype)
-        return obs, act
+        return obs.to(self.device), act.to(self.device)
 
     # -- environment -------------------------------------------------------------------
     def _store(self, obs, act, rew, nxt, miss=None) -> None:
@@ -61,17 +63,17 @@ class AgentEnvironment:
         if mode == "random":
             actions = rng.uniform(-1.0, 1.0, (L, m))
         elif mode == "explore":
-            noise = torch.randn(L, m, generator=self.gen, dtype=self.dtype)
+            noise = torch.randn(L, m, generator=self.gen, dtype=self.dtype).to(self.device)
         with torch.no_grad():
             for t in range(L):
                 if mode == "random":
                     a = actions[t]
                 else:
-                    o = torch.as_tensor(obs, dtype=self.dtype).unsqueeze(0)
+                    o = torch.as_tensor(obs, dtype=self.dtype).unsqueeze(0).to(self.device)
                     if mode == "explore":
-                        a = self.actor.sample(o, noise[t:t + 1])[0][0].numpy()
+                        a = self.actor.sample(o, noise[t:t + 1])[0][0].cpu().numpy()
                     else:
-                        a = self.actor.deterministic(o)[0].numpy()
+                        a = self.actor.deterministic(o)[0].cpu().numpy()
                     if not np.isfinite(a).all():
                         raise FloatingPointError(f"the actor produced a non-finite action at step {t}")
                 nobs, r, _, _, _ = env.step(a.astype(np.float64))
@@ -94,12 +96,13 @@ class AgentEnvironment:
         """Mean L1 errors of the dynamics and reward models on the held-out transitions."""
         if len(self.heldout) == 0:
             return {"heldout_dynamics_error": float("nan"), "heldout_reward_error": float("nan")}
-        h, n = self.heldout, self.heldout.size
-        pred = self.dynamics.predict(h.obs[:n], h.action[:n])
+        n, dev = self.heldout.size, self.device
+        obs, action, reward, next_obs = (getattr(self.heldout, k)[:n].to(dev) for k in self.heldout.KEYS)
+        pred = self.dynamics.predict(obs, action)
         with torch.no_grad():
-            r = self.reward_model(h.next_obs[:n])
-        return {"heldout_dynamics_error": float((pred - h.next_obs[:n]).abs().mean()),
-                "heldout_reward_error": float((r - h.reward[:n]).abs().mean())}
+            r = self.reward_model(next_obs)
+        return {"heldout_dynamics_error": float((pred - next_obs).abs().mean()),
+                "heldout_reward_error": float((r - reward).abs().mean())}
 
     def exploration_speeds(self, episode: dict) -> dict:
         """``max_speed``: the largest |joint velocity| of an episode's transitions;

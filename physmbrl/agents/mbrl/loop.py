@@ -68,12 +68,13 @@ def rk2_miss_warning(row: dict, dt: float, episode: int, share: float = 0.01) ->
 
 def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
           stop_after: int | None = None, episodes: int | None = None, threads: int | None = None,
-          system=None) -> "MBRLAgent":
+          system=None, device: str | None = None) -> "MBRLAgent":
     """Run (or continue, with ``resume``) a training run in the run directory ``out``.
 
     With ``resume`` the configuration stored in the checkpoint is used (``config`` is ignored),
-    except ``episodes`` and ``threads`` when given.  ``stop_after`` ends this call after that
-    many learning episodes (tests use it as a 'kill').  ``system``: the system of a new run,
+    except ``episodes``, ``threads`` and ``device`` (resolved: "cpu" or "cuda") when given; a
+    changed device chooses the backend again as ``"auto"`` does (native on the CPU, torch on a
+    GPU).  ``stop_after`` ends this call after that many learning episodes (tests use it as a 'kill').  ``system``: the system of a new run,
     already loaded from ``config.urdf`` at ``config.dt`` (else it is loaded here; loading it
     once warns once about what its URDF says that the simulator ignores).
 
@@ -96,7 +97,7 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
             run.release()
             raise
     try:
-        return _train_locked(run, config, resume, progress, stop_after, episodes, threads, system)
+        return _train_locked(run, config, resume, progress, stop_after, episodes, threads, system, device)
     except BaseException:
         if not resume and not run.checkpoint_path.exists():
             _remove_unstarted(run)
@@ -146,7 +147,8 @@ def _diverged(agent, err, where: str, training: bool = True):
                            f"masses and inertias")
 
 
-def _train_locked(run, config, resume, progress, stop_after, episodes, threads, system=None) -> "MBRLAgent":
+def _train_locked(run, config, resume, progress, stop_after, episodes, threads, system=None,
+                  device=None) -> "MBRLAgent":
     from tqdm import tqdm
 
     from ...errors import SimulationError
@@ -162,6 +164,8 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads, 
             config.episodes = int(episodes)
         if threads is not None:
             config.threads = int(threads)
+        if device is not None and device != config.device:  # where it runs is not what it is
+            config.device, config.backend = device, "auto"
         torch.set_num_threads(int(config.threads))
         # the system the run was trained on, even if its URDF file changed since
         system = load_system(run_urdf(out, ck.get("urdf", config.urdf), ck.get("urdf_sha256"), ck.get("urdf_text")),
@@ -305,6 +309,8 @@ def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
     with _contents_checked(where):
         cfg = MBRLConfig.from_dict(ck["config"])
         cfg.validate()
+        if cfg.device != "cpu":  # evaluation and analysis run on the CPU (numpy around them), whatever trained it
+            cfg.device, cfg.backend = "cpu", "auto"
     if system is None:
         from ...runs.directory import run_urdf
         from ...physics.system import load_system

@@ -29,9 +29,9 @@ class FlatParams:
         params = [p for name, p in module.named_parameters() if name not in exclude]
         self.excluded = sorted(exclude)
         n = sum(p.numel() for p in params)
-        dtype = params[0].dtype
-        self.param = nn.Parameter(torch.zeros(n, dtype=dtype))
-        self.param.grad = torch.zeros(n, dtype=dtype)
+        dtype, device = params[0].dtype, params[0].device  # the network's: on whatever device it lives
+        self.param = nn.Parameter(torch.zeros(n, dtype=dtype, device=device))
+        self.param.grad = torch.zeros(n, dtype=dtype, device=device)
         o = 0
         with torch.no_grad():
             for p in params:
