@@ -246,7 +246,7 @@ def _write_run(art: dict, d: Path, final: Path) -> None:
     record.update(urdf=str(final / URDF_COPY), urdf_sha256=art["urdf_sha256"])
     atomic_write_text(d / CONFIG, json.dumps(record, indent=2, sort_keys=True))
     (d / METRICS).write_text(art["metrics_csv"])
-    cfg = MBRLConfig.from_dict({**art["config"], "urdf": str(d / URDF_COPY)})
+    cfg = MBRLConfig.from_dict({**art["config"], "urdf": str(d / URDF_COPY)}).on_the_cpu()  # a GPU-trained run's too
     system = load_system(d / URDF_COPY, dt=cfg.dt)
     with torch.random.fork_rng(devices=[]):
         agent = MBRLAgent(cfg, system=system)

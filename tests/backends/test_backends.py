@@ -57,22 +57,23 @@ def test_native_backend_equals_torch_backend_float64(model):
 
 
 def test_the_config_records_the_backend_it_resolved_to():
-    """``native`` (the default) where the kernel builds; the checkpoint's config says so."""
+    """``auto`` (the default) is ``native`` on the CPU where the kernel builds; the checkpoint's
+    config says so, and where it ran (``device``)."""
     cfg = MBRLConfig(urdf="pendulum", model="lnn", **SMALL)
-    assert cfg.backend == "native"
+    assert cfg.backend == "auto" and cfg.device == "cpu"
     ag = MBRLAgent(cfg)
     expected = "native" if load_extension() is not None else "torch"
     assert ag.cfg.backend == ag.backend.name == expected
-    assert ag.state_dict()["config"]["backend"] == expected
+    assert ag.state_dict()["config"]["backend"] == expected and ag.state_dict()["config"]["device"] == "cpu"
     torch_ag = MBRLAgent(MBRLConfig(urdf="pendulum", model="lnn", backend="torch", **SMALL))
     assert torch_ag.backend.name == "torch" and torch_ag.dynamics.compiled_kernel() is None  # no compiled code
     assert type(make_backend("torch", torch_ag)).__name__ == "TorchBackend"
 
 
 def test_an_unknown_backend_is_refused_by_name():
-    with pytest.raises(ValueError, match=r"^--backend must be one of native, torch, got 'cuda'$"):
+    with pytest.raises(ValueError, match=r"^--backend must be one of auto, native, torch, got 'cuda'$"):
         MBRLConfig(urdf="pendulum", backend="cuda").validate()
-    with pytest.raises(ValueError, match=r"^backend must be one of native, torch, got 'cuda'$"):
+    with pytest.raises(ValueError, match=r"^backend must be one of auto, native, torch, got 'cuda'$"):
         resolve("cuda")
 
 
@@ -83,7 +84,7 @@ def test_without_the_kernel_native_runs_and_records_torch(monkeypatch):
 
     monkeypatch.setattr(build, "_STATE", {})
     monkeypatch.setenv("PHYSMBRL_NATIVE", "0")
-    assert resolve("native") == "torch" and resolve("torch") == "torch"
+    assert resolve("native") == resolve("auto") == resolve("torch") == "torch"
     ag = MBRLAgent(MBRLConfig(urdf="pendulum", model="lnn", backend="native", **SMALL))
     assert ag.backend.name == ag.cfg.backend == "torch"
     with pytest.raises(CompilationError, match="disabled by PHYSMBRL_NATIVE=0"):
@@ -95,5 +96,16 @@ def test_train_cli_refuses_an_unknown_backend_in_one_line(tmp_path):
                         "--out", str(tmp_path / "run")], capture_output=True, text=True)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines()[-1] == (
-        "physmbrl train: error: --backend must be one of native, torch, got 'cuda'")
+        "physmbrl train: error: --backend must be one of auto, native, torch, got 'cuda'")
     assert not (tmp_path / "run").exists()
+
+
+def test_auto_is_native_on_the_cpu_torch_on_a_gpu_and_native_on_a_gpu_is_refused():
+    """The kernel is CPU-only: ``auto`` takes the torch backend on a GPU; ``native`` there is one line."""
+    from physmbrl.errors import PhysmbrlError
+
+    assert resolve("auto", "cpu") == resolve("native", "cpu")
+    assert resolve("auto", "cuda") == resolve("torch", "cuda") == "torch"
+    with pytest.raises(PhysmbrlError, match=r"^--backend native runs on the CPU only .* with --device cuda use "
+                                            r"--backend torch or auto"):
+        resolve("native", "cuda")

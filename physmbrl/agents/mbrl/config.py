@@ -141,6 +141,14 @@ class MBRLConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in d.items() if k in names})
 
+    def on_the_cpu(self) -> "MBRLConfig":
+        """This config, set to load the run on the CPU (evaluation, analysis, pretrained artifacts:
+        numpy around them), whatever device trained it; a run trained elsewhere gets the backend
+        that ``auto`` chooses on the CPU.  Returns itself."""
+        if self.device != "cpu":
+            self.device, self.backend = "cpu", "auto"
+        return self
+
     def resolve_placement(self) -> None:
         """Resolve ``device`` (auto: cuda where torch sees a GPU) and then ``backend`` for it (auto:
         native on the CPU, torch on a GPU), in place: what the run records.  Refuses, in one line,

@@ -307,10 +307,8 @@ def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
     ck = _load_checkpoint_file(run_dir_or_checkpoint)
     where = _checkpoint_path(run_dir_or_checkpoint)
     with _contents_checked(where):
-        cfg = MBRLConfig.from_dict(ck["config"])
+        cfg = MBRLConfig.from_dict(ck["config"]).on_the_cpu()
         cfg.validate()
-        if cfg.device != "cpu":  # evaluation and analysis run on the CPU (numpy around them), whatever trained it
-            cfg.device, cfg.backend = "cpu", "auto"
     if system is None:
         from ...runs.directory import run_urdf
         from ...physics.system import load_system
