@@ -83,10 +83,39 @@ class _Stop(Exception):
     loop before its final evaluation and checkpoints (its env-interaction loop has no try)."""
 
 
+def child_clock(a):
+    """The children's clock: CPU time (``time.process_time``, the default), or with ``--clock wall``
+    wall time after a CUDA synchronisation (a GPU's work is not the process's CPU time)."""
+    if getattr(a, "clock", "process") == "process":
+        return time.process_time
+    import torch
+
+    sync = torch.cuda.synchronize if getattr(a, "device", "cpu") == "cuda" else (lambda: None)
+
+    def wall():
+        sync()
+        return time.perf_counter()
+    return wall
+
+
+def paper_to_device(agent, device: str) -> None:
+    """Place the paper's agent on ``device`` after its construction: its ``MBRL.__init__`` hard-codes
+    ``torch.device("cpu")``; every tensor it makes later follows ``agent.device``."""
+    import torch
+
+    agent.device = agent.replay_buffer.device = torch.device(device)
+    for name in ("actor", "critic", "critic_target", "transition_model", "reward_model"):
+        getattr(agent, name).to(device)  # the same Parameter objects: its optimisers keep them
+    agent.a_scale = agent.a_scale.to(device)
+    if getattr(agent.transition_model, "a_zeros", None) is not None:
+        agent.transition_model.a_zeros = agent.transition_model.a_zeros.to(device)
+
+
 def paper_child(a) -> dict:
     import torch
 
     torch.set_num_threads(1)
+    clock = child_clock(a)
     paper = Path(a.paper_code).resolve()
     work = Path(tempfile.mkdtemp(prefix="paper_mbrl_"))
     try:
@@ -110,6 +139,8 @@ def paper_child(a) -> dict:
 
         with contextlib.redirect_stdout(io.StringIO()):
             agent = Built(arglist)
+        if getattr(a, "device", "cpu") != "cpu":
+            paper_to_device(agent, a.device)
         dtype = str(agent.actor.fc1.weight.dtype).replace("torch.", "")
         n_ep = 1 + a.repeats
         arglist.episodes = n_ep
@@ -144,21 +175,21 @@ def paper_child(a) -> dict:
                         st["ep"] += 1
                     st["phase"] = "between"
                 if st["phase"] != phase:
-                    now = time.process_time()
+                    now = clock()
                     close(now)
                     st["phase"], st["t0"] = phase, now
             return g
 
         def on_reset():
             if st["phase"] in ("model", "beh"):
-                now = time.process_time()
+                now = clock()
                 close(now)
                 st["phase"], st["t0"] = "env", now
                 arglist.model_batches, arglist.behaviour_batches = a.model_batches, a.behaviour_batches
 
         def on_step(out):
             if st["phase"] == "env" and out[2]:  # done: the 1000-step episode is over
-                rec["env"].append(time.process_time() - st["t0"])
+                rec["env"].append(clock() - st["t0"])
                 st["phase"] = "between"
                 st["ep"] += 1
                 if st["ep"] == n_ep:
@@ -193,11 +224,12 @@ def physmbrl_child(a) -> dict:
     sys.path.insert(0, str(ROOT))
     from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig, seed_for
 
-    cfg = MBRLConfig(urdf=a.system, model=a.model, dtype=a.dtype, seed=a.seed, random_episodes=a.random_episodes)
+    cfg = MBRLConfig(urdf=a.system, model=a.model, dtype=a.dtype, seed=a.seed, random_episodes=a.random_episodes,
+                     device=getattr(a, "device", "cpu"))
     ag = MBRLAgent(cfg)
     ag.collect_random()
     rec = {"model": [], "beh": [], "env": []}
-    pt = time.process_time
+    pt = child_clock(a)
 
     def episode(k):
         t = pt()
@@ -219,7 +251,8 @@ def physmbrl_child(a) -> dict:
     return {"model": statistics.median(rec["model"]), "beh": statistics.median(rec["beh"]),
             "env": statistics.median(rec["env"]), "failed_beh": skipped_beh, "failed_model": skipped_model,
             "beh_batches": a.repeats * a.behaviour_batches, "dtype": str(ag.dtype).replace("torch.", ""),
-            "random_episodes": cfg.random_episodes, "batch": cfg.model_batch_size, "T": cfg.horizon}
+            "random_episodes": cfg.random_episodes, "batch": cfg.model_batch_size, "T": cfg.horizon,
+            "device": cfg.device, "backend": cfg.backend}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -229,7 +262,8 @@ def run_child(which: str, system: str, model: str, dtype: str, seed: int, args) 
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", which, "--system", system, "--model", model,
            "--dtype", dtype, "--seed", str(seed), "--warmup", str(args.warmup),
            "--model-batches", str(args.model_batches), "--behaviour-batches", str(args.behaviour_batches),
-           "--repeats", str(args.repeats), "--random-episodes", str(args.random_episodes)]
+           "--repeats", str(args.repeats), "--random-episodes", str(args.random_episodes),
+           "--device", getattr(args, "device", "cpu"), "--clock", getattr(args, "clock", "process")]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     if which == "paper":
         cmd += ["--paper-code", str(args.paper_code)]
@@ -283,6 +317,8 @@ def main(argv=None) -> int:
     p.add_argument("--system", help=argparse.SUPPRESS)
     p.add_argument("--model", help=argparse.SUPPRESS)
     p.add_argument("--dtype", default="float64", help=argparse.SUPPRESS)
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help=argparse.SUPPRESS)  # gpu_device.py's
+    p.add_argument("--clock", default="process", choices=("process", "wall"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         r = (paper_child if args.child == "paper" else physmbrl_child)(args)
