@@ -1,7 +1,8 @@
 """The replay buffer: a preallocated ring of transitions as torch tensors.
 
 Preallocated so that sampling many batches at once is one ``randint`` and one gather per
-field, with no Python per transition.
+field, with no Python per transition.  It lives on the CPU whatever ``MBRLConfig.device``: the
+agent moves each sampled chunk of batches to the device (one copy per chunk, none on the CPU).
 """
 
 from __future__ import annotations
