@@ -23,7 +23,7 @@ import time
 import torch
 
 from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
-from physmbrl.runs.directory import read_checkpoint
+from physmbrl.runs.checkpoint import read_checkpoint
 
 torch.set_num_threads(1)
 

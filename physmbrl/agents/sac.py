@@ -259,11 +259,11 @@ BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "don
 
 
 def _read_weights(path):
-    """runs.directory.read_checkpoint (weights only), without torch's warning about a raw pickle's
+    """runs.checkpoint.read_checkpoint (weights only), without torch's warning about a raw pickle's
     protocol: the one-line refusal says all there is."""
     import warnings
 
-    from ..runs.directory import read_checkpoint
+    from ..runs.checkpoint import read_checkpoint
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*pickle protocol.*")
@@ -611,7 +611,7 @@ class SACRun:
         from stable_baselines3.common.vec_env import DummyVecEnv
 
         from ..env import PhysmbrlEnv, load_system
-        from ..runs.directory import run_urdf
+        from ..runs.provenance import run_urdf
 
         urdf = self.urdf
         if self.resume and (self.rundir.path / CONFIG).exists():  # the system the run was trained on

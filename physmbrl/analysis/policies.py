@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..runs.directory import CHECKPOINT, read_checkpoint
+from ..runs.checkpoint import CHECKPOINT, read_checkpoint
 from ..runs.record import RunRecord, read_run_record
 
 
@@ -220,7 +220,7 @@ def _load_sac(ck_path: Path, record: RunRecord, ck: dict | None = None) -> Loade
     if not urdf:
         raise ValueError(f"{d}: config.json does not name the URDF of this SAC run")
     pf = read_sac_policy(pol)
-    from ..runs.directory import run_urdf
+    from ..runs.provenance import run_urdf
     system = load_system(run_urdf(d, urdf, record.extra.get("urdf_sha256")), dt=record.extra.get("dt"))
     from ..tasks import SwingUpTask
     obs_dim = SwingUpTask(system).obs_dim

@@ -32,7 +32,7 @@ def run(args) -> int:
         raise PhysmbrlError("--window must be at least 1")
     import sys
 
-    from ..runs.directory import why_none_usable
+    from ..runs.metrics import why_none_usable
 
     warnings: list[str] = []
     runs = cv.find_runs(args.dirs, warn=warnings.append)

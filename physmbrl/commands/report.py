@@ -56,15 +56,15 @@ def run(args) -> int:
         return 0
     if args.episodes < 1 or args.starts < 1:
         raise ValueError("--episodes and --starts must be at least 1")
-    rows, errors = rp.build_table(args.sweep_dir, episodes=args.episodes, n_starts=args.starts,
-                                  compute="finished" if args.finished_only else not args.no_compute, progress=True)
-    md, cs = rp.write(rows, args.out or args.sweep_dir, args.episodes, args.starts)
-    print(rp.to_markdown(rows, args.episodes, args.starts))
+    report = rp.build_report(args.sweep_dir, episodes=args.episodes, n_starts=args.starts,
+                             compute="finished" if args.finished_only else not args.no_compute, progress=True,
+                             physics=not args.no_compute)
+    md, cs = rp.write(report.rows, args.out or args.sweep_dir, args.episodes, args.starts)
+    print(rp.to_markdown(report.rows, args.episodes, args.starts))
     print(f"markdown {md}\ncsv      {cs}")
-    rob = rp.robustness_rows(args.sweep_dir, compute=not args.no_compute)
-    rmd, rcs = rp.write_robustness(rob, args.out or args.sweep_dir)
-    print("\n" + rp.robustness_markdown(rob))
+    rmd, rcs = rp.write_robustness(report.robustness, args.out or args.sweep_dir)
+    print("\n" + rp.robustness_markdown(report.robustness))
     print(f"markdown {rmd}\ncsv      {rcs}")
-    for e in errors:
+    for e in report.errors:
         print(f"warning: {e}", file=sys.stderr)
     return 0

@@ -81,15 +81,14 @@ def _given(args) -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items() if k in names}
 
 
-def _check_resume_options(args, given: dict) -> None:
-    """Refuse, in one line, options of --resume that would change what the run is."""
+def _check_resume_options(args, given: dict, ck: dict) -> None:
+    """Refuse, in one line, options of --resume that would change what the run is (``ck``: the
+    run's checkpoint, as the resume read it)."""
     from pathlib import Path
 
-    from ..agents.mbrl.loop import _read_checkpoint
-    from ..runs.directory import CHECKPOINT, sha256_text
     from ..physics.system import resolve_urdf
+    from ..runs.provenance import sha256_text
 
-    ck = _read_checkpoint(Path(args.resume) / CHECKPOINT, resume=True)
     stored = ck["config"]
     flag = lambda k: "--" + k.replace("_", "-")  # noqa: E731
     show = lambda v: (" ".join(map(str, v)) if isinstance(v, (list, tuple))  # noqa: E731
@@ -112,20 +111,18 @@ def _check_resume_options(args, given: dict) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    import torch
-
     from ..agents.mbrl import MBRLConfig, train
     from ..errors import URDFError
     from ..physics.system import load_system, resolve_urdf
 
-    given = _given(args)
-    torch.set_num_threads(max(1, given.get("threads", 1)))
+    given = _given(args)  # torch's threads are set by train, from the run's (a resume's is in its checkpoint)
     if args.resume:
         if not Path(args.resume).is_dir():
             raise FileNotFoundError(f"--resume {args.resume}: no such run directory")
-        _check_resume_options(args, given)
+        # the checkpoint is read once, by train, as the run's writer; the options are checked on it
         train(None, args.resume, resume=True, progress=not args.no_progress,
-              episodes=given.get("episodes"), threads=given.get("threads"))
+              episodes=given.get("episodes"), threads=given.get("threads"),
+              resume_check=lambda ck: _check_resume_options(args, given, ck))
         return 0
     if args.urdf is None:
         raise URDFError("give a URDF file (or a paper system name), or --resume DIR")

@@ -1,6 +1,7 @@
 """Experiment grids on Ray: every (system, method, seed) as one Ray task.
 
-Layout: ``OUT/<system>/<method>/seed<k>/``, each a :class:`physmbrl.runs.directory.RunDir` written by
+Layout: ``OUT/<system>/<method>/seed<k>/`` (:func:`physmbrl.runs.identity.sweep_path`, the
+place :func:`physmbrl.runs.identity.identify` reads a run's identity from), each a :class:`physmbrl.runs.directory.RunDir` written by
 the method's own command (``physmbrl train`` for ``mbrl-lnn``/``mbrl-dnn``, ``physmbrl sac``
 for ``sac``), run as a subprocess inside the Ray task, its stdout/stderr appended to
 ``sweep.log`` in the run directory. The sweep itself records ``OUT/sweep.json`` (its
@@ -30,7 +31,6 @@ from __future__ import annotations
 
 import csv
 import os
-import re
 import signal
 import sys
 import time
@@ -40,6 +40,7 @@ from typing import Callable
 
 from .. import paper
 from ..errors import PhysmbrlError
+from ..runs.identity import SET_ASIDE, sweep_path
 
 # The paper's budgets are physmbrl.paper's; these two names stay for existing imports.
 PAPER_STEPS = {m: {s: n for s in paper.SIMPLE_SYSTEMS} for m, n in paper.STEPS_SIMPLE.items()}
@@ -174,7 +175,7 @@ def plan(out: str | os.PathLike, systems: list[str], methods: list[str], seeds: 
                 raise PhysmbrlError(f"{name}/{method}: a budget of {n} episodes; give a larger --steps/--episodes")
             for seed in seeds:
                 specs.append(RunSpec(name if system == name else str(resolve_urdf(system)), method, seed,
-                                     str(out / name / method / f"seed{seed}"), int(n), threads,
+                                     str(sweep_path(out, name, method, seed)), int(n), threads,
                                      list((extra or {}).get(method, []))))
     return specs
 
@@ -206,7 +207,7 @@ def _state(spec: RunSpec) -> tuple[str, int]:
     Such a run is past this budget (more learning episodes than it asks: ``skip (beyond
     budget)``), or the place's finished run at this budget was moved aside when it started over
     (``seed<k>.done-<N>ep-*`` with N at least this budget: ``skip (done)``)."""
-    from ..runs.directory import CHECKPOINT
+    from ..runs.checkpoint import CHECKPOINT
 
     p = Path(spec.path)
     checkpoint = (p / CHECKPOINT).exists()
@@ -232,11 +233,8 @@ def run_state(spec: RunSpec) -> str:
     return _state(spec)[0]
 
 
-# the names _aside gives: seed<k>.incomplete-<time> (killed before its first checkpoint) and
-# seed<k>.done-<N>ep-<time> (finished without a checkpoint, started over to a larger budget);
-# readers of a sweep directory (physmbrl.experiments.learning_curves) leave them out
-SET_ASIDE = re.compile(r"seed\d+\.(incomplete|done-(?P<episodes>\d+)ep)-")
-
+# _aside names its copies as physmbrl.runs.identity.SET_ASIDE reads them (the same run's place):
+# seed<k>.incomplete-<time> and seed<k>.done-<N>ep-<time>
 
 def _aside_episodes(path: Path) -> int:
     """N of a finished copy's name, ``seed<k>.done-<N>ep-<time>``."""
@@ -268,10 +266,10 @@ _WARNED: set[str] = set()  # metrics warnings already printed by this process
 
 
 def metrics_table(path: str | os.PathLike):
-    """A run's metrics (:func:`physmbrl.runs.directory.read_metrics_table`) for the driver's counts and
+    """A run's metrics (:func:`physmbrl.runs.metrics.read_metrics_table`) for the driver's counts and
     timings, saying once per run and process what it left out; an unreadable metrics.csv reads
     as one with no rows (a warning says why).  Never creates the directory."""
-    from ..runs.directory import MetricsTable, MetricsError, read_metrics_table
+    from ..runs.metrics import MetricsError, MetricsTable, read_metrics_table
 
     try:
         table = read_metrics_table(path)
@@ -429,7 +427,7 @@ def execute(argv: list[str], path: str, threads: int, resume_argv: list[str] | N
     would be refused (the directory already holds a run), so it is continued instead."""
     import subprocess
 
-    from ..runs.directory import CHECKPOINT
+    from ..runs.checkpoint import CHECKPOINT
 
     Path(path).mkdir(parents=True, exist_ok=True)
     if resume_argv is not None and (Path(path) / CHECKPOINT).exists():

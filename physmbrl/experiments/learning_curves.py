@@ -1,9 +1,9 @@
 """Training curves: the paper's Figure (evaluation return against environment steps).
 
 Runs are found in sweep directories (``OUT/<system>/<method>/seed<k>/metrics.csv``) or given
-as run directories (``metrics.csv`` + ``config.json``); system, method and seed come from the
-run's record (:func:`physmbrl.runs.record.read_run_record`), falling back to the sweep layout's
-directory names for what it lacks.  The paper's returns (``--paper``) are
+as run directories (``metrics.csv`` + ``config.json``); system, method and seed are
+:func:`physmbrl.runs.identity.identify`'s (the run record, then the sweep layout's directory
+names), as in ``physmbrl report``.  The paper's returns (``--paper``) are
 :data:`physmbrl.paper.RETURNS`.
 
 Aggregation, per (system, method):
@@ -29,8 +29,9 @@ import numpy as np
 from .. import paper
 from .table1 import EQUAL_STEPS, at_largest_budget, fmt_steps  # as the report's table
 from .robustness import trailing_average
-from ..runs.directory import DONE, METRICS, MetricsError, read_metrics_table
-from ..runs.record import UNKNOWN, read_run_record
+from ..runs.directory import DONE
+from ..runs.identity import SET_ASIDE, identify
+from ..runs.metrics import METRICS, MetricsError, read_metrics_table
 
 METHOD_ORDER = ["mbrl-lnn", "mbrl-dlnn", "mbrl-dnn", "sac"]  # legend order
 METHOD_LABEL = {"mbrl-lnn": "MBRL-LNN", "mbrl-dlnn": "MBRL-DLNN", "mbrl-dnn": "MBRL-DNN", "sac": "SAC"}
@@ -44,7 +45,7 @@ PAPER_RETURNS = paper.RETURNS
 class Run:
     system: str
     method: str
-    seed: int | str
+    seed: int | None
     path: Path
     steps: np.ndarray
     returns: np.ndarray
@@ -67,23 +68,10 @@ class Curve:
     finished_steps: list = field(default_factory=list)  # last env_steps of each finished run
 
 
-def _identify(d: Path) -> tuple[str, str, int | str]:
-    """(system, method, seed) from the run record; what it lacks, from the sweep layout."""
-    rec = read_run_record(d, missing_ok=True)
-    method = rec.method
-    if method == UNKNOWN and (d.parent.name in METHOD_LABEL or d.name.startswith("seed")):
-        method = d.parent.name
-    system = rec.system or (d.parent.parent.name if d.name.startswith("seed") else UNKNOWN)
-    seed = rec.seed
-    if seed is None:
-        seed = int(d.name[4:]) if d.name.startswith("seed") and d.name[4:].isdigit() else d.name
-    return str(system), str(method), seed
-
-
 def find_runs(paths: list[str | Path], warn=None) -> list[Run]:
     """Every run under the given sweep or run directories (a run: a directory with metrics.csv).
 
-    Metrics are read with :func:`physmbrl.runs.directory.read_metrics_table`: a run's truncated or
+    Metrics are read with :func:`physmbrl.runs.metrics.read_metrics_table`: a run's truncated or
     non-finite rows are left out, and a metrics.csv it cannot read leaves the run out; each
     says so once through ``warn`` (one line; default :func:`warnings.warn`)."""
     if warn is None:
@@ -91,21 +79,21 @@ def find_runs(paths: list[str | Path], warn=None) -> list[Run]:
 
         def warn(msg):
             warnings.warn(msg, RuntimeWarning, stacklevel=3)
-    dirs: list[Path] = []
+    dirs: dict[Path, Path | None] = {}  # run directory -> the sweep directory it was found in
     for p in map(Path, paths):
         if not p.exists():
             raise FileNotFoundError(f"no such directory: {p}")
         if (p / METRICS).exists():
-            dirs.append(p)
+            dirs.setdefault(p, None)
         else:
-            from .grid import SET_ASIDE
             found = sorted(m.parent for m in p.rglob(METRICS)  # not the copies a sweep set aside
                            if not SET_ASIDE.search(str(m.relative_to(p))))
             if not found:
                 raise FileNotFoundError(f"{p}: no metrics.csv in it or below it (not a run or sweep directory)")
-            dirs.extend(found)
+            for d in found:
+                dirs.setdefault(d, p)
     runs = []
-    for d in dict.fromkeys(dirs):
+    for d, root in dirs.items():
         try:
             table = read_metrics_table(d)
         except MetricsError as err:
@@ -116,8 +104,8 @@ def find_runs(paths: list[str | Path], warn=None) -> list[Run]:
         rows = table.rows
         if not rows:
             continue
-        system, method, seed = _identify(d)
-        runs.append(Run(system, method, seed, d, np.array([r["env_steps"] for r in rows], dtype=float),
+        rid = identify(d, root)
+        runs.append(Run(rid.system, rid.method, rid.seed, d, np.array([r["env_steps"] for r in rows], dtype=float),
                         np.array([r["eval_return"] for r in rows], dtype=float), (d / DONE).exists()))
     return runs
 

@@ -4,14 +4,16 @@ Layout read (written by ``physmbrl sweep``; other layouts are tolerated): a dire
 SWEEP_DIR is a run when its ``metrics.csv`` has at least one row and it has a run record
 (``config.json``) or, without one, sits at a ``SYSTEM/METHOD/seed<k>`` place of the sweep
 layout; other directories with a ``metrics.csv`` or ``checkpoint.pt`` are skipped with a
-warning.  A run's system, method (``mbrl-lnn``, ``mbrl-dnn``, ``sac``) and seed come from its
-run record (:func:`physmbrl.runs.record.read_run_record`); what the record lacks comes from the
-layout: the grand-parent directory's name (system), the parent's (method), ``seed<k>``
-(seed).  A run is identified by (system, method, seed): when several directories
+warning.  A run's system, method (``mbrl-lnn``, ``mbrl-dnn``, ``sac``) and seed are
+:func:`physmbrl.runs.identity.identify`'s, as in ``physmbrl curves`` and ``physmbrl sweep``: its
+run record, and what the record lacks from the layout: the grand-parent directory's name
+(system), the parent's (method), ``seed<k>`` (seed).  A run is identified by (system, method,
+seed): when several directories
 hold the same one (a run directory copied elsewhere under SWEEP_DIR, the remains of a killed
 run), one is kept -- the one that got furthest (DONE, then most environment steps), then the
 one at the sweep layout's place ``SYSTEM/METHOD/seed<k>``, then the first by path -- and a
-warning names the others.  Rows are in the paper's order (:mod:`physmbrl.paper`).
+warning names the others.  Each run's metrics.csv is read once (:attr:`RunInfo.rows`), and one
+pass (:func:`build_report`) feeds Table 1 and the robustness table.  Rows are in the paper's order (:mod:`physmbrl.paper`).
 
 One row per (system, method), over its seeds: its finished runs (``DONE``) where any has
 finished, so that a seed just started does not cut the others' curves short (the seeds cell
@@ -69,8 +71,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -79,7 +80,7 @@ from .robustness import trailing_average
 
 from .. import paper
 from ..paper import METHODS, SYSTEMS
-from ..runs.directory import MetricsError
+from ..runs.metrics import MetricsError
 
 RETURN_WINDOW = 10
 SOLVED_FRACTION = 0.5
@@ -123,6 +124,8 @@ class RunInfo:
     method: str
     seed: int | None
     done: bool = False  # finished its budget (the run directory's DONE marker)
+    # its intact metrics rows, as discover_runs read them (None: read them from the path)
+    rows: list | None = field(default=None, repr=False)
 
 
 def _read_json(p: Path) -> dict:
@@ -141,7 +144,7 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
     """(runs, warnings): the runs under ``sweep_dir``, one per (system, method, seed), and one
     line for each directory skipped (no run record, no metrics) or dropped as a duplicate."""
     from ..runs.directory import DONE
-    from ..runs.record import UNKNOWN, read_run_record
+    from ..runs.identity import identify
     root = Path(sweep_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"sweep directory not found: {root}")
@@ -161,20 +164,12 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
             if not table.bad:
                 warnings.append(f"{d}: skipped, not a run (no metrics.csv rows)")
             continue
-        rec = read_run_record(d, missing_ok=True)
-        rel = d.relative_to(root).parts
-        if rec.method == UNKNOWN and not (len(rel) >= 3 and re.fullmatch(r"seed\d+", d.name)):
+        rid = identify(d, root)
+        if not rid.known:
             warnings.append(f"{d}: skipped, not a run (no readable run record config.json, and not at a "
                             "SYSTEM/METHOD/seed<k> place of the sweep layout)")
             continue
-        # what the record lacks comes from the sweep layout
-        system = rec.system or (d.parent.parent.name if d.parent != root else d.name)
-        method = rec.method if rec.method != UNKNOWN else (d.parent.name if d.parent != root else UNKNOWN)
-        seed = rec.seed
-        if seed is None:
-            m = re.search(r"seed(\d+)", d.name)
-            seed = int(m.group(1)) if m else None
-        info = RunInfo(d, str(system), str(method), None if seed is None else int(seed), (d / DONE).exists())
+        info = RunInfo(d, rid.system, rid.method, rid.seed, (d / DONE).exists(), rows)
         found.setdefault((info.system, info.method, info.seed), []).append((info, rows))
     runs = []
     for (system, method, seed), copies in found.items():
@@ -200,9 +195,9 @@ def _run_dirs(root: Path, files: tuple[str, ...]) -> list[Path]:
 
 
 def _metrics_table(d: Path):
-    """The run's metrics (:func:`physmbrl.runs.directory.read_metrics_table`); an unreadable file
+    """The run's metrics (:func:`physmbrl.runs.metrics.read_metrics_table`); an unreadable file
     (permissions) raises MetricsError too, so it is one warning like a garbled one."""
-    from ..runs.directory import read_metrics_table
+    from ..runs.metrics import read_metrics_table
     try:
         return read_metrics_table(d)
     except OSError as err:
@@ -242,9 +237,11 @@ def average_return(curves: list) -> float:
 
 
 def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute: bool = True,
-               seed: int = 0) -> dict:
-    """Metrics-file values plus (computed or cached) MLE, goal and trajectory error of one run."""
-    rows = _metrics(info.path)
+               seed: int = 0, physics: bool = False) -> dict:
+    """Metrics-file values plus (computed or cached) MLE, goal and trajectory error of one run;
+    with ``physics``, also the robustness table's :data:`PHYSICS_COLUMNS` (:func:`_physics`, from
+    the same loaded checkpoint as the MLE where that is computed, else cached beside it)."""
+    rows = info.rows if info.rows is not None else _metrics(info.path)
     last = rows[-1] if rows else {}
     out = {"steps": _num(last.get("env_steps")), "eval_curve": [_num(r.get("eval_return")) for r in rows],
            "steps_curve": [_num(r.get("env_steps")) for r in rows],
@@ -270,33 +267,54 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
     cached_key = dict(cache.get("key") or {})
     if not has_checkpoint:
         cached_key.pop("mtime", None)
+    want_physics = physics and _has_physics(info)
     # a cached failure is tried again (e.g. a SAC run given its policy.pt since)
     if cached_key == key and not cache.get("error"):
         out.update({k: cache[k] for k in CACHED if k in cache})
+        if want_physics:
+            if isinstance(cache.get("physics"), dict) and set(cache["physics"]) == set(PHYSICS_COLUMNS):
+                out["physics"] = cache["physics"]
+            else:  # a cache written without them (an older physmbrl, or a table without physics)
+                out["physics"] = _physics(info)
+                _write_cache(cache_file, key, out)
         return out
     if not compute or not has_checkpoint:
+        if want_physics:
+            out["physics"] = _physics(info)
         return out
+    loaded = None
     try:
         from ..analysis.finite_time import finite_time_mle
         from ..analysis.policies import load_policy
         lp = load_policy(info.path)
+        loaded = lp.loaded if lp.method.startswith("mbrl") else None  # the checkpoint is read once
         res = finite_time_mle(lp.system, lp.policy, episodes=episodes, seed=seed)
         out["mle"], out["reached"] = [float(x) for x in res.mle], [bool(x) for x in res.reached]
         out["mle_whole_episode"] = [float(x) for x in res.whole_episode]
         if info.method.startswith("mbrl"):
             from ..analysis.imagination import analyze_run
-            loaded = lp.loaded if lp.method.startswith("mbrl") else None  # the checkpoint is read once
             im = analyze_run(info.path, n_starts=n_starts, seed=seed, loaded=loaded)
             out["trajectory_error"], out["energy_error"] = im.trajectory_error, float(np.mean(im.energy_error))
             out["unreliable_starts"] = im.n_unreliable  # left out: the RK2 reference failed there
     except Exception as err:  # noqa: BLE001 - one bad run must not stop the table
         out["error"] = f"{type(err).__name__}: {err}"
+    if want_physics:
+        out["physics"] = _physics(info, loaded)
+    _write_cache(cache_file, key, out)
+    return out
+
+
+def _write_cache(cache_file: Path, key: dict, out: dict) -> None:
+    """``RUN_DIR/analysis/report_cache.json`` of :func:`run_values`' computed values (the physics
+    columns only when all are numbers: a failed measurement is tried again)."""
+    entry = {"key": key, **{k: out[k] for k in CACHED}}
+    if "physics" in out and all(math.isfinite(v) for v in out["physics"].values()):
+        entry["physics"] = out["physics"]
     try:
         cache_file.parent.mkdir(exist_ok=True)
-        cache_file.write_text(json.dumps({"key": key, **{k: out[k] for k in CACHED}}, indent=1))
+        cache_file.write_text(json.dumps(entry, indent=1))
     except OSError:
         pass
-    return out
 
 
 def _system_order(name: str) -> tuple:
@@ -346,15 +364,35 @@ def _longest_budget(finished: list[dict]) -> tuple[list[dict], list[dict]]:
     return [v for v, t in zip(finished, top) if t], [v for v, t in zip(finished, top) if not t]
 
 
+@dataclass
+class Report:
+    """What ``physmbrl report`` writes: Table 1's rows, the robustness table's, and the warnings."""
+
+    rows: list[dict]
+    robustness: list[dict]
+    errors: list[str]
+
+
 def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool | str = True, progress: bool = False,
                 equal_steps: int | None = EQUAL_STEPS):
-    """(rows, errors): one dict per (system, method) with the COLUMNS, plus an ``@ equal_steps``
+    """(rows, errors) of Table 1 alone (:func:`build_report`, without the physics columns)."""
+    r = build_report(sweep_dir, episodes, n_starts, compute, progress, equal_steps, physics=False)
+    return r.rows, r.errors
+
+
+def build_report(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: bool | str = True,
+                 progress: bool = False, equal_steps: int | None = EQUAL_STEPS, physics: bool = True) -> Report:
+    """Table 1 and the robustness table in one pass over the runs: each is discovered, its
+    metrics read and its checkpoint loaded once.
+
+    Table 1's rows: one dict per (system, method) with the COLUMNS, plus an ``@ equal_steps``
     row where the runs went further (module docstring); errors lists runs that failed,
     directories skipped as not runs and duplicate copies of a run (one line each).  ``compute``:
     True analyses every run's checkpoint (cached), False none (metrics and valid caches only),
-    ``"finished"`` only the runs with a DONE marker."""
+    ``"finished"`` only the runs with a DONE marker.  ``physics``: measure the robustness
+    table's physics columns of every Lagrangian run with a checkpoint (cached likewise)."""
     from tqdm import tqdm
-    from ..runs.directory import why_none_usable
+    from ..runs.metrics import why_none_usable
     runs, skipped = discover_runs(sweep_dir)
     if not runs:  # one line, with the reason
         raise FileNotFoundError(f"no run directories (with metrics.csv rows) under {sweep_dir}"
@@ -364,7 +402,7 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
     values = {}
     for info in tqdm(runs, desc="report", unit="run", disable=not progress, leave=False):
         analyse = info.done if compute == "finished" else bool(compute)
-        values[info.path] = (info, run_values(info, episodes, n_starts, analyse))
+        values[info.path] = (info, run_values(info, episodes, n_starts, analyse, physics=physics))
     groups: dict[tuple, list] = {}
     left_out: dict[tuple, int] = {}
     left_out_hours: dict[tuple, float] = {}
@@ -433,7 +471,8 @@ def build_table(sweep_dir, episodes: int = 5, n_starts: int = 10_000, compute: b
         s = by_system.get(r["system"]) if "@" not in r["method"] else None
         r["system_mle"] = float(np.mean(list(s.values()))) if s else float("nan")
         r["system_mle_over"] = "+".join(s) if s else ""  # the methods that system MLE averages
-    return rows, errors
+    robust = _robustness_rows([(info, v.get("physics")) for info, v in values.values()])
+    return Report(rows, robust, errors)
 
 
 def _fmt_seeds(r: dict) -> str:
@@ -527,7 +566,7 @@ def unfinished_rows(sweep_dir, warnings: list[str] | None = None) -> list[dict]:
     ``sweep_dir``; copies a sweep set aside (``seed<k>.incomplete-*``, ``seed<k>.done-*``: not
     training) are left out."""
     from ..runs.directory import DONE
-    from .grid import SET_ASIDE
+    from ..runs.identity import SET_ASIDE
     root = Path(sweep_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"sweep directory not found: {root}")
@@ -589,16 +628,22 @@ ROBUSTNESS_COLUMNS = ["system", "method", "seed", "followable_only", "evaluation
                       "dips", "best_average", "last_average", "heldout_dynamics_error", "wall_time_h", *PHYSICS_COLUMNS]
 
 
-def _physics(info: RunInfo) -> dict:
+def _has_physics(info: RunInfo) -> bool:
+    """A Lagrangian run with a checkpoint: one whose learned M(q) and dV/dq can be measured."""
+    return info.method in ("mbrl-lnn", "mbrl-dlnn") and (info.path / "checkpoint.pt").is_file()
+
+
+def _physics(info: RunInfo, loaded=None) -> dict:
     """The learned M(q) and dV/dq against Pinocchio (:mod:`.physics_check`) of a Lagrangian
-    run with a checkpoint; NaN otherwise."""
+    run with a checkpoint (``loaded``: its :class:`~physmbrl.agents.mbrl.LoadedRun` where the
+    caller holds it, else it is loaded here); NaN otherwise."""
     none = {k: float("nan") for k in PHYSICS_COLUMNS}
-    if info.method not in ("mbrl-lnn", "mbrl-dlnn") or not (info.path / "checkpoint.pt").is_file():
+    if not _has_physics(info):
         return none
     from ..agents.mbrl import load_run
     from ..analysis.physics_check import physics_errors
     try:
-        run = load_run(info.path)
+        run = loaded if loaded is not None else load_run(info.path)
         e = physics_errors(run.dynamics, run.system)
     except Exception:  # noqa: BLE001 - one unreadable run leaves its columns empty; Table 1 says why
         return none
@@ -608,18 +653,25 @@ def _physics(info: RunInfo) -> dict:
 def robustness_rows(sweep_dir, compute: bool = True) -> list[dict]:
     """One row per run: how much it derailed (:func:`physmbrl.experiments.robustness.robustness`),
     beside Table 1; ``followable_only`` from the run's config (the option that acts on it); with
-    ``compute``, the physics of Lagrangian runs against the truth (:func:`_physics`)."""
+    ``compute``, the physics of Lagrangian runs against the truth (:func:`_physics`).  The
+    robustness table alone; ``physmbrl report`` builds both tables in one pass (:func:`build_report`)."""
+    runs, _ = discover_runs(sweep_dir)
+    return _robustness_rows([(info, _physics(info) if compute else None) for info in runs])
+
+
+def _robustness_rows(runs: list[tuple[RunInfo, dict | None]]) -> list[dict]:
+    """The robustness table of runs already discovered, each with its physics columns (None: not measured)."""
     from .robustness import robustness
 
-    runs, _ = discover_runs(sweep_dir)
     rows = []
-    for info in sorted(runs, key=lambda i: (_system_order(i.system), _method_order(i.method), str(i.seed))):
+    for info, physics in sorted(runs, key=lambda r: (_system_order(r[0].system), _method_order(r[0].method),
+                                                      str(r[0].seed))):
         cfg = _read_json(info.path / "config.json") if (info.path / "config.json").is_file() else {}
         hp = cfg.get("hyperparameters", cfg) if isinstance(cfg, dict) else {}
         rows.append({"system": info.system, "method": info.method, "seed": info.seed,
                      "followable_only": bool(hp.get("followable_only", False)) if info.method != "sac" else None,
-                     **robustness(_metrics(info.path)),
-                     **(_physics(info) if compute else {k: float("nan") for k in PHYSICS_COLUMNS})})
+                     **robustness(info.rows if info.rows is not None else _metrics(info.path)),
+                     **(physics or {k: float("nan") for k in PHYSICS_COLUMNS})})
     return rows
 
 

@@ -65,7 +65,7 @@ def export(run_dir: str | os.PathLike, out: str | os.PathLike, name: str | None 
     import torch
 
     from ..agents.mbrl import evaluate, load_run
-    from ..runs.directory import CONFIG, METRICS, read_checkpoint
+    from ..runs import CONFIG, METRICS, read_checkpoint
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -80,7 +80,7 @@ def export(run_dir: str | os.PathLike, out: str | os.PathLike, name: str | None 
     ck = read_checkpoint(run_dir / "checkpoint.pt")
     if not (isinstance(ck, dict) and ck.get("kind") == "mbrl"):
         raise ValueError(f"{run_dir}: only runs of `physmbrl train` (MBRL) can be exported")
-    run = load_run(run_dir)
+    run = load_run(run_dir, checkpoint=ck)  # the checkpoint is read once
     returns = evaluate(run, episodes, seed)
     metrics = (run_dir / METRICS).read_text() if (run_dir / METRICS).is_file() else ""
     record = json.loads((run_dir / CONFIG).read_text()) if (run_dir / CONFIG).is_file() else {}
@@ -114,7 +114,7 @@ def read_artifact(path: str | os.PathLike) -> dict:
     """An artifact, checked; one :class:`ArtifactError` line naming the problem otherwise."""
     import torch
 
-    from ..runs.directory import sha256_text
+    from ..runs.provenance import sha256_text
 
     p = Path(path)
     if not p.is_file():
@@ -236,7 +236,7 @@ def _write_run(art: dict, d: Path, final: Path) -> None:
 
     from ..agents.mbrl import MBRLAgent, MBRLConfig
     from ..agents.mbrl.config import CHECKPOINT_FORMAT
-    from ..runs.directory import CONFIG, DONE, METRICS, URDF_COPY, RunDir, atomic_write_text
+    from ..runs import CONFIG, DONE, METRICS, URDF_COPY, RunDir, atomic_write_text
     from ..physics.system import load_system
     from ..agents.mbrl.agent import seed_for
 

@@ -106,6 +106,21 @@ class RunRecord:
         return _from_other(cls, d)
 
 
+def method_of(path) -> str:
+    """The method a run directory's record names, or ``"unknown"``; never raises (an error
+    message asks it what a directory holds)."""
+    try:
+        return read_run_record(path, missing_ok=True).method
+    except Exception:  # noqa: BLE001 - an unreadable record: say what is certain
+        return UNKNOWN
+
+
+def sac_run_note(run_dir) -> str:
+    """The one phrase for a SAC run met where an MBRL one was expected (a new ``train --out``,
+    ``train --resume``): what it is and the command that continues it."""
+    return f"a SAC run (physmbrl sac): continue it with physmbrl sac --resume {run_dir}"
+
+
 def read_run_record(path, missing_ok: bool = False) -> RunRecord:
     """The :class:`RunRecord` of a run directory (or of the directory of a file in it, e.g.
     its checkpoint.pt), in any format written so far.

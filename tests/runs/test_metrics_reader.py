@@ -1,4 +1,4 @@
-"""The one reader of metrics.csv as results (physmbrl.runs.directory.read_metrics_table), and what
+"""The one reader of metrics.csv as results (physmbrl.runs.metrics.read_metrics_table), and what
 `physmbrl curves` and `physmbrl report --no-compute` make of damaged files.
 
 A run killed while it appends a row leaves the row cut short; a diverged run logs NaN; a file
@@ -20,7 +20,8 @@ from hypothesis import strategies as st
 
 from physmbrl.experiments import table1 as report
 from physmbrl.cli import main
-from physmbrl.runs.directory import MetricsError, RunDir, read_metrics_table
+from physmbrl.runs.directory import RunDir
+from physmbrl.runs.metrics import MetricsError, read_metrics_table
 
 FIELDS = ["episode", "env_steps", "eval_return", "episode_return", "wall_time"]
 

@@ -57,7 +57,7 @@ class MBRLAgent(AgentEnvironment):
     def __init__(self, config: MBRLConfig, system=None):
         from ...env import PhysmbrlEnv
         from ...perf import tune_malloc
-        from ...runs.directory import sha256_text
+        from ...runs.provenance import sha256_text
         from ...physics.system import load_system
         from ...tasks import SwingUpTask
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...runs.directory import CHECKPOINT
+from ...runs.checkpoint import CHECKPOINT
 from .agent import MBRLAgent, seed_for
 from .config import CHECKPOINT_FORMAT, MBRLConfig
 from .networks import Actor, Critic, DeterministicPolicy
@@ -68,14 +68,18 @@ def rk2_miss_warning(row: dict, dt: float, episode: int, share: float = 0.01) ->
 
 def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
           stop_after: int | None = None, episodes: int | None = None, threads: int | None = None,
-          system=None) -> "MBRLAgent":
+          system=None, resume_check=None) -> "MBRLAgent":
     """Run (or continue, with ``resume``) a training run in the run directory ``out``.
 
     With ``resume`` the configuration stored in the checkpoint is used (``config`` is ignored),
     except ``episodes`` and ``threads`` when given.  ``stop_after`` ends this call after that
     many learning episodes (tests use it as a 'kill').  ``system``: the system of a new run,
     already loaded from ``config.urdf`` at ``config.dt`` (else it is loaded here; loading it
-    once warns once about what its URDF says that the simulator ignores).
+    once warns once about what its URDF says that the simulator ignores).  ``resume_check``:
+    called with the checkpoint a resume reads (once, as the run's writer) before anything
+    changes; it raises to refuse the resume (``physmbrl train --resume`` checks its options).
+    Torch's intra-op threads are set here, from the run's ``threads`` (a resume's is only
+    known once its checkpoint is read).
 
     A new run refuses a directory that holds a run or a run's file names
     (:func:`~physmbrl.runs.directory.check_new_run_dir`) before writing anything.  Whatever happens,
@@ -96,7 +100,7 @@ def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, prog
             run.release()
             raise
     try:
-        return _train_locked(run, config, resume, progress, stop_after, episodes, threads, system)
+        return _train_locked(run, config, resume, progress, stop_after, episodes, threads, system, resume_check)
     except BaseException:
         if not resume and not run.checkpoint_path.exists():
             _remove_unstarted(run)
@@ -146,23 +150,27 @@ def _diverged(agent, err, where: str, training: bool = True):
                            f"masses and inertias")
 
 
-def _train_locked(run, config, resume, progress, stop_after, episodes, threads, system=None) -> "MBRLAgent":
+def _train_locked(run, config, resume, progress, stop_after, episodes, threads, system=None,
+                  resume_check=None) -> "MBRLAgent":
     from tqdm import tqdm
 
     from ...errors import SimulationError
-    from ...runs.directory import run_urdf
+    from ...runs.provenance import run_urdf
     from ...runs.record import RunRecord
     from ...physics.system import load_system
 
     out = run.path
     if resume:
         ck = _read_checkpoint(run.checkpoint_path, resume=True)
+        if resume_check is not None:
+            resume_check(ck)
         config = MBRLConfig.from_dict(ck["config"])
         if episodes is not None:
             config.episodes = int(episodes)
         if threads is not None:
             config.threads = int(threads)
-        torch.set_num_threads(int(config.threads))
+    torch.set_num_threads(int(config.threads))  # the one place a training run sets them
+    if resume:
         # the system the run was trained on, even if its URDF file changed since
         system = load_system(run_urdf(out, ck.get("urdf", config.urdf), ck.get("urdf_sha256"), ck.get("urdf_text")),
                              dt=config.dt)
@@ -174,7 +182,6 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads, 
         if agent.episode < config.episodes:  # extended beyond the budget it finished: not done while it trains
             run.clear_done()
     else:
-        torch.set_num_threads(int(config.threads))
         agent = MBRLAgent(config, system=system)
         if config.dt is None:  # the run records the time step it uses (the system's default)
             config.dt = float(agent.system.dt)
@@ -263,11 +270,16 @@ def _read_checkpoint(p: Path, resume: bool = False) -> dict:
         elif "weights_only" in first or "Weights only load failed" in first:
             first = "it holds objects other than tensors and plain data"
         raise ValueError(f"{prefix}{p} is not a readable physmbrl checkpoint ({first})") from None
+    return _checked(ck, p, prefix)
+
+
+def _checked(ck, p: Path, prefix: str = "") -> dict:
+    """``ck`` (read from ``p``) if it is an MBRL checkpoint in the format this version reads."""
     if not isinstance(ck, dict) or ck.get("kind") != "mbrl":
-        from ...runs.record import read_run_record
-        method = read_run_record(p.parent, missing_ok=True).method
-        hint = f" (it is a {method} run" + ("; continue it with `physmbrl sac --resume`)" if method == "sac" else ")")
-        hint = hint if method != "unknown" else ""
+        from ...runs.record import UNKNOWN, method_of, sac_run_note
+        method = method_of(p.parent)
+        hint = (f" (it is {sac_run_note(p.parent)})" if method == "sac" else
+                "" if method == UNKNOWN else f" (it is a {method} run)")
         raise ValueError(f"{prefix}{p} is not an MBRL checkpoint written by `physmbrl train`{hint}")
     if ck.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{p} has checkpoint format {ck.get('format')!r}; this physmbrl reads format "
@@ -293,20 +305,22 @@ class LoadedRun:
     agent: "MBRLAgent | None" = None
 
 
-def load_run(run_dir_or_checkpoint: str | Path, system=None) -> LoadedRun:
+def load_run(run_dir_or_checkpoint: str | Path, system=None, checkpoint: dict | None = None) -> LoadedRun:
     """Rebuild a run's networks and data from its checkpoint.
 
     ``.dynamics(obs, action)`` and ``.reward_model(next_obs)`` are the learned models,
     ``.actor`` the stochastic actor, ``.policy`` the deterministic policy, ``.replay`` the
     replay buffer as numpy arrays (oldest first; keys obs, action, reward, next_obs).
+    ``checkpoint``: its contents where the caller read them already (checked here, not read
+    again).
     """
-    ck = _load_checkpoint_file(run_dir_or_checkpoint)
     where = _checkpoint_path(run_dir_or_checkpoint)
+    ck = _load_checkpoint_file(run_dir_or_checkpoint) if checkpoint is None else _checked(checkpoint, where)
     with _contents_checked(where):
         cfg = MBRLConfig.from_dict(ck["config"])
         cfg.validate()
     if system is None:
-        from ...runs.directory import run_urdf
+        from ...runs.provenance import run_urdf
         from ...physics.system import load_system
         p = Path(run_dir_or_checkpoint)
         run_dir = p if p.is_dir() else p.parent
