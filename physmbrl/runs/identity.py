@@ -39,11 +39,6 @@ class RunId:
     def known(self) -> bool:
         return self.method != UNKNOWN
 
-    @property
-    def key(self) -> str:
-        """``<system>/<method>/seed<k>``: its place in a sweep directory."""
-        return f"{self.system}/{self.method}/seed{self.seed}"
-
 
 def sweep_path(out: str | os.PathLike, system: str, method: str, seed: int) -> Path:
     """The run directory of (system, method, seed) in a sweep directory ``out``."""
