@@ -58,7 +58,8 @@ def main():
     ap.add_argument("--systems", nargs="*", default=None)
     args = ap.parse_args()
 
-    from physmbrl.env import PAPER_SYSTEMS, load_system
+    from physmbrl import paper
+    from physmbrl.physics.system import load_system
     from physmbrl.physics.sim import Simulator
     from physmbrl.physics.symbolic import compile_step
 
@@ -69,7 +70,7 @@ def main():
     print(f"{'system':<10} {'compile s':>9} {'loop pin.aba':>13} {'compiled':>11} {'ratio':>7} "
           f"{'med':>10} {'cpu':>9} {'+jacobians':>11} {'pin batched':>12}")
     ratios = []
-    for name in args.systems or PAPER_SYSTEMS:
+    for name in args.systems or paper.SYSTEMS:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             s = load_system(name)

@@ -34,9 +34,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from physmbrl.env import resolve_urdf  # noqa: E402
+from physmbrl.physics.system import System, resolve_urdf  # noqa: E402
 from physmbrl.models.lnn import LNN  # noqa: E402
-from physmbrl.physics.system import System  # noqa: E402
 
 B, T = 64, 16
 

@@ -39,7 +39,8 @@ def main():
     args = ap.parse_args()
     import gymnasium as gym
 
-    from physmbrl.env import PAPER_SYSTEMS, PhysmbrlEnv, PhysmbrlVectorEnv
+    from physmbrl import paper
+    from physmbrl.env import PhysmbrlEnv, PhysmbrlVectorEnv
 
     g = gym.make("Acrobot-v1").unwrapped
     g.reset(seed=0)
@@ -47,7 +48,7 @@ def main():
     print(f"baseline gymnasium Acrobot-v1 env.step: {base:,.0f} steps/s\n")
     print(f"{'system':<10} {'env.step [steps/s]':>19} {'vs Acrobot-v1':>14} "
           f"{'vector casadi [states/s]':>25} {'/single':>8} {'vector pinocchio [states/s]':>28} {'/single':>8}")
-    for name in PAPER_SYSTEMS:
+    for name in paper.SYSTEMS:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             env = PhysmbrlEnv(name)

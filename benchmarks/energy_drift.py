@@ -11,7 +11,8 @@ import warnings
 
 import numpy as np
 
-from physmbrl.env import PAPER_SYSTEMS, load_system
+from physmbrl import paper
+from physmbrl.physics.system import load_system
 from physmbrl.physics.sim import Simulator, rollout
 
 
@@ -24,7 +25,7 @@ def starts(s):
 
 def main():
     print(f"{'system':<10} {'start':<12} {'drift / max KE':>15} {'max |qdot|':>11}")
-    for name in PAPER_SYSTEMS:
+    for name in paper.SYSTEMS:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             s = load_system(name)

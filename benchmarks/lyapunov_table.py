@@ -30,7 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from physmbrl.analysis.finite_time import finite_time_mle, system_lyapunov  # noqa: E402
-from physmbrl.env import PAPER_SYSTEMS, load_system  # noqa: E402
+from physmbrl import paper  # noqa: E402
+from physmbrl.physics.system import load_system  # noqa: E402
 
 PAPER_MLE = {"reacher": -0.0051, "pendulum": -0.0811, "cartpole": -0.1617, "cart2pole": 0.3241,
              "acrobot": 0.4265, "cart3pole": 0.8099, "acro3bot": 0.6230}
@@ -98,7 +99,7 @@ class EnergySwingUp(torch.nn.Module):
 
 def passive(episodes: int, t_passive: float) -> list[dict]:
     rows = []
-    for name in PAPER_SYSTEMS:
+    for name in paper.SYSTEMS:
         system = load_system(name)
         t0 = time.perf_counter()
         fin = finite_time_mle(system, None, episodes=episodes, seed=0)

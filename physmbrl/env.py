@@ -21,11 +21,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from . import paper
 from .errors import ShapeError
 from .physics.sim import Simulator
-# Loading lives in .system; re-exported so that physmbrl.env.load_system etc. keep working.
-from .physics.system import (PAPER_SYSTEMS, URDF_DIR, System, bundled_systems,  # noqa: F401
-                     example_robot_data_dir, load_system, resolve_urdf)
+from .physics.system import System, bundled_systems, load_system
 from .tasks import SwingUpTask
 
 BACKENDS = ("auto", "casadi", "pinocchio")
@@ -301,7 +300,7 @@ def gym_id(name: str) -> str:
 def gym_ids() -> dict[str, str]:
     """Every bundled system's gymnasium id, mapped to the system's name (the paper's seven
     first, in its order, then the damped variants)."""
-    names = [*PAPER_SYSTEMS, *(n for n in bundled_systems() if n not in PAPER_SYSTEMS)]
+    names = [*paper.SYSTEMS, *(n for n in bundled_systems() if n not in paper.SYSTEMS)]
     return {gym_id(name): name for name in names}
 
 

@@ -434,7 +434,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from physmbrl.env import load_system
+from physmbrl.physics.system import load_system
 from physmbrl.models import make_dynamics_model
 from physmbrl.physics.sim import Simulator, rollout
 from physmbrl.tasks import SwingUpTask

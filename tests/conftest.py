@@ -6,8 +6,8 @@ import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from physmbrl.env import PAPER_SYSTEMS, URDF_DIR, example_robot_data_dir  # noqa: E402
-from physmbrl.physics.system import System  # noqa: E402
+from physmbrl import paper  # noqa: E402
+from physmbrl.physics.system import URDF_DIR, System, example_robot_data_dir  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -23,7 +23,7 @@ def erd_double_pendulum_continuous() -> str:
 def load(name: str) -> System:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return System(URDF_DIR / f"{name}.urdf" if name in PAPER_SYSTEMS else name)
+        return System(URDF_DIR / f"{name}.urdf" if name in paper.SYSTEMS else name)
 
 
 @pytest.fixture

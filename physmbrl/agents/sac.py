@@ -610,7 +610,8 @@ class SACRun:
         from stable_baselines3.common.monitor import Monitor
         from stable_baselines3.common.vec_env import DummyVecEnv
 
-        from ..env import PhysmbrlEnv, load_system
+        from ..env import PhysmbrlEnv
+        from ..physics.system import load_system
         from ..runs.directory import run_urdf
 
         urdf = self.urdf

@@ -14,7 +14,7 @@ Angles.  Revolute coordinates are kept in [-pi, pi) by :func:`wrap_angle`, the o
 wrap of the package (the simulator after each step, the analysis on its trajectories).
 
 Loading.  :func:`load_system` takes a System, a path to a URDF, or the name of one of the
-paper's systems in ``urdf/`` (:data:`PAPER_SYSTEMS`, see README.md, Systems).
+paper's systems in ``urdf/`` (:data:`physmbrl.paper.SYSTEMS`, see README.md, Systems).
 
 Checked at load (:class:`~physmbrl.errors.PhysicsError`, naming the link, joint or attribute
 and the value; the XML checks are :mod:`physmbrl.physics.urdf`'s).  Every link's ``<inertial>`` is read from the XML itself, because urdfdom
@@ -52,7 +52,6 @@ import pinocchio as pin
 
 from ..errors import PhysicsError, ShapeError, UnsupportedJointError, URDFError
 from .friction import DEFAULT_COULOMB_SMOOTHING, JointFriction
-from ..paper import SYSTEMS as PAPER_SYSTEMS  # noqa: F401 (re-exported; the paper's facts live in physmbrl.paper)
 from .urdf import (SUPPORTED_JOINTS, check_inertials, check_joint_dynamics,
                        check_joints, moving_ancestors, read_urdf_xml)
 

@@ -19,10 +19,9 @@ system from whichever keys its config.json happens to have.
      ...}                                # agent-specific facts (``extra``), e.g. SAC's "dt",
                                          # "episodes", "resumes"
 
-For one release the writer also puts in the keys the previous version wrote (see
-:func:`_legacy_keys`), so that the previous version's readers, ``physmbrl sac --resume`` of an
-older install and scripts reading ``config["sac"]`` or ``config["model"]`` keep working on
-new runs.
+Run directories written before may also carry, beside ``record_format`` 1, copies of the
+hyperparameters under the previous version's keys (see :func:`_legacy_keys`); the reader drops
+them, so they never show up in ``extra``.  Nothing writes them any more.
 
 :func:`read_run_record` also reads the formats the previous version wrote (runs committed
 under ``benchmarks/results`` have them):
@@ -88,8 +87,7 @@ class RunRecord:
     def to_json(self) -> dict:
         own = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "extra"}
         own = {k: v for k, v in own.items() if v is not None or k == "seed"}
-        # the record's own fields win over extras, extras over the compatibility copies
-        return {**_legacy_keys(self), **self.extra, **own, "record_format": RECORD_FORMAT}
+        return {**self.extra, **own, "record_format": RECORD_FORMAT}  # the record's own fields win over extras
 
     @classmethod
     def from_json(cls, d: dict) -> "RunRecord":
@@ -132,7 +130,8 @@ _META = ("physmbrl_version", "argv", "created")
 
 
 def _legacy_keys(r: RunRecord) -> dict:
-    """The keys the previous version wrote for this kind of run (written for one release)."""
+    """The copies of ``r``'s hyperparameters under the previous version's keys, which config.json
+    files written before carry beside ``record_format`` 1: read, never written."""
     if r.method == "sac":
         return {"algorithm": "stable_baselines3.SAC", "sac": dict(r.hyperparameters)}
     if r.method.startswith("mbrl-"):

@@ -13,11 +13,12 @@ import pytest
 import torch
 
 from physmbrl.agents.sac import SACConfig, SACRun, random_policy_return
-from physmbrl.env import PAPER_SYSTEMS, PhysmbrlEnv
+from physmbrl import paper
+from physmbrl.env import PhysmbrlEnv
 from physmbrl.runs.directory import RunDir
 
 
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+@pytest.mark.parametrize("name", paper.SYSTEMS)
 def test_sb3_check_env(name):
     from stable_baselines3.common.env_checker import check_env
 

@@ -16,9 +16,8 @@ import torch
 from physmbrl.analysis import imagination as im
 from physmbrl.experiments import table1 as rp
 from physmbrl.cli import main
-from physmbrl.env import resolve_urdf
+from physmbrl.physics.system import System, resolve_urdf
 from physmbrl.physics.symbolic import compile_step
-from physmbrl.physics.system import System
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)

@@ -12,7 +12,7 @@ import torch
 
 from physmbrl.analysis import finite_time as F
 from physmbrl.analysis import variational as L
-from physmbrl.env import load_system
+from physmbrl.physics.system import load_system
 from physmbrl.physics.sim import Simulator
 from physmbrl.tasks import SwingUpTask
 

@@ -13,11 +13,10 @@ import torch
 
 from physmbrl.analysis.trajectory_check import (REFERENCE_RTOL, UnreliableReferenceWarning, compare_trajectories,
                                                 energy_balance_error, rk2_step_misses)
-from physmbrl.env import URDF_DIR
+from physmbrl.physics.system import URDF_DIR, System
 from physmbrl.errors import ShapeError
 from physmbrl.physics.sim import Simulator
 from physmbrl.physics.symbolic import compile_step
-from physmbrl.physics.system import System
 from physmbrl.tasks import SwingUpTask
 
 torch.set_num_threads(1)

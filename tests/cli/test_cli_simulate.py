@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from physmbrl.paper import SYSTEMS as PAPER_SYSTEMS
+from physmbrl import paper
 
 PHYSMBRL = [sys.executable, "-m", "physmbrl.cli"]
 ROOT = Path(__file__).resolve().parents[2]
@@ -122,7 +122,7 @@ def test_unreliable_integration_from_stiff_friction_names_the_joint_and_the_stab
     assert f"dt below about {2.785 / 500:.2g} s; use a smaller --dt or a larger --coulomb-smoothing" in line
 
 
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+@pytest.mark.parametrize("name", paper.SYSTEMS)
 def test_default_runs_give_no_energy_warning(name):
     p = run("simulate", name)
     assert p.returncode == 0 and p.stderr == "", p.stderr

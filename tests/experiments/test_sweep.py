@@ -239,7 +239,7 @@ def test_sweep_killed_midway_then_rerun_completes_without_repeating(tmp_path):
         assert [r["episode"] for r in rows] == list(range(1, n + 1)), (key, [r["episode"] for r in rows])
         assert [r["env_steps"] for r in rows] == [1000 * e for e in range(1, n + 1)]
         cfg = rd.read_config()
-        assert cfg["physmbrl_version"] and cfg["seed" if key[1] == "fake" else "sac"] is not None
+        assert cfg["physmbrl_version"] and cfg["seed" if key[1] == "fake" else "hyperparameters"] is not None
         starts = (d / "sweep.log").read_text().count("\n=== 20")
         if key in done_before:
             assert (d / "DONE").read_text() == done_before[key], f"{key} was run again"
@@ -370,7 +370,7 @@ def test_sweep_runs_the_real_train_command(tmp_path):
     assert res.returncode == 0, res.stdout + res.stderr
     for m in ("mbrl-lnn", "mbrl-dnn"):
         rd = RunDir(tmp_path / "pendulum" / m / "seed0")
-        assert rd.done and rd.read_config()["model"] == m.split("-")[1]
+        assert rd.done and rd.read_config()["hyperparameters"]["model"] == m.split("-")[1]
         assert rd.read_metrics()[-1]["env_steps"] == 2000
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0 and res.stdout.count("skipped (done)") == 2, res.stdout

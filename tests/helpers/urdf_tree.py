@@ -71,12 +71,12 @@ def load_test_system(name: str):
     import warnings
     from pathlib import Path
 
-    from physmbrl.env import PAPER_SYSTEMS, URDF_DIR, example_robot_data_dir
-    from physmbrl.physics.system import System
+    from physmbrl import paper
+    from physmbrl.physics.system import URDF_DIR, System, example_robot_data_dir
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # erd's URDF has position limits, which physmbrl ignores
-        if name in PAPER_SYSTEMS:
+        if name in paper.SYSTEMS:
             return System(URDF_DIR / f"{name}.urdf")
         if name == "random_tree":
             return System(write_tree_urdf(Path(tempfile.mkdtemp()) / "tree.urdf"))

@@ -107,7 +107,7 @@ def test_native_kernel_builds_where_a_compiler_exists():
 NO_COMPILER_SCRIPT = r"""
 import json, sys, warnings
 import numpy as np, torch
-from physmbrl.env import load_system
+from physmbrl.physics.system import load_system
 from physmbrl.errors import CompilationError
 from physmbrl.models.lnn import LNN
 from physmbrl.tasks import SwingUpTask

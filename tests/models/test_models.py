@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from physmbrl.env import load_system
+from physmbrl.physics.system import load_system
 from physmbrl.models import DNN, RewardModel, make_dynamics_model, observation_dim
 from physmbrl.models.mlp import is_relu_mlp, mlp, relu_mlp_l1_backward
 

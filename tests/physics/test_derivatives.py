@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 from physmbrl.physics.derivatives import butcher_tableau, dynamics_jacobians, step_jacobians
-from physmbrl.env import PAPER_SYSTEMS
+from physmbrl import paper
 from physmbrl.errors import ShapeError
 from physmbrl.physics.sim import Simulator
 from physmbrl.physics.symbolic import compile_step
 from urdf_tree import EXTRA_SYSTEMS, load_test_system
 
 EXTRA = EXTRA_SYSTEMS
-ALL = list(PAPER_SYSTEMS) + EXTRA
+ALL = list(paper.SYSTEMS) + EXTRA
 EPS = 1e-6  # central-difference step: truncation ~EPS^2, rounding ~1e-16/EPS
 
 

@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from physmbrl.env import PAPER_SYSTEMS, URDF_DIR, PhysmbrlEnv, PhysmbrlVectorEnv, example_robot_data_dir
+from physmbrl import paper
+from physmbrl.env import PhysmbrlEnv, PhysmbrlVectorEnv
 from physmbrl.errors import PhysicsError, UnsupportedJointError, URDFError
 from physmbrl.physics.sim import Simulator
-from physmbrl.physics.system import System, bundled_systems, load_system
+from physmbrl.physics.system import URDF_DIR, System, bundled_systems, example_robot_data_dir, load_system
 
 PENDULUM = (URDF_DIR / "pendulum.urdf").read_text()
 INERTIAL_ORIGIN = '<origin xyz="0 0 1.0" rpy="0 0 0"/>\n      <mass'
@@ -175,7 +176,7 @@ def test_massless_links_that_keep_the_mass_matrix_definite_load(tmp_path):
 def test_shipped_urdfs_load_without_warnings():
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the paper's +-pi ranges and +-100 m rails are not warned about
-        for name in PAPER_SYSTEMS:
+        for name in paper.SYSTEMS:
             System(URDF_DIR / f"{name}.urdf")
 
 
@@ -309,7 +310,7 @@ def test_unknown_system_name_lists_the_bundled_systems():
     msg = str(err.value)
     assert msg.startswith("URDF file not found: acroboot, and no bundled system has that name "
                           "(did you mean 'acrobot'?); bundled systems: acro3bot, acrobot, "), msg
-    assert set(PAPER_SYSTEMS) <= set(bundled_systems()) and "pendulum_damped" in bundled_systems()
+    assert set(paper.SYSTEMS) <= set(bundled_systems()) and "pendulum_damped" in bundled_systems()
     assert msg.endswith(", ".join(bundled_systems())) and "\n" not in msg
     assert load_system("acrobot").name == "acrobot"  # every listed name resolves
     for name in bundled_systems():

@@ -12,7 +12,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from physmbrl.env import PAPER_SYSTEMS
+from physmbrl import paper
 from physmbrl.errors import CompilerNotFoundError, ShapeError, UnsupportedJointError
 from physmbrl.physics.sim import Simulator
 from physmbrl.physics.symbolic import (CompilerWarning, aba, compile_step, dynamics_function,
@@ -45,7 +45,7 @@ def compiled_acrobot(cache):
     return s, {i: compile_step(s, i, compile=True, cache=cache) for i in ("rk2", "rk4")}
 
 
-@pytest.mark.parametrize("name", list(PAPER_SYSTEMS) + EXTRA)
+@pytest.mark.parametrize("name", list(paper.SYSTEMS) + EXTRA)
 def test_casadi_dynamics_equal_pin_aba_at_1000_states(name):
     s = load(name)
     rng = np.random.default_rng(0)
@@ -62,7 +62,7 @@ def test_casadi_dynamics_equal_pin_aba_at_1000_states(name):
 
 
 @pytest.mark.parametrize("integrator", ["rk2", "rk4"])
-@pytest.mark.parametrize("name", list(PAPER_SYSTEMS) + EXTRA)
+@pytest.mark.parametrize("name", list(paper.SYSTEMS) + EXTRA)
 def test_step_expression_equals_simulator(name, integrator):
     """The CasADi RK step is the simulator's step (unwrapped) on pin.aba."""
     s = load(name)

@@ -11,7 +11,7 @@ import pytest
 import scipy.linalg
 
 from conftest import load
-from physmbrl.env import PAPER_SYSTEMS
+from physmbrl import paper
 from physmbrl.errors import UnsupportedJointError, URDFError
 from physmbrl.physics.sim import Simulator, rollout
 from physmbrl.physics.system import URDF_DIR, System, load_system
@@ -247,7 +247,7 @@ def _horizontal_release(s):
     return q, (np.ones(s.n) if s.gravity == 0 else np.zeros(s.n))
 
 
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+@pytest.mark.parametrize("name", paper.SYSTEMS)
 def test_energy_conserved_in_passive_runs(name, rng):
     s = load(name)
     sim = Simulator(s)
@@ -272,7 +272,7 @@ def _energy_residuals(s, q, v, torques, refinements):
     return out
 
 
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+@pytest.mark.parametrize("name", paper.SYSTEMS)
 def test_energy_balance_of_driven_runs(name, rng):
     """Random actions for 2 s from the task's start: E(t) - E(0) = W(t) within RK4's error,
     i.e. the residual is small against the work done and shrinks ~16x each time dt halves."""
@@ -295,7 +295,7 @@ def test_energy_errors_of_violent_runs_are_rk4_truncation(name, rng):
         assert r1 / r2 > 10 and r2 / r4 > 10, (r1, r2, r4)
 
 
-@pytest.mark.parametrize("name", list(PAPER_SYSTEMS) + ["erd"])
+@pytest.mark.parametrize("name", list(paper.SYSTEMS) + ["erd"])
 def test_mass_matrix_spd(name, rng, erd_double_pendulum):
     s = load(erd_double_pendulum if name == "erd" else name)
     for _ in range(100):

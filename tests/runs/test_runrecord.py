@@ -89,7 +89,7 @@ def test_mbrl_record_call_reads_like_the_previous_mbrl_format(tmp_path):
     assert (new.method, new.system, new.seed, new.dtype) == ("mbrl-lnn", "acrobot", 7, "float32")
     assert {**vars(old), "created": None, "argv": None} == {**vars(new), "created": None, "argv": None}
     assert MBRLConfig.from_dict(new.hyperparameters) == config
-    assert rd.read_config()["model"] == "lnn"  # the previous key, kept for one release
+    assert "model" not in rd.read_config() and rd.read_config()["hyperparameters"]["model"] == "lnn"
 
 
 def test_previous_formats_fields(tmp_path):
@@ -121,13 +121,30 @@ def test_committed_runs_read(d):
     assert rec.system in paper.SYSTEMS and rec.urdf.endswith(f"{rec.system}.urdf") and rec.hyperparameters
 
 
-def test_new_files_keep_the_previous_keys_for_one_release(tmp_path):
+RECORD_KEYS = {"method", "system", "urdf", "seed", "dtype", "physmbrl_version", "hyperparameters", "argv", "created",
+               "record_format"}
+
+
+def test_new_files_write_no_previous_keys(tmp_path):
+    """config.json holds the record's fields and extras only (before: also the previous
+    version's "algorithm", the flat MBRL hyperparameters and SAC's "sac" copy)."""
     RunDir(tmp_path / "m", tensorboard=False).write_record(_new_mbrl_record())
     RunDir(tmp_path / "s", tensorboard=False).write_record(_new_sac_record())
     m = json.loads((tmp_path / "m" / "config.json").read_text())
     s = json.loads((tmp_path / "s" / "config.json").read_text())
-    assert {k: v for k, v in OLD_MBRL.items() if k != "argv"}.items() <= m.items()
-    assert OLD_SAC.items() <= {**s, "argv": ARGV}.items()
+    assert set(m) == RECORD_KEYS and m["hyperparameters"]["model"] == "dnn"
+    assert set(s) == RECORD_KEYS | set(SAC_EXTRA) and s["hyperparameters"] == SAC_HP
+
+
+@pytest.mark.parametrize("new, previous", [(_new_mbrl_record, lambda hp: {"algorithm": "mbrl", **hp}),
+                                           (_new_sac_record, lambda hp: {"algorithm": "stable_baselines3.SAC",
+                                                                         "sac": dict(hp)})])
+def test_record_files_with_the_previous_keys_still_read(tmp_path, new, previous):
+    """Run directories written before carry the previous keys beside record_format 1: they read
+    to the same record, the copies not in ``extra``."""
+    rec = new()
+    _write_raw(tmp_path, {**previous(rec.hyperparameters), **rec.to_json()})
+    assert read_run_record(tmp_path) == rec and set(read_run_record(tmp_path).extra) == set(rec.extra)
 
 
 def test_missing_or_broken_record(tmp_path):
@@ -230,15 +247,15 @@ def test_sac_resume_upgrades_a_previous_format_record(sac_run, tmp_path):
     assert rec.extra["resumes"][-1]["episode"] == 1 and rec.extra["resumed_from_episode"] == 0
     assert (rec.argv, rec.created) == (ARGV, CREATED)  # the original command line stays
     raw = json.loads((d / "config.json").read_text())
-    assert raw["sac"]["steps"] == 2000 and raw["record_format"] == 1
+    assert raw["hyperparameters"]["steps"] == 2000 and raw["record_format"] == 1 and "sac" not in raw
 
 
 # -- the paper's facts ---------------------------------------------------------------------------
 def test_paper_facts_have_one_home():
-    from physmbrl import env
+    from physmbrl.env import gym_ids
     from physmbrl.experiments import grid as sweep, learning_curves as curves
     from physmbrl.experiments import table1 as report
-    assert tuple(env.PAPER_SYSTEMS) == paper.SYSTEMS == tuple(curves.SYSTEM_ORDER) == tuple(paper.RETURNS)
+    assert tuple(gym_ids().values())[:7] == paper.SYSTEMS == tuple(curves.SYSTEM_ORDER) == tuple(paper.RETURNS)
     assert curves.PAPER_RETURNS is paper.RETURNS and tuple(report.METHOD_ORDER) == paper.METHODS
     assert sweep.paper_steps("mbrl-lnn", "pendulum") == 125_000 and sweep.paper_steps("sac", "acrobot") == 10_000_000
     assert sweep.paper_steps("mbrl-dnn", "my_robot") == 2_000_000 and sweep.paper_steps("fake", "pendulum") == 1_000_000

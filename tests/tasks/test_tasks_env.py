@@ -16,8 +16,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from conftest import load
-from physmbrl.env import (BACKGROUND, JOINT_COLOUR, LINK_COLOUR, PAPER_SYSTEMS, RAIL_COLOUR, FrameRenderer,
-                          PhysmbrlEnv, PhysmbrlVectorEnv, gym_ids, register_paper_envs)
+from physmbrl import paper
+from physmbrl.env import (BACKGROUND, JOINT_COLOUR, LINK_COLOUR, RAIL_COLOUR, FrameRenderer, PhysmbrlEnv,
+                          PhysmbrlVectorEnv, gym_ids, register_paper_envs)
 from physmbrl.physics.system import bundled_systems
 from physmbrl.errors import ShapeError
 from physmbrl.tasks import SwingUpTask, tolerance
@@ -36,7 +37,7 @@ def test_tolerance_is_dm_control_gaussian():
     assert tolerance(10.0, 20.0) == pytest.approx(0.1 ** 0.25)  # exp(-(x*s)^2/2), s = sqrt(-2 ln 0.1)
 
 
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+@pytest.mark.parametrize("name", paper.SYSTEMS)
 def test_observation_sizes(name):
     t = task(name)
     assert t.obs_dim == OBS_SIZES[name]
@@ -60,14 +61,14 @@ def test_cart3pole_observation_layout():
     np.testing.assert_allclose(t.observation(q, v), expect)
 
 
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+@pytest.mark.parametrize("name", paper.SYSTEMS)
 def test_upright_at_rest_is_reward_one(name):
     t = task(name)
     n = t.system.n
     assert t.reward(np.zeros(n), np.zeros(n)) == pytest.approx(1.0)
 
 
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+@pytest.mark.parametrize("name", paper.SYSTEMS)
 def test_hanging_is_reward_zero(name):
     t = task(name)
     q = np.zeros(t.system.n)
@@ -108,7 +109,7 @@ def test_reward_batched_equals_single(rng):
     np.testing.assert_allclose(batch, [t.reward(q, v) for q, v in zip(Q, V)])
 
 
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+@pytest.mark.parametrize("name", paper.SYSTEMS)
 def test_initial_state_statistics(name):
     t = task(name)
     rng = np.random.default_rng(0)
@@ -217,7 +218,7 @@ def test_gym_ids_name_every_bundled_system():
     """The ids kept from before (name.capitalize()) for the paper's seven; CamelCase for the
     damped variants."""
     ids = gym_ids()
-    assert list(ids)[:7] == [f"physmbrl/{n.capitalize()}-v0" for n in PAPER_SYSTEMS]
+    assert list(ids)[:7] == [f"physmbrl/{n.capitalize()}-v0" for n in paper.SYSTEMS]
     assert sorted(ids.values()) == bundled_systems()
     assert ids["physmbrl/PendulumDamped-v0"] == "pendulum_damped"
     assert ids["physmbrl/Cart3pole-v0"] == "cart3pole"
@@ -350,7 +351,7 @@ def test_renderer_view_holds_the_whole_chain_and_rail():
             assert (px >= 0).all() and (px[:, 0] < r.width).all() and (px[:, 1] < r.height).all()
 
 
-@pytest.mark.parametrize("name", PAPER_SYSTEMS)
+@pytest.mark.parametrize("name", paper.SYSTEMS)
 def test_single_state_fast_path_equals_vectorised(name, rng):
     t = task(name)
     for _ in range(50):

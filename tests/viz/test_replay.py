@@ -16,7 +16,7 @@ import pytest
 
 from physmbrl.cli import main
 from physmbrl.commands.simulate import simulate
-from physmbrl.env import load_system
+from physmbrl.physics.system import load_system
 from physmbrl.tasks import SwingUpTask
 from physmbrl.viz import (ReplayScene, ghost_starts, imagine_segments, replay_scene, rollout_errors,
                           simulator_step_fn, start_server)
@@ -488,7 +488,7 @@ def test_replay_of_a_urdf_with_package_meshes():
     """example-robot-data's double pendulum: STL meshes behind package:// URIs are embedded."""
     import warnings
 
-    from physmbrl.env import example_robot_data_dir
+    from physmbrl.physics.system import example_robot_data_dir
     try:
         urdf = example_robot_data_dir() / "double_pendulum_description" / "urdf" / "double_pendulum.urdf"
     except FileNotFoundError as err:
