@@ -1,5 +1,5 @@
 """The DLNN's learning episode with its dissipation in the native kernel, against the composed
-fallback (every RK2 step under autograd, ``compiled_dissipation = False``) and the plain LNN, in
+fallback (every RK2 step under autograd, ``accelerator.whole_step = False``) and the plain LNN, in
 one process, interleaved.
 
 Each agent runs the real training loop's calls (``learn_model`` in native chunks,
@@ -43,7 +43,7 @@ def main() -> None:
     for name, model in (("dlnn native", "dlnn"), ("dlnn composed", "dlnn"), ("lnn", "lnn")):
         ag = MBRLAgent(MBRLConfig(urdf=args.system, model=model, dtype=args.dtype, random_episodes=2, seed=0))
         if name == "dlnn composed":
-            ag.dynamics.compiled_dissipation = False
+            ag.dynamics.accelerator.whole_step = False
         ag.collect_random()
         ag.learn_model(5)  # the optimiser's state, so that the native chunks apply
         agents[name] = ag

@@ -1,8 +1,9 @@
 """Time the LNN dynamics model at the paper's hyperparameters (batch 64, float64, 1 thread).
 
 Two workloads, each for the native kernel (the fast path in C++,
-``physmbrl/backends/native/kernel.cpp``, the default), the fast path in pure torch
-(closed-form forward-mode derivatives, hand-written backward; ``kernel="torch"``), a
+``physmbrl/backends/native/kernel.cpp``, installed by ``physmbrl.backends.accelerate``; what the
+agent's default backend runs), the fast path in pure torch (closed-form forward-mode
+derivatives, hand-written backward; the model as built), a
 paper-style path (reverse-mode ``jacrev`` Jacobians, as the
 paper's published code) and the generic path (``torch.func.jvp`` on the same networks),
 measured in the same run:
@@ -35,6 +36,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from physmbrl.physics.system import System, resolve_urdf  # noqa: E402
+from physmbrl.backends import accelerate  # noqa: E402
 from physmbrl.models.lnn import LNN  # noqa: E402
 
 B, T = 64, 16
@@ -124,14 +126,16 @@ def main(argv=None) -> None:
           f"{'rollout16 ms (wall/cpu)':>24} {'LNN part of episode s':>22}")
     for name in args.systems:
         system = System(resolve_urdf(name))
-        paths = [("native", dict(derivatives="fast", kernel="native"), args.reps),
-                 ("fast", dict(derivatives="fast", kernel="torch"), args.reps),
+        paths = [("native", dict(derivatives="fast"), args.reps),
+                 ("fast", dict(derivatives="fast"), args.reps),
                  ("paper", dict(derivatives="generic"), args.generic_reps),
                  ("generic", dict(derivatives="generic"), args.generic_reps)]
         rows = []
         for label, kw, reps in paths:
             torch.manual_seed(0)
             model = (PaperStyleLNN if label == "paper" else LNN)(system, **kw)
+            if label == "native":
+                accelerate(model, "native", required=True)
             mb, ro = workloads(model, system)
             mw, mc = timeit(mb, reps)
             rw, rc = timeit(ro, max(3, reps // 16), warmup=1)

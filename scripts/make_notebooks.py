@@ -434,6 +434,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from physmbrl.backends import accelerate
 from physmbrl.physics.system import load_system
 from physmbrl.models import make_dynamics_model
 from physmbrl.physics.sim import Simulator, rollout
@@ -463,7 +464,7 @@ def learned_models(name):
             models["DLNN"], how["DLNN"] = run.dynamics, f"run {RUNS[name]}"
             continue
         torch.manual_seed(SEED)
-        model = make_dynamics_model(kind, system)
+        model = accelerate(make_dynamics_model(kind, system))  # the native backend's forward where it builds
         losses = fit(model, data, B["steps"], B["batch"], B["lr"], system.dt, SEED)
         models[kind.upper()] = model
         how[kind.upper()] = f"fitted here: {B['steps']} steps, final loss {np.mean(losses[-20:]):.3g}"

@@ -11,10 +11,16 @@ of model-learning or behaviour-learning batches::
     losses, ok = run(S0, EPS)
 
 - :mod:`.torch` (:class:`~.torch.TorchBackend`): the reference, one ``agent.model_step`` /
-  ``agent.behaviour_step`` per batch, plain autograd, the LNN on its pure-torch kernel.
+  ``agent.behaviour_step`` per batch, plain autograd, the LNN on its own pure-torch code.
 - :mod:`.native` (:class:`~.native.NativeBackend`): the C++ kernel, the same numbers (the tests
   compare the two to 1e-12 in float64): closed-form gradients, whole rollouts as one autograd
   node, whole chunks of batches in one call.
+
+The models are plain torch and know nothing of either.  A backend gives a model its fast
+forward through :func:`accelerate` (the model's one hook, ``model.accelerator``): the agent's
+backend does so for the agent's dynamics model, so every loaded run (analysis, evaluation,
+imagination over thousands of starts) predicts on the kernel where it trained on it; call it
+yourself on a model you build (``accelerate(LNN(system))``).
 
 ``"native"`` (the config's default) is the native backend where the kernel builds, else the torch
 backend with one warning (:func:`resolve`); the agent records the one it uses in its config.  So
@@ -36,6 +42,27 @@ def resolve(name: str) -> str:
     from .native.build import load_extension
 
     return "native" if load_extension() is not None else "torch"
+
+
+def accelerate(model, backend: str = "native", required: bool = False):
+    """Give ``model`` the fast forward of ``backend`` and return it: ``"native"`` installs the
+    kernel's acceleration and step on an LNN or DLNN with the standard networks and at most 16
+    joints (:class:`.native.accelerator.LNNAccelerator`; where the kernel does not build, nothing,
+    after one warning, or with ``required`` :class:`~physmbrl.errors.CompilationError`);
+    ``"torch"`` removes it (the model's own torch code).  The same numbers either way; a model
+    without the hook (the DNN, whose fast paths are the backend's learning calls) is untouched."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if not hasattr(model, "accelerator"):
+        return model
+    model.accelerator = None
+    if backend == "native":
+        from .native.accelerator import LNNAccelerator, applies
+        from .native.build import load_extension
+
+        if applies(model) and load_extension(required=required) is not None:
+            model.accelerator = LNNAccelerator()
+    return model
 
 
 def make_backend(name: str, agent):

@@ -1,9 +1,9 @@
 """The torch backend: the reference path, one plain-autograd step of the agent per batch.
 
 Each batch is ``agent.model_step`` or ``agent.behaviour_step``, the paper's losses in plain
-torch (autograd, ``AdamW.step()``); the LNN runs on its pure-torch kernel
-(:mod:`physmbrl.models.lnn.torch_kernel`), so no compiled code runs at all.  The native backend
-computes the same numbers faster, and the tests compare it with this one.
+torch (autograd, ``AdamW.step()``); the LNN runs its own pure-torch fast path
+(:mod:`physmbrl.models.lnn.fast`: no accelerator installed), so no compiled code runs at all.
+The native backend computes the same numbers faster, and the tests compare it with this one.
 """
 
 from __future__ import annotations
@@ -37,9 +37,8 @@ class TorchBackend:
 
     def __init__(self, agent):
         self.agent = agent
-        if hasattr(agent.dynamics, "compiled_kernel"):  # an LNN: its pure-torch kernel
-            agent.dynamics.kernel = "torch"
-            agent.dynamics.__dict__.pop("_compiled", None)
+        from . import accelerate
+        accelerate(agent.dynamics, "torch")  # an LNN's own torch code
 
     def model_learning(self):
         """``run(O, A, R, O1) -> (losses (k, 2), ok (k,))``: k model batches, one per row."""

@@ -12,8 +12,8 @@ through its cosine and sine, so the observation is continuous across the wrap at
 
 Code that maps states to observations or back (the task and so the environments, the
 Lyapunov analysis, the trajectory check, the learned models) uses
-:class:`ObservationCodec`; the native LNN kernel takes :attr:`~ObservationCodec.prismatic`
-and :attr:`~ObservationCodec.revolute` as its layout.  The floating-point operations and
+:class:`ObservationCodec`, whose :attr:`~ObservationCodec.prismatic` and
+:attr:`~ObservationCodec.revolute` are the layout.  The floating-point operations and
 their order are part of the contract (a run repeated gives the same observations to the
 last bit); numpy and torch agree to rounding (their cos, sin and atan2 may differ in the
 last bit).

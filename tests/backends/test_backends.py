@@ -65,7 +65,7 @@ def test_the_config_records_the_backend_it_resolved_to():
     assert ag.cfg.backend == ag.backend.name == expected
     assert ag.state_dict()["config"]["backend"] == expected
     torch_ag = MBRLAgent(MBRLConfig(urdf="pendulum", model="lnn", backend="torch", **SMALL))
-    assert torch_ag.backend.name == "torch" and torch_ag.dynamics.compiled_kernel() is None  # no compiled code
+    assert torch_ag.backend.name == "torch" and torch_ag.dynamics.accelerator is None  # no compiled code
     assert type(make_backend("torch", torch_ag)).__name__ == "TorchBackend"
 
 
@@ -97,3 +97,51 @@ def test_train_cli_refuses_an_unknown_backend_in_one_line(tmp_path):
     assert r.stderr.strip().splitlines()[-1] == (
         "physmbrl train: error: --backend must be one of native, torch, got 'cuda'")
     assert not (tmp_path / "run").exists()
+
+
+# -- the model's fast forward, installed by the backend -------------------------------------------
+def test_accelerate_installs_and_removes_the_native_forward_and_leaves_other_models_alone():
+    """An LNN is plain torch until ``accelerate``; then its step is one native node with the same
+    numbers; ``"torch"`` removes it; a DNN has no hook and is returned as it is."""
+    import copy
+    import pickle
+
+    from physmbrl.backends import accelerate
+    from physmbrl.models import DNN
+    from physmbrl.models.lnn import LNN
+    from physmbrl.physics.system import load_system
+    need_native()
+    s = load_system("acrobot")
+    torch.manual_seed(0)
+    plain = LNN(s, hidden=(8,))
+    obs, act = torch.randn(5, 6, dtype=torch.float64), torch.rand(5, 1, dtype=torch.float64)
+    assert plain.accelerator is None and type(plain(obs, act).grad_fn).__name__ == "CatBackward0"
+    fast = accelerate(copy.deepcopy(plain))
+    assert type(fast(obs, act).grad_fn).__name__ == "NativeStepBackward"
+    torch.testing.assert_close(fast(obs, act), plain(obs, act), rtol=0, atol=1e-12)
+    again = pickle.loads(pickle.dumps(fast))  # the handle is rebuilt after a copy, not pickled
+    assert type(again(obs, act).grad_fn).__name__ == "NativeStepBackward"
+    assert torch.equal(again(obs, act), fast(obs, act))
+    assert accelerate(fast, "torch") is fast and fast.accelerator is None
+    dnn = DNN(s, hidden=(8,))
+    assert accelerate(dnn) is dnn and not hasattr(dnn, "accelerator")
+    with pytest.raises(ValueError, match="backend must be one of native, torch, got 'cuda'"):
+        accelerate(plain, "cuda")
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_a_loaded_run_predicts_on_the_backend_it_trained_on(tmp_path, backend):
+    """load_run (analysis, eval, imagination over many starts) builds the agent, whose backend
+    gives the loaded dynamics model its forward: the kernel's for a native run, plain torch
+    for a torch one; the same predictions as the agent that trained it, bit for bit."""
+    from physmbrl.agents.mbrl import load_run, train
+    if backend == "native":
+        need_native()
+    cfg = MBRLConfig(urdf="pendulum", model="lnn", backend=backend, episodes=1, model_batches=5,
+                     behaviour_batches=2, eval_episodes=1, **{**SMALL, "episode_length": 30, "horizon": 4})
+    agent = train(cfg, tmp_path / "run", progress=False)
+    run = load_run(tmp_path / "run")
+    obs, act = torch.randn(7, 3, dtype=torch.float64), torch.rand(7, 1, dtype=torch.float64)
+    node = type(run.dynamics(obs, act).grad_fn).__name__
+    assert node == ("NativeStepBackward" if backend == "native" else "CatBackward0")
+    assert torch.equal(run.dynamics(obs, act), agent.dynamics(obs, act))

@@ -77,7 +77,7 @@ def test_native_behaviour_batches_equal_the_plain_per_batch_path(model):
     count, float64 to 1e-12."""
     a, b = agent(model, target_update_every=2), agent(model, plain=True, target_update_every=2)
     need_native(a)
-    assert b.backend.name == "torch" and getattr(b.dynamics, "compiled_kernel", lambda: None)() is None
+    assert b.backend.name == "torch" and getattr(b.dynamics, "accelerator", None) is None
     first_step(a, b)
     S0, EPS = batches(a, 5)
     run = a.backend.behaviour_kernel()

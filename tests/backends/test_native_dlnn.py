@@ -1,7 +1,7 @@
 """The DLNN's dissipation inside the native kernel's whole-step calls (the RK2 step node, the
 L1 gradient, chunked model learning, the imagined rollout), against the reference path: every
 RK2 step composed of accelerations under autograd with the torch dissipation torque
-(``compiled_dissipation = False``).  Float64 to 1e-12, all parameters' gradients, the full and
+(``model.accelerator.whole_step = False``).  Float64 to 1e-12, all parameters' gradients, the full and
 the joint dissipation, with and without Coulomb terms, revolute and prismatic joints."""
 
 from __future__ import annotations
@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from accelerated import kernel_handle
+from physmbrl.backends import accelerate
 from physmbrl.backends.native import dynamics
 from physmbrl.models.lnn import DLNN, LNN
 from physmbrl.physics.system import load_system
@@ -32,14 +34,16 @@ def pair(urdf, dissipation, coulomb, dtype=torch.float64, seed=0):
     every parameter matters (the D-net's output layer starts at zero)."""
     s = load_system(urdf)
     torch.manual_seed(seed)
-    a = DLNN(s, hidden=(16, 16), dissipation=dissipation, coulomb=coulomb, dtype=dtype, coulomb_smoothing=0.2)
+    a = accelerate(DLNN(s, hidden=(16, 16), dissipation=dissipation, coulomb=coulomb, dtype=dtype,
+                        coulomb_smoothing=0.2), required=True)
     with torch.no_grad():
         for p in a.parameters():
             p.add_(0.3 * torch.randn_like(p))
-    b = DLNN(s, hidden=(16, 16), dissipation=dissipation, coulomb=coulomb, dtype=dtype, coulomb_smoothing=0.2)
+    b = accelerate(DLNN(s, hidden=(16, 16), dissipation=dissipation, coulomb=coulomb, dtype=dtype,
+                        coulomb_smoothing=0.2), required=True)
     b.load_state_dict(a.state_dict())
-    b.compiled_dissipation = False
-    assert a.compiled_step_kernel() is not None and b.compiled_step_kernel() is None
+    b.accelerator.whole_step = False
+    assert dynamics.lnn_kernel(a) is not None and dynamics.lnn_kernel(b) is None
     return s, a, b
 
 
@@ -123,7 +127,8 @@ def test_native_rollout_equals_the_step_by_step_rollout(dissipation, coulomb):
 
 def test_float32_native_step_agrees_with_float64():
     s, nat, _ = pair("acrobot_damped", "full", True)
-    f32 = DLNN(s, hidden=(16, 16), dissipation="full", coulomb=True, dtype=torch.float32, coulomb_smoothing=0.2)
+    f32 = accelerate(DLNN(s, hidden=(16, 16), dissipation="full", coulomb=True, dtype=torch.float32,
+                          coulomb_smoothing=0.2), required=True)
     f32.load_state_dict({k: v.float() for k, v in nat.state_dict().items()})
     obs, act = data(s, 32)
     y64 = nat(obs, act).detach()
@@ -136,21 +141,21 @@ def test_the_lnn_kernel_is_untouched_by_the_dissipation_fields():
     the LNN with the same L and V weights: the dissipation adds nothing but its torque."""
     s = load_system("acrobot_damped")
     torch.manual_seed(0)
-    lnn = LNN(s, hidden=(16, 16))
-    _, cfg = lnn.compiled_kernel()
+    lnn = accelerate(LNN(s, hidden=(16, 16)), required=True)
+    _, cfg = kernel_handle(lnn)
     assert cfg.dissipation == 0 and not cfg.coulomb
-    dl = DLNN(s, hidden=(16, 16), dissipation="joint", coulomb=False)
+    dl = accelerate(DLNN(s, hidden=(16, 16), dissipation="joint", coulomb=False), required=True)
     dl.load_state_dict({**dl.state_dict(), **lnn.state_dict(), "d_raw": torch.full((2,), -800.0, dtype=torch.float64)})
     obs, act = data(s, 16)
-    assert dl.compiled_kernel()[1].dissipation == 2
+    assert kernel_handle(dl)[1].dissipation == 2
     torch.testing.assert_close(dl(obs, act), lnn(obs, act), rtol=0, atol=0)
 
 
 def test_bad_dissipation_parameters_get_a_clear_error():
     s, nat, _ = pair("acrobot_damped", "joint", True)
-    ext, cfg = nat.compiled_kernel()
+    ext, cfg = kernel_handle(nat)
     obs, act = data(s, 4)
-    prm = nat.kernel_params()
+    prm = nat.step_params()
     with pytest.raises(RuntimeError, match="coulomb_raw"):
         ext.step_forward(cfg, obs, act, nat.action_to_torque, nat.dt, prm[:-1])
     with pytest.raises(RuntimeError, match="d_raw"):

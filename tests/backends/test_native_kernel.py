@@ -28,10 +28,12 @@ import pytest
 import torch
 from torch.profiler import ProfilerActivity, profile
 
+from accelerated import kernel_handle
 from conftest import load
 from physmbrl.agents.mbrl import Actor
 from physmbrl.models import DNN, mlp
 from physmbrl.models.lnn import LNN
+from physmbrl.backends import accelerate
 from physmbrl.backends.native import dynamics
 from physmbrl.backends.native.build import build_error, load_extension
 from physmbrl.backends.native.nodes import NativeImagination, NativeMLPImagination, mlp_l1_backward
@@ -69,9 +71,9 @@ class Calls:
     def __init__(self, ext, dtype, B=64, T=16):
         s = load("acrobot")
         torch.manual_seed(0)
-        self.ext, self.lnn, self.dnn = ext, LNN(s, dtype=dtype, kernel="native"), DNN(s, dtype=dtype)
-        _, self.cfg = self.lnn.compiled_kernel()
-        self.prm, self.dprm = self.lnn.kernel_params(), list(self.dnn.net.parameters())
+        self.ext, self.lnn, self.dnn = ext, accelerate(LNN(s, dtype=dtype), required=True), DNN(s, dtype=dtype)
+        _, self.cfg = kernel_handle(self.lnn)
+        self.prm, self.dprm = self.lnn.step_params(), list(self.dnn.net.parameters())
         self.aprm = list(Actor(self.lnn.obs_dim, s.n_actuators, (256, 256), dtype).net.parameters())
         g = torch.Generator().manual_seed(1)
         od, m = self.lnn.obs_dim, s.n_actuators
@@ -163,7 +165,7 @@ def test_backward_rejects_intermediates_of_other_shapes():
     forward's raise instead of reading the buffer wrongly."""
     ext = need_native()
     calls = Calls(ext, DT, B=8, T=2)
-    other = LNN(load("acrobot"), hidden=(32, 32), kernel="native").kernel_params()
+    other = LNN(load("acrobot"), hidden=(32, 32)).step_params()
     a2t, dt = calls.lnn.action_to_torque, calls.lnn.dt
     y, sv = ext.step_forward(calls.cfg, calls.obs, calls.act, a2t, dt, calls.prm)
     with pytest.raises(RuntimeError, match="other parameter shapes"):
@@ -193,9 +195,9 @@ def test_imagination_actor_gradient_matches_finite_differences(model_kind):
     s = load("acrobot")
     torch.manual_seed(0)
     if model_kind == "lnn":
-        model = LNN(s, hidden=(8, 8), kernel="native")
-        _, cfg = model.compiled_kernel()
-        head = (ext, cfg, model.action_to_torque, model.dt, model.kernel_params())
+        model = accelerate(LNN(s, hidden=(8, 8)), required=True)
+        _, cfg = kernel_handle(model)
+        head = (ext, cfg, model.action_to_torque, model.dt, model.step_params())
         node = NativeImagination
     else:
         model = DNN(s, hidden=(8, 8))

@@ -14,6 +14,7 @@ import torch
 from native_chunks import assert_states_close, count_chunks
 from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
 from physmbrl.agents.mbrl.reference import ReferenceMBRL
+from physmbrl.backends.native import dynamics
 
 torch.set_num_threads(1)
 SMALL = dict(random_episodes=1, episode_length=200, heldout_every=0, model_hidden=(64, 64), reward_hidden=(64, 64),
@@ -71,8 +72,8 @@ def test_native_model_batches_equal_the_paper_style_reference(model):
     need_native(ag)
     ref = ReferenceMBRL(ag)
     if model == "dlnn":
-        ref.dynamics.compiled_dissipation = False
-        assert ref.dynamics.compiled_step_kernel() is None
+        ref.dynamics.accelerator.whole_step = False
+        assert dynamics.lnn_kernel(ref.dynamics) is None
     b = batches(ag, 1, seed=99)
     step(ag)(*(t[0] for t in b))
     ref.model_step(*(t[0] for t in b))
@@ -173,7 +174,7 @@ def test_learn_model_runs_the_kernel_and_gives_the_per_batch_numbers(model):
 
 def test_models_without_a_learning_kernel_take_the_per_batch_path():
     ag = agent("dlnn", urdf="pendulum_damped")
-    ag.dynamics.compiled_dissipation = False  # the DLNN's composed autograd path
+    ag.dynamics.accelerator.whole_step = False  # the DLNN's composed autograd path
     first_step(ag)
     assert ag.backend.dynamics_learning_kernel() is None and ag.backend.model_kernel() is None
     m = ag.learn_model(2)

@@ -13,6 +13,7 @@ import torch
 from urdf_variants import with_dynamics
 from closed_forms import acrobot_M_V
 
+from physmbrl.backends import accelerate
 from physmbrl.models import make_dynamics_model
 from physmbrl.models.lnn import DLNN, LNN
 from physmbrl.physics.sim import Simulator
@@ -86,7 +87,7 @@ def test_native_and_torch_kernels_agree_with_gradients_and_finite_differences(ro
     models = {}
     for kernel in ("torch", "native"):
         torch.manual_seed(0)
-        models[kernel] = m = DLNN(s, kernel=kernel, dissipation=dissipation)
+        models[kernel] = m = accelerate(DLNN(s, dissipation=dissipation), kernel)
         with torch.no_grad():  # a D that depends on q, not the constant it starts from
             for p in m.parameters():
                 p.add_(0.1 * torch.randn_like(p))

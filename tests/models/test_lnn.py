@@ -23,6 +23,8 @@ from conftest import load
 import copy
 import shutil
 
+from accelerated import kernel_handle
+from physmbrl.backends import accelerate
 from physmbrl.models.lnn import LNN, acceleration_generic
 from physmbrl.backends.native.build import build_error, load_extension, native_disabled
 from physmbrl.physics.sim import Simulator
@@ -101,7 +103,7 @@ def test_native_kernel_builds_where_a_compiler_exists():
     if native_disabled():
         pytest.skip("PHYSMBRL_NATIVE=0")
     assert load_extension() is not None, build_error()
-    assert LNN(load("acrobot")).compiled_kernel() is not None
+    assert kernel_handle(accelerate(LNN(load("acrobot")))) is not None
 
 
 NO_COMPILER_SCRIPT = r"""
@@ -109,6 +111,7 @@ import json, sys, warnings
 import numpy as np, torch
 from physmbrl.physics.system import load_system
 from physmbrl.errors import CompilationError
+from physmbrl.backends import accelerate
 from physmbrl.models.lnn import LNN
 from physmbrl.tasks import SwingUpTask
 
@@ -121,9 +124,9 @@ act = torch.as_tensor(rng.uniform(-1.5, 1.5, (8, 1)))
 out = {}
 
 
-def native_first():  # kernel="native" before anything else tried to build
+def native_first():  # required=True before anything else tried to build
     try:
-        LNN(s, kernel="native")(obs, act)
+        accelerate(LNN(s), "native", required=True)(obs, act)
         out["native"] = None
     except CompilationError as e:
         out["native"] = str(e)
@@ -134,16 +137,16 @@ if sys.argv[1] == "native-first":
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")  # count every warn() call, not warnings' per-place dedup
     torch.manual_seed(0)
-    a = LNN(s)                       # kernel="auto"
-    b = LNN(s, kernel="torch")
+    a = accelerate(LNN(s))           # the native backend's forward where it builds
+    b = LNN(s)
     b.load_state_dict(a.state_dict())
     ys = [a(obs, act), a(obs, act), b(obs, act)]
-    c = LNN(s)                       # a second auto model in the same process
+    c = accelerate(LNN(s))           # a second accelerated model in the same process
     c.load_state_dict(a.state_dict())
     ys.append(c(obs, act))
     ys[0].sum().backward()
     ys[2].sum().backward()
-out["handles"] = [m.compiled_kernel() is None for m in (a, b, c)]
+out["handles"] = [m.accelerator is None for m in (a, b, c)]
 out["equal"] = [bool(torch.equal(y, ys[2])) for y in ys]
 out["grads_equal"] = all((pa.grad is None and pb.grad is None) or bool(torch.equal(pa.grad, pb.grad))
                          for pa, pb in zip(a.parameters(), b.parameters()))
@@ -158,8 +161,8 @@ print("RESULT " + json.dumps(out))
 @pytest.mark.parametrize("order", ["auto-first", "native-first"])
 def test_native_kernel_without_compiler_warns_once_and_falls_back(tmp_path, order):
     """No C++ compiler (none on PATH, CXX/CC pointing nowhere) and an empty kernel cache:
-    kernel="auto" models warn exactly once per process and give the pure-torch kernel's
-    numbers and gradients (bit for bit); kernel="native" raises CompilationError ("native
+    accelerate(model) warns exactly once per process and leaves the models on their pure-torch
+    numbers and gradients (bit for bit); accelerate(model, required=True) raises CompilationError ("native
     LNN kernel unavailable (...)"), whether it is the first to try the build or comes after
     the failed one.  (Today the message's cause is ninja's last line, "build stopped:
     subcommand failed.", not the compiler's "not found".)"""
@@ -188,7 +191,7 @@ def test_native_kernel_without_compiler_warns_once_and_falls_back(tmp_path, orde
         assert len(ours) <= 1, res["warnings"]
     assert res["handles"] == [True, True, True]
     assert res["equal"] == [True, True, True, True] and res["grads_equal"] and res["n_grads"] > 0
-    assert res["native"] is not None, "kernel='native' must raise without a compiler"
+    assert res["native"] is not None, "accelerate(required=True) must raise without a compiler"
     assert res["native"].startswith("native LNN kernel unavailable (")
 
 
@@ -198,9 +201,9 @@ def test_fast_path_matches_generic_jvp(name, kernel, rng, tmp_path):
     _require_kernel(kernel)
     s = load(_odd_order_urdf(tmp_path) if name == "odd" else name)
     torch.manual_seed(0)
-    model = LNN(s, kernel=kernel)
+    model = accelerate(LNN(s), kernel, required=True)
     assert model.derivatives == "fast"
-    assert (model.compiled_kernel() is not None) == (kernel == "native")
+    assert (kernel_handle(model) is not None) == (kernel == "native")
     B = 16
     q, v = (torch.as_tensor(x) for x in random_states(rng, s, B, vscale=4.0))
     tau = torch.as_tensor(rng.normal(size=(B, s.n)))
@@ -237,8 +240,8 @@ def test_native_kernel_matches_torch_kernel(dtype, hidden, tol, rng):
     _require_kernel("native")
     s = load("cart3pole")
     torch.manual_seed(3)
-    nat = LNN(s, hidden=hidden, dtype=dtype, kernel="native")
-    ref = LNN(s, hidden=hidden, dtype=dtype, kernel="torch")
+    nat = accelerate(LNN(s, hidden=hidden, dtype=dtype), "native", required=True)
+    ref = LNN(s, hidden=hidden, dtype=dtype)
     ref.load_state_dict(nat.state_dict())
     nat(torch.zeros(1, nat.obs_dim, dtype=dtype), torch.zeros(1, nat.n_actuators, dtype=dtype))
     cp = copy.deepcopy(nat)
@@ -252,7 +255,7 @@ def test_native_kernel_matches_torch_kernel(dtype, hidden, tol, rng):
         y = model(obs, act)
         (y * w).sum().backward()
         out[key] = [y.detach(), obs.grad, act.grad] + [p.grad for p in model.parameters()]
-    assert cp.compiled_kernel() is not None
+    assert kernel_handle(cp) is not None
     for key in ("native", "copy"):
         for a, b in zip(out[key], out["torch"]):
             assert (a is None) == (b is None)
@@ -270,7 +273,7 @@ def test_leading_dimensions_and_bad_action_shape(kernel, rng):
     _require_kernel(kernel)
     s = load("acrobot")
     torch.manual_seed(1)
-    model = LNN(s, kernel=kernel)
+    model = accelerate(LNN(s), kernel, required=True)
     q, v = random_states(rng, s, 15)
     obs = torch.as_tensor(SwingUpTask(s).observation(q, v)).reshape(3, 5, -1)
     act = torch.as_tensor(rng.uniform(-1, 1, (3, 5, 1)))

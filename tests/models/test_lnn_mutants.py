@@ -24,6 +24,8 @@ import torch.utils.cpp_extension
 
 from conftest import load
 from closed_forms import cartpole_M_V
+from accelerated import kernel_handle
+from physmbrl.backends import accelerate
 from physmbrl.errors import CompilationError
 from physmbrl.backends.native import build as native
 from physmbrl.backends.native import dynamics
@@ -91,8 +93,10 @@ def test_constructor_rejects_bad_options_with_clear_messages():
         LNN(s, derivatives="autograd")
     with pytest.raises(ValueError, match=r"derivatives must be one of \('fast', 'generic'\), got 'AUTOGRAD'"):
         LNN(s, derivatives="AUTOGRAD")
-    with pytest.raises(ValueError, match=r"kernel must be one of \('auto', 'native', 'torch'\), got 'cuda'"):
-        LNN(s, kernel="cuda")
+    with pytest.raises(TypeError, match=r"LNN got unexpected options: \['kernel'\]"):
+        LNN(s, kernel="native")  # the backend gives a model its fast forward: physmbrl.backends.accelerate
+    with pytest.raises(ValueError, match=r"backend must be one of native, torch, got 'cuda'"):
+        accelerate(LNN(s), "cuda")
     model = LNN(s, hidden=(8,))
     model.derivatives = "jvp"
     q = torch.zeros(2, 2, dtype=DT)
@@ -133,11 +137,11 @@ def test_dt_option_gives_the_ralston_step_of_the_true_dynamics():
 
 def test_state_dict_holds_the_parameters_only_and_a_fresh_model_deep_copies():
     """The constant index maps are non-persistent buffers (checkpoints hold weights only); a
-    model deep-copies before its first call (no native handle cached yet) on every kernel."""
+    model deep-copies before its first call (no native handle cached yet), accelerated or not."""
     s = load("cart3pole")
-    for kernel in ("torch", "auto"):
+    for backend in ("torch", "native"):
         torch.manual_seed(0)
-        model = LNN(s, hidden=(8, 8), kernel=kernel)
+        model = accelerate(LNN(s, hidden=(8, 8)), backend)
         assert set(model.state_dict()) == {k for k, _ in model.named_parameters()}
         cp = copy.deepcopy(model)
         q, v, a = states(s, 4)
@@ -157,33 +161,34 @@ def test_each_kernel_choice_runs_its_kernel_and_generic_never_the_fast_path():
     act = torch.as_tensor(a)
     qt, vt, tt = (torch.as_tensor(x) for x in (q, v, np.random.default_rng(1).normal(size=q.shape)))
     torch.manual_seed(0)
-    tor = LNN(s, hidden=(8,), kernel="torch")
-    assert "TorchAcceleration" in _node(tor.acceleration(qt, vt, tt))
+    tor = LNN(s, hidden=(8,))
+    assert "FastAcceleration" in _node(tor.acceleration(qt, vt, tt))
     gen = LNN(s, hidden=(8,), derivatives="generic")
-    assert "Native" not in _node(gen(obs, act)) and "Torch" not in _node(gen(obs, act))
+    assert "Native" not in _node(gen(obs, act)) and "FastAcceleration" not in _node(gen(obs, act))
     assert "Native" not in _node(gen.acceleration(qt, vt, tt))
     if native_available():
-        nat = LNN(s, hidden=(8,), kernel="native")
+        nat = accelerate(LNN(s, hidden=(8,)), "native", required=True)
         assert "NativeAcceleration" in _node(nat.acceleration(qt, vt, tt))
         assert "NativeStep" in _node(nat(obs, act))
-        h1, h2 = nat.compiled_kernel(), nat.compiled_kernel()
+        h1, h2 = kernel_handle(nat), kernel_handle(nat)
         assert h1[1] is h2[1]  # the kernel's Config is built once per model
+        assert LNN(s, hidden=(8,)).accelerator is None  # a model is plain torch until a backend accelerates it
 
 
 def test_native_kernel_joint_limit(tmp_path):
-    """The native kernel takes up to 16 joints; beyond, the model runs on the pure-torch kernel."""
+    """The native kernel takes up to 16 joints; beyond, the model runs its own pure-torch code."""
     need_native()
     s16, s17 = load(chain_urdf(tmp_path, 16)), load(chain_urdf(tmp_path, 17))
     assert s16.n == 16 and s17.n == 17
-    assert LNN(s16, hidden=(4,)).compiled_kernel() is not None
+    assert kernel_handle(accelerate(LNN(s16, hidden=(4,)), required=True)) is not None
     torch.manual_seed(0)
-    big = LNN(s17, hidden=(4,))
-    assert big.compiled_kernel() is None
+    big = accelerate(LNN(s17, hidden=(4,)), required=True)
+    assert big.accelerator is None
     q, v, _ = states(s17, 2)
     q, v = torch.as_tensor(q), torch.as_tensor(v)
     tau = torch.zeros_like(q)
     fast = big.acceleration(q, v, tau)
-    assert "TorchAcceleration" in _node(fast)
+    assert "FastAcceleration" in _node(fast)
     ref = acceleration_generic(big.cholesky_factor, big.potential, q, v, tau)
     assert float((fast - ref).abs().max().detach()) <= 1e-9 * float(ref.abs().max().detach())  # M is ill-conditioned here
 
@@ -228,7 +233,7 @@ def test_acceleration_with_leading_dimensions(kernel):
         need_native()
     s = load("cart3pole")
     torch.manual_seed(0)
-    model = LNN(s, hidden=(8,), kernel=kernel)
+    model = accelerate(LNN(s, hidden=(8,)), kernel, required=True)
     q, v, _ = states(s, 12)
     tau = np.random.default_rng(3).normal(size=q.shape)
     q, v, tau = (torch.as_tensor(x) for x in (q, v, tau))
@@ -257,11 +262,11 @@ def test_generic_path_with_leading_dimensions(custom):
     assert torch.allclose(model.potential(qq).reshape(6), model.potential(torch.as_tensor(q)), atol=0, rtol=0)
 
 
-@pytest.mark.parametrize("kernel", ["torch", "auto"])
-def test_float32_inputs_are_converted_to_the_model_dtype(kernel):
+@pytest.mark.parametrize("backend", ["torch", "native"])
+def test_float32_inputs_are_converted_to_the_model_dtype(backend):
     s = load("acrobot")
     torch.manual_seed(0)
-    model = LNN(s, hidden=(8,), kernel=kernel)
+    model = accelerate(LNN(s, hidden=(8,)), backend)
     q, v, a = states(s, 5)
     obs = torch.as_tensor(SwingUpTask(s).observation(q, v)).float()
     act = torch.as_tensor(a).float()
@@ -315,12 +320,12 @@ def test_physmbrl_native_0_forces_the_torch_kernel(monkeypatch):
     with pytest.raises(CompilationError, match=r"^the native LNN kernel is disabled by PHYSMBRL_NATIVE=0$"):
         load_extension(required=True)
     s = load("acrobot")
-    auto = LNN(s, hidden=(8,))
-    assert auto.compiled_kernel() is None and dynamics.lnn_kernel(auto) is None
+    auto = accelerate(LNN(s, hidden=(8,)))
+    assert auto.accelerator is None and dynamics.lnn_kernel(auto) is None
     q = torch.zeros(2, 2, dtype=DT)
-    assert "TorchAcceleration" in _node(auto.acceleration(q, q, q))
+    assert "FastAcceleration" in _node(auto.acceleration(q, q, q))
     with pytest.raises(CompilationError, match="disabled by PHYSMBRL_NATIVE=0"):
-        LNN(s, hidden=(8,), kernel="native").acceleration(q, q, q)
+        accelerate(LNN(s, hidden=(8,)), "native", required=True)
     assert native._STATE == {}  # nothing was tried
 
 
@@ -333,9 +338,9 @@ def test_a_failed_build_is_remembered(monkeypatch):
     with pytest.raises(CompilationError, match=r"^native LNN kernel unavailable \(X: boom\)$"):
         load_extension(required=True)
     s = load("acrobot")
-    assert LNN(s, hidden=(8,)).compiled_kernel() is None
+    assert accelerate(LNN(s, hidden=(8,))).accelerator is None
     with pytest.raises(CompilationError, match="boom"):
-        LNN(s, hidden=(8,), kernel="native").compiled_kernel()
+        accelerate(LNN(s, hidden=(8,)), "native", required=True)
     sentinel = object()
     monkeypatch.setattr(native, "_STATE", {"module": sentinel})
     assert load_extension() is sentinel and build_error() is None  # a loaded module is reused
@@ -491,7 +496,7 @@ def test_direct_native_calls_are_the_kernel_not_the_autograd_fallback():
 
     s = load("cartpole")
     torch.manual_seed(0)
-    model = LNN(s, hidden=(8,), kernel="native")
+    model = accelerate(LNN(s, hidden=(8,)), "native", required=True)
     q, v, a = states(s, 6)
     obs, act = torch.as_tensor(SwingUpTask(s).observation(q, v)), torch.as_tensor(a)
     target = obs + 0.1

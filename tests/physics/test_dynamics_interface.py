@@ -14,6 +14,7 @@ from conftest import load
 from physmbrl.agents.mbrl import Actor
 from physmbrl.models import DNN, DynamicsModel
 from physmbrl.models.lnn import LNN
+from physmbrl.backends import accelerate
 from physmbrl.backends.native import dynamics
 from physmbrl.backends.native.build import build_error, load_extension
 from physmbrl.tasks import SwingUpTask
@@ -55,9 +56,9 @@ def make(kind, s):
     if kind == "lnn-native":
         if load_extension() is None:
             pytest.skip(f"no native kernel here: {build_error()}")
-        return LNN(s, kernel="native")
+        return accelerate(LNN(s), "native", required=True)
     if kind == "lnn-torch":
-        return LNN(s, kernel="torch")
+        return LNN(s)
     return LNN(s, l_net=CholeskyNet(s.n), v_net=PotentialNet(s.n))
 
 

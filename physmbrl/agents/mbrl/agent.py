@@ -14,7 +14,7 @@
 How fast the batches run is the backend's business (:mod:`physmbrl.backends`, chosen by
 ``MBRLConfig.backend``): the ``"torch"`` backend calls :meth:`MBRLAgent.model_step` and
 :meth:`MBRLAgent.behaviour_step` below once per batch; the ``"native"`` one computes the same
-numbers in the C++ kernel, whole chunks of batches per call (the tests compare the two).
+numbers in compiled C++, whole chunks of batches per call (the tests compare the two).
 
 Gradient routing in behaviour learning.  One backward pass of ``critic_loss + actor_loss``
 gives each network exactly the gradient of its own loss, because the critic loss is evaluated

@@ -68,7 +68,7 @@ class MBRLConfig:
                                           "algorithm. See docs/robustness.md.")
     threads: int = option(1, "torch intra-op threads (2: each batch split over both cores of an idle "
                              "machine; 1 for sweeps).")
-    backend: str = option("native", "How the learning steps run: native (the C++ kernel; where it cannot be "
+    backend: str = option("native", "How the learning steps run: native (compiled C++; where it cannot be "
                                     "built, torch with a warning) or torch (plain torch, the reference); the same "
                                     "numbers either way. The run's config records the one used.")
 

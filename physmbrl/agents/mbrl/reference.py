@@ -6,7 +6,7 @@ with ``inputs=``, ``torch.nn.utils.clip_grad_norm_``, one AdamW per network), on
 copies of an :class:`~physmbrl.agents.mbrl.MBRLAgent`'s networks.  It exists for two
 reasons only: the tests check that the agent's updates on either backend (its own plain-torch
 steps with flat parameter buffers, fused AdamW and the matrix lambda-return; the native
-kernel's) equal these, and ``benchmarks/bench_mbrl.py`` times it beside the agent on the same
+backend's) equal these, and ``benchmarks/bench_mbrl.py`` times it beside the agent on the same
 machine.  The torch backend does not make it redundant: it shares the agent's flat buffers,
 optimiser and lambda-return, which this implementation checks independently.
 """

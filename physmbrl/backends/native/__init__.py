@@ -23,8 +23,9 @@ Layout.  The kernel is one extension module compiled from one translation unit,
 The LNN-specific headers stay here rather than beside :mod:`physmbrl.models.lnn` because the
 build compiles one tree into one module (the rollouts and learning loops call the LNN step
 inline); their folder says what they compute.  Python: :mod:`.build` (build and load),
-:mod:`.nodes` (autograd nodes, direct calls, the LNN's kernel handle), :mod:`.dynamics` (the
-kernel's calls for each dynamics model), :mod:`.adamw`, and this module (the backend object:
+:mod:`.nodes` (autograd nodes, direct calls, the LNN's kernel handle), :mod:`.accelerator` (the
+LNN's forward on the kernel, installed on the model), :mod:`.dynamics` (the kernel's calls for
+each dynamics model), :mod:`.adamw`, and this module (the backend object:
 the glue that binds the agent's networks and optimisers to the kernel's calls).
 """
 
@@ -33,6 +34,7 @@ from __future__ import annotations
 import torch
 
 from ...models.mlp import is_relu_mlp
+from .. import accelerate
 from ..torch import BEHAVIOUR_ERRORS, empty_results, one_batch
 from . import dynamics
 from .adamw import lean_adamw_applies, lean_adamw_step
@@ -58,6 +60,7 @@ class NativeBackend:
     def __init__(self, agent):
         self.agent = agent
         self.ext = load_extension(required=True)
+        accelerate(agent.dynamics, "native")  # the model's own forward on the kernel too (an LNN's)
         self.model_chunks = self.behaviour_chunks = self.heads = self.direct = True
         self.fast_reward = is_relu_mlp(agent.reward_model.net)  # closed-form reward gradient
         self.lean = lean_adamw_applies(agent.model_opt) and lean_adamw_applies(agent.behaviour_opt)

@@ -15,6 +15,7 @@ import torch
 
 from ...models.dnn import DNN
 from ...models.mlp import is_relu_mlp
+from .accelerator import LNNAccelerator
 from .build import load_extension
 from .nodes import NativeImagination, NativeMLPImagination, mlp_l1_backward, step_l1_loss_backward
 
@@ -28,10 +29,12 @@ def bound_gradients(params: list[torch.Tensor]) -> tuple[list[torch.Tensor], lis
 
 def lnn_kernel(model, direct: bool = True):
     """The LNN's (or DLNN's) kernel handle if its gradient and rollout may be called directly:
-    the fast derivatives on the compiled whole step (a DLNN's with its dissipation inside)."""
-    if not direct or not hasattr(model, "compiled_step_kernel") or model.derivatives != "fast":
+    the fast derivatives, the model accelerated (:func:`physmbrl.backends.accelerate`) with the
+    whole step on the kernel (a DLNN's with its dissipation inside)."""
+    acc = getattr(model, "accelerator", None)
+    if not direct or not isinstance(acc, LNNAccelerator) or model.derivatives != "fast":
         return None
-    return model.compiled_step_kernel()
+    return acc.step_handle(model)
 
 
 def relu_dnn(model, direct: bool = True):
@@ -51,7 +54,7 @@ def l1_loss_backward(model, o, a, o1, direct: bool = True):
     kernel call; else the model's own."""
     lnn = lnn_kernel(model, direct)
     if lnn is not None:
-        return step_l1_loss_backward(*lnn, model.action_to_torque, model.dt, model.kernel_params(), o, a, o1)
+        return step_l1_loss_backward(*lnn, model.action_to_torque, model.dt, model.step_params(), o, a, o1)
     if getattr(model, "closed_form_l1", False):
         return mlp_l1_backward(model.net, model.features(o, a), o1)
     return model.l1_loss_backward(o, a, o1)
@@ -63,7 +66,7 @@ def imagine(model, actor, s0, eps, direct: bool = True):
     if not s0.requires_grad and frozen_with_relu_actor(model, actor):
         lnn = lnn_kernel(model, direct)
         if lnn is not None:
-            return NativeImagination.apply(*lnn, model.action_to_torque, model.dt, model.kernel_params(),
+            return NativeImagination.apply(*lnn, model.action_to_torque, model.dt, model.step_params(),
                                            actor.log_std_min, actor.log_std_max, s0, eps, *actor.net.parameters())
         if s0.is_cpu and relu_dnn(model, direct) is not None:
             return NativeMLPImagination.apply(load_extension(), model.action_scale, list(model.net.parameters()),
@@ -77,7 +80,7 @@ def learning_kernel(model, direct: bool = True):
     lnn, dnn = lnn_kernel(model, direct), relu_dnn(model, direct)
     if lnn is not None:
         return functools.partial(lnn.ext.lnn_model_learning, lnn.config, model.action_to_torque, model.dt,
-                                 *bound_gradients(model.kernel_params()))
+                                 *bound_gradients(model.step_params()))
     if dnn is not None:
         return functools.partial(load_extension().mlp_model_learning, dnn.action_scale,
                                  *bound_gradients(list(dnn.net.parameters())))
@@ -93,7 +96,7 @@ def behaviour_kernel(model, actor, direct: bool = True):
     lnn, dnn = lnn_kernel(model, direct), relu_dnn(model, direct)
     if lnn is not None:
         return functools.partial(lnn.ext.lnn_behaviour_learning, lnn.config, model.action_to_torque, model.dt,
-                                 model.kernel_params())
+                                 model.step_params())
     if dnn is not None:
         return functools.partial(load_extension().mlp_behaviour_learning, dnn.action_scale,
                                  list(dnn.net.parameters()))

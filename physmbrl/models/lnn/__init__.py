@@ -6,14 +6,10 @@ paths below are built around.  The acceleration has two implementations of its m
 
 - the *fast path* (default for the standard MLPs): the two MLPs differentiated in closed
   form (softplus' = sigmoid; one forward-mode pass of the L-net along q', one reverse pass of
-  each net; no Jacobian is formed), the acceleration, the RK2 step or a whole imagined rollout
-  one autograd node with a hand-derived adjoint.  It runs on one of two kernels with the same
-  formulas in the same order:
-
-  - :mod:`physmbrl.backends.native` (``kernel.cpp``, the LNN's parts in ``csrc/lnn/*.h``): the
-    C++ kernel (default; CPU, n <= 16 joints), reached through :meth:`LNN.compiled_kernel`;
-  - :mod:`.torch_kernel`: pure torch, the fallback where no C++ compiler exists, and the
-    line-by-line reference of the C++ kernel in the tests;
+  each net; no Jacobian is formed), the acceleration one autograd node with a hand-derived
+  adjoint, in pure torch (:mod:`.fast`).  A backend may install a faster equivalent, the same
+  formulas in the same order (and the whole RK2 step as one node), as the model's
+  :attr:`LNN.accelerator` (:func:`physmbrl.backends.accelerate`; the agent's backend does);
 
 - the *generic path* (:mod:`.generic`): ``torch.func.jvp`` of any q -> L(q), q -> V(q), the
   textbook formulas literally; the path of user-supplied ``l_net`` / ``v_net``, and the test
@@ -24,12 +20,12 @@ analysis (G(q) plots), not a form of the acceleration.
 
 Modules: :mod:`.model` (the :class:`LNN` module and its :class:`~physmbrl.models.base.DynamicsModel`
 interface), :mod:`.dissipative` (:class:`DLNN`: the LNN plus learned joint friction),
-:mod:`.torch_kernel`, :mod:`.generic`.
+:mod:`.fast`, :mod:`.generic`.
 """
 
 from .generic import acceleration_generic, directional_derivatives, mass_matrix_coriolis_generic
 from .dissipative import DLNN
-from .model import DEFAULT_DIAG_EPS, DERIVATIVES, KERNELS, LNN, RALSTON_ALPHA, SoftplusMLP
+from .model import DEFAULT_DIAG_EPS, DERIVATIVES, LNN, RALSTON_ALPHA, SoftplusMLP
 
 __all__ = ["LNN", "DLNN", "SoftplusMLP", "acceleration_generic", "mass_matrix_coriolis_generic",
-           "directional_derivatives", "RALSTON_ALPHA", "DERIVATIVES", "KERNELS", "DEFAULT_DIAG_EPS"]
+           "directional_derivatives", "RALSTON_ALPHA", "DERIVATIVES", "DEFAULT_DIAG_EPS"]

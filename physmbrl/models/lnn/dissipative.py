@@ -17,17 +17,15 @@
   per joint, smoothed as the simulator's law (:mod:`physmbrl.physics.friction`) with the same
   ``coulomb_smoothing``.
 
-The dissipation enters as a torque, so the LNN's acceleration (compiled or pure torch, the fast
-path's closed-form M, C and dV/dq) is reused unchanged with tau + tau_dissipation, and its
-adjoint carries the gradient back to the D-net through tau.  The compiled kernel
-(:mod:`physmbrl.backends.native`) computes the same dissipation torque and its adjoint inside
-its whole-step calls (the RK2 step as one autograd node, the whole-step L1 gradient, the chunked
-model learning, the whole imagined rollout; its Config's ``dissipation`` fields, the parameters
-of :meth:`dissipation_params` after the L-net's and V-net's), so a DLNN trains at about an
-LNN's speed.  Without it (``kernel="torch"``, no compiler), with a custom ``d_net``, or with
-``compiled_dissipation = False``, each RK2 step is composed of accelerations under autograd
-with the torch dissipation torque: the same numbers (the tests compare the two), several times
-slower.  The plain LNN is untouched: it is a different class, and its Config has no dissipation.
+The dissipation enters as a torque, so the LNN's acceleration (the fast path's closed-form M,
+C and dV/dq) is reused unchanged with tau + tau_dissipation, and its adjoint carries the
+gradient back to the D-net through tau: each RK2 step is composed of accelerations under
+autograd with the torch dissipation torque.  An accelerator (:attr:`LNN.accelerator
+<physmbrl.models.lnn.model.LNN>`, installed by :func:`physmbrl.backends.accelerate`) may take
+the whole step, dissipation included, with the parameters of :meth:`dissipation_params` after
+the L-net's and V-net's (:meth:`step_params`); the same numbers (the tests compare the two),
+so that a DLNN trains at about an LNN's speed.  The plain LNN is untouched: it is a different
+class.
 """
 
 from __future__ import annotations
@@ -79,29 +77,26 @@ class DLNN(LNN):
         else:
             self.d_raw = nn.Parameter(torch.full((n,), JOINT_SHIFT))
         self.coulomb_raw = nn.Parameter(torch.full((n,), DIAGONAL_SHIFT)) if coulomb else None
-        # The compiled whole-step calls compute the dissipation (the standard D-net or the joint
-        # coefficients); False: every RK2 step composed under autograd (the reference path).
-        self.compiled_dissipation = True
         self.to(dtype)
 
-    # -- the compiled kernel's whole-step calls, with the dissipation ----------------------------
+    # -- parameters in the whole step's order ---------------------------------------------------
     def dissipation_params(self) -> list[Tensor]:
         """D's parameters (the D-net's, or d_raw), then the Coulomb coefficients' (if any): the
-        order the compiled kernel takes them in, after :meth:`lagrangian_params`."""
+        order a whole step takes them in, after :meth:`lagrangian_params`."""
         if not self._standard_d_net:
-            raise ValueError("a custom d_net has no compiled kernel parameters")
+            raise ValueError("a custom d_net has no standard dissipation parameters")
         ps = list(self.d_net.parameters()) if self.dissipation == "full" else [self.d_raw]
         return ps + ([self.coulomb_raw] if self.coulomb_raw is not None else [])
 
-    def kernel_params(self) -> list[Tensor]:
+    def step_params(self) -> list[Tensor]:
         if not self._standard_d_net:
             return self.lagrangian_params()
         return [*self.lagrangian_params(), *self.dissipation_params()]
 
-    def compiled_step_kernel(self):
-        """The LNN's whole-step kernel, with this DLNN's dissipation inside (standard D-net and
-        ``compiled_dissipation``), else None."""
-        return super().compiled_step_kernel() if self._standard_d_net and self.compiled_dissipation else None
+    def has_standard_dissipation(self) -> bool:
+        """The standard D-net or per-joint coefficients (a whole step may include them), not a
+        custom ``d_net``."""
+        return self._standard_d_net
 
     # -- dissipation -----------------------------------------------------------------------
     def dissipation_factor(self, q: Tensor) -> Tensor:

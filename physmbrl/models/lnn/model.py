@@ -33,12 +33,10 @@ from ...physics.integrators import RALSTON_ALPHA, ralston_step  # noqa: F401 (RA
 from ...physics.observation import ObservationCodec
 from ..base import DynamicsModel
 from .generic import acceleration_generic, directional_derivatives
-from .torch_kernel import TorchAcceleration, TorchKernelLayout
+from .fast import FastAcceleration, FastLayout
 
 DERIVATIVES = ("fast", "generic")
-KERNELS = ("auto", "native", "torch")
 DEFAULT_DIAG_EPS = 1e-3
-MAX_COMPILED_JOINTS = 16  # the kernel's per-sample n x n work arrays are sized for this
 
 
 class SoftplusMLP(nn.Module):
@@ -76,17 +74,19 @@ class LNN(DynamicsModel):
     derivatives : "fast" (default for the standard MLPs: closed-form derivatives, the whole
         acceleration or step one autograd node with a hand-written backward) or "generic"
         (``torch.func.jvp`` on the networks; forced when l_net or v_net is given).
-    kernel : how the fast path runs: "auto" (default: the compiled kernel of
-        :mod:`physmbrl.backends.native` if it builds, else pure torch), "native" (raise
-        :class:`physmbrl.errors.CompilationError` if it cannot be built) or "torch" (the
-        pure-torch kernel, :mod:`.torch_kernel`).  Same math either way.
+
+    The model is plain torch.  Its one hook for speed is :attr:`accelerator` (None here):
+    :func:`physmbrl.backends.accelerate` sets it to an object that computes the fast path's
+    numbers faster, ``accelerator.acceleration(model, q, v, tau)`` and
+    ``accelerator.step(model, obs, action)``, each returning None where it does not apply
+    (then this class's torch code runs).  The agent's backend installs it on the agent's model.
     """
 
     def __init__(self, system, hidden: Sequence[int] = (64, 64), dtype: torch.dtype = torch.float64,
                  dt: float | None = None, diag_eps: float = DEFAULT_DIAG_EPS,
                  l_net: Callable[[Tensor], Tensor] | None = None,
                  v_net: Callable[[Tensor], Tensor] | None = None,
-                 derivatives: str = "fast", kernel: str = "auto", **kw):
+                 derivatives: str = "fast", **kw):
         super().__init__()
         if kw:
             raise TypeError(f"LNN got unexpected options: {sorted(kw)}")
@@ -95,9 +95,7 @@ class LNN(DynamicsModel):
                              "hand-derived backward, 'generic' the torch.func.jvp path it is tested against")
         if derivatives not in DERIVATIVES:
             raise ValueError(f"derivatives must be one of {DERIVATIVES}, got {derivatives!r}")
-        if kernel not in KERNELS:
-            raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-        self.kernel = kernel
+        self.accelerator = None  # the hook of physmbrl.backends.accelerate (see the class docstring)
         self.system = system
         self.codec = ObservationCodec(system)
         n = int(system.n)
@@ -156,49 +154,28 @@ class LNN(DynamicsModel):
                                                                  dtype=dtype), persistent=False)
         self.to(dtype)
 
-    def __getstate__(self):  # the compiled kernel's handle is a pybind object: rebuilt lazily after a copy
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
-        state = dict(state)
-        state.pop("_compiled", None)
-        return state
-
     @property
     def dtype(self) -> torch.dtype:
         return self.action_to_torque.dtype
 
-    # -- the kernels ----------------------------------------------------------------------
+    # -- parameters in the fast path's order ----------------------------------------------
     def lagrangian_params(self) -> list[Tensor]:
-        """The L-net's then the V-net's parameters: the order the acceleration kernels take them in."""
+        """The L-net's then the V-net's parameters: the order the fast acceleration takes them in."""
         return [*self.l_net.parameters(), *self.v_net.parameters()]
 
-    def kernel_params(self) -> list[Tensor]:
-        """The parameters the compiled step, rollout and learning calls take: the L-net's and the
-        V-net's (:meth:`lagrangian_params`), and a subclass's after them (the DLNN's dissipation)."""
+    def step_params(self) -> list[Tensor]:
+        """The parameters of one whole step: the L-net's and the V-net's (:meth:`lagrangian_params`),
+        and a subclass's after them (the DLNN's dissipation)."""
         return self.lagrangian_params()
 
-    def compiled_kernel(self):
-        """The compiled kernel of this layout (:class:`physmbrl.backends.native.nodes.LNNKernel`:
-        the extension and its Config), or None for the pure-torch kernel (``kernel="torch"``,
-        custom networks, more than 16 joints, not on the CPU, or no compiler)."""
-        if (self.kernel == "torch" or not self._standard_l_net or not self._standard_v_net
-                or self.n > MAX_COMPILED_JOINTS or not self.action_to_torque.is_cpu):
-            return None  # the kernel is CPU-only
-        handle = self.__dict__.get("_compiled")
-        if handle is None:
-            from ...backends.native.nodes import lnn_kernel  # the extension, imported on first use
-            self.__dict__["_compiled"] = handle = lnn_kernel(self, required=self.kernel == "native") or False
-        return handle or None
+    def has_standard_networks(self) -> bool:
+        """The standard softplus MLPs (the closed-form fast path's layout), not custom callables."""
+        return self._standard_l_net and self._standard_v_net
 
-    def compiled_step_kernel(self):
-        """The compiled kernel that :meth:`forward` runs the whole RK2 step on (one autograd
-        node), or None: then the step is composed of :meth:`acceleration` calls (which a
-        subclass may extend, as the DLNN does with its dissipation)."""
-        return self.compiled_kernel()
-
-    def _torch_kernel_layout(self) -> TorchKernelLayout:
-        return TorchKernelLayout(self.n, self.n_p, self.n_r, len(self.hidden), self.diag_eps,
-                                 self._cholesky_scatter, self._cholesky_gather, self._diag_mask,
-                                 self._prismatic_idx, self._revolute_idx)
+    def _fast_layout(self) -> FastLayout:
+        return FastLayout(self.n, self.n_p, self.n_r, len(self.hidden), self.diag_eps,
+                          self._cholesky_scatter, self._cholesky_gather, self._diag_mask,
+                          self._prismatic_idx, self._revolute_idx)
 
     # -- coordinates ----------------------------------------------------------------------
     def _split(self, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -248,8 +225,8 @@ class LNN(DynamicsModel):
         """dV/dq (B, n) (the generalised gravity force G(q)).
 
         On the fast path in closed form, forward mode through the V-net in the n coordinate
-        directions at once (a quantity for analysis; the acceleration gets dV/dq inside its
-        kernel)."""
+        directions at once (a quantity for analysis; the fast acceleration computes dV/dq
+        itself)."""
         if self.derivatives != "generic" and self._standard_v_net:
             return self._potential_grad_closed_form(q)
         return torch.stack(directional_derivatives(self.potential, q), dim=-1)
@@ -287,10 +264,11 @@ class LNN(DynamicsModel):
             n = self.n
             out = self._acceleration_fast(q.reshape(-1, n), v.reshape(-1, n), tau.reshape(-1, n))
             return out.reshape(q.shape)
-        kernel = self.compiled_kernel()
-        if kernel is not None:
-            return kernel.acceleration(q, v, tau, self.lagrangian_params())
-        return TorchAcceleration.apply(self._torch_kernel_layout(), q, v, tau, *self.lagrangian_params())
+        if self.accelerator is not None:
+            qdd = self.accelerator.acceleration(self, q, v, tau)
+            if qdd is not None:
+                return qdd
+        return FastAcceleration.apply(self._fast_layout(), q, v, tau, *self.lagrangian_params())
 
     def step(self, q: Tensor, v: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
         """One Ralston RK2 step over dt with torque held constant (the simulator's RK2, from
@@ -306,9 +284,10 @@ class LNN(DynamicsModel):
         if obs.dim() != 2 and self.derivatives == "fast":  # any leading dimensions: one batch
             out = self.forward(obs.reshape(-1, obs.shape[-1]), action.reshape(-1, action.shape[-1]))
             return out.reshape(*obs.shape[:-1], out.shape[-1])
-        kernel = self.compiled_step_kernel() if self.derivatives == "fast" and obs.is_cpu else None
-        if kernel is not None:
-            return kernel.step(self.action_to_torque, self.dt, obs, action, self.kernel_params())
+        if self.accelerator is not None and self.derivatives == "fast":
+            out = self.accelerator.step(self, obs, action)
+            if out is not None:
+                return out
         q, v = self.state_from_obs(obs)
         q1, v1 = self.step(q, v, self.torques(action))
         return self.obs_from_state(q1, v1)

@@ -1,7 +1,8 @@
 """The LNN's fast path in pure torch: the closed-form acceleration and its hand-derived adjoint.
 
-The fallback where the compiled kernel cannot be built (no C++ compiler), and the line-by-line
-reference of ``physmbrl/backends/native/kernel.cpp``, which computes the same quantities in the same order.
+What the model runs unless a backend has installed a faster equivalent of it (see
+:attr:`LNN.accelerator <physmbrl.models.lnn.model.LNN>`); such an equivalent computes the
+same quantities in the same order, and this module is its line-by-line reference in the tests.
 
 The acceleration q'' = M^{-1}(tau + d(T - V)/dq - Mdot v), with T = 1/2 v^T M v, M = L L^T
 and Mdot = Ldot L^T + L Ldot^T, needs only three passes through the two softplus MLPs, each a
@@ -31,8 +32,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 
-class TorchKernelLayout(NamedTuple):
-    """What the kernel needs of the LNN besides the inputs and parameters."""
+class FastLayout(NamedTuple):
+    """What the fast acceleration needs of the LNN besides the inputs and parameters."""
 
     n: int
     n_prismatic: int
@@ -49,7 +50,7 @@ class TorchKernelLayout(NamedTuple):
 N_FIXED_SAVED = 15  # the tensors of acceleration_forward's saved tuple before the per-layer ones
 
 
-def acceleration_forward(layout: TorchKernelLayout, q: Tensor, v: Tensor, tau: Tensor,
+def acceleration_forward(layout: FastLayout, q: Tensor, v: Tensor, tau: Tensor,
                          params: tuple[Tensor, ...]) -> tuple[Tensor, tuple[Tensor, ...]]:
     """q'' (B, n) and the tensors :func:`acceleration_backward` needs."""
     n, n_p, n_r, K = layout.n, layout.n_prismatic, layout.n_revolute, layout.n_hidden
@@ -120,7 +121,7 @@ def acceleration_forward(layout: TorchKernelLayout, q: Tensor, v: Tensor, tau: T
     return qdd.squeeze(2), saved
 
 
-def acceleration_backward(layout: TorchKernelLayout, wgrad: bool, qdd_bar: Tensor, saved: tuple[Tensor, ...],
+def acceleration_backward(layout: FastLayout, wgrad: bool, qdd_bar: Tensor, saved: tuple[Tensor, ...],
                           params: tuple[Tensor, ...]) -> tuple:
     """Gradients of (q, v, tau, *params) from that of q''; parameter gradients only if ``wgrad``.
 
@@ -250,12 +251,12 @@ def acceleration_backward(layout: TorchKernelLayout, wgrad: bool, qdd_bar: Tenso
     return (q_bar, v_bar, tau_bar, *grads)
 
 
-class TorchAcceleration(torch.autograd.Function):
+class FastAcceleration(torch.autograd.Function):
     """q'' as one autograd node: forward :func:`acceleration_forward`, backward its adjoint
     :func:`acceleration_backward`.  First order only (training needs no double backward)."""
 
     @staticmethod
-    def forward(ctx, layout: TorchKernelLayout, q, v, tau, *params):
+    def forward(ctx, layout: FastLayout, q, v, tau, *params):
         qdd, saved = acceleration_forward(layout, q, v, tau, params)
         ctx.layout = layout
         ctx.save_for_backward(*params, *saved)
