@@ -61,8 +61,8 @@ def accelerate(model, backend: str = "native", required: bool = False):
     after one warning, or with ``required`` :class:`~physmbrl.errors.CompilationError`);
     ``"torch"`` removes it (the model's own torch code).  The same numbers either way; a model
     without the hook (the DNN, whose fast paths are the backend's learning calls) is untouched."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend not in ("native", "torch"):  # "auto" chooses by device: a model has none to choose by
+        raise ValueError(f"backend must be one of native, torch, got {backend!r}")
     if not hasattr(model, "accelerator"):
         return model
     model.accelerator = None
