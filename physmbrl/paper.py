@@ -1,8 +1,8 @@
 """Facts taken from the paper, in one place: its systems, its methods, and Table 1.
 
-``env``, ``curves``, ``analysis.report`` and ``sweep`` all read these names, so a system
-list or a budget cannot drift apart between the environment registry, the plots, the table
-and the experiment grid.  Nothing here imports anything: every module may depend on it.
+``env``, ``experiments.learning_curves``, ``experiments.table1`` and ``experiments.grid`` all
+read these names, so a system list or a budget cannot drift apart between the environment
+registry, the plots, the table and the experiment grid.  Nothing here imports anything: every module may depend on it.
 """
 
 from __future__ import annotations
