@@ -13,11 +13,10 @@ import torch
 from physmbrl.agents.mbrl import CHECKPOINT_FORMAT, MBRLAgent, MBRLConfig, ReplayBuffer, load_run, seed_for, train
 from physmbrl.agents.mbrl.checkpoint import _numpy_global_state, _set_numpy_global_state
 from physmbrl.agents.mbrl.networks import Actor
+from tiny import PAPER_SHAPED, tiny
 
 torch.set_num_threads(1)
-TINY = dict(random_episodes=1, model_batches=4, behaviour_batches=3, episode_length=30, horizon=4,
-            heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(32, 32), critic_hidden=(32, 32),
-            model_hidden=(16, 16), reward_hidden=(16, 16), target_update_every=2,
+TINY = tiny(model_batches=4, behaviour_batches=3, **PAPER_SHAPED, target_update_every=2,
             dtype="float64")  # the exact-mean checks below need float64 arithmetic (the default is float32)
 
 

@@ -9,10 +9,10 @@ from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
 from physmbrl.agents.mbrl.buffer import ReplayBuffer
 from physmbrl.analysis.trajectory_check import rk2_step_misses
 from physmbrl.physics.sim import Simulator
+from tiny import tiny
 
-TINY = dict(random_episodes=1, model_batches=5, behaviour_batches=2, episode_length=30, horizon=4,
-            heldout_every=0, actor_hidden=(16, 16), critic_hidden=(16, 16), model_hidden=(8, 8),
-            reward_hidden=(8, 8), dtype="float64")
+TINY = tiny(model_batches=5, behaviour_batches=2, heldout_every=0, actor_hidden=(16, 16), critic_hidden=(16, 16),
+            dtype="float64")
 
 
 def _transitions(agent, speeds, rng):

@@ -19,12 +19,11 @@ from physmbrl.backends.native.adamw import lean_adamw_applies, lean_adamw_step
 from physmbrl.agents.mbrl.reference import ReferenceMBRL
 from physmbrl.models.base import DynamicsModel
 from physmbrl.runs.directory import RunDir
+from tiny import PAPER_SHAPED, tiny
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
-TINY = dict(random_episodes=1, model_batches=20, behaviour_batches=3, episode_length=30, horizon=4,
-            heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(32, 32), critic_hidden=(32, 32),
-            model_hidden=(16, 16), reward_hidden=(16, 16), target_update_every=2,
+TINY = tiny(model_batches=20, behaviour_batches=3, **PAPER_SHAPED, target_update_every=2,
             dtype="float64")  # these tests compare with float64 references (the default is float32)
 TIME_COLUMNS = {"wall_time", "model_time", "behaviour_time", "env_time"}
 

@@ -8,6 +8,7 @@ import torch
 from physmbrl.cli import main
 from physmbrl.devices import resolve_device
 from physmbrl.errors import PhysmbrlError
+from tiny import tiny, tiny_cli
 
 
 def test_resolve(monkeypatch):
@@ -47,13 +48,8 @@ def test_sac_config_records_the_resolved_device(monkeypatch):
 
 # -- MBRL: physmbrl train --device ------------------------------------------------------
 
-TINY = dict(random_episodes=1, model_batches=3, behaviour_batches=2, episode_length=30, horizon=4,
-            heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(8, 8), critic_hidden=(8, 8),
-            model_hidden=(8, 8), reward_hidden=(8, 8))
-TINY_CLI = ["--model", "dnn", "--episodes", "1", "--random-episodes", "1", "--model-batches", "2",
-            "--behaviour-batches", "1", "--episode-length", "30", "--horizon", "4", "--actor-hidden", "8", "8",
-            "--critic-hidden", "8", "8", "--model-hidden", "8", "8", "--reward-hidden", "8", "8",
-            "--heldout-every", "5", "--heldout-size", "20", "--no-progress"]
+TINY = tiny(model_batches=3, behaviour_batches=2)
+TINY_CLI = tiny_cli(tiny(), model="dnn", episodes=1)
 NETWORKS = ("dynamics", "reward_model", "actor", "critic", "critic_target")
 
 

@@ -27,16 +27,12 @@ from physmbrl.agents.mbrl import MBRLConfig, load_run, train
 from physmbrl.cli import main
 from physmbrl.errors import PhysmbrlError
 from physmbrl.runs.directory import LOCK, RunDir
+from tiny import tiny, tiny_cli
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
-TINY = dict(random_episodes=1, model_batches=2, behaviour_batches=1, episode_length=30, horizon=4,
-            heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(8, 8), critic_hidden=(8, 8),
-            model_hidden=(8, 8), reward_hidden=(8, 8))
-TINY_CLI = ["--model", "dnn", "--episodes", "1", "--random-episodes", "1", "--model-batches", "2",
-            "--behaviour-batches", "1", "--episode-length", "30", "--horizon", "4", "--actor-hidden", "8", "8",
-            "--critic-hidden", "8", "8", "--model-hidden", "8", "8", "--reward-hidden", "8", "8",
-            "--heldout-every", "5", "--heldout-size", "20", "--no-progress"]
+TINY = tiny()
+TINY_CLI = tiny_cli(TINY, model="dnn", episodes=1)
 LIMITS_WARNING = "joint position limits in the URDF are ignored"
 
 

@@ -15,10 +15,9 @@ from physmbrl import pretrained as P
 from physmbrl.agents.mbrl import MBRLConfig, evaluate, load_run
 from physmbrl.agents.mbrl.loop import train
 from physmbrl.cli import main
+from tiny import PAPER_SHAPED, tiny
 
-TINY = dict(random_episodes=1, model_batches=20, behaviour_batches=3, episode_length=30, horizon=4,
-            heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(32, 32), critic_hidden=(32, 32),
-            model_hidden=(16, 16), reward_hidden=(16, 16), target_update_every=2, dtype="float64")
+TINY = tiny(model_batches=20, behaviour_batches=3, **PAPER_SHAPED, target_update_every=2, dtype="float64")
 
 
 @pytest.fixture(scope="module")

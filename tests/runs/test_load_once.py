@@ -15,14 +15,10 @@ import torch
 from physmbrl.agents.mbrl import MBRLConfig
 from physmbrl.agents.mbrl.loop import train
 from physmbrl.cli import main
+from tiny import tiny, tiny_cli
 
-TINY = dict(random_episodes=1, model_batches=2, behaviour_batches=1, episode_length=20, horizon=4,
-            heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(8, 8), critic_hidden=(8, 8),
-            model_hidden=(8, 8), reward_hidden=(8, 8), dtype="float64")
-TINY_CLI = ["--model", "lnn", "--episodes", "1", "--random-episodes", "1", "--model-batches", "2",
-            "--behaviour-batches", "1", "--episode-length", "20", "--horizon", "4", "--actor-hidden", "8", "8",
-            "--critic-hidden", "8", "8", "--model-hidden", "8", "8", "--reward-hidden", "8", "8",
-            "--heldout-every", "5", "--heldout-size", "20", "--eval-episodes", "1", "--no-progress"]
+TINY = tiny(episode_length=20, dtype="float64")
+TINY_CLI = tiny_cli(TINY, skip=("dtype",), model="lnn", episodes=1)
 
 
 @pytest.fixture(scope="module")

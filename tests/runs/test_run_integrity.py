@@ -17,15 +17,12 @@ from physmbrl.agents.mbrl import MBRLConfig, load_run, train
 from physmbrl.cli import main
 from physmbrl.runs.directory import RunDir, RunInUseError
 from physmbrl.runs.record import RunRecord
+from tiny import tiny, tiny_cli
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
-TINY = dict(random_episodes=1, model_batches=4, behaviour_batches=2, episode_length=30, horizon=4,
-            heldout_every=5, heldout_size=20, eval_episodes=1, actor_hidden=(32, 32), critic_hidden=(32, 32),
-            model_hidden=(16, 16), reward_hidden=(16, 16))
-TINY_CLI = ["--random-episodes", "1", "--model-batches", "4", "--behaviour-batches", "2", "--episode-length", "30",
-            "--horizon", "4", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32", "--model-hidden", "16", "16",
-            "--reward-hidden", "16", "16", "--heldout-every", "5", "--heldout-size", "20", "--no-progress"]
+TINY = tiny(model_batches=4, behaviour_batches=2, **PAPER_SHAPED)
+TINY_CLI = tiny_cli(TINY)
 
 
 def _cli(capsys, *argv):
