@@ -17,7 +17,7 @@ from physmbrl.agents.mbrl import MBRLConfig, load_run, train
 from physmbrl.cli import main
 from physmbrl.runs.directory import RunDir, RunInUseError
 from physmbrl.runs.record import RunRecord
-from tiny import tiny, tiny_cli
+from tiny import PAPER_SHAPED, tiny, tiny_cli
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
