@@ -1,7 +1,8 @@
 """``--device auto|cpu|cuda``: where the torch side of training runs.
 
-At the paper's batch sizes (64 for MBRL, 256 for SAC) a CPU core beats a GPU on per-call
-overhead, and MBRL's compiled backend is CPU-only, so the default is ``cpu``.  ``auto`` takes a
+The default is ``cpu``: MBRL's compiled backend is CPU-only, and at the paper's small batches
+(64 for MBRL, 256 for SAC) a GPU's per-call overhead weighs; ``benchmarks/gpu_device.py`` measures
+it where a GPU is at hand.  ``auto`` takes a
 CUDA GPU when torch sees one; ``cuda`` without one is refused in one line, before a run
 directory is made.  Nothing in physmbrl requires a GPU.
 """

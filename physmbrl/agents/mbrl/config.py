@@ -74,8 +74,8 @@ class MBRLConfig:
                                   "cannot be built, torch with a warning), torch (plain torch, the reference) or "
                                   "auto (native on the CPU, torch on a GPU); the same numbers either way, to "
                                   "rounding. The run's config records the one used.")
-    device: str = option("cpu", "Where the networks and the learning steps run: cpu (the native kernel; at batch "
-                                "64 a CPU core beats a GPU), cuda (the torch backend on a GPU; refused where torch "
+    device: str = option("cpu", "Where the networks and the learning steps run: cpu (with the native kernel), "
+                                "cuda (the torch backend on a GPU; refused where torch "
                                 "sees none) or auto (cuda when torch sees a GPU). The environment steps on the CPU "
                                 "either way. The run's config records the one used; --resume keeps it unless "
                                 "given, and a changed device chooses the backend again as auto does.")
