@@ -22,7 +22,7 @@
 // parallel, each on single-threaded BLAS and its own pieces of the buffers, the parameters'
 // gradients summed in chunk order after (see RowChunks); with one thread nothing changes.
 //
-// The acceleration computes the quantities of torch_kernel.py (acceleration_forward /
+// The acceleration computes the quantities of models/lnn/fast.py (acceleration_forward /
 // acceleration_backward, same names, same order).  Two things differ only in layout:
 //  - the L-net's forward pass and its JVP share each matrix product: the rows [h; h_dot] are
 //    stacked into one (2B, H) matrix (the "_both" arrays), and so are their adjoints;
@@ -30,7 +30,7 @@
 // "<name>_bar" is the adjoint of the forward quantity <name>.  All matrices are row-major; a
 // weight W is (out, in).
 //
-// Parameters arrive in the order of LNN.kernel_params(): W_0, b_0, ..., W_K, b_K of the L-net,
+// Parameters arrive in the order of LNN.step_params(): W_0, b_0, ..., W_K, b_K of the L-net,
 // then of the V-net; an actor's or a ReLU MLP's as W_0, b_0, ... of its Linear layers.
 //
 // One extension module, one translation unit; its parts live in csrc/<group>/, one concept per

@@ -259,7 +259,7 @@ class Acceleration {
   }
 
   // Adjoint of forward: q_bar, v_bar, tau_bar (B, n) from qdd_bar (B, n).  grads: null, or the
-  // parameters' gradients in kernel_params order (the V-net's output bias gets none, may be
+  // parameters' gradients in step_params order (the V-net's output bias gets none, may be
   // null), written or, with accumulate, added to.
   void backward(int64_t B, const T* qdd_bar, const Saved& s, const Scratch& w, T* q_bar, T* v_bar, T* tau_bar,
                 T* const* grads, bool accumulate) const {
