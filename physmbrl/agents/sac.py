@@ -299,6 +299,32 @@ def resume_files(run_dir: str | os.PathLike) -> tuple[dict, Path] | None:
     return ck, ckd
 
 
+def resume_config(run_dir: str | os.PathLike, steps: int | None = None, device: str | None = None):
+    """(URDF, SACConfig) of the SAC run in ``run_dir``, to resume it: from its run record, with a
+    larger ``steps`` budget or another (resolved) ``device`` where given.  Refuses in one line,
+    before anything changes, what is not a SAC run of this physmbrl (no directory, no record,
+    another method, no URDF named, SB3's pickles of an older physmbrl)."""
+    from ..errors import PhysmbrlError
+
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise PhysmbrlError(f"--resume {run_dir}: no such run directory")
+    if not (d / "config.json").exists():
+        raise PhysmbrlError(f"--resume {run_dir}: no config.json there (not a run directory)")
+    record = read_run_record(d)
+    if record.method != "sac":
+        raise PhysmbrlError(f"--resume {run_dir}: a {record.method!r} run, not a sac run")
+    if not record.urdf:
+        raise PhysmbrlError(f"--resume {run_dir}: its config.json does not name the URDF")
+    resume_files(d)  # refuses a run of an older physmbrl (SB3 pickles) before anything changes
+    cfg = SACConfig(**record.hyperparameters)
+    if device is not None:
+        cfg.device = device
+    if steps is not None and steps != cfg.steps:  # an explicit --steps changes the budget
+        cfg.steps = steps  # DONE goes only once the run's state has been read (SACRun)
+    return record.urdf, cfg
+
+
 def existing_run_message(out) -> str:
     """Why ``physmbrl sac --out OUT`` refuses a directory that already holds a run, and what
     to do instead: ``--resume`` only where that would work (a SAC run in this format)."""

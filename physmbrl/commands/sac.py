@@ -92,8 +92,8 @@ def register(sub) -> None:
                         "(16 obs_dim + 4 act_dim + 12) bytes x --buffer-size, 64 MB for pendulum at 1e6)")
     p.add_argument("--threads", type=threads_int, default=1, help="torch threads")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
-                   help="where SB3's networks run: cpu (default; batch 256 runs faster on a CPU core), cuda, or "
-                        "auto (cuda when torch sees a GPU); may change on --resume")
+                   help="where SB3's networks run: cpu (default), cuda, or auto (cuda when torch sees a GPU); "
+                        "may change on --resume")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_sac_options(p)
     p.set_defaults(func=run)
@@ -102,11 +102,10 @@ def register(sub) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from ..agents.sac import SACConfig, SACRun, existing_run_message, resume_files
+    from ..agents.sac import SACRun, existing_run_message
     from ..physics.system import resolve_urdf
     from ..errors import PhysmbrlError
     from ..runs.directory import CHECKPOINT, DONE, RunDir
-    from ..runs.record import read_run_record
 
     if args.export_policy:
         if args.resume or args.urdf:
@@ -116,24 +115,13 @@ def run(args) -> int:
         print(f"{'wrote' if written else 'already there:'} {path}")
         return 0
     if args.resume:
-        if not Path(args.resume).is_dir():
-            raise PhysmbrlError(f"--resume {args.resume}: no such run directory")
-        rd = RunDir(args.resume)
-        if not (rd.path / "config.json").exists():
-            raise PhysmbrlError(f"--resume {args.resume}: no config.json there (not a run directory)")
-        record = read_run_record(rd.path)
-        if record.method != "sac":
-            raise PhysmbrlError(f"--resume {args.resume}: a {record.method!r} run, not a sac run")
-        if not record.urdf:
-            raise PhysmbrlError(f"--resume {args.resume}: its config.json does not name the URDF")
-        resume_files(rd.path)  # refuses a run of an older physmbrl (SB3 pickles) before anything changes
-        cfg = SACConfig(**record.hyperparameters)
+        from ..agents.sac import resume_config
+        device = None
         if args.device is not None:  # where it runs is not what it is: it may change on resume
             from ..devices import resolve_device
-            cfg.device = resolve_device(args.device)
-        if args.steps is not None and args.steps != cfg.steps:  # an explicit --steps changes the budget
-            cfg.steps = args.steps  # DONE goes only once the run's state has been read (SACRun)
-        urdf, out = record.urdf, args.resume
+            device = resolve_device(args.device)
+        urdf, cfg = resume_config(args.resume, steps=args.steps, device=device)
+        out = args.resume
     else:
         if args.urdf is None:
             raise PhysmbrlError("give a URDF (or a system name such as pendulum), or --resume DIR")
