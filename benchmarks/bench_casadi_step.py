@@ -9,7 +9,7 @@ measurements alternate over several rounds (a shared machine's load then slows a
 the ratio is of the best wall-clock rates; beside it the median of the per-round ratios and
 the ratio of rates per CPU-second of the process (less sensitive to other processes).
 
-Target (issue 3): compiled >= 50x the loop.  Compilation happens once (cached on disk,
+Target: compiled >= 50x the loop.  Compilation happens once (cached on disk,
 ``$PHYSMBRL_CACHE``), before timing.
 
     .venv/bin/python benchmarks/bench_casadi_step.py [--batch 10000] [--seconds 1.0] [--systems acrobot ...]

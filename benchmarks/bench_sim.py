@@ -6,7 +6,7 @@ CasADi RK4 step (default when a C compiler is available) and Pinocchio's abaInPa
 (Simulator.step_batch); the ratio of each to the single-step rate; and, as a baseline
 measured in the same run, gymnasium's Acrobot-v1 env.step.
 
-Targets (issue 2): acrobot env.step >= 15,000 steps/s; batched >= 10x the single rate.
+Targets: acrobot env.step >= 15,000 steps/s; batched >= 10x the single rate.
 
     .venv/bin/python benchmarks/bench_sim.py [--seconds 1.0] [--threads 2]
 """

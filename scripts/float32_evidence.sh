@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The float32-vs-float64 evidence runs (issue 12): MBRL-LNN on pendulum, cartpole and acrobot
+# The float32-vs-float64 evidence runs: MBRL-LNN on pendulum, cartpole and acrobot
 # and MBRL-DNN on acrobot, seeds 0 and 1, in float32 and in float64, 20 learning episodes
 # each (after the 10 random ones), the paper's hyperparameters otherwise.
 #

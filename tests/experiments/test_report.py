@@ -127,7 +127,7 @@ def test_a_sweep_below_a_directory_named_analysis_is_read(tmp_path):
     assert _rows_by_system(rows) == {("pendulum", "sac"): 1}
 
 
-# -- the paper's values beside ours, the row at equal steps, wall time (issue 14) -----------------
+# -- the paper's values beside ours, the row at equal steps, wall time ----------------------------
 
 def _mbrl_run(root, system, method, seed, rows):
     d = root / system / method / f"seed{seed}"

@@ -2,7 +2,7 @@
 # The training-speed measurements of docs/results.md ("Training speed against the paper's
 # code"), in one block, with the commands echoed:
 #
-#   PAPER_CODE=/path/to/Physics_Informed_Model_Based_RL bash benchmarks/issue12_block.sh 2>&1 | tee LOG
+#   PAPER_CODE=/path/to/Physics_Informed_Model_Based_RL bash benchmarks/training_speed.sh 2>&1 | tee LOG
 #
 # 1. the paper's code and physmbrl in the same run (bench_vs_paper.py, 3 rounds),
 # 2. where a batch's time goes (batch_floor.py),
@@ -14,7 +14,7 @@ set -euxo pipefail
 cd "$(dirname "$0")/.."
 : "${PAPER_CODE:?set PAPER_CODE to a checkout of adi3e08/Physics_Informed_Model_Based_RL}"
 export OMP_NUM_THREADS=1
-OUT=${OUT:-/tmp/physmbrl_issue12_block}
+OUT=${OUT:-/tmp/physmbrl_training_speed}
 date
 .venv/bin/python benchmarks/bench_vs_paper.py --paper-code "$PAPER_CODE" --systems acrobot --models lnn dnn \
     --dtypes float64 float32 --rounds 3
