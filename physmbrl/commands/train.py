@@ -87,7 +87,7 @@ def _check_resume_options(args, given: dict, ck: dict) -> None:
     from pathlib import Path
 
     from ..physics.system import resolve_urdf
-    from ..runs.provenance import sha256_text
+    from ..runs.provenance import has_run_urdf
 
     stored = ck["config"]
     flag = lambda k: "--" + k.replace("_", "-")  # noqa: E731
@@ -96,9 +96,7 @@ def _check_resume_options(args, given: dict, ck: dict) -> None:
     bad = [f"{flag(k)} {show(v)} (the run's: {show(stored.get(k))})" for k, v in given.items()
            if k not in _RESUMABLE and (tuple(stored.get(k)) if isinstance(stored.get(k), list) else stored.get(k)) != v]
     if args.urdf is not None:
-        path = resolve_urdf(args.urdf)
-        same = path.is_file() and ("urdf_sha256" not in ck or sha256_text(path.read_text()) == ck["urdf_sha256"])
-        if not same:
+        if not has_run_urdf(resolve_urdf(args.urdf), ck):
             bad.insert(0, f"URDF {args.urdf} (the run's: {ck.get('urdf', stored.get('urdf'))}, as it was then)")
     if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
         bad.append(f"--out {args.out} (the run's directory is {args.resume})")

@@ -27,10 +27,10 @@ from .directory import (CONFIG, DONE, LOCK, RUN_FILES, RunDir, RunInUseError, at
                         check_new_run_dir)
 from .identity import SET_ASIDE, RunId, identify, sweep_path
 from .metrics import METRICS, MetricsError, MetricsTable, read_metrics_table, why_none_usable
-from .provenance import URDF_COPY, run_urdf, sha256_text
+from .provenance import URDF_COPY, has_run_urdf, run_urdf, sha256_text, urdf_provenance
 from .record import RunRecord, read_run_record
 
 __all__ = ["CHECKPOINT", "CONFIG", "DONE", "LOCK", "METRICS", "RUN_FILES", "SET_ASIDE", "URDF_COPY",
            "MetricsError", "MetricsTable", "RunDir", "RunId", "RunInUseError", "RunRecord",
-           "atomic_write_text", "check_new_run_dir", "identify", "read_checkpoint", "read_metrics_table",
-           "read_run_record", "run_urdf", "sha256_text", "sweep_path", "why_none_usable", "write_checkpoint"]
+           "atomic_write_text", "check_new_run_dir", "has_run_urdf", "identify", "read_checkpoint", "read_metrics_table",
+           "read_run_record", "run_urdf", "sha256_text", "sweep_path", "urdf_provenance", "why_none_usable", "write_checkpoint"]

@@ -21,7 +21,7 @@ from .. import __version__
 from ..errors import PhysmbrlError
 from .checkpoint import CHECKPOINT, read_checkpoint, write_checkpoint
 from .metrics import METRICS, TENSORBOARD, MetricsWriter, read_metrics_rows, truncate_metrics
-from .provenance import URDF_COPY, sha256_text
+from .provenance import URDF_COPY, urdf_provenance
 
 CONFIG = "config.json"
 DONE = "DONE"
@@ -92,9 +92,9 @@ class RunDir:
     def store_urdf(self, urdf: str | os.PathLike) -> dict:
         """Copy the run's URDF into the run (``system.urdf``); returns the provenance to record:
         ``{"urdf": <path as given>, "urdf_sha256": ..., "urdf_text": ...}``."""
-        text = Path(urdf).read_text()
-        atomic_write_text(self.path / URDF_COPY, text)
-        return {"urdf": str(urdf), "urdf_sha256": sha256_text(text), "urdf_text": text}
+        prov = urdf_provenance(urdf)
+        atomic_write_text(self.path / URDF_COPY, prov["urdf_text"])
+        return prov
 
     # -- configuration ------------------------------------------------------------
     def write_config(self, config: dict) -> None:

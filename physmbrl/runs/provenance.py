@@ -15,6 +15,20 @@ from ..errors import PhysmbrlError
 URDF_COPY = "system.urdf"
 
 
+def urdf_provenance(path: str | os.PathLike) -> dict:
+    """What a run records of its URDF (in its checkpoint): the path, the text and its sha256."""
+    text = Path(path).read_text()
+    return {"urdf": str(path), "urdf_sha256": sha256_text(text), "urdf_text": text}
+
+
+def has_run_urdf(path: str | os.PathLike, provenance: dict) -> bool:
+    """Whether the file at ``path`` is the URDF a run recorded (``provenance``: its checkpoint or
+    the dict of :func:`urdf_provenance`); runs from before provenance: whether the file exists."""
+    path = Path(path)
+    return path.is_file() and ("urdf_sha256" not in provenance
+                               or sha256_text(path.read_text()) == provenance["urdf_sha256"])
+
+
 def run_urdf(run_dir: str | os.PathLike | None, urdf: str, sha256: str | None = None,
              text: str | None = None) -> Path:
     """The URDF file a run must be loaded from: its original ``urdf`` if that still has the

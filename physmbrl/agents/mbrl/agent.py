@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import copy
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -62,7 +61,7 @@ class MBRLAgent(AgentEnvironment):
     def __init__(self, config: MBRLConfig, system=None):
         from ...env import PhysmbrlEnv
         from ...perf import tune_malloc
-        from ...runs.provenance import sha256_text
+        from ...runs.provenance import urdf_provenance
         from ...physics.system import load_system
         from ...tasks import SwingUpTask
 
@@ -114,8 +113,7 @@ class MBRLAgent(AgentEnvironment):
         self.on_batches = None  # optional callback(n): n more batches done (progress bars)
         # The URDF the run is of (path as given, content hash, text): checkpoints carry it so
         # that a changed or moved file cannot silently change what a resumed or loaded run is.
-        text = Path(self.system.path).read_text()
-        self.urdf_provenance = {"urdf": str(self.system.path), "urdf_sha256": sha256_text(text), "urdf_text": text}
+        self.urdf_provenance = urdf_provenance(self.system.path)
         self.backend = make_backend(cfg.backend, self)
 
     # -- model learning ----------------------------------------------------------------
