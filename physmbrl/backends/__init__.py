@@ -34,18 +34,24 @@ from __future__ import annotations
 BACKENDS = ("auto", "native", "torch")
 
 
+def check_placement(name: str, device: str = "cpu") -> None:
+    """Refuse, in one line, a backend name that does not exist or cannot run on ``device``
+    (``"native"`` off the CPU), without building anything: commands call it before a run exists."""
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {name!r}")
+    if device != "cpu" and name == "native":
+        from ..errors import PhysmbrlError
+        raise PhysmbrlError(f"--backend native runs on the CPU only (the C++ kernel); with --device {device} "
+                            f"use --backend torch or auto, or train with --device cpu")
+
+
 def resolve(name: str, device: str = "cpu") -> str:
     """The backend that runs for the name asked on ``device`` (``"cpu"`` or ``"cuda"``):
     ``"torch"``, or ``"native"`` where the kernel builds, else ``"torch"`` (the loader warns once
     why; ``PHYSMBRL_NATIVE=0`` silences it).  ``"auto"``: ``"native"`` on the CPU, ``"torch"``
     elsewhere; ``"native"`` off the CPU is refused (the kernel is CPU-only)."""
-    if name not in BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {name!r}")
+    check_placement(name, device)
     if device != "cpu":
-        if name == "native":
-            from ..errors import PhysmbrlError
-            raise PhysmbrlError(f"--backend native runs on the CPU only (the C++ kernel); with --device {device} "
-                                f"use --backend torch or auto, or train with --device cpu")
         return "torch"
     if name == "torch":
         return name

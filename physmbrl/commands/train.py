@@ -129,7 +129,8 @@ def run(args) -> int:
     path = resolve_urdf(args.urdf)
     cfg = MBRLConfig(**{**given, "urdf": str(path)})
     cfg.validate()
-    cfg.resolve_placement()  # --device cuda without a GPU, --backend native on one: one line, no run yet
+    cfg.check_placement()  # --device cuda without a GPU, --backend native on one: one line, no run yet;
+    # the kernel is built when the run starts, after its directory is checked
     # Loaded once (its warnings once), early: a missing or bad URDF is one line before any run exists.
     system = load_system(path, dt=cfg.dt)
     out = args.out or f"runs/{system.name}_{cfg.model}_s{cfg.seed}"

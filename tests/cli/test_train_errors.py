@@ -474,3 +474,18 @@ def test_train_out_into_a_sac_run_does_not_suggest_resume(tmp_path, capsys):
     assert len(err) == 1 and "SAC run" in err[0] and "physmbrl sac --resume" in err[0]
     assert "--resume " + str(d) + " or" not in err[0]
     assert sorted(p.name for p in d.iterdir()) == before  # nothing written, no LOCK
+
+
+def test_a_refused_out_builds_no_kernel(tmp_path, capsys, monkeypatch):
+    """Bad input is refused before expensive work: a --out that holds a user's files is refused
+    before the native kernel is built (or even looked up), not after a ~30 s compile."""
+    import physmbrl.backends.native.build as build
+
+    calls = []
+    monkeypatch.setattr(build, "load_extension", lambda *a, **k: calls.append(1))
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "metrics.csv").write_text("my,own\n1,2\n")
+    code, err = _cli(capsys, "train", "pendulum", "--out", out, *TINY_CLI)
+    _one_line_error(code, err, "holds files but no physmbrl run")
+    assert calls == []

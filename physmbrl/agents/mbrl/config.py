@@ -149,6 +149,14 @@ class MBRLConfig:
             self.device, self.backend = "cpu", "auto"
         return self
 
+    def check_placement(self) -> None:
+        """The refusals of :meth:`resolve_placement` (``cuda`` without a GPU, ``native`` on a GPU),
+        with nothing resolved in place and no kernel built: a command's check before its run exists."""
+        from ...backends import check_placement
+        from ...devices import resolve_device
+
+        check_placement(self.backend, resolve_device(self.device))
+
     def resolve_placement(self) -> None:
         """Resolve ``device`` (auto: cuda where torch sees a GPU) and then ``backend`` for it (auto:
         native on the CPU, torch on a GPU), in place: what the run records.  Refuses, in one line,
