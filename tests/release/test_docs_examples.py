@@ -59,3 +59,65 @@ def test_python_block_runs(path, line, code, skipped, tmp_path):
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, f"{path.name}:{line} failed:\n{r.stderr[-3000:]}"
+
+
+# -- every physmbrl command line of the docs parses ------------------------------------------------
+SHELL_FENCE = re.compile(r"^```(?:bash|sh|console)[ \t]*\n(.*?)^```[ \t]*$", re.S | re.M)
+
+
+def physmbrl_command_lines(text: str) -> list[tuple[int, list[str]]]:
+    """(line number, arguments) of each ``physmbrl ...`` command in the shell blocks: backslash
+    continuations joined, comments and environment assignments before it dropped."""
+    import shlex
+
+    out = []
+    for m in SHELL_FENCE.finditer(text):
+        first = text.count("\n", 0, m.start()) + 2
+        joined, start = "", None
+        for k, raw in enumerate(m.group(1).splitlines()):
+            start = first + k if not joined else start
+            joined += raw.rstrip().removesuffix("\\") + " "
+            if raw.rstrip().endswith("\\"):
+                continue
+            lex = shlex.shlex(joined, posix=True, punctuation_chars=";&|")
+            lex.whitespace_split, lex.commenters = True, "#"
+            words, parts = [], []
+            for tok in lex:  # commands split at ; && || | &
+                if set(tok) <= set(";&|"):
+                    parts.append(words)
+                    words = []
+                else:
+                    words.append(tok)
+            for words in [*parts, words]:
+                while words and re.fullmatch(r"[A-Z_][A-Z0-9_]*=\S*", words[0]):
+                    words = words[1:]
+                if words and Path(words[0]).name == "physmbrl" and len(words) > 1:
+                    out.append((start, words[1:]))
+            joined = ""
+    return out
+
+
+COMMAND_CASES = [(f, line, argv) for f in FILES if f.exists()
+                 for line, argv in physmbrl_command_lines(f.read_text(encoding="utf-8"))]
+
+
+def test_the_docs_show_physmbrl_commands():
+    """The scan finds the docs' commands (a broken scan would make the test below vacuous)."""
+    names = {argv[0] for _, _, argv in COMMAND_CASES}
+    assert {"simulate", "train", "eval", "replay", "sweep", "report", "curves"} <= names, names
+    assert len(COMMAND_CASES) >= 30
+
+
+@pytest.mark.parametrize("path,line,argv", COMMAND_CASES,
+                         ids=[f"{f.relative_to(ROOT)}:{line}" for f, line, _ in COMMAND_CASES])
+def test_every_command_line_in_the_docs_parses(path, line, argv):
+    """Each ``physmbrl ...`` line of README.md and docs/*.md is accepted by the real parser: no
+    renamed or removed option, no missing argument (what the commands compute is tested
+    elsewhere; many of these take hours)."""
+    from physmbrl.cli import build_parser
+
+    try:
+        build_parser().parse_args(argv)
+    except SystemExit as exit_:
+        pytest.fail(f"{path.relative_to(ROOT)}:{line}: `physmbrl {' '.join(argv)}` does not parse "
+                    f"(exit {exit_.code})")
