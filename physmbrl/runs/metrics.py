@@ -193,6 +193,8 @@ def _header(f: Path) -> list[str]:
 
 
 def _num(v: str):
+    if v != v.strip():  # float() would take " 1": the writer never pads, so padding is damage
+        return v
     try:
         x = float(v)
     except (TypeError, ValueError):

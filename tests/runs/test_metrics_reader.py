@@ -292,3 +292,13 @@ def test_random_contents_never_give_a_traceback_or_a_non_finite_value(capsys, co
                     got = float(table[0]["average_return"])
                     assert got == pytest.approx(float(report.smoothed([r["eval_return"] for r in t.rows]).max()),
                                                 rel=1e-5, abs=1e-3)
+
+
+def test_a_padded_number_is_damage_not_a_number(tmp_path):
+    """float() accepts "1 " and " 0.5"; the writer never pads a field, so a padded one marks a
+    damaged row (found by the property above: a junk space appended to a field)."""
+    f = tmp_path / "metrics.csv"
+    f.write_text("episode,env_steps,eval_return,episode_return,wall_time\r\n"
+                 "1 ,1000,0.0,0.0,1.5\r\n2,2000, 3.5,0.0,2.5\r\n3,3000,4.0,0.0,3.5\r\n")
+    table = read_metrics_table(f)
+    assert [r["episode"] for r in table.rows] == [3]
