@@ -650,15 +650,6 @@ def _physics(info: RunInfo, loaded=None) -> dict:
     return {k: e[k] for k in PHYSICS_COLUMNS}
 
 
-def robustness_rows(sweep_dir, compute: bool = True) -> list[dict]:
-    """One row per run: how much it derailed (:func:`physmbrl.experiments.robustness.robustness`),
-    beside Table 1; ``followable_only`` from the run's config (the option that acts on it); with
-    ``compute``, the physics of Lagrangian runs against the truth (:func:`_physics`).  The
-    robustness table alone; ``physmbrl report`` builds both tables in one pass (:func:`build_report`)."""
-    runs, _ = discover_runs(sweep_dir)
-    return _robustness_rows([(info, _physics(info) if compute else None) for info in runs])
-
-
 def _robustness_rows(runs: list[tuple[RunInfo, dict | None]]) -> list[dict]:
     """The robustness table of runs already discovered, each with its physics columns (None: not measured)."""
     from .robustness import robustness

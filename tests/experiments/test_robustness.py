@@ -79,16 +79,16 @@ def test_robustness_rows_measure_a_lagrangian_runs_physics(tmp_path):
     from physmbrl.agents.mbrl import MBRLConfig, load_run
     from physmbrl.agents.mbrl.loop import train
     from physmbrl.analysis.physics_check import physics_errors
-    from physmbrl.experiments.table1 import robustness_rows
+    from physmbrl.experiments.table1 import build_report
 
     torch.set_num_threads(1)
     d = tmp_path / "sw" / "acrobot" / "mbrl-lnn" / "seed0"
     train(MBRLConfig(urdf="acrobot", model="lnn", episodes=1, random_episodes=1, model_batches=5,
                      behaviour_batches=1, episode_length=20, model_hidden=(8, 8), actor_hidden=(8, 8),
                      critic_hidden=(8, 8), reward_hidden=(8, 8), dtype="float64"), d, progress=False)
-    (r,) = robustness_rows(tmp_path / "sw")
+    (r,) = build_report(tmp_path / "sw", compute=False).robustness  # physics without the MLE
     want = physics_errors(load_run(d).dynamics, load_run(d).system)
     assert r["mass_matrix_median"] == want["mass_matrix_median"] > 0
     assert r["potential_grad_p90"] == want["potential_grad_p90"]
-    (r,) = robustness_rows(tmp_path / "sw", compute=False)
+    (r,) = build_report(tmp_path / "sw", compute=False, physics=False).robustness  # report --no-compute
     assert math.isnan(r["mass_matrix_median"])
