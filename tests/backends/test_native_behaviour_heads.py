@@ -125,10 +125,40 @@ def test_heads_reject_bad_input_with_a_clear_message():
     _, r, c, t = ag.backend._heads
     S = torch.randn(17, 64, 6, dtype=torch.float64)
     with pytest.raises(RuntimeError, match=r"log pi must be \[16, 64\]"):
-        ext.behaviour_heads(S, torch.zeros(15, 64, dtype=torch.float64), r, c, [p.grad for p in c], t, 0.99, 0.95, 0.1)
+        ext.behaviour_heads(S, torch.zeros(15, 64, dtype=torch.float64), r, c, [p.grad for p in c], t, 0.99, 0.95, 0.1, 0.0)
     with pytest.raises(RuntimeError, match="critic: output width 256, expected 1"):
         ext.behaviour_heads(S, torch.zeros(16, 64, dtype=torch.float64), r, c[:4], [p.grad for p in c[:4]], t,
-                            0.99, 0.95, 0.1)
+                            0.99, 0.95, 0.1, 0.0)
     with pytest.raises(RuntimeError, match="states must be"):
         ext.behaviour_heads(S[:1], torch.zeros(0, 64, dtype=torch.float64), r, c, [p.grad for p in c], t, 0.99,
-                            0.95, 0.1)
+                            0.95, 0.1, 0.0)
+
+
+def critic_errors(ag, s0, eps):
+    """V(s_t) - V_lambda(t) of one imagined batch (T, B), as the agent computes them."""
+    from physmbrl.agents.mbrl.networks import lambda_returns
+
+    with torch.no_grad():
+        S, _ = ag.backend.imagine(s0, eps)
+        T, B = S.shape[0] - 1, S.shape[1]
+        nxt = S[1:].reshape(T * B, -1)
+        v_lam = lambda_returns(ag.reward_model(nxt).reshape(T, B), ag.critic_target(nxt).reshape(T, B),
+                               ag.cfg.gamma, ag.cfg.lam)
+        return ag.critic(S[:-1].reshape(T * B, -1)).reshape(T, B) - v_lam
+
+
+@pytest.mark.parametrize("model", ["lnn", "dnn"])
+def test_native_heads_with_the_huber_critic_equal_autograd(model):
+    """--critic-huber: the kernel's Huber term and its clamped derivative against autograd of
+    torch's huber_loss, on a batch with errors on both sides of delta; the actor's gradient is
+    the squared loss's (the critic's loss does not reach the actor), the critic's is not."""
+    delta = 0.05
+    ag, sq = agent(model, critic_huber=delta), agent(model)
+    s0, eps = batch(ag)
+    d = critic_errors(ag, s0, eps).abs()
+    assert (d > delta).any() and (d < delta).any()
+    native, ref = losses_and_grads(ag, s0, eps, True), losses_and_grads(ag, s0, eps, False)
+    close(native, ref, 1e-12)
+    squared = losses_and_grads(sq, s0, eps, True)
+    assert torch.equal(native[1], squared[1]) and torch.equal(native[2], squared[2])
+    assert float(native[0]) < float(squared[0]) and not torch.allclose(native[3], squared[3])

@@ -70,12 +70,13 @@ def first_step(*agents):
             ag.behaviour_step(s0, eps)
 
 
-@pytest.mark.parametrize("model", ["lnn", "dnn", "dlnn"])
-def test_native_behaviour_batches_equal_the_plain_per_batch_path(model):
+@pytest.mark.parametrize("model,huber", [("lnn", 0.0), ("dnn", 0.0), ("dlnn", 0.0), ("lnn", 0.05), ("dnn", 0.05)])
+def test_native_behaviour_batches_equal_the_plain_per_batch_path(model, huber):
     """Five batches in one call against five plain behaviour steps: losses, both networks'
     parameters, gradients and moments, the target critic (copied every 2 updates) and the update
-    count, float64 to 1e-12."""
-    a, b = agent(model, target_update_every=2), agent(model, plain=True, target_update_every=2)
+    count, float64 to 1e-12; with the paper's squared critic loss and with --critic-huber."""
+    a = agent(model, target_update_every=2, critic_huber=huber)
+    b = agent(model, plain=True, target_update_every=2, critic_huber=huber)
     need_native(a)
     assert b.backend.name == "torch" and getattr(b.dynamics, "accelerator", None) is None
     first_step(a, b)

@@ -6,7 +6,8 @@
                         clip each network's gradient norm, AdamW
     imagination         a_t, log pi_t = actor(s_t, eps_t);  s_{t+1} = f(s_t, a_t),  t < T
     lambda-returns      V^lambda_t from r_t = r(s_{t+1}) and the target critic V'(s_{t+1})
-    critic loss         1/2 sum_t (V(s_t) - V^lambda_t)^2       (imagined states detached)
+    critic loss         1/2 sum_t (V(s_t) - V^lambda_t)^2       (imagined states detached;
+                        Huber with threshold delta instead, with critic_huber = delta > 0)
     actor loss          -sum_t (V^lambda_t - eta log pi_t)
                         one backward, clip per network, AdamW;
                         every target_update_every updates: V' <- V
@@ -173,7 +174,11 @@ class MBRLAgent(AgentEnvironment):
         next_values = self.critic_target(flat_next).reshape(T, B)  # V'(s_{t+1})
         v_lambda = lambda_returns(rewards, next_values, cfg.gamma, cfg.lam)
         values = self.critic(S[:-1].detach().reshape(T * B, -1)).reshape(T, B)
-        critic_loss = 0.5 * (values - v_lambda.detach()).square().sum(0).mean()
+        if cfg.critic_huber > 0:  # a robust critic loss (an option; the paper's is squared)
+            per_state = nn.functional.huber_loss(values, v_lambda.detach(), reduction="none", delta=cfg.critic_huber)
+            critic_loss = per_state.sum(0).mean()
+        else:
+            critic_loss = 0.5 * (values - v_lambda.detach()).square().sum(0).mean()
         actor_loss = -(v_lambda - cfg.entropy_weight * logp).sum(0).mean()
         return critic_loss, actor_loss
 

@@ -68,6 +68,10 @@ class MBRLConfig:
                                           "step of the exact dynamics at dt can follow (a spinning link's "
                                           "are kept in the replay but never sampled); off in the paper's "
                                           "algorithm. See docs/robustness.md.")
+    critic_huber: float = option(0.0, "The critic's loss: 0 is the paper's squared error; a positive DELTA makes it "
+                                      "Huber with that threshold (squared within DELTA, linear beyond), so that a "
+                                      "lambda-return the imagination blew up pulls the critic by at most DELTA per "
+                                      "state. Off in the paper's algorithm. See docs/robustness.md.")
     threads: int = option(1, "torch intra-op threads (2: each batch split over both cores of an idle "
                              "machine; 1 for sweeps).")
     backend: str = option("auto", "How the learning steps run: native (the C++ kernel, CPU only; where it "
@@ -112,9 +116,11 @@ class MBRLConfig:
             raise ValueError(f"--gamma and --lam must lie in [0, 1], got {self.gamma}, {self.lam}")
         if not (self.lr > 0 and self.grad_clip > 0):
             raise ValueError(f"--lr and --grad-clip must be positive, got {self.lr}, {self.grad_clip}")
-        for name in ["entropy_weight", "weight_decay"]:
+        for name in ["entropy_weight", "weight_decay", "critic_huber"]:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(self, name)}")
+        if not math.isfinite(self.critic_huber):
+            raise ValueError(f"--critic-huber must be a finite threshold (0: the squared loss), got {self.critic_huber}")
         if not self.log_std_min < self.log_std_max:
             raise ValueError(f"--log-std-min must be below --log-std-max, got {self.log_std_min} and "
                              f"{self.log_std_max}")

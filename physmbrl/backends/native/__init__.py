@@ -155,7 +155,7 @@ class NativeBackend:
         S, logp = self.imagine(s0, eps)
         losses, gS, glogp = ext.behaviour_heads(S.detach(), logp.detach(), rparams, cparams,
                                                 [p.grad for p in cparams], tparams, cfg.gamma, cfg.lam,
-                                                cfg.entropy_weight)
+                                                cfg.entropy_weight, cfg.critic_huber)
         torch.autograd.backward((S, logp), (gS, glogp))
         return losses[0], losses[1]
 
@@ -206,7 +206,8 @@ class NativeBackend:
             losses, ok, ag.critic_updates = kernel(
                 aparams, [p.grad for p in aparams], opt[0], state[0]["step"], cparams, [p.grad for p in cparams],
                 opt[1], state[1]["step"], tparams, rparams, S0, EPS, hyper, cfg.gamma, cfg.lam, cfg.entropy_weight,
-                ag.actor.log_std_min, ag.actor.log_std_max, ag.critic_updates, cfg.target_update_every)
+                ag.actor.log_std_min, ag.actor.log_std_max, ag.critic_updates, cfg.target_update_every,
+                cfg.critic_huber)
             return losses, ok
         return run
 

@@ -12,6 +12,8 @@ namespace {
 //   c_t = r_t + coef_t V'_t, coef_t = gamma (1 - lam) (t < T-1), gamma (t = T-1)
 //   V_lam(t) = c_t + gamma lam V_lam(t+1), V_lam(T-1) = c_{T-1}          (the paper's recursion)
 //   critic loss = 0.5 sum_t (V - V_lam)^2 / B,  actor loss = -sum_t (V_lam - alpha log pi) / B
+//   (with huber = delta > 0 the critic's per-state term is Huber: 0.5 d^2 for |d| <= delta, else
+//   delta (|d| - delta / 2), whose derivative is d clamped to [-delta, delta])
 // and the adjoint: the critic's parameter gradients (written; its input is detached), the
 // gradients of the states (S[1:] through the reward model and the target critic; S[0] none) and
 // of log pi (alpha / B), which the rollout's backward carries to the actor.  The row chunks
@@ -47,7 +49,8 @@ class BehaviourHeads {
 
   // From the states S (T+1, B, od) and log pi lp (T, B): the critic's gradients (written), the
   // states' gS (rows of S[1:] written; S[0]'s untouched) and log pi's glp; returns (critic, actor) loss
-  std::pair<Tp, Tp> run(const Tp* S, const Tp* lp, Tp* gS, Tp* glp, double gamma, double lam, double alpha) {
+  std::pair<Tp, Tp> run(const Tp* S, const Tp* lp, Tp* gS, Tp* glp, double gamma, double lam, double alpha,
+                        double huber) {
     const int64_t od = od_, T = T_, B = B_;
     const Tp* s0 = S;
     const Tp* s1 = S + B * od;  // S[1:]
@@ -60,7 +63,7 @@ class BehaviourHeads {
       critic.forward(n, s0 + r0 * od, hc + r0 * critic.hidden_total(), vc + r0);
     });
     // lambda-returns, losses and the heads' output gradients (serial: O(N))
-    const Tp g = Tp(gamma), gl = Tp(gamma * lam), a = Tp(alpha), inv_b = Tp(1) / Tp(B);
+    const Tp g = Tp(gamma), gl = Tp(gamma * lam), a = Tp(alpha), inv_b = Tp(1) / Tp(B), delta = Tp(huber);
     long double closs = 0, aloss = 0;
     for (int64_t b = 0; b < B; ++b) {
       Tp vl = 0;  // V_lam(t + 1) (none after T - 1)
@@ -69,9 +72,14 @@ class BehaviourHeads {
         const Tp coef = t == T - 1 ? g : Tp(gamma * (1 - lam));
         vl = r[i] + coef * vt[i] + gl * vl;
         const Tp d = vc[i] - vl;
-        closs += 0.5L * d * d;
+        if (huber > 0 && std::abs(d) > delta) {  // the robust option: linear beyond delta
+          closs += (long double)delta * ((long double)std::abs(d) - 0.5L * delta);
+          vc[i] = (d > 0 ? delta : -delta) * inv_b;
+        } else {
+          closs += 0.5L * d * d;
+          vc[i] = d * inv_b;  // dL_critic / dV
+        }
         aloss -= (long double)vl - (long double)(a * lp[i]);
-        vc[i] = d * inv_b;  // dL_critic / dV
       }
       Tp gc = 0;
       for (int64_t t = 0; t < T; ++t) {  // dL_actor / dc_t = -(1/B) sum_{j <= t} (gamma lam)^(t - j), forwards
@@ -111,7 +119,8 @@ class BehaviourHeads {
 
 std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const std::vector<Tensor>& rprm,
                                     const std::vector<Tensor>& cprm, const std::vector<Tensor>& cgrads,
-                                    const std::vector<Tensor>& tprm, double gamma, double lam, double alpha) {
+                                    const std::vector<Tensor>& tprm, double gamma, double lam, double alpha,
+                                    double huber) {
   const at::ScalarType st = float_dtype(S_, "states");
   TORCH_CHECK(S_.dim() == 3 && S_.size(0) >= 2, "states must be (T+1, B, obs) with T >= 1");
   const int64_t T = S_.size(0) - 1, B = S_.size(1), od = S_.size(2);
@@ -128,7 +137,7 @@ std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const
     BehaviourHeads<Tp> heads(rprm, cprm, gp, tprm, T, B, od, st);
     Tensor gS = at::zeros({T + 1, B, od}, S.options()), glogp = at::empty({T, B}, S.options());
     const auto [closs, aloss] = heads.run(S.data_ptr<Tp>(), logp.data_ptr<Tp>(), gS.data_ptr<Tp>(),
-                                          glogp.data_ptr<Tp>(), gamma, lam, alpha);
+                                          glogp.data_ptr<Tp>(), gamma, lam, alpha, huber);
     Tensor losses = at::empty({2}, S.options());
     losses.data_ptr<Tp>()[0] = closs;
     losses.data_ptr<Tp>()[1] = aloss;
