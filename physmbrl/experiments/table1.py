@@ -624,7 +624,7 @@ def write(rows: list[dict], out_dir, episodes: int = 5, n_starts: int = 10_000) 
 
 
 PHYSICS_COLUMNS = ["mass_matrix_median", "mass_matrix_p90", "potential_grad_median", "potential_grad_p90"]
-ROBUSTNESS_COLUMNS = ["system", "method", "seed", "followable_only", "evaluations", "skipped_behaviour_batches",
+ROBUSTNESS_COLUMNS = ["system", "method", "seed", "options", "evaluations", "skipped_behaviour_batches",
                       "dips", "best_average", "last_average", "heldout_dynamics_error", "wall_time_h", *PHYSICS_COLUMNS]
 
 
@@ -652,6 +652,7 @@ def _physics(info: RunInfo, loaded=None) -> dict:
 
 def _robustness_rows(runs: list[tuple[RunInfo, dict | None]]) -> list[dict]:
     """The robustness table of runs already discovered, each with its physics columns (None: not measured)."""
+    from ..agents.mbrl.config import departures
     from .robustness import robustness
 
     rows = []
@@ -660,26 +661,25 @@ def _robustness_rows(runs: list[tuple[RunInfo, dict | None]]) -> list[dict]:
         cfg = _read_json(info.path / "config.json") if (info.path / "config.json").is_file() else {}
         hp = cfg.get("hyperparameters", cfg) if isinstance(cfg, dict) else {}
         rows.append({"system": info.system, "method": info.method, "seed": info.seed,
-                     "followable_only": bool(hp.get("followable_only", False)) if info.method != "sac" else None,
+                     "options": (departures(hp) or "paper") if info.method != "sac" else None,
                      **robustness(info.rows if info.rows is not None else _metrics(info.path)),
                      **(physics or {k: float("nan") for k in PHYSICS_COLUMNS})})
     return rows
 
 
 def robustness_markdown(rows: list[dict]) -> str:
-    head = ("| system | method | seed | followable only | evaluations | skipped behaviour batches | dips | "
+    head = ("| system | method | seed | options | evaluations | skipped behaviour batches | dips | "
             "best average | last average | held-out dynamics error | wall time h | M(q) error median / p90 | "
             "dV/dq error median / p90 |")
     lines = ["Per run: how much training derailed.", "", head, "|" + "---|" * 13]
     for r in rows:
-        fo = "--" if r["followable_only"] is None else ("Y" if r["followable_only"] else "N")
-        lines.append(f"| {r['system']} | {r['method']} | {r['seed']} | {fo} | {r['evaluations']} | "
+        lines.append(f"| {r['system']} | {r['method']} | {r['seed']} | {r['options'] or '--'} | {r['evaluations']} | "
                      f"{r['skipped_behaviour_batches']} | {r['dips']} | {_f(r['best_average'], '.1f')} | "
                      f"{_f(r['last_average'], '.1f')} | {_f(r['heldout_dynamics_error'], '.4e')} | "
                      f"{_f(r['wall_time_h'], '.2f')} | {_f(r['mass_matrix_median'], '.2%')} / "
                      f"{_f(r['mass_matrix_p90'], '.2%')} | {_f(r['potential_grad_median'], '.2%')} / "
                      f"{_f(r['potential_grad_p90'], '.2%')} |")
-    lines += ["", "Dips: evaluations below 50 % of the running best, counted after the run first reached 80 % of "
+    lines += ["", "Options: the run's departures from the paper's algorithm (train's flags; paper: none). Dips: evaluations below 50 % of the running best, counted after the run first reached 80 % of "
               "its best. Best average: the best trailing mean of 10 evaluations; last average: the mean of the last "
               "10. Skipped behaviour batches: batches whose loss or gradient was not finite (not applied). M(q) and dV/dq "
               "errors (Lagrangian runs with a checkpoint): the learned model against Pinocchio at 1,000 configurations "

@@ -67,10 +67,10 @@ def test_report_writes_the_robustness_table(tmp_path, capsys):
     rows = list(csv.DictReader(open(tmp_path / "sw" / "robustness.csv")))
     assert len(rows) == 1
     r = rows[0]
-    assert (r["system"], r["method"], r["seed"], r["followable_only"]) == ("acrobot", "mbrl-lnn", "0", "False")
+    assert (r["system"], r["method"], r["seed"], r["options"]) == ("acrobot", "mbrl-lnn", "0", "paper")
     assert int(r["skipped_behaviour_batches"]) == 111 and int(r["evaluations"]) == 490
     assert round(float(r["best_average"]), 1) == 907.7 and round(float(r["last_average"]), 1) == 673.7
-    assert "| acrobot | mbrl-lnn | 0 | N | 490 | 111 |" in capsys.readouterr().out
+    assert "| acrobot | mbrl-lnn | 0 | paper | 490 | 111 |" in capsys.readouterr().out
 
 
 def test_robustness_rows_measure_a_lagrangian_runs_physics(tmp_path):

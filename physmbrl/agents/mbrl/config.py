@@ -17,6 +17,24 @@ DTYPE_NAMES = ("float64", "float32")
 CHECKPOINT_FORMAT = 1
 
 
+# The options that depart from the paper's algorithm, with the paper's values: a run whose
+# config holds these values trains the paper's algorithm (docs/robustness.md).
+PAPER_VALUES = {"followable_only": False, "critic_huber": 0.0}
+
+
+def departures(hyperparameters: dict) -> str:
+    """The options of :data:`PAPER_VALUES` a run's recorded hyperparameters set otherwise, as
+    command-line flags (``"--followable-only --critic-huber 1"``); ``""``: the paper's algorithm.
+    A config from before an option existed lacks its key: the paper's value."""
+    flags = []
+    for name, paper in PAPER_VALUES.items():
+        value = hyperparameters.get(name, paper)
+        if value != paper:
+            flag = "--" + name.replace("_", "-")
+            flags.append(flag if isinstance(paper, bool) else f"{flag} {value:g}")
+    return " ".join(flags)
+
+
 def option(default, help: str):
     """A config field with its command-line help text."""
     return field(default=default, metadata={"help": help})
