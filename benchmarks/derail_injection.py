@@ -7,7 +7,7 @@ script makes the event happen on purpose, at the same moment, for every arm:
 
 1. read one checkpoint of a trained MBRL run (networks, optimisers, replay, RNGs);
 2. per arm, rebuild the agent from it with the arm's options (``--followable-only``,
-   ``--critic-huber``), measure the learned M(q) and dV/dq against Pinocchio, and add
+   ``--critic-huber``, ``--bounded-returns``), measure the learned M(q) and dV/dq against Pinocchio, and add
    ``--spins`` episodes of a bang-bang energy pump (every actuated joint at full torque in the
    direction of its velocity), which on the acrobot reaches ~170 rad/s and returns ~245, as the
    campaign's spinning episodes did; the ``control`` arm adds none;
@@ -42,6 +42,8 @@ ARMS = {  # name: (spins injected?, config overrides)
     "followable": (True, {"followable_only": True}),
     "huber": (True, {"critic_huber": None}),  # None: the --huber threshold
     "followable+huber": (True, {"followable_only": True, "critic_huber": None}),
+    "bounded": (True, {"bounded_returns": True}),
+    "followable+bounded": (True, {"followable_only": True, "bounded_returns": True}),
 }
 SUMMARY = ["skipped_behaviour_batches", "max_critic_loss", "mean_eval_return", "mass_matrix_median",
            "mass_matrix_p90", "potential_grad_median", "potential_grad_p90"]

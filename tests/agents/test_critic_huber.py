@@ -55,3 +55,36 @@ def test_the_cli_records_it_and_refuses_a_bad_threshold(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "--critic-huber" in err[0], err
         assert not (tmp_path / "bad").exists()
+
+
+def test_bounded_returns_clamp_rewards_and_values_to_the_replays_range():
+    """--bounded-returns: return_bounds() is the replay's reward range and that over (1 - gamma);
+    with a reward model that returns 1e6 everywhere the lambda-returns are those of r_max and of
+    the clamped target values."""
+    from physmbrl.agents.mbrl.networks import lambda_returns
+
+    ag = MBRLAgent(MBRLConfig(urdf="pendulum", model="dnn", dtype="float64", bounded_returns=True, backend="torch",
+                              **tiny(episode_length=100, horizon=8)))
+    ag.collect_random()
+    r = ag.replay.reward[: ag.replay.size]
+    lo, hi = float(r.min()), float(r.max())
+    assert ag.return_bounds() == (lo, hi, lo / (1 - 0.99), hi / (1 - 0.99)) and lo < hi
+    with torch.no_grad():
+        last = ag.reward_model.net[-1]
+        last.weight.zero_()
+        last.bias.fill_(1e6)
+    g = torch.Generator().manual_seed(0)
+    s0 = ag.replay.obs[torch.randint(len(ag.replay), (16,), generator=g)]
+    eps = torch.randn(8, 16, ag.action_dim, generator=g, dtype=ag.dtype)
+    S, logp = ag.imagine(s0, eps)
+    critic_loss, actor_loss = ag.behaviour_losses(S, logp)
+    nxt = S[1:].reshape(8 * 16, -1)
+    v = ag.critic_target(nxt).reshape(8, 16).clamp(lo / 0.01, hi / 0.01)
+    expect = lambda_returns(torch.full((8, 16), hi, dtype=torch.float64), v, 0.99, 0.95)
+    torch.testing.assert_close(actor_loss, -(expect - ag.cfg.entropy_weight * logp).sum(0).mean(), rtol=1e-12, atol=0)
+    assert torch.isfinite(critic_loss)
+
+
+def test_bounded_returns_need_a_discount_below_one():
+    with pytest.raises(ValueError, match="--bounded-returns .* --gamma below 1"):
+        MBRLConfig(urdf="pendulum", bounded_returns=True, gamma=1.0).validate()

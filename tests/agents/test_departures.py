@@ -15,6 +15,7 @@ def test_departures_name_the_flags_a_run_set():
     assert departures({}) == ""  # a config from before the options: the paper's
     assert departures({"followable_only": True}) == "--followable-only"
     assert departures({"critic_huber": 1.0}) == "--critic-huber 1"
+    assert departures({"bounded_returns": True}) == "--bounded-returns"
     assert departures({"followable_only": True, "critic_huber": 0.25, "seed": 3}) == "--followable-only --critic-huber 0.25"
     # the flags parse back to the same config
     from physmbrl.cli import build_parser

@@ -125,13 +125,13 @@ def test_heads_reject_bad_input_with_a_clear_message():
     _, r, c, t = ag.backend._heads
     S = torch.randn(17, 64, 6, dtype=torch.float64)
     with pytest.raises(RuntimeError, match=r"log pi must be \[16, 64\]"):
-        ext.behaviour_heads(S, torch.zeros(15, 64, dtype=torch.float64), r, c, [p.grad for p in c], t, 0.99, 0.95, 0.1, 0.0)
+        ext.behaviour_heads(S, torch.zeros(15, 64, dtype=torch.float64), r, c, [p.grad for p in c], t, 0.99, 0.95, 0.1, 0.0, [])
     with pytest.raises(RuntimeError, match="critic: output width 256, expected 1"):
         ext.behaviour_heads(S, torch.zeros(16, 64, dtype=torch.float64), r, c[:4], [p.grad for p in c[:4]], t,
-                            0.99, 0.95, 0.1, 0.0)
+                            0.99, 0.95, 0.1, 0.0, [])
     with pytest.raises(RuntimeError, match="states must be"):
         ext.behaviour_heads(S[:1], torch.zeros(0, 64, dtype=torch.float64), r, c, [p.grad for p in c], t, 0.99,
-                            0.95, 0.1, 0.0)
+                            0.95, 0.1, 0.0, [])
 
 
 def critic_errors(ag, s0, eps):
@@ -162,3 +162,23 @@ def test_native_heads_with_the_huber_critic_equal_autograd(model):
     squared = losses_and_grads(sq, s0, eps, True)
     assert torch.equal(native[1], squared[1]) and torch.equal(native[2], squared[2])
     assert float(native[0]) < float(squared[0]) and not torch.allclose(native[3], squared[3])
+
+
+@pytest.mark.parametrize("model", ["lnn", "dnn"])
+def test_native_heads_with_bounded_returns_equal_autograd(model):
+    """--bounded-returns: rewards and target values clamped (no gradient where clamped) in the
+    kernel as torch.clamp under autograd, with bounds that clamp some of each and not others."""
+    ag, free = agent(model, bounded_returns=True), agent(model)
+    s0, eps = batch(ag)
+    with torch.no_grad():
+        S, _ = ag.backend.imagine(s0, eps)
+        nxt = S[1:].reshape(-1, S.shape[-1])
+        r, v = ag.reward_model(nxt), ag.critic_target(nxt)
+    rq, vq = torch.quantile(r, torch.tensor([0.2, 0.8], dtype=r.dtype)), torch.quantile(v, torch.tensor([0.3, 0.7], dtype=v.dtype))
+    ag._return_bounds = (float(rq[0]), float(rq[1]), float(vq[0]), float(vq[1]))  # as learn_behaviour fixes them
+    native, ref = losses_and_grads(ag, s0, eps, True), losses_and_grads(ag, s0, eps, False)
+    close(native, ref, 1e-12)
+    unbounded = losses_and_grads(free, s0, eps, True)
+    assert not torch.allclose(native[1], unbounded[1]) and not torch.allclose(native[2], unbounded[2])
+    ag._return_bounds = (-1e30, 1e30, -1e30, 1e30)  # bounds that clamp nothing: the unbounded numbers
+    assert all(torch.equal(x, y) for x, y in zip(losses_and_grads(ag, s0, eps, True), unbounded))

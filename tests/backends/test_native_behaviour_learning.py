@@ -217,3 +217,26 @@ def test_the_kernel_rejects_bad_input_with_a_clear_message():
         run(S0[..., :3], EPS)
     with pytest.raises(RuntimeError, match="dtype"):
         run(S0.float(), EPS.float())
+
+
+@pytest.mark.parametrize("model", ["lnn", "dnn"])
+def test_bounded_returns_in_chunks_equal_the_plain_per_batch_path(model):
+    """--bounded-returns through the chunk kernel: five batches against five plain steps, with
+    bounds (fixed, as learn_behaviour fixes them) narrow enough to clamp rewards and values."""
+    a, b = agent(model, bounded_returns=True), agent(model, plain=True, bounded_returns=True)
+    need_native(a)
+    for ag in (a, b):
+        ag._return_bounds = (0.05, 0.3, 0.5, 2.0)
+    first_step(a, b)
+    S0, EPS = batches(a, 5)
+    losses, ok = a.backend.behaviour_kernel()(S0, EPS)
+    assert bool(ok.all())
+    for i in range(5):
+        cl, al, good = b.behaviour_step(S0[i], EPS[i])
+        assert good
+        assert float(losses[i, 0]) == pytest.approx(float(cl), rel=1e-12, abs=1e-12)
+        assert float(losses[i, 1]) == pytest.approx(float(al), rel=1e-12, abs=1e-12)
+    assert_states_close(state_of(a), state_of(b), 1e-12)
+    c = agent(model)  # unbounded: other numbers, so the bounds did clamp
+    first_step(c)
+    assert not torch.allclose(c.backend.behaviour_kernel()(S0, EPS)[0], losses)

@@ -6,6 +6,8 @@
                         clip each network's gradient norm, AdamW
     imagination         a_t, log pi_t = actor(s_t, eps_t);  s_{t+1} = f(s_t, a_t),  t < T
     lambda-returns      V^lambda_t from r_t = r(s_{t+1}) and the target critic V'(s_{t+1})
+                        (with bounded_returns, r_t clamped to the replay's reward range and V' to
+                        that range over 1 - gamma)
     critic loss         1/2 sum_t (V(s_t) - V^lambda_t)^2       (imagined states detached;
                         Huber with threshold delta instead, with critic_huber = delta > 0)
     actor loss          -sum_t (V^lambda_t - eta log pi_t)
@@ -112,6 +114,7 @@ class MBRLAgent(AgentEnvironment):
         self.skipped_behaviour_total = 0
         self.wall_time = 0.0  # seconds of training, summed over resumed sessions
         self.on_batches = None  # optional callback(n): n more batches done (progress bars)
+        self._return_bounds = None  # bounded_returns: fixed while learn_behaviour runs
         # The URDF the run is of (path as given, content hash, text): checkpoints carry it so
         # that a changed or moved file cannot silently change what a resumed or loaded run is.
         self.urdf_provenance = urdf_provenance(self.system.path)
@@ -172,6 +175,9 @@ class MBRLAgent(AgentEnvironment):
         flat_next = S[1:].reshape(T * B, -1)
         rewards = self.reward_model(flat_next).reshape(T, B)  # r_t = r(s_{t+1})
         next_values = self.critic_target(flat_next).reshape(T, B)  # V'(s_{t+1})
+        if cfg.bounded_returns:  # an option (the paper's are unbounded): no gradient where clamped
+            r_lo, r_hi, v_lo, v_hi = self.return_bounds()
+            rewards, next_values = rewards.clamp(r_lo, r_hi), next_values.clamp(v_lo, v_hi)
         v_lambda = lambda_returns(rewards, next_values, cfg.gamma, cfg.lam)
         values = self.critic(S[:-1].detach().reshape(T * B, -1)).reshape(T, B)
         if cfg.critic_huber > 0:  # a robust critic loss (an option; the paper's is squared)
@@ -181,6 +187,16 @@ class MBRLAgent(AgentEnvironment):
             critic_loss = 0.5 * (values - v_lambda.detach()).square().sum(0).mean()
         actor_loss = -(v_lambda - cfg.entropy_weight * logp).sum(0).mean()
         return critic_loss, actor_loss
+
+    def return_bounds(self) -> tuple[float, float, float, float]:
+        """(r_min, r_max, r_min / (1 - gamma), r_max / (1 - gamma)) over the replay's rewards: where
+        ``bounded_returns`` clamps imagined rewards and target values.  Fixed during one
+        :meth:`learn_behaviour` (read from the replay when it starts), else read now."""
+        if self._return_bounds is not None:
+            return self._return_bounds
+        r = self.replay.reward[: self.replay.size]
+        lo, hi, k = float(r.min()), float(r.max()), 1.0 / (1.0 - self.cfg.gamma)
+        return lo, hi, lo * k, hi * k
 
     def behaviour_step(self, s0: torch.Tensor, eps: torch.Tensor):
         """One behaviour batch: imagine, both losses, one backward, clip per network, AdamW."""
@@ -213,6 +229,7 @@ class MBRLAgent(AgentEnvironment):
         self.reward_model.requires_grad_(False)
         results = []
         try:
+            self._return_bounds = self.return_bounds() if cfg.bounded_returns else None
             run = self.backend.behaviour_learning()
             for start in range(0, N, chunk):
                 k = min(chunk, N - start)
@@ -222,6 +239,7 @@ class MBRLAgent(AgentEnvironment):
                 if self.on_batches:
                     self.on_batches(k)
         finally:
+            self._return_bounds = None
             self.dynamics.requires_grad_(True)
             self.reward_model.requires_grad_(True)
         mean, skipped = _mean_of_applied(results, self.dtype)

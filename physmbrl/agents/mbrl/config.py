@@ -19,7 +19,7 @@ CHECKPOINT_FORMAT = 1
 
 # The options that depart from the paper's algorithm, with the paper's values: a run whose
 # config holds these values trains the paper's algorithm (docs/robustness.md).
-PAPER_VALUES = {"followable_only": False, "critic_huber": 0.0}
+PAPER_VALUES = {"followable_only": False, "critic_huber": 0.0, "bounded_returns": False}
 
 
 def departures(hyperparameters: dict) -> str:
@@ -90,6 +90,12 @@ class MBRLConfig:
                                       "Huber with that threshold (squared within DELTA, linear beyond), so that a "
                                       "lambda-return the imagination blew up pulls the critic by at most DELTA per "
                                       "state. Off in the paper's algorithm. See docs/robustness.md.")
+    bounded_returns: bool = option(False, "Imagined rewards are clamped to the range of the replay's rewards, and "
+                                          "the target critic's values to that range over (1 - gamma), so that a "
+                                          "lambda-return stays within what a real return can be: a rollout the "
+                                          "learned model cannot follow, or one the actor steers to where the learned "
+                                          "reward extrapolates, pulls the critic and the actor no further. Off in "
+                                          "the paper's algorithm. See docs/robustness.md.")
     threads: int = option(1, "torch intra-op threads (2: each batch split over both cores of an idle "
                              "machine; 1 for sweeps).")
     backend: str = option("auto", "How the learning steps run: native (the C++ kernel, CPU only; where it "
@@ -137,6 +143,9 @@ class MBRLConfig:
         for name in ["entropy_weight", "weight_decay", "critic_huber"]:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(self, name)}")
+        if self.bounded_returns and not self.gamma < 1:
+            raise ValueError("--bounded-returns bounds values by the rewards' range over (1 - gamma): it needs "
+                             f"--gamma below 1, got {self.gamma}")
         if not math.isfinite(self.critic_huber):
             raise ValueError(f"--critic-huber must be a finite threshold (0: the squared loss), got {self.critic_huber}")
         if not self.log_std_min < self.log_std_max:

@@ -147,6 +147,11 @@ class NativeBackend:
             self._heads = (self.ext if ok else None, *[list(n.parameters()) for n in nets])
         return self._heads[0]
 
+    def _bounds(self) -> list[float]:
+        """The kernel's ``bounds``: [] (unbounded, the paper's) or the agent's ``return_bounds()``."""
+        ag = self.agent
+        return list(ag.return_bounds()) if ag.cfg.bounded_returns else []
+
     def heads_backward(self, s0, eps):
         """(critic loss, actor loss) of one behaviour batch: the heads in the kernel (the critic's
         gradients written), the actor's gradients accumulated by the rollout's backward."""
@@ -155,7 +160,7 @@ class NativeBackend:
         S, logp = self.imagine(s0, eps)
         losses, gS, glogp = ext.behaviour_heads(S.detach(), logp.detach(), rparams, cparams,
                                                 [p.grad for p in cparams], tparams, cfg.gamma, cfg.lam,
-                                                cfg.entropy_weight, cfg.critic_huber)
+                                                cfg.entropy_weight, cfg.critic_huber, self._bounds())
         torch.autograd.backward((S, logp), (gS, glogp))
         return losses[0], losses[1]
 
@@ -207,7 +212,7 @@ class NativeBackend:
                 aparams, [p.grad for p in aparams], opt[0], state[0]["step"], cparams, [p.grad for p in cparams],
                 opt[1], state[1]["step"], tparams, rparams, S0, EPS, hyper, cfg.gamma, cfg.lam, cfg.entropy_weight,
                 ag.actor.log_std_min, ag.actor.log_std_max, ag.critic_updates, cfg.target_update_every,
-                cfg.critic_huber)
+                cfg.critic_huber, self._bounds())
             return losses, ok
         return run
 

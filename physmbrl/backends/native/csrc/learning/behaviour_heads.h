@@ -13,7 +13,9 @@ namespace {
 //   V_lam(t) = c_t + gamma lam V_lam(t+1), V_lam(T-1) = c_{T-1}          (the paper's recursion)
 //   critic loss = 0.5 sum_t (V - V_lam)^2 / B,  actor loss = -sum_t (V_lam - alpha log pi) / B
 //   (with huber = delta > 0 the critic's per-state term is Huber: 0.5 d^2 for |d| <= delta, else
-//   delta (|d| - delta / 2), whose derivative is d clamped to [-delta, delta])
+//   delta (|d| - delta / 2), whose derivative is d clamped to [-delta, delta]; with bounds =
+//   {r_lo, r_hi, v_lo, v_hi} r is clamped to [r_lo, r_hi] and V' to [v_lo, v_hi], with no gradient
+//   where a value was clamped, as torch.clamp)
 // and the adjoint: the critic's parameter gradients (written; its input is detached), the
 // gradients of the states (S[1:] through the reward model and the target critic; S[0] none) and
 // of log pi (alpha / B), which the rollout's backward carries to the actor.  The row chunks
@@ -50,7 +52,7 @@ class BehaviourHeads {
   // From the states S (T+1, B, od) and log pi lp (T, B): the critic's gradients (written), the
   // states' gS (rows of S[1:] written; S[0]'s untouched) and log pi's glp; returns (critic, actor) loss
   std::pair<Tp, Tp> run(const Tp* S, const Tp* lp, Tp* gS, Tp* glp, double gamma, double lam, double alpha,
-                        double huber) {
+                        double huber, const std::vector<double>& bounds) {
     const int64_t od = od_, T = T_, B = B_;
     const Tp* s0 = S;
     const Tp* s1 = S + B * od;  // S[1:]
@@ -62,6 +64,16 @@ class BehaviourHeads {
       target.forward(n, s1 + r0 * od, ht + r0 * target.hidden_total(), vt + r0);
       critic.forward(n, s0 + r0 * od, hc + r0 * critic.hidden_total(), vc + r0);
     });
+    const bool bounded = !bounds.empty();
+    if (bounded) {  // the bounded-returns option: clamp, and remember where (no gradient there)
+      TORCH_CHECK(bounds.size() == 4, "bounds must be {r_lo, r_hi, v_lo, v_hi}");
+      const Tp rl = Tp(bounds[0]), rh = Tp(bounds[1]), vlo = Tp(bounds[2]), vhi = Tp(bounds[3]);
+      clamped.assign(2 * N, 0);
+      for (int64_t i = 0; i < N; ++i) {
+        if (r[i] < rl || r[i] > rh) { r[i] = r[i] < rl ? rl : rh; clamped[i] = 1; }
+        if (vt[i] < vlo || vt[i] > vhi) { vt[i] = vt[i] < vlo ? vlo : vhi; clamped[N + i] = 1; }
+      }
+    }
     // lambda-returns, losses and the heads' output gradients (serial: O(N))
     const Tp g = Tp(gamma), gl = Tp(gamma * lam), a = Tp(alpha), inv_b = Tp(1) / Tp(B), delta = Tp(huber);
     long double closs = 0, aloss = 0;
@@ -88,6 +100,10 @@ class BehaviourHeads {
         const Tp coef = t == T - 1 ? g : Tp(gamma * (1 - lam));
         gr[i] = gc;         // through r_t
         gt[i] = coef * gc;  // through V'_t
+        if (bounded) {
+          if (clamped[i]) gr[i] = 0;
+          if (clamped[N + i]) gt[i] = 0;
+        }
         glp[i] = a * inv_b;
       }
     }
@@ -115,12 +131,13 @@ class BehaviourHeads {
   Buffer chunk_grads, buf;
   Tp *hr, *hc, *ht, *r, *vc, *vt, *gr, *gt, *gst;
   std::vector<Tp*> g0, g1;
+  std::vector<uint8_t> clamped;  // bounded returns: r (first N) and V' (next N) clamped here
 };
 
 std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const std::vector<Tensor>& rprm,
                                     const std::vector<Tensor>& cprm, const std::vector<Tensor>& cgrads,
                                     const std::vector<Tensor>& tprm, double gamma, double lam, double alpha,
-                                    double huber) {
+                                    double huber, const std::vector<double>& bounds) {
   const at::ScalarType st = float_dtype(S_, "states");
   TORCH_CHECK(S_.dim() == 3 && S_.size(0) >= 2, "states must be (T+1, B, obs) with T >= 1");
   const int64_t T = S_.size(0) - 1, B = S_.size(1), od = S_.size(2);
@@ -137,7 +154,7 @@ std::vector<Tensor> behaviour_heads(const Tensor& S_, const Tensor& logp_, const
     BehaviourHeads<Tp> heads(rprm, cprm, gp, tprm, T, B, od, st);
     Tensor gS = at::zeros({T + 1, B, od}, S.options()), glogp = at::empty({T, B}, S.options());
     const auto [closs, aloss] = heads.run(S.data_ptr<Tp>(), logp.data_ptr<Tp>(), gS.data_ptr<Tp>(),
-                                          glogp.data_ptr<Tp>(), gamma, lam, alpha, huber);
+                                          glogp.data_ptr<Tp>(), gamma, lam, alpha, huber, bounds);
     Tensor losses = at::empty({2}, S.options());
     losses.data_ptr<Tp>()[0] = closs;
     losses.data_ptr<Tp>()[1] = aloss;

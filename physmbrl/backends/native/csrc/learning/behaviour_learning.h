@@ -25,7 +25,8 @@ std::tuple<Tensor, Tensor, int64_t> behaviour_learning_loop(const Step& step, co
                                                             const std::vector<double>& hyper, double gamma,
                                                             double lam, double alpha, double log_std_min,
                                                             double log_std_max, int64_t updates,
-                                                            int64_t target_every, double huber, at::ScalarType st) {
+                                                            int64_t target_every, double huber,
+                                                            const std::vector<double>& bounds, at::ScalarType st) {
   const AdamWHyper h = adamw_hyper(hyper);
   const int64_t od = step.obs_dim(), m = step.action_dim();
   TORCH_CHECK(S0_.dim() == 3 && S0_.size(2) == od && S0_.size(1) >= 1, "start states must be (k, B, ", od, ")");
@@ -74,7 +75,7 @@ std::tuple<Tensor, Tensor, int64_t> behaviour_learning_loop(const Step& step, co
     const T* e = eps + i * T_ * B * m;
     std::memcpy(sv.states, s0 + i * B * od, B * od * sizeof(T));
     run_rollout_forward(step, actor, sv, w, e, logp);
-    const auto [cl, al] = heads.run(sv.states, logp, gS, glogp, gamma, lam, alpha, huber);
+    const auto [cl, al] = heads.run(sv.states, logp, gS, glogp, gamma, lam, alpha, huber, bounds);
     run_rollout_backward(step, actor, sv, w, e, gS, glogp, acgp, asizes);
     const bool good = step_pair(fa, fc, sa, sc, al, cl, h);
     if (good && ++updates % target_every == 0)  // the target critic's copy counts applied updates only
@@ -97,14 +98,14 @@ std::tuple<Tensor, Tensor, int64_t> lnn_behaviour_learning(
     const std::vector<Tensor>& critic_opt, Tensor critic_step, const std::vector<Tensor>& tprm,
     const std::vector<Tensor>& rprm, const Tensor& S0, const Tensor& EPS, const std::vector<double>& hyper,
     double gamma, double lam, double alpha, double log_std_min, double log_std_max, int64_t updates,
-    int64_t target_every, double huber) {
+    int64_t target_every, double huber, const std::vector<double>& bounds) {
   const at::ScalarType st = float_dtype(S0, "start states");
   const BehaviourNets nets{aprm, agrads, actor_opt, cprm, cgrads, critic_opt, tprm, rprm, actor_step, critic_step};
   return dispatch(st, [&](auto zero) {
     using T = decltype(zero);
     LnnStep<T> step(c, action_to_torque, dt, lprm, st);
     return behaviour_learning_loop<T>(step, nets, S0, EPS, hyper, gamma, lam, alpha, log_std_min, log_std_max,
-                                      updates, target_every, huber, st);
+                                      updates, target_every, huber, bounds, st);
   });
 }
 
@@ -115,7 +116,7 @@ std::tuple<Tensor, Tensor, int64_t> mlp_behaviour_learning(
     const std::vector<Tensor>& cprm, const std::vector<Tensor>& cgrads, const std::vector<Tensor>& critic_opt,
     Tensor critic_step, const std::vector<Tensor>& tprm, const std::vector<Tensor>& rprm, const Tensor& S0,
     const Tensor& EPS, const std::vector<double>& hyper, double gamma, double lam, double alpha,
-    double log_std_min, double log_std_max, int64_t updates, int64_t target_every, double huber) {
+    double log_std_min, double log_std_max, int64_t updates, int64_t target_every, double huber, const std::vector<double>& bounds) {
   const at::ScalarType st = float_dtype(S0, "start states");
   TORCH_CHECK(S0.dim() == 3 && !dprm.empty() && dprm[0].dim() == 2 &&
                   S0.size(2) + action_scale.numel() == dprm[0].size(1),
@@ -125,7 +126,7 @@ std::tuple<Tensor, Tensor, int64_t> mlp_behaviour_learning(
     using T = decltype(zero);
     ReluMlpStep<T> step(dprm, action_scale, S0.size(2), st);
     return behaviour_learning_loop<T>(step, nets, S0, EPS, hyper, gamma, lam, alpha, log_std_min, log_std_max,
-                                      updates, target_every, huber, st);
+                                      updates, target_every, huber, bounds, st);
   });
 }
 
