@@ -44,6 +44,7 @@ ARMS = {  # name: (spins injected?, config overrides)
     "followable+huber": (True, {"followable_only": True, "critic_huber": None}),
     "bounded": (True, {"bounded_returns": True}),
     "followable+bounded": (True, {"followable_only": True, "bounded_returns": True}),
+    "bounded+huber": (True, {"bounded_returns": True, "critic_huber": None}),
 }
 SUMMARY = ["skipped_behaviour_batches", "max_critic_loss", "mean_eval_return", "mass_matrix_median",
            "mass_matrix_p90", "potential_grad_median", "potential_grad_p90"]

@@ -1,35 +1,57 @@
 #!/usr/bin/env bash
-# Does --followable-only keep MBRL from derailing? The paper's algorithm against the option,
+# Do the robustness options keep MBRL from derailing? The paper's algorithm against an option,
 # as resumable sweeps (one core and one torch thread each; rerun the same command to resume).
 #
 #   bash scripts/derail_experiment.sh [OUT]       # default: runs/derail
 #
-# Systems: acrobot, cart-3-pole (MBRL-LNN) and the damped acrobot (MBRL-LNN and MBRL-DLNN);
-# seeds 0, 1, 2; 140 learning episodes (150 k environment steps). Arms: OUT/paper (the
-# paper's algorithm, train's defaults) and OUT/followable (--followable-only).
-# CPUS (default 2) runs at a time, split over the two arms so that they advance together.
-# Afterwards: .venv/bin/physmbrl report OUT/paper; .venv/bin/physmbrl report OUT/followable
-# (the robustness columns), and .venv/bin/physmbrl curves OUT/paper OUT/followable.
+# Systems: acrobot, damped acrobot (MBRL-LNN and MBRL-DLNN) and cart-3-pole (MBRL-LNN); seeds
+# 0, 1, 2; 140 learning episodes (150 k environment steps). Each arm is OUT/<arm>, trained with
+# that arm's flags; ARMS (default "paper bounded") chooses them, of:
+#   paper       train's defaults: the paper's algorithm
+#   bounded     --bounded-returns
+#   followable  --followable-only
+#   huber       --critic-huber 1
+# CPUS (default 2) sweeps at a time, one per arm, so that the arms advance together.
+# DRY=1 prints each sweep's plan instead.
+# Afterwards: .venv/bin/physmbrl report OUT/<arm> for each arm (the robustness columns), and
+# .venv/bin/physmbrl curves OUT/paper OUT/bounded.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/derail}
 PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
 CPUS=${CPUS:-2}
-per_arm=$(( CPUS > 1 ? CPUS / 2 : 1 ))
-arm() {  # arm NAME [train args...]
-  local name=$1; shift
-  OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus "$per_arm" --cpus-per-run 1 --no-progress \
-    --out "$OUT/$name" --seeds 0-2 --episodes 140 ${DRY:+--dry-run} "$@"
+ARMS=${ARMS:-paper bounded}
+flags() {  # flags ARM: the arm's train flags
+  case $1 in
+    paper) echo "" ;;
+    bounded) echo "--bounded-returns" ;;
+    followable) echo "--followable-only" ;;
+    huber) echo "--critic-huber 1" ;;
+    *) echo "derail_experiment.sh: unknown arm '$1' in ARMS (paper, bounded, followable, huber)" >&2; exit 2 ;;
+  esac
 }
-both() {  # both SWEEP_ARGS...: the two arms of one grid side by side (in turn with CPUS=1)
-  if [ "$CPUS" -gt 1 ] && [ -z "${DRY:-}" ]; then
-    arm paper "$@" & local a=$!
-    arm followable "$@" --train-args=--followable-only & local b=$!
-    local rc=0; wait "$a" || rc=$?; wait "$b" || rc=$?; return "$rc"
-  fi
-  arm paper "$@"; arm followable "$@" --train-args=--followable-only
+for a in $ARMS; do flags "$a" > /dev/null; done
+arm() {  # arm NAME SWEEP_ARGS...
+  local name=$1; shift
+  local f; f=$(flags "$name")
+  OMP_NUM_THREADS=1 "$PHYSMBRL" sweep --local --num-cpus 1 --cpus-per-run 1 --no-progress \
+    --out "$OUT/$name" --seeds 0-2 --episodes 140 ${DRY:+--dry-run} ${f:+--train-args="$f"} "$@"
+}
+arms() {  # arms SWEEP_ARGS...: every arm on one grid, CPUS at a time (in turn with DRY)
+  local running=0 rc=0 pids=()
+  for a in $ARMS; do
+    if [ -n "${DRY:-}" ]; then arm "$a" "$@"; continue; fi
+    arm "$a" "$@" & pids+=($!)
+    running=$((running + 1))
+    if [ "$running" -ge "$CPUS" ]; then
+      for p in "${pids[@]}"; do wait "$p" || rc=$?; done
+      pids=(); running=0
+    fi
+  done
+  for p in "${pids[@]}"; do wait "$p" || rc=$?; done
+  return "$rc"
 }
 trap 'kill -TERM $(jobs -p) 2>/dev/null; wait; exit 130' INT TERM
-both --systems acrobot --methods mbrl-lnn
-both --systems acrobot_damped --methods mbrl-lnn,mbrl-dlnn
-both --systems cart3pole --methods mbrl-lnn
+arms --systems acrobot --methods mbrl-lnn
+arms --systems acrobot_damped --methods mbrl-lnn,mbrl-dlnn
+arms --systems cart3pole --methods mbrl-lnn
