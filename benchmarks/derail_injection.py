@@ -14,8 +14,9 @@ script makes the event happen on purpose, at the same moment, for every arm:
 3. train ``--episodes`` learning episodes (the run's own algorithm and seeds from there on) and
    record each one's metrics row; measure M(q) and dV/dq again.
 
-Every arm starts from the same state and sees the same injected transitions, so the differences
-between arms are the options' effects.  The summary prints, per arm, the skipped behaviour
+Every arm starts from the same state (each reads the checkpoint afresh, in a process of its
+own) and sees the same injected transitions, so the differences between arms are the options'
+effects; the run is deterministic, so ``--jobs`` changes nothing but the wall time.  The summary prints, per arm, the skipped behaviour
 batches, the largest critic loss, the mean evaluation return and the physics errors after, and
 each as a ratio to the ``paper`` arm (the paper's algorithm with the spins) of this same run.
 
@@ -30,7 +31,9 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -71,9 +74,15 @@ def physics(agent) -> dict:
     return physics_errors(agent.dynamics, agent.system)
 
 
-def run_arm(name: str, ck: dict, system, episodes: int, spins: int, huber: float) -> tuple[list[dict], dict]:
+def run_arm(name: str, path: str, episodes: int, spins: int, huber: float) -> tuple[list[dict], dict]:
+    """One arm, in a process of its own (one torch thread): its metrics rows and its summary."""
+    torch.set_num_threads(1)
     from physmbrl.agents.mbrl import MBRLAgent, MBRLConfig
+    from physmbrl.agents.mbrl.loop import load_run
+    from physmbrl.runs.checkpoint import read_checkpoint
 
+    ck = read_checkpoint(path)
+    system = load_run(path, checkpoint=ck).system  # the run's own URDF, checked against its hash
     inject, over = ARMS[name]
     cfg = MBRLConfig.from_dict(ck["config"]).on_the_cpu()
     for k, v in over.items():
@@ -131,27 +140,26 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=8, help="learning episodes after the injection (default 8)")
     p.add_argument("--spins", type=int, default=2, help="spinning episodes injected (default 2)")
     p.add_argument("--huber", type=float, default=1.0, help="--critic-huber of the huber arms (default 1.0)")
+    p.add_argument("--jobs", type=int, default=1, help="arms at a time, one process and one core each (default 1)")
     a = p.parse_args(argv)
     arms = a.arms.split(",")
     bad = [x for x in arms if x not in ARMS]
     if bad:
         p.error(f"--arms: unknown {', '.join(bad)}; choose from {', '.join(ARMS)}")
-    torch.set_num_threads(1)
-    from physmbrl.agents.mbrl.loop import load_run
     from physmbrl.runs.checkpoint import read_checkpoint
-    ck = read_checkpoint(a.checkpoint)
-    system = load_run(a.checkpoint, checkpoint=ck).system  # the run's own URDF, checked against its hash
+    ck = read_checkpoint(a.checkpoint)  # for the summary's header; every arm reads its own copy
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    all_rows, sums = [], {}
-    for name in arms:
-        print(f"{name}:", flush=True)
-        rows, sums[name] = run_arm(name, ck, system, a.episodes, a.spins, a.huber)
-        all_rows += rows
-        with open(out / "episodes.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(all_rows[0]))
-            w.writeheader()
-            w.writerows(all_rows)
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=a.jobs, mp_context=ctx) as pool:
+        futures = {name: pool.submit(run_arm, name, a.checkpoint, a.episodes, a.spins, a.huber) for name in arms}
+        results = {name: f.result() for name, f in futures.items()}
+    all_rows = [row for name in arms for row in results[name][0]]
+    sums = {name: results[name][1] for name in arms}
+    with open(out / "episodes.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(all_rows[0]))
+        w.writeheader()
+        w.writerows(all_rows)
     base = sums.get("paper", {})
     first = next(iter(sums.values()))
     spun = "; ".join(f"return {s['return']:.0f}, max |v| {s['max_speed']:.0f} rad/s, RK2 misses "

@@ -523,3 +523,25 @@ def test_training_says_the_rk2_warning_once_with_the_rows_numbers(tmp_path, monk
     assert [s[:2] for s in seen] == [(1, load_system("pendulum").dt)] and err.count("SPUN at") == 1
     logged = RunDir(tmp_path / "run").read_metrics()[0]
     assert (logged["rk2_miss_share"], logged["max_speed"]) == seen[0][2:]
+
+
+def test_two_agents_loaded_from_one_checkpoint_dict_train_alike():
+    """load_state_dict copies what it loads: training the first agent must not change the dict,
+    so a second agent loaded from it afterwards trains to the same numbers (torch's optimiser
+    loading alone would share the moment tensors)."""
+    from tiny import tiny
+
+    cfg = dict(urdf="pendulum", model="dnn", dtype="float64", **tiny())
+    src = MBRLAgent(MBRLConfig(**cfg))
+    src.collect_random()
+    src.train_episode()
+    ck = src.state_dict()
+    before = [t.clone() for t in ck["model_opt"]["state"][0].values()]
+    runs = []
+    for _ in range(2):
+        ag = MBRLAgent(MBRLConfig(**cfg))
+        ag.load_state_dict(ck)
+        row = ag.train_episode()
+        runs.append((row["dynamics_loss"], row["critic_loss"], ag.flat["dynamics"].param.detach().clone()))
+    assert all(torch.equal(a, b) for a, b in zip(ck["model_opt"]["state"][0].values(), before))
+    assert runs[0][:2] == runs[1][:2] and torch.equal(runs[0][2], runs[1][2])

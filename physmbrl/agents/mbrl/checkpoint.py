@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 
@@ -39,8 +41,10 @@ def load_agent_state(agent, ck: dict, networks_only: bool = False) -> None:
     agent.heldout.load_state_dict(ck["heldout"])
     if networks_only:
         return
-    agent.model_opt.load_state_dict(ck["model_opt"])
-    agent.behaviour_opt.load_state_dict(ck["behaviour_opt"])
+    # Copies: torch's Optimizer.load_state_dict keeps the given moment tensors, and training would
+    # then change ``ck`` in place (a second agent loaded from the same dict would start elsewhere).
+    agent.model_opt.load_state_dict(copy.deepcopy(ck["model_opt"]))
+    agent.behaviour_opt.load_state_dict(copy.deepcopy(ck["behaviour_opt"]))
     agent.gen.set_state(ck["rng"]["torch_generator"])
     torch.set_rng_state(ck["rng"]["torch_global"])
     _set_numpy_global_state(ck["rng"]["numpy_global"])
