@@ -7,7 +7,7 @@ script makes the event happen on purpose, at the same moment, for every arm:
 
 1. read one checkpoint of a trained MBRL run (networks, optimisers, replay, RNGs);
 2. per arm, rebuild the agent from it with the arm's options (``--followable-only``,
-   ``--critic-huber``, ``--bounded-returns``), measure the learned M(q) and dV/dq against Pinocchio, and add
+   ``--critic-huber``, ``--bounded-returns``, ``--bounded-speeds``), measure the learned M(q) and dV/dq against Pinocchio, and add
    ``--spins`` episodes of a bang-bang energy pump (every actuated joint at full torque in the
    direction of its velocity), which on the acrobot reaches ~170 rad/s and returns ~245, as the
    campaign's spinning episodes did; the ``control`` arm adds none;
@@ -21,7 +21,7 @@ batches, the largest critic loss, the mean evaluation return and the physics err
 each as a ratio to the ``paper`` arm (the paper's algorithm with the spins) of this same run.
 
     .venv/bin/python benchmarks/derail_injection.py RUN_DIR/checkpoint.pt --out DIR \\
-        [--arms control,paper,followable,huber] [--episodes 8] [--spins 2] [--huber 1.0]
+        [--arms control,paper,followable,huber] [--episodes 8] [--spins 2] [--huber 1.0] [--jobs 2]
 
 Writes DIR/episodes.csv (one row per arm and learning episode) and DIR/summary.md.
 """
@@ -45,9 +45,11 @@ ARMS = {  # name: (spins injected?, config overrides)
     "followable": (True, {"followable_only": True}),
     "huber": (True, {"critic_huber": None}),  # None: the --huber threshold
     "followable+huber": (True, {"followable_only": True, "critic_huber": None}),
-    "bounded": (True, {"bounded_returns": True}),
-    "followable+bounded": (True, {"followable_only": True, "bounded_returns": True}),
-    "bounded+huber": (True, {"bounded_returns": True, "critic_huber": None}),
+    "bounded-returns": (True, {"bounded_returns": True}),
+    "bounded-returns+huber": (True, {"bounded_returns": True, "critic_huber": None}),
+    "followable+bounded-returns": (True, {"followable_only": True, "bounded_returns": True}),
+    "bounded-speeds": (True, {"bounded_speeds": True}),
+    "bounded-speeds+returns": (True, {"bounded_speeds": True, "bounded_returns": True}),
 }
 SUMMARY = ["skipped_behaviour_batches", "max_critic_loss", "mean_eval_return", "mass_matrix_median",
            "mass_matrix_p90", "potential_grad_median", "potential_grad_p90"]

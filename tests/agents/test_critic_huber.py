@@ -2,6 +2,8 @@
 
 import json
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -88,3 +90,24 @@ def test_bounded_returns_clamp_rewards_and_values_to_the_replays_range():
 def test_bounded_returns_need_a_discount_below_one():
     with pytest.raises(ValueError, match="--bounded-returns .* --gamma below 1"):
         MBRLConfig(urdf="pendulum", bounded_returns=True, gamma=1.0).validate()
+
+
+def test_bounded_speeds_are_the_replays_largest_and_infinite_bounds_change_nothing():
+    """state_bounds(): +- the largest |v_j| of the replay's states (decoded by the task, not by
+    slicing) for the velocities, infinite for the rest; with infinite bounds the clamped rollout
+    is the paper's, bit for bit."""
+    ag = MBRLAgent(MBRLConfig(urdf="acrobot", model="lnn", dtype="float64", bounded_speeds=True, backend="torch",
+                              **tiny(episode_length=100, horizon=8)))
+    ag.collect_random()
+    _, v = ag.task.state_from_observation(ag.replay.obs[: ag.replay.size].double().numpy())
+    lo, hi = ag.state_bounds()
+    assert hi[-2:] == list(np.abs(v).max(0)) and lo[-2:] == list(-np.abs(v).max(0))
+    assert all(x == float("inf") for x in hi[:-2]) and all(x == -float("inf") for x in lo[:-2])
+    g = torch.Generator().manual_seed(0)
+    s0 = ag.replay.obs[torch.randint(len(ag.replay), (16,), generator=g)]
+    eps = torch.randn(8, 16, 1, generator=g, dtype=ag.dtype)
+    ag._state_bounds = ([-float("inf")] * 6, [float("inf")] * 6)
+    S, logp = ag.imagine(s0, eps)
+    ag.cfg.bounded_speeds = False
+    S0, logp0 = ag.imagine(s0, eps)
+    assert torch.equal(S, S0) and torch.equal(logp, logp0)

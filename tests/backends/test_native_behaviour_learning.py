@@ -240,3 +240,34 @@ def test_bounded_returns_in_chunks_equal_the_plain_per_batch_path(model):
     c = agent(model)  # unbounded: other numbers, so the bounds did clamp
     first_step(c)
     assert not torch.allclose(c.backend.behaviour_kernel()(S0, EPS)[0], losses)
+
+
+@pytest.mark.parametrize("model", ["lnn", "dnn", "dlnn"])
+def test_bounded_speeds_in_chunks_equal_the_plain_per_batch_path(model):
+    """--bounded-speeds through the chunk kernel (the clamp after every imagined step and no
+    gradient through a clamped velocity) against five plain steps (torch.clamp under autograd),
+    with velocity bounds narrow enough to clamp."""
+    a, b = agent(model, bounded_speeds=True), agent(model, plain=True, bounded_speeds=True)
+    need_native(a)
+    lo, hi = a.state_bounds()
+    n = a.system.n
+    assert hi[-n:] == [float(x) for x in a.replay.obs[: a.replay.size, -n:].abs().amax(0).double()]
+    narrow = (lo[:-n] + [-0.5] * n, hi[:-n] + [0.5] * n)
+    for ag in (a, b):
+        ag._state_bounds = narrow
+    first_step(a, b)
+    S0, EPS = batches(a, 5)
+    losses, ok = a.backend.behaviour_kernel()(S0, EPS)
+    assert bool(ok.all())
+    for i in range(5):
+        cl, al, good = b.behaviour_step(S0[i], EPS[i])
+        assert good
+        assert float(losses[i, 0]) == pytest.approx(float(cl), rel=1e-12, abs=1e-12)
+        assert float(losses[i, 1]) == pytest.approx(float(al), rel=1e-12, abs=1e-12)
+    assert_states_close(state_of(a), state_of(b), 1e-12)
+    with torch.no_grad():
+        S, _ = b.imagine(S0[0], EPS[0])
+    assert float(S[1:, :, -n:].abs().max()) <= 0.5 and float(S[1:, :, -n:].abs().max()) == 0.5
+    c = agent(model)  # unbounded: other numbers, so the bounds did clamp
+    first_step(c)
+    assert not torch.allclose(c.backend.behaviour_kernel()(S0, EPS)[0], losses)

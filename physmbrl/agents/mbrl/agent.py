@@ -5,6 +5,7 @@
     model learning      L_dyn = |f(s, a) - s'|_1,  L_rew = |r(s') - r|_1   (means over the batch)
                         clip each network's gradient norm, AdamW
     imagination         a_t, log pi_t = actor(s_t, eps_t);  s_{t+1} = f(s_t, a_t),  t < T
+                        (with bounded_speeds, s_{t+1}'s velocities clamped to the replay's largest)
     lambda-returns      V^lambda_t from r_t = r(s_{t+1}) and the target critic V'(s_{t+1})
                         (with bounded_returns, r_t clamped to the replay's reward range and V' to
                         that range over 1 - gamma)
@@ -115,6 +116,7 @@ class MBRLAgent(AgentEnvironment):
         self.wall_time = 0.0  # seconds of training, summed over resumed sessions
         self.on_batches = None  # optional callback(n): n more batches done (progress bars)
         self._return_bounds = None  # bounded_returns: fixed while learn_behaviour runs
+        self._state_bounds = None  # bounded_speeds: likewise
         # The URDF the run is of (path as given, content hash, text): checkpoints carry it so
         # that a changed or moved file cannot silently change what a resumed or loaded run is.
         self.urdf_provenance = urdf_provenance(self.system.path)
@@ -162,11 +164,31 @@ class MBRLAgent(AgentEnvironment):
         """Roll the actor and the learned dynamics for T = len(eps) steps from s0 (B, obs):
         states (T+1, B, obs) and log pi (T, B), both differentiable w.r.t. the actor."""
         states, logps = [s0], []
+        lo, hi = self.state_bounds_tensors() if self.cfg.bounded_speeds else (None, None)
         for t in range(eps.shape[0]):
             a, logp = self.actor.sample(states[-1], eps[t])
-            states.append(self.dynamics(states[-1], a))
+            nxt = self.dynamics(states[-1], a)
+            states.append(nxt if lo is None else torch.clamp(nxt, lo, hi))  # bounded_speeds
             logps.append(logp)
         return torch.stack(states), torch.stack(logps)
+
+    def state_bounds(self) -> tuple[list[float], list[float]]:
+        """(lo, hi) per observation component where ``bounded_speeds`` clamps imagined states:
+        -+ the largest |v_j| in the replay for each joint's velocity, infinite elsewhere.  Fixed
+        during one :meth:`learn_behaviour` (read from the replay when it starts), else read now."""
+        if self._state_bounds is not None:
+            return self._state_bounds
+        n = self.system.n  # the velocities are the observation's last n components
+        vmax = self.replay.obs[: self.replay.size, -n:].abs().amax(0).double().tolist()
+        inf = float("inf")
+        lo = [-inf] * (self.obs_dim - n) + [-x for x in vmax]
+        hi = [inf] * (self.obs_dim - n) + vmax
+        return lo, hi
+
+    def state_bounds_tensors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        lo, hi = self.state_bounds()
+        return (torch.tensor(lo, dtype=self.dtype, device=self.device),
+                torch.tensor(hi, dtype=self.dtype, device=self.device))
 
     def behaviour_losses(self, S: torch.Tensor, logp: torch.Tensor):
         """Critic and actor losses of one imagined batch (states S (T+1, B, obs), log pi (T, B))."""
@@ -230,6 +252,7 @@ class MBRLAgent(AgentEnvironment):
         results = []
         try:
             self._return_bounds = self.return_bounds() if cfg.bounded_returns else None
+            self._state_bounds = self.state_bounds() if cfg.bounded_speeds else None
             run = self.backend.behaviour_learning()
             for start in range(0, N, chunk):
                 k = min(chunk, N - start)
@@ -239,7 +262,7 @@ class MBRLAgent(AgentEnvironment):
                 if self.on_batches:
                     self.on_batches(k)
         finally:
-            self._return_bounds = None
+            self._return_bounds = self._state_bounds = None
             self.dynamics.requires_grad_(True)
             self.reward_model.requires_grad_(True)
         mean, skipped = _mean_of_applied(results, self.dtype)

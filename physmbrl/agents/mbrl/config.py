@@ -19,7 +19,7 @@ CHECKPOINT_FORMAT = 1
 
 # The options that depart from the paper's algorithm, with the paper's values: a run whose
 # config holds these values trains the paper's algorithm (docs/robustness.md).
-PAPER_VALUES = {"followable_only": False, "critic_huber": 0.0, "bounded_returns": False}
+PAPER_VALUES = {"followable_only": False, "critic_huber": 0.0, "bounded_returns": False, "bounded_speeds": False}
 
 
 def departures(hyperparameters: dict) -> str:
@@ -96,6 +96,10 @@ class MBRLConfig:
                                           "learned model cannot follow, or one the actor steers to where the learned "
                                           "reward extrapolates, pulls the critic and the actor no further. Off in "
                                           "the paper's algorithm. See docs/robustness.md.")
+    bounded_speeds: bool = option(False, "Imagined joint velocities are clamped, step by step, to the largest "
+                                         "|velocity| of each joint in the replay (no gradient through a clamped "
+                                         "one), so that an imagined rollout cannot run away to speeds no real "
+                                         "transition has. Off in the paper's algorithm. See docs/robustness.md.")
     threads: int = option(1, "torch intra-op threads (2: each batch split over both cores of an idle "
                              "machine; 1 for sweeps).")
     backend: str = option("auto", "How the learning steps run: native (the C++ kernel, CPU only; where it "

@@ -75,7 +75,10 @@ class NativeBackend:
         return dynamics.l1_loss_backward(self.agent.dynamics, o, a, o1, self.direct)
 
     def imagine(self, s0, eps):
-        """The agent's imagined rollout (states, log pi), as one kernel node where it applies."""
+        """The agent's imagined rollout (states, log pi), as one kernel node where it applies (with
+        bounded_speeds, the agent's own torch rollout: the node has no clamp)."""
+        if self.agent.cfg.bounded_speeds:
+            return self.agent.imagine(s0, eps)
         return dynamics.imagine(self.agent.dynamics, self.agent.actor, s0, eps, self.direct)
 
     def dynamics_learning_kernel(self):
@@ -152,6 +155,11 @@ class NativeBackend:
         ag = self.agent
         return list(ag.return_bounds()) if ag.cfg.bounded_returns else []
 
+    def _state_bounds(self) -> tuple[list[float], list[float]]:
+        """The kernel's ``state_lo, state_hi``: empty (the paper's rollout) or ``state_bounds()``."""
+        ag = self.agent
+        return ag.state_bounds() if ag.cfg.bounded_speeds else ([], [])
+
     def heads_backward(self, s0, eps):
         """(critic loss, actor loss) of one behaviour batch: the heads in the kernel (the critic's
         gradients written), the actor's gradients accumulated by the rollout's backward."""
@@ -212,7 +220,7 @@ class NativeBackend:
                 aparams, [p.grad for p in aparams], opt[0], state[0]["step"], cparams, [p.grad for p in cparams],
                 opt[1], state[1]["step"], tparams, rparams, S0, EPS, hyper, cfg.gamma, cfg.lam, cfg.entropy_weight,
                 ag.actor.log_std_min, ag.actor.log_std_max, ag.critic_updates, cfg.target_update_every,
-                cfg.critic_huber, self._bounds())
+                cfg.critic_huber, self._bounds(), *self._state_bounds())
             return losses, ok
         return run
 

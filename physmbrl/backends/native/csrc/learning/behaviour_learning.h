@@ -26,7 +26,9 @@ std::tuple<Tensor, Tensor, int64_t> behaviour_learning_loop(const Step& step, co
                                                             double lam, double alpha, double log_std_min,
                                                             double log_std_max, int64_t updates,
                                                             int64_t target_every, double huber,
-                                                            const std::vector<double>& bounds, at::ScalarType st) {
+                                                            const std::vector<double>& bounds,
+                                                            const std::vector<double>& state_lo,
+                                                            const std::vector<double>& state_hi, at::ScalarType st) {
   const AdamWHyper h = adamw_hyper(hyper);
   const int64_t od = step.obs_dim(), m = step.action_dim();
   TORCH_CHECK(S0_.dim() == 3 && S0_.size(2) == od && S0_.size(1) >= 1, "start states must be (k, B, ", od, ")");
@@ -65,6 +67,11 @@ std::tuple<Tensor, Tensor, int64_t> behaviour_learning_loop(const Step& step, co
   std::vector<std::vector<T*>> acgp;  // per row chunk: the actor's gradients (chunk 0: the flat buffer's)
   Buffer achunks = chunk_gradients<T>(C, agp, asizes, acgp);
   BehaviourHeads<T> heads(nets.rprm, nets.cprm, cgp, nets.tprm, T_, B, od, st);
+  TORCH_CHECK(state_lo.size() == state_hi.size() && (state_lo.empty() || (int64_t)state_lo.size() == od),
+              "state bounds must be empty or two lists of ", od, " values");
+  std::vector<uint8_t> clamped(state_lo.empty() ? 0 : (T_ + 1) * B * od, 0);
+  StateBounds<T> sb;
+  if (!state_lo.empty()) sb = StateBounds<T>{state_lo.data(), state_hi.data(), clamped.data()};
   double sa = nets.actor_step.item<double>(), sc = nets.critic_step.item<double>();
   Tensor losses = at::empty({k, 2}, S0.options());
   Tensor ok = at::empty({k}, S0.options().dtype(at::kBool));
@@ -74,9 +81,9 @@ std::tuple<Tensor, Tensor, int64_t> behaviour_learning_loop(const Step& step, co
   for (int64_t i = 0; i < k; ++i) {
     const T* e = eps + i * T_ * B * m;
     std::memcpy(sv.states, s0 + i * B * od, B * od * sizeof(T));
-    run_rollout_forward(step, actor, sv, w, e, logp);
+    run_rollout_forward(step, actor, sv, w, e, logp, sb);
     const auto [cl, al] = heads.run(sv.states, logp, gS, glogp, gamma, lam, alpha, huber, bounds);
-    run_rollout_backward(step, actor, sv, w, e, gS, glogp, acgp, asizes);
+    run_rollout_backward(step, actor, sv, w, e, gS, glogp, acgp, asizes, sb);
     const bool good = step_pair(fa, fc, sa, sc, al, cl, h);
     if (good && ++updates % target_every == 0)  // the target critic's copy counts applied updates only
       for (size_t j = 0; j < nets.cprm.size(); ++j)
@@ -98,14 +105,15 @@ std::tuple<Tensor, Tensor, int64_t> lnn_behaviour_learning(
     const std::vector<Tensor>& critic_opt, Tensor critic_step, const std::vector<Tensor>& tprm,
     const std::vector<Tensor>& rprm, const Tensor& S0, const Tensor& EPS, const std::vector<double>& hyper,
     double gamma, double lam, double alpha, double log_std_min, double log_std_max, int64_t updates,
-    int64_t target_every, double huber, const std::vector<double>& bounds) {
+    int64_t target_every, double huber, const std::vector<double>& bounds,
+    const std::vector<double>& state_lo, const std::vector<double>& state_hi) {
   const at::ScalarType st = float_dtype(S0, "start states");
   const BehaviourNets nets{aprm, agrads, actor_opt, cprm, cgrads, critic_opt, tprm, rprm, actor_step, critic_step};
   return dispatch(st, [&](auto zero) {
     using T = decltype(zero);
     LnnStep<T> step(c, action_to_torque, dt, lprm, st);
     return behaviour_learning_loop<T>(step, nets, S0, EPS, hyper, gamma, lam, alpha, log_std_min, log_std_max,
-                                      updates, target_every, huber, bounds, st);
+                                      updates, target_every, huber, bounds, state_lo, state_hi, st);
   });
 }
 
@@ -116,7 +124,8 @@ std::tuple<Tensor, Tensor, int64_t> mlp_behaviour_learning(
     const std::vector<Tensor>& cprm, const std::vector<Tensor>& cgrads, const std::vector<Tensor>& critic_opt,
     Tensor critic_step, const std::vector<Tensor>& tprm, const std::vector<Tensor>& rprm, const Tensor& S0,
     const Tensor& EPS, const std::vector<double>& hyper, double gamma, double lam, double alpha,
-    double log_std_min, double log_std_max, int64_t updates, int64_t target_every, double huber, const std::vector<double>& bounds) {
+    double log_std_min, double log_std_max, int64_t updates, int64_t target_every, double huber, const std::vector<double>& bounds,
+    const std::vector<double>& state_lo, const std::vector<double>& state_hi) {
   const at::ScalarType st = float_dtype(S0, "start states");
   TORCH_CHECK(S0.dim() == 3 && !dprm.empty() && dprm[0].dim() == 2 &&
                   S0.size(2) + action_scale.numel() == dprm[0].size(1),
@@ -126,7 +135,7 @@ std::tuple<Tensor, Tensor, int64_t> mlp_behaviour_learning(
     using T = decltype(zero);
     ReluMlpStep<T> step(dprm, action_scale, S0.size(2), st);
     return behaviour_learning_loop<T>(step, nets, S0, EPS, hyper, gamma, lam, alpha, log_std_min, log_std_max,
-                                      updates, target_every, huber, bounds, st);
+                                      updates, target_every, huber, bounds, state_lo, state_hi, st);
   });
 }
 

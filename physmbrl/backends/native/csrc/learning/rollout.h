@@ -75,18 +75,46 @@ void check_rollout_inputs(const Tensor& s0, const Tensor& eps, int64_t od, int64
   TORCH_CHECK(eps.scalar_type() == s0.scalar_type() && eps.device().is_cpu(), "eps must be of s0's dtype");
 }
 
+// The bounded-speeds option: every imagined state s_1 .. s_T clamped to [lo, hi] per observation
+// component (infinite bounds where there are none), with no gradient through a clamped component
+// (as torch.clamp); clamped[(t * B + b) * od + j] marks component j of row b of s_t (t >= 1).
+template <typename T>
+struct StateBounds {
+  const double* lo = nullptr;  // null: unbounded (the paper's rollout)
+  const double* hi = nullptr;
+  uint8_t* clamped = nullptr;  // (T+1) B od flags
+
+  void apply(T* s, uint8_t* mark, int64_t rows, int64_t od) const {
+    for (int64_t r = 0; r < rows; ++r)
+      for (int64_t j = 0; j < od; ++j) {
+        T& x = s[r * od + j];
+        const T l = T(lo[j]), h = T(hi[j]);
+        const bool out = x < l || x > h;
+        if (out) x = x < l ? l : h;
+        mark[r * od + j] = out;
+      }
+  }
+  void mask(T* g, const uint8_t* mark, int64_t n) const {
+    for (int64_t i = 0; i < n; ++i)
+      if (mark[i]) g[i] = T(0);
+  }
+};
+
 // The rollout's forward on carved buffers (sv.states' first B rows hold s_0): the states, and log pi
-// (T, B) into logp; e the noise (T, B, m)
+// (T, B) into logp; e the noise (T, B, m); bounds: the bounded-speeds clamp, if any
 template <typename T, typename Step>
 void run_rollout_forward(const Step& step, const TanhGaussianActor<T>& actor, const RolloutLayout<T, Step>& sv,
-                         const std::vector<RolloutScratch<T, Step>>& w, const T* e, T* logp) {
+                         const std::vector<RolloutScratch<T, Step>>& w, const T* e, T* logp,
+                         const StateBounds<T>& bounds = {}) {
   const int64_t od = sv.od, m = step.action_dim(), T_ = sv.T_, B = sv.B;
   for_each_chunk(sv.chunks.count(), [&](int64_t c) {  // the chunk's rows r0 .. r0 + Bc - 1 of every step
     const int64_t r0 = sv.chunks.first[c], Bc = sv.chunks.rows[c];
     for (int64_t t = 0; t < T_; ++t) {
       actor.forward(Bc, sv.states + (t * B + r0) * od, e + (t * B + r0) * m, sv.act[c][t], w[c].act,
                     logp + t * B + r0);
-      step.forward(Bc, sv.dyn[c][t], w[c].dyn, sv.states + ((t + 1) * B + r0) * od);
+      T* next = sv.states + ((t + 1) * B + r0) * od;
+      step.forward(Bc, sv.dyn[c][t], w[c].dyn, next);
+      if (bounds.lo) bounds.apply(next, bounds.clamped + ((t + 1) * B + r0) * od, Bc, od);
     }
   });
 }
@@ -96,7 +124,8 @@ void run_rollout_forward(const Step& step, const TanhGaussianActor<T>& actor, co
 template <typename T, typename Step>
 void run_rollout_backward(const Step& step, const TanhGaussianActor<T>& actor, const RolloutLayout<T, Step>& sv,
                           const std::vector<RolloutScratch<T, Step>>& w, const T* e, const T* gSp, const T* glp,
-                          const std::vector<std::vector<T*>>& cgp, const std::vector<int64_t>& sizes) {
+                          const std::vector<std::vector<T*>>& cgp, const std::vector<int64_t>& sizes,
+                          const StateBounds<T>& bounds = {}) {
   const int64_t od = sv.od, m = step.action_dim(), T_ = sv.T_, B = sv.B, BO = B * od;
   for_each_chunk(sv.chunks.count(), [&](int64_t c) {  // the chunk's rows r0 .. r0 + Bc - 1 of every step
     const int64_t r0 = sv.chunks.first[c], Bc = sv.chunks.rows[c], BOc = Bc * od;
@@ -108,6 +137,7 @@ void run_rollout_backward(const Step& step, const TanhGaussianActor<T>& actor, c
       std::fill(wc.g, wc.g + BOc, T(0));
     for (int64_t t = T_ - 1; t >= 0; --t) {
       // s_{t+1} = step(s_t, a_t); a_t, logp_t = actor(s_t, eps_t)  (s_0 is data: no gradient)
+      if (bounds.lo) bounds.mask(wc.g, bounds.clamped + ((t + 1) * B + r0) * od, BOc);  // through the clamp
       step.backward(Bc, wc.g, sv.dyn[c][t], wc.dyn, wc.gs, wc.ga);
       actor.backward(Bc, sv.states + t * BO + r0 * od, e + (t * B + r0) * m, wc.ga,
                      glp ? glp + t * B + r0 : nullptr, sv.act[c][t], wc.act, cgp[c].data(),
