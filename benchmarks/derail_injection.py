@@ -50,6 +50,7 @@ ARMS = {  # name: (spins injected?, config overrides)
     "followable+bounded-returns": (True, {"followable_only": True, "bounded_returns": True}),
     "bounded-speeds": (True, {"bounded_speeds": True}),
     "bounded-speeds+returns": (True, {"bounded_speeds": True, "bounded_returns": True}),
+    "followable+bounded-speeds": (True, {"followable_only": True, "bounded_speeds": True}),
 }
 SUMMARY = ["skipped_behaviour_batches", "max_critic_loss", "mean_eval_return", "mass_matrix_median",
            "mass_matrix_p90", "potential_grad_median", "potential_grad_p90"]

@@ -6,28 +6,31 @@
 #
 # Systems: acrobot, damped acrobot (MBRL-LNN and MBRL-DLNN) and cart-3-pole (MBRL-LNN); seeds
 # 0, 1, 2; 140 learning episodes (150 k environment steps). Each arm is OUT/<arm>, trained with
-# that arm's flags; ARMS (default "paper bounded") chooses them, of:
-#   paper       train's defaults: the paper's algorithm
-#   bounded     --bounded-returns
-#   followable  --followable-only
-#   huber       --critic-huber 1
+# that arm's flags; ARMS (default "paper bounded-speeds", the option the controlled derail of
+# benchmarks/derail_injection.py favours) chooses them, of:
+#   paper            train's defaults: the paper's algorithm
+#   bounded-speeds   --bounded-speeds
+#   bounded-returns  --bounded-returns
+#   followable       --followable-only
+#   huber            --critic-huber 1
 # CPUS (default 2) sweeps at a time, one per arm, so that the arms advance together.
 # DRY=1 prints each sweep's plan instead.
 # Afterwards: .venv/bin/physmbrl report OUT/<arm> for each arm (the robustness columns), and
-# .venv/bin/physmbrl curves OUT/paper OUT/bounded.
+# .venv/bin/physmbrl curves OUT/paper OUT/bounded-speeds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/derail}
 PHYSMBRL=${PHYSMBRL:-.venv/bin/physmbrl}
 CPUS=${CPUS:-2}
-ARMS=${ARMS:-paper bounded}
+ARMS=${ARMS:-paper bounded-speeds}
 flags() {  # flags ARM: the arm's train flags
   case $1 in
     paper) echo "" ;;
-    bounded) echo "--bounded-returns" ;;
+    bounded-speeds) echo "--bounded-speeds" ;;
+    bounded-returns) echo "--bounded-returns" ;;
     followable) echo "--followable-only" ;;
     huber) echo "--critic-huber 1" ;;
-    *) echo "derail_experiment.sh: unknown arm '$1' in ARMS (paper, bounded, followable, huber)" >&2; exit 2 ;;
+    *) echo "derail_experiment.sh: unknown arm '$1' in ARMS (paper, bounded-speeds, bounded-returns, followable, huber)" >&2; exit 2 ;;
   esac
 }
 for a in $ARMS; do flags "$a" > /dev/null; done
