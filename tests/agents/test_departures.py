@@ -16,6 +16,7 @@ def test_departures_name_the_flags_a_run_set():
     assert departures({"followable_only": True}) == "--followable-only"
     assert departures({"critic_huber": 1.0}) == "--critic-huber 1"
     assert departures({"bounded_returns": True}) == "--bounded-returns"
+    assert departures({"bounded_speeds": True, "critic_huber": 0.0}) == "--bounded-speeds"
     assert departures({"followable_only": True, "critic_huber": 0.25, "seed": 3}) == "--followable-only --critic-huber 0.25"
     # the flags parse back to the same config
     from physmbrl.cli import build_parser
