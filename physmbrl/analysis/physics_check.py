@@ -1,4 +1,5 @@
-"""Is a learned Lagrangian model's physics right?  M(q) and dV/dq against Pinocchio.
+"""Is a learned Lagrangian model's physics right?  M(q) and dV/dq against Pinocchio, and a
+DLNN's learned damping against the URDF's.
 
 A low held-out one-step error does not show it: a model can fit the transitions it saw with a
 wrong mass matrix elsewhere.  This compares the learned M(q) and dV/dq with Pinocchio's CRBA
@@ -50,3 +51,28 @@ def physics_errors(model, system, n: int = 1000, seed: int = 0) -> dict:
     return {"mass_matrix_median": float(np.median(m_err)), "mass_matrix_p90": float(np.percentile(m_err, 90)),
             "potential_grad_median": float(np.median(g_err)), "potential_grad_p90": float(np.percentile(g_err, 90)),
             "configurations": n}
+
+
+def dissipation_errors(model, system, n: int = 1000, seed: int = 0) -> dict:
+    """Did a DLNN identify the joints' viscous damping?  Its learned D(q) against the URDF's
+    diag(d) at ``n`` uniform configurations: per joint the mean learned D_ii and its relative
+    error against d_i (joints with d_i > 0), ``damping_error``: the largest of those;
+    ``dissipation_matrix_median``: the median of ||D_hat(q) - diag(d)||_F / ||diag(d)||_F.
+    The model needs ``dissipation_matrix(q)`` (the DLNN has it) and the system damping."""
+    import torch
+
+    if not hasattr(model, "dissipation_matrix"):
+        raise ValueError(f"{type(model).__name__} learns no dissipation: only the DLNN does")
+    d = np.asarray(system.friction.damping, dtype=float)
+    if not (d > 0).any():
+        raise ValueError(f"{system.name}: no joint has viscous damping to identify")
+    q = configurations(system, n, seed)
+    dtype = next(model.parameters()).dtype
+    with torch.no_grad():
+        D = model.dissipation_matrix(torch.as_tensor(q, dtype=dtype)).double().numpy()
+    learned = np.diagonal(D, axis1=1, axis2=2).mean(0)
+    damped = d > 0
+    rel = np.abs(learned[damped] - d[damped]) / d[damped]
+    frob = np.linalg.norm(D - np.diag(d), axis=(1, 2)) / np.linalg.norm(np.diag(d))
+    return {"damping_true": d.tolist(), "damping_learned": learned.tolist(), "damping_error": float(rel.max()),
+            "dissipation_matrix_median": float(np.median(frob)), "configurations": n}

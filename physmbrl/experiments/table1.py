@@ -306,9 +306,10 @@ def run_values(info: RunInfo, episodes: int = 5, n_starts: int = 10_000, compute
 
 def _write_cache(cache_file: Path, key: dict, out: dict) -> None:
     """``RUN_DIR/analysis/report_cache.json`` of :func:`run_values`' computed values (the physics
-    columns only when all are numbers: a failed measurement is tried again)."""
+    columns only when M(q)'s and dV/dq's are numbers: a failed measurement is tried again; the
+    damping error is NaN wherever it does not apply)."""
     entry = {"key": key, **{k: out[k] for k in CACHED}}
-    if "physics" in out and all(math.isfinite(v) for v in out["physics"].values()):
+    if "physics" in out and all(math.isfinite(out["physics"][k]) for k in PHYSICS_COLUMNS if k != "damping_error"):
         entry["physics"] = out["physics"]
     try:
         cache_file.parent.mkdir(exist_ok=True)
@@ -623,7 +624,8 @@ def write(rows: list[dict], out_dir, episodes: int = 5, n_starts: int = 10_000) 
     return md, cs
 
 
-PHYSICS_COLUMNS = ["mass_matrix_median", "mass_matrix_p90", "potential_grad_median", "potential_grad_p90"]
+PHYSICS_COLUMNS = ["mass_matrix_median", "mass_matrix_p90", "potential_grad_median", "potential_grad_p90",
+                   "damping_error"]
 ROBUSTNESS_COLUMNS = ["system", "method", "seed", "options", "evaluations", "skipped_behaviour_batches",
                       "dips", "best_average", "last_average", "heldout_dynamics_error", "wall_time_h", *PHYSICS_COLUMNS]
 
@@ -641,12 +643,15 @@ def _physics(info: RunInfo, loaded=None) -> dict:
     if not _has_physics(info):
         return none
     from ..agents.mbrl import load_run
-    from ..analysis.physics_check import physics_errors
+    from ..analysis.physics_check import dissipation_errors, physics_errors
     try:
         run = loaded if loaded is not None else load_run(info.path)
         e = physics_errors(run.dynamics, run.system)
     except Exception:  # noqa: BLE001 - one unreadable run leaves its columns empty; Table 1 says why
         return none
+    e["damping_error"] = float("nan")
+    if info.method == "mbrl-dlnn" and run.system.has_friction and any(d > 0 for d in run.system.friction.damping):
+        e["damping_error"] = dissipation_errors(run.dynamics, run.system)["damping_error"]
     return {k: e[k] for k in PHYSICS_COLUMNS}
 
 
@@ -670,20 +675,21 @@ def _robustness_rows(runs: list[tuple[RunInfo, dict | None]]) -> list[dict]:
 def robustness_markdown(rows: list[dict]) -> str:
     head = ("| system | method | seed | options | evaluations | skipped behaviour batches | dips | "
             "best average | last average | held-out dynamics error | wall time h | M(q) error median / p90 | "
-            "dV/dq error median / p90 |")
-    lines = ["Per run: how much training derailed.", "", head, "|" + "---|" * 13]
+            "dV/dq error median / p90 | damping error |")
+    lines = ["Per run: how much training derailed.", "", head, "|" + "---|" * 14]
     for r in rows:
         lines.append(f"| {r['system']} | {r['method']} | {r['seed']} | {r['options'] or '--'} | {r['evaluations']} | "
                      f"{r['skipped_behaviour_batches']} | {r['dips']} | {_f(r['best_average'], '.1f')} | "
                      f"{_f(r['last_average'], '.1f')} | {_f(r['heldout_dynamics_error'], '.4e')} | "
                      f"{_f(r['wall_time_h'], '.2f')} | {_f(r['mass_matrix_median'], '.2%')} / "
                      f"{_f(r['mass_matrix_p90'], '.2%')} | {_f(r['potential_grad_median'], '.2%')} / "
-                     f"{_f(r['potential_grad_p90'], '.2%')} |")
+                     f"{_f(r['potential_grad_p90'], '.2%')} | {_f(r['damping_error'], '.1%')} |")
     lines += ["", "Options: the run's departures from the paper's algorithm (train's flags; paper: none). Dips: evaluations below 50 % of the running best, counted after the run first reached 80 % of "
               "its best. Best average: the best trailing mean of 10 evaluations; last average: the mean of the last "
               "10. Skipped behaviour batches: batches whose loss or gradient was not finite (not applied). M(q) and dV/dq "
               "errors (Lagrangian runs with a checkpoint): the learned model against Pinocchio at 1,000 configurations "
-              "drawn uniformly over the configuration space (physmbrl.analysis.physics_check)."]
+              "drawn uniformly over the configuration space (physmbrl.analysis.physics_check). Damping error (MBRL-DLNN on a "
+              "damped system): the largest relative error of a joint's learned mean D_ii against the URDF's damping."]
     return "\n".join(lines) + "\n"
 
 

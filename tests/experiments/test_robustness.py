@@ -92,3 +92,25 @@ def test_robustness_rows_measure_a_lagrangian_runs_physics(tmp_path):
     assert r["potential_grad_p90"] == want["potential_grad_p90"]
     (r,) = build_report(tmp_path / "sw", compute=False, physics=False).robustness  # report --no-compute
     assert math.isnan(r["mass_matrix_median"])
+
+
+def test_a_dlnn_run_on_a_damped_system_gets_its_damping_error(tmp_path):
+    """The damping column: a DLNN run on the damped acrobot gets dissipation_errors' number; an LNN
+    run there and a DLNN run on the undamped acrobot leave it empty."""
+    import torch
+    from physmbrl.agents.mbrl import MBRLConfig, load_run
+    from physmbrl.agents.mbrl.loop import train
+    from physmbrl.analysis.physics_check import dissipation_errors
+    from physmbrl.experiments.table1 import build_report
+
+    torch.set_num_threads(1)
+    small = dict(episodes=1, random_episodes=1, model_batches=5, behaviour_batches=1, episode_length=20,
+                 model_hidden=(8, 8), actor_hidden=(8, 8), critic_hidden=(8, 8), reward_hidden=(8, 8), dtype="float64")
+    for system, model in (("acrobot_damped", "dlnn"), ("acrobot_damped", "lnn"), ("acrobot", "dlnn")):
+        train(MBRLConfig(urdf=system, model=model, **small), tmp_path / "sw" / system / f"mbrl-{model}" / "seed0",
+              progress=False)
+    rows = {(r["system"], r["method"]): r for r in build_report(tmp_path / "sw", compute=False).robustness}
+    run = load_run(tmp_path / "sw" / "acrobot_damped" / "mbrl-dlnn" / "seed0")
+    assert rows["acrobot_damped", "mbrl-dlnn"]["damping_error"] == dissipation_errors(run.dynamics, run.system)["damping_error"] > 0
+    assert math.isnan(rows["acrobot_damped", "mbrl-lnn"]["damping_error"])
+    assert math.isnan(rows["acrobot", "mbrl-dlnn"]["damping_error"])
