@@ -155,3 +155,17 @@ def test_every_run_command_takes_pretrained_names(installed, tmp_path, capsys, m
                  "--episode-length", "50"]) == 0
     out = capsys.readouterr().out
     assert "pretrained:tiny-acrobot" in out
+
+
+@pytest.mark.parametrize("name", sorted(P.artifact_paths()))
+def test_every_shipped_artifact_is_intact_and_gives_its_recorded_return(name, tmp_path):
+    """The committed artifacts themselves: their hashes hold, their names are their files', and
+    the policy's first evaluation episode returns exactly what the artifact records (a wrong
+    file, or a change that alters what a shipped policy does, fails here)."""
+    torch.set_num_threads(1)
+    art = P.read_artifact(P.artifact_path(name))
+    m = art["measured"]
+    assert art["name"] == name and len(m["returns"]) == m["episodes"] >= 5
+    assert m["mean"] == pytest.approx(sum(m["returns"]) / len(m["returns"]), rel=1e-12)
+    run = load_run(P.materialise(P.artifact_path(name), root=tmp_path))  # as pretrained:NAME, in a scratch folder
+    assert evaluate(run, 1, m["seed"]) == m["returns"][:1]
