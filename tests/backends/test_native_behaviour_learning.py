@@ -219,14 +219,15 @@ def test_the_kernel_rejects_bad_input_with_a_clear_message():
         run(S0.float(), EPS.float())
 
 
-@pytest.mark.parametrize("model", ["lnn", "dnn"])
-def test_bounded_returns_in_chunks_equal_the_plain_per_batch_path(model):
-    """--bounded-returns through the chunk kernel: five batches against five plain steps, with
-    bounds (fixed, as learn_behaviour fixes them) narrow enough to clamp rewards and values."""
-    a, b = agent(model, bounded_returns=True), agent(model, plain=True, bounded_returns=True)
+def chunks_equal_the_plain_path(model, bound, **option):
+    """Five batches of the chunk kernel against five plain steps, both agents with ``option``
+    and ``bound(agent)`` applied (bounds fixed, as learn_behaviour fixes them); then an agent
+    without the option gives other numbers, so the bounds did act.  Returns the native agent,
+    the plain one and the batches."""
+    a, b = agent(model, **option), agent(model, plain=True, **option)
     need_native(a)
     for ag in (a, b):
-        ag._return_bounds = (0.05, 0.3, 0.5, 2.0)
+        bound(ag)
     first_step(a, b)
     S0, EPS = batches(a, 5)
     losses, ok = a.backend.behaviour_kernel()(S0, EPS)
@@ -237,37 +238,33 @@ def test_bounded_returns_in_chunks_equal_the_plain_per_batch_path(model):
         assert float(losses[i, 0]) == pytest.approx(float(cl), rel=1e-12, abs=1e-12)
         assert float(losses[i, 1]) == pytest.approx(float(al), rel=1e-12, abs=1e-12)
     assert_states_close(state_of(a), state_of(b), 1e-12)
-    c = agent(model)  # unbounded: other numbers, so the bounds did clamp
+    c = agent(model)
     first_step(c)
     assert not torch.allclose(c.backend.behaviour_kernel()(S0, EPS)[0], losses)
+    return a, b, (S0, EPS)
+
+
+@pytest.mark.parametrize("model", ["lnn", "dnn"])
+def test_bounded_returns_in_chunks_equal_the_plain_per_batch_path(model):
+    """--bounded-returns through the chunk kernel, with bounds narrow enough to clamp rewards and
+    values."""
+    def bound(ag):
+        ag._return_bounds = (0.05, 0.3, 0.5, 2.0)
+    chunks_equal_the_plain_path(model, bound, bounded_returns=True)
 
 
 @pytest.mark.parametrize("model", ["lnn", "dnn", "dlnn"])
 def test_bounded_speeds_in_chunks_equal_the_plain_per_batch_path(model):
     """--bounded-speeds through the chunk kernel (the clamp after every imagined step and no
-    gradient through a clamped velocity) against five plain steps (torch.clamp under autograd),
-    with velocity bounds narrow enough to clamp."""
-    a, b = agent(model, bounded_speeds=True), agent(model, plain=True, bounded_speeds=True)
-    need_native(a)
-    lo, hi = a.state_bounds()
-    n = a.system.n
-    assert hi[-n:] == [float(x) for x in a.replay.obs[: a.replay.size, -n:].abs().amax(0).double()]
-    narrow = (lo[:-n] + [-0.5] * n, hi[:-n] + [0.5] * n)
-    for ag in (a, b):
-        ag._state_bounds = narrow
-    first_step(a, b)
-    S0, EPS = batches(a, 5)
-    losses, ok = a.backend.behaviour_kernel()(S0, EPS)
-    assert bool(ok.all())
-    for i in range(5):
-        cl, al, good = b.behaviour_step(S0[i], EPS[i])
-        assert good
-        assert float(losses[i, 0]) == pytest.approx(float(cl), rel=1e-12, abs=1e-12)
-        assert float(losses[i, 1]) == pytest.approx(float(al), rel=1e-12, abs=1e-12)
-    assert_states_close(state_of(a), state_of(b), 1e-12)
+    gradient through a clamped velocity) against plain steps (torch.clamp under autograd), with
+    velocity bounds narrow enough to clamp; the replay's bounds are its largest |v| per joint."""
+    def bound(ag):
+        lo, hi = ag.state_bounds()
+        n = ag.system.n
+        assert hi[-n:] == [float(x) for x in ag.replay.obs[: ag.replay.size, -n:].abs().amax(0).double()]
+        ag._state_bounds = (lo[:-n] + [-0.5] * n, hi[:-n] + [0.5] * n)
+    _, b, (S0, EPS) = chunks_equal_the_plain_path(model, bound, bounded_speeds=True)
+    n = b.system.n
     with torch.no_grad():
         S, _ = b.imagine(S0[0], EPS[0])
-    assert float(S[1:, :, -n:].abs().max()) <= 0.5 and float(S[1:, :, -n:].abs().max()) == 0.5
-    c = agent(model)  # unbounded: other numbers, so the bounds did clamp
-    first_step(c)
-    assert not torch.allclose(c.backend.behaviour_kernel()(S0, EPS)[0], losses)
+    assert float(S[1:, :, -n:].abs().max()) == 0.5
