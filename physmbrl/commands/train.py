@@ -89,7 +89,10 @@ def _check_resume_options(args, given: dict, ck: dict) -> None:
     from ..physics.system import resolve_urdf
     from ..runs.provenance import has_run_urdf
 
-    stored = ck["config"]
+    from ..agents.mbrl import MBRLConfig
+
+    # a field the run's config lacks (it predates the field) holds its default, as the run does
+    stored = {**MBRLConfig().to_dict(), **ck["config"]}
     flag = lambda k: "--" + k.replace("_", "-")  # noqa: E731
     show = lambda v: (" ".join(map(str, v)) if isinstance(v, (list, tuple))  # noqa: E731
                       else "not recorded: the system's default" if v is None else str(v))

@@ -489,3 +489,21 @@ def test_a_refused_out_builds_no_kernel(tmp_path, capsys, monkeypatch):
     code, err = _cli(capsys, "train", "pendulum", "--out", out, *TINY_CLI)
     _one_line_error(code, err, "holds files but no physmbrl run")
     assert calls == []
+
+
+def test_resume_of_a_run_from_before_an_option_compares_with_its_default(tmp_path, capsys):
+    """A run whose config predates an option trained with the option's default: --resume with
+    that default is accepted, and with another value refused naming the run's (not 'not
+    recorded')."""
+    out = tmp_path / "run"
+    code, err = _cli(capsys, "train", "pendulum", "--out", out, *TINY_CLI)
+    assert code == 0, err
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    for k in ("bounded_speeds", "critic_huber"):
+        del ck["config"][k]  # as a checkpoint written before these options existed
+    torch.save(ck, out / "checkpoint.pt")
+    code, err = _cli(capsys, "train", "--resume", out, "--bounded-speeds")
+    _one_line_error(code, err, "--bounded-speeds True (the run's: False)")
+    code, err = _cli(capsys, "train", "--resume", out, "--critic-huber", "0", "--episodes", "2", "--no-progress")
+    assert code == 0, err
+    assert len(RunDir(out).read_metrics()) == 2
