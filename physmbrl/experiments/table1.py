@@ -650,7 +650,7 @@ def _physics(info: RunInfo, loaded=None) -> dict:
     except Exception:  # noqa: BLE001 - one unreadable run leaves its columns empty; Table 1 says why
         return none
     e["damping_error"] = float("nan")
-    if info.method == "mbrl-dlnn" and run.system.has_friction and any(d > 0 for d in run.system.friction.damping):
+    if info.method == "mbrl-dlnn" and any(d > 0 for d in run.system.friction.damping):
         e["damping_error"] = dissipation_errors(run.dynamics, run.system)["damping_error"]
     return {k: e[k] for k in PHYSICS_COLUMNS}
 

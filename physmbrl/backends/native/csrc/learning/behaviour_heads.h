@@ -70,8 +70,8 @@ class BehaviourHeads {
       const Tp rl = Tp(bounds[0]), rh = Tp(bounds[1]), vlo = Tp(bounds[2]), vhi = Tp(bounds[3]);
       clamped.assign(2 * N, 0);
       for (int64_t i = 0; i < N; ++i) {
-        if (r[i] < rl || r[i] > rh) { r[i] = r[i] < rl ? rl : rh; clamped[i] = 1; }
-        if (vt[i] < vlo || vt[i] > vhi) { vt[i] = vt[i] < vlo ? vlo : vhi; clamped[N + i] = 1; }
+        clamped[i] = clamp_marked(r[i], rl, rh);
+        clamped[N + i] = clamp_marked(vt[i], vlo, vhi);
       }
     }
     // lambda-returns, losses and the heads' output gradients (serial: O(N))

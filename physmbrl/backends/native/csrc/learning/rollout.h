@@ -75,6 +75,16 @@ void check_rollout_inputs(const Tensor& s0, const Tensor& eps, int64_t od, int64
   TORCH_CHECK(eps.scalar_type() == s0.scalar_type() && eps.device().is_cpu(), "eps must be of s0's dtype");
 }
 
+// x clamped to [l, h] in place, as torch.clamp (NaN stays NaN); true where it was clamped, so
+// that the adjoint passes no gradient there.  Both bounded options use it (bounded speeds here,
+// bounded returns in the behaviour heads).
+template <typename T>
+inline bool clamp_marked(T& x, T l, T h) {
+  const bool out = x < l || x > h;
+  if (out) x = x < l ? l : h;
+  return out;
+}
+
 // The bounded-speeds option: every imagined state s_1 .. s_T clamped to [lo, hi] per observation
 // component (infinite bounds where there are none), with no gradient through a clamped component
 // (as torch.clamp); clamped[(t * B + b) * od + j] marks component j of row b of s_t (t >= 1).
@@ -86,13 +96,7 @@ struct StateBounds {
 
   void apply(T* s, uint8_t* mark, int64_t rows, int64_t od) const {
     for (int64_t r = 0; r < rows; ++r)
-      for (int64_t j = 0; j < od; ++j) {
-        T& x = s[r * od + j];
-        const T l = T(lo[j]), h = T(hi[j]);
-        const bool out = x < l || x > h;
-        if (out) x = x < l ? l : h;
-        mark[r * od + j] = out;
-      }
+      for (int64_t j = 0; j < od; ++j) mark[r * od + j] = clamp_marked(s[r * od + j], T(lo[j]), T(hi[j]));
   }
   void mask(T* g, const uint8_t* mark, int64_t n) const {
     for (int64_t i = 0; i < n; ++i)
