@@ -16,7 +16,8 @@
 # CPUS (default 2) sweeps at a time, one per arm, so that the arms advance together.
 # DRY=1 prints each sweep's plan instead.
 # Afterwards: .venv/bin/physmbrl report OUT/<arm> for each arm (the robustness columns), and
-# .venv/bin/physmbrl curves OUT/paper OUT/bounded-speeds.
+# .venv/bin/physmbrl curves OUT/paper OUT/bounded-speeds, and the targets:
+# .venv/bin/python benchmarks/derail_targets.py --paper OUT/paper --option OUT/bounded-speeds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/derail}
