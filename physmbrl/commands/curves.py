@@ -43,12 +43,19 @@ def run(args) -> int:
         print(f"physmbrl curves: warning: {w}", file=sys.stderr)
     curves = cv.aggregate(runs, args.window)
     out = cv.plot(curves, args.out, window=args.window, paper=args.paper, title=args.title)
-    print(f"{'system':10s} {'method':9s} {'seeds':>5s} {'unfinished':>10s} {'env steps':>10s} {'last mean':>9s} {'max eval':>8s} "
+    rows = cv.summary_rows(curves, args.window)
+    width = max([9] + [len(_method(r)) for r in rows])
+    print(f"{'system':10s} {'method':{width}s} {'seeds':>5s} {'unfinished':>10s} {'env steps':>10s} {'last mean':>9s} {'max eval':>8s} "
           f"{'best avg':>8s} {'at step':>8s} {'paper':>6s} {'steps to paper':>14s}")
-    for r in cv.summary_rows(curves, args.window):
+    for r in rows:
         paper = "-" if r["paper_return"] is None else f"{r['paper_return']:.1f}"
         reach = "-" if r["steps_to_paper"] is None else str(r["steps_to_paper"])
-        print(f"{r['system']:10s} {r['method']:9s} {r['seeds']:5d} {r['unfinished']:10d} {r['env_steps']:10d} {r['last_mean']:9.1f} "
+        print(f"{r['system']:10s} {_method(r):{width}s} {r['seeds']:5d} {r['unfinished']:10d} {r['env_steps']:10d} {r['last_mean']:9.1f} "
               f"{r['max_eval']:8.1f} {r['best_avg']:8.1f} {r['best_avg_step']:8d} {paper:>6s} {reach:>14s}")
     print(f"figure: {out}")
     return 0
+
+
+def _method(row: dict) -> str:
+    """``mbrl-lnn``, or ``mbrl-lnn --bounded-speeds`` for runs with options."""
+    return row["method"] + (f" {row['options']}" if row["options"] else "")

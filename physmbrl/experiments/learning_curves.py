@@ -6,7 +6,9 @@ as run directories (``metrics.csv`` + ``config.json``); system, method and seed 
 names), as in ``physmbrl report``.  The paper's returns (``--paper``) are
 :data:`physmbrl.paper.RETURNS`.
 
-Aggregation, per (system, method):
+Aggregation, per (system, method, options), where options are an MBRL run's departures from
+the paper's algorithm (``--bounded-speeds``; :attr:`physmbrl.runs.identity.RunId.options`), so
+that a sweep of the paper's algorithm and one of an option, given together, are two curves:
 
 - the curves of the seeds are aligned on ``env_steps``; at each step the **mean** over the
   seeds that reached it is drawn as a solid line and the **min–max** range over those seeds
@@ -36,6 +38,7 @@ from ..runs.metrics import METRICS, MetricsError, read_metrics_table
 METHOD_ORDER = ["mbrl-lnn", "mbrl-dlnn", "mbrl-dnn", "sac"]  # legend order
 METHOD_LABEL = {"mbrl-lnn": "MBRL-LNN", "mbrl-dlnn": "MBRL-DLNN", "mbrl-dnn": "MBRL-DNN", "sac": "SAC"}
 METHOD_COLOR = {"mbrl-lnn": "tab:blue", "mbrl-dlnn": "tab:purple", "mbrl-dnn": "tab:orange", "sac": "tab:green"}
+OPTION_COLORS = ["tab:red", "tab:cyan", "tab:olive", "tab:brown", "tab:pink", "tab:gray"]  # curves with options
 # The paper's facts live in physmbrl.paper; these names stay for existing imports.
 SYSTEM_ORDER = list(paper.SYSTEMS)
 PAPER_RETURNS = paper.RETURNS
@@ -50,6 +53,7 @@ class Run:
     steps: np.ndarray
     returns: np.ndarray
     done: bool = False  # finished its budget (the run directory's DONE marker)
+    options: str = ""   # departures from the paper's algorithm, as train flags ("": none)
 
 
 @dataclass
@@ -62,6 +66,7 @@ class Curve:
     lo: np.ndarray = None
     hi: np.ndarray = None
     n: np.ndarray = None          # seeds contributing at each step
+    options: str = ""             # the runs' departures from the paper's algorithm ("": none)
     best_avg: float = math.nan    # best average return after convergence
     best_avg_step: int = 0
     unfinished: int = 0           # seeds whose runs have not finished (no DONE marker)
@@ -106,16 +111,16 @@ def find_runs(paths: list[str | Path], warn=None) -> list[Run]:
             continue
         rid = identify(d, root)
         runs.append(Run(rid.system, rid.method, rid.seed, d, np.array([r["env_steps"] for r in rows], dtype=float),
-                        np.array([r["eval_return"] for r in rows], dtype=float), (d / DONE).exists()))
+                        np.array([r["eval_return"] for r in rows], dtype=float), (d / DONE).exists(), rid.options))
     return runs
 
 
 def aggregate(runs: list[Run], window: int = 10) -> list[Curve]:
-    groups: dict[tuple[str, str], list[Run]] = {}
+    groups: dict[tuple[str, str, str], list[Run]] = {}
     for r in runs:
-        groups.setdefault((r.system, r.method), []).append(r)
+        groups.setdefault((r.system, r.method, r.options), []).append(r)
     curves = []
-    for (system, method), rs in groups.items():
+    for (system, method, options), rs in groups.items():
         steps = np.unique(np.concatenate([r.steps for r in rs]))
         table = np.full((len(rs), len(steps)), np.nan)
         for i, r in enumerate(rs):
@@ -124,14 +129,14 @@ def aggregate(runs: list[Run], window: int = 10) -> list[Curve]:
         n = np.sum(np.isfinite(table), axis=0)
         mean = np.nanmean(table, axis=0)
         c = Curve(system, method, sorted((r.seed for r in rs), key=str), steps, mean,
-                  np.nanmin(table, axis=0), np.nanmax(table, axis=0), n)
+                  np.nanmin(table, axis=0), np.nanmax(table, axis=0), n, options=options)
         ma = trailing_average(mean, max(1, int(window)))
         k = int(np.argmax(ma))
         c.best_avg, c.best_avg_step = float(ma[k]), int(steps[k])
         c.unfinished = sum(not r.done for r in rs)
         c.finished_steps = sorted(float(r.steps[-1]) for r in rs if r.done)
         curves.append(c)
-    return sorted(curves, key=lambda c: (_order(SYSTEM_ORDER, c.system), _order(METHOD_ORDER, c.method)))
+    return sorted(curves, key=lambda c: (_order(SYSTEM_ORDER, c.system), _order(METHOD_ORDER, c.method), c.options))
 
 
 def _order(order: list[str], x: str):
@@ -149,7 +154,8 @@ def summary_rows(curves: list[Curve], window: int = 10) -> list[dict]:
     rows = []
     for c in curves:
         paper = PAPER_RETURNS.get(c.system, {}).get(c.method)
-        rows.append({"system": c.system, "method": c.method, "seeds": len(c.seeds), "unfinished": c.unfinished,
+        rows.append({"system": c.system, "method": c.method, "options": c.options, "seeds": len(c.seeds),
+                     "unfinished": c.unfinished,
                      "env_steps": int(c.steps[-1]), "last_mean": float(c.mean[-1]),
                      "max_eval": float(np.nanmax(c.hi)), "best_avg": c.best_avg, "best_avg_step": c.best_avg_step,
                      "paper_return": paper,
@@ -160,8 +166,10 @@ def summary_rows(curves: list[Curve], window: int = 10) -> list[dict]:
 def legend_label(c: Curve) -> str:
     """``MBRL-LNN (2 seeds)``, or ``MBRL-LNN (2 seeds, 1 unfinished)`` while some still run, and
     ``MBRL-LNN (2 seeds, 1 to 0.5 M)`` where finished seeds reached different budgets (beyond
-    the shorter budget the mean and band are the longer runs' alone)."""
-    label = f"{METHOD_LABEL.get(c.method, c.method)} ({len(c.seeds)} seed{'s' * (len(c.seeds) != 1)}"
+    the shorter budget the mean and band are the longer runs' alone); with options,
+    ``MBRL-LNN --bounded-speeds (3 seeds)``."""
+    name = METHOD_LABEL.get(c.method, c.method) + (f" {c.options}" if c.options else "")
+    label = f"{name} ({len(c.seeds)} seed{'s' * (len(c.seeds) != 1)}"
     top = at_largest_budget(c.finished_steps)
     if not all(top):
         label += f", {sum(top)} to {fmt_steps(max(c.finished_steps))}"
@@ -204,10 +212,12 @@ def figure(curves: list[Curve], window: int = 10, paper: bool = False, title: st
     for ax in axes.flat[len(systems):]:
         ax.set_visible(False)
     beyond = False
+    variants = list(dict.fromkeys((c.method, c.options) for c in curves if c.options))
+    color_of = {v: OPTION_COLORS[i % len(OPTION_COLORS)] for i, v in enumerate(variants)}
     for ax, system in zip(axes.flat, systems):
         panel = [c for c in curves if c.system == system]
         for k, c in enumerate(panel):
-            color = METHOD_COLOR.get(c.method)
+            color = color_of[(c.method, c.options)] if c.options else METHOD_COLOR.get(c.method)
             line, = ax.plot(c.steps, c.mean, color=color, lw=1.4, label=legend_label(c))
             color = line.get_color()
             if len(c.seeds) > 1:
@@ -217,7 +227,7 @@ def figure(curves: list[Curve], window: int = 10, paper: bool = False, title: st
             # reacher's 943 and 935) had their labels printed over each other
             ax.annotate(f"{c.best_avg:.0f}", (c.steps[0], c.best_avg), xytext=(24 * k, 0),
                         textcoords="offset points", color=color, fontsize=7, ha="left", va="bottom")
-            if paper and (pv := PAPER_RETURNS.get(system, {}).get(c.method)) is not None:
+            if paper and not c.options and (pv := PAPER_RETURNS.get(system, {}).get(c.method)) is not None:
                 ax.axhline(pv, color=color, ls=":", lw=1, alpha=0.7)
         if max(c.steps[-1] for c in panel) > 1.01 * EQUAL_STEPS:  # some method ran beyond the common budget
             ax.axvline(EQUAL_STEPS, color="grey", ls=":", lw=0.9)

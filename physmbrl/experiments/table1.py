@@ -151,6 +151,7 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
     dirs = _run_dirs(root, ("metrics.csv", "checkpoint.pt"))
     warnings: list[str] = []
     found: dict[tuple, list] = {}
+    options: dict[Path, str] = {}  # each run's departures from the paper's algorithm
     for d in dirs:
         try:
             table = _metrics_table(d)
@@ -171,6 +172,7 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
             continue
         info = RunInfo(d, rid.system, rid.method, rid.seed, (d / DONE).exists(), rows)
         found.setdefault((info.system, info.method, info.seed), []).append((info, rows))
+        options[d] = rid.options or "paper"
     runs = []
     for (system, method, seed), copies in found.items():
         def rank(c, system=system, method=method, seed=seed):  # smallest first: the one kept
@@ -182,7 +184,10 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
         copies.sort(key=rank)
         runs.append(copies[0][0])
         if len(copies) > 1:
-            warnings.append(f"{system}/{method}/seed{seed}: {len(copies)} directories hold this run; using "
+            kinds = list(dict.fromkeys(options[c[0].path] for c in copies))
+            what = ("this run" if len(kinds) == 1 else
+                    f"this run with other options ({', '.join(kinds)}; report each option's sweep on its own)")
+            warnings.append(f"{system}/{method}/seed{seed}: {len(copies)} directories hold {what}; using "
                             f"{copies[0][0].path}, ignoring " + ", ".join(str(c[0].path) for c in copies[1:]))
     runs.sort(key=lambda r: str(r.path))
     return runs, warnings

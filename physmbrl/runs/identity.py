@@ -1,4 +1,4 @@
-"""What run a directory holds: :func:`identify` gives its (system, method, seed).
+"""What run a directory holds: :func:`identify` gives its (system, method, seed) and options.
 
 One rule for every reader (``sweep``, ``curves``, ``report``): the run record
 (``config.json``, :func:`physmbrl.runs.record.read_run_record`) first; what it lacks comes
@@ -6,7 +6,9 @@ from the sweep layout, ``OUT/<system>/<method>/seed<k>/`` (:func:`sweep_path`), 
 directory sits at such a place: the grand-parent directory names the system, the parent the
 method, ``seed<k>`` the seed.  A copy a sweep set aside at that place (:data:`SET_ASIDE`:
 ``seed<k>.incomplete-<time>``, ``seed<k>.done-<N>ep-<time>``) is at the same place, so it
-is the same run.
+is the same run.  A run's options are its departures from the paper's algorithm, as ``train``
+flags (:func:`physmbrl.agents.mbrl.config.departures`), from its record: runs of one method
+with other options are other curves.
 """
 
 from __future__ import annotations
@@ -28,12 +30,15 @@ SET_ASIDE = re.compile(r"seed(?P<seed>\d+)\.(incomplete|done-(?P<episodes>\d+)ep
 @dataclass(frozen=True)
 class RunId:
     """A run's identity.  ``known``: the record or the layout names its method (a directory
-    with neither is no run a reader can place).  ``set_aside``: a copy a sweep moved aside."""
+    with neither is no run a reader can place).  ``set_aside``: a copy a sweep moved aside.
+    ``options``: an MBRL run's departures from the paper's algorithm as ``train`` flags
+    (``"--bounded-speeds"``); ``""`` for the paper's algorithm, SAC and a run without a record."""
 
     system: str
     method: str
     seed: int | None
     set_aside: bool = False
+    options: str = ""
 
     @property
     def known(self) -> bool:
@@ -78,7 +83,11 @@ def identify(d: str | os.PathLike, root: str | os.PathLike | None = None) -> Run
     seed = _seed(rec.seed)
     if seed is None and place is not None:
         seed = place.seed
-    return RunId(str(system), str(method), seed, set_aside=bool(SET_ASIDE.match(d.name)))
+    options = ""
+    if str(method).startswith("mbrl-") and rec.hyperparameters:
+        from ..agents.mbrl.config import departures
+        options = departures(rec.hyperparameters)
+    return RunId(str(system), str(method), seed, set_aside=bool(SET_ASIDE.match(d.name)), options=options)
 
 
 def _seed(x) -> int | None:

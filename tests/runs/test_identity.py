@@ -101,3 +101,40 @@ def test_report_dedups_copies_of_one_run_by_that_identity(sweep):
     runs, warnings = report.discover_runs(root)
     assert [r.path for r in runs if (r.system, r.method, r.seed) == ("pendulum", "sac", 0)] == [d["recorded"]]
     assert any(str(copy) in w and "2 directories hold this run" in w for w in warnings)
+
+
+def test_options_are_part_of_a_runs_identity_and_split_the_curves(tmp_path):
+    """Two sweeps of one method, the paper's algorithm and an option, read together, are two
+    curves (they were averaged into one, as if the option were more seeds of the paper's)."""
+    def record(seed, **hp):
+        return {"algorithm": "mbrl", "model": "lnn", "urdf": "urdf/acrobot.urdf", "seed": seed, **hp}
+    paper = [_run(sweep_path(tmp_path / "paper", "acrobot", "mbrl-lnn", s), record(s)) for s in (0, 1)]
+    speeds = _run(sweep_path(tmp_path / "speeds", "acrobot", "mbrl-lnn", 0), record(0, bounded_speeds=True), rows=5)
+    both = _run(sweep_path(tmp_path / "both", "acrobot", "mbrl-lnn", 0),
+                record(0, bounded_speeds=True, critic_huber=1.0))
+    sac = _run(sweep_path(tmp_path / "sac", "acrobot", "sac", 0), {"method": "sac", "urdf": "urdf/acrobot.urdf",
+                                                                    "seed": 0, "bounded_speeds": True})
+    assert identify(paper[0]).options == "" and identify(sac).options == ""
+    assert identify(speeds).options == "--bounded-speeds"
+    assert identify(both).options == "--critic-huber 1 --bounded-speeds"
+    curves = cv.aggregate(cv.find_runs([tmp_path / "paper", tmp_path / "speeds", tmp_path / "both"]))
+    got = {c.options: (c.seeds, len(c.steps)) for c in curves}
+    assert got == {"": ([0, 1], 3), "--bounded-speeds": ([0], 5), "--critic-huber 1 --bounded-speeds": ([0], 3)}
+    labels = [cv.legend_label(c) for c in curves]
+    assert labels == ["MBRL-LNN (2 seeds, 2 unfinished)", "MBRL-LNN --bounded-speeds (1 seed, 1 unfinished)",
+                      "MBRL-LNN --critic-huber 1 --bounded-speeds (1 seed, 1 unfinished)"]
+    fig = cv.figure(curves)
+    colors = [line.get_color() for line in fig.axes[0].get_lines() if not line.get_label().startswith("_")]
+    assert len(set(colors)) == 3  # each curve its own colour
+
+
+def test_report_names_other_options_when_it_drops_a_copy(tmp_path):
+    """report keeps one run per (system, method, seed): given two arms at once it says that the
+    one it leaves out is another option, not a copy of the same run."""
+    rec = {"algorithm": "mbrl", "model": "lnn", "urdf": "urdf/acrobot.urdf", "seed": 0}
+    _run(sweep_path(tmp_path / "paper", "acrobot", "mbrl-lnn", 0), rec)
+    _run(sweep_path(tmp_path / "speeds", "acrobot", "mbrl-lnn", 0), {**rec, "bounded_speeds": True})
+    runs, warnings = report.discover_runs(tmp_path)
+    assert len(runs) == 1
+    assert any("other options (paper, --bounded-speeds" in w or "other options (--bounded-speeds, paper" in w
+               for w in warnings), warnings
