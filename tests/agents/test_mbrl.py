@@ -491,6 +491,21 @@ def test_a_spinning_exploration_episode_is_warned_about():
         assert rk2_miss_warning({"rk2_miss_share": bad}, 0.01, 1) is None
 
 
+def test_skipped_behaviour_batches_are_warned_about_with_the_remedy():
+    from physmbrl.agents.mbrl.loop import skipped_batches_warning
+
+    cfg = MBRLConfig(urdf="acrobot")
+    assert skipped_batches_warning({"skipped_behaviour_batches": 0, "critic_loss": 0.8}, cfg, 3) is None
+    for bad in (float("nan"), None, "x"):
+        assert skipped_batches_warning({"skipped_behaviour_batches": bad}, cfg, 3) is None
+    msg = skipped_batches_warning({"skipped_behaviour_batches": 12, "critic_loss": 3.3e35}, cfg, 171)
+    assert msg.startswith("physmbrl: episode 171: 12 of 1000 behaviour batches were skipped")
+    assert "3.3e+35" in msg and "--bounded-speeds" in msg
+    on = MBRLConfig(urdf="acrobot", bounded_speeds=True)  # already on: no advice to turn it on
+    msg = skipped_batches_warning({"skipped_behaviour_batches": 1, "critic_loss": 9.0}, on, 5)
+    assert msg.startswith("physmbrl: episode 5: 1 of 1000") and "--bounded-speeds" not in msg
+
+
 def test_training_says_the_imagined_value_warning_once(tmp_path, monkeypatch, capsys):
     from physmbrl.agents.mbrl import loop
 
@@ -523,6 +538,22 @@ def test_training_says_the_rk2_warning_once_with_the_rows_numbers(tmp_path, monk
     assert [s[:2] for s in seen] == [(1, load_system("pendulum").dt)] and err.count("SPUN at") == 1
     logged = RunDir(tmp_path / "run").read_metrics()[0]
     assert (logged["rk2_miss_share"], logged["max_speed"]) == seen[0][2:]
+
+
+def test_training_says_the_skipped_batches_warning_once(tmp_path, monkeypatch, capsys):
+    from physmbrl.agents.mbrl import loop
+
+    seen = []
+
+    def fake(row, config, episode):
+        seen.append((episode, config.behaviour_batches))
+        return f"SKIPPED at {episode}"
+
+    monkeypatch.setattr(loop, "skipped_batches_warning", fake)
+    cfg = tiny(episodes=2)
+    loop.train(cfg, tmp_path / "run", progress=False)
+    err = capsys.readouterr().err
+    assert seen == [(1, cfg.behaviour_batches)] and err.count("SKIPPED at") == 1
 
 
 def test_two_agents_loaded_from_one_checkpoint_dict_train_alike():

@@ -66,6 +66,23 @@ def rk2_miss_warning(row: dict, dt: float, episode: int, share: float = 0.01) ->
             f"process.")
 
 
+def skipped_batches_warning(row: dict, config: MBRLConfig, episode: int) -> str | None:
+    """A warning when an episode skipped behaviour batches (a non-finite loss or gradient), else
+    None.  Without ``--bounded-speeds`` it names that option: the usual cause is an imagined
+    rollout that runs away from a fast replay state (docs/robustness.md), which the option
+    stops by keeping imagined speeds within the replay's."""
+    n = row.get("skipped_behaviour_batches")
+    if not isinstance(n, (int, float)) or not math.isfinite(n) or n <= 0:
+        return None
+    msg = (f"physmbrl: episode {episode}: {n:.0f} of {config.behaviour_batches} behaviour batches were skipped "
+           f"(a non-finite loss or gradient; critic loss {row.get('critic_loss', float('nan')):.3g}).")
+    if not config.bounded_speeds:
+        msg += (" An imagined rollout that runs away from a fast state in the replay is the usual cause; "
+                "train --bounded-speeds keeps imagined speeds within the replay's (it is off by default: the "
+                "paper's algorithm).")
+    return msg + " Said once per run process."
+
+
 def train(config: MBRLConfig | None, out: str | Path, resume: bool = False, progress: bool = True,
           stop_after: int | None = None, episodes: int | None = None, threads: int | None = None,
           system=None, device: str | None = None, resume_check=None) -> "MBRLAgent":
@@ -213,7 +230,7 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads, 
                  leave=False, disable=not (progress and tty), dynamic_ncols=True)
     agent.on_batches = inner.update
     done_now = 0
-    warned = warned_rk2 = False
+    warned = warned_rk2 = warned_skip = False
     try:
         while agent.episode < config.episodes:
             inner.reset()
@@ -236,6 +253,9 @@ def _train_locked(run, config, resume, progress, stop_after, episodes, threads, 
             if not warned_rk2 and (msg := rk2_miss_warning(row, agent.system.dt, agent.episode)):
                 tqdm.write(msg, file=sys.stderr)
                 warned_rk2 = True
+            if not warned_skip and (msg := skipped_batches_warning(row, config, agent.episode)):
+                tqdm.write(msg, file=sys.stderr)
+                warned_skip = True
             done_now += 1
             if stop_after is not None and done_now >= stop_after:
                 break
