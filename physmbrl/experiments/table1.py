@@ -126,6 +126,7 @@ class RunInfo:
     done: bool = False  # finished its budget (the run directory's DONE marker)
     # its intact metrics rows, as discover_runs read them (None: read them from the path)
     rows: list | None = field(default=None, repr=False)
+    options: str = ""  # departures from the paper's algorithm, as train flags (RunId.options)
 
 
 def _read_json(p: Path) -> dict:
@@ -151,7 +152,6 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
     dirs = _run_dirs(root, ("metrics.csv", "checkpoint.pt"))
     warnings: list[str] = []
     found: dict[tuple, list] = {}
-    options: dict[Path, str] = {}  # each run's departures from the paper's algorithm
     for d in dirs:
         try:
             table = _metrics_table(d)
@@ -170,9 +170,8 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
             warnings.append(f"{d}: skipped, not a run (no readable run record config.json, and not at a "
                             "SYSTEM/METHOD/seed<k> place of the sweep layout)")
             continue
-        info = RunInfo(d, rid.system, rid.method, rid.seed, (d / DONE).exists(), rows)
+        info = RunInfo(d, rid.system, rid.method, rid.seed, (d / DONE).exists(), rows, rid.options)
         found.setdefault((info.system, info.method, info.seed), []).append((info, rows))
-        options[d] = rid.options or "paper"
     runs = []
     for (system, method, seed), copies in found.items():
         def rank(c, system=system, method=method, seed=seed):  # smallest first: the one kept
@@ -184,7 +183,7 @@ def discover_runs(sweep_dir) -> tuple[list[RunInfo], list[str]]:
         copies.sort(key=rank)
         runs.append(copies[0][0])
         if len(copies) > 1:
-            kinds = list(dict.fromkeys(options[c[0].path] for c in copies))
+            kinds = list(dict.fromkeys(c[0].options or "paper" for c in copies))
             what = ("this run" if len(kinds) == 1 else
                     f"this run with other options ({', '.join(kinds)}; report each option's sweep on its own)")
             warnings.append(f"{system}/{method}/seed{seed}: {len(copies)} directories hold {what}; using "
@@ -662,16 +661,13 @@ def _physics(info: RunInfo, loaded=None) -> dict:
 
 def _robustness_rows(runs: list[tuple[RunInfo, dict | None]]) -> list[dict]:
     """The robustness table of runs already discovered, each with its physics columns (None: not measured)."""
-    from ..agents.mbrl.config import departures
     from .robustness import robustness
 
     rows = []
     for info, physics in sorted(runs, key=lambda r: (_system_order(r[0].system), _method_order(r[0].method),
                                                       str(r[0].seed))):
-        cfg = _read_json(info.path / "config.json") if (info.path / "config.json").is_file() else {}
-        hp = cfg.get("hyperparameters", cfg) if isinstance(cfg, dict) else {}
         rows.append({"system": info.system, "method": info.method, "seed": info.seed,
-                     "options": (departures(hp) or "paper") if info.method != "sac" else None,
+                     "options": (info.options or "paper") if info.method != "sac" else None,
                      **robustness(info.rows if info.rows is not None else _metrics(info.path)),
                      **(physics or {k: float("nan") for k in PHYSICS_COLUMNS})})
     return rows
