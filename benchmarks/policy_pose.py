@@ -8,7 +8,10 @@ return of each episode and, over the second half of the episodes, per link the m
 (1 + cos of its absolute angle) / 2 (1: upright, 0: hanging), the mean |angular rate| of each
 link, the mean of each reward factor (upright, small velocity, centred) and the cart positions.
 A return near 500 on a two-link system with one link at 0 and the other at 1 is a policy that
-balances one link and leaves the other hanging, not half of a swing-up.
+balances one link and leaves the other hanging, not half of a swing-up. For an MBRL run it also
+prints the exploration noise its behaviour policy adds in those states (the actor's std before
+the tanh, median and 10-90 % range): a policy stuck at such a pose with a std of a few hundredths
+explores almost nothing.
 """
 
 import argparse
@@ -61,6 +64,14 @@ def main(argv=None) -> int:
         print(f"  reward factors: upright {task.upright(q).mean():.3f}, small velocity {task.small_velocity(v).mean():.3f}, "
               f"centred {task.centered(q).mean():.3f}"
               + (f"; cart at {np.round(q[:, system.prismatic_idx].mean(0), 3)} m" if len(system.prismatic_idx) else ""))
+        actor = getattr(lp.policy, "actor", None)  # MBRL: the behaviour policy behind the deterministic one
+        if actor is not None:
+            obs = np.stack([task.observation(qi, vi) for qi, vi in zip(q, v)])
+            with torch.no_grad():
+                out = actor.net(torch.as_tensor(obs, dtype=next(actor.parameters()).dtype))
+            log_std = out[:, actor.action_dim:].clamp(actor.log_std_min, actor.log_std_max)
+            std = np.quantile(log_std.exp().double().numpy(), [0.1, 0.5, 0.9])
+            print(f"  exploration std (before tanh) in these states: median {std[1]:.3g} (10-90 %: {std[0]:.3g}-{std[2]:.3g})")
     return 0
 
 
