@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .argtypes import Formatter
+from .argtypes import Formatter, bounded_int
 
 
 def register(sub) -> None:
@@ -17,7 +17,7 @@ def register(sub) -> None:
     p.add_argument("dirs", nargs="+", metavar="DIR",
                    help="sweep directories (OUT/<system>/<method>/seed<k>/) and/or run directories")
     p.add_argument("--out", default="curves.png", help="image file to write (.png, .pdf, .svg)")
-    p.add_argument("--window", type=int, default=10,
+    p.add_argument("--window", type=bounded_int, default=10,
                    help="evaluations (episodes) in the trailing average that defines the best average return")
     p.add_argument("--paper", action="store_true", help="also draw the paper's Table 1 returns (dotted)")
     p.add_argument("--title", default=None, help="figure title")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .argtypes import Formatter, seed_int
+from .argtypes import Formatter, bounded_int, seed_int
 
 
 def register(sub) -> None:
@@ -17,7 +17,7 @@ def register(sub) -> None:
     p.add_argument("run", metavar="RUN_DIR", help="run directory of `physmbrl train`")
     p.add_argument("--name", default=None, help="artifact name (default: the --out file's stem)")
     p.add_argument("--out", required=True, help="artifact file to write (NAME.pt)")
-    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes for the recorded return")
+    p.add_argument("--episodes", type=bounded_int, default=10, help="evaluation episodes for the recorded return")
     p.add_argument("--seed", type=seed_int, default=12345, help="seed of those episodes (eval's default)")
     p.set_defaults(func=run)
 

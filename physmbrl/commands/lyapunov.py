@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import sys
 
-from .argtypes import Formatter, output_path, positive_int, seed_int
+from .argtypes import Formatter, bounded_int, output_path, positive_int, seed_int
 
 
 def register(sub) -> None:
@@ -39,7 +39,7 @@ def register(sub) -> None:
                    help="the simulator's integration scheme (the tangent map is its exact derivative)")
     p.add_argument("--upright", type=float, default=0.95, help="goal: threshold on the upright reward term")
     p.add_argument("--hold-time", type=float, default=0.5, help="goal: seconds the threshold must hold")
-    p.add_argument("--spectrum", type=int, default=1, metavar="K",
+    p.add_argument("--spectrum", type=bounded_int, default=1, metavar="K",
                    help="number of leading exponents (1 = MLE only; 2n = the full spectrum)")
     p.add_argument("--q0", type=float, nargs="+", default=None, metavar="Q",
                    help="start every episode here (joint positions) instead of the task's initial state")

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .argtypes import Formatter, output_path, seed_int
+from .argtypes import Formatter, bounded_int, output_path, seed_int
 
 DEFAULT_HORIZON = 16  # the paper's imagination horizon T
 DEFAULT_RUN_GHOSTS = 3
@@ -47,19 +47,19 @@ def register(sub) -> None:
     p.add_argument("--html", default=None, metavar="OUT.html",
                    help="write one self-contained HTML file (opens without a server or network) instead of serving; "
                         "it shows time, step, reward and return as the animation plays, and a legend")
-    p.add_argument("--ghosts", type=int, default=None, metavar="N",
+    p.add_argument("--ghosts", type=bounded_int, default=None, metavar="N",
                    help=f"number of ghost robots showing imagined rollouts; default {DEFAULT_RUN_GHOSTS} "
                         "when a learned model is available, else 0")
-    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, metavar="T",
+    p.add_argument("--horizon", type=bounded_int, default=DEFAULT_HORIZON, metavar="T",
                    help="imagination horizon in steps: each ghost restarts from the true state every T steps")
     p.add_argument("--run", default=None, metavar="RUN_DIR",
                    help="with a TRAJ.npz source: imagine with this run's learned dynamics model")
-    p.add_argument("--episode", type=int, default=None, metavar="K",
+    p.add_argument("--episode", type=bounded_int, default=None, metavar="K",
                    help="with a run: show the K-th contiguous stretch of its replay buffer (0 = first, "
                         "-1 = last) instead of a fresh rollout of its deterministic policy")
     p.add_argument("--seed", type=seed_int, default=0,
                    help="with a run: seed of the initial state of the policy rollout")
-    p.add_argument("--steps", type=int, default=None, metavar="N",
+    p.add_argument("--steps", type=bounded_int, default=None, metavar="N",
                    help="show only the first N steps (default: all)")
     p.add_argument("--urdf", default=None,
                    help="URDF to use instead of the one recorded in the trajectory file")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .argtypes import Formatter
+from .argtypes import Formatter, bounded_int
 
 
 def register(sub) -> None:
@@ -18,8 +18,8 @@ def register(sub) -> None:
         formatter_class=Formatter)
     p.add_argument("sweep_dir", metavar="SWEEP_DIR", help="sweep directory")
     p.add_argument("--out", default=None, metavar="DIR", help="where table1.md and table1.csv go (default SWEEP_DIR)")
-    p.add_argument("--episodes", type=int, default=5, help="finite-time-MLE (and goal) episodes per run")
-    p.add_argument("--starts", type=int, default=10_000, help="imagination start states per MBRL run")
+    p.add_argument("--episodes", type=bounded_int, default=5, help="finite-time-MLE (and goal) episodes per run")
+    p.add_argument("--starts", type=bounded_int, default=10_000, help="imagination start states per MBRL run")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--no-compute", action="store_true",
                       help="only read metrics.csv and valid caches (no new MLE, solved, trajectory or energy "

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from .argtypes import Formatter, positive_int, seed_int, threads_int
+from .argtypes import Formatter, bounded_int, positive_int, seed_int, threads_int
 
 DEFAULT_STEPS = 1_000_000  # SACConfig.steps; kept here so that --help imports no torch
 
@@ -29,13 +29,13 @@ def add_sac_options(p: argparse.ArgumentParser) -> None:
     d = SACConfig()
     g = p.add_argument_group("SAC hyperparameters (defaults: the original SAC paper)")
     g.add_argument("--lr", type=float, default=d.learning_rate, help="Adam learning rate of actor, critics and entropy coefficient")
-    g.add_argument("--buffer-size", type=int, default=d.buffer_size, help="replay buffer capacity (transitions)")
-    g.add_argument("--batch-size", type=int, default=d.batch_size, help="minibatch size")
+    g.add_argument("--buffer-size", type=bounded_int, default=d.buffer_size, help="replay buffer capacity (transitions)")
+    g.add_argument("--batch-size", type=bounded_int, default=d.batch_size, help="minibatch size")
     g.add_argument("--tau", type=float, default=d.tau, help="target-network Polyak coefficient")
     g.add_argument("--gamma", type=float, default=d.gamma, help="discount factor")
-    g.add_argument("--train-freq", type=int, default=d.train_freq, help="environment steps between updates")
-    g.add_argument("--gradient-steps", type=int, default=d.gradient_steps, help="gradient steps per update")
-    g.add_argument("--learning-starts", type=int, default=d.learning_starts,
+    g.add_argument("--train-freq", type=bounded_int, default=d.train_freq, help="environment steps between updates")
+    g.add_argument("--gradient-steps", type=bounded_int, default=d.gradient_steps, help="gradient steps per update")
+    g.add_argument("--learning-starts", type=bounded_int, default=d.learning_starts,
                    help="environment steps of uniform random actions before the first update")
     g.add_argument("--ent-coef", default=d.ent_coef,
                    help="entropy coefficient: 'auto' (learned), 'auto_0.1' (learned, initial 0.1) or a number")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .argtypes import Formatter, positive_int
+from .argtypes import Formatter, bounded_int, positive_int
 
 
 def register(sub) -> None:
@@ -23,7 +23,8 @@ def register(sub) -> None:
     p.add_argument("--seeds", default="0-4", help="seeds: a range 0-4, a list 0,2,5, or both 0-2,7")
     p.add_argument("--episodes", type=positive_int, default=None,
                    help="learning episodes per MBRL run after its 10 random ones (physmbrl train --episodes); "
-                        "default: the paper's budget minus 10, 115 to 1990 by system and model")
+                        "default: the paper's budget minus 10, 115 to 1990 by system and model (MBRL-DLNN: the MBRL-LNN's; "
+                        "a damped system: its undamped one's)")
     p.add_argument("--steps", type=positive_int, default=None,
                    help="environment steps per SAC run, a positive multiple of 1000 (default: the paper's, "
                         "1.25 M or 10 M)")
@@ -36,7 +37,7 @@ def register(sub) -> None:
                        help="start a local Ray instance (the default; ignores RAY_ADDRESS)")
     p.add_argument("--cpus-per-run", type=float, default=1,
                    help="CPUs Ray reserves per run; torch threads are set to match (rounded, at least 1)")
-    p.add_argument("--num-cpus", type=int, default=None,
+    p.add_argument("--num-cpus", type=positive_int, default=None,
                    help="CPUs of the local Ray instance (default: all of this machine's)")
     p.add_argument("--train-args", default="", metavar="'ARGS'",
                    help="extra options for every `physmbrl train` run, one quoted string")

@@ -42,17 +42,23 @@ from .. import paper
 from ..errors import PhysmbrlError
 from ..runs.identity import SET_ASIDE, sweep_path
 
-# The paper's budgets are physmbrl.paper's; these two names stay for existing imports.
-PAPER_STEPS = {m: {s: n for s in paper.SIMPLE_SYSTEMS} for m, n in paper.STEPS_SIMPLE.items()}
-PAPER_STEPS_HARD = dict(paper.STEPS_HARD)
 EPISODE_STEPS = 1000
 MBRL_RANDOM_EPISODES = 10  # `physmbrl train`'s default K: its --episodes counts the learning episodes after them
 DEFAULT_STEPS = 1_000_000  # a method the paper does not have (e.g. one added with register_method)
+DAMPED_SUFFIX = "_damped"  # the bundled damped variants: acrobot_damped is the acrobot with joint friction
 
 
-def paper_steps(method: str, system: str) -> int:
-    """The default budget of a run: the paper's Table 1 (:func:`physmbrl.paper.steps`)."""
-    return paper.steps(method, system, default=DEFAULT_STEPS)
+def default_steps(method: str, system: str) -> int:
+    """The default budget of a run: the paper's Table 1 (:func:`physmbrl.paper.steps`).
+
+    The paper has neither the DLNN nor the damped systems, so each takes the budget of what it
+    extends: MBRL-DLNN (the LNN plus learned friction) the MBRL-LNN's, and a damped variant of a
+    paper system its undamped system's (the damped pendulum is as simple as the pendulum).
+    """
+    base = system.removesuffix(DAMPED_SUFFIX)
+    if base in paper.SYSTEMS:
+        system = base
+    return paper.steps("mbrl-lnn" if method == "mbrl-dlnn" else method, system, default=DEFAULT_STEPS)
 
 
 @dataclass
@@ -167,10 +173,10 @@ def plan(out: str | os.PathLike, systems: list[str], methods: list[str], seeds: 
         name = Path(system).stem
         for method in methods:
             if method == "sac":
-                n = (steps if steps is not None else paper_steps(method, name)) // EPISODE_STEPS
+                n = (steps if steps is not None else default_steps(method, name)) // EPISODE_STEPS
             else:  # physmbrl train's --episodes: learning episodes after the K random ones
                 n = (episodes if episodes is not None else
-                     paper_steps(method, name) // EPISODE_STEPS - MBRL_RANDOM_EPISODES)
+                     default_steps(method, name) // EPISODE_STEPS - MBRL_RANDOM_EPISODES)
             if n < 1:
                 raise PhysmbrlError(f"{name}/{method}: a budget of {n} episodes; give a larger --steps/--episodes")
             for seed in seeds:

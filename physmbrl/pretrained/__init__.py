@@ -67,6 +67,10 @@ def export(run_dir: str | os.PathLike, out: str | os.PathLike, name: str | None 
     from ..agents.mbrl import evaluate, load_run
     from ..runs import CONFIG, METRICS, read_checkpoint
 
+    if is_reference(run_dir):  # it is one already: its file is what export would write
+        name_ = str(run_dir)[len(PREFIX):]
+        raise ArtifactError(f"{run_dir} is already an artifact ({artifact_path(name_)}): copy that file; "
+                            "export takes a run directory of `physmbrl train`")
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"run directory not found: {run_dir}")

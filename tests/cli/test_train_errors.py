@@ -240,6 +240,18 @@ def test_the_largest_seed_trains(tmp_path, capsys):
     (["eval", "pendulum", "--threads", HUGE], "argument --threads: must be at most 1024"),
     (["lyapunov", "pendulum", "--episodes", "0"], "argument --episodes: must be at least 1, got 0"),
     (["analyze", "pendulum", "--starts", "0"], "argument --starts: must be at least 1, got 0"),
+    # every other command's counts too (they were plain ints: a huge one got past parsing)
+    (["replay", "x.npz", "--ghosts", HUGE], "argument --ghosts: must be at most 2147483647"),
+    (["replay", "x.npz", "--horizon", HUGE], "argument --horizon: must be at most 2147483647"),
+    (["replay", "x.npz", "--steps", HUGE], "argument --steps: must be at most 2147483647"),
+    (["lyapunov", "pendulum", "--spectrum", HUGE], "argument --spectrum: must be at most 2147483647"),
+    (["report", "sweep_dir", "--episodes", HUGE], "argument --episodes: must be at most 2147483647"),
+    (["report", "sweep_dir", "--starts", HUGE], "argument --starts: must be at most 2147483647"),
+    (["export", "run_dir", "--out", "a.pt", "--episodes", HUGE], "argument --episodes: must be at most 2147483647"),
+    (["curves", "run_dir", "--window", HUGE], "argument --window: must be at most 2147483647"),
+    (["sac", "pendulum", "--buffer-size", HUGE], "argument --buffer-size: must be at most 2147483647"),
+    (["sac", "pendulum", "--gradient-steps", HUGE], "argument --gradient-steps: must be at most 2147483647"),
+    (["sweep", "--out", "sw", "--systems", "pendulum", "--num-cpus", "0"], "argument --num-cpus: must be at least 1, got 0"),
 ])
 def test_counts_out_of_range_are_refused_by_name(tmp_path, capsys, argv, needle):
     code, err = _cli(capsys, *argv, "--out", tmp_path / "run") if argv[0] == "train" else _cli(capsys, *argv)

@@ -169,3 +169,13 @@ def test_every_shipped_artifact_is_intact_and_gives_its_recorded_return(name, tm
     assert m["mean"] == pytest.approx(sum(m["returns"]) / len(m["returns"]), rel=1e-12)
     run = load_run(P.materialise(P.artifact_path(name), root=tmp_path))  # as pretrained:NAME, in a scratch folder
     assert evaluate(run, 1, m["seed"]) == m["returns"][:1]
+
+
+def test_export_of_a_pretrained_name_points_at_its_file(capsys):
+    """`export pretrained:NAME` said "run directory not found: pretrained:NAME"."""
+    from physmbrl.pretrained import artifact_paths
+    name = next(iter(artifact_paths()))
+    code = main(["export", f"pretrained:{name}", "--out", "unused.pt"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert f"pretrained:{name} is already an artifact" in err and str(artifact_paths()[name]) in err

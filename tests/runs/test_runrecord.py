@@ -257,7 +257,23 @@ def test_paper_facts_have_one_home():
     from physmbrl.experiments import table1 as report
     assert tuple(gym_ids().values())[:7] == paper.SYSTEMS == tuple(curves.SYSTEM_ORDER) == tuple(paper.RETURNS)
     assert curves.PAPER_RETURNS is paper.RETURNS and tuple(report.METHOD_ORDER) == paper.METHODS
-    assert sweep.paper_steps("mbrl-lnn", "pendulum") == 125_000 and sweep.paper_steps("sac", "acrobot") == 10_000_000
-    assert sweep.paper_steps("mbrl-dnn", "my_robot") == 2_000_000 and sweep.paper_steps("fake", "pendulum") == 1_000_000
-    assert sweep.PAPER_STEPS["sac"] == {"reacher": 1_250_000, "pendulum": 1_250_000, "cartpole": 1_250_000}
-    assert sweep.PAPER_STEPS_HARD == {"mbrl-dnn": 2_000_000, "mbrl-lnn": 500_000, "sac": 10_000_000}
+    assert sweep.default_steps("mbrl-lnn", "pendulum") == 125_000 and sweep.default_steps("sac", "acrobot") == 10_000_000
+    assert sweep.default_steps("mbrl-dnn", "my_robot") == 2_000_000 and sweep.default_steps("fake", "pendulum") == 1_000_000
+    for s in paper.SIMPLE_SYSTEMS:
+        assert sweep.default_steps("sac", s) == 1_250_000 and sweep.default_steps("mbrl-dnn", s) == 250_000
+
+
+def test_the_dlnn_and_the_damped_systems_take_the_budgets_of_what_they_extend():
+    """The paper has neither: without a rule the DLNN got 1 M steps everywhere, and the damped
+    pendulum the hard systems' budgets."""
+    from physmbrl.experiments import grid
+    for system in paper.SYSTEMS:
+        assert grid.default_steps("mbrl-dlnn", system) == grid.default_steps("mbrl-lnn", system) == paper.steps("mbrl-lnn", system)
+    for system in ("pendulum", "cartpole", "acrobot"):
+        for method in ("mbrl-lnn", "mbrl-dnn", "mbrl-dlnn", "sac"):
+            assert grid.default_steps(method, system + "_damped") == grid.default_steps(method, system)
+    assert grid.default_steps("mbrl-dlnn", "pendulum_damped") == 125_000
+    assert grid.default_steps("mbrl-dlnn", "acrobot_damped") == 500_000
+    assert grid.default_steps("mbrl-lnn", "my_robot_damped") == 500_000  # not a paper system's variant: the hard budget
+    specs = grid.plan("/tmp/physmbrl-unused-sweep", ["pendulum_damped", "acrobot_damped"], ["mbrl-dlnn"], [0])
+    assert [s.episodes for s in specs] == [115, 490]  # learning episodes after the 10 random ones

@@ -13,7 +13,7 @@
 One module per concept, read in this order:
 
 - :mod:`.config`     every hyperparameter (:class:`MBRLConfig`, importable without torch)
-- :mod:`.replay`     the replay buffer
+- :mod:`.buffer`     the replay buffer
 - :mod:`.networks`   actor, critic, lambda-return
 - :mod:`.optim`      flat parameter buffers
 - :mod:`.agent`      :class:`MBRLAgent`: the algorithm in plain torch (model learning, imagination,
