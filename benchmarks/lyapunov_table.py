@@ -66,7 +66,8 @@ def trained(runs_dir: Path, episodes: int) -> list[dict]:
         run = ck.parent
         try:
             m = checkpoint_metrics(run)  # before loading: training may write a newer checkpoint
-            system, policy, method = load_policy(run)
+            lp = load_policy(run)
+            system, policy, method = lp.system, lp.policy, lp.method
         except Exception as err:  # noqa: BLE001
             print(f"skip {run}: {err}", file=sys.stderr)
             continue

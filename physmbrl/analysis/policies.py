@@ -143,11 +143,7 @@ def read_sac_policy(path: str | Path) -> SACPolicyFile:
 
 @dataclass(frozen=True)
 class LoadedPolicy:
-    """A run's system, its deterministic policy and its record.
-
-    Unpacks as ``system, policy, method = load_policy(...)``, the tuple the previous version
-    returned, so existing callers keep working.
-    """
+    """A run's system, its deterministic policy and its record."""
 
     system: object                 # physmbrl.physics.system.System
     policy: nn.Module              # obs (B, obs_dim) -> action (B, m), differentiable
@@ -157,9 +153,6 @@ class LoadedPolicy:
     @property
     def method(self) -> str:
         return self.record.method
-
-    def __iter__(self):
-        return iter((self.system, self.policy, self.method))
 
 
 def _run_dir(path: str | Path) -> Path:

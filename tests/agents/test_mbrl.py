@@ -356,8 +356,9 @@ def test_resume_after_sigkill_via_cli(tmp_path, model):
 
 def test_load_policy_is_differentiable_and_eval_runs(tmp_path):
     train(tiny(episodes=1), tmp_path / "run", progress=False)
-    system, policy, method = load_policy(tmp_path / "run")
-    assert method == "mbrl-dnn"
+    lp = load_policy(tmp_path / "run")
+    system, policy = lp.system, lp.policy
+    assert lp.method == "mbrl-dnn"
     obs = torch.tensor([[1.0, 0.0, 0.5], [-1.0, 0.1, 0.0]], dtype=torch.float64, requires_grad=True)
     a = policy(obs)
     assert a.shape == (2, 1) and system.name == "pendulum"

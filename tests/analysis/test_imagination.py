@@ -220,8 +220,9 @@ def test_load_policy_sac_run_is_sb3_deterministic_and_differentiable(tmp_path):
     torch.save({"episode": 3, "env_steps": 3000, "dir": "sac_ckpt_3"}, tmp_path / "checkpoint.pt")
     (tmp_path / "config.json").write_text(json.dumps({"algorithm": "stable_baselines3.SAC", "urdf": "cartpole",
                                                       "dt": 0.01}))
-    system, policy, method = load_policy(tmp_path)
-    assert method == "sac" and system.name == env.system.name
+    lp = load_policy(tmp_path)
+    system, policy = lp.system, lp.policy
+    assert lp.method == "sac" and system.name == env.system.name
     task = SwingUpTask(system)
     rng = np.random.default_rng(0)
     S = rng.standard_normal((4, 2 * system.n))

@@ -211,8 +211,7 @@ def test_load_policy_one_shape_checkpoint_opened_once(mbrl_run, sac_run, monkeyp
     assert opened == [str(d / "checkpoint.pt")]
     assert isinstance(lp, LoadedPolicy) and lp.record == read_run_record(d)
     assert lp.method == ("mbrl-dnn" if which == "mbrl" else "sac") and lp.system.name == "pendulum"
-    system, policy, method = lp  # the previous version's tuple
-    assert (system, policy, method) == (lp.system, lp.policy, lp.method)
+    system, policy = lp.system, lp.policy
     obs = torch.tensor([[1.0, 0.0, 0.5], [-1.0, 0.1, 0.0]], dtype=torch.float64, requires_grad=True)
     a = policy(obs)
     assert a.shape == (2, 1) and a.dtype == torch.float64 and float(a.detach().abs().max()) <= 1.0
