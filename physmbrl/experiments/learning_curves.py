@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import paper
+from ..paper import RETURNS as PAPER_RETURNS, SYSTEMS as PAPER_SYSTEMS
 from .table1 import EQUAL_STEPS, at_largest_budget, fmt_steps  # as the report's table
 from .robustness import trailing_average
 from ..runs.directory import DONE
@@ -39,9 +39,6 @@ METHOD_ORDER = ["mbrl-lnn", "mbrl-dlnn", "mbrl-dnn", "sac"]  # legend order
 METHOD_LABEL = {"mbrl-lnn": "MBRL-LNN", "mbrl-dlnn": "MBRL-DLNN", "mbrl-dnn": "MBRL-DNN", "sac": "SAC"}
 METHOD_COLOR = {"mbrl-lnn": "tab:blue", "mbrl-dlnn": "tab:purple", "mbrl-dnn": "tab:orange", "sac": "tab:green"}
 OPTION_COLORS = ["tab:red", "tab:cyan", "tab:olive", "tab:brown", "tab:pink", "tab:gray"]  # curves with options
-# The paper's facts live in physmbrl.paper; these names stay for existing imports.
-SYSTEM_ORDER = list(paper.SYSTEMS)
-PAPER_RETURNS = paper.RETURNS
 
 
 @dataclass
@@ -136,10 +133,10 @@ def aggregate(runs: list[Run], window: int = 10) -> list[Curve]:
         c.unfinished = sum(not r.done for r in rs)
         c.finished_steps = sorted(float(r.steps[-1]) for r in rs if r.done)
         curves.append(c)
-    return sorted(curves, key=lambda c: (_order(SYSTEM_ORDER, c.system), _order(METHOD_ORDER, c.method), c.options))
+    return sorted(curves, key=lambda c: (_order(PAPER_SYSTEMS, c.system), _order(METHOD_ORDER, c.method), c.options))
 
 
-def _order(order: list[str], x: str):
+def _order(order, x: str):
     return (order.index(x), x) if x in order else (len(order), x)
 
 

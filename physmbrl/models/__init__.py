@@ -19,14 +19,14 @@ from collections.abc import Sequence
 import torch
 
 from .base import DynamicsModel
-from .dnn import DNN, observation_dim
+from .dnn import DNN
 from .mlp import mlp
 from .reward import RewardModel
 
 DYNAMICS_MODELS = ("dnn", "lnn", "dlnn")
 
 __all__ = ["DNN", "DynamicsModel", "RewardModel", "make_dynamics_model", "make_reward_model", "mlp",
-           "observation_dim", "DYNAMICS_MODELS"]
+           "DYNAMICS_MODELS"]
 
 
 def make_dynamics_model(kind: str, system, hidden: Sequence[int] = (64, 64),

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ..physics.observation import observation_dim  # noqa: F401 (re-exported: models.observation_dim)
+from ..physics.observation import observation_dim
 from .base import DynamicsModel
 from .mlp import is_relu_mlp, mlp, relu_mlp_l1_backward
 

@@ -50,7 +50,7 @@ import pinocchio as pin
 
 from ..errors import ShapeError
 from .friction import DEFAULT_COULOMB_SMOOTHING, check_smoothing
-from .integrators import butcher_tableau, rk_step_jacobians  # butcher_tableau re-exported
+from .integrators import butcher_tableau, rk_step_jacobians
 from .system import System
 
 

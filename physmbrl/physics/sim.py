@@ -28,7 +28,7 @@ import pinocchio as pin
 
 from ..errors import ShapeError, SimulationError
 from .friction import DEFAULT_COULOMB_SMOOTHING, check_smoothing
-from .integrators import BUTCHER_TABLEAUX, INTEGRATORS, RALSTON_ALPHA, STEPS, check_integrator  # noqa: F401
+from .integrators import BUTCHER_TABLEAUX, STEPS, check_integrator
 from .system import System, check_time_step
 
 

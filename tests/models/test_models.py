@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from physmbrl.physics.system import load_system
-from physmbrl.models import DNN, RewardModel, make_dynamics_model, observation_dim
+from physmbrl.models import DNN, RewardModel, make_dynamics_model
+from physmbrl.physics.observation import observation_dim
 from physmbrl.models.mlp import is_relu_mlp, mlp, relu_mlp_l1_backward
 
 torch.set_num_threads(1)

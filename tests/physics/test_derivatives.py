@@ -5,7 +5,8 @@ differentiation of its own ABA expression."""
 import numpy as np
 import pytest
 
-from physmbrl.physics.derivatives import butcher_tableau, dynamics_jacobians, step_jacobians
+from physmbrl.physics.derivatives import dynamics_jacobians, step_jacobians
+from physmbrl.physics.integrators import butcher_tableau
 from physmbrl import paper
 from physmbrl.errors import ShapeError
 from physmbrl.physics.sim import Simulator

@@ -19,7 +19,7 @@ import torch
 from conftest import load
 from physmbrl.physics.integrators import (butcher_tableau, ralston_step, rk4_step, rk_step,
                                   rk_step_jacobians)
-from physmbrl.models import observation_dim
+from physmbrl.physics.observation import observation_dim
 from physmbrl.physics.observation import ObservationCodec
 from physmbrl.physics.sim import Simulator
 from physmbrl.physics.system import System, wrap_angle

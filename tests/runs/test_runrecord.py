@@ -252,10 +252,10 @@ def test_sac_resume_upgrades_a_previous_format_record(sac_run, tmp_path):
 # -- the paper's facts ---------------------------------------------------------------------------
 def test_paper_facts_have_one_home():
     from physmbrl.env import gym_ids
-    from physmbrl.experiments import grid as sweep, learning_curves as curves
+    from physmbrl.experiments import grid as sweep
     from physmbrl.experiments import table1 as report
-    assert tuple(gym_ids().values())[:7] == paper.SYSTEMS == tuple(curves.SYSTEM_ORDER) == tuple(paper.RETURNS)
-    assert curves.PAPER_RETURNS is paper.RETURNS and tuple(report.METHOD_ORDER) == paper.METHODS
+    assert tuple(gym_ids().values())[:7] == paper.SYSTEMS == tuple(paper.RETURNS)
+    assert tuple(report.METHOD_ORDER) == paper.METHODS
     assert sweep.default_steps("mbrl-lnn", "pendulum") == 125_000 and sweep.default_steps("sac", "acrobot") == 10_000_000
     assert sweep.default_steps("mbrl-dnn", "my_robot") == 2_000_000 and sweep.default_steps("fake", "pendulum") == 1_000_000
     for s in paper.SIMPLE_SYSTEMS:

@@ -42,7 +42,8 @@ import torch
 from torch import nn
 
 from ...backends import make_backend
-from ...models import make_dynamics_model, make_reward_model, observation_dim
+from ...models import make_dynamics_model, make_reward_model
+from ...physics.observation import observation_dim
 from . import checkpoint
 from .config import MBRLConfig
 from .interaction import AgentEnvironment, seed_for

@@ -25,7 +25,7 @@ interface), :mod:`.dissipative` (:class:`DLNN`: the LNN plus learned joint frict
 
 from .generic import acceleration_generic, directional_derivatives, mass_matrix_coriolis_generic
 from .dissipative import DLNN
-from .model import DEFAULT_DIAG_EPS, DERIVATIVES, LNN, RALSTON_ALPHA, SoftplusMLP
+from .model import DEFAULT_DIAG_EPS, DERIVATIVES, LNN, SoftplusMLP
 
 __all__ = ["LNN", "DLNN", "SoftplusMLP", "acceleration_generic", "mass_matrix_coriolis_generic",
-           "directional_derivatives", "RALSTON_ALPHA", "DERIVATIVES", "DEFAULT_DIAG_EPS"]
+           "directional_derivatives", "DERIVATIVES", "DEFAULT_DIAG_EPS"]

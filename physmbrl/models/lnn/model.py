@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ...physics.integrators import RALSTON_ALPHA, ralston_step  # noqa: F401 (RALSTON_ALPHA re-exported)
+from ...physics.integrators import ralston_step
 from ...physics.observation import ObservationCodec
 from ..base import DynamicsModel
 from .generic import acceleration_generic, directional_derivatives
