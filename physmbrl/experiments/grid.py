@@ -153,8 +153,8 @@ def plan(out: str | os.PathLike, systems: list[str], methods: list[str], seeds: 
          extra: dict[str, list[str]] | None = None) -> list[RunSpec]:
     """The grid, in order system → method → seed. ``episodes`` sets the MBRL budget (learning
     episodes after the 10 random ones, as ``physmbrl train --episodes``), ``steps`` the SAC
-    budget; both default to the paper's Table 1 (e.g. pendulum: MBRL-LNN 0.125 M env steps =
-    10 random + 115 learning episodes, SAC 1.25 M). Other methods get ``episodes``."""
+    budget; both default to :func:`default_steps`, the paper's Table 1 (e.g. pendulum: MBRL-LNN
+    0.125 M env steps = 10 random + 115 learning episodes, SAC 1.25 M). Other methods get ``episodes``."""
     from ..physics.system import resolve_urdf
 
     unknown = [m for m in methods if m not in METHODS]
