@@ -8,7 +8,8 @@ Each arm is one or more sweep directories (`scripts/derail_experiment.sh` writes
 to its first ``--episodes`` evaluations (150 k environment steps at 140), so that a longer run,
 such as the campaign's 0.5 M seed 0, is compared at the same budget.  Only the seeds both arms
 have are compared; while one of a seed's two runs is short of the budget, both are cut to its
-length (the table's evaluations column says so).
+length (the table's evaluations column says so). A pair with fewer than 10 evaluations, the
+window of the best average, is left out until it has them (the table says which).
 
 Per (system, method), printed as a table (and written as ``derail_targets.md`` and ``.csv`` in
 ``--out``):
@@ -39,6 +40,7 @@ from physmbrl.experiments.robustness import robustness
 from physmbrl.experiments.table1 import discover_runs
 
 DAMPING_TOLERANCE = 0.2
+MIN_EVALUATIONS = 10  # the best average's window: a shorter pair has no best average yet
 
 
 def arm_runs(dirs: list[str]) -> dict[tuple, object]:
@@ -100,10 +102,15 @@ def compare(paper: dict, option: dict, episodes: int, plateau: float, margin: fl
         # each seed's pair at the budget, or at the shorter run's length while one is unfinished
         n = {s: min(episodes, len(paper[(system, method, s)].rows), len(option[(system, method, s)].rows))
              for s in seeds}
+        short = [s for s in seeds if n[s] < min(MIN_EVALUATIONS, episodes)]
+        seeds = [s for s in seeds if s not in short]
+        if not seeds:
+            continue
         p = [per_run(paper[(system, method, s)], n[s]) for s in seeds]
         o = [per_run(option[(system, method, s)], n[s]) for s in seeds]
         row = {"system": system, "method": method, "seeds": " ".join(map(str, seeds)),
-               "evaluations": " ".join(str(n[s]) for s in seeds)}
+               "evaluations": " ".join(str(n[s]) for s in seeds),
+               "left_out": ", ".join(f"seed {s} ({n[s]})" for s in short)}
         for key in ("skipped_behaviour_batches", "dips"):
             row[f"{key}_paper"] = sum(r[key] for r in p)
             row[f"{key}_option"] = sum(r[key] for r in o)
@@ -149,6 +156,10 @@ def markdown(rows: list[dict], episodes: int, plateau: float, margin: float) -> 
                f"{r['damping_ok_paper']} / {r['damping_ok_option']} of {n} | " if dl else "-- | -- | ")
             + f"{_f(r['mass_matrix_median_paper'], '.2%')} / {_f(r['mass_matrix_median_option'], '.2%')} | "
             f"{_f(r['potential_grad_median_paper'], '.2%')} / {_f(r['potential_grad_median_option'], '.2%')} |")
+    short = [f"{r['system']} {r['method']} {r['left_out']}" for r in rows if r["left_out"]]
+    if short:
+        lines += ["", f"Left out until both runs have {MIN_EVALUATIONS} evaluations (evaluations so far): "
+                  + "; ".join(short) + "."]
     lines += ["", f"Removed: 1 - option / paper (-- where the paper's arm has none). Loss: the paper's mean best "
               f"10-evaluation average minus the option's; seed noise: the larger of the two arms' standard "
               f"deviations over seeds. Off plateau: best average above {plateau:g} x {1 + margin:g}. M(q), dV/dq: "
@@ -170,7 +181,7 @@ def main(argv=None) -> int:
             ap.error(f"not a directory: {d}")
     rows = compare(arm_runs(a.paper), arm_runs(a.option), a.episodes, a.plateau, a.margin)
     if not rows:
-        ap.error("the two arms have no (system, method, seed) in common")
+        ap.error(f"the two arms have no (system, method, seed) in common with {MIN_EVALUATIONS} evaluations in both runs")
     md = markdown(rows, a.episodes, a.plateau, a.margin)
     print(md, end="")
     if a.out:

@@ -74,7 +74,27 @@ def test_arms_compared_at_the_budget_and_at_a_short_runs_length(tmp_path, target
     assert math.isnan(dlnn["dips_removed"])  # neither arm dips: nothing to remove
     md = targets.markdown([lnn, dlnn], 140, 500.0, 0.2)
     assert "| acrobot | mbrl-lnn | 0 1 | 140 100 | 40 / 4 (90%) |" in md
-    assert "| 0 / 1 of 1 |" in md
+    assert "| 0 / 1 of 1 |" in md and "Left out" not in md
+
+
+def test_a_pair_without_a_best_average_yet_is_left_out_and_named(tmp_path, targets):
+    """A run just started (one evaluation) used to enter the means with a 'best average' of one
+    evaluation, pulling the option's mean down by a third on the acrobot."""
+    paper, option = tmp_path / "paper", tmp_path / "option"
+    for s in (0, 1):
+        write_run(paper, "acrobot", "mbrl-lnn", s, campaign_rows(140))
+    write_run(option, "acrobot", "mbrl-lnn", 0, campaign_rows(140, shift=-10))
+    write_run(option, "acrobot", "mbrl-lnn", 1, campaign_rows(9))  # 9 evaluations: no best average yet
+    [row] = targets.compare(targets.arm_runs([str(paper)]), targets.arm_runs([str(option)]), 140, 500.0, 0.2)
+    assert (row["seeds"], row["evaluations"], row["left_out"]) == ("0", "140", "seed 1 (9)")
+    assert math.isclose(row["best_average_loss"], 10.0)
+    assert "Left out until both runs have 10 evaluations (evaluations so far): acrobot mbrl-lnn seed 1 (9)." \
+        in targets.markdown([row], 140, 500.0, 0.2)
+    write_run(option, "acrobot", "mbrl-lnn", 2, campaign_rows(3))  # no paper seed 2: not even named
+    write_run(paper, "cart3pole", "mbrl-lnn", 0, campaign_rows(5))
+    write_run(option, "cart3pole", "mbrl-lnn", 0, campaign_rows(5))  # every pair short: no row at all
+    rows = targets.compare(targets.arm_runs([str(paper)]), targets.arm_runs([str(option)]), 140, 500.0, 0.2)
+    assert [r["system"] for r in rows] == ["acrobot"] and rows[0]["left_out"] == "seed 1 (9)"
 
 
 def test_no_common_run_is_one_line_and_exit_2(tmp_path, targets, capsys):
