@@ -68,8 +68,7 @@ def export(run_dir: str | os.PathLike, out: str | os.PathLike, name: str | None 
     from ..runs import CONFIG, METRICS, read_checkpoint
 
     if is_reference(run_dir):  # it is one already: its file is what export would write
-        name_ = str(run_dir)[len(PREFIX):]
-        raise ArtifactError(f"{run_dir} is already an artifact ({artifact_path(name_)}): copy that file; "
+        raise ArtifactError(f"{run_dir} is already an artifact ({artifact_path(reference_name(run_dir))}): copy that file; "
                             "export takes a run directory of `physmbrl train`")
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -194,13 +193,17 @@ def is_reference(arg) -> bool:
     return isinstance(arg, str) and arg.startswith(PREFIX)
 
 
+def reference_name(arg: str) -> str:
+    """NAME of ``pretrained:NAME``."""
+    return arg[len(PREFIX):]
+
+
 def resolve_run(arg: str | os.PathLike) -> str | os.PathLike:
     """``pretrained:NAME`` -> the path of its run directory (made on first use); anything
     else unchanged.  Every command that takes a run calls this on its argument."""
     if not is_reference(arg):
         return arg
-    name = str(arg)[len(PREFIX):]
-    return str(materialise(artifact_path(name)))
+    return str(materialise(artifact_path(reference_name(arg))))
 
 
 def cache_root() -> Path:
